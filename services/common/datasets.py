@@ -1,0 +1,208 @@
+"""Readers for geotagged image collections.
+
+Supported inputs (see DESIGN.md, "Inputs the builder reads"):
+
+* the VPR file-name convention ``@east@north@zone@letter@lat@lon@pano@tile@heading@...@.jpg``,
+  parsed from the basename, optionally listed in ``<folder>_images_paths.txt``;
+* a CSV ``path,lat,lon[,heading]`` (extra columns are kept as pose/intrinsics);
+* EXIF GPS tags inside the images.
+
+A malformed name or row never stops a load: it is reported with the file and the reason in
+``Dataset.problems`` and the rest loads.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.common.errors import DatasetError
+from services.common.geo import latlon_to_utm, utm_to_latlon
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".webp"}
+
+
+@dataclass
+class ImageRecord:
+    """One geotagged image. ``path`` is relative to the dataset root."""
+
+    path: str
+    lat: float
+    lon: float
+    east: float
+    north: float
+    zone: int
+    letter: str
+    heading: float | None = None
+    note: str = ""
+    # optional 6-DoF pose, COLMAP convention (world-to-camera quaternion wxyz + translation)
+    qvec: tuple[float, float, float, float] | None = None
+    tvec: tuple[float, float, float] | None = None
+    camera: dict | None = None  # {"model": "PINHOLE", "width": W, "height": H, "params": [...]}
+
+    @classmethod
+    def from_latlon(cls, path: str, lat: float, lon: float, **extra) -> "ImageRecord":
+        coord = latlon_to_utm(lat, lon)
+        return cls(path, lat, lon, coord.east, coord.north, coord.zone, coord.letter, **extra)
+
+
+@dataclass
+class Problem:
+    file: str
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.file}: {self.reason}"
+
+
+@dataclass
+class Dataset:
+    root: Path
+    records: list[ImageRecord] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+
+def _opt_float(text: str) -> float | None:
+    text = text.strip()
+    if not text:
+        return None
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"'{text}' is not a finite number")
+    return value
+
+
+def parse_vpr_name(relpath: str) -> ImageRecord:
+    """Parse a VPR-convention file name (basename only). Raises ValueError with the reason."""
+    name = Path(relpath).name
+    fields = name.split("@")
+    if len(fields) < 7:
+        raise ValueError(f"expected '@'-separated fields (east@north@zone@letter@lat@lon...), got {len(fields) - 1}")
+    east, north = _opt_float(fields[1]), _opt_float(fields[2])
+    zone_text, letter = fields[3].strip(), fields[4].strip()
+    lat, lon = _opt_float(fields[5]), _opt_float(fields[6])
+    heading = _opt_float(fields[9]) if len(fields) > 9 else None
+    note = fields[14] if len(fields) > 14 else ""
+    if lat is not None and lon is not None:
+        record = ImageRecord.from_latlon(relpath, lat, lon, heading=heading, note=note)
+        if east is not None and north is not None and zone_text:
+            # keep the file's own UTM values: they are what the published ground truth uses
+            record.east, record.north, record.zone = east, north, int(zone_text)
+            record.letter = letter or record.letter
+        return record
+    if east is not None and north is not None and zone_text and letter:
+        lat, lon = utm_to_latlon(east, north, int(zone_text), letter)
+        return ImageRecord(relpath, lat, lon, east, north, int(zone_text), letter, heading=heading, note=note)
+    raise ValueError("neither lat/lon (fields 5, 6) nor UTM east/north/zone/letter (fields 1-4) are given")
+
+
+def _list_images(folder: Path) -> list[str]:
+    listing = folder.parent / f"{folder.name}_images_paths.txt"
+    if listing.is_file():
+        lines = [line.strip() for line in listing.read_text().splitlines()]
+        return [line for line in lines if line and not line.startswith("#")]
+    return sorted(
+        str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+    )
+
+
+def read_vpr_folder(folder: Path) -> Dataset:
+    folder = Path(folder)
+    dataset = Dataset(root=folder, source="vpr-names")
+    for relpath in _list_images(folder):
+        try:
+            dataset.records.append(parse_vpr_name(relpath))
+        except ValueError as exc:
+            dataset.problems.append(Problem(relpath, str(exc)))
+    return dataset
+
+
+CSV_POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+
+
+def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
+    """CSV with a header containing ``path,lat,lon`` and optionally ``heading``, the pose
+    columns ``qw,qx,qy,qz,tx,ty,tz`` and ``camera_model,width,height,params`` (params
+    space-separated)."""
+    csv_path = Path(csv_path)
+    dataset = Dataset(root=Path(image_root) if image_root else csv_path.parent, source="csv")
+    with open(csv_path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = {"path", "lat", "lon"} - set(reader.fieldnames or [])
+        if missing:
+            raise DatasetError(f"{csv_path}: the header lacks column(s) {sorted(missing)}; expected path,lat,lon[,heading]")
+        for line_no, row in enumerate(reader, start=2):
+            where = f"{csv_path.name}:{line_no}"
+            try:
+                lat, lon = _opt_float(row["lat"] or ""), _opt_float(row["lon"] or "")
+                if lat is None or lon is None or not row["path"]:
+                    raise ValueError("path, lat and lon are required")
+                extra: dict = {"heading": _opt_float(row.get("heading") or "")}
+                if all(row.get(c) for c in CSV_POSE_COLUMNS):
+                    values = [float(row[c]) for c in CSV_POSE_COLUMNS]
+                    extra["qvec"], extra["tvec"] = tuple(values[:4]), tuple(values[4:])
+                if row.get("camera_model"):
+                    extra["camera"] = {
+                        "model": row["camera_model"], "width": int(row["width"]), "height": int(row["height"]),
+                        "params": [float(v) for v in row["params"].split()],
+                    }
+                dataset.records.append(ImageRecord.from_latlon(row["path"], lat, lon, **extra))
+            except (ValueError, KeyError, TypeError) as exc:
+                dataset.problems.append(Problem(where, str(exc)))
+    return dataset
+
+
+def _exif_gps(path: Path) -> tuple[float, float] | None:
+    from PIL import Image
+
+    with Image.open(path) as img:
+        gps = img.getexif().get_ifd(0x8825)  # GPSInfo IFD
+    if not gps or 2 not in gps or 4 not in gps:
+        return None
+
+    def to_degrees(dms, ref) -> float:
+        degrees = float(dms[0]) + float(dms[1]) / 60 + float(dms[2]) / 3600
+        return -degrees if ref in ("S", "W") else degrees
+
+    return to_degrees(gps[2], gps.get(1, "N")), to_degrees(gps[4], gps.get(3, "E"))
+
+
+def read_exif_folder(folder: Path) -> Dataset:
+    folder = Path(folder)
+    dataset = Dataset(root=folder, source="exif")
+    for relpath in _list_images(folder):
+        try:
+            latlon = _exif_gps(folder / relpath)
+            if latlon is None:
+                raise ValueError("no EXIF GPS latitude/longitude")
+            dataset.records.append(ImageRecord.from_latlon(relpath, *latlon))
+        except (OSError, ValueError, ZeroDivisionError) as exc:
+            dataset.problems.append(Problem(relpath, str(exc)))
+    return dataset
+
+
+def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
+    """Pick the reader from what ``source`` is: a CSV file, or a folder of images whose names
+    follow the VPR convention, or (when none does) whose EXIF carries GPS."""
+    source = Path(source)
+    if not source.exists():
+        raise DatasetError(f"{source} does not exist")
+    if source.is_file():
+        if source.suffix.lower() != ".csv":
+            raise DatasetError(f"{source}: expected a .csv file or a folder of images")
+        return read_csv(source, image_root)
+    dataset = read_vpr_folder(source)
+    if not dataset.records:
+        exif = read_exif_folder(source)
+        if exif.records:
+            return exif
+    if not dataset.records:
+        reasons = "; ".join(str(p) for p in dataset.problems[:3]) or "no images found"
+        raise DatasetError(f"{source}: no geotagged images ({reasons})")
+    return dataset

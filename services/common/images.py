@@ -1,0 +1,81 @@
+"""Decoding untrusted uploads into RGB arrays, with limits checked before any pixel is decoded."""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from services.common.errors import ImageTooLarge, InvalidImage
+
+ACCEPTED_FORMATS = {"JPEG", "PNG", "WEBP"}
+
+
+def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
+    """Decode JPEG/PNG/WebP bytes to an ``HxWx3`` uint8 RGB array, EXIF orientation applied.
+
+    Raises :class:`InvalidImage` (empty, not an image, unsupported format, truncated) or
+    :class:`ImageTooLarge` (too many bytes, or a header announcing more than ``max_pixels``:
+    the decompression-bomb case, rejected from the header alone).
+    """
+    if not data:
+        raise InvalidImage("the upload is empty: send the bytes of a JPEG, PNG or WebP photo")
+    if len(data) > max_bytes:
+        raise ImageTooLarge(
+            f"the upload is {len(data)} bytes; the limit is {max_bytes} bytes. "
+            "Resize or recompress the photo (1-2 megapixels is plenty for localization).",
+            size_bytes=len(data), limit_bytes=max_bytes,
+        )
+    try:
+        with warnings.catch_warnings():
+            # Pillow warns (and above 2x its own limit raises) on huge images; we apply our limit
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data))
+    except UnidentifiedImageError:
+        raise InvalidImage("the upload is not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
+    except Image.DecompressionBombError:
+        raise ImageTooLarge(f"the image header announces more than {max_pixels} pixels") from None
+    if img.format not in ACCEPTED_FORMATS:
+        raise InvalidImage(f"image format {img.format} is not accepted; send JPEG, PNG or WebP")
+    width, height = img.size
+    if width * height > max_pixels:
+        raise ImageTooLarge(
+            f"the image is {width}x{height} = {width * height} pixels; the limit is {max_pixels}. "
+            "Downscale it before sending.",
+            width=width, height=height, limit_pixels=max_pixels,
+        )
+    if width < 16 or height < 16:
+        raise InvalidImage(f"the image is {width}x{height}; at least 16x16 pixels are needed")
+    try:
+        previous = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None  # our own limit was checked above
+        try:
+            img.load()
+        finally:
+            Image.MAX_IMAGE_PIXELS = previous
+        img = ImageOps.exif_transpose(img)
+        rgb = img.convert("RGB")
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise InvalidImage(f"the {img.format} data is truncated or corrupt ({exc}); re-export the photo") from None
+    return np.asarray(rgb, dtype=np.uint8)
+
+
+def read_image_file(path, max_pixels: int = 200_000_000) -> np.ndarray:
+    """Decode an image file from disk (a dataset image) with the same rules as uploads."""
+    with open(path, "rb") as handle:
+        data = handle.read()
+    return decode_image(data, max_bytes=len(data) + 1, max_pixels=max_pixels)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="JPEG", quality=quality)
+    return buffer.getvalue()
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="PNG")
+    return buffer.getvalue()

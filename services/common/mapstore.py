@@ -1,0 +1,331 @@
+"""The map artifact: a versioned, self-describing directory, published atomically.
+
+::
+
+    <maps>/<map>/<version>/manifest.json   what the map is (see :class:`Manifest`)
+    <maps>/<map>/<version>/images.csv      one row per database image
+    <maps>/<map>/<version>/...             descriptors, FAISS index, stage-specific files
+    <maps>/<map>/CURRENT                   name of the published version
+
+A build writes into a hidden staging directory next to the versions and only renames it into
+place once every file is written and checksummed; ``CURRENT`` is then replaced with
+``os.replace`` (atomic on POSIX). A server therefore never sees a half-written map, and a
+build that fails or is interrupted leaves the published map untouched.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import hashlib
+import json
+import os
+import re
+import shutil
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.common.datasets import ImageRecord
+from services.common.errors import MapFormatError, MapNotFound
+
+FORMAT = "vloc-map"
+FORMAT_VERSION = 1
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+STAGES = ("classify", "retrieve", "rerank", "refine")
+
+
+class StageAvailability(BaseModel):
+    available: bool
+    reason: str = ""
+
+
+class Manifest(BaseModel):
+    """Everything a server needs to know to load and trust a map. Stage-specific sections
+    (``dnc``, ``rerank``, ``scene``...) are optional and added by the stages that use them."""
+
+    model_config = ConfigDict(extra="allow")
+
+    format: str = FORMAT
+    format_version: int = FORMAT_VERSION
+    name: str
+    version: str
+    created_at: str
+    model: dict[str, Any] = Field(description="descriptor model: name, config, weights_sha256")
+    descriptor: dict[str, Any] = Field(description="dim, raw_dim, pca, preprocessing")
+    index: dict[str, Any] = Field(description="FAISS factory string, metric, ntotal, rescore")
+    counts: dict[str, Any]
+    frame: dict[str, Any] = Field(description="coordinate frame: wgs84 + the UTM zones present")
+    stages: dict[str, StageAvailability]
+    calibration: dict[str, Any] = Field(default_factory=dict, description="confidence calibrations per stage")
+    source: dict[str, Any] = Field(default_factory=dict)
+    files: dict[str, dict[str, Any]] = Field(default_factory=dict, description="relative path -> sha256, bytes")
+
+
+def check_map_name(name: str) -> str:
+    if not NAME_RE.match(name or ""):
+        raise ValueError(f"map name {name!r} must be 1-64 characters of letters, digits, '.', '_' or '-'")
+    return name
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def new_version() -> str:
+    return dt.datetime.now(dt.timezone.utc).strftime("v%Y%m%d-%H%M%S-%f")
+
+
+# --------------------------------------------------------------------------- image table
+
+IMAGE_COLUMNS = [
+    "id", "path", "lat", "lon", "east", "north", "zone", "letter", "heading",
+    "qw", "qx", "qy", "qz", "tx", "ty", "tz", "camera_model", "width", "height", "params",
+]
+
+
+@dataclass
+class ImageTable:
+    """Database images as columns; row ``i`` is the image whose FAISS id is ``i``."""
+
+    path: list[str]
+    lat: np.ndarray
+    lon: np.ndarray
+    east: np.ndarray
+    north: np.ndarray
+    zone: np.ndarray
+    letter: list[str]
+    heading: np.ndarray  # NaN where unknown
+    qvec: np.ndarray  # (N, 4), NaN where no pose
+    tvec: np.ndarray  # (N, 3)
+    cameras: list[dict | None]
+
+    def __len__(self) -> int:
+        return len(self.path)
+
+    def has_pose(self, i: int) -> bool:
+        return bool(np.isfinite(self.qvec[i]).all())
+
+    @classmethod
+    def from_records(cls, records: list[ImageRecord]) -> "ImageTable":
+        nan4, nan3 = (np.nan,) * 4, (np.nan,) * 3
+        return cls(
+            path=[r.path for r in records],
+            lat=np.array([r.lat for r in records], dtype=np.float64),
+            lon=np.array([r.lon for r in records], dtype=np.float64),
+            east=np.array([r.east for r in records], dtype=np.float64),
+            north=np.array([r.north for r in records], dtype=np.float64),
+            zone=np.array([r.zone for r in records], dtype=np.int32),
+            letter=[r.letter for r in records],
+            heading=np.array([np.nan if r.heading is None else r.heading for r in records], dtype=np.float64),
+            qvec=np.array([r.qvec or nan4 for r in records], dtype=np.float64).reshape(-1, 4),
+            tvec=np.array([r.tvec or nan3 for r in records], dtype=np.float64).reshape(-1, 3),
+            cameras=[r.camera for r in records],
+        )
+
+    def write_csv(self, path: Path) -> None:
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(IMAGE_COLUMNS)
+            for i in range(len(self)):
+                cam = self.cameras[i] or {}
+                pose = [repr(float(v)) if np.isfinite(v) else "" for v in (*self.qvec[i], *self.tvec[i])]
+                writer.writerow([
+                    i, self.path[i], repr(float(self.lat[i])), repr(float(self.lon[i])),
+                    repr(float(self.east[i])), repr(float(self.north[i])), int(self.zone[i]), self.letter[i],
+                    "" if np.isnan(self.heading[i]) else repr(float(self.heading[i])), *pose,
+                    cam.get("model", ""), cam.get("width", ""), cam.get("height", ""),
+                    " ".join(repr(float(v)) for v in cam.get("params", [])),
+                ])
+
+    @classmethod
+    def read_csv(cls, path: Path) -> "ImageTable":
+        records = []
+        with open(path, newline="") as handle:
+            for expected_id, row in enumerate(csv.DictReader(handle)):
+                if int(row["id"]) != expected_id:
+                    raise MapFormatError(f"{path}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})")
+                pose = [row[c] for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]
+                has_pose = all(pose)
+                camera = None
+                if row["camera_model"]:
+                    camera = {"model": row["camera_model"], "width": int(row["width"]), "height": int(row["height"]),
+                              "params": [float(v) for v in row["params"].split()]}
+                records.append(ImageRecord(
+                    path=row["path"], lat=float(row["lat"]), lon=float(row["lon"]),
+                    east=float(row["east"]), north=float(row["north"]), zone=int(row["zone"]), letter=row["letter"],
+                    heading=float(row["heading"]) if row["heading"] else None,
+                    qvec=tuple(float(v) for v in pose[:4]) if has_pose else None,
+                    tvec=tuple(float(v) for v in pose[4:]) if has_pose else None,
+                    camera=camera,
+                ))
+        return cls.from_records(records)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class MapWriter:
+    """Stage a new map version and publish it atomically.
+
+    >>> with MapWriter(maps_dir, "city") as writer:
+    ...     writer.save_images(table); np.save(writer.dir / "descriptors.npy", x)
+    ...     writer.publish(manifest_fields)
+
+    Leaving the block without :meth:`publish` (an exception, Ctrl-C) deletes the staging
+    directory and leaves ``CURRENT`` as it was.
+    """
+
+    def __init__(self, maps_dir: Path, name: str, version: str | None = None):
+        self.map_dir = Path(maps_dir) / check_map_name(name)
+        self.name = name
+        self.version = version or new_version()
+        self.dir = self.map_dir / f".staging-{self.version}-{os.getpid()}"
+        self.published: Path | None = None
+
+    def __enter__(self) -> "MapWriter":
+        if (self.map_dir / self.version).exists():
+            raise FileExistsError(f"map {self.name} already has a version {self.version}")
+        self.dir.mkdir(parents=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.published is None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+    def save_images(self, table: ImageTable) -> None:
+        table.write_csv(self.dir / "images.csv")
+
+    def publish(self, fields: dict[str, Any], make_current: bool = True) -> Manifest:
+        files = {}
+        for path in sorted(p for p in self.dir.rglob("*") if p.is_file()):
+            files[str(path.relative_to(self.dir))] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+        if "images.csv" not in files:
+            raise MapFormatError("a map needs images.csv; call save_images() before publish()")
+        manifest = Manifest(
+            name=self.name, version=self.version,
+            created_at=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            files=files, **fields,
+        )
+        _write_atomic(self.dir / "manifest.json", manifest.model_dump_json(indent=2).encode())
+        _fsync_dir(self.dir)
+        final = self.map_dir / self.version
+        os.rename(self.dir, final)
+        _fsync_dir(self.map_dir)
+        self.published = final
+        if make_current:
+            set_current(self.map_dir.parent, self.name, self.version)
+        return manifest
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def set_current(maps_dir: Path, name: str, version: str) -> None:
+    """Point ``CURRENT`` at ``version`` atomically (also used to roll back)."""
+    map_dir = Path(maps_dir) / check_map_name(name)
+    if not (map_dir / version / "manifest.json").is_file():
+        raise MapNotFound(f"map {name} has no published version {version}")
+    _write_atomic(map_dir / "CURRENT", (version + "\n").encode())
+    _fsync_dir(map_dir)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def current_version(maps_dir: Path, name: str) -> str:
+    try:
+        check_map_name(name)
+    except ValueError as exc:
+        raise MapNotFound(str(exc)) from None
+    pointer = Path(maps_dir) / name / "CURRENT"
+    if not pointer.is_file():
+        known = ", ".join(list_map_names(maps_dir)) or "none"
+        raise MapNotFound(f"unknown map '{name}'; maps available: {known}", map=name)
+    return pointer.read_text().strip()
+
+
+def list_map_names(maps_dir: Path) -> list[str]:
+    root = Path(maps_dir)
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if (p / "CURRENT").is_file())
+
+
+def list_versions(maps_dir: Path, name: str) -> list[str]:
+    map_dir = Path(maps_dir) / check_map_name(name)
+    return sorted(p.name for p in map_dir.iterdir() if not p.name.startswith(".") and (p / "manifest.json").is_file())
+
+
+class MapArtifact:
+    """A published map version opened for reading and validated."""
+
+    def __init__(self, directory: Path, manifest: Manifest):
+        self.dir = Path(directory)
+        self.manifest = manifest
+        self.images = ImageTable.read_csv(self.dir / "images.csv")
+        if len(self.images) != manifest.counts.get("images"):
+            raise MapFormatError(f"{self.dir}: images.csv has {len(self.images)} rows, the manifest says {manifest.counts.get('images')}")
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def version(self) -> str:
+        return self.manifest.version
+
+    def path(self, relpath: str) -> Path:
+        if relpath not in self.manifest.files:
+            raise MapFormatError(f"map {self.name}/{self.version} has no file {relpath}")
+        return self.dir / relpath
+
+    def descriptors(self) -> np.ndarray:
+        """Database descriptors (N, D) float32, memory-mapped: they are paged in on demand."""
+        return np.load(self.path("descriptors.npy"), mmap_mode="r")
+
+    @classmethod
+    def open(cls, maps_dir: Path, name: str, version: str | None = None, verify: bool = True) -> "MapArtifact":
+        version = version or current_version(maps_dir, name)
+        directory = Path(maps_dir) / name / version
+        manifest_path = directory / "manifest.json"
+        if not manifest_path.is_file():
+            raise MapNotFound(f"map {name} has no version {version}", map=name, version=version)
+        try:
+            manifest = Manifest.model_validate(json.loads(manifest_path.read_text()))
+        except (ValueError, TypeError) as exc:
+            raise MapFormatError(f"{manifest_path} is not a valid manifest: {exc}") from None
+        if manifest.format != FORMAT or manifest.format_version != FORMAT_VERSION:
+            raise MapFormatError(
+                f"{manifest_path}: format {manifest.format} v{manifest.format_version} is not supported "
+                f"(this vloc reads {FORMAT} v{FORMAT_VERSION}); rebuild the map with `vloc build`"
+            )
+        for relpath, info in manifest.files.items():
+            file = directory / relpath
+            if not file.is_file():
+                raise MapFormatError(f"map {name}/{version} is incomplete: {relpath} is missing")
+            if file.stat().st_size != info["bytes"] or (verify and sha256_file(file) != info["sha256"]):
+                raise MapFormatError(f"map {name}/{version} is corrupt: {relpath} does not match its checksum")
+        return cls(directory, manifest)

@@ -1,0 +1,169 @@
+"""Retrieval restricted to a few geographic cells (thesis ch. 6: D&C top-N cells + retrieval).
+
+The database is a FAISS ``IndexIVFFlat`` whose inverted lists ARE the cells of
+:mod:`services.index.cells`: list ``c`` holds the raw descriptors of the images of cell ``c``.
+A query is searched with ``search_preassigned`` over the lists of its predicted cells, so FAISS
+scans only those images, straight from the lists (no per-query copy of descriptors), in C++ and
+in parallel over a batch of queries. Scores are exact inner products (IVF-Flat stores the
+vectors uncompressed), so the result equals a brute-force search over the same images.
+
+Why IVF rather than a selector on a flat index: a selector over several cells either scans the
+whole index testing membership or loses the BLAS path for batches (REFERENCE: 987 ms vs 56 ms
+for 100 queries over 50 cells); inverted lists touch only the rows they hold.
+
+Cells dropped from classifier training (fewer than ``min_images`` images) still own a list, and
+every image is in its own cell's list. The classifier never predicts such a cell, so each one is
+*attached* to its trained neighbours within ``attach_radius_cells`` (same UTM frame): searching a
+trained cell also scans the lists of the untrained cells attached to it. An image whose cell has
+no trained neighbour is reachable only by an unrestricted search (a GPS prior naming its cell, or
+exhaustive retrieval); :attr:`CellRestrictedIndex.unreachable_images` counts them.
+
+The IVF quantizer holds the mean descriptor of each cell, so ``index.search`` with an ``nprobe``
+also works, as a plain IVF over geographic cells (no classifier needed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+import torch
+
+from services.common.errors import InvalidInput
+from services.index.cells import CellAssignment
+
+DEFAULT_ATTACH_RADIUS_CELLS = 1
+
+
+def _cell_means(descriptors: np.ndarray, image_cell: np.ndarray, n_cells: int) -> np.ndarray:
+    """Normalised mean descriptor per cell; torch's index_add_ does it without copying the rows."""
+    sums = torch.zeros((n_cells, descriptors.shape[1]), dtype=torch.float32)
+    sums.index_add_(0, torch.from_numpy(image_cell), torch.from_numpy(descriptors))
+    norms = sums.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    return (sums / norms).numpy()
+
+
+def attachment_lists(assignment: CellAssignment, trained: np.ndarray,
+                     radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS) -> tuple[np.ndarray, np.ndarray]:
+    """For each cell, the cells to scan when it is predicted: itself, plus (for a trained cell)
+    the untrained cells within ``radius_cells`` on either axis in the same UTM frame.
+
+    Returned as CSR: the lists of cell ``c`` are ``members[offsets[c]:offsets[c + 1]]``."""
+    table = assignment.table
+    n_cells = len(table)
+    trained = np.asarray(trained, dtype=bool)
+    owners, attached = [np.arange(n_cells)], [np.arange(n_cells)]
+    untrained_ids = np.flatnonzero(~trained)
+    for dx in range(-radius_cells, radius_cells + 1):
+        for dy in range(-radius_cells, radius_cells + 1):
+            if (dx, dy) == (0, 0) or len(untrained_ids) == 0:
+                continue
+            neighbour = table.ids_of(table.zone[untrained_ids], table.northern[untrained_ids],
+                                     table.cx[untrained_ids] + dx, table.cy[untrained_ids] + dy)
+            ok = neighbour >= 0
+            ok[ok] = trained[neighbour[ok]]
+            owners.append(neighbour[ok])
+            attached.append(untrained_ids[ok])
+    owners_all, attached_all = np.concatenate(owners), np.concatenate(attached)
+    order = np.lexsort((attached_all, owners_all))
+    owners_all, members = owners_all[order], attached_all[order]
+    offsets = np.zeros(n_cells + 1, dtype=np.int64)
+    np.cumsum(np.bincount(owners_all, minlength=n_cells), out=offsets[1:])
+    return offsets, members.astype(np.int64)
+
+
+@dataclass
+class CellRestrictedIndex:
+    index: faiss.IndexIVFFlat
+    attach_offsets: np.ndarray  # (C+1,) CSR offsets into attach_members
+    attach_members: np.ndarray  # cells scanned when a cell is predicted
+    unreachable_images: int  # images in untrained cells with no trained neighbour
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray, assignment: CellAssignment, trained: np.ndarray | None = None,
+              attach_radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS) -> "CellRestrictedIndex":
+        """``descriptors[i]`` is database image i (its FAISS id is i), L2-normalised float32.
+        ``trained`` marks the cells a classifier predicts (all cells when None)."""
+        descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
+        image_cell = np.ascontiguousarray(assignment.image_cell, dtype=np.int64)
+        if descriptors.ndim != 2 or len(descriptors) != len(image_cell):
+            raise InvalidInput(f"need one descriptor row per image: {descriptors.shape} vs {len(image_cell)} images")
+        n_cells = len(assignment.table)
+        trained = np.ones(n_cells, bool) if trained is None else np.asarray(trained, dtype=bool)
+        dim = descriptors.shape[1]
+        quantizer = faiss.IndexFlatIP(dim)
+        quantizer.add(_cell_means(descriptors, image_cell, n_cells))
+        index = faiss.IndexIVFFlat(quantizer, dim, n_cells, faiss.METRIC_INNER_PRODUCT)
+        index.own_fields = True
+        quantizer.this.disown()  # the IVF index frees it
+        index.is_trained = True  # the lists are given by geography, not learned
+        image_ids = np.arange(len(descriptors), dtype=np.int64)  # named: swig_ptr does not keep it alive
+        index.add_core(len(descriptors), faiss.swig_ptr(descriptors), faiss.swig_ptr(image_ids),
+                       faiss.swig_ptr(image_cell))
+        offsets, members = attachment_lists(assignment, trained, attach_radius_cells)
+        reachable_cells = np.zeros(n_cells, bool)
+        reachable_cells[members[np.repeat(trained, np.diff(offsets))]] = True
+        unreachable = int(assignment.table.image_count[~reachable_cells].sum())
+        return cls(index, offsets, members, unreachable)
+
+    @property
+    def ntotal(self) -> int:
+        return int(self.index.ntotal)
+
+    def lists_for(self, cells: np.ndarray) -> np.ndarray:
+        """Inverted lists to scan for each query's predicted cells, deduplicated (a list scanned
+        twice would return its images twice), padded with -1 (FAISS skips negative lists)."""
+        cells = np.atleast_2d(np.asarray(cells, dtype=np.int64))
+        per_query = []
+        for row in cells:
+            row = row[row >= 0]
+            if (row >= len(self.attach_offsets) - 1).any():
+                raise InvalidInput(f"cell id {int(row.max())} is not in this map ({len(self.attach_offsets) - 1} cells)")
+            starts, stops = self.attach_offsets[row], self.attach_offsets[row + 1]
+            spans = [self.attach_members[a:b] for a, b in zip(starts, stops)]
+            per_query.append(np.unique(np.concatenate(spans)) if spans else np.empty(0, np.int64))
+        width = max(1, max(len(lists) for lists in per_query))
+        out = np.full((len(per_query), width), -1, dtype=np.int64)
+        for i, lists in enumerate(per_query):
+            out[i, : len(lists)] = lists
+        return out
+
+    def search(self, queries: np.ndarray, cells: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top-``k`` database images (inner product) among the images of ``cells[q]`` (and their
+        attached cells) for each query ``q``. ``cells`` is (n_queries, n_cells), -1 padded.
+        Returns (scores, ids), (n_queries, k); missing results are id -1, score -inf."""
+        queries = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
+        lists = self.lists_for(cells)
+        if len(lists) != len(queries):
+            raise InvalidInput(f"{len(queries)} queries but cells for {len(lists)}")
+        scores = np.empty((len(queries), k), dtype=np.float32)
+        ids = np.empty((len(queries), k), dtype=np.int64)
+        coarse = np.zeros(lists.shape, dtype=np.float32)  # IVF-Flat ignores coarse distances
+        # per-call parameters instead of index.nprobe: safe when threads search concurrently
+        params = faiss.SearchParametersIVF(nprobe=lists.shape[1])
+        self.index.search_preassigned_c(
+            len(queries), faiss.swig_ptr(queries), k, faiss.swig_ptr(lists), faiss.swig_ptr(coarse),
+            faiss.swig_ptr(scores), faiss.swig_ptr(ids), False, params,
+        )
+        return scores, ids
+
+    def memory_bytes(self) -> int:
+        """Bytes held: raw vectors and ids in the lists, quantizer, attachment lists."""
+        lists_bytes = self.ntotal * (self.index.code_size + 8)
+        return int(lists_bytes + self.index.nlist * self.index.d * 4
+                   + self.attach_offsets.nbytes + self.attach_members.nbytes)
+
+    def to_arrays(self, prefix: str = "restricted_") -> dict[str, np.ndarray]:
+        return {
+            prefix + "faiss": faiss.serialize_index(self.index),
+            prefix + "attach_offsets": self.attach_offsets,
+            prefix + "attach_members": self.attach_members,
+            prefix + "unreachable_images": np.array(self.unreachable_images, dtype=np.int64),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays, prefix: str = "restricted_") -> "CellRestrictedIndex":
+        index = faiss.deserialize_index(np.asarray(arrays[prefix + "faiss"]))
+        return cls(index, np.asarray(arrays[prefix + "attach_offsets"]), np.asarray(arrays[prefix + "attach_members"]),
+                   int(arrays[prefix + "unreachable_images"]))

@@ -27,6 +27,7 @@ import numpy as np
 import utm as _utm
 
 from services.common.errors import InvalidOption
+from services.common.geo import haversine_m
 
 DEFAULT_CELL_SIZE_M = 20.0
 DEFAULT_GROUP_SIDE = 2  # N: N*N groups
@@ -221,3 +222,46 @@ def select_training_cells(assignment: CellAssignment, min_images: int = DEFAULT_
         min_images=int(min_images), trained=trained, image_trained=image_trained,
         dropped_cells=int((~trained).sum()), dropped_images=int((~image_trained).sum()),
     )
+
+
+def centre_distances_m(table: CellTable, cell_ids, east, north, zone, letter, lat, lon) -> np.ndarray:
+    """Distance from points to cell centres, broadcasting ``cell_ids`` (q, N) against points (q,).
+
+    UTM Euclidean where the point and the centre share a frame (zone and hemisphere: the same
+    zone number north and south of the equator is two frames), great circle elsewhere, as
+    :func:`services.common.geo.distances_m` does for one zone. Ids of -1 give ``inf``."""
+    cell_ids = np.atleast_2d(np.asarray(cell_ids, dtype=np.int64))
+    point = [np.asarray(v, dtype=np.float64).reshape(-1, 1) for v in (east, north, lat, lon)]
+    p_east, p_north, p_lat, p_lon = point
+    p_zone = np.asarray(zone, dtype=np.int32).reshape(-1, 1)
+    p_northern = is_northern(letter).reshape(-1, 1)
+    valid = cell_ids >= 0
+    ids = np.where(valid, cell_ids, 0)
+    c_lat, c_lon = (v[ids] for v in table.centre_latlon)
+    out = haversine_m(p_lat, p_lon, c_lat, c_lon)
+    same_frame = (table.zone[ids] == p_zone) & (table.northern[ids] == p_northern)
+    planar = np.hypot(table.centre_east[ids] - p_east, table.centre_north[ids] - p_north)
+    out = np.where(same_frame, planar, out)
+    return np.where(valid, out, np.inf)
+
+
+def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
+    """Distance between cell centres (broadcasting), with the same frame rule as above."""
+    a_ids, b_ids = np.broadcast_arrays(np.asarray(a_ids, np.int64), np.asarray(b_ids, np.int64))
+    lat, lon = table.centre_latlon
+    out = haversine_m(lat[a_ids], lon[a_ids], lat[b_ids], lon[b_ids])
+    same_frame = (table.zone[a_ids] == table.zone[b_ids]) & (table.northern[a_ids] == table.northern[b_ids])
+    planar = np.hypot(table.centre_east[a_ids] - table.centre_east[b_ids],
+                      table.centre_north[a_ids] - table.centre_north[b_ids])
+    return np.where(same_frame, planar, out)
+
+
+def localization_recall(distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = 25.0) -> dict[int, float]:
+    """LR@N (thesis ch. 6): the fraction of queries with a prediction among their first N (columns
+    of ``distances_m``, best first) within ``threshold_m``. Queries without a prediction count as
+    misses; N beyond the number of predictions uses all of them."""
+    distances_m = np.atleast_2d(distances_m)
+    if len(distances_m) == 0:
+        return {int(n): float("nan") for n in ns}
+    hit_rank = np.where(distances_m <= threshold_m, np.arange(distances_m.shape[1]), np.iinfo(np.int64).max).min(axis=1)
+    return {int(n): float((hit_rank < n).mean()) for n in ns}

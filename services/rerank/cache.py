@@ -20,8 +20,9 @@ Bytes per keypoint: 4 (keypoint) + 2 (score) + D (uint8) or 2 D (float16): SIFT 
 ORB 38, XFeat 134; plus 24 bytes and the id per image.
 
 float16 keypoints keep a pixel coordinate below 1024 within 0.25 px and below 2048 within 0.5 px
-(the configuration refuses working images above 2048 px). float16 unit-norm descriptors are
-within 5e-4 of the float32 ones per component.
+(the configuration refuses working images above 2048 px); float16 unit-norm descriptors are
+within 5e-4 of float32 per component. The extractors already round to this precision (see
+``features.py``), so what is read back equals what was extracted.
 """
 
 from __future__ import annotations

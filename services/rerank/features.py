@@ -5,6 +5,12 @@ Every extractor takes an ``HxWx3`` uint8 RGB array, downscales it so its longest
 downscaled image. Keeping the working frame (not the original one) makes the RANSAC threshold mean
 the same thing for every photo; :meth:`LocalFeatures.to_original` maps points back for drawing or
 for the pose stage.
+
+Keypoints (and float descriptors) are rounded to float16 at extraction, the precision the map's
+feature store keeps (at most 0.25 px below 1024 px, far below detector accuracy). Without it a
+query matched against cached features and the same pair extracted afresh differ by 0.25 px, which
+is enough for MAGSAC to settle on another model and report ~10% fewer or more inliers; with it
+both paths give the same verdict, bit for bit.
 """
 
 from __future__ import annotations
@@ -67,6 +73,10 @@ def downscale(rgb: np.ndarray, max_image_size: int) -> np.ndarray:
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
 
 
+def _storage_precision(values: np.ndarray) -> np.ndarray:
+    return values.astype(np.float16).astype(np.float32)
+
+
 def _empty(descriptor_dim: int, descriptor_dtype, image_size, original_size) -> LocalFeatures:
     return LocalFeatures(
         keypoints=np.zeros((0, 2), np.float32),
@@ -111,8 +121,10 @@ class OpenCVExtractor:
         descriptors = descriptors[keep]
         if self.config.extractor == "rootsift":
             descriptors = rootsift(descriptors)
+        if self.config.descriptor_storage == "float16":
+            descriptors = _storage_precision(descriptors)
         return LocalFeatures(
-            keypoints=xy,
+            keypoints=_storage_precision(xy),
             descriptors=np.ascontiguousarray(descriptors, dtype=self.descriptor_dtype),
             scores=scores[keep],
             image_size=image_size,
@@ -154,8 +166,8 @@ class XFeatExtractor:
         with torch.inference_mode():
             out = self._model.detectAndCompute(tensor, top_k=self.config.max_keypoints)[0]
         return LocalFeatures(
-            keypoints=out["keypoints"].cpu().numpy().astype(np.float32),
-            descriptors=out["descriptors"].cpu().numpy().astype(np.float32),
+            keypoints=_storage_precision(out["keypoints"].cpu().numpy()),
+            descriptors=_storage_precision(out["descriptors"].cpu().numpy()),
             scores=out["scores"].cpu().numpy().astype(np.float32),
             image_size=image_size,
             original_size=original_size,

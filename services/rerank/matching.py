@@ -1,10 +1,13 @@
 """Matching two feature sets: mutual nearest neighbours (with Lowe's ratio test where configured)
 or LighterGlue for XFeat.
 
-A matcher returns ``(M, 2)`` int64 index pairs ``(query index, database index)``. Distances are
-computed as one matrix product per candidate on torch (BLAS, both cores): squared L2 from
-``|a|^2 + |b|^2 - 2ab`` for float descriptors, and Hamming from the unpacked bits as
-``|a| + |b| - 2ab`` for ORB, so both metrics share the same mutual-NN code.
+A matcher returns ``(M, 2)`` int64 index pairs ``(query index, database index)``.
+
+Both metrics have the form ``d(a, b) = n(a) + n(b) - 2 a.b``: squared L2 with ``n = |x|^2`` for
+float descriptors, and Hamming with ``n = popcount`` over the unpacked bits for ORB. So a fused
+matrix product per candidate, ``S = 2 a.b - n(b)``, ranks every row (``d = n(a) - S``) without
+building the distance matrix, and its mirror ``2 b.a - n(a)`` ranks every column: a second product
+plus a row-wise argmax is twice as fast on CPU as a column-wise argmax over the first.
 """
 
 from __future__ import annotations
@@ -24,33 +27,41 @@ def _as_matrix(descriptors: np.ndarray, binary: bool) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(descriptors, dtype=np.float32))
 
 
-def distance_matrix(query: torch.Tensor, database: torch.Tensor, binary: bool) -> torch.Tensor:
-    """``(Nq, Nd)`` distances: Euclidean for float descriptors, bit counts for unpacked binary ones."""
-    products = query @ database.T
-    if binary:
-        return query.sum(1, keepdim=True) + database.sum(1)[None] - 2.0 * products
-    squared = (query * query).sum(1, keepdim=True) + (database * database).sum(1)[None] - 2.0 * products
-    return squared.clamp_min_(0.0).sqrt_()
-
-
 def mutual_nearest_neighbours(
-    distances: torch.Tensor, ratio_test: float | None = None, max_distance: float | None = None
+    query: torch.Tensor,
+    database: torch.Tensor,
+    binary: bool,
+    ratio_test: float | None = None,
+    max_distance: float | None = None,
 ) -> np.ndarray:
-    """Pairs ``(i, j)`` where j is i's nearest neighbour and i is j's, optionally kept only when
-    the nearest distance is below ``ratio_test`` times the second nearest (the ratio is taken on
-    the query side, against all database descriptors) and below ``max_distance``."""
-    num_query, num_database = distances.shape
+    """Pairs ``(i, j)`` where j is i's nearest neighbour and i is j's.
+
+    query, database: ``(N, D)`` float descriptors (L2) or unpacked bits (Hamming, ``binary``).
+    ratio_test: keep a pair only when its distance is below this times the distance from i to
+    its second-nearest database descriptor. max_distance: keep it only below this distance.
+    """
+    num_query, num_database = len(query), len(database)
     if num_query == 0 or num_database == 0:
         return NO_MATCHES
-    nearest_distance, query_to_database = distances.min(dim=1)
-    database_to_query = distances.argmin(dim=0)
+    if binary:
+        norm_query, norm_database = query.sum(1), database.sum(1)
+    else:
+        norm_query, norm_database = (query * query).sum(1), (database * database).sum(1)
+    # row_score[i, j] = n(q_i) - d(q_i, d_j): larger is nearer along a row
+    row_score = torch.addmm(-norm_database[None], query, database.T, alpha=2.0)
+    best = row_score.topk(min(2, num_database), dim=1)
+    query_to_database = best.indices[:, 0]
+    database_to_query = torch.addmm(-norm_query[None], database, query.T, alpha=2.0).argmax(dim=1)
     query_index = torch.arange(num_query)
     keep = database_to_query[query_to_database] == query_index
+    # distances as the metric defines them: squared for L2 (thresholds squared to match)
+    nearest = (norm_query - best.values[:, 0]).clamp_min(0.0)
+    power = 1 if binary else 2
     if ratio_test is not None and num_database >= 2:
-        two_nearest = distances.topk(2, dim=1, largest=False).values
-        keep &= two_nearest[:, 0] < ratio_test * two_nearest[:, 1]
+        second = (norm_query - best.values[:, 1]).clamp_min(0.0)
+        keep &= nearest < (ratio_test**power) * second
     if max_distance is not None:
-        keep &= nearest_distance < max_distance
+        keep &= nearest < max_distance**power
     return torch.stack([query_index[keep], query_to_database[keep]], dim=1).numpy().astype(np.int64)
 
 
@@ -63,10 +74,10 @@ class MutualNearestNeighbourMatcher:
         if len(query) == 0 or len(database) == 0:
             return NO_MATCHES
         with torch.inference_mode():
-            distances = distance_matrix(
-                _as_matrix(query.descriptors, self.binary), _as_matrix(database.descriptors, self.binary), self.binary
+            return mutual_nearest_neighbours(
+                _as_matrix(query.descriptors, self.binary), _as_matrix(database.descriptors, self.binary), self.binary,
+                self.config.ratio_test, self.config.max_descriptor_distance,
             )
-            return mutual_nearest_neighbours(distances, self.config.ratio_test, self.config.max_descriptor_distance)
 
 
 class LighterGlueMatcher:

@@ -1,0 +1,199 @@
+"""``vloc build``: geotagged images in, a published map out.
+
+ingest (dataset readers) -> extract global descriptors (progress bar) -> optional PCA ->
+FAISS index -> confidence calibration on held-out database images -> publish atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from services.common.calibration import fit_logistic
+from services.common.datasets import Dataset, load_dataset
+from services.common.errors import DatasetError
+from services.common.geo import distances_m
+from services.common.images import read_image_file
+from services.common.mapstore import ImageTable, Manifest, MapWriter, ThumbnailWriter, sha256_file
+from services.descriptor.extractor import PCA, DescriptorExtractor
+from services.descriptor.models import DEFAULT_MODEL, build_model
+from services.descriptor.preprocessing import Preprocess
+from services.index.store import DEFAULT_FACTORY, FaissStore, is_exact
+
+log = logging.getLogger("vloc.build")
+
+POSITIVE_RADIUS_M = 25.0
+
+
+@dataclass
+class BuildOptions:
+    model: str = DEFAULT_MODEL
+    model_config: dict[str, Any] = field(default_factory=dict)
+    model_weights: str | None = None
+    preprocess: Preprocess = field(default_factory=Preprocess)
+    pca_dim: int | None = None
+    pca_whiten: bool = False
+    factory: str = DEFAULT_FACTORY
+    rescore: int = 200
+    batch_size: int = 8
+    calibration_queries: int = 500
+    version: str | None = None
+    make_current: bool = True
+    progress: bool = True
+
+
+@dataclass
+class BuildResult:
+    manifest: Manifest
+    path: Path
+    seconds: dict[str, float]
+    problems: list[str]
+
+
+def extract_dataset(dataset: Dataset, extractor: DescriptorExtractor, progress: bool = True, desc: str = "descriptors",
+                    on_image=None) -> np.ndarray:
+    """Descriptors of every image of ``dataset``; ``on_image(i, rgb)`` sees each decoded image
+    once (the builder makes thumbnails there instead of decoding twice)."""
+    records = dataset.records
+
+    def load(i: int) -> np.ndarray:
+        rgb = read_image_file(dataset.root / records[i].path)
+        if on_image:
+            on_image(i, rgb)
+        return rgb
+
+    with tqdm(total=len(records), desc=desc, unit="img", disable=not progress, dynamic_ncols=True) as bar:
+        return extractor.extract_stream(len(records), load, bar)
+
+
+def retrieval_margins(descriptors: np.ndarray, table: ImageTable, store: FaissStore, sample: np.ndarray,
+                      k: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out retrieval on database images: for each sampled image, search the map
+    without itself and record (top similarity, margin to the best candidate > 25 m from the
+    top one) and whether the top one is within 25 m. Near-duplicates make this optimistic;
+    it is what a map can tell about itself without separate queries."""
+    features, correct = [], []
+    result = store.search(descriptors[sample], k + 1)
+    for row, i in enumerate(sample):
+        keep = result.ids[row] != i
+        ids, sims = result.ids[row][keep][:k], result.similarities[row][keep][:k]
+        ids, sims = ids[ids >= 0], sims[ids >= 0]
+        if len(ids) == 0:
+            continue
+        top = ids[0]
+        d_top = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
+                            table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
+        far = sims[d_top > POSITIVE_RADIUS_M]
+        margin = float(sims[0] - far[0]) if len(far) else float(sims[0] - sims[-1])
+        d_truth = distances_m(table.lat[i], table.lon[i], table.east[i], table.north[i], table.zone[i],
+                              table.lat[top:top + 1], table.lon[top:top + 1], table.east[top:top + 1],
+                              table.north[top:top + 1], table.zone[top:top + 1])[0]
+        features.append((float(sims[0]), margin))
+        correct.append(d_truth <= POSITIVE_RADIUS_M)
+    return np.array(features).reshape(-1, 2), np.array(correct, dtype=bool)
+
+
+def calibrate_retrieval(descriptors, table, store, n: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    sample = np.sort(rng.choice(len(table), size=min(n, len(table)), replace=False))
+    features, correct = retrieval_margins(descriptors, table, store, sample)
+    if len(correct) == 0:
+        return {"kind": "none", "reason": "a map of one image has nothing to calibrate on"}
+    calibration = fit_logistic(features[:, 1:2], correct, ["margin"])
+    calibration["method"] = "leave-one-out on database images"
+    calibration["radius_m"] = POSITIVE_RADIUS_M
+    return calibration
+
+
+def build_map(source: Path, maps_dir: Path, name: str, options: BuildOptions = BuildOptions(),
+              image_root: Path | None = None) -> BuildResult:
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    dataset = load_dataset(Path(source), image_root)
+    problems = [str(p) for p in dataset.problems]
+    for problem in problems[:20]:
+        log.warning("skipped %s", problem)
+    if len(problems) > 20:
+        log.warning("... and %d more skipped files", len(problems) - 20)
+    log.info("dataset %s: %d images (%s), %d skipped", source, len(dataset), dataset.source, len(problems))
+    table = ImageTable.from_records(dataset.records)
+    seconds["ingest"] = time.perf_counter() - start
+
+    model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
+    extractor = DescriptorExtractor(model, options.preprocess, batch_size=options.batch_size)
+    # everything is written into the writer's staging directory; leaving this block by an
+    # exception (or Ctrl-C) deletes it and leaves the published map untouched
+    with MapWriter(maps_dir, name, options.version) as writer:
+        return _build_into(writer, source, dataset, table, problems, extractor, model_config, options, seconds, start)
+
+
+def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, model_config, options,
+                seconds, start) -> BuildResult:
+    thumbnails = ThumbnailWriter(writer.dir, len(table))
+    t = time.perf_counter()
+    raw = extract_dataset(dataset, extractor, options.progress, on_image=thumbnails.add)
+    thumbnails.close()
+    seconds["extract"] = time.perf_counter() - t
+    seconds["extract_model"] = extractor.model_seconds
+
+    pca = None
+    if options.pca_dim:
+        if options.pca_dim > min(raw.shape):
+            raise DatasetError(f"--pca-dim {options.pca_dim} needs at least that many images and descriptor dims; have {raw.shape}")
+        pca = PCA.fit(raw, options.pca_dim, options.pca_whiten)
+        descriptors = pca(raw)
+    else:
+        descriptors = raw
+
+    t = time.perf_counter()
+    store = FaissStore.build(descriptors, options.factory, options.rescore)
+    seconds["index"] = time.perf_counter() - t
+    t = time.perf_counter()
+    calibration = calibrate_retrieval(descriptors, table, store, options.calibration_queries)
+    seconds["calibrate"] = time.perf_counter() - t
+
+    weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
+    writer.save_images(table)
+    np.save(writer.dir / "descriptors.npy", descriptors.astype(np.float32))
+    store.save(writer.dir / "index.faiss")
+    if pca:
+        pca.save(writer.dir / "pca.npz")
+    zones = sorted({f"{z}{l}" for z, l in zip(table.zone.tolist(), table.letter)})
+    manifest = writer.publish({
+        "model": {"name": options.model, "config": model_config, "weights": options.model_weights,
+                  "weights_sha256": weights_sha},
+        "descriptor": {"dim": int(descriptors.shape[1]), "raw_dim": int(raw.shape[1]),
+                       "pca": {"dim": pca.dim, "whiten": pca.whiten} if pca else None,
+                       "preprocessing": options.preprocess.to_dict(), "dtype": "float32", "normalised": True},
+        "index": {"factory": options.factory, "metric": "inner_product", "ntotal": store.ntotal,
+                  "rescore": 0 if is_exact(options.factory) else options.rescore},
+        "counts": {"images": len(table), "skipped": len(problems), "zones": zones},
+        "frame": {"type": "wgs84", "utm_zones": zones},
+        "stages": {
+            "classify": {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
+            "retrieve": {"available": True},
+            "rerank": {"available": False, "reason": "map built without local features"},
+            "refine": {"available": False, "reason": "map has no scene model for pose refinement"},
+        },
+        "calibration": {"retrieve": calibration},
+        "source": {"path": str(source), "reader": dataset.source, "options": _jsonable(asdict(options))},
+    }, make_current=options.make_current)
+    seconds["total"] = time.perf_counter() - start
+    log.info("published map %s/%s (%d images) in %.1f s", writer.name, manifest.version, len(table), seconds["total"])
+    return BuildResult(manifest, writer.published, seconds, problems)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value

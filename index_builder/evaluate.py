@@ -1,0 +1,101 @@
+"""``vloc eval``: recall@N of a map on a folder of geotagged queries.
+
+A query is a hit at N if any of its top-N retrieved database images lies within the threshold
+(25 m by default) of it; queries without any positive in the map still count in the
+denominator (the literature's convention).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.common.datasets import Dataset, load_dataset
+from services.common.geo import distances_m
+from services.common.mapstore import ImageTable, MapArtifact
+from services.descriptor.service import extractor_for
+from services.index.service import store_from_artifact
+
+from index_builder.build import extract_dataset
+
+log = logging.getLogger("vloc.eval")
+DEFAULT_NS = (1, 5, 10, 20)
+
+
+@dataclass
+class RetrievalRun:
+    queries: Dataset
+    ids: np.ndarray  # (Q, K) retrieved database ids
+    similarities: np.ndarray
+    distances: np.ndarray  # (Q, K) metres from each query to each retrieved image
+    positives: np.ndarray  # (Q,) number of database images within the threshold
+
+
+def query_distances(table: ImageTable, q) -> np.ndarray:
+    return distances_m(q.lat, q.lon, q.east, q.north, q.zone, table.lat, table.lon, table.east, table.north, table.zone)
+
+
+def recall_at(hits: np.ndarray, ns) -> dict[int, float]:
+    """``hits`` (Q, K) booleans in rank order -> {N: percentage of queries with a hit in top N}."""
+    return {n: float(100.0 * hits[:, :n].any(axis=1).mean()) if len(hits) else 0.0 for n in ns}
+
+
+def run_retrieval(artifact: MapArtifact, queries: Dataset, k: int, threshold_m: float, progress: bool = True) -> RetrievalRun:
+    extractor = extractor_for(artifact)
+    descriptors = extract_dataset(queries, extractor, progress, desc="queries")
+    result = store_from_artifact(artifact).search(descriptors, k)
+    table = artifact.images
+    dists, positives = [], []
+    for q, ids in zip(queries.records, result.ids):
+        d_all = query_distances(table, q)
+        positives.append(int((d_all <= threshold_m).sum()))
+        dists.append(np.where(ids >= 0, d_all[np.maximum(ids, 0)], np.inf))
+    return RetrievalRun(queries, result.ids, result.similarities, np.array(dists), np.array(positives))
+
+
+def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.0, ns=DEFAULT_NS,
+             out_dir: Path | None = None, progress: bool = True, examples: int = 4) -> dict:
+    queries = load_dataset(queries_path)
+    for problem in queries.problems:
+        log.warning("skipped query %s", problem)
+    run = run_retrieval(artifact, queries, max(ns), threshold_m, progress)
+    hits = run.distances <= threshold_m
+    report = {
+        "map": {"name": artifact.name, "version": artifact.version, "images": len(artifact.images)},
+        "model": artifact.manifest.model["name"], "model_config": artifact.manifest.model["config"],
+        "queries": len(queries), "queries_without_positive": int((run.positives == 0).sum()),
+        "threshold_m": threshold_m,
+        "retrieval": {f"R@{n}": v for n, v in recall_at(hits, ns).items()},
+        "per_query": [
+            {"query": q.path, "top": [artifact.images.path[i] for i in ids[:5] if i >= 0],
+             "top1_distance_m": float(d[0]), "hit@1": bool(h[0])}
+            for q, ids, d, h in zip(queries.records, run.ids, run.distances, hits)
+        ],
+    }
+    if out_dir:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "eval.json").write_text(json.dumps(report, indent=2))
+        from index_builder.plots import plot_eval
+
+        plot_eval(report, run, artifact, out_dir / "eval.png", threshold_m, examples)
+        report["files"] = {"json": str(out_dir / "eval.json"), "png": str(out_dir / "eval.png")}
+    return report
+
+
+def format_table(report: dict) -> str:
+    rows = [("stage", *report["retrieval"].keys())]
+    rows.append(("retrieval", *(f"{v:.1f}" for v in report["retrieval"].values())))
+    for name, values in report.get("extra_tables", {}).items():
+        rows.append((name, *(f"{v:.1f}" for v in values.values())))
+    widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
+    lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |" for r in rows]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    head = (f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
+            f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
+            f"threshold {report['threshold_m']:g} m")
+    return head + "\n" + "\n".join(lines)

@@ -1,0 +1,23 @@
+"""The index stage's algorithm side: a FAISS store per map version."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.registry import MapRegistry, VersionCache
+from services.index.store import FaissStore, SearchResult
+
+
+def store_from_artifact(artifact) -> FaissStore:
+    spec = artifact.manifest.index
+    return FaissStore.load(artifact.path("index.faiss"), spec["factory"], artifact.descriptors(),
+                           spec.get("rescore", 0), spec.get("nprobe", 16))
+
+
+class IndexService:
+    def __init__(self, registry: MapRegistry):
+        self.registry = registry
+        self._stores = VersionCache(lambda name, version: store_from_artifact(registry.get(name, version)))
+
+    def search(self, map_name: str, version: str, descriptor: np.ndarray, k: int) -> SearchResult:
+        return self._stores.get(map_name, version).search(descriptor[None, :], k)

@@ -1,0 +1,112 @@
+"""The FAISS store: an index built from an index-factory string over unit-norm descriptors,
+searched by inner product (= cosine similarity).
+
+``Flat`` (exact) is the default. Compressed or approximate indexes (``IVF...,PQ...``, ``HNSW32``,
+``...SQ8``) lose recall@1 (REFERENCE.md: IVF-PQ 45.4 -> 41.4 on R-SF), so their shortlist of
+``rescore`` candidates is re-scored exactly against the stored float descriptors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import faiss
+import numpy as np
+
+DEFAULT_FACTORY = "Flat"
+
+
+def is_exact(factory: str) -> bool:
+    return factory.strip() in ("Flat", "IDMap,Flat")
+
+
+def suggest_factory(n: int) -> str:
+    """FAISS's guidance for unit-norm descriptors of a map of ``n`` images (REFERENCE.md)."""
+    if n < 200_000:
+        return "Flat"
+    if n < 1_000_000:
+        lists = 2 ** round(math.log2(8 * math.sqrt(n)))
+        return f"IVF{lists},PQ32"
+    return "IVF65536_HNSW32,PQ32" if n < 10_000_000 else "IVF262144_HNSW32,PQ32"
+
+
+@dataclass
+class SearchResult:
+    ids: np.ndarray  # (B, k) int64, -1 where fewer than k exist
+    similarities: np.ndarray  # (B, k) float32 cosine similarity, descending
+
+
+class FaissStore:
+    def __init__(self, index: faiss.Index, factory: str, descriptors: np.ndarray, rescore: int = 0, nprobe: int = 16):
+        self.index = index
+        self.factory = factory
+        self.descriptors = descriptors  # (N, D) float32, possibly memory-mapped
+        self.rescore = 0 if is_exact(factory) else max(rescore, 1)
+        self.set_nprobe(nprobe)
+
+    @property
+    def ntotal(self) -> int:
+        return self.index.ntotal
+
+    @property
+    def dim(self) -> int:
+        return self.index.d
+
+    def set_nprobe(self, nprobe: int) -> None:
+        ivf = _ivf(self.index)
+        if ivf is not None:
+            ivf.nprobe = nprobe
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray, factory: str = DEFAULT_FACTORY, rescore: int = 200, seed: int = 0) -> "FaissStore":
+        x = np.ascontiguousarray(descriptors, dtype=np.float32)
+        try:
+            index = faiss.index_factory(x.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
+        except RuntimeError as exc:
+            raise ValueError(f"invalid FAISS index factory string '{factory}': {str(exc).splitlines()[-1]}") from None
+        if not index.is_trained:
+            ivf = _ivf(index)
+            if ivf is not None and len(x) < ivf.nlist:
+                raise ValueError(f"'{factory}' needs at least {ivf.nlist} training vectors; the map has {len(x)}")
+            rng = np.random.default_rng(seed)
+            train = x if len(x) <= 262_144 else x[rng.choice(len(x), 262_144, replace=False)]
+            index.train(train)
+        index.add(x)
+        return cls(index, factory, x, rescore)
+
+    def search(self, queries: np.ndarray, k: int) -> SearchResult:
+        q = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
+        k = min(k, self.ntotal)
+        if self.rescore:
+            shortlist = max(k, self.rescore)
+            _, ids = self.index.search(q, shortlist)
+            return self._exact_rescore(q, ids, k)
+        sims, ids = self.index.search(q, k)
+        return SearchResult(ids, sims)
+
+    def _exact_rescore(self, q: np.ndarray, ids: np.ndarray, k: int) -> SearchResult:
+        out_ids = np.full((len(q), k), -1, dtype=np.int64)
+        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
+        for row, (query, cand) in enumerate(zip(q, ids)):
+            cand = cand[cand >= 0]
+            sims = np.asarray(self.descriptors[np.sort(cand)], dtype=np.float32) @ query
+            order = np.argsort(-sims)[:k]
+            out_ids[row, : len(order)] = np.sort(cand)[order]
+            out_sims[row, : len(order)] = sims[order]
+        return SearchResult(out_ids, out_sims)
+
+    def save(self, path: Path) -> None:
+        faiss.write_index(self.index, str(path))
+
+    @classmethod
+    def load(cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16) -> "FaissStore":
+        return cls(faiss.read_index(str(path)), factory, descriptors, rescore, nprobe)
+
+
+def _ivf(index: faiss.Index):
+    try:
+        return faiss.extract_index_ivf(index)
+    except RuntimeError:
+        return None

@@ -48,12 +48,15 @@ class StructuredCity:
         self.dim, self.views, self.distractors = dim, views, distractors
         n_places = math.ceil(n_database / views)
         # streets in both directions every block_m over a square city of street length n_places*spacing
-        side_m = math.sqrt(n_places * place_spacing_m * block_m / 2)
+        # 10% spare: places where two streets cross are counted once
+        side_m = 1.1 * math.sqrt(n_places * place_spacing_m * block_m / 2)
         steps = np.arange(0, side_m, place_spacing_m)
         lines = np.arange(0, side_m, block_m)
         horizontal = np.stack(np.meshgrid(steps, lines), -1).reshape(-1, 2)
         vertical = horizontal[:, ::-1]
         places = np.unique(np.round(np.concatenate([horizontal, vertical]), 3), axis=0)
+        if len(places) < n_places:
+            raise ValueError(f"street grid holds {len(places)} places, {n_places} needed")
         self.places = places[self.rng.permutation(len(places))[:n_places]]
         self.side_m = side_m
         n_features = 64

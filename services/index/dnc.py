@@ -53,10 +53,11 @@ RIVAL_POOL = 32  # candidates searched for a rival cell when computing the margi
 
 @dataclass
 class DnCConfig:
-    """Training and inference options. Defaults: thesis grid (M=20 m, N=2, 10 images) and margin
-    m=0.2; s=30 instead of the thesis's 100 and the optimiser settings were chosen on the
-    synthetic benchmark (docs/dnc.md): with frozen descriptors s=100 saturates the softmax and
-    trains slower."""
+    """Training and inference options. Defaults: the thesis grid (M=20 m, N=2, 10 images) and
+    margin m=0.2; s=30 rather than the thesis's 100, 4 epochs of Adam at lr 1e-3, measured on the
+    structured synthetic map of tests/test_dnc_heads.py (docs/dnc.md: LR@1 0.83 at s=30, 0.83 at
+    s=100, 0.76 for the untrained class means, 0.72-0.76 for CE); s=100 was no better on frozen
+    descriptors and saturates the softmax probabilities."""
 
     cell_size_m: float = DEFAULT_CELL_SIZE_M
     group_side: int = DEFAULT_GROUP_SIDE

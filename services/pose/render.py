@@ -322,12 +322,14 @@ in vec3 in_position;
 in vec3 in_color;
 out vec3 color;
 out float camera_z;
+out float size_px;
 void main() {
     vec4 p = world_to_camera * vec4(in_position, 1.0);
     camera_z = p.z;
     color = in_color;
     gl_Position = projection * p;
-    gl_PointSize = clamp(2.0 * focal_px * radius / max(p.z, 1e-6), 1.0, max_size_px);
+    size_px = clamp(2.0 * focal_px * radius / max(p.z, 1e-6), 1.0, max_size_px);
+    gl_PointSize = size_px;
 }
 """
 
@@ -335,11 +337,14 @@ _POINT_FRAGMENT_SHADER = """
 #version 330
 in vec3 color;
 in float camera_z;
+in float size_px;
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out float out_depth;
 void main() {
     vec2 d = gl_PointCoord * 2.0 - 1.0;
-    if (dot(d, d) > 1.0) discard;  // round splats
+    // round splats; a splat of a pixel or two stays square, or its one pixel centre could
+    // fall outside the disc and the point would vanish
+    if (size_px > 2.5 && dot(d, d) > 1.0) discard;
     out_color = vec4(color, 1.0);
     out_depth = camera_z;
 }

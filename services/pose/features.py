@@ -1,0 +1,140 @@
+"""Dense feature pyramids for render-and-compare, and the MCLoc score.
+
+Backbones (from :mod:`services.descriptor.backbones`, plain PyTorch):
+
+* ``efficientnet_lite0``: ImageNet weights shipped in a wheel, levels ``s4`` (24 ch, stride 4),
+  ``s8`` (40, 8), ``s16`` (112, 16), ``s32`` (320, 32). Works out of the box.
+* ``resnet18``: levels ``layer1`` (64, 4), ``layer2`` (128, 8), ``layer3`` (256, 16), the
+  thesis' choice. No weights ship with vloc: pass a local checkpoint in torchvision layout
+  (``conv1.weight``, ``layer3.0.bn1.bias``) or CosPlace layout (``backbone.0.weight``), as a bare
+  state dict or under ``model_state_dict``, with or without a ``module.`` prefix.
+
+Only the layers up to the deepest requested level run. Features are L2-normalised over
+channels; the score of a rendering is the mean over pixels of the Euclidean distance between
+its unit feature vectors and the query's (0 = identical, 2 = opposite; lower is better).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from services.common.errors import InvalidOption, ModelWeightsError
+from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONES = ("efficientnet_lite0", "resnet18")
+RESNET18_LEVELS = ("layer1", "layer2", "layer3")  # layer4 (stride 32) is too coarse to align poses
+
+
+def _unwrap_state_dict(state) -> dict[str, torch.Tensor]:
+    if isinstance(state, dict) and "model_state_dict" in state and isinstance(state["model_state_dict"], dict):
+        state = state["model_state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ModelWeightsError("the checkpoint is not a state dict of tensors (nor one under 'model_state_dict')")
+    return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state.items()}
+
+
+def resnet18_trunk_state(state) -> dict[str, torch.Tensor]:
+    """Map a torchvision- or CosPlace-layout ResNet-18 checkpoint onto trunk indices
+    (``0.weight`` .. ``6.1.bn2.bias``); layer4, classifier and aggregation keys are dropped."""
+    state = _unwrap_state_dict(state)
+    if any(k.startswith("backbone.") for k in state):  # CosPlace / EigenPlaces
+        state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+    elif any(k.startswith(("conv1.", "layer1.")) for k in state):  # torchvision
+        state = torchvision_to_trunk_keys(state)
+    deepest = 4 + len(RESNET18_LEVELS) - 1  # trunk index of layer3
+    return {k: v for k, v in state.items() if k.split(".", 1)[0].isdigit() and int(k.split(".", 1)[0]) <= deepest}
+
+
+def load_resnet18(weights_path: str | Path | None) -> ResNet:
+    """ResNet-18 up to layer3 with weights from a local checkpoint (see module docstring)."""
+    if weights_path is None:
+        raise ModelWeightsError(
+            "the resnet18 feature backbone needs a local checkpoint (torchvision ImageNet "
+            "'resnet18-*.pth' or a CosPlace ResNet18 '.pth'); pass its path, or use the "
+            "'efficientnet_lite0' backbone whose weights ship with vloc"
+        )
+    path = Path(weights_path)
+    if not path.is_file():
+        raise ModelWeightsError(f"ResNet-18 checkpoint {path} does not exist")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle errors, truncated files
+        raise ModelWeightsError(f"cannot read the checkpoint {path}: {exc}") from exc
+    model = ResNet("resnet18", last_layer=len(RESNET18_LEVELS))
+    state = resnet18_trunk_state(raw)
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.endswith("num_batches_tracked")]
+    if missing or result.unexpected_keys:
+        raise ModelWeightsError(
+            f"{path.name} does not fit ResNet-18: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, "
+            f"unexpected {result.unexpected_keys[:8]}{'...' if len(result.unexpected_keys) > 8 else ''}",
+            missing=missing, unexpected=result.unexpected_keys,
+        )
+    return model
+
+
+class DenseFeatures:
+    """A frozen CNN that turns RGB images into L2-normalised feature maps at named levels."""
+
+    def __init__(self, backbone: str = "efficientnet_lite0", weights_path: str | Path | None = None,
+                 bf16: bool = False):
+        if backbone == "efficientnet_lite0":
+            self.model = EfficientNetLite0(weights_path=weights_path)
+            self.levels = {name: (ch, stride) for name, (_, ch, stride) in EfficientNetLite0.levels.items()
+                           if name in ("s4", "s8", "s16", "s32")}
+        elif backbone == "resnet18":
+            self.model = load_resnet18(weights_path)
+            self.levels = {name: spec[1:] for name, spec in self.model.levels.items()}
+        else:
+            raise InvalidOption(f"unknown feature backbone {backbone!r}; choose one of {list(BACKBONES)}")
+        self.backbone = backbone
+        # bf16 autocast uses the CPU's AMX/AVX-512 units where present (about 2x faster);
+        # feature distances move by ~1e-3, far below the differences between poses
+        self.bf16 = bf16
+        self.model.eval().to(memory_format=torch.channels_last)
+        self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0
+        self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0
+
+    def check_level(self, level: str) -> None:
+        if level not in self.levels:
+            raise InvalidOption(f"feature level {level!r} is not one of {self.backbone}'s {list(self.levels)}")
+
+    @torch.inference_mode()
+    def __call__(self, images: np.ndarray | torch.Tensor, levels: Sequence[str] | str,
+                 batch_size: int = 32) -> dict[str, torch.Tensor]:
+        """Feature maps ``{level: (N, C, h, w) float32}``, unit length over C, for uint8 RGB
+        images (N, H, W, 3) or one image (H, W, 3)."""
+        levels = [levels] if isinstance(levels, str) else list(levels)
+        for level in levels:
+            self.check_level(level)
+        images = torch.from_numpy(np.array(images, dtype=np.uint8)) if isinstance(images, np.ndarray) else images
+        if images.ndim == 3:
+            images = images[None]
+        out: dict[str, list[torch.Tensor]] = {level: [] for level in levels}
+        for start in range(0, len(images), batch_size):
+            x = images[start:start + batch_size].permute(0, 3, 1, 2).float()
+            x = ((x - self._mean) / self._std).contiguous(memory_format=torch.channels_last)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                maps = self.model.forward_levels(x, levels)
+            for level in levels:
+                out[level].append(F.normalize(maps[level].float(), dim=1))
+        return {level: torch.cat(chunks) for level, chunks in out.items()}
+
+
+def feature_distance(query: torch.Tensor, renders: torch.Tensor) -> torch.Tensor:
+    """MCLoc score per render: mean over pixels of ``||f_q(h, w) - f_r(h, w)||``.
+
+    ``query`` is (C, h, w) or (1, C, h, w), ``renders`` (N, C, h, w), both unit-normalised over
+    C, so the distance is ``sqrt(2 - 2 cos)`` computed from the dot product (no (N, C, h, w)
+    difference tensor)."""
+    if query.ndim == 4:
+        query = query[0]
+    cosine = (renders * query[None]).sum(dim=1)
+    return torch.sqrt(torch.clamp(2.0 - 2.0 * cosine, min=0.0)).mean(dim=(1, 2))

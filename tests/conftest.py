@@ -20,3 +20,26 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.fail(f"test data not found at {SHARED_DATA}; set VLOC_SHARED_DATA to the shared/data folder")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def maps_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("maps")
+
+
+def _build(shared_data: Path, maps_dir: Path, dataset: str):
+    from index_builder.build import BuildOptions, build_map
+
+    return build_map(shared_data / dataset / "database", maps_dir, dataset, BuildOptions(progress=False))
+
+
+@pytest.fixture(scope="session")
+def corridor_map(shared_data, maps_dir):
+    """The real corridor sequence built with the default model (built once per test session)."""
+    return _build(shared_data, maps_dir, "corridor")
+
+
+@pytest.fixture(scope="session")
+def landmarks_map(shared_data, maps_dir):
+    """Flickr photos of five landmarks in four UTM zones, default model."""
+    return _build(shared_data, maps_dir, "landmarks")

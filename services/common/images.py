@@ -35,8 +35,9 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
             img = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:
         raise InvalidImage("the upload is not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
-    except Image.DecompressionBombError:
-        raise ImageTooLarge(f"the image header announces more than {max_pixels} pixels") from None
+    except Image.DecompressionBombError as exc:  # Pillow's own guard, at twice its default limit
+        raise ImageTooLarge(f"the image header announces a decompression bomb ({exc}); the limit is {max_pixels} "
+                            "pixels. Downscale it before sending.") from None
     if img.format not in ACCEPTED_FORMATS:
         raise InvalidImage(f"image format {img.format} is not accepted; send JPEG, PNG or WebP")
     width, height = img.size

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from services.common.registry import MapRegistry, VersionCache
-from services.index.store import FaissStore, SearchResult
+from services.gateway.stages import SearchHits
+from services.index.store import FaissStore
 
 
 def store_from_artifact(artifact) -> FaissStore:
@@ -19,5 +20,8 @@ class IndexService:
         self.registry = registry
         self._stores = VersionCache(lambda name, version: store_from_artifact(registry.get(name, version)))
 
-    def search(self, map_name: str, version: str, descriptor: np.ndarray, k: int) -> SearchResult:
-        return self._stores.get(map_name, version).search(descriptor[None, :], k)
+    def search(self, map_name: str, version: str, descriptor: np.ndarray, k: int,
+               cells: list[int] | None = None) -> SearchHits:
+        store = self._stores.get(map_name, version)
+        result = store.search(descriptor[None, :], k)
+        return SearchHits(result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": store.ntotal})

@@ -1,0 +1,238 @@
+"""The ``vloc`` command line: build and evaluate maps, serve them, query a server, run the demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+# FAISS's bundled OpenBLAS misdetects this class of CPU as an old core; naming the core type
+# before numpy/faiss load makes batched search ~4x faster with identical results (REFERENCE.md).
+# Only where nothing else set it: a user's or the machine's own setting wins.
+if "OPENBLAS_CORETYPE" not in os.environ:
+    os.environ["OPENBLAS_CORETYPE"] = "SkylakeX"
+
+from services.common.config import Settings  # noqa: E402
+from services.common.errors import VlocError  # noqa: E402
+
+log = logging.getLogger("vloc")
+
+
+def setup_logging(level: str = "INFO", json_lines: bool = False) -> None:
+    from services.common.logs import configure
+
+    configure(level, json_lines)
+
+
+def parse_kv(items: list[str] | None) -> dict:
+    """``key=value`` pairs from the command line; values are JSON when they parse (numbers,
+    booleans), otherwise strings. Never ``eval``."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"expected key=value, got '{item}'")
+        key, value = item.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def parse_resize(text: str):
+    from services.descriptor.preprocessing import Preprocess
+
+    mode, _, size = text.partition(":")
+    try:
+        return Preprocess(mode=mode, size=int(size) if size else 512)
+    except ValueError as exc:
+        raise SystemExit(f"--resize: {exc} (examples: shorter_side:512, hard_resize:480, center_crop:384, none)")
+
+
+def cmd_build(args, settings: Settings) -> int:
+    from index_builder.build import BuildOptions, build_map
+
+    options = BuildOptions(
+        model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
+        preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
+        factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
+        make_current=not args.no_publish, progress=not args.quiet,
+    )
+    result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, options, args.image_root)
+    m = result.manifest
+    print(f"published {m.name}/{m.version}: {m.counts['images']} images, {m.descriptor['dim']}-d, "
+          f"index {m.index['factory']}, {len(result.problems)} skipped, {result.seconds['total']:.1f} s")
+    print(f"  at {result.path}")
+    return 0
+
+
+def cmd_eval(args, settings: Settings) -> int:
+    from index_builder.evaluate import evaluate, format_table
+    from services.common.mapstore import MapArtifact
+
+    artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
+    report = evaluate(artifact, args.queries, args.threshold, out_dir=args.out, progress=not args.quiet)
+    print(format_table(report))
+    if args.out:
+        print(f"wrote {report['files']['json']} and {report['files']['png']}")
+    return 0
+
+
+def cmd_serve(args, settings: Settings) -> int:
+    import uvicorn
+
+    from services.gateway.server import build_embedded_app
+
+    settings = settings.model_copy(update={k: v for k, v in {
+        "maps_dir": args.maps_dir, "default_map": args.map, "host": args.host, "port": args.port}.items() if v is not None})
+    app = build_embedded_app(settings)
+    log.info("serving maps from %s on http://%s:%d (web page at /, API docs at /docs)",
+             settings.maps_dir, settings.host, settings.port)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
+    return 0
+
+
+def cmd_localize(args, settings: Settings) -> int:
+    import httpx
+
+    params = {k: v for k, v in {"map": args.map, "until": args.until, "top_k": args.top_k,
+                                "budget_ms": args.budget_ms}.items() if v is not None}
+    if args.prior:
+        lat, lon, radius = (float(v) for v in args.prior.split(","))
+        params.update(prior_lat=lat, prior_lon=lon, prior_radius_m=radius)
+    try:
+        with open(args.image, "rb") as handle:
+            response = httpx.post(f"{args.server.rstrip('/')}/localize", params=params,
+                                  files={"image": (Path(args.image).name, handle)}, timeout=args.timeout)
+    except httpx.HTTPError as exc:
+        print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
+        return 2
+    body = response.json()
+    if args.json:
+        body.pop("images", None)
+        print(json.dumps(body, indent=2))
+    elif "error" in body:
+        print(f"error {response.status_code}: {body['error']['message']}", file=sys.stderr)
+    else:
+        print(describe_answer(body))
+    return 0 if response.status_code == 200 else 1
+
+
+def describe_answer(body: dict) -> str:
+    lines = [f"status: {body['status']}  (map {body['map']['name']}/{body['map']['version']}, request {body['request_id']})"]
+    loc = body.get("location")
+    if loc:
+        lines.append(f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {loc['accuracy_m']:.1f} m "
+                     f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')")
+    if body.get("pose"):
+        p = body["pose"]
+        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m, heading {p.get('heading_deg')}")
+    for s in body["stages"]:
+        lines.append(f"  {s['stage']:<9} {s['status']:<15} conf {s['confidence']:.2f} {s['ms']:8.1f} ms  {s['reason']}")
+    for i, c in enumerate(body["candidates"][:5], 1):
+        inl = f", {c['inliers']} inliers" if c.get("inliers") is not None else ""
+        lines.append(f"  #{i} {c['path']}  sim {c['score']:.3f}{inl}")
+    return "\n".join(lines)
+
+
+def cmd_demo(args, settings: Settings) -> int:
+    from index_builder.demo import run_demo
+
+    return run_demo(Path(args.workdir), args.host, args.port, serve=not args.no_serve)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from services.descriptor.models import DEFAULT_MODEL, MODELS
+
+    parser = argparse.ArgumentParser(prog="vloc", description="vloc: visual localization server and map builder.")
+    parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING")
+    parser.add_argument("--log-json", action="store_true", help="one JSON object per log line")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("build", help="build and publish a map from geotagged images",
+                       description="Read a dataset (VPR-named images, a CSV path,lat,lon[,heading], or EXIF GPS), "
+                                   "extract global descriptors, build the FAISS index and publish the map atomically.")
+    p.add_argument("source", type=Path, help="image folder (VPR names or EXIF GPS) or CSV file")
+    p.add_argument("--name", required=True, help="map name (letters, digits, . _ -)")
+    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--image-root", type=Path, help="folder the CSV's paths are relative to (default: the CSV's folder)")
+    p.add_argument("--model", default=DEFAULT_MODEL, choices=list(MODELS), help=f"descriptor model (default {DEFAULT_MODEL})")
+    p.add_argument("--model-config", nargs="*", metavar="KEY=VALUE", help="model options, e.g. level=s32 or backbone=resnet18 dim=512")
+    p.add_argument("--model-weights", help="local .pth for models that need one (CosPlace/EigenPlaces)")
+    p.add_argument("--resize", default="shorter_side:512", help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none")
+    p.add_argument("--pca-dim", type=int, help="reduce descriptors with PCA fit on the database")
+    p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")
+    p.add_argument("--index", default="Flat", help="FAISS index factory string (Flat, IVF1024,PQ32, HNSW32, ...)")
+    p.add_argument("--rescore", type=int, default=200, help="exact re-score of this many candidates for compressed indexes")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--version", help="version name (default: a UTC timestamp)")
+    p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("eval", help="recall@N of a map on geotagged queries, with a table, JSON and a PNG")
+    p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
+    p.add_argument("--map", required=True)
+    p.add_argument("--version", help="map version (default: the published one)")
+    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--threshold", type=float, default=25.0, help="metres within which a prediction is correct (default 25)")
+    p.add_argument("--out", type=Path, help="folder for eval.json and eval.png")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("serve", help="serve maps over REST (embedded: every stage in this process)")
+    p.add_argument("role", nargs="?", default="gateway", choices=["gateway"], help="what to serve")
+    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--map", help="default map for requests that name none")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("localize", help="send a photo to a running server and print the answer")
+    p.add_argument("image", help="photo to localize")
+    p.add_argument("--server", default="http://127.0.0.1:8000")
+    p.add_argument("--map")
+    p.add_argument("--until", choices=["classify", "retrieve", "rerank", "refine"])
+    p.add_argument("--top-k", type=int)
+    p.add_argument("--budget-ms", type=int)
+    p.add_argument("--prior", help="LAT,LON,RADIUS_M: only consider candidates within the radius")
+    p.add_argument("--timeout", type=float, default=60.0)
+    p.add_argument("--json", action="store_true", help="print the raw JSON answer")
+    p.set_defaults(func=cmd_localize)
+
+    p = sub.add_parser("demo", help="generate a demo map from data vloc makes itself, serve it, print an example")
+    p.add_argument("--workdir", default="demo", help="where the demo's images and maps go (default ./demo)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--no-serve", action="store_true", help="build and check the demo map, then exit")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings = Settings()
+    setup_logging(args.log_level or settings.log_level, args.log_json or settings.log_json)
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+    try:
+        return args.func(args, settings)
+    except VlocError as exc:
+        print(f"error: {exc.message}", file=sys.stderr)
+        return 2
+    except (ValueError, FileExistsError) as exc:  # bad option values: say what, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: nothing was published", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

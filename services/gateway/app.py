@@ -1,0 +1,190 @@
+"""The REST gateway: ``POST /localize`` and friends, over a :class:`Cascade`.
+
+The transport only decodes, validates and serialises; the algorithm lives in the cascade and
+the stage services.
+"""
+
+from __future__ import annotations
+
+import base64
+import logging
+import time
+import uuid
+from dataclasses import asdict
+from pathlib import Path
+
+from fastapi import FastAPI, File, Form, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import ValidationError
+
+from services.common.config import Settings
+from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, VlocError
+from services.common.images import decode_image
+from services.common.mapstore import read_thumbnail
+from services.gateway.cascade import Cascade, LocalizeOptions, LocalizeResult, Prior
+from services.gateway.schemas import ErrorOut, LocalizeOut, OptionsIn, describe_validation_error
+
+log = logging.getLogger("vloc.gateway")
+STATIC = Path(__file__).parent / "static"
+
+
+def error_response(exc: VlocError, request_id: str | None = None) -> JSONResponse:
+    body = {"error": exc.to_dict()}
+    if request_id:
+        body["request_id"] = request_id
+    return JSONResponse(body, status_code=exc.http_status)
+
+
+def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
+    app = FastAPI(
+        title="vloc", version="0.1.0",
+        description="Where was this picture taken? POST a photo to /localize; the cascade answers with a "
+                    "location (and a 6-DoF pose where the map has a 3D model), its accuracy and confidence.",
+    )
+    app.state.cascade = cascade
+    registry = cascade.registry
+
+    @app.exception_handler(VlocError)
+    async def vloc_error(request: Request, exc: VlocError):
+        return error_response(exc, getattr(request.state, "request_id", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        parts = [f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {e['msg']}" for e in exc.errors()]
+        return error_response(InvalidOption("invalid request: " + "; ".join(parts)))
+
+    @app.middleware("http")
+    async def request_id_and_size_limit(request: Request, call_next):
+        request.state.request_id = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        length = request.headers.get("content-length")
+        # refuse an oversized body before reading it (the multipart parser would spool it)
+        if length and length.isdigit() and int(length) > settings.max_upload_bytes + 64 * 1024:
+            return error_response(ImageTooLarge(
+                f"the request is {length} bytes; uploads are limited to {settings.max_upload_bytes} bytes. "
+                "Resize or recompress the photo."), request.state.request_id)
+        start = time.perf_counter()
+        response = await call_next(request)
+        response.headers["x-request-id"] = request.state.request_id
+        log.info("%s %s -> %d in %.1f ms", request.method, request.url.path, response.status_code,
+                 (time.perf_counter() - start) * 1000, extra={"request_id": request.state.request_id})
+        return response
+
+    @app.get("/", include_in_schema=False)
+    def index_page():
+        return FileResponse(STATIC / "index.html")
+
+    @app.get("/healthz", summary="liveness: the process answers")
+    def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="readiness: at least one map can be served")
+    def readyz():
+        names = registry.names()
+        if not names:
+            return JSONResponse({"status": "not_ready", "reason": f"no published map under {registry.maps_dir}"}, 503)
+        return {"status": "ready", "maps": names}
+
+    @app.get("/maps", summary="published maps with their current version and stages")
+    def maps():
+        out = []
+        for name in registry.names():
+            try:
+                m = registry.get(name).manifest
+            except VlocError as exc:
+                out.append({"name": name, "error": exc.to_dict()})
+                continue
+            out.append({"name": name, "version": m.version, "images": m.counts["images"], "created_at": m.created_at,
+                        "model": m.model["name"], "stages": {k: v.model_dump() for k, v in m.stages.items()},
+                        "default": name == default_map()})
+        return {"maps": out}
+
+    @app.get("/maps/{name}/images/{image_id}/thumbnail", summary="JPEG thumbnail of a database image",
+             responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}})
+    def thumbnail(name: str, image_id: int, version: str | None = None):
+        return Response(read_thumbnail(registry.get(name, version), image_id), media_type="image/jpeg",
+                        headers={"cache-control": "public, max-age=86400"})
+
+    def default_map() -> str | None:
+        if settings.default_map:
+            return settings.default_map
+        names = registry.names()
+        return names[0] if len(names) == 1 else None
+
+    @app.post("/localize", response_model=LocalizeOut, response_model_exclude_none=True,
+              summary="localize a photo", responses={400: {"model": ErrorOut}, 404: {"model": ErrorOut},
+                                                     413: {"model": ErrorOut}, 422: {"model": ErrorOut}})
+    def localize(
+        request: Request,
+        image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
+        options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
+        map: str | None = Query(None), until: str = Query("refine"), budget_ms: int = Query(None),
+        top_k: int = Query(10), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
+        prior_radius_m: float | None = Query(None), matches_png: bool = Query(False),
+    ):
+        request_id = request.state.request_id
+        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k,
+                             prior_lat, prior_lon, prior_radius_m, matches_png)
+        name = opts.map or default_map()
+        if not name:
+            raise MapNotFound(f"name a map with ?map=...; maps available: {', '.join(registry.names()) or 'none'}")
+        data = image.file.read(settings.max_upload_bytes + 1)
+        t = time.perf_counter()
+        rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
+        decode_ms = (time.perf_counter() - t) * 1000
+        cascade_options = LocalizeOptions(
+            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k,
+            prior=Prior(**opts.prior.model_dump()) if opts.prior else None,
+            intrinsics=opts.intrinsics.model_dump() if opts.intrinsics else None,
+            want_matches_png=opts.matches_png,
+        )
+        t = time.perf_counter()
+        result = cascade.localize(rgb, cascade_options, request_id, decode_ms=round(decode_ms, 2))
+        result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
+        body = to_response(result)
+        status = 503 if result.status == "failed" else 200
+        return JSONResponse(body, status_code=status)
+
+    return app
+
+
+def parse_options(options_json, map, until, budget_ms, top_k, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
+    if options_json:
+        return OptionsIn.parse_json(options_json)
+    prior_fields = (prior_lat, prior_lon, prior_radius_m)
+    if any(v is not None for v in prior_fields) and not all(v is not None for v in prior_fields):
+        raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
+    try:
+        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, matches_png=matches_png,
+                         prior={"lat": prior_lat, "lon": prior_lon, "radius_m": prior_radius_m} if prior_lat is not None else None)
+    except ValidationError as exc:
+        raise InvalidOption(describe_validation_error(exc)) from None
+
+
+def to_response(result: LocalizeResult) -> dict:
+    base = f"/maps/{result.map.name}/images"
+    body = {
+        "request_id": result.request_id, "status": result.status,
+        "location": asdict(result.location) if result.location else None,
+        "candidates": [{**asdict(c), "thumbnail": f"{base}/{c.image_id}/thumbnail?version={result.map.version}"}
+                       for c in result.candidates],
+        "stages": [asdict(s) for s in result.stages],
+        "timings_ms": result.timings_ms,
+        "map": {"name": result.map.name, "version": result.map.version},
+        "images": {k: base64.b64encode(v).decode() for k, v in result.images.items()},
+    }
+    if result.pose:
+        body["pose"] = result.pose
+        body["geopose"] = geopose(result)
+    return body
+
+
+def geopose(result: LocalizeResult) -> dict:
+    pose, loc = result.pose, result.location
+    w, x, y, z = pose["geo_quaternion_wxyz"]
+    return {
+        "id": result.request_id, "timestamp": int(time.time() * 1000), "type": "geopose",
+        "accuracy": {"position": loc.accuracy_m, "orientation": pose.get("orientation_accuracy_deg")},
+        "geopose": {"position": {"lat": pose["lat"], "lon": pose["lon"], "h": pose["height"]},
+                    "quaternion": {"x": x, "y": y, "z": z, "w": w}},
+    }

@@ -1,0 +1,272 @@
+"""The coarse-to-fine cascade: classify -> retrieve -> re-rank -> refine.
+
+Each stage returns a complete, honest report (status, confidence, milliseconds, detail). The
+cascade runs stages while the request's budget lasts and up to its ``until`` stage, and answers
+with the finest location it reached, naming the stage that produced it. A stage that is not in
+the map, not deployed, out of budget or down is reported as such and the previous stage's
+answer stands — never silently replaced by something that looks finer.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.common.calibration import apply_calibration
+from services.common.errors import InvalidOption, StageUnavailable
+from services.common.geo import distances_m, haversine_m, latlon_to_utm
+from services.common.mapstore import MapArtifact
+from services.common.registry import MapRegistry
+from services.gateway.stages import MapRef, Stages
+
+log = logging.getLogger("vloc.cascade")
+
+STAGE_ORDER = ("classify", "retrieve", "rerank", "refine")
+STATUSES = ("ok", "low_confidence", "no_match", "skipped", "failed", "timeout")  # per stage
+# overall: a stage status, or "degraded" when a wanted stage failed or ran out of budget
+RETRIEVAL_RADIUS_M = 25.0
+LOW_CONFIDENCE = 0.5
+
+
+@dataclass
+class Prior:
+    lat: float
+    lon: float
+    radius_m: float
+
+
+@dataclass
+class LocalizeOptions:
+    map: str
+    until: str = "refine"
+    budget_ms: int = 10_000
+    top_k: int = 10
+    prior: Prior | None = None
+    intrinsics: dict | None = None
+    want_matches_png: bool = False
+
+    def __post_init__(self):
+        if self.until not in STAGE_ORDER:
+            raise InvalidOption(f"until must be one of {', '.join(STAGE_ORDER)}; got '{self.until}'")
+        if not 1 <= self.top_k <= 100:
+            raise InvalidOption(f"top_k must be between 1 and 100; got {self.top_k}")
+        if not 1 <= self.budget_ms <= 600_000:
+            raise InvalidOption(f"budget_ms must be between 1 and 600000; got {self.budget_ms}")
+
+
+@dataclass
+class StageReport:
+    stage: str
+    status: str
+    confidence: float = 0.0
+    ms: float = 0.0
+    reason: str = ""
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Candidate:
+    image_id: int
+    path: str
+    lat: float
+    lon: float
+    score: float
+    inliers: int | None = None
+    distance_to_prior_m: float | None = None
+
+
+@dataclass
+class Location:
+    lat: float
+    lon: float
+    utm: dict
+    accuracy_m: float
+    confidence: float
+    stage: str
+    height: float | None = None
+
+
+@dataclass
+class LocalizeResult:
+    request_id: str
+    status: str
+    map: MapRef
+    location: Location | None
+    candidates: list[Candidate]
+    stages: list[StageReport]
+    timings_ms: dict[str, float]
+    pose: dict | None = None
+    images: dict[str, bytes] = field(default_factory=dict)  # PNGs asked for (matches, render)
+
+
+class Budget:
+    def __init__(self, ms: int):
+        self.deadline = time.perf_counter() + ms / 1000.0
+
+    def left_s(self) -> float:
+        return max(0.0, self.deadline - time.perf_counter())
+
+
+class Cascade:
+    def __init__(self, registry: MapRegistry, stages: Stages):
+        self.registry = registry
+        self.stages = stages
+
+    def resolve(self, name: str) -> tuple[MapRef, MapArtifact]:
+        artifact = self.registry.get(name)
+        return MapRef(artifact.name, artifact.version), artifact
+
+    def localize(self, rgb: np.ndarray, options: LocalizeOptions, request_id: str | None = None,
+                 decode_ms: float = 0.0) -> LocalizeResult:
+        request_id = request_id or uuid.uuid4().hex[:16]
+        budget = Budget(options.budget_ms)
+        map_ref, artifact = self.resolve(options.map)
+        available = artifact.manifest.stages
+        deepest = STAGE_ORDER.index(options.until)
+        reports: list[StageReport] = []
+        timings = {"decode": decode_ms}
+        result = LocalizeResult(request_id, "failed", map_ref, None, [], reports, timings)
+
+        def not_run(stage: str) -> StageReport | None:
+            """The report of a stage that will not run, or None if it should run."""
+            if STAGE_ORDER.index(stage) > deepest:
+                return StageReport(stage, "skipped", reason=f"request asked to stop after '{options.until}'")
+            if stage in available and not available[stage].available:
+                return StageReport(stage, "skipped", reason=available[stage].reason)
+            if budget.left_s() <= 0:
+                return StageReport(stage, "timeout", reason=f"budget of {options.budget_ms} ms spent before this stage")
+            return None
+
+        # ---- descriptor (shared by classify and retrieve)
+        descriptor = None
+        t = time.perf_counter()
+        try:
+            descriptor = self.stages.descriptor.extract(map_ref, rgb, budget.left_s())
+        except StageUnavailable as exc:
+            reports.append(StageReport("retrieve", "failed", reason=f"descriptor stage unavailable: {exc.message}"))
+        timings["extract"] = _ms(t)
+
+        # ---- classify (Divide&Classify)
+        cells: list[int] | None = None
+        report = not_run("classify")
+        if report is None and descriptor is not None:
+            report = self._classify(map_ref, artifact, descriptor, options, budget, result)
+            cells = report.detail.pop("_cells", None)
+        if report is not None:
+            reports.append(report)
+
+        # ---- retrieve
+        if descriptor is not None:
+            report = not_run("retrieve") if deepest >= 1 else StageReport(
+                "retrieve", "skipped", reason=f"request asked to stop after '{options.until}'")
+            if report is None:
+                report = self._retrieve(map_ref, artifact, descriptor, cells, options, budget, result)
+                timings["search"] = report.ms
+            reports.append(report)
+
+        for stage in ("rerank", "refine"):
+            reports.append(not_run(stage) or StageReport(stage, "skipped", reason=f"no {stage} stage is deployed"))
+
+        result.status = self._overall_status(result)
+        return result
+
+    # ------------------------------------------------------------------ stages
+
+    def _classify(self, map_ref, artifact, descriptor, options, budget, result) -> StageReport:
+        t = time.perf_counter()
+        try:
+            prediction = self.stages.index.classify(map_ref, descriptor, n=artifact.manifest.dnc["default_top_n"],
+                                                    timeout_s=budget.left_s())
+        except StageUnavailable as exc:
+            return StageReport("classify", "failed", ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+        lat, lon = prediction.centres_latlon[0]
+        cell_m = artifact.manifest.dnc["cell_size_m"]
+        status = "ok" if prediction.confidence >= LOW_CONFIDENCE else "low_confidence"
+        result.location = Location(lat, lon, latlon_to_utm(lat, lon).to_dict(),
+                                   accuracy_m=_cell_accuracy(cell_m, prediction.confidence),
+                                   confidence=prediction.confidence, stage="classify")
+        return StageReport("classify", status, prediction.confidence, _ms(t), detail={
+            "top_cells": [{"cell": c, "probability": p, "lat": la, "lon": lo}
+                          for c, p, (la, lo) in zip(prediction.cell_ids[:5], prediction.probabilities, prediction.centres_latlon)],
+            **prediction.detail, "_cells": prediction.cell_ids,
+        })
+
+    def _retrieve(self, map_ref, artifact, descriptor, cells, options, budget, result) -> StageReport:
+        t = time.perf_counter()
+        table = artifact.images
+        # a prior keeps only candidates inside its radius: fetch more so enough survive
+        k = min(len(table), options.top_k * (10 if options.prior else 1))
+        try:
+            hits = self.stages.index.search(map_ref, descriptor, k, cells, timeout_s=budget.left_s())
+        except StageUnavailable as exc:
+            return StageReport("retrieve", "failed", ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+        ids, sims = hits.ids[hits.ids >= 0], hits.similarities[hits.ids >= 0]
+        detail = dict(hits.detail)
+        if options.prior:
+            p = options.prior
+            dist = haversine_m(p.lat, p.lon, table.lat[ids], table.lon[ids])
+            keep = dist <= p.radius_m
+            detail["prior"] = {"kept": int(keep.sum()), "of": int(len(ids)), "radius_m": p.radius_m}
+            ids, sims, prior_dist = ids[keep], sims[keep], dist[keep]
+        else:
+            prior_dist = [None] * len(ids)
+        ids, sims = ids[: options.top_k], sims[: options.top_k]
+        result.candidates = [
+            Candidate(int(i), table.path[i], float(table.lat[i]), float(table.lon[i]), float(s),
+                      distance_to_prior_m=None if d is None else float(d))
+            for i, s, d in zip(ids, sims, prior_dist)
+        ]
+        if not len(ids):
+            reason = "no database image inside the prior's radius" if options.prior else "the map returned no candidates"
+            return StageReport("retrieve", "no_match", ms=_ms(t), reason=reason, detail=detail)
+        confidence, margin = self._retrieval_confidence(artifact, ids, sims)
+        detail["margin"] = margin
+        top = int(ids[0])
+        result.location = Location(
+            float(table.lat[top]), float(table.lon[top]),
+            {"east": float(table.east[top]), "north": float(table.north[top]), "zone": int(table.zone[top]),
+             "letter": table.letter[top]},
+            accuracy_m=RETRIEVAL_RADIUS_M, confidence=confidence, stage="retrieve",
+        )
+        status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
+        return StageReport("retrieve", status, confidence, _ms(t), detail=detail)
+
+    @staticmethod
+    def _retrieval_confidence(artifact, ids, sims) -> tuple[float, float]:
+        """Calibrated P(top-1 within 25 m) from the similarity margin between the top candidate
+        and the best candidate more than 25 m away from it (the same feature the builder fit)."""
+        table = artifact.images
+        top = ids[0]
+        d = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
+                        table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
+        far = sims[d > RETRIEVAL_RADIUS_M]
+        margin = float(sims[0] - far[0]) if len(far) else float(sims[0] - sims[-1])
+        calibration = artifact.manifest.calibration.get("retrieve", {})
+        if calibration.get("kind") != "logistic":
+            return 0.0, margin
+        return apply_calibration(calibration, [margin]), margin
+
+    @staticmethod
+    def _overall_status(result: LocalizeResult) -> str:
+        if result.location is None:
+            failed = [r for r in result.stages if r.status == "failed"]
+            return "failed" if failed else "no_match"
+        if any(r.status in ("failed", "timeout") for r in result.stages):
+            return "degraded"  # a finer stage was wanted but is down or out of budget
+        produced = next(r for r in result.stages if r.stage == result.location.stage)
+        return produced.status
+
+
+def _cell_accuracy(cell_m: float, confidence: float) -> float:
+    """A cell answer is at best the cell's half-diagonal away; a weak one could be a
+    neighbouring cell: widen the radius as agreement drops."""
+    return float(cell_m * (np.sqrt(2) / 2) * (1.0 + 2.0 * (1.0 - confidence)))
+
+
+def _ms(start: float) -> float:
+    return round((time.perf_counter() - start) * 1000.0, 2)

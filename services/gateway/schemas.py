@@ -1,0 +1,151 @@
+"""Typed REST schemas (they are also the OpenAPI documentation at ``/docs``)."""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from services.common.errors import InvalidOption
+
+CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
+
+
+class PriorIn(BaseModel):
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    radius_m: float = Field(gt=0, le=100_000, description="keep candidates within this distance of the prior")
+
+
+class IntrinsicsIn(BaseModel):
+    model: str = Field(description="COLMAP camera model, e.g. SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL")
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    params: list[float]
+
+    @field_validator("model")
+    @classmethod
+    def known_model(cls, v: str) -> str:
+        if v not in CAMERA_MODELS:
+            raise ValueError(f"unknown camera model '{v}'; supported: {', '.join(CAMERA_MODELS)}")
+        return v
+
+    def model_post_init(self, __context) -> None:
+        expected = CAMERA_MODELS[self.model]
+        if len(self.params) != expected:
+            raise ValueError(f"{self.model} takes {expected} params, got {len(self.params)}")
+
+
+class OptionsIn(BaseModel):
+    """Options of ``POST /localize``, as query parameters or as a JSON form part ``options``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    map: str | None = Field(None, description="map name; the server's default map when omitted")
+    until: Literal["classify", "retrieve", "rerank", "refine"] = Field(
+        "refine", description="deepest stage to run; the answer is the finest stage reached")
+    budget_ms: int = Field(10_000, ge=1, le=600_000, description="time budget for the whole cascade")
+    top_k: int = Field(10, ge=1, le=100, description="candidates returned")
+    prior: PriorIn | None = None
+    intrinsics: IntrinsicsIn | None = None
+    matches_png: bool = Field(False, description="include a PNG of the query beside its best match (base64)")
+
+    @classmethod
+    def parse_json(cls, text: str) -> "OptionsIn":
+        try:
+            return cls.model_validate(json.loads(text))
+        except json.JSONDecodeError as exc:
+            raise InvalidOption(f"the 'options' part is not valid JSON: {exc}") from None
+        except ValidationError as exc:
+            raise InvalidOption(describe_validation_error(exc)) from None
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "options"
+        parts.append(f"{where}: {err['msg']}")
+    return "invalid options: " + "; ".join(parts)
+
+
+class UTMOut(BaseModel):
+    east: float
+    north: float
+    zone: int
+    letter: str
+
+
+class LocationOut(BaseModel):
+    lat: float
+    lon: float
+    height: float | None = None
+    utm: UTMOut
+    accuracy_m: float = Field(description="radius within which the true position lies with probability `confidence`")
+    confidence: float = Field(ge=0, le=1)
+    stage: str = Field(description="the stage that produced this location")
+
+
+class PoseOut(BaseModel):
+    frame: str = Field(description="coordinate frame of position/quaternion (the map's scene frame)")
+    position: list[float] = Field(description="camera centre in the scene frame (metres)")
+    quaternion_wxyz: list[float] = Field(description="camera-to-world rotation, w x y z")
+    world_to_camera: dict = Field(description="COLMAP convention: qvec (wxyz) and tvec")
+    lat: float | None = None
+    lon: float | None = None
+    height: float | None = None
+    heading_deg: float | None = None
+    score: float
+    steps: int
+
+
+class CandidateOut(BaseModel):
+    image_id: int
+    path: str
+    lat: float
+    lon: float
+    score: float = Field(description="cosine similarity of the global descriptors")
+    inliers: int | None = Field(None, description="geometrically verified inliers (re-rank stage)")
+    distance_to_prior_m: float | None = None
+    thumbnail: str = Field(description="URL of the database image's thumbnail")
+
+
+class StageOut(BaseModel):
+    stage: str
+    status: Literal["ok", "low_confidence", "no_match", "skipped", "failed", "timeout"]
+    confidence: float
+    ms: float
+    reason: str = ""
+    detail: dict = Field(default_factory=dict)
+
+
+class MapOut(BaseModel):
+    name: str
+    version: str
+
+
+class GeoPoseOut(BaseModel):
+    """The OSCP GeoPose response shape, which AR clients speak."""
+
+    id: str
+    timestamp: int = Field(description="milliseconds since the epoch")
+    type: str = "geopose"
+    accuracy: dict
+    geopose: dict
+
+
+class LocalizeOut(BaseModel):
+    request_id: str
+    status: Literal["ok", "low_confidence", "no_match", "failed", "degraded"]
+    location: LocationOut | None
+    pose: PoseOut | None = None
+    candidates: list[CandidateOut]
+    stages: list[StageOut]
+    timings_ms: dict[str, float]
+    map: MapOut
+    geopose: GeoPoseOut | None = None
+    images: dict[str, str] = Field(default_factory=dict, description="base64 PNGs asked for (matches, render)")
+
+
+class ErrorOut(BaseModel):
+    error: dict = Field(description="code (stable, machine-readable), message (what to do), detail")

@@ -1,0 +1,77 @@
+"""`vloc build` and `vloc eval` on the real fixtures, through the real CLI entry point."""
+
+import json
+
+import numpy as np
+import pytest
+
+from index_builder.cli import main
+from index_builder.evaluate import evaluate
+from services.common.mapstore import MapArtifact, current_version
+
+
+def test_corridor_recall_with_the_default_model(corridor_map, shared_data, maps_dir, tmp_path):
+    artifact = MapArtifact.open(maps_dir, "corridor")
+    assert artifact.manifest.counts["images"] == 111 and artifact.manifest.descriptor["dim"] == 1280
+    report = evaluate(artifact, shared_data / "corridor" / "queries", out_dir=tmp_path, progress=False)
+    r = report["retrieval"]
+    # measured 84.7 / 100 / 100 (docs/descriptor.md); off-the-shelf ImageNet features
+    assert r["R@1"] >= 80 and r["R@5"] >= 97 and r["R@10"] >= 99
+    assert report["queries"] == 111 and report["queries_without_positive"] == 0
+    assert json.loads((tmp_path / "eval.json").read_text())["retrieval"] == r
+    png = (tmp_path / "eval.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and len(png) > 20_000
+
+
+def test_landmarks_recall_across_four_zones(landmarks_map, shared_data, maps_dir):
+    artifact = MapArtifact.open(maps_dir, "landmarks")
+    assert artifact.manifest.frame["utm_zones"] == ["18S", "30U", "31U", "33T"]
+    report = evaluate(artifact, shared_data / "landmarks" / "queries", progress=False)
+    # 5 queries, one per landmark; measured R@1 40, R@5 80, R@10 80 (docs/descriptor.md)
+    assert report["retrieval"]["R@5"] >= 80 and report["retrieval"]["R@20"] == 100
+
+
+def test_retrieval_calibration_is_stored_and_sane(corridor_map):
+    calibration = corridor_map.manifest.calibration["retrieve"]
+    assert calibration["kind"] == "logistic" and calibration["features"] == ["margin"]
+    assert calibration["weights"][0] >= 0  # a larger margin never lowers the confidence
+    assert calibration["n"] == 111
+
+
+def test_cli_build_and_eval(shared_data, tmp_path, capsys):
+    maps = tmp_path / "maps"
+    assert main(["build", str(shared_data / "landmarks" / "database"), "--name", "lm", "--maps-dir", str(maps),
+                 "--resize", "shorter_side:256", "--index", "HNSW32", "--quiet"]) == 0
+    assert "published lm/" in capsys.readouterr().out
+    first = current_version(maps, "lm")
+    assert main(["eval", str(shared_data / "landmarks" / "queries"), "--map", "lm", "--maps-dir", str(maps),
+                 "--out", str(tmp_path / "ev"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "| retrieval |" in out and "R@1" in out and (tmp_path / "ev" / "eval.png").is_file()
+    # a second build with --no-publish leaves the served version alone
+    assert main(["build", str(shared_data / "landmarks" / "database"), "--name", "lm", "--maps-dir", str(maps),
+                 "--resize", "shorter_side:256", "--no-publish", "--quiet"]) == 0
+    assert current_version(maps, "lm") == first
+
+
+def test_cli_errors_are_one_clear_line(shared_data, tmp_path, capsys):
+    assert main(["build", str(tmp_path / "nowhere"), "--name", "x", "--maps-dir", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["build", str(shared_data / "toy_sf" / "database"), "--name", "x", "--maps-dir", str(tmp_path)]) == 2
+    assert "no geotagged images" in capsys.readouterr().err
+    assert main(["build", str(shared_data / "corridor" / "database"), "--name", "x", "--maps-dir", str(tmp_path),
+                 "--index", "NotAnIndex", "--quiet"]) == 2
+    assert "invalid FAISS index factory string 'NotAnIndex'" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "CURRENT").exists()
+    assert main(["eval", str(shared_data / "corridor" / "queries"), "--map", "nope", "--maps-dir", str(tmp_path)]) == 2
+    assert "unknown map 'nope'" in capsys.readouterr().err
+
+
+def test_compressed_index_with_rescore_matches_exact_top1(corridor_map, maps_dir):
+    from services.index.store import FaissStore
+
+    x = MapArtifact.open(maps_dir, "corridor").descriptors()
+    exact = FaissStore.build(x, "Flat").search(x[:50], 5)
+    compressed = FaissStore.build(x, "PQ16x4", rescore=50).search(x[:50], 5)
+    assert np.array_equal(exact.ids[:, 0], compressed.ids[:, 0])
+    assert np.allclose(exact.similarities, compressed.similarities, atol=1e-5)

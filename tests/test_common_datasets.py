@@ -1,0 +1,81 @@
+import io
+
+import pytest
+from PIL import Image
+
+from services.common.datasets import load_dataset, parse_vpr_name, read_csv, read_vpr_folder
+from services.common.errors import DatasetError
+
+
+def test_vpr_names_of_the_corridor(shared_data):
+    ds = read_vpr_folder(shared_data / "corridor" / "database")
+    assert len(ds) == 111 and not ds.problems
+    first = next(r for r in ds.records if "frame000" in r.path)
+    assert (first.east, first.north, first.zone, first.letter) == (500000.0, 5000000.0, 32, "T")
+    assert first.lat == pytest.approx(45.15348) and first.note == "frame000"
+
+
+def test_landmarks_span_four_utm_zones(shared_data):
+    ds = load_dataset(shared_data / "landmarks" / "database")
+    assert {r.zone for r in ds.records} == {18, 30, 31, 33}
+
+
+def test_basename_is_parsed_not_the_path():
+    r = parse_vpr_name("some@dir/@0500010.00@5000000.00@32@T@45.15348@9.00013@@@090@@@@@frame001@.jpg")
+    assert r.east == 500010.0 and r.heading == 90.0
+
+
+def test_utm_only_names_get_lat_lon():
+    r = parse_vpr_name("@0500000.00@5000000.00@32@T@@@@@@@@@@@@.jpg")
+    assert r.lat == pytest.approx(45.1535, abs=1e-3) and r.lon == pytest.approx(9.0, abs=1e-4)
+
+
+def test_malformed_names_are_reported_and_the_rest_loads(tmp_path):
+    good = "@0500000.00@5000000.00@32@T@45.15348@9.00000@@@@@@@@a@.jpg"
+    for name in (good, "holiday.jpg", "@x@y@32@T@@@@@@@@@@@.jpg"):
+        Image.new("RGB", (20, 20)).save(tmp_path / name)
+    ds = read_vpr_folder(tmp_path)
+    assert [r.note for r in ds.records] == ["a"]
+    reasons = {p.file: p.reason for p in ds.problems}
+    assert "expected '@'-separated fields" in reasons["holiday.jpg"]
+    assert "could not convert" in reasons["@x@y@32@T@@@@@@@@@@@.jpg"]
+
+
+def test_images_paths_listing_is_used_instead_of_globbing(tmp_path):
+    folder = tmp_path / "database"
+    (folder / "sub").mkdir(parents=True)
+    name = "sub/@0500000.00@5000000.00@32@T@45.15348@9.00000@@@@@@@@listed@.jpg"
+    Image.new("RGB", (20, 20)).save(folder / name)
+    Image.new("RGB", (20, 20)).save(folder / "@0500010.00@5000000.00@32@T@45.15348@9.0001@@@@@@@@unlisted@.jpg")
+    (tmp_path / "database_images_paths.txt").write_text(name + "\n")
+    assert [r.note for r in read_vpr_folder(folder).records] == ["listed"]
+
+
+def test_csv_with_a_bad_row(tmp_path):
+    (tmp_path / "map.csv").write_text("path,lat,lon,heading\na.jpg,45.0,9.0,90\nb.jpg,north,9.0,\nc.jpg,45.1,9.1,\n")
+    ds = read_csv(tmp_path / "map.csv")
+    assert [r.path for r in ds.records] == ["a.jpg", "c.jpg"] and ds.records[0].heading == 90.0
+    assert ds.problems[0].file == "map.csv:3" and "north" in ds.problems[0].reason
+
+
+def test_csv_without_the_required_columns(tmp_path):
+    (tmp_path / "map.csv").write_text("file,latitude\n")
+    with pytest.raises(DatasetError, match=r"lacks column\(s\) \['lat', 'lon', 'path'\]"):
+        read_csv(tmp_path / "map.csv")
+
+
+def test_exif_gps(tmp_path):
+    exif = Image.Exif()
+    gps = exif.get_ifd(0x8825)
+    gps.update({1: "N", 2: (48.0, 53.0, 12.156), 3: "E", 4: (2.0, 20.0, 35.16)})
+    Image.new("RGB", (32, 32)).save(tmp_path / "photo.jpg", exif=exif)
+    Image.new("RGB", (32, 32)).save(tmp_path / "nogps.jpg")
+    ds = load_dataset(tmp_path)
+    assert ds.source == "exif" and len(ds) == 1
+    assert ds.records[0].lat == pytest.approx(48.88671, abs=1e-5) and ds.records[0].lon == pytest.approx(2.34310, abs=1e-5)
+    assert ds.problems[0].file == "nogps.jpg"
+
+
+def test_a_folder_without_geotags_is_a_clear_error(shared_data):
+    with pytest.raises(DatasetError, match="no geotagged images"):
+        load_dataset(shared_data / "toy_sf" / "database")

@@ -1,0 +1,48 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.common.geo import distances_m, haversine_m, latlon_to_utm, utm_to_latlon
+
+lats = st.floats(min_value=-79.9, max_value=83.9, allow_nan=False)
+lons = st.floats(min_value=-179.99, max_value=179.99, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(lats, lons)
+def test_utm_round_trip_is_submillimetre(lat, lon):
+    c = latlon_to_utm(lat, lon)
+    lat2, lon2 = utm_to_latlon(c.east, c.north, c.zone, c.letter)
+    assert haversine_m(lat, lon, lat2, lon2) < 1e-3
+
+
+@settings(max_examples=200, deadline=None)
+@given(lats, lons, st.floats(min_value=-30, max_value=30), st.floats(min_value=-30, max_value=30))
+def test_same_zone_utm_distance_agrees_with_great_circle(lat, lon, de, dn):
+    a = latlon_to_utm(lat, lon)
+    lat2, lon2 = utm_to_latlon(a.east + de, a.north + dn, a.zone, a.letter)
+    assert abs(haversine_m(lat, lon, lat2, lon2) - math.hypot(de, dn)) < 0.05 * math.hypot(de, dn) + 0.01
+
+
+def test_distance_across_a_zone_boundary_uses_the_great_circle():
+    # two points 20 m apart either side of the 6 deg E boundary between zones 31 and 32
+    west, east = latlon_to_utm(45.0, 5.99987), latlon_to_utm(45.0, 6.00013)
+    assert (west.zone, east.zone) == (31, 32)
+    d = distances_m(45.0, 5.99987, west.east, west.north, west.zone,
+                    np.array([45.0]), np.array([6.00013]), np.array([east.east]), np.array([east.north]), np.array([east.zone]))
+    assert d[0] == pytest.approx(20.5, abs=0.5)
+    # their raw UTM coordinates are hundreds of km apart: using them would be wrong
+    assert math.hypot(west.east - east.east, west.north - east.north) > 100_000
+
+
+def test_london_bridge_and_st_pauls_are_about_a_kilometre_apart():
+    # coordinates of the landmarks fixture
+    assert haversine_m(51.50788, -0.08773, 51.51381, -0.09845) == pytest.approx(1000, rel=0.1)
+
+
+def test_out_of_range_latitude_is_refused():
+    with pytest.raises(ValueError, match="outside the UTM range"):
+        latlon_to_utm(85.0, 0.0)

@@ -1,0 +1,148 @@
+"""The real REST server on loopback, real fixture photos, real maps."""
+
+from __future__ import annotations
+
+import io
+
+import httpx
+import pytest
+from PIL import Image
+
+from services.common.geo import haversine_m
+from tests.servers import free_port, running
+from tests.test_common_images import png_bomb
+
+
+@pytest.fixture(scope="module")
+def server(corridor_map, landmarks_map, maps_dir, tmp_path_factory):
+    port = free_port()
+    log = tmp_path_factory.mktemp("logs") / "gateway.log"
+    with running(["serve", "--port", str(port), "--maps-dir", str(maps_dir)], ready_url=f"http://127.0.0.1:{port}/readyz",
+                 log_path=log):
+        yield f"http://127.0.0.1:{port}"
+
+
+def post(server, path, params=None, **kw):
+    with open(path, "rb") as handle:
+        return post_bytes(server, handle.read(), params, **kw)
+
+
+def post_bytes(server, payload, params=None, **kw):
+    return httpx.post(f"{server}/localize", params=params or {}, files={"image": ("q.jpg", payload)}, timeout=120, **kw)
+
+
+def query_coords(path):
+    f = path.name.split("@")
+    return float(f[5]), float(f[6])
+
+
+def test_landmark_queries_come_back_within_25_m(server, shared_data):
+    queries = sorted((shared_data / "landmarks" / "queries").glob("*.jpg"))
+    within = 0
+    for q in queries:
+        r = post(server, q, {"map": "landmarks", "until": "retrieve"})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        loc = body["location"]
+        assert loc["stage"] == "retrieve" and loc["accuracy_m"] == 25.0 and 0 <= loc["confidence"] <= 1
+        within += haversine_m(*query_coords(q), loc["lat"], loc["lon"]) <= 25
+    # measured: 2 of 5 at R@1 (docs/descriptor.md); the Sacre-Coeur query is one of them
+    assert within >= 2
+
+
+def test_sacre_coeur_query_in_detail(server, shared_data):
+    q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+    r = post(server, q, {"map": "landmarks", "top_k": 3})
+    body = r.json()
+    assert body["status"] in ("ok", "low_confidence")
+    assert haversine_m(48.88671, 2.34310, body["location"]["lat"], body["location"]["lon"]) < 1
+    assert len(body["candidates"]) == 3 and all("sacre_coeur" in c["path"] for c in body["candidates"][:2])
+    stages = {s["stage"]: s for s in body["stages"]}
+    assert stages["retrieve"]["status"] in ("ok", "low_confidence")
+    assert stages["classify"]["status"] == "skipped" and "Divide&Classify" in stages["classify"]["reason"]
+    assert body["map"]["name"] == "landmarks" and len(body["request_id"]) == 16
+    assert {"decode", "extract", "search", "cascade"} <= set(body["timings_ms"])
+    thumb = httpx.get(server + body["candidates"][0]["thumbnail"])
+    assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg"
+    assert Image.open(io.BytesIO(thumb.content)).size[0] <= 320
+
+
+def test_corridor_query_with_a_prior(server, shared_data):
+    q = next((shared_data / "corridor" / "queries").glob("*frame050*"))
+    lat, lon = query_coords(q)
+    body = post(server, q, {"map": "corridor", "prior_lat": lat, "prior_lon": lon, "prior_radius_m": 30}).json()
+    assert haversine_m(lat, lon, body["location"]["lat"], body["location"]["lon"]) <= 25
+    assert all(c["distance_to_prior_m"] <= 30 for c in body["candidates"])
+    assert next(s for s in body["stages"] if s["stage"] == "retrieve")["detail"]["prior"]["radius_m"] == 30
+
+
+def test_maps_health_and_docs(server):
+    maps = httpx.get(f"{server}/maps").json()["maps"]
+    assert {m["name"] for m in maps} == {"corridor", "landmarks"}
+    assert httpx.get(f"{server}/healthz").json() == {"status": "ok"}
+    assert httpx.get(f"{server}/readyz").json()["status"] == "ready"
+    spec = httpx.get(f"{server}/openapi.json").json()
+    assert "/localize" in spec["paths"] and "LocalizeOut" in spec["components"]["schemas"]
+    page = httpx.get(server + "/")
+    assert page.status_code == 200 and "Localize" in page.text
+
+
+@pytest.mark.parametrize("case,status,code,message", [
+    ("truncated", 400, "invalid_image", "truncated or corrupt"),
+    ("text", 400, "invalid_image", "not an image"),
+    ("bomb", 413, "image_too_large", "decompression bomb"),
+    ("empty", 400, "invalid_image", "empty"),
+])
+def test_bad_uploads_get_a_clear_4xx(server, shared_data, case, status, code, message):
+    photo = (shared_data / "pairs" / "sacre_coeur1.jpg").read_bytes()
+    data = {"truncated": photo[: len(photo) // 3], "text": b"this is not an image\n" * 50,
+            "bomb": png_bomb(20000, 20000), "empty": b""}[case]
+    r = post_bytes(server, data, {"map": "landmarks"})
+    assert r.status_code == status, r.text
+    assert r.json()["error"]["code"] == code and message in r.json()["error"]["message"]
+
+
+def test_oversized_upload_is_refused_before_reading(server):
+    r = post_bytes(server, b"\xff" * (21 * 1024 * 1024), {"map": "landmarks"})
+    assert r.status_code == 413 and "limited to" in r.json()["error"]["message"]
+
+
+@pytest.mark.parametrize("params,message", [
+    ({"map": "atlantis"}, "unknown map 'atlantis'; maps available: corridor, landmarks"),
+    ({"map": "landmarks", "until": "teleport"}, "until"),
+    ({"map": "landmarks", "top_k": 0}, "top_k"),
+    ({"map": "landmarks", "budget_ms": -5}, "budget_ms"),
+    ({"map": "landmarks", "prior_lat": 10}, "a prior needs all of prior_lat, prior_lon and prior_radius_m"),
+    ({"map": "landmarks", "prior_lat": 95, "prior_lon": 0, "prior_radius_m": 10}, "prior.lat"),
+    ({}, "name a map with ?map=..."),
+])
+def test_bad_options_get_a_clear_4xx(server, shared_data, params, message):
+    r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", params)
+    assert r.status_code in (404, 422), r.text
+    assert message in r.json()["error"]["message"]
+
+
+def test_options_as_a_json_part(server, shared_data):
+    q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+    r = post(server, q, data={"options": '{"map": "landmarks", "top_k": 2, "until": "retrieve"}'})
+    assert r.status_code == 200 and len(r.json()["candidates"]) == 2
+    r = post(server, q, data={"options": '{"map": "landmarks", "warp": 9}'})
+    assert r.status_code == 422 and "warp" in r.json()["error"]["message"]
+    r = post(server, q, data={"options": "{not json"})
+    assert r.status_code == 422 and "not valid JSON" in r.json()["error"]["message"]
+
+
+def test_missing_image_part(server):
+    r = httpx.post(f"{server}/localize", params={"map": "landmarks"}, timeout=30)
+    assert r.status_code == 422 and "image" in r.json()["error"]["message"]
+
+
+def test_cli_client_prints_the_answer(server, shared_data):
+    import subprocess
+    import sys
+
+    q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+    out = subprocess.run([sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server,
+                          "--map", "landmarks"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "location: 48.88671" in out.stdout and "from stage 'retrieve'" in out.stdout

@@ -1,0 +1,88 @@
+import json
+
+import numpy as np
+import pytest
+
+from services.common.datasets import ImageRecord
+from services.common.errors import MapFormatError, MapNotFound
+from services.common.mapstore import ImageTable, MapArtifact, MapWriter, current_version, list_versions
+
+FIELDS = dict(model={"name": "m", "config": {}}, descriptor={"dim": 4}, index={"factory": "Flat"},
+              counts={"images": 2}, frame={"type": "wgs84"}, stages={"retrieve": {"available": True}})
+
+
+def table() -> ImageTable:
+    return ImageTable.from_records([
+        ImageRecord.from_latlon("a.jpg", 45.0, 9.0, heading=10.0),
+        ImageRecord.from_latlon("b.jpg", 45.1, 9.1, qvec=(1.0, 0.0, 0.0, 0.0), tvec=(1.0, 2.0, 3.0),
+                                camera={"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}),
+    ])
+
+
+def publish(maps_dir, version):
+    with MapWriter(maps_dir, "city", version) as writer:
+        writer.save_images(table())
+        np.save(writer.dir / "descriptors.npy", np.eye(2, 4, dtype=np.float32))
+        return writer.publish(FIELDS)
+
+
+def test_publish_and_open_round_trip(tmp_path):
+    publish(tmp_path, "v1")
+    artifact = MapArtifact.open(tmp_path, "city")
+    assert artifact.version == "v1" and len(artifact.images) == 2
+    assert artifact.images.has_pose(1) and not artifact.images.has_pose(0)
+    assert artifact.images.cameras[1]["params"] == [50.0, 50.0, 32.0, 24.0]
+    assert artifact.images.heading[0] == 10.0
+    assert set(artifact.manifest.files) == {"images.csv", "descriptors.npy"}
+
+
+def test_new_version_switches_current_atomically(tmp_path):
+    publish(tmp_path, "v1")
+    publish(tmp_path, "v2")
+    assert current_version(tmp_path, "city") == "v2"
+    assert list_versions(tmp_path, "city") == ["v1", "v2"]
+
+
+def test_failed_build_leaves_the_published_map_untouched(tmp_path):
+    publish(tmp_path, "v1")
+    with pytest.raises(RuntimeError):
+        with MapWriter(tmp_path, "city", "v2") as writer:
+            writer.save_images(table())
+            raise RuntimeError("extraction crashed")
+    assert current_version(tmp_path, "city") == "v1"
+    assert sorted(p.name for p in (tmp_path / "city").iterdir()) == ["CURRENT", "v1"]
+
+
+def test_corrupt_file_is_detected(tmp_path):
+    publish(tmp_path, "v1")
+    path = tmp_path / "city" / "v1" / "descriptors.npy"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(MapFormatError, match="descriptors.npy does not match its checksum"):
+        MapArtifact.open(tmp_path, "city")
+
+
+def test_missing_file_is_detected(tmp_path):
+    publish(tmp_path, "v1")
+    (tmp_path / "city" / "v1" / "descriptors.npy").unlink()
+    with pytest.raises(MapFormatError, match="incomplete: descriptors.npy is missing"):
+        MapArtifact.open(tmp_path, "city")
+
+
+def test_unsupported_format_version(tmp_path):
+    publish(tmp_path, "v1")
+    path = tmp_path / "city" / "v1" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["format_version"] = 99
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(MapFormatError, match="v99 is not supported"):
+        MapArtifact.open(tmp_path, "city")
+
+
+def test_unknown_map_names_the_available_ones(tmp_path):
+    publish(tmp_path, "v1")
+    with pytest.raises(MapNotFound, match="unknown map 'town'; maps available: city"):
+        MapArtifact.open(tmp_path, "town")
+    with pytest.raises(MapNotFound):
+        MapArtifact.open(tmp_path, "../etc")

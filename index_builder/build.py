@@ -24,11 +24,15 @@ from services.common.mapstore import ImageTable, Manifest, MapWriter, ThumbnailW
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, build_model
 from services.descriptor.preprocessing import Preprocess
+from services.index.cells import assign_cells
+from services.index.dnc import DnCConfig, DnCModel, train_dnc
+from services.index.restricted import CellRestrictedIndex
 from services.index.store import DEFAULT_FACTORY, FaissStore, is_exact
 
 log = logging.getLogger("vloc.build")
 
 POSITIVE_RADIUS_M = 25.0
+DEFAULT_TOP_CELLS = 10  # cells searched after classification (docs/dnc.md)
 
 
 @dataclass
@@ -43,6 +47,8 @@ class BuildOptions:
     rescore: int = 200
     batch_size: int = 8
     calibration_queries: int = 500
+    dnc: "DnCConfig | None" = None  # train Divide&Classify heads (vloc build --dnc)
+    dnc_top_n: int = DEFAULT_TOP_CELLS
     version: str | None = None
     make_current: bool = True
     progress: bool = True
@@ -158,6 +164,19 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     calibration = calibrate_retrieval(descriptors, table, store, options.calibration_queries)
     seconds["calibrate"] = time.perf_counter() - t
 
+    stages = {
+        "classify": {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
+        "retrieve": {"available": True},
+        "rerank": {"available": False, "reason": "map built without local features"},
+        "refine": {"available": False, "reason": "map has no scene model for pose refinement"},
+    }
+    sections: dict[str, Any] = {}
+    if options.dnc is not None:
+        t = time.perf_counter()
+        sections["dnc"] = write_dnc(writer.dir, descriptors, table, options.dnc, options.dnc_top_n)
+        stages["classify"] = {"available": True}
+        seconds["dnc"] = time.perf_counter() - t
+
     weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
     writer.save_images(table)
     np.save(writer.dir / "descriptors.npy", descriptors.astype(np.float32))
@@ -175,18 +194,33 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
                   "rescore": 0 if is_exact(options.factory) else options.rescore},
         "counts": {"images": len(table), "skipped": len(problems), "zones": zones},
         "frame": {"type": "wgs84", "utm_zones": zones},
-        "stages": {
-            "classify": {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
-            "retrieve": {"available": True},
-            "rerank": {"available": False, "reason": "map built without local features"},
-            "refine": {"available": False, "reason": "map has no scene model for pose refinement"},
-        },
+        "stages": stages,
         "calibration": {"retrieve": calibration},
         "source": {"path": str(source), "reader": dataset.source, "options": _jsonable(asdict(options))},
+        **sections,
     }, make_current=options.make_current)
     seconds["total"] = time.perf_counter() - start
     log.info("published map %s/%s (%d images) in %.1f s", writer.name, manifest.version, len(table), seconds["total"])
     return BuildResult(manifest, writer.published, seconds, problems)
+
+
+def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, config: DnCConfig, top_n: int) -> dict:
+    """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
+    the manifest section."""
+    model = train_dnc(descriptors, table.east, table.north, table.zone, np.array(table.letter), table.lat, table.lon, config)
+    report = model.report
+    log.info("D&C: %d cells, %d trained (min %d images: dropped %d cells, %d images); held-out LR@1 %.1f%%",
+             len(model.cells), report["trained_cells"], report["min_images"], report["dropped_cells"],
+             report["dropped_images"], 100 * report["heldout_lr"]["1"])
+    section = model.save(directory / "dnc.npz")
+    assignment = assign_cells(table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side)
+    trained = np.zeros(len(assignment.table), bool)
+    trained[model.class_cell] = True
+    restricted = CellRestrictedIndex.build(descriptors, assignment, trained)
+    with open(directory / "restricted.npz", "wb") as handle:
+        np.savez(handle, **restricted.to_arrays())
+    return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
+            "unreachable_images": restricted.unreachable_images}
 
 
 def _jsonable(value):

@@ -54,11 +54,13 @@ def parse_resize(text: str):
 
 def cmd_build(args, settings: Settings) -> int:
     from index_builder.build import BuildOptions, build_map
+    from services.index.dnc import DnCConfig
 
     options = BuildOptions(
         model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
         preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
         factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
+        dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
         make_current=not args.no_publish, progress=not args.quiet,
     )
     result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, options, args.image_root)
@@ -167,6 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")
     p.add_argument("--index", default="Flat", help="FAISS index factory string (Flat, IVF1024,PQ32, HNSW32, ...)")
     p.add_argument("--rescore", type=int, default=200, help="exact re-score of this many candidates for compressed indexes")
+    p.add_argument("--dnc", action="store_true", help="train Divide&Classify cell classifiers (the classify stage)")
+    p.add_argument("--dnc-config", nargs="*", metavar="KEY=VALUE",
+                   help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
+                        "epochs=4 heldout_fraction=0.1 ...")
+    p.add_argument("--top-cells", type=int, default=10, help="cells searched after classification (default 10)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--version", help="version name (default: a UTC timestamp)")
     p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")

@@ -18,7 +18,8 @@ from services.common.datasets import Dataset, load_dataset
 from services.common.geo import distances_m
 from services.common.mapstore import ImageTable, MapArtifact
 from services.descriptor.service import extractor_for
-from services.index.service import store_from_artifact
+from services.index.cells import centre_distances_m, localization_recall
+from services.index.service import LoadedIndex, store_from_artifact
 
 from index_builder.build import extract_dataset
 
@@ -44,17 +45,21 @@ def recall_at(hits: np.ndarray, ns) -> dict[int, float]:
     return {n: float(100.0 * hits[:, :n].any(axis=1).mean()) if len(hits) else 0.0 for n in ns}
 
 
-def run_retrieval(artifact: MapArtifact, queries: Dataset, k: int, threshold_m: float, progress: bool = True) -> RetrievalRun:
-    extractor = extractor_for(artifact)
-    descriptors = extract_dataset(queries, extractor, progress, desc="queries")
-    result = store_from_artifact(artifact).search(descriptors, k)
+def run_retrieval(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, k: int, threshold_m: float,
+                  cells: np.ndarray | None = None) -> RetrievalRun:
+    """Top-``k`` retrieval of every query: exhaustive, or restricted to ``cells[q]``."""
+    if cells is None:
+        result = store_from_artifact(artifact).search(descriptors, k)
+        ids, sims = result.ids, result.similarities
+    else:
+        sims, ids = LoadedIndex.from_artifact(artifact).restricted.search(descriptors, cells, k)
     table = artifact.images
     dists, positives = [], []
-    for q, ids in zip(queries.records, result.ids):
+    for q, row in zip(queries.records, ids):
         d_all = query_distances(table, q)
         positives.append(int((d_all <= threshold_m).sum()))
-        dists.append(np.where(ids >= 0, d_all[np.maximum(ids, 0)], np.inf))
-    return RetrievalRun(queries, result.ids, result.similarities, np.array(dists), np.array(positives))
+        dists.append(np.where(row >= 0, d_all[np.maximum(row, 0)], np.inf))
+    return RetrievalRun(queries, ids, sims, np.array(dists), np.array(positives))
 
 
 def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.0, ns=DEFAULT_NS,
@@ -62,14 +67,25 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
     queries = load_dataset(queries_path)
     for problem in queries.problems:
         log.warning("skipped query %s", problem)
-    run = run_retrieval(artifact, queries, max(ns), threshold_m, progress)
+    descriptors = extract_dataset(queries, extractor_for(artifact), progress, desc="queries")
+    run = run_retrieval(artifact, queries, descriptors, max(ns), threshold_m)
     hits = run.distances <= threshold_m
+    extra_tables, classification = {}, None
+    if artifact.manifest.stages["classify"].available:
+        classification = evaluate_classification(artifact, queries, descriptors, threshold_m, ns)
+        top_n = artifact.manifest.dnc["default_top_n"]
+        restricted = run_retrieval(artifact, queries, descriptors, max(ns), threshold_m, classification.pop("_cells")[:, :top_n])
+        extra_tables[f"D&C LR"] = classification["LR"]
+        extra_tables[f"restricted top-{top_n} cells"] = {
+            f"R@{n}": v for n, v in recall_at(restricted.distances <= threshold_m, ns).items()}
     report = {
         "map": {"name": artifact.name, "version": artifact.version, "images": len(artifact.images)},
         "model": artifact.manifest.model["name"], "model_config": artifact.manifest.model["config"],
         "queries": len(queries), "queries_without_positive": int((run.positives == 0).sum()),
         "threshold_m": threshold_m,
         "retrieval": {f"R@{n}": v for n, v in recall_at(hits, ns).items()},
+        "extra_tables": extra_tables,
+        "classification": classification,
         "per_query": [
             {"query": q.path, "top": [artifact.images.path[i] for i in ids[:5] if i >= 0],
              "top1_distance_m": float(d[0]), "hit@1": bool(h[0])}
@@ -87,6 +103,28 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
     return report
 
 
+def evaluate_classification(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, threshold_m: float,
+                            ns) -> dict:
+    """LR@N: a query is localized at N if one of the top-N predicted cell centres is within the
+    threshold. Also the calibrated confidence against the truth (is it honest on real queries?)."""
+    model = LoadedIndex.from_artifact(artifact).dnc
+    prediction = model.predict(descriptors, top_n=max(max(ns), artifact.manifest.dnc["default_top_n"]))
+    q = queries.records
+    distances = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q],
+                                   [r.zone for r in q], [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+    lr = localization_recall(distances, ns, threshold_m)
+    localized = distances[:, 0] <= threshold_m
+    confident = prediction.confidence >= 0.5
+    return {
+        "LR": {f"R@{n}": 100.0 * v for n, v in lr.items()},
+        "mean_confidence": float(prediction.confidence.mean()),
+        "top1_localized": float(localized.mean()),
+        "precision_when_confident": float(localized[confident].mean()) if confident.any() else None,
+        "confident_fraction": float(confident.mean()),
+        "_cells": prediction.cells,
+    }
+
+
 def format_table(report: dict) -> str:
     rows = [("stage", *report["retrieval"].keys())]
     rows.append(("retrieval", *(f"{v:.1f}" for v in report["retrieval"].values())))
@@ -95,7 +133,12 @@ def format_table(report: dict) -> str:
     widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |" for r in rows]
     lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    c = report.get("classification")
+    calib = (f"\nD&C confidence: mean {c['mean_confidence']:.2f} vs top-1 cell correct {100 * c['top1_localized']:.0f}%; "
+             f"{100 * c['confident_fraction']:.0f}% of queries confident (>= 0.5)"
+             + (f", of which {100 * c['precision_when_confident']:.0f}% correct" if c["precision_when_confident"] is not None else "")
+             ) if c else ""
     head = (f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
             f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
             f"threshold {report['threshold_m']:g} m")
-    return head + "\n" + "\n".join(lines)
+    return head + "\n" + "\n".join(lines) + calib

@@ -119,11 +119,11 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
         image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
         options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
         map: str | None = Query(None), until: str = Query("refine"), budget_ms: int = Query(None),
-        top_k: int = Query(10), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
+        top_k: int = Query(10), top_cells: int | None = Query(None), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
         prior_radius_m: float | None = Query(None), matches_png: bool = Query(False),
     ):
         request_id = request.state.request_id
-        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k,
+        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k, top_cells,
                              prior_lat, prior_lon, prior_radius_m, matches_png)
         name = opts.map or default_map()
         if not name:
@@ -133,7 +133,7 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
         cascade_options = LocalizeOptions(
-            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k,
+            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k, top_cells=opts.top_cells,
             prior=Prior(**opts.prior.model_dump()) if opts.prior else None,
             intrinsics=opts.intrinsics.model_dump() if opts.intrinsics else None,
             want_matches_png=opts.matches_png,
@@ -148,14 +148,14 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
     return app
 
 
-def parse_options(options_json, map, until, budget_ms, top_k, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
+def parse_options(options_json, map, until, budget_ms, top_k, top_cells, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
     if options_json:
         return OptionsIn.parse_json(options_json)
     prior_fields = (prior_lat, prior_lon, prior_radius_m)
     if any(v is not None for v in prior_fields) and not all(v is not None for v in prior_fields):
         raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
     try:
-        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, matches_png=matches_png,
+        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, top_cells=top_cells, matches_png=matches_png,
                          prior={"lat": prior_lat, "lon": prior_lon, "radius_m": prior_radius_m} if prior_lat is not None else None)
     except ValidationError as exc:
         raise InvalidOption(describe_validation_error(exc)) from None

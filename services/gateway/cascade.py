@@ -46,6 +46,7 @@ class LocalizeOptions:
     until: str = "refine"
     budget_ms: int = 10_000
     top_k: int = 10
+    top_cells: int | None = None  # cells searched after classification; None: the map's default
     prior: Prior | None = None
     intrinsics: dict | None = None
     want_matches_png: bool = False
@@ -55,6 +56,8 @@ class LocalizeOptions:
             raise InvalidOption(f"until must be one of {', '.join(STAGE_ORDER)}; got '{self.until}'")
         if not 1 <= self.top_k <= 100:
             raise InvalidOption(f"top_k must be between 1 and 100; got {self.top_k}")
+        if self.top_cells is not None and not 1 <= self.top_cells <= 10_000:
+            raise InvalidOption(f"top_cells must be between 1 and 10000; got {self.top_cells}")
         if not 1 <= self.budget_ms <= 600_000:
             raise InvalidOption(f"budget_ms must be between 1 and 600000; got {self.budget_ms}")
 
@@ -153,10 +156,17 @@ class Cascade:
 
         # ---- classify (Divide&Classify)
         cells: list[int] | None = None
+        fallback = ""
         report = not_run("classify")
         if report is None and descriptor is not None:
             report = self._classify(map_ref, artifact, descriptor, options, budget, result)
-            cells = report.detail.pop("_cells", None)
+            predicted = report.detail.pop("_cells", None)
+            if report.status == "ok":
+                cells = predicted
+            elif predicted is not None:
+                # a weak classification (typical of small maps) would restrict the search to
+                # the wrong cells: search everything, and say so
+                fallback = f"classification confidence {report.confidence:.2f} < {LOW_CONFIDENCE}: exhaustive retrieval"
         if report is not None:
             reports.append(report)
 
@@ -166,6 +176,8 @@ class Cascade:
                 "retrieve", "skipped", reason=f"request asked to stop after '{options.until}'")
             if report is None:
                 report = self._retrieve(map_ref, artifact, descriptor, cells, options, budget, result)
+                if fallback:
+                    report.detail["fallback"] = fallback
                 timings["search"] = report.ms
             reports.append(report)
 
@@ -180,8 +192,8 @@ class Cascade:
     def _classify(self, map_ref, artifact, descriptor, options, budget, result) -> StageReport:
         t = time.perf_counter()
         try:
-            prediction = self.stages.index.classify(map_ref, descriptor, n=artifact.manifest.dnc["default_top_n"],
-                                                    timeout_s=budget.left_s())
+            n = options.top_cells or artifact.manifest.dnc["default_top_n"]
+            prediction = self.stages.index.classify(map_ref, descriptor, n=n, timeout_s=budget.left_s())
         except StageUnavailable as exc:
             return StageReport("classify", "failed", ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
         lat, lon = prediction.centres_latlon[0]

@@ -47,6 +47,7 @@ class OptionsIn(BaseModel):
         "refine", description="deepest stage to run; the answer is the finest stage reached")
     budget_ms: int = Field(10_000, ge=1, le=600_000, description="time budget for the whole cascade")
     top_k: int = Field(10, ge=1, le=100, description="candidates returned")
+    top_cells: int | None = Field(None, ge=1, le=10_000, description="Divide&Classify: cells searched (default: the map's)")
     prior: PriorIn | None = None
     intrinsics: IntrinsicsIn | None = None
     matches_png: bool = Field(False, description="include a PNG of the query beside its best match (base64)")

@@ -1,27 +1,75 @@
-"""The index stage's algorithm side: a FAISS store per map version."""
+"""The index stage's algorithm side, per map version: the FAISS store for exhaustive search,
+and, where the map has Divide&Classify heads, the cell classifier and the cell-restricted
+index."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from services.common.errors import InvalidOption
+from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.gateway.stages import SearchHits
+from services.gateway.stages import CellPrediction, SearchHits
+from services.index.dnc import DnCModel
+from services.index.restricted import CellRestrictedIndex
 from services.index.store import FaissStore
 
 
-def store_from_artifact(artifact) -> FaissStore:
+def store_from_artifact(artifact: MapArtifact) -> FaissStore:
     spec = artifact.manifest.index
     return FaissStore.load(artifact.path("index.faiss"), spec["factory"], artifact.descriptors(),
                            spec.get("rescore", 0), spec.get("nprobe", 16))
 
 
+@dataclass
+class LoadedIndex:
+    store: FaissStore
+    dnc: DnCModel | None
+    restricted: CellRestrictedIndex | None
+
+    @classmethod
+    def from_artifact(cls, artifact: MapArtifact) -> "LoadedIndex":
+        if not artifact.manifest.stages["classify"].available:
+            return cls(store_from_artifact(artifact), None, None)
+        with np.load(artifact.path("restricted.npz")) as arrays:
+            restricted = CellRestrictedIndex.from_arrays(arrays)
+        return cls(store_from_artifact(artifact), DnCModel.load(artifact.path("dnc.npz")), restricted)
+
+    def classify(self, descriptor: np.ndarray, n: int) -> CellPrediction:
+        if self.dnc is None:
+            raise InvalidOption("this map has no Divide&Classify heads; rebuild it with `vloc build --dnc`")
+        p = self.dnc.predict(descriptor[None, :], top_n=n)
+        cells = p.cells[0]
+        lat, lon = self.dnc.cells.centre_latlon()
+        return CellPrediction(
+            cell_ids=cells.tolist(), probabilities=p.probabilities[0].tolist(),
+            centres_latlon=list(zip(lat[cells].tolist(), lon[cells].tolist())),
+            confidence=float(p.confidence[0]),
+            detail={"agreement": int(p.agreement[0]), "groups": self.dnc.cells.n_groups, "margin": float(p.margin[0])},
+        )
+
+    def search(self, descriptor: np.ndarray, k: int, cells: list[int] | None) -> SearchHits:
+        if cells is None:
+            result = self.store.search(descriptor[None, :], k)
+            return SearchHits(result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": self.store.ntotal})
+        if self.restricted is None:
+            raise InvalidOption("this map has no cells to restrict the search to; rebuild it with `vloc build --dnc`")
+        scores, ids = self.restricted.search(descriptor[None, :], np.asarray([cells]), k)
+        lists = self.restricted.lists_for(np.asarray([cells]))[0]
+        searched = int(sum(self.restricted.index.get_list_size(int(c)) for c in lists if c >= 0))
+        return SearchHits(ids[0], scores[0], {"scope": "cells", "cells": len(cells), "searched": searched})
+
+
 class IndexService:
     def __init__(self, registry: MapRegistry):
         self.registry = registry
-        self._stores = VersionCache(lambda name, version: store_from_artifact(registry.get(name, version)))
+        self._loaded = VersionCache(lambda name, version: LoadedIndex.from_artifact(registry.get(name, version)))
 
     def search(self, map_name: str, version: str, descriptor: np.ndarray, k: int,
                cells: list[int] | None = None) -> SearchHits:
-        store = self._stores.get(map_name, version)
-        result = store.search(descriptor[None, :], k)
-        return SearchHits(result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": store.ntotal})
+        return self._loaded.get(map_name, version).search(descriptor, k, cells)
+
+    def classify(self, map_name: str, version: str, descriptor: np.ndarray, n: int) -> CellPrediction:
+        return self._loaded.get(map_name, version).classify(descriptor, n)

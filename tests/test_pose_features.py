@@ -1,0 +1,113 @@
+"""Dense feature pyramids: levels, normalisation, laziness, and ResNet-18 checkpoint layouts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.common.errors import InvalidOption, ModelWeightsError
+from services.descriptor.backbones import ResNet
+from services.pose.features import DenseFeatures, feature_distance, load_resnet18
+
+TRUNK_TO_TORCHVISION = {"0": "conv1", "1": "bn1", "4": "layer1", "5": "layer2", "6": "layer3", "7": "layer4"}
+
+
+@pytest.fixture(scope="module")
+def lite0():
+    return DenseFeatures("efficientnet_lite0")
+
+
+def random_images(count=2, height=96, width=128, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (count, height, width, 3), dtype=np.uint8)
+
+
+def test_lite0_levels_have_the_documented_strides_and_unit_norm(lite0):
+    images = random_images()
+    maps = lite0(images, ["s4", "s8", "s16", "s32"])
+    for level, (channels, stride) in lite0.levels.items():
+        assert maps[level].shape == (2, channels, 96 // stride, 128 // stride)
+        assert torch.allclose(maps[level].norm(dim=1), torch.ones(()), atol=1e-4)
+
+
+def test_score_is_zero_for_identical_images_and_grows_with_difference(lite0):
+    images = random_images(3)
+    images[1] = np.clip(images[0].astype(int) + 20, 0, 255)  # a mild brightness change of image 0
+    features = lite0(images, "s8")["s8"]
+    scores = feature_distance(features[0], features).numpy()
+    assert scores[0] < 1e-3
+    assert scores[0] < scores[1] < scores[2] <= 2.0
+
+
+def test_only_the_layers_a_level_needs_run(lite0):
+    called = []
+    hook = lite0.model._blocks[10].register_forward_hook(lambda *args: called.append(True))
+    try:
+        lite0(random_images(1), "s8")
+        assert not called
+        lite0(random_images(1), "s16")
+        assert called
+    finally:
+        hook.remove()
+
+
+def test_unknown_levels_and_backbones_are_rejected(lite0):
+    with pytest.raises(InvalidOption, match="s4"):
+        lite0(random_images(1), "layer3")
+    with pytest.raises(InvalidOption, match="resnet18"):
+        DenseFeatures("vgg16")
+
+
+def reference_resnet18(seed=0) -> ResNet:
+    torch.manual_seed(seed)
+    model = ResNet("resnet18", last_layer=4)
+    for module in model.modules():  # random but non-trivial batch-norm statistics
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.1, 0.1)
+            module.running_var.uniform_(0.5, 1.5)
+    return model.eval()
+
+
+def torchvision_layout(model: ResNet) -> dict[str, torch.Tensor]:
+    state = {}
+    for key, value in model.state_dict().items():
+        index, rest = key.split(".", 1)
+        state[f"{TRUNK_TO_TORCHVISION[index]}.{rest}"] = value
+    state["fc.weight"], state["fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)
+    return state
+
+
+@pytest.mark.parametrize("layout", ["torchvision", "cosplace", "cosplace_dataparallel_wrapped"])
+def test_resnet18_loads_torchvision_and_cosplace_layouts(tmp_path, layout):
+    model = reference_resnet18()
+    if layout == "torchvision":
+        state = torchvision_layout(model)
+    else:
+        state = {f"backbone.{k}": v for k, v in model.state_dict().items()}
+        state["aggregation.1.p"] = torch.ones(1) * 3
+        state["aggregation.3.weight"], state["aggregation.3.bias"] = torch.zeros(512, 512), torch.zeros(512)
+        if layout == "cosplace_dataparallel_wrapped":
+            state = {"model_state_dict": {f"module.{k}": v for k, v in state.items()}}
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    features = DenseFeatures("resnet18", weights_path=path)
+    images = random_images(1, 64, 64)
+    x = (torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0 - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) \
+        / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    with torch.inference_mode():
+        expected = torch.nn.functional.normalize(model.forward_levels(x, ["layer3"])["layer3"], dim=1)
+    got = features(images, "layer3")["layer3"]
+    assert got.shape == (1, 256, 4, 4)
+    assert torch.allclose(got, expected, atol=1e-4)
+
+
+def test_resnet18_checkpoint_problems_are_named(tmp_path):
+    with pytest.raises(ModelWeightsError, match="efficientnet_lite0"):
+        load_resnet18(None)
+    with pytest.raises(ModelWeightsError, match="does not exist"):
+        load_resnet18(tmp_path / "absent.pth")
+    state = torchvision_layout(reference_resnet18())
+    del state["layer2.0.conv1.weight"]
+    torch.save(state, tmp_path / "broken.pth")
+    with pytest.raises(ModelWeightsError, match="5.0.conv1.weight"):
+        load_resnet18(tmp_path / "broken.pth")

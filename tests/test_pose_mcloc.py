@@ -1,0 +1,110 @@
+"""MCLoc refinement on real meshes: a ground-truth view with changed appearance, refined from
+controlled initial errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from PIL import Image, ImageFilter
+
+from services.common.errors import InvalidInput, InvalidOption
+from services.pose.geometry import Camera, Pose, pose_errors
+from services.pose.mcloc import PRESETS, Stage, refine
+from services.pose.render import load_scene
+
+# a two-stage schedule small enough for behaviour tests (not accuracy)
+TINY = dataclasses.replace(
+    PRESETS["cpu"], name="tiny",
+    stages=(Stage(4, 6, 2, "s16", (1.0, 1.0, 0.1), 5.0, 96), Stage(3, 4, 1, "s8", (0.3, 0.3, 0.03), 2.0, 96)),
+)
+
+
+def change_appearance(rgb: np.ndarray, seed: int = 0) -> np.ndarray:
+    """What a real query differs in: exposure, white balance, sensor noise, focus."""
+    rng = np.random.default_rng(seed)
+    image = rgb.astype(np.float64) * 1.2 * np.array([1.0, 0.92, 0.8]) + 12.0
+    image += rng.normal(0.0, 8.0, image.shape)
+    image = Image.fromarray(np.clip(image, 0, 255).astype(np.uint8))
+    return np.asarray(image.filter(ImageFilter.GaussianBlur(1.0)))
+
+
+@pytest.fixture(scope="module")
+def cow_setup(shared_data):
+    scene = load_scene(shared_data / "meshes" / "cow" / "cow.obj", up=(0, 1, 0))
+    camera = Camera.pinhole(320, 240, 300.0)
+    distance = 0.6 * scene.extent
+    direction = np.array([0.5, 0.4, 1.0]) / np.linalg.norm([0.5, 0.4, 1.0])
+    truth = Pose.look_at(scene.origin + direction * distance, scene.origin, scene.up)
+    query = change_appearance(scene.render(camera, truth).color[0])
+    return scene, camera, truth, query, distance
+
+
+@pytest.mark.slow
+def test_cow_refines_from_10_and_25_percent_and_5_and_10_degrees(cow_setup):
+    scene, camera, truth, query, distance = cow_setup
+    errors = []
+    for index, (fraction, degrees) in enumerate([(0.10, 5.0), (0.10, 10.0), (0.25, 5.0), (0.25, 10.0)]):
+        init = truth.offset(np.random.default_rng(100 + index), fraction * distance, degrees)
+        # an object seen from all sides has no preferred vertical: isotropic translation noise
+        result = refine(query, camera, init, scene, preset="cpu", seed=index, scale=distance / 10,
+                        vertical_ratio=1.0)
+        assert result.status == "ok"
+        assert result.score < result.initial_score
+        translation, rotation = pose_errors(result.pose, truth)
+        errors.append((translation / distance, rotation))
+    median_translation, median_rotation = np.median(errors, axis=0)
+    assert median_translation < 0.02, errors
+    assert median_rotation < 2.0, errors
+
+
+def test_same_seed_same_pose_and_other_seed_other_pose(cow_setup):
+    scene, camera, truth, query, distance = cow_setup
+    init = truth.offset(np.random.default_rng(1), 0.1 * distance, 5.0)
+    kwargs = dict(preset=TINY, scale=distance / 10, vertical_ratio=1.0)
+    first = refine(query, camera, init, scene, seed=3, **kwargs)
+    again = refine(query, camera, init, scene, seed=3, **kwargs)
+    other = refine(query, camera, init, scene, seed=4, **kwargs)
+    assert first.pose == again.pose and first.score == again.score
+    assert other.pose != first.pose
+    assert first.renders == 1 + sum(h.renders for h in first.stages)
+    assert [h.level for h in first.stages] == ["s16", "s8"]
+    # elitism: within a stage the best score never gets worse
+    for history in first.stages:
+        assert all(b <= a for a, b in zip(history.best_scores, history.best_scores[1:]))
+
+
+def test_a_spent_budget_returns_the_best_pose_so_far_with_status_timeout(cow_setup):
+    scene, camera, truth, query, distance = cow_setup
+    init = truth.offset(np.random.default_rng(1), 0.1 * distance, 5.0)
+    result = refine(query, camera, init, scene, preset="cpu", budget_s=0.3, scale=distance / 10)
+    assert result.status == "timeout" and not result.converged
+    assert result.steps < sum(s.steps for s in PRESETS["cpu"].stages)
+    assert result.stages[-1].ended_by == "timeout"
+
+
+def test_an_initial_pose_that_sees_nothing_fails_honestly(cow_setup):
+    scene, camera, truth, query, _ = cow_setup
+    looking_away = truth.moved(np.zeros(3), np.diag([-1.0, 1.0, -1.0]))  # turned by 180 degrees
+    result = refine(query, camera, looking_away, scene, preset=TINY)
+    assert result.status == "failed" and "not visible" in result.message
+    assert result.pose == looking_away
+
+
+def test_invalid_requests_are_rejected(cow_setup):
+    scene, camera, truth, query, _ = cow_setup
+    with pytest.raises(InvalidOption, match="cpu"):
+        refine(query, camera, truth, scene, preset="fastest")
+    with pytest.raises(InvalidInput, match="aspect"):
+        refine(query[:, :200], camera, truth, scene, preset=TINY)
+    with pytest.raises(InvalidInput, match="uint8"):
+        refine(query.astype(np.float32), camera, truth, scene, preset=TINY)
+
+
+def test_cambridge_preset_is_the_published_schedule():
+    cambridge = PRESETS["cambridge"]
+    assert cambridge.beams == 2 and cambridge.backbone == "resnet18" and cambridge.restart_every == 20
+    published = [(40, 52, 2, "layer3", (1.2, 1.2, 0.1), 10.0, 320), (30, 40, 2, "layer2", (0.4, 0.4, 0.04), 4.0, 320),
+                 (60, 32, 1, "layer2", (0.15, 0.15, 0.02), 1.5, 480)]
+    assert [dataclasses.astuple(s) for s in cambridge.stages] == published

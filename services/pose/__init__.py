@@ -31,11 +31,13 @@ Public API::
              schedule, ResNet-18 from a local checkpoint); Preset / Stage are frozen dataclasses.
     DenseFeatures(backbone="efficientnet_lite0" | "resnet18", weights_path=None)(images, levels)
 
+    read_colmap_cameras / read_colmap_images / read_colmap_points: COLMAP text model readers.
     services.pose.town: the procedural demo town (mesh + street-level database + geo-registration).
 
 An environment without EGL raises :class:`RendererUnavailable` naming the Debian packages.
 """
 
+from services.pose.colmap import ColmapImage, read_colmap_cameras, read_colmap_images, read_colmap_points
 from services.pose.features import DenseFeatures, feature_distance
 from services.pose.geometry import Camera, Pose, pose_errors
 from services.pose.mcloc import PRESETS, Preset, RefineResult, Stage, StageHistory, get_preset, refine
@@ -47,13 +49,12 @@ from services.pose.render import (
     RendererUnavailable,
     Scene,
     load_scene,
-    read_colmap_points,
 )
 
 __all__ = [
     "Camera", "Pose", "pose_errors",
     "Scene", "MeshScene", "MeshPart", "PointCloudScene", "RenderBatch", "RendererUnavailable",
-    "load_scene", "read_colmap_points",
+    "load_scene", "read_colmap_points", "read_colmap_cameras", "read_colmap_images", "ColmapImage",
     "DenseFeatures", "feature_distance",
     "PRESETS", "Preset", "Stage", "StageHistory", "RefineResult", "get_preset", "refine",
 ]

@@ -30,6 +30,7 @@ import numpy as np
 from PIL import Image
 
 from services.common.errors import InvalidInput, MapFormatError, VlocError
+from services.pose.colmap import read_colmap_points
 from services.pose.geometry import Camera, Pose
 
 # The EGL/Mesa libraries the renderer needs; named in the error a user sees when they are absent.
@@ -404,25 +405,6 @@ class PointCloudScene(Scene):
 
 
 # --------------------------------------------------------------------------- loading
-
-
-def read_colmap_points(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a COLMAP ``points3D.txt``: (ids (N,) int, xyz (N, 3) float, rgb (N, 3) uint8)."""
-    ids, xyz, rgb = [], [], []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, 1):
-            if not line.strip() or line.startswith("#"):
-                continue
-            fields = line.split()
-            try:
-                ids.append(int(fields[0]))
-                xyz.append([float(v) for v in fields[1:4]])
-                rgb.append([int(v) for v in fields[4:7]])
-            except (ValueError, IndexError):
-                raise MapFormatError(f"{path}:{number}: not a COLMAP points3D line") from None
-    if not ids:
-        raise MapFormatError(f"{path} holds no 3D points")
-    return np.array(ids), np.array(xyz, dtype=np.float64), np.clip(np.array(rgb), 0, 255).astype(np.uint8)
 
 
 def _image_array(image) -> np.ndarray | None:

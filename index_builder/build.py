@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from services.common.calibration import fit_logistic
 from services.common.datasets import Dataset, load_dataset
-from services.common.errors import DatasetError
+from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
 from services.common.images import read_image_file
 from services.common.mapstore import ImageTable, Manifest, MapWriter, ThumbnailWriter, sha256_file
@@ -69,7 +69,11 @@ def extract_dataset(dataset: Dataset, extractor: DescriptorExtractor, progress: 
     records = dataset.records
 
     def load(i: int) -> np.ndarray:
-        rgb = read_image_file(dataset.root / records[i].path)
+        path = dataset.root / records[i].path
+        try:
+            rgb = read_image_file(path)
+        except (OSError, VlocError) as exc:  # a build stops on an unreadable image, naming it
+            raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
         if on_image:
             on_image(i, rgb)
         return rgb

@@ -52,10 +52,14 @@ def test_images_paths_listing_is_used_instead_of_globbing(tmp_path):
 
 
 def test_csv_with_a_bad_row(tmp_path):
-    (tmp_path / "map.csv").write_text("path,lat,lon,heading\na.jpg,45.0,9.0,90\nb.jpg,north,9.0,\nc.jpg,45.1,9.1,\n")
+    for name in ("a.jpg", "b.jpg", "c.jpg"):
+        Image.new("RGB", (20, 20)).save(tmp_path / name)
+    (tmp_path / "map.csv").write_text("path,lat,lon,heading\na.jpg,45.0,9.0,90\nb.jpg,north,9.0,\nc.jpg,45.1,9.1,\n"
+                                      "gone.jpg,45.2,9.2,\n")
     ds = read_csv(tmp_path / "map.csv")
     assert [r.path for r in ds.records] == ["a.jpg", "c.jpg"] and ds.records[0].heading == 90.0
     assert ds.problems[0].file == "map.csv:3" and "north" in ds.problems[0].reason
+    assert ds.problems[1].file == "map.csv:5" and "gone.jpg not found" in ds.problems[1].reason
 
 
 def test_csv_without_the_required_columns(tmp_path):

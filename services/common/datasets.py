@@ -143,6 +143,8 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
                 lat, lon = _opt_float(row["lat"] or ""), _opt_float(row["lon"] or "")
                 if lat is None or lon is None or not row["path"]:
                     raise ValueError("path, lat and lon are required")
+                if not (dataset.root / row["path"]).is_file():
+                    raise ValueError(f"image {row['path']} not found under {dataset.root}")
                 extra: dict = {"heading": _opt_float(row.get("heading") or "")}
                 if all(row.get(c) for c in CSV_POSE_COLUMNS):
                     values = [float(row[c]) for c in CSV_POSE_COLUMNS]

@@ -42,7 +42,7 @@ class LoadedIndex:
             raise InvalidOption("this map has no Divide&Classify heads; rebuild it with `vloc build --dnc`")
         p = self.dnc.predict(descriptor[None, :], top_n=n)
         cells = p.cells[0]
-        lat, lon = self.dnc.cells.centre_latlon()
+        lat, lon = self.dnc.cells.centre_latlon
         return CellPrediction(
             cell_ids=cells.tolist(), probabilities=p.probabilities[0].tolist(),
             centres_latlon=list(zip(lat[cells].tolist(), lon[cells].tolist())),

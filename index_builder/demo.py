@@ -1,0 +1,138 @@
+"""``vloc demo``: a complete map from data vloc generates itself, served locally.
+
+1. generate the procedural town (textured mesh, deterministic from a seed);
+2. render a street-level database from it (poses, intrinsics, geo-registration) and write it
+   as a CSV dataset, plus a few query photos from poses *between* database views;
+3. build the map (descriptors, Divide&Classify, local features, the scene for pose refinement);
+4. localize one query in-process and check it lands where it was taken;
+5. serve the map and print a request that localizes a demo photo.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from services.common.geo import haversine_m
+from services.common.images import encode_jpeg
+
+log = logging.getLogger("vloc.demo")
+MAP_NAME = "demo-town"
+SEED = 7
+
+
+def vpr_name(lat: float, lon: float, heading: float, note: str) -> str:
+    from services.common.geo import latlon_to_utm
+
+    c = latlon_to_utm(lat, lon)
+    return f"@{c.east:010.2f}@{c.north:010.2f}@{c.zone}@{c.letter}@{lat:.7f}@{lon:.7f}@@@{heading:03.0f}@@@@@{note}@.jpg"
+
+
+def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
+    """Write the town, its street-level database (CSV + PNGs) and query photos; returns
+    (csv path, scene OBJ path, queries folder)."""
+    from services.pose.town import generate_town, render_street_database, street_pose, write_town
+
+    town = generate_town(seed=SEED)
+    scene_path = write_town(town, workdir / "town")
+    scene = town.scene()
+    database = render_street_database(town, scene)
+    image_dir = workdir / "database"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    cam = database.camera
+    rows = []
+    for name, image, geo in zip(database.names, database.images, database.geo_records()):
+        path = image_dir / name.replace(".png", ".jpg")
+        path.write_bytes(encode_jpeg(image, quality=92))
+        rows.append([f"database/{path.name}", geo["lat"], geo["lon"], geo["heading"], *geo["qvec"], *geo["tvec"],
+                     cam.model, cam.width, cam.height, " ".join(str(p) for p in cam.params)])
+    csv_path = workdir / "database.csv"
+    with open(csv_path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["path", "lat", "lon", "heading", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
+                         "camera_model", "width", "height", "params"])
+        writer.writerows(rows)
+
+    # queries: halfway between database positions, headings the database does not have
+    query_dir = workdir / "queries"
+    query_dir.mkdir(exist_ok=True)
+    rng = np.random.default_rng(SEED)
+    poses = []
+    for i, (start, end) in enumerate(town.streets):
+        t = rng.uniform(0.2, 0.8)
+        x, y = start + (end - start) * t
+        heading = float((rng.uniform(0, 360) // 60) * 60 + 25) % 360
+        poses.append(street_pose(float(x) + rng.uniform(-1, 1), float(y) + rng.uniform(-1, 1), heading))
+    renders = scene.render(cam, poses).color
+    for i, (pose, image) in enumerate(zip(poses, renders)):
+        geo = town.geo.pose_to_geo(pose)
+        (query_dir / vpr_name(geo["lat"], geo["lon"], geo["heading"], f"query{i}")).write_bytes(encode_jpeg(image, 92))
+    log.info("demo town: %d database images, %d queries under %s", len(rows), len(poses), workdir)
+    return csv_path, scene_path, query_dir
+
+
+def build_demo_map(workdir: Path, maps_dir: Path):
+    from index_builder.build import BuildOptions, build_map
+    from services.common.mapstore import MapArtifact
+    from services.descriptor.preprocessing import Preprocess
+    from services.index.dnc import DnCConfig
+
+    if (maps_dir / MAP_NAME / "CURRENT").is_file():
+        log.info("demo map already built under %s (delete %s to rebuild)", maps_dir, workdir)
+        return MapArtifact.open(maps_dir, MAP_NAME), workdir / "queries"
+    csv_path, scene_path, queries = generate_dataset(workdir)
+    # the renders are 320x240: describe them at their own size (upscaling synthetic views
+    # adds cost, not detail)
+    options = BuildOptions(preprocess=Preprocess("shorter_side", 240), dnc=DnCConfig())
+    build_map(csv_path, maps_dir, MAP_NAME, options)
+    return MapArtifact.open(maps_dir, MAP_NAME), queries
+
+
+def check_demo(maps_dir: Path, queries: Path) -> Path:
+    """Localize every demo query in-process; returns one that localizes within 25 m."""
+    from services.common.datasets import read_vpr_folder
+    from services.common.images import read_image_file
+    from services.common.registry import MapRegistry
+    from services.gateway.cascade import Cascade, LocalizeOptions
+    from services.gateway.local import local_stages
+
+    registry = MapRegistry(maps_dir)
+    cascade = Cascade(registry, local_stages(registry))
+    good = None
+    for record in read_vpr_folder(queries).records:
+        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, until="retrieve"))
+        loc = result.location
+        error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
+        log.info("demo query %s: %s, %.1f m from where it was taken (stage %s)", record.note, result.status, error,
+                 loc.stage if loc else "-")
+        if error <= 25 and good is None:
+            good = queries / record.path
+    if good is None:
+        raise RuntimeError("no demo query localized within 25 m: the demo map is broken")
+    return good
+
+
+def run_demo(workdir: Path, host: str, port: int, serve: bool = True) -> int:
+    workdir = workdir.resolve()
+    maps_dir = workdir / "maps"
+    artifact, queries = build_demo_map(workdir, maps_dir)
+    example = check_demo(maps_dir, queries)
+    print(f"\ndemo map {artifact.name}/{artifact.version}: {len(artifact.images)} images, stages "
+          + ", ".join(f"{k}={'yes' if v.available else 'no'}" for k, v in artifact.manifest.stages.items()))
+    print(f"\nTry it (in another terminal):\n\n  curl -s -X POST 'http://{host}:{port}/localize?map={MAP_NAME}' "
+          f"-F 'image=@{example}'\n\n  .venv/bin/vloc localize '{example}' --server http://{host}:{port}\n\n"
+          f"or open http://{host}:{port}/ and drop a photo from {queries}\n")
+    if not serve:
+        return 0
+    import uvicorn
+
+    from services.common.config import Settings
+    from services.gateway.server import build_embedded_app
+
+    settings = Settings(maps_dir=maps_dir, default_map=MAP_NAME, host=host, port=port)
+    uvicorn.run(build_embedded_app(settings), host=host, port=port, log_level="warning")
+    return 0

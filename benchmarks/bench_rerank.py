@@ -169,6 +169,7 @@ def main(argv=None) -> int:
                       file=sys.stderr, flush=True)
         report["timing"][preset] = entry
         report["separation"][preset] = separation(preset, args.data)
+        args.json.write_text(json.dumps(report, indent=2))  # after each preset: a long run keeps what it measured
 
     print("| preset | K | cached total ms | query extr. | loading | matching | verification | re-extracting total ms | "
           "(query + db extr. / matching / verification) | speedup | store KB/image |")

@@ -134,3 +134,13 @@ def test_training_is_deterministic_and_subsampling_caps_images_per_cell(data, aa
     assert first.report["train_images"] <= 5 * len(first.class_cell) < aamc.report["train_images"]
     other_seed = train(data[0], max_train_images_per_cell=5, epochs=1, seed=1)
     assert not np.array_equal(other_seed.weights, first.weights)
+
+
+def test_large_batches_are_predicted_in_chunks_with_the_same_answer(data, aamc, monkeypatch):
+    import services.index.dnc as dnc
+
+    whole = aamc.predict(data[1][0][:300], top_n=5)
+    monkeypatch.setattr(dnc, "PREDICT_CHUNK", 64)
+    chunked = aamc.predict(data[1][0][:300], top_n=5)
+    for name in ("cells", "probabilities", "scores", "agreement", "margin", "confidence"):
+        assert np.array_equal(getattr(whole, name), getattr(chunked, name)), name

@@ -29,6 +29,7 @@ calibration is optimistic on hard query sets; the held-out figures are reported 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -49,6 +50,7 @@ FORMAT = "vloc-dnc"
 FORMAT_VERSION = 1
 HEADS = ("aamc", "ce")
 RIVAL_POOL = 32  # candidates searched for a rival cell when computing the margin
+PREDICT_CHUNK = 1024  # queries scored at once: 1024 x 50k classes is 200 MB of scores
 
 
 @dataclass
@@ -197,6 +199,17 @@ class DnCModel:
         return out
 
     def predict(self, descriptors: np.ndarray, top_n: int = 10) -> CellPrediction:
+        """Top cells and confidence per query; large batches go in chunks of ``PREDICT_CHUNK``
+        queries so the (queries x classes) score matrix stays small."""
+        descriptors = np.atleast_2d(descriptors)
+        if len(descriptors) <= PREDICT_CHUNK:
+            return self._predict_chunk(descriptors, top_n)
+        parts = [self._predict_chunk(descriptors[i:i + PREDICT_CHUNK], top_n)
+                 for i in range(0, len(descriptors), PREDICT_CHUNK)]
+        return CellPrediction(*(np.concatenate([getattr(p, f.name) for p in parts])
+                                for f in dataclasses.fields(CellPrediction)))
+
+    def _predict_chunk(self, descriptors: np.ndarray, top_n: int) -> CellPrediction:
         scores = self.scores(descriptors)
         n_queries, n_classes = scores.shape
         top_n = min(max(int(top_n), 1), n_classes)
@@ -209,9 +222,9 @@ class DnCModel:
         candidates = np.take_along_axis(candidates, np.argsort(-scores[rows, candidates], axis=1, kind="stable"), 1)
         ranked_scores = scores[rows, candidates]
 
-        logits = self.temperature * scores.astype(np.float64)
-        peak = logits.max(axis=1, keepdims=True)
-        log_norm = peak + np.log(np.exp(logits - peak).sum(axis=1, keepdims=True))
+        # log-sum-exp over all classes, shifted by the top score (float32 is exact enough there)
+        peak = self.temperature * ranked_scores[:, :1]
+        log_norm = peak + np.log(np.exp(self.temperature * scores - peak).sum(axis=1, keepdims=True, dtype=np.float64))
         probabilities = np.exp(self.temperature * ranked_scores[:, :top_n] - log_norm)
 
         top_cell = self.class_cell[candidates[:, 0]]

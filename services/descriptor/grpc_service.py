@@ -1,0 +1,45 @@
+"""gRPC transport of the descriptor stage: ``vloc.v1.Descriptor`` over :class:`DescriptorService`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common import metrics
+from services.common.config import Settings
+from services.common.grpc_service import (GrpcServer, image_from_proto, rpc, run_until_terminated,
+                                          vector_to_proto)
+from services.common.registry import MapRegistry
+from services.descriptor.service import DescriptorService
+from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+
+SERVICE_NAME = "vloc.v1.Descriptor"
+# a small image runs the whole extractor once: loads the model, PCA and PyTorch's kernels
+WARM_UP_IMAGE = np.full((64, 64, 3), 127, np.uint8)
+
+
+class DescriptorServicer(stages_pb2_grpc.DescriptorServicer):
+    def __init__(self, service: DescriptorService, settings: Settings):
+        self.service = service
+        self.settings = settings
+
+    @rpc("descriptor", "Extract")
+    def Extract(self, request, context):
+        rgb = image_from_proto(request.image, self.settings)
+        version = self.service.registry.resolve(request.map.name, request.map.version or None)
+        vector = self.service.extract(request.map.name, version, rgb)
+        metrics.mark_map_version(request.map.name, version)
+        return stages_pb2.ExtractResponse(descriptor=vector_to_proto(vector))
+
+    def preload(self, name: str, version: str) -> None:
+        self.service.extract(name, version, WARM_UP_IMAGE)
+        metrics.mark_map_version(name, version)
+
+
+def serve(settings: Settings, port: int) -> None:
+    from services.common.jobs import preload_and_watch
+
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    servicer = DescriptorServicer(DescriptorService(registry), settings)
+    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    stages_pb2_grpc.add_DescriptorServicer_to_server(servicer, server.server)
+    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))

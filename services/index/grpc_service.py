@@ -1,0 +1,60 @@
+"""gRPC transport of the index stage: ``vloc.v1.Index`` (Search, Classify) over :class:`IndexService`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common import metrics
+from services.common.config import Settings
+from services.common.grpc_service import (GrpcServer, detail_to_json, rpc, run_until_terminated,
+                                          vector_from_proto)
+from services.common.registry import MapRegistry
+from services.index.service import IndexService
+from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+
+SERVICE_NAME = "vloc.v1.Index"
+
+
+class IndexServicer(stages_pb2_grpc.IndexServicer):
+    def __init__(self, service: IndexService):
+        self.service = service
+
+    def _version(self, ref) -> str:
+        version = self.service.registry.resolve(ref.name, ref.version or None)
+        metrics.mark_map_version(ref.name, version)
+        return version
+
+    @rpc("index", "Search")
+    def Search(self, request, context):
+        cells = list(request.cells) if request.restrict_to_cells else None
+        hits = self.service.search(request.map.name, self._version(request.map), vector_from_proto(request.descriptor),
+                                   request.k, cells)
+        return stages_pb2.SearchResponse(ids=hits.ids.tolist(), similarities=hits.similarities.tolist(),
+                                         detail_json=detail_to_json(hits.detail))
+
+    @rpc("index", "Classify")
+    def Classify(self, request, context):
+        p = self.service.classify(request.map.name, self._version(request.map), vector_from_proto(request.descriptor),
+                                  request.n)
+        return stages_pb2.ClassifyResponse(
+            cell_ids=p.cell_ids, probabilities=p.probabilities, confidence=p.confidence,
+            centres=[stages_pb2.LatLon(lat=lat, lon=lon) for lat, lon in p.centres_latlon],
+            detail_json=detail_to_json(p.detail))
+
+    def preload(self, name: str, version: str) -> None:
+        """Load the version's FAISS index (and D&C heads) before a request needs them."""
+        dim = self.service.registry.get(name, version).manifest.descriptor["dim"]
+        probe = np.zeros(dim, np.float32)
+        probe[0] = 1.0
+        self.service.search(name, version, probe, 1)
+        metrics.mark_map_version(name, version)
+
+
+def serve(settings: Settings, port: int) -> None:
+    from services.common.jobs import preload_and_watch
+
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    servicer = IndexServicer(IndexService(registry))
+    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    stages_pb2_grpc.add_IndexServicer_to_server(servicer, server.server)
+    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))

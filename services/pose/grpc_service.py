@@ -1,0 +1,54 @@
+"""gRPC transport of the pose stage: ``vloc.v1.Pose`` over the in-process pose stage (the same
+object the embedded gateway calls, from :func:`services.gateway.local.local_stages`)."""
+
+from __future__ import annotations
+
+import json
+
+from services.common import metrics
+from services.common.config import Settings
+from services.common.errors import VlocError
+from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
+from services.common.registry import MapRegistry
+from services.gateway.stages import MapRef, PoseStage
+from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+
+SERVICE_NAME = "vloc.v1.Pose"
+
+
+class PoseServicer(stages_pb2_grpc.PoseServicer):
+    def __init__(self, stage: PoseStage, registry: MapRegistry, settings: Settings):
+        self.stage = stage
+        self.registry = registry
+        self.settings = settings
+
+    @rpc("pose", "Refine")
+    def Refine(self, request, context):
+        ref = MapRef(request.map.name, self.registry.resolve(request.map.name, request.map.version or None))
+        rgb = image_from_proto(request.image, self.settings)
+        out = self.stage.refine(
+            ref, rgb, request.init_image_id if request.HasField("init_image_id") else None,
+            tuple(request.init_pose) or None, json.loads(request.intrinsics_json) if request.intrinsics_json else None,
+            request.budget_s, request.want_png, context.time_remaining())
+        metrics.mark_map_version(ref.name, ref.version)
+        return stages_pb2.PoseResponse(
+            qvec=out.qvec, tvec=out.tvec, score=out.score, steps=out.steps, status=out.status,
+            confidence=out.confidence, detail_json=detail_to_json(out.detail), render_png=out.render_png or b"")
+
+    def preload(self, name: str, version: str) -> None:
+        self.registry.get(name, version)
+        metrics.mark_map_version(name, version)
+
+
+def serve(settings: Settings, port: int) -> None:
+    from services.common.jobs import preload_and_watch
+    from services.gateway.local import local_stages
+
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    stage = local_stages(registry).pose
+    if stage is None:
+        raise VlocError("this build has no in-process pose stage to serve (services/gateway/local.py)")
+    servicer = PoseServicer(stage, registry, settings)
+    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    stages_pb2_grpc.add_PoseServicer_to_server(servicer, server.server)
+    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))

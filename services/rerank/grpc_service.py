@@ -1,0 +1,50 @@
+"""gRPC transport of the re-rank stage: ``vloc.v1.Rerank`` over the in-process re-rank stage
+(the same object the embedded gateway calls, from :func:`services.gateway.local.local_stages`)."""
+
+from __future__ import annotations
+
+from services.common import metrics
+from services.common.config import Settings
+from services.common.errors import VlocError
+from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
+from services.common.registry import MapRegistry
+from services.gateway.stages import MapRef, RerankStage
+from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+
+SERVICE_NAME = "vloc.v1.Rerank"
+
+
+class RerankServicer(stages_pb2_grpc.RerankServicer):
+    def __init__(self, stage: RerankStage, registry: MapRegistry, settings: Settings):
+        self.stage = stage
+        self.registry = registry
+        self.settings = settings
+
+    @rpc("rerank", "Verify")
+    def Verify(self, request, context):
+        ref = MapRef(request.map.name, self.registry.resolve(request.map.name, request.map.version or None))
+        rgb = image_from_proto(request.image, self.settings)
+        out = self.stage.verify(ref, rgb, list(request.candidate_ids), request.want_png, context.time_remaining())
+        metrics.mark_map_version(ref.name, ref.version)
+        return stages_pb2.VerifyResponse(
+            candidates=[stages_pb2.Verified(image_id=v.image_id, matches=v.matches, inliers=v.inliers, verified=v.verified)
+                        for v in out.candidates],
+            confidence=out.confidence, detail_json=detail_to_json(out.detail), matches_png=out.matches_png or b"")
+
+    def preload(self, name: str, version: str) -> None:
+        self.registry.get(name, version)
+        metrics.mark_map_version(name, version)
+
+
+def serve(settings: Settings, port: int) -> None:
+    from services.common.jobs import preload_and_watch
+    from services.gateway.local import local_stages
+
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    stage = local_stages(registry).rerank
+    if stage is None:
+        raise VlocError("this build has no in-process re-rank stage to serve (services/gateway/local.py)")
+    servicer = RerankServicer(stage, registry, settings)
+    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)
+    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))

@@ -1,0 +1,179 @@
+"""The public gRPC API, ``vloc.v1.Localization``, over the same cascade as the REST app.
+
+``Localize`` answers exactly what ``POST /localize`` answers (the response is built by the REST
+serialiser and copied field by field). ``LocalizeSequence`` localizes each frame of a stream on
+its own and reports the latest frame's answer; when consecutive frames agree it adds a fused
+location (see :class:`SequenceFusion`). It is late fusion of single-frame answers: no sequence
+descriptor (SeqVLAD) is trained or used.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+
+from services.common import metrics
+from services.common.config import Settings
+from services.common.errors import InvalidOption, VlocError
+from services.common.geo import haversine_m, latlon_to_utm
+from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
+from services.common.images import decode_image
+from services.gateway.app import to_response
+from services.gateway.cascade import Cascade, LocalizeOptions, Prior
+from services.proto_gen.vloc.v1 import localization_pb2 as pb
+from services.proto_gen.vloc.v1 import localization_pb2_grpc
+
+SERVICE_NAME = "vloc.v1.Localization"
+
+
+def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_map) -> LocalizeOptions:
+    name = message.map or default_map()
+    if not name:
+        raise InvalidOption("name a map in options.map; this server has no default map")
+    prior = None
+    if message.HasField("prior"):
+        prior = Prior(message.prior.lat, message.prior.lon, message.prior.radius_m)
+        if not (-90 <= prior.lat <= 90 and -180 <= prior.lon <= 180 and 0 < prior.radius_m <= 100_000):
+            raise InvalidOption("prior: lat in [-90, 90], lon in [-180, 180], radius_m in (0, 100000]")
+    intrinsics = None
+    if message.HasField("intrinsics"):
+        i = message.intrinsics
+        intrinsics = {"model": i.model, "width": i.width, "height": i.height, "params": list(i.params)}
+    return LocalizeOptions(
+        map=name, until=message.until or "refine", budget_ms=message.budget_ms or settings.default_budget_ms,
+        top_k=message.top_k or 10, top_cells=message.top_cells or None, prior=prior, intrinsics=intrinsics,
+        want_matches_png=message.matches_png)
+
+
+def location_to_proto(loc: dict) -> pb.Location:
+    return pb.Location(lat=loc["lat"], lon=loc["lon"], height=loc.get("height"), utm=pb.UTM(**loc["utm"]),
+                       accuracy_m=loc["accuracy_m"], confidence=loc["confidence"], stage=loc["stage"])
+
+
+def response_to_proto(body: dict) -> pb.LocalizeResponse:
+    """The REST response body (``app.to_response``) as the gRPC message, field for field."""
+    out = pb.LocalizeResponse(request_id=body["request_id"], status=body["status"],
+                              map=pb.MapVersion(**body["map"]), timings_ms=body["timings_ms"])
+    if body["location"]:
+        out.location.CopyFrom(location_to_proto(body["location"]))
+    for c in body["candidates"]:
+        out.candidates.add(**c)
+    for s in body["stages"]:
+        out.stages.add(stage=s["stage"], status=s["status"], confidence=s["confidence"], ms=s["ms"], reason=s["reason"],
+                       detail_json=json.dumps(s["detail"]) if s["detail"] else "")
+    if body.get("pose"):
+        p = body["pose"]
+        out.pose.CopyFrom(pb.CameraPose(
+            frame=p["frame"], position=p["position"], quaternion_wxyz=p["quaternion_wxyz"],
+            world_qvec=p["world_to_camera"]["qvec"], world_tvec=p["world_to_camera"]["tvec"],
+            lat=p.get("lat"), lon=p.get("lon"), height=p.get("height"), heading_deg=p.get("heading_deg"),
+            score=p["score"], steps=p["steps"]))
+    return out
+
+
+@dataclass
+class FusedLocation:
+    lat: float
+    lon: float
+    accuracy_m: float
+    confidence: float
+    frames: int
+
+
+class SequenceFusion:
+    """Late fusion over the most recent frames: when the last ``window`` answers (at least 2)
+    all lie within ``agreement_m`` of the latest one, their confidence-weighted mean position.
+
+    Its accuracy is the worst of the agreeing answers' (the frames see nearly the same place,
+    so their errors are not independent: averaging them does not earn a tighter radius), and
+    its confidence their mean."""
+
+    def __init__(self, window: int = 5, agreement_m: float = 25.0):
+        self.agreement_m = agreement_m
+        self.history: deque[dict] = deque(maxlen=window)
+
+    def add(self, location: dict | None) -> FusedLocation | None:
+        if location is None:
+            self.history.clear()  # a frame without an answer breaks the run of agreeing frames
+            return None
+        self.history.append(location)
+        latest = self.history[-1]
+        agreeing = []
+        for loc in reversed(self.history):  # the run of consecutive frames that agree with the latest
+            if haversine_m(latest["lat"], latest["lon"], loc["lat"], loc["lon"]) > self.agreement_m:
+                break
+            agreeing.append(loc)
+        if len(agreeing) < 2:
+            return None
+        weights = np.asarray([max(loc["confidence"], 1e-3) for loc in agreeing])
+        lat = float(np.average([loc["lat"] for loc in agreeing], weights=weights))
+        lon = float(np.average([loc["lon"] for loc in agreeing], weights=weights))
+        return FusedLocation(lat, lon, max(loc["accuracy_m"] for loc in agreeing),
+                             float(np.mean([loc["confidence"] for loc in agreeing])), len(agreeing))
+
+
+class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
+    def __init__(self, cascade: Cascade, settings: Settings, default_map):
+        self.cascade = cascade
+        self.settings = settings
+        self.default_map = default_map
+
+    def _localize(self, image: bytes, options: pb.LocalizeOptions, request_id: str) -> dict:
+        start = time.perf_counter()
+        rgb = decode_image(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
+        decode_ms = round((time.perf_counter() - start) * 1000, 2)
+        opts = options_from_proto(options, self.settings, self.default_map)
+        token = request_id_var.set(request_id)
+        try:
+            t = time.perf_counter()
+            result = self.cascade.localize(rgb, opts, request_id, decode_ms=decode_ms)
+            result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
+        finally:
+            request_id_var.reset(token)
+        metrics.LOCALIZE_SECONDS.labels("grpc", result.status).observe(time.perf_counter() - start)
+        return to_response(result)
+
+    @staticmethod
+    def _abort(context, exc: VlocError):
+        context.set_trailing_metadata(((ERROR_CODE_KEY, exc.code),))
+        context.abort(grpc.StatusCode[exc.grpc_status], exc.message)
+
+    def Localize(self, request, context):
+        request_id = request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
+        try:
+            return response_to_proto(self._localize(request.image, request.options, request_id))
+        except VlocError as exc:
+            self._abort(context, exc)
+
+    def LocalizeSequence(self, request_iterator, context):
+        stream_id = dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:12]
+        fusion = SequenceFusion()
+        options = None
+        for frame in request_iterator:
+            if options is None and frame.HasField("options"):
+                options = frame.options
+            try:
+                body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}")
+            except VlocError as exc:
+                self._abort(context, exc)
+            update = pb.LocationUpdate(index=frame.index, frame=response_to_proto(body))
+            fused = fusion.add(body["location"])
+            if fused:
+                update.fused.CopyFrom(pb.Location(
+                    lat=fused.lat, lon=fused.lon, utm=pb.UTM(**latlon_to_utm(fused.lat, fused.lon).to_dict()),
+                    accuracy_m=fused.accuracy_m, confidence=fused.confidence, stage="sequence"))
+                update.agreeing_frames = fused.frames
+            yield update
+
+
+def public_grpc_server(cascade: Cascade, settings: Settings, default_map, port: int) -> GrpcServer:
+    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    localization_pb2_grpc.add_LocalizationServicer_to_server(
+        LocalizationServicer(cascade, settings, default_map), server.server)
+    return server

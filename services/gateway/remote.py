@@ -1,0 +1,235 @@
+"""Stage clients over gRPC: the same stage interface as :mod:`services.gateway.local`, for the
+distributed deployment.
+
+Every call
+- gets a deadline from what is left of the request's budget (``timeout_s``),
+- is retried on UNAVAILABLE a few times with exponential backoff, within the deadline (a
+  restarting service, a connection being re-established),
+- fails fast while the stage is known to be down: after a failure the stage's circuit breaker
+  opens for a short cool-down, then lets one call through as a probe,
+- turns every failure into :class:`StageUnavailable` (down, too slow, broken), which the cascade
+  reports as a failed stage and degrades on; an error that is the stage's verdict on the input
+  (INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, with vloc's error code in the trailers)
+  is re-raised as the same typed error the in-process stage raises.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import grpc
+import numpy as np
+
+from services.common import metrics
+from services.common.errors import StageUnavailable, VlocError
+from services.common.grpc_service import (ERROR_CODE_KEY, MESSAGE_OPTIONS, REQUEST_ID_KEY, detail_from_json,
+                                          error_class, image_to_proto, map_ref_to_proto, request_id_var,
+                                          vector_from_proto, vector_to_proto)
+from services.gateway.stages import (CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages,
+                                     Verified)
+from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+
+# a down peer should be noticed again quickly once it is back: gRPC's default reconnect backoff
+# grows to two minutes, far longer than any request's budget
+CHANNEL_OPTIONS = [*MESSAGE_OPTIONS, ("grpc.initial_reconnect_backoff_ms", 100),
+                   ("grpc.min_reconnect_backoff_ms", 100), ("grpc.max_reconnect_backoff_ms", 1000)]
+# codes that say the stage itself is unwell (not the request): they open the breaker
+STAGE_FAULTS = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN,
+                grpc.StatusCode.UNIMPLEMENTED, grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.DATA_LOSS}
+# a restarting service or a dropped connection comes back within a few hundred ms; a service
+# that is down stays down: retry briefly, then let the breaker answer for it
+FIRST_BACKOFF_S = 0.05
+MAX_RETRIES = 3  # waits of 50, 100, 200 ms
+DEFAULT_TIMEOUT_S = 30.0  # a call made without a budget (the cascade always passes one)
+
+
+class CircuitBreaker:
+    """closed -> (a failure) -> open: fail fast for ``cooldown_s`` -> half-open: one probe call
+    goes through (others still fail fast) -> closed on success, open again on failure."""
+
+    def __init__(self, cooldown_s: float, clock=time.monotonic):
+        self.cooldown_s = cooldown_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._opened_at: float | None = None
+        self._probing = False
+        self.last_failure = ""
+
+    @property
+    def is_open(self) -> bool:
+        return self._opened_at is not None
+
+    def admit(self) -> str | None:
+        """None when a call may go ahead; otherwise why it must fail fast."""
+        with self._lock:
+            if self._opened_at is None:
+                return None
+            waited = self._clock() - self._opened_at
+            if waited < self.cooldown_s:
+                return f"failing fast for {self.cooldown_s - waited:.1f} s more after: {self.last_failure}"
+            if self._probing:
+                return f"a probe call is checking whether it is back (last failure: {self.last_failure})"
+            self._probing = True
+            return None
+
+    def succeeded(self) -> None:
+        with self._lock:
+            self._opened_at, self._probing = None, False
+
+    def failed(self, reason: str) -> None:
+        with self._lock:
+            self._opened_at, self._probing, self.last_failure = self._clock(), False, reason
+
+    def released(self) -> None:
+        """A call that proved nothing either way (its deadline passed): let another probe."""
+        with self._lock:
+            self._probing = False
+
+
+class StageClient:
+    """One stage service at one address: a channel, a breaker and the call policy above."""
+
+    def __init__(self, stage: str, address: str, cooldown_s: float = 2.0):
+        self.stage = stage
+        self.address = address
+        self.channel = grpc.insecure_channel(address, options=CHANNEL_OPTIONS)
+        self.breaker = CircuitBreaker(cooldown_s)
+
+    def call(self, method: str, rpc, request, timeout_s: float | None):
+        start = time.perf_counter()
+        outcome = "ok"
+        try:
+            return self._call(method, rpc, request, DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s)
+        except StageUnavailable:
+            outcome = "unavailable"
+            raise
+        except VlocError:
+            outcome = "rejected"
+            raise
+        finally:
+            metrics.STAGE_CALL_SECONDS.labels(self.stage, method, outcome).observe(time.perf_counter() - start)
+            metrics.BREAKER_OPEN.labels(self.stage).set(1 if self.breaker.is_open else 0)
+
+    def _call(self, method: str, rpc, request, timeout_s: float):
+        where = f"{self.stage} service at {self.address}"
+        refused = self.breaker.admit()
+        if refused:
+            metrics.STAGE_ERRORS.labels(self.stage, method, "FAIL_FAST").inc()
+            raise StageUnavailable(f"{where} is down: {refused}")
+        deadline = time.monotonic() + timeout_s
+        metadata = ((REQUEST_ID_KEY, request_id_var.get() or ""),)
+        backoff, retries = FIRST_BACKOFF_S, 0
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.breaker.released()
+                raise StageUnavailable(f"{where}: no time left in the request's budget")
+            try:
+                response = rpc(request, timeout=remaining, metadata=metadata)
+            except grpc.RpcError as err:
+                code = err.code()
+                metrics.STAGE_ERRORS.labels(self.stage, method, code.name).inc()
+                if code == grpc.StatusCode.UNAVAILABLE and retries < MAX_RETRIES and deadline - time.monotonic() > backoff:
+                    time.sleep(backoff)
+                    backoff, retries = backoff * 2, retries + 1
+                    continue
+                raise self._translate(err, where, timeout_s) from None
+            self.breaker.succeeded()
+            return response
+
+    def _translate(self, err: grpc.RpcError, where: str, timeout_s: float) -> VlocError:
+        code = err.code()
+        if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+            # too slow for this request's budget: not evidence that the stage is down
+            self.breaker.released()
+            return StageUnavailable(f"{where} did not answer within {timeout_s * 1000:.0f} ms")
+        if code in STAGE_FAULTS:
+            reason = f"{code.name}: {err.details()}"
+            self.breaker.failed(reason)
+            return StageUnavailable(f"{where}: {reason}")
+        self.breaker.succeeded()  # it answered, with a verdict on the request
+        vloc_code = dict(err.trailing_metadata() or ()).get(ERROR_CODE_KEY)
+        cls = error_class(vloc_code) if vloc_code else None
+        if cls is None or cls is StageUnavailable:
+            return StageUnavailable(f"{where}: {code.name}: {err.details()}")
+        return cls(err.details())
+
+    def close(self) -> None:
+        self.channel.close()
+
+
+class RemoteDescriptor:
+    def __init__(self, client: StageClient):
+        self.client = client
+        self.stub = stages_pb2_grpc.DescriptorStub(client.channel)
+
+    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
+        request = stages_pb2.ExtractRequest(map=map_ref_to_proto(map_ref), image=image_to_proto(rgb))
+        return vector_from_proto(self.client.call("Extract", self.stub.Extract, request, timeout_s).descriptor)
+
+
+class RemoteIndex:
+    def __init__(self, client: StageClient):
+        self.client = client
+        self.stub = stages_pb2_grpc.IndexStub(client.channel)
+
+    def search(self, map_ref: MapRef, descriptor: np.ndarray, k: int, cells: list[int] | None = None,
+               timeout_s: float | None = None) -> SearchHits:
+        request = stages_pb2.SearchRequest(map=map_ref_to_proto(map_ref), descriptor=vector_to_proto(descriptor), k=k,
+                                           cells=cells or [], restrict_to_cells=cells is not None)
+        reply = self.client.call("Search", self.stub.Search, request, timeout_s)
+        return SearchHits(np.asarray(reply.ids, np.int64), np.asarray(reply.similarities, np.float32),
+                          detail_from_json(reply.detail_json))
+
+    def classify(self, map_ref: MapRef, descriptor: np.ndarray, n: int,
+                 timeout_s: float | None = None) -> CellPrediction:
+        request = stages_pb2.ClassifyRequest(map=map_ref_to_proto(map_ref), descriptor=vector_to_proto(descriptor), n=n)
+        reply = self.client.call("Classify", self.stub.Classify, request, timeout_s)
+        return CellPrediction(list(reply.cell_ids), list(reply.probabilities),
+                              [(c.lat, c.lon) for c in reply.centres], reply.confidence,
+                              detail_from_json(reply.detail_json))
+
+
+class RemoteRerank:
+    def __init__(self, client: StageClient):
+        self.client = client
+        self.stub = stages_pb2_grpc.RerankStub(client.channel)
+
+    def verify(self, map_ref: MapRef, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False,
+               timeout_s: float | None = None) -> RerankOutput:
+        request = stages_pb2.VerifyRequest(map=map_ref_to_proto(map_ref), image=image_to_proto(rgb),
+                                           candidate_ids=candidate_ids, want_png=want_png)
+        reply = self.client.call("Verify", self.stub.Verify, request, timeout_s)
+        return RerankOutput([Verified(v.image_id, v.matches, v.inliers, v.verified) for v in reply.candidates],
+                            reply.confidence, detail_from_json(reply.detail_json), reply.matches_png or None)
+
+
+class RemotePose:
+    def __init__(self, client: StageClient):
+        self.client = client
+        self.stub = stages_pb2_grpc.PoseStub(client.channel)
+
+    def refine(self, map_ref: MapRef, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
+               intrinsics: dict | None, budget_s: float, want_png: bool = False,
+               timeout_s: float | None = None) -> PoseOutput:
+        request = stages_pb2.PoseRequest(
+            map=map_ref_to_proto(map_ref), image=image_to_proto(rgb), init_image_id=init_image_id,
+            init_pose=list(init_pose or ()), intrinsics_json=json.dumps(intrinsics) if intrinsics else "",
+            budget_s=budget_s, want_png=want_png)
+        reply = self.client.call("Refine", self.stub.Refine, request, timeout_s)
+        return PoseOutput(tuple(reply.qvec), tuple(reply.tvec), reply.score, reply.steps, reply.status,
+                          reply.confidence, detail_from_json(reply.detail_json), reply.render_png or None)
+
+
+def remote_stages(descriptor: str, index: str, rerank: str | None = None, pose: str | None = None,
+                  cooldown_s: float = 2.0) -> Stages:
+    """Stage clients for the given ``host:port`` addresses; re-rank and pose are optional
+    (an absent one is reported as not deployed)."""
+    return Stages(
+        descriptor=RemoteDescriptor(StageClient("descriptor", descriptor, cooldown_s)),
+        index=RemoteIndex(StageClient("index", index, cooldown_s)),
+        rerank=RemoteRerank(StageClient("rerank", rerank, cooldown_s)) if rerank else None,
+        pose=RemotePose(StageClient("pose", pose, cooldown_s)) if pose else None,
+    )

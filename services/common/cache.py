@@ -1,0 +1,129 @@
+"""A cache of query descriptors and whole answers, keyed by what determines them: the image's
+bytes, the map version and the options. A new map version changes every key, so nothing stale
+is ever served; entries also expire after a TTL.
+
+Two implementations with one interface: :class:`MemoryCache` in the embedded deployment (one
+process), :class:`RedisCache` in the distributed one (every gateway shares it). A cache must
+never fail a request: Redis errors count as misses and are logged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from typing import Protocol
+
+import numpy as np
+
+from services.common import metrics
+from services.gateway.stages import DescriptorStage, MapRef
+
+log = logging.getLogger("vloc.cache")
+
+
+class Cache(Protocol):
+    def get(self, key: str) -> bytes | None: ...
+
+    def set(self, key: str, value: bytes) -> None: ...
+
+
+class MemoryCache:
+    """In-process LRU with a TTL, bounded by entry count."""
+
+    def __init__(self, ttl_s: float, max_entries: int = 2048, clock=time.monotonic):
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries
+        self._clock = clock
+        self._items: OrderedDict[str, tuple[float, bytes]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> bytes | None:
+        with self._lock:
+            item = self._items.get(key)
+            if item is None:
+                return None
+            expires, value = item
+            if expires <= self._clock():
+                del self._items[key]
+                return None
+            self._items.move_to_end(key)
+            return value
+
+    def set(self, key: str, value: bytes) -> None:
+        with self._lock:
+            self._items[key] = (self._clock() + self.ttl_s, value)
+            self._items.move_to_end(key)
+            while len(self._items) > self.max_entries:
+                self._items.popitem(last=False)
+
+
+class RedisCache:
+    def __init__(self, client, ttl_s: int):
+        self.client = client
+        self.ttl_s = ttl_s
+
+    def get(self, key: str) -> bytes | None:
+        import redis
+
+        try:
+            return self.client.get(key)
+        except redis.RedisError as exc:
+            log.warning("cache read failed (answering without the cache): %s", exc)
+            return None
+
+    def set(self, key: str, value: bytes) -> None:
+        import redis
+
+        try:
+            self.client.set(key, value, ex=self.ttl_s)
+        except redis.RedisError as exc:
+            log.warning("cache write failed: %s", exc)
+
+
+def make_cache(ttl_s: int, redis_url: str | None) -> Cache | None:
+    """Redis when a URL is configured, else in memory; None when the TTL is 0 (disabled)."""
+    if ttl_s <= 0:
+        return None
+    if redis_url:
+        import redis
+
+        return RedisCache(redis.Redis.from_url(redis_url, socket_timeout=1.0, socket_connect_timeout=1.0), ttl_s)
+    return MemoryCache(ttl_s)
+
+
+def answer_key(image: bytes, map_ref: MapRef, options: dict) -> str:
+    digest = hashlib.sha256(image).hexdigest()
+    opts = hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:16]
+    return f"vloc:answer:{map_ref.name}:{map_ref.version}:{digest}:{opts}"
+
+
+def lookup(cache: Cache | None, kind: str, key: str) -> bytes | None:
+    if cache is None:
+        return None
+    value = cache.get(key)
+    metrics.CACHE_LOOKUPS.labels(kind, "hit" if value is not None else "miss").inc()
+    return value
+
+
+class CachedDescriptor:
+    """A descriptor stage that remembers descriptors per (decoded pixels, map version): a
+    repeated photo (a retry, another client, a re-run with other options) skips extraction."""
+
+    def __init__(self, stage: DescriptorStage, cache: Cache):
+        self.stage = stage
+        self.cache = cache
+
+    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
+        pixels = hashlib.sha256(np.ascontiguousarray(rgb).data)
+        pixels.update(str(rgb.shape).encode())
+        key = f"vloc:descriptor:{map_ref.name}:{map_ref.version}:{pixels.hexdigest()}"
+        cached = lookup(self.cache, "descriptor", key)
+        if cached is not None:
+            return np.frombuffer(cached, np.float32).copy()
+        vector = self.stage.extract(map_ref, rgb, timeout_s)
+        self.cache.set(key, np.ascontiguousarray(vector, np.float32).tobytes())
+        return vector

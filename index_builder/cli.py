@@ -52,23 +52,113 @@ def parse_resize(text: str):
         raise SystemExit(f"--resize: {exc} (examples: shorter_side:512, hard_resize:480, center_crop:384, none)")
 
 
-def cmd_build(args, settings: Settings) -> int:
-    from index_builder.build import BuildOptions, build_map
+def build_options(args):
+    from index_builder.build import BuildOptions
     from services.index.dnc import DnCConfig
 
-    options = BuildOptions(
+    return BuildOptions(
         model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
         preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
         factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
         dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
         make_current=not args.no_publish, progress=not args.quiet,
     )
-    result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, options, args.image_root)
+
+
+def cmd_build(args, settings: Settings) -> int:
+    from index_builder.build import build_map
+
+    if args.enqueue:
+        return enqueue_build(args, settings)
+    result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, build_options(args), args.image_root)
     m = result.manifest
     print(f"published {m.name}/{m.version}: {m.counts['images']} images, {m.descriptor['dim']}-d, "
           f"index {m.index['factory']}, {len(result.problems)} skipped, {result.seconds['total']:.1f} s")
     print(f"  at {result.path}")
     return 0
+
+
+def enqueue_build(args, settings: Settings) -> int:
+    """Queue this build for a ``vloc worker``: the job holds the build's parsed options, with
+    paths made absolute; the worker writes into its own maps directory."""
+    from services.common.jobs import JobQueue
+
+    local_only = {"func", "command", "enqueue", "redis_url", "maps_dir", "log_level", "log_json", "quiet"}
+    spec = {k: str(Path(v).resolve()) if isinstance(v, Path) else v for k, v in vars(args).items() if k not in local_only}
+    job_id = JobQueue.from_url(require_redis(args, settings)).enqueue(spec)
+    print(f"queued build job {job_id}: follow it with `vloc jobs {job_id}`")
+    return 0
+
+
+def require_redis(args, settings: Settings) -> str:
+    url = getattr(args, "redis_url", None) or settings.redis_url
+    if not url:
+        raise SystemExit("error: no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL")
+    return url
+
+
+def run_build_job(spec: dict, settings: Settings) -> dict:
+    """What a worker does with one job: the queued ``vloc build`` options, built here."""
+    import argparse
+
+    from index_builder.build import build_map
+
+    defaults = build_parser().parse_args(["build", spec["source"], "--name", spec["name"], "--quiet"])
+    args = argparse.Namespace(**{**vars(defaults), **spec})
+    source, image_root = Path(args.source), Path(args.image_root) if args.image_root else None
+    result = build_map(source, settings.maps_dir, args.name, build_options(args), image_root)
+    m = result.manifest
+    return {"map": m.name, "version": m.version, "images": m.counts["images"], "published": not args.no_publish,
+            "skipped": len(result.problems), "seconds": round(result.seconds["total"], 1)}
+
+
+def cmd_worker(args, settings: Settings) -> int:
+    import signal
+    import threading
+
+    from services.common.jobs import JobQueue, publish_map_version, run_worker
+
+    if args.maps_dir:
+        settings = settings.model_copy(update={"maps_dir": args.maps_dir})
+    queue = JobQueue.from_url(require_redis(args, settings))
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):  # finish the build in progress, take no new one
+        signal.signal(sig, lambda *_: stop.set())
+    log.info("worker: building queued maps into %s", settings.maps_dir)
+    run_worker(queue, lambda spec: run_build_job(spec, settings),
+               lambda name, version: publish_map_version(queue.client, name, version), stop)
+    return 0
+
+
+def cmd_jobs(args, settings: Settings) -> int:
+    from services.common.jobs import JobQueue
+
+    queue = JobQueue.from_url(require_redis(args, settings))
+    if args.job_id:
+        print(json.dumps(queue.get(args.job_id), indent=2))
+        return 0
+    for job in queue.recent(args.limit):
+        outcome = job.get("error") or (f"{job['result']['map']}/{job['result']['version']}" if "result" in job else "")
+        print(f"{job['id']}  {job['status']:<8} {job['spec']['name']:<16} {job['spec']['source'][-50:]:<50}  {outcome}")
+    return 0
+
+
+def cmd_probe(args, settings: Settings) -> int:
+    """Exit 0 when the server is ready: a gRPC health check (``HOST:PORT``) or a GET of a URL."""
+    if args.target.startswith(("http://", "https://")):
+        import httpx
+
+        try:
+            ok = httpx.get(args.target, timeout=args.timeout).status_code == 200
+        except httpx.HTTPError:
+            ok = False
+        print("SERVING" if ok else "NOT_SERVING")
+        return 0 if ok else 1
+    from services.common.grpc_service import check_health
+
+    status = check_health(args.target, args.timeout)
+    print(status)
+    return 0 if status == "SERVING" else 1
 
 
 def cmd_eval(args, settings: Settings) -> int:
@@ -83,17 +173,51 @@ def cmd_eval(args, settings: Settings) -> int:
     return 0
 
 
+STAGE_PORTS = {"descriptor": 50061, "index": 50062, "rerank": 50063, "pose": 50064}
+
+
 def cmd_serve(args, settings: Settings) -> int:
     import uvicorn
 
-    from services.gateway.server import build_embedded_app
-
     settings = settings.model_copy(update={k: v for k, v in {
-        "maps_dir": args.maps_dir, "default_map": args.map, "host": args.host, "port": args.port}.items() if v is not None})
-    app = build_embedded_app(settings)
-    log.info("serving maps from %s on http://%s:%d (web page at /, API docs at /docs)",
-             settings.maps_dir, settings.host, settings.port)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning")
+        "maps_dir": args.maps_dir, "default_map": args.map, "host": args.host,
+        "port": args.port if args.role == "gateway" else None, "grpc_port": args.grpc_port,
+        "metrics_port": args.metrics_port, "descriptor_addr": args.descriptor, "index_addr": args.index,
+        "rerank_addr": args.rerank, "pose_addr": args.pose, "redis_url": args.redis_url}.items() if v is not None})
+    if args.role != "gateway":
+        return serve_stage(args.role, settings, args.port or settings.grpc_port or STAGE_PORTS[args.role])
+
+    from services.gateway.server import build_distributed_app, build_embedded_app
+
+    distributed = bool(settings.descriptor_addr or settings.index_addr)
+    app = (build_distributed_app if distributed else build_embedded_app)(settings)
+    public_grpc = None
+    if settings.grpc_port:
+        from services.gateway.grpc_api import public_grpc_server
+
+        public_grpc = public_grpc_server(app.state.cascade, settings, app.state.default_map, settings.grpc_port).start()
+        public_grpc.set_serving()
+        log.info("public gRPC API vloc.v1.Localization on port %d", public_grpc.port)
+    log.info("serving maps from %s on http://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
+             settings.maps_dir, settings.host, settings.port,
+             "stages over gRPC" if distributed else "every stage in this process")
+    # uvicorn stops on SIGTERM after the requests in flight finish (up to grace_s)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning",
+                timeout_graceful_shutdown=int(settings.grace_s))
+    if public_grpc:
+        public_grpc.stop(settings.grace_s)
+    return 0
+
+
+def serve_stage(role: str, settings: Settings, port: int) -> int:
+    """One stage as a gRPC service (distributed deployment), metrics on ``--metrics-port``."""
+    import importlib
+
+    from services.common.metrics import serve_metrics
+
+    if settings.metrics_port:
+        serve_metrics(settings.metrics_port, settings.grpc_host)
+    importlib.import_module(f"services.{role}.grpc_service").serve(settings, port)
     return 0
 
 
@@ -178,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", help="version name (default: a UTC timestamp)")
     p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--enqueue", action="store_true", help="queue the build for a `vloc worker` instead of running it here")
+    p.add_argument("--redis-url", help="Redis holding the job queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("eval", help="recall@N of a map on geotagged queries, with a table, JSON and a PNG")
@@ -190,13 +316,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("serve", help="serve maps over REST (embedded: every stage in this process)")
-    p.add_argument("role", nargs="?", default="gateway", choices=["gateway"], help="what to serve")
+    p = sub.add_parser("serve", help="serve maps: the gateway (REST + gRPC) or one stage service (gRPC)",
+                       description="`vloc serve` runs the gateway with every stage in this process (embedded). "
+                                   "Given stage addresses, the gateway calls the stages over gRPC instead "
+                                   "(distributed, docs/distributed.md); `vloc serve descriptor|index|rerank|pose` "
+                                   "runs one stage service.")
+    p.add_argument("role", nargs="?", default="gateway", choices=["gateway", *STAGE_PORTS], help="what to serve")
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--map", help="default map for requests that name none")
-    p.add_argument("--host")
-    p.add_argument("--port", type=int)
+    p.add_argument("--host", help="gateway: REST interface (stage services listen on $VLOC_GRPC_HOST)")
+    p.add_argument("--port", type=int, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")
+    p.add_argument("--grpc-port", type=int, help="gateway: port of the public gRPC API vloc.v1.Localization")
+    p.add_argument("--metrics-port", type=int, help="stage service: Prometheus metrics port (the gateway serves /metrics)")
+    for stage in STAGE_PORTS:
+        p.add_argument(f"--{stage}", metavar="HOST:PORT", help=f"gateway: address of the {stage} service")
+    p.add_argument("--redis-url", help="Redis for the shared cache, the build queue and map notifications")
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run queued map builds (vloc build --enqueue) and announce published maps")
+    p.add_argument("--maps-dir", type=Path, help="where the maps are written (the servers' shared maps directory)")
+    p.add_argument("--redis-url")
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("jobs", help="list recent build jobs, or show one")
+    p.add_argument("job_id", nargs="?", help="a job id printed by `vloc build --enqueue`")
+    p.add_argument("--limit", type=int, default=20)
+    p.add_argument("--redis-url")
+    p.set_defaults(func=cmd_jobs)
+
+    p = sub.add_parser("probe", help="exit 0 when a server is ready (gRPC health check, or HTTP GET of a URL)")
+    p.add_argument("target", help="HOST:PORT of a gRPC service, or a URL such as http://127.0.0.1:8000/readyz")
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("localize", help="send a photo to a running server and print the answer")
     p.add_argument("image", help="photo to localize")

@@ -25,6 +25,20 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     log_json: bool = Field(False, description="one JSON object per log line (for log shippers)")
 
+    # distributed deployment (docs/distributed.md); none of these is needed embedded
+    grpc_host: str = Field("127.0.0.1", description="interface gRPC servers listen on (0.0.0.0 in containers)")
+    grpc_port: int | None = Field(None, description="gateway: public gRPC API port; stage service: its port")
+    metrics_port: int | None = Field(None, description="stage service: Prometheus metrics port")
+    grpc_workers: int = Field(8, ge=1, description="threads answering gRPC calls per server")
+    grace_s: float = Field(10.0, ge=0, description="on SIGTERM, how long calls in flight may take to finish")
+    descriptor_addr: str | None = Field(None, description="host:port of the descriptor service (distributed gateway)")
+    index_addr: str | None = Field(None, description="host:port of the index service")
+    rerank_addr: str | None = Field(None, description="host:port of the re-rank service (optional)")
+    pose_addr: str | None = Field(None, description="host:port of the pose service (optional)")
+    stage_cooldown_s: float = Field(2.0, gt=0, description="after a stage fails, fail fast this long before probing it")
+    redis_url: str | None = Field(None, description="Redis for the shared cache, build jobs and map notifications")
+    cache_ttl_s: int = Field(300, ge=0, description="lifetime of cached descriptors and answers; 0 disables the cache")
+
 
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:

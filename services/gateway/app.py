@@ -7,6 +7,7 @@ the stage services.
 from __future__ import annotations
 
 import base64
+import json
 import logging
 import time
 import uuid
@@ -16,13 +17,18 @@ from pathlib import Path
 from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
 
+from services.common import metrics
+from services.common.cache import Cache, answer_key, lookup
 from services.common.config import Settings
-from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, VlocError
+from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
+from services.common.grpc_service import request_id_var
 from services.common.images import decode_image
 from services.common.mapstore import read_thumbnail
 from services.gateway.cascade import Cascade, LocalizeOptions, LocalizeResult, Prior
+from services.gateway.stages import MapRef
 from services.gateway.schemas import ErrorOut, LocalizeOut, OptionsIn, describe_validation_error
 
 log = logging.getLogger("vloc.gateway")
@@ -36,7 +42,13 @@ def error_response(exc: VlocError, request_id: str | None = None) -> JSONRespons
     return JSONResponse(body, status_code=exc.http_status)
 
 
-def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
+# answers worth remembering: a degraded or failed one must not outlive the outage that caused it
+CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")
+
+
+def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None, jobs=None) -> FastAPI:
+    """``cache``: answers by (image bytes, map version, options); ``jobs``: the build queue
+    (:class:`services.common.jobs.JobQueue`, distributed deployment) behind ``GET /jobs/{id}``."""
     app = FastAPI(
         title="vloc", version="0.1.0",
         description="Where was this picture taken? POST a photo to /localize; the cascade answers with a "
@@ -111,6 +123,8 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
         names = registry.names()
         return names[0] if len(names) == 1 else None
 
+    app.state.default_map = default_map  # the public gRPC API resolves maps the same way
+
     @app.post("/localize", response_model=LocalizeOut, response_model_exclude_none=True,
               summary="localize a photo", responses={400: {"model": ErrorOut}, 404: {"model": ErrorOut},
                                                      413: {"model": ErrorOut}, 422: {"model": ErrorOut}})
@@ -129,7 +143,12 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
         if not name:
             raise MapNotFound(f"name a map with ?map=...; maps available: {', '.join(registry.names()) or 'none'}")
         data = image.file.read(settings.max_upload_bytes + 1)
-        t = time.perf_counter()
+        start = t = time.perf_counter()
+        cached = lookup(cache, "answer", answer_key(data, cascade.resolve(name)[0], opts.model_dump())) if cache else None
+        if cached is not None:
+            body = {**json.loads(cached), "request_id": request_id,
+                    "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)}}
+            return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
         cascade_options = LocalizeOptions(
@@ -139,11 +158,29 @@ def create_app(settings: Settings, cascade: Cascade) -> FastAPI:
             want_matches_png=opts.matches_png,
         )
         t = time.perf_counter()
-        result = cascade.localize(rgb, cascade_options, request_id, decode_ms=round(decode_ms, 2))
+        token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
+        try:
+            result = cascade.localize(rgb, cascade_options, request_id, decode_ms=round(decode_ms, 2))
+        finally:
+            request_id_var.reset(token)
         result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         body = to_response(result)
+        metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
+        if cache and result.status in CACHEABLE_STATUSES:
+            cache.set(answer_key(data, MapRef(result.map.name, result.map.version), opts.model_dump()), json.dumps(body).encode())
         status = 503 if result.status == "failed" else 200
         return JSONResponse(body, status_code=status)
+
+    @app.get("/metrics", include_in_schema=False)
+    def prometheus_metrics():
+        return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/jobs/{job_id}", summary="status of a map-build job (vloc build --enqueue)",
+             responses={404: {"model": ErrorOut}})
+    def job_status(job_id: str):
+        if jobs is None:
+            raise NotFound("this gateway has no build queue (it runs without Redis: set VLOC_REDIS_URL)")
+        return jobs.get(job_id)
 
     return app
 

@@ -1,0 +1,86 @@
+# vloc, distributed: a gateway (REST :8000, public gRPC :50051), one service per stage (gRPC),
+# Redis (shared cache, build jobs, map notifications) and a build worker, over one shared maps
+# volume. docs/distributed.md explains it; tests/test_distributed_compose.py checks it.
+#   docker compose up -d
+#   docker compose run --rm worker vloc build /data/mydataset --name mymap --enqueue   (dataset under ./data)
+x-vloc: &vloc
+  image: vloc:latest
+  build: {context: ., dockerfile: docker/Dockerfile}
+  restart: unless-stopped
+  volumes: [maps:/maps, ./data:/data:ro]
+  environment: &vloc-env
+    VLOC_MAPS_DIR: /maps
+    VLOC_REDIS_URL: redis://redis:6379/0
+    VLOC_GRPC_HOST: 0.0.0.0
+    VLOC_LOG_JSON: "true"
+    VLOC_TORCH_THREADS: "2"
+    OMP_NUM_THREADS: "2"
+  stop_grace_period: 15s  # SIGTERM, then calls in flight finish (VLOC_GRACE_S, 10 s)
+  depends_on:
+    redis: {condition: service_healthy}
+
+services:
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "--save", "", "--appendonly", "yes", "--maxmemory", "512mb", "--maxmemory-policy", "volatile-lru"]
+    volumes: [redis:/data]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 2s
+      retries: 10
+    deploy: {resources: {limits: {cpus: "0.5", memory: 640M}}}
+
+  descriptor:
+    <<: *vloc
+    command: ["vloc", "serve", "descriptor", "--port", "50061", "--metrics-port", "9101"]
+    healthcheck: &grpc-health
+      test: ["CMD", "vloc", "probe", "127.0.0.1:50061"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s  # loading the model and the maps
+    deploy: {resources: {limits: {cpus: "2", memory: 3G}}}
+
+  index:
+    <<: *vloc
+    command: ["vloc", "serve", "index", "--port", "50062", "--metrics-port", "9102"]
+    healthcheck: {<<: *grpc-health, test: ["CMD", "vloc", "probe", "127.0.0.1:50062"]}
+    deploy: {resources: {limits: {cpus: "1", memory: 4G}}}  # FAISS indexes live in memory
+
+  rerank:
+    <<: *vloc
+    command: ["vloc", "serve", "rerank", "--port", "50063", "--metrics-port", "9103"]
+    healthcheck: {<<: *grpc-health, test: ["CMD", "vloc", "probe", "127.0.0.1:50063"]}
+    deploy: {resources: {limits: {cpus: "2", memory: 3G}}}
+
+  pose:
+    <<: *vloc
+    command: ["vloc", "serve", "pose", "--port", "50064", "--metrics-port", "9104"]
+    healthcheck: {<<: *grpc-health, test: ["CMD", "vloc", "probe", "127.0.0.1:50064"]}
+    deploy: {resources: {limits: {cpus: "2", memory: 3G}}}
+
+  gateway:
+    <<: *vloc
+    command: ["vloc", "serve", "gateway", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051",
+              "--descriptor", "descriptor:50061", "--index", "index:50062",
+              "--rerank", "rerank:50063", "--pose", "pose:50064"]
+    ports: ["8000:8000", "50051:50051"]
+    healthcheck: {<<: *grpc-health, test: ["CMD", "vloc", "probe", "http://127.0.0.1:8000/readyz"], start_period: 20s}
+    depends_on:
+      redis: {condition: service_healthy}
+      descriptor: {condition: service_healthy}
+      index: {condition: service_healthy}
+      # re-rank and pose are not waited for: while they start, answers degrade to retrieval
+      rerank: {condition: service_started}
+      pose: {condition: service_started}
+    deploy: {resources: {limits: {cpus: "1", memory: 1G}}}
+
+  worker:
+    <<: *vloc
+    command: ["vloc", "worker"]
+    deploy: {resources: {limits: {cpus: "2", memory: 4G}}}
+
+volumes:
+  maps: {}
+  redis: {}

@@ -1,0 +1,81 @@
+"""docker-compose.yml can be checked without a Docker engine: it parses, every vloc service runs
+a command the CLI accepts, addresses, ports, health checks and volumes agree with each other."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from index_builder.cli import STAGE_PORTS, build_parser
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load((REPO / "docker-compose.yml").read_text())
+
+
+def vloc_services(compose) -> dict:
+    return {name: s for name, s in compose["services"].items() if s["command"][0] == "vloc"}
+
+
+def option(command: list[str], flag: str) -> str:
+    return command[command.index(flag) + 1]
+
+
+def test_every_role_runs_and_every_command_parses(compose):
+    services = vloc_services(compose)
+    assert set(services) == {"gateway", *STAGE_PORTS, "worker"}
+    parser = build_parser()
+    for name, service in services.items():
+        parser.parse_args(service["command"][1:])  # exits (fails the test) on an unknown option
+        healthcheck = service.get("healthcheck", {}).get("test", [])
+        if healthcheck:
+            assert healthcheck[:3] == ["CMD", "vloc", "probe"], name
+    for subcommand in sorted({s["command"][1] for s in services.values()} | {"probe"}):
+        out = subprocess.run([sys.executable, "-m", "index_builder.cli", subcommand, "--help"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+
+
+def test_addresses_ports_and_health_checks_agree(compose):
+    services = vloc_services(compose)
+    gateway = services["gateway"]["command"]
+    for stage in STAGE_PORTS:
+        command = services[stage]["command"]
+        assert command[:3] == ["vloc", "serve", stage]
+        port = option(command, "--port")
+        assert option(gateway, f"--{stage}") == f"{stage}:{port}", "the gateway calls the stage where it listens"
+        assert services[stage]["healthcheck"]["test"][-1] == f"127.0.0.1:{port}"
+    assert services["gateway"]["healthcheck"]["test"][-1] == f"http://127.0.0.1:{option(gateway, '--port')}/readyz"
+    published = {p.split(":")[1] for p in services["gateway"]["ports"]}
+    assert published == {option(gateway, "--port"), option(gateway, "--grpc-port")}
+    metrics_ports = [option(services[s]["command"], "--metrics-port") for s in STAGE_PORTS]
+    assert len(set(metrics_ports)) == len(metrics_ports)
+    waited_for = services["gateway"]["depends_on"]
+    assert waited_for["descriptor"]["condition"] == waited_for["index"]["condition"] == "service_healthy"
+
+
+def test_shared_maps_volume_and_redis(compose):
+    services = vloc_services(compose)
+    assert "maps" in compose["volumes"]
+    for name, service in services.items():
+        env = service["environment"]
+        mounts = {v.split(":")[1]: v.split(":")[0] for v in service["volumes"]}
+        assert mounts.get(env["VLOC_MAPS_DIR"]) == "maps", f"{name} must see the shared maps volume at VLOC_MAPS_DIR"
+        assert env["VLOC_REDIS_URL"].startswith("redis://redis:"), name
+        assert service["depends_on"]["redis"]["condition"] == "service_healthy", name
+        assert service["deploy"]["resources"]["limits"]["memory"], name
+        assert (REPO / service["build"]["context"] / service["build"]["dockerfile"]).is_file()
+    assert compose["services"]["redis"]["healthcheck"]["test"] == ["CMD", "redis-cli", "ping"]
+
+
+def test_dockerfile_installs_cpu_torch_and_mesa():
+    text = (REPO / "docker" / "Dockerfile").read_text()
+    assert "download.pytorch.org/whl/cpu" in text and "torch==2.13.0" in text
+    assert all(pkg in text for pkg in ("libegl1", "libgl1-mesa-dri", "libegl-mesa0"))

@@ -1,0 +1,119 @@
+"""Remote stage clients against real gRPC servers in this process: same answers as the
+in-process stage, typed errors, deadlines, retries and the circuit breaker."""
+
+from __future__ import annotations
+
+import time
+
+import grpc
+import numpy as np
+import pytest
+
+from services.common.cache import MemoryCache
+from services.common.errors import InvalidOption, StageUnavailable
+from services.common.grpc_service import GrpcServer, check_health
+from services.common.registry import MapRegistry
+from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, StageClient
+from services.gateway.stages import MapRef
+from services.index.grpc_service import IndexServicer
+from services.index.service import IndexService
+from services.proto_gen.vloc.v1 import stages_pb2_grpc
+from tests.servers import free_port
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_breaker_fails_fast_then_lets_one_probe_through():
+    clock = FakeClock()
+    breaker = CircuitBreaker(cooldown_s=2.0, clock=clock)
+    assert breaker.admit() is None
+    breaker.failed("UNAVAILABLE: connection refused")
+    assert "failing fast for 2.0 s more after: UNAVAILABLE" in breaker.admit()
+    clock.now += 2.5
+    assert breaker.admit() is None  # the probe
+    assert "probe call" in breaker.admit()  # everyone else waits for its verdict
+    breaker.succeeded()
+    assert breaker.admit() is None and not breaker.is_open
+
+
+def test_memory_cache_expires_and_evicts():
+    clock = FakeClock()
+    cache = MemoryCache(ttl_s=10, max_entries=2, clock=clock)
+    cache.set("a", b"1")
+    cache.set("b", b"2")
+    assert cache.get("a") == b"1"
+    cache.set("c", b"3")  # evicts the least recently used: b
+    assert cache.get("b") is None and cache.get("c") == b"3"
+    clock.now += 11
+    assert cache.get("a") is None
+
+
+@pytest.fixture(scope="module")
+def index_server(corridor_map, maps_dir):
+    registry = MapRegistry(maps_dir)
+    server = GrpcServer(free_port(), ["vloc.v1.Index"], host="127.0.0.1")
+    stages_pb2_grpc.add_IndexServicer_to_server(IndexServicer(IndexService(registry)), server.server)
+    server.start()
+    server.set_serving()
+    yield f"127.0.0.1:{server.port}", IndexService(registry), MapRef("corridor", corridor_map.manifest.version)
+    server.stop(1)
+
+
+def test_remote_index_answers_like_the_in_process_one(index_server, corridor_map):
+    address, local, ref = index_server
+    assert check_health(address) == "SERVING"
+    remote = RemoteIndex(StageClient("index", address))
+    query = np.load(corridor_map.path / "descriptors.npy")[7]  # database image 7 as the query
+    hits, expected = remote.search(ref, query, 5, timeout_s=5), local.search(ref.name, ref.version, query, 5)
+    np.testing.assert_array_equal(hits.ids, expected.ids)
+    np.testing.assert_allclose(hits.similarities, expected.similarities, rtol=1e-6)
+    assert hits.ids[0] == 7 and hits.detail == expected.detail == {"scope": "exhaustive", "searched": 111}
+
+
+def test_stage_verdicts_come_back_as_the_same_typed_error(index_server, corridor_map):
+    address, _, ref = index_server
+    client = StageClient("index", address)
+    with pytest.raises(InvalidOption, match="no Divide&Classify heads"):
+        RemoteIndex(client).classify(ref, np.ones(1280, np.float32) / 36, 3, timeout_s=5)
+    assert not client.breaker.is_open  # a verdict on the request says nothing about the stage's health
+
+
+def test_a_down_stage_fails_fast_as_stage_unavailable():
+    client = StageClient("descriptor", f"127.0.0.1:{free_port()}", cooldown_s=30)
+    stage = RemoteDescriptor(client)
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    start = time.perf_counter()
+    with pytest.raises(StageUnavailable, match="UNAVAILABLE"):
+        stage.extract(MapRef("m", "v"), rgb, timeout_s=5)
+    assert time.perf_counter() - start < 2, "a few short retries, not the whole budget"
+    start = time.perf_counter()
+    with pytest.raises(StageUnavailable, match="failing fast"):
+        stage.extract(MapRef("m", "v"), rgb, timeout_s=5)
+    assert time.perf_counter() - start < 0.05
+
+
+class SlowDescriptor(stages_pb2_grpc.DescriptorServicer):
+    def Extract(self, request, context):
+        time.sleep(1.0)
+        context.abort(grpc.StatusCode.INTERNAL, "never reached in time")
+
+
+def test_a_slow_stage_times_out_within_the_budget_without_opening_the_breaker():
+    server = GrpcServer(free_port(), ["vloc.v1.Descriptor"], host="127.0.0.1")
+    stages_pb2_grpc.add_DescriptorServicer_to_server(SlowDescriptor(), server.server)
+    server.start()
+    try:
+        client = StageClient("descriptor", f"127.0.0.1:{server.port}")
+        start = time.perf_counter()
+        with pytest.raises(StageUnavailable, match="did not answer within 200 ms"):
+            RemoteDescriptor(client).extract(MapRef("m", "v"), np.zeros((8, 8, 3), np.uint8), timeout_s=0.2)
+        assert time.perf_counter() - start < 0.6
+        assert not client.breaker.is_open
+    finally:
+        server.stop(0)

@@ -21,6 +21,7 @@ lose centimetres at UTM-sized coordinates); poses are re-expressed in that frame
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +57,11 @@ class RenderBatch:
 
 _context_lock = threading.Lock()
 _context = None
+# An EGL context can be current in one thread at a time, and requests arrive on varying
+# threads: every GL call runs inside gl_current(), which makes the context current for the
+# calling thread (one thread at a time) and releases it afterwards.
+_gl_lock = threading.RLock()
+_gl_depth = threading.local()
 
 
 def gl_context():
@@ -76,7 +82,25 @@ def gl_context():
                     f"cannot create a headless OpenGL context through EGL ({exc}). Install the Mesa "
                     f"EGL libraries: apt-get install -y {DEBIAN_PACKAGES}"
                 ) from exc
+            _context.__exit__(None, None, None)  # not current anywhere until gl_current()
         return _context
+
+
+@contextlib.contextmanager
+def gl_current():
+    """The GL context, current on this thread for the duration of the block (re-entrant)."""
+    ctx = gl_context()
+    with _gl_lock:
+        depth = getattr(_gl_depth, "value", 0)
+        _gl_depth.value = depth + 1
+        try:
+            if depth == 0:
+                with ctx:
+                    yield ctx
+            else:
+                yield ctx
+        finally:
+            _gl_depth.value = depth
 
 
 def _projection(camera: Camera, near: float, far: float) -> np.ndarray:
@@ -126,7 +150,6 @@ class Scene:
         self.extent = float(np.linalg.norm(self.bounds[1] - self.bounds[0]))
         self.up = tuple(float(v) for v in up)
         self._ctx = gl_context()
-        self._lock = threading.Lock()  # one GL context: renders from several threads take turns
         self._framebuffers: dict[tuple[int, int], object] = {}
 
     # subclasses draw the geometry for one view with the uniforms already set
@@ -175,7 +198,7 @@ class Scene:
         colors = np.empty((count, height, width, 3), dtype=np.uint8)
         depths = np.empty((count, height, width), dtype=np.float32) if depth else None
         ctx = self._ctx
-        with self._lock:
+        with gl_current():
             for start in range(0, count, columns * rows_per_sheet):
                 sheet = range(start, min(count, start + columns * rows_per_sheet))
                 rows = -(-len(sheet) // columns)
@@ -277,28 +300,28 @@ class MeshScene(Scene):
         super().__init__(np.concatenate([p.vertices for p in parts]), up)
         self.parts = parts
         self.triangle_count = int(sum(len(p.faces) for p in parts))
-        ctx = self._ctx
-        self._program = ctx.program(vertex_shader=_MESH_VERTEX_SHADER, fragment_shader=_MESH_FRAGMENT_SHADER)
-        self._vaos = []
-        for part in parts:
-            # de-index: per-corner attributes keep the upload and the shader trivial
-            corners = np.asarray(part.faces, dtype=np.int64).reshape(-1)
-            position = (np.asarray(part.vertices, dtype=np.float64)[corners] - self.origin).astype("f4")
-            uv = np.zeros((len(corners), 2), "f4") if part.uv is None else np.asarray(part.uv, "f4")[corners]
-            color = (np.ones((len(corners), 3), "f4") if part.vertex_colors is None
-                     else np.asarray(part.vertex_colors, "f4")[corners, :3])
-            data = np.concatenate([position, uv, color], axis=1).astype("f4")
-            vbo = ctx.buffer(data.tobytes())
-            vao = ctx.vertex_array(self._program, [(vbo, "3f 2f 3f", "in_position", "in_uv", "in_color")])
-            texture = None
-            if part.texture is not None and part.uv is not None:
-                image = np.ascontiguousarray(np.asarray(part.texture, dtype=np.uint8)[::-1])  # v=0 is the bottom row
-                channels = image.shape[2] if image.ndim == 3 else 1
-                texture = ctx.texture((image.shape[1], image.shape[0]), channels, image.tobytes(), alignment=1)
-                texture.build_mipmaps()  # far views minify a lot; mipmaps avoid texture aliasing
-                texture.filter = (ctx.LINEAR_MIPMAP_LINEAR, ctx.LINEAR)
-                texture.repeat_x = texture.repeat_y = True
-            self._vaos.append((vao, texture, tuple(part.base_color)))
+        with gl_current() as ctx:
+            self._program = ctx.program(vertex_shader=_MESH_VERTEX_SHADER, fragment_shader=_MESH_FRAGMENT_SHADER)
+            self._vaos = []
+            for part in parts:
+                # de-index: per-corner attributes keep the upload and the shader trivial
+                corners = np.asarray(part.faces, dtype=np.int64).reshape(-1)
+                position = (np.asarray(part.vertices, dtype=np.float64)[corners] - self.origin).astype("f4")
+                uv = np.zeros((len(corners), 2), "f4") if part.uv is None else np.asarray(part.uv, "f4")[corners]
+                color = (np.ones((len(corners), 3), "f4") if part.vertex_colors is None
+                         else np.asarray(part.vertex_colors, "f4")[corners, :3])
+                data = np.concatenate([position, uv, color], axis=1).astype("f4")
+                vbo = ctx.buffer(data.tobytes())
+                vao = ctx.vertex_array(self._program, [(vbo, "3f 2f 3f", "in_position", "in_uv", "in_color")])
+                texture = None
+                if part.texture is not None and part.uv is not None:
+                    image = np.ascontiguousarray(np.asarray(part.texture, dtype=np.uint8)[::-1])  # v=0 is the bottom row
+                    channels = image.shape[2] if image.ndim == 3 else 1
+                    texture = ctx.texture((image.shape[1], image.shape[0]), channels, image.tobytes(), alignment=1)
+                    texture.build_mipmaps()  # far views minify a lot; mipmaps avoid texture aliasing
+                    texture.filter = (ctx.LINEAR_MIPMAP_LINEAR, ctx.LINEAR)
+                    texture.repeat_x = texture.repeat_y = True
+                self._vaos.append((vao, texture, tuple(part.base_color)))
 
     def _draw(self, world_to_camera: np.ndarray, camera: Camera) -> None:
         for vao, texture, base_color in self._vaos:
@@ -391,10 +414,10 @@ class PointCloudScene(Scene):
         self.points = points
         self.colors = colors
         colors01 = colors.astype("f4") / 255.0 if colors.dtype == np.uint8 else colors.astype("f4")
-        ctx = self._ctx
-        self._program = ctx.program(vertex_shader=_POINT_VERTEX_SHADER, fragment_shader=_POINT_FRAGMENT_SHADER)
-        data = np.concatenate([(points - self.origin).astype("f4"), colors01], axis=1).astype("f4")
-        self._vao = ctx.vertex_array(self._program, [(ctx.buffer(data.tobytes()), "3f 3f", "in_position", "in_color")])
+        with gl_current() as ctx:
+            self._program = ctx.program(vertex_shader=_POINT_VERTEX_SHADER, fragment_shader=_POINT_FRAGMENT_SHADER)
+            data = np.concatenate([(points - self.origin).astype("f4"), colors01], axis=1).astype("f4")
+            self._vao = ctx.vertex_array(self._program, [(ctx.buffer(data.tobytes()), "3f 3f", "in_position", "in_color")])
 
     def _draw(self, world_to_camera: np.ndarray, camera: Camera) -> None:
         self._ctx.enable(self._ctx.PROGRAM_POINT_SIZE)

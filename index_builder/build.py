@@ -24,6 +24,8 @@ from services.common.mapstore import ImageTable, Manifest, MapWriter, ThumbnailW
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, build_model
 from services.descriptor.preprocessing import Preprocess
+from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
+from index_builder.scene import write_scene
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig, DnCModel, train_dnc
 from services.index.restricted import CellRestrictedIndex
@@ -49,6 +51,11 @@ class BuildOptions:
     calibration_queries: int = 500
     dnc: "DnCConfig | None" = None  # train Divide&Classify heads (vloc build --dnc)
     dnc_top_n: int = DEFAULT_TOP_CELLS
+    rerank: "FeatureConfig | None" = None  # cache local features for the re-rank stage
+    rerank_k: int = DEFAULT_RERANK_K
+    rerank_calibration_queries: int = 60
+    scene: Path | None = None  # mesh or point cloud for the refine stage (needs database poses)
+    scene_geo: tuple[float, float, float] | None = None  # lat, lon, height of the scene frame's origin
     version: str | None = None
     make_current: bool = True
     progress: bool = True
@@ -146,9 +153,17 @@ def build_map(source: Path, maps_dir: Path, name: str, options: BuildOptions = B
 def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, model_config, options,
                 seconds, start) -> BuildResult:
     thumbnails = ThumbnailWriter(writer.dir, len(table))
+    local = LocalFeatureStep(writer.dir, options.rerank) if options.rerank else None
+
+    def on_image(i: int, rgb: np.ndarray) -> None:
+        thumbnails.add(i, rgb)
+        if local:
+            local.add(i, rgb)
+
     t = time.perf_counter()
-    raw = extract_dataset(dataset, extractor, options.progress, on_image=thumbnails.add)
+    raw = extract_dataset(dataset, extractor, options.progress, on_image=on_image)
     thumbnails.close()
+    local_header = local.close() if local else None
     seconds["extract"] = time.perf_counter() - t
     seconds["extract_model"] = extractor.model_seconds
 
@@ -181,6 +196,19 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
         stages["classify"] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
 
+    calibrations = {"retrieve": calibration}
+    if local:
+        t = time.perf_counter()
+        calibrations["rerank"] = calibrate_rerank(writer.dir, options.rerank, table, descriptors, store,
+                                                  options.rerank_calibration_queries, options.rerank_k)
+        sections["rerank"] = {"preset": options.rerank.name, "config": options.rerank.to_dict(),
+                              "default_k": options.rerank_k, "store": local_header}
+        stages["rerank"] = {"available": True}
+        seconds["rerank_calibrate"] = time.perf_counter() - t
+    if options.scene:
+        sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
+        stages["refine"] = {"available": True}
+
     weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
     writer.save_images(table)
     np.save(writer.dir / "descriptors.npy", descriptors.astype(np.float32))
@@ -199,7 +227,7 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
         "counts": {"images": len(table), "skipped": len(problems), "zones": zones},
         "frame": {"type": "wgs84", "utm_zones": zones},
         "stages": stages,
-        "calibration": {"retrieve": calibration},
+        "calibration": calibrations,
         "source": {"path": str(source), "reader": dataset.source, "options": _jsonable(asdict(options))},
         **sections,
     }, make_current=options.make_current)

@@ -42,6 +42,16 @@ def parse_kv(items: list[str] | None) -> dict:
     return out
 
 
+def parse_floats(text: str, count: int, flag: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
+        raise SystemExit(f"{flag} takes {count} comma-separated numbers, got '{text}'")
+    return values
+
+
 def parse_resize(text: str):
     from services.descriptor.preprocessing import Preprocess
 
@@ -55,12 +65,15 @@ def parse_resize(text: str):
 def build_options(args):
     from index_builder.build import BuildOptions
     from services.index.dnc import DnCConfig
+    from services.rerank.config import get_preset
 
     return BuildOptions(
         model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
         preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
         factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
         dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
+        rerank=get_preset(args.rerank, **parse_kv(args.rerank_config)) if args.rerank else None, rerank_k=args.rerank_k,
+        scene=args.scene, scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
         make_current=not args.no_publish, progress=not args.quiet,
     )
 
@@ -227,7 +240,7 @@ def cmd_localize(args, settings: Settings) -> int:
     params = {k: v for k, v in {"map": args.map, "until": args.until, "top_k": args.top_k,
                                 "budget_ms": args.budget_ms}.items() if v is not None}
     if args.prior:
-        lat, lon, radius = (float(v) for v in args.prior.split(","))
+        lat, lon, radius = parse_floats(args.prior, 3, "--prior")
         params.update(prior_lat=lat, prior_lon=lon, prior_radius_m=radius)
     try:
         with open(args.image, "rb") as handle:
@@ -298,6 +311,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
                         "epochs=4 heldout_fraction=0.1 ...")
     p.add_argument("--top-cells", type=int, default=10, help="cells searched after classification (default 10)")
+    p.add_argument("--rerank", metavar="PRESET", help="cache local features for the rerank stage: sift, rootsift, orb, "
+                                                   "xfeat-mnn, xfeat-lighterglue")
+    p.add_argument("--rerank-config", nargs="*", metavar="KEY=VALUE", help="override preset fields, e.g. max_keypoints=1024 min_inliers=30")
+    p.add_argument("--rerank-k", type=int, default=10, help="candidates verified per query by default (default 10)")
+    p.add_argument("--scene", type=Path, help="mesh (.obj/.glb/.ply) or points3D.txt for the refine stage; needs database poses")
+    p.add_argument("--scene-geo", metavar="LAT,LON,HEIGHT", help="WGS84 origin of the scene frame (x east, y north, z up)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--version", help="version name (default: a UTC timestamp)")
     p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")

@@ -19,10 +19,12 @@ import numpy as np
 
 from services.common.geo import haversine_m
 from services.common.images import encode_jpeg
+from services.pose.town import GeoRegistration
 
 log = logging.getLogger("vloc.demo")
 MAP_NAME = "demo-town"
 SEED = 7
+SCENE_GEO = GeoRegistration(45.0628, 7.6624, 240.0)  # the town stands in Turin
 
 
 def vpr_name(lat: float, lon: float, heading: float, note: str) -> str:
@@ -37,7 +39,7 @@ def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
     (csv path, scene OBJ path, queries folder)."""
     from services.pose.town import generate_town, render_street_database, street_pose, write_town
 
-    town = generate_town(seed=SEED)
+    town = generate_town(seed=SEED, geo=SCENE_GEO)
     scene_path = write_town(town, workdir / "town")
     scene = town.scene()
     database = render_street_database(town, scene)
@@ -87,7 +89,11 @@ def build_demo_map(workdir: Path, maps_dir: Path):
     csv_path, scene_path, queries = generate_dataset(workdir)
     # the renders are 320x240: describe them at their own size (upscaling synthetic views
     # adds cost, not detail)
-    options = BuildOptions(preprocess=Preprocess("shorter_side", 240), dnc=DnCConfig())
+    from services.rerank.config import get_preset
+
+    geo = (SCENE_GEO.lat, SCENE_GEO.lon, SCENE_GEO.height)
+    options = BuildOptions(preprocess=Preprocess("shorter_side", 240), dnc=DnCConfig(),
+                           rerank=get_preset("xfeat-mnn"), scene=scene_path, scene_geo=geo)
     build_map(csv_path, maps_dir, MAP_NAME, options)
     return MapArtifact.open(maps_dir, MAP_NAME), queries
 
@@ -104,7 +110,7 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
     cascade = Cascade(registry, local_stages(registry))
     good = None
     for record in read_vpr_folder(queries).records:
-        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, until="retrieve"))
+        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME))
         loc = result.location
         error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
         log.info("demo query %s: %s, %.1f m from where it was taken (stage %s)", record.note, result.status, error,

@@ -133,11 +133,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
         options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
         map: str | None = Query(None), until: str = Query("refine"), budget_ms: int = Query(None),
-        top_k: int = Query(10), top_cells: int | None = Query(None), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
+        top_k: int = Query(10), top_cells: int | None = Query(None), rerank_k: int | None = Query(None), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
         prior_radius_m: float | None = Query(None), matches_png: bool = Query(False),
     ):
         request_id = request.state.request_id
-        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k, top_cells,
+        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k, top_cells, rerank_k,
                              prior_lat, prior_lon, prior_radius_m, matches_png)
         name = opts.map or default_map()
         if not name:
@@ -152,7 +152,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
         cascade_options = LocalizeOptions(
-            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k, top_cells=opts.top_cells,
+            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k, top_cells=opts.top_cells, rerank_k=opts.rerank_k,
+            init_pose=tuple(opts.init_pose) if opts.init_pose else None,
             prior=Prior(**opts.prior.model_dump()) if opts.prior else None,
             intrinsics=opts.intrinsics.model_dump() if opts.intrinsics else None,
             want_matches_png=opts.matches_png,
@@ -185,14 +186,14 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     return app
 
 
-def parse_options(options_json, map, until, budget_ms, top_k, top_cells, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
+def parse_options(options_json, map, until, budget_ms, top_k, top_cells, rerank_k, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
     if options_json:
         return OptionsIn.parse_json(options_json)
     prior_fields = (prior_lat, prior_lon, prior_radius_m)
     if any(v is not None for v in prior_fields) and not all(v is not None for v in prior_fields):
         raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
     try:
-        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, top_cells=top_cells, matches_png=matches_png,
+        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, top_cells=top_cells, rerank_k=rerank_k, matches_png=matches_png,
                          prior={"lat": prior_lat, "lon": prior_lon, "radius_m": prior_radius_m} if prior_lat is not None else None)
     except ValidationError as exc:
         raise InvalidOption(describe_validation_error(exc)) from None
@@ -218,10 +219,10 @@ def to_response(result: LocalizeResult) -> dict:
 
 def geopose(result: LocalizeResult) -> dict:
     pose, loc = result.pose, result.location
-    w, x, y, z = pose["geo_quaternion_wxyz"]
+    w, x, y, z = pose["quaternion_wxyz"]
     return {
         "id": result.request_id, "timestamp": int(time.time() * 1000), "type": "geopose",
-        "accuracy": {"position": loc.accuracy_m, "orientation": pose.get("orientation_accuracy_deg")},
+        "accuracy": {"position": loc.accuracy_m, "orientation": pose["orientation_accuracy_deg"]},
         "geopose": {"position": {"lat": pose["lat"], "lon": pose["lon"], "h": pose["height"]},
                     "quaternion": {"x": x, "y": y, "z": z, "w": w}},
     }

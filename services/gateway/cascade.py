@@ -23,6 +23,7 @@ from services.common.geo import distances_m, haversine_m, latlon_to_utm
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.gateway.stages import MapRef, Stages
+from services.pose.service import geo_pose
 
 log = logging.getLogger("vloc.cascade")
 
@@ -31,6 +32,11 @@ STATUSES = ("ok", "low_confidence", "no_match", "skipped", "failed", "timeout") 
 # overall: a stage status, or "degraded" when a wanted stage failed or ran out of budget
 RETRIEVAL_RADIUS_M = 25.0
 LOW_CONFIDENCE = 0.5
+REFINE_RESPONSE_MARGIN_S = 0.05  # keep this much of the budget for the response
+# a converged refinement's accuracy, unless the map states its own: the town benchmark's
+# worst median error from 1-5 m inits is well below these (docs/pose.md)
+DEFAULT_REFINE_ACCURACY_M = 1.0
+DEFAULT_REFINE_ORIENTATION_DEG = 2.0
 
 
 @dataclass
@@ -48,6 +54,8 @@ class LocalizeOptions:
     top_k: int = 10
     top_cells: int | None = None  # cells searched after classification; None: the map's default
     prior: Prior | None = None
+    rerank_k: int | None = None  # candidates verified; None: the map's default
+    init_pose: tuple | None = None  # (qw, qx, qy, qz, tx, ty, tz) world-to-camera, to refine from
     intrinsics: dict | None = None
     want_matches_png: bool = False
 
@@ -56,6 +64,8 @@ class LocalizeOptions:
             raise InvalidOption(f"until must be one of {', '.join(STAGE_ORDER)}; got '{self.until}'")
         if not 1 <= self.top_k <= 100:
             raise InvalidOption(f"top_k must be between 1 and 100; got {self.top_k}")
+        if self.rerank_k is not None and not 1 <= self.rerank_k <= 100:
+            raise InvalidOption(f"rerank_k must be between 1 and 100; got {self.rerank_k}")
         if self.top_cells is not None and not 1 <= self.top_cells <= 10_000:
             raise InvalidOption(f"top_cells must be between 1 and 10000; got {self.top_cells}")
         if not 1 <= self.budget_ms <= 600_000:
@@ -181,9 +191,29 @@ class Cascade:
                 timings["search"] = report.ms
             reports.append(report)
 
-        for stage in ("rerank", "refine"):
-            reports.append(not_run(stage) or StageReport(stage, "skipped", reason=f"no {stage} stage is deployed"))
+        # ---- rerank
+        rerank_report = not_run("rerank")
+        if rerank_report is None:
+            if self.stages.rerank is None:
+                rerank_report = StageReport("rerank", "skipped", reason="no rerank stage is deployed")
+            elif not result.candidates:
+                rerank_report = StageReport("rerank", "skipped", reason="retrieval gave no candidates to verify")
+            else:
+                rerank_report = self._rerank(map_ref, artifact, rgb, options, budget, result)
+                timings["rerank"] = rerank_report.ms
+        reports.append(rerank_report)
 
+        # ---- refine
+        report = not_run("refine")
+        if report is None:
+            if self.stages.pose is None:
+                report = StageReport("refine", "skipped", reason="no pose stage is deployed")
+            else:
+                report = self._refine(map_ref, artifact, rgb, options, budget, result, rerank_report)
+                timings["refine"] = report.ms
+        reports.append(report)
+
+        result.candidates = result.candidates[: options.top_k]
         result.status = self._overall_status(result)
         return result
 
@@ -212,7 +242,8 @@ class Cascade:
         t = time.perf_counter()
         table = artifact.images
         # a prior keeps only candidates inside its radius: fetch more so enough survive
-        k = min(len(table), options.top_k * (10 if options.prior else 1))
+        wanted = max(options.top_k, self._rerank_k(artifact, options))
+        k = min(len(table), wanted * (10 if options.prior else 1))
         try:
             hits = self.stages.index.search(map_ref, descriptor, k, cells, timeout_s=budget.left_s())
         except StageUnavailable as exc:
@@ -227,7 +258,7 @@ class Cascade:
             ids, sims, prior_dist = ids[keep], sims[keep], dist[keep]
         else:
             prior_dist = [None] * len(ids)
-        ids, sims = ids[: options.top_k], sims[: options.top_k]
+        ids, sims = ids[:wanted], sims[:wanted]
         result.candidates = [
             Candidate(int(i), table.path[i], float(table.lat[i]), float(table.lon[i]), float(s),
                       distance_to_prior_m=None if d is None else float(d))
@@ -247,6 +278,87 @@ class Cascade:
         )
         status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
         return StageReport("retrieve", status, confidence, _ms(t), detail=detail)
+
+    @staticmethod
+    def _rerank_k(artifact: MapArtifact, options: LocalizeOptions) -> int:
+        if not artifact.manifest.stages["rerank"].available or STAGE_ORDER.index(options.until) < 2:
+            return 0
+        return options.rerank_k or artifact.manifest.rerank["default_k"]
+
+    def _rerank(self, map_ref, artifact, rgb, options, budget, result) -> StageReport:
+        t = time.perf_counter()
+        k = self._rerank_k(artifact, options)
+        by_id = {c.image_id: c for c in result.candidates}
+        try:
+            out = self.stages.rerank.verify(map_ref, rgb, [c.image_id for c in result.candidates[:k]],
+                                            want_png=options.want_matches_png, timeout_s=budget.left_s())
+        except StageUnavailable as exc:
+            return StageReport("rerank", "failed", ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}")
+        for v in out.candidates:
+            by_id[v.image_id].inliers = v.inliers
+        reranked = [by_id[v.image_id] for v in out.candidates]
+        result.candidates = reranked + result.candidates[len(reranked):]
+        detail = {**out.detail, "k": k, "verified": sum(v.verified for v in out.candidates)}
+        if out.matches_png:
+            result.images["matches"] = out.matches_png
+        best = out.candidates[0] if out.candidates else None
+        if best is None or not best.verified:
+            reason = (f"no candidate reached {out.detail.get('min_inliers')} verified inliers "
+                      f"(best {best.inliers if best else 0}); the retrieval answer stands")
+            return StageReport("rerank", "no_match", ms=_ms(t), reason=reason, detail=detail)
+        calibration = artifact.manifest.calibration.get("rerank", {})
+        # an uncalibrated map (its held-out answers were all right) reports their success rate
+        confidence = out.confidence if calibration.get("kind") != "none" else float(calibration.get("top1_correct") or 0.0)
+        c = by_id[best.image_id]
+        table = artifact.images
+        i = best.image_id
+        result.location = Location(c.lat, c.lon, {"east": float(table.east[i]), "north": float(table.north[i]),
+                                                  "zone": int(table.zone[i]), "letter": table.letter[i]},
+                                   accuracy_m=float(calibration.get("accuracy_m", RETRIEVAL_RADIUS_M)),
+                                   confidence=confidence, stage="rerank")
+        status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
+        return StageReport("rerank", status, confidence, _ms(t), detail=detail)
+
+    def _refine(self, map_ref, artifact, rgb, options, budget, result, rerank_report) -> StageReport:
+        t = time.perf_counter()
+        if options.init_pose is None:
+            if rerank_report.status in ("no_match", "failed"):
+                return StageReport("refine", "skipped", reason=f"re-ranking verified no candidate to start from ({rerank_report.status})")
+            if not result.candidates or result.location is None:
+                return StageReport("refine", "skipped", reason="no candidate to start from")
+        start_id = result.candidates[0].image_id if result.candidates else None
+        previous = result.location
+        try:
+            out = self.stages.pose.refine(map_ref, rgb, start_id, options.init_pose, options.intrinsics,
+                                          budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0),
+                                          want_png=options.want_matches_png, timeout_s=budget.left_s())
+        except StageUnavailable as exc:
+            return StageReport("refine", "failed", ms=_ms(t), reason=f"pose stage unavailable: {exc.message}")
+        except InvalidOption as exc:
+            return StageReport("refine", "skipped", ms=_ms(t), reason=exc.message)
+        scene = artifact.manifest.scene
+        pose = geo_pose(scene["geo"], out.qvec, out.tvec)
+        pose.update(score=out.score, steps=out.steps, status=out.status)
+        if out.render_png:
+            result.images["render"] = out.render_png
+        detail = dict(out.detail)
+        if out.status == "ok" and out.detail.get("converged"):
+            accuracy = scene["refine"].get("accuracy_m", DEFAULT_REFINE_ACCURACY_M)
+            pose["orientation_accuracy_deg"] = scene["refine"].get("orientation_accuracy_deg", DEFAULT_REFINE_ORIENTATION_DEG)
+            confidence = previous.confidence if previous else out.confidence
+            status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
+            coord = latlon_to_utm(pose["lat"], pose["lon"])
+            result.location = Location(pose["lat"], pose["lon"], coord.to_dict(), accuracy_m=accuracy,
+                                       confidence=confidence, stage="refine", height=pose["height"])
+            result.pose = pose
+            return StageReport("refine", status, confidence, _ms(t), detail=detail)
+        # not converged (or out of time): the pose is reported as what it is; the location of
+        # the previous stage stands
+        pose["orientation_accuracy_deg"] = None
+        result.pose = pose
+        reason = "budget spent before convergence" if out.status == "timeout" else out.detail.get("message", "did not converge")
+        return StageReport("refine", "timeout" if out.status == "timeout" else "low_confidence",
+                           out.confidence * (previous.confidence if previous else 1.0), _ms(t), reason=reason, detail=detail)
 
     @staticmethod
     def _retrieval_confidence(artifact, ids, sims) -> tuple[float, float]:

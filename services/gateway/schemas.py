@@ -48,7 +48,10 @@ class OptionsIn(BaseModel):
     budget_ms: int = Field(10_000, ge=1, le=600_000, description="time budget for the whole cascade")
     top_k: int = Field(10, ge=1, le=100, description="candidates returned")
     top_cells: int | None = Field(None, ge=1, le=10_000, description="Divide&Classify: cells searched (default: the map's)")
+    rerank_k: int | None = Field(None, ge=1, le=100, description="candidates verified by re-ranking (default: the map's)")
     prior: PriorIn | None = None
+    init_pose: list[float] | None = Field(None, min_length=7, max_length=7,
+                                          description="pose to refine from: qw qx qy qz tx ty tz (world-to-camera, map frame)")
     intrinsics: IntrinsicsIn | None = None
     matches_png: bool = Field(False, description="include a PNG of the query beside its best match (base64)")
 
@@ -96,8 +99,10 @@ class PoseOut(BaseModel):
     lon: float | None = None
     height: float | None = None
     heading_deg: float | None = None
-    score: float
+    score: float = Field(description="mean feature distance between the query and the render (lower is better)")
     steps: int
+    status: str = Field(description="ok (converged), timeout (budget spent first), low_confidence")
+    orientation_accuracy_deg: float | None = None
 
 
 class CandidateOut(BaseModel):

@@ -1,0 +1,113 @@
+"""The refine stage's algorithm side, per map version: the scene model, MCLoc from the best
+verified candidate's pose (or a pose the request gives), and the answer geo-referenced.
+
+Rendering runs on one dedicated thread: the GL context is created there and used only there,
+whichever request thread asks.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from services.common.errors import InvalidOption
+from services.common.images import encode_png
+from services.common.mapstore import MapArtifact
+from services.common.registry import MapRegistry, VersionCache
+from services.gateway.stages import PoseOutput
+from services.pose.geometry import Camera, Pose
+from services.pose.mcloc import refine
+from services.pose.render import Scene, load_scene
+from services.pose.town import GeoRegistration
+
+
+def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
+    """The query's intrinsics: the request's, or else the database camera's scaled to the
+    query's size (an assumption the response states)."""
+    height, width = rgb.shape[:2]
+    if intrinsics:
+        camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
+        source = "request"
+    elif database_camera:
+        camera = Camera(database_camera["model"], database_camera["width"], database_camera["height"],
+                        list(database_camera["params"]))
+        source = "assumed: the database camera, scaled to the query size"
+    else:
+        raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
+    return camera, source
+
+
+class MapScene:
+    def __init__(self, artifact: MapArtifact):
+        section = artifact.manifest.scene
+        self.artifact = artifact
+        self.section = section
+        self.scene: Scene = load_scene(artifact.path(section["file"]), up=section.get("up"))
+        geo = section["geo"]
+        self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
+
+    def refine(self, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None, intrinsics: dict | None,
+               budget_s: float, want_png: bool) -> PoseOutput:
+        table = self.artifact.images
+        if init_pose is not None:
+            start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), "request"
+        elif init_image_id is not None and table.has_pose(init_image_id):
+            start = Pose(tuple(table.qvec[init_image_id]), tuple(table.tvec[init_image_id]))
+            origin = f"database image {init_image_id}"
+        else:
+            raise InvalidOption("no initial pose: the best candidate has no pose and the request gave none")
+        camera, intrinsics_source = camera_for_query(rgb, intrinsics, table.cameras[init_image_id] if init_image_id is not None else None)
+        settings = self.section.get("refine", {})
+        result = refine(rgb, camera, start, self.scene, preset=settings.get("preset", "cpu"), seed=0,
+                        budget_s=budget_s, scale=settings.get("scale", 1.0))
+        pose = result.pose
+        png = encode_png(self.scene.render(camera, [pose]).color[0]) if want_png else None
+        improvement = 1.0 - result.score / result.initial_score if result.initial_score > 0 else 0.0
+        geo = self.geo.pose_to_geo(pose)
+        return PoseOutput(
+            qvec=tuple(float(v) for v in pose.qvec), tvec=tuple(float(v) for v in pose.tvec), score=float(result.score),
+            steps=result.steps, status=result.status, confidence=float(np.clip(improvement, 0.0, 1.0)),
+            detail={"init": origin, "intrinsics": intrinsics_source, "renders": result.renders,
+                    "initial_score": float(result.initial_score), "converged": result.converged,
+                    "message": result.message, "elapsed_s": round(result.elapsed_s, 3), "geo": geo,
+                    "moved_m": float(np.linalg.norm(pose.center - start.center))},
+            render_png=png,
+        )
+
+
+def geo_pose(geo_section: dict, qvec, tvec) -> dict:
+    """The pose block of a response: centre and camera-to-world rotation in the scene frame,
+    and lat/lon/height/heading. The scene frame is east-north-up, so the camera-to-world
+    quaternion is also the rotation from the camera frame (x right, y down, z forward) to the
+    local ENU tangent frame that GeoPose uses."""
+    pose = Pose(tuple(qvec), tuple(tvec))
+    geo = GeoRegistration(geo_section["lat"], geo_section["lon"], geo_section["height"]).pose_to_geo(pose)
+    w, x, y, z = pose.inverse().qvec
+    return {
+        "frame": "scene (x east, y north, z up, metres)",
+        "position": [float(v) for v in pose.center],
+        "quaternion_wxyz": [float(w), float(x), float(y), float(z)],
+        "world_to_camera": {"qvec": [float(v) for v in qvec], "tvec": [float(v) for v in tvec]},
+        "lat": geo["lat"], "lon": geo["lon"], "height": geo["height"], "heading_deg": round(geo["heading"], 2),
+    }
+
+
+class PoseService:
+    def __init__(self, registry: MapRegistry):
+        self.registry = registry
+        self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vloc-render")
+        self._scenes = VersionCache(lambda name, version: MapScene(registry.get(name, version)), keep=2)
+
+    def refine(self, map_name: str, version: str, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
+               intrinsics: dict | None, budget_s: float, want_png: bool = False) -> PoseOutput:
+        if not math.isfinite(budget_s) or budget_s <= 0:
+            raise InvalidOption("no time left in the budget for refinement")
+
+        def run() -> PoseOutput:
+            return self._scenes.get(map_name, version).refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
+
+        return self._render_thread.submit(run).result()

@@ -1,0 +1,71 @@
+"""The re-rank stage's algorithm side, per map version: the map's cached local features, a
+:class:`Reranker` with the map's preset and inlier calibration, and the drawing of a match."""
+
+from __future__ import annotations
+
+import io
+import threading
+
+import numpy as np
+from PIL import Image
+
+from services.common.mapstore import MapArtifact, read_thumbnail
+from services.common.registry import MapRegistry, VersionCache
+from services.gateway.stages import RerankOutput, Verified
+from services.rerank.cache import FeatureCacheReader
+from services.rerank.calibration import InlierCalibration
+from services.rerank.config import FeatureConfig
+from services.rerank.drawing import draw_verification_png
+from services.rerank.reranker import Reranker
+
+FEATURES_DIR = "local_features"
+
+
+class MapReranker:
+    """One map version's re-ranker. OpenCV detectors hold state, so calls are serialised;
+    on two cores a second concurrent re-rank would only compete for the same CPU anyway."""
+
+    def __init__(self, artifact: MapArtifact):
+        section = artifact.manifest.rerank
+        calibration = artifact.manifest.calibration.get("rerank")
+        self.artifact = artifact
+        self.config = FeatureConfig.from_dict(section["config"])
+        self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / FEATURES_DIR),
+                                 InlierCalibration.from_dict(calibration) if calibration and "intercept" in calibration else None)
+        self._lock = threading.Lock()
+
+    def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:
+        with self._lock:
+            result = self.reranker.rerank(rgb, [str(i) for i in candidate_ids])
+        best = result.best
+        confidence = float(best.confidence) if best is not None and best.confidence is not None else 0.0
+        png = None
+        if want_png and best is not None:
+            png = self._draw(rgb, best)
+        return RerankOutput(
+            candidates=[Verified(int(v.image_id), v.matches, v.inliers, v.verified) for v in result.verifications],
+            confidence=confidence,
+            detail={"preset": self.config.name, "min_inliers": self.config.min_inliers,
+                    "query_keypoints": result.query_keypoints,
+                    "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()}},
+            matches_png=png,
+        )
+
+    def _draw(self, rgb: np.ndarray, verification) -> bytes:
+        """The query beside the matched database image (its stored thumbnail: the map does not
+        keep full-size images), inliers drawn; points are scaled into the thumbnail."""
+        thumb = np.asarray(Image.open(io.BytesIO(read_thumbnail(self.artifact, int(verification.image_id)))).convert("RGB"))
+        original = self.reranker.cache.get(verification.image_id).original_size
+        scale = np.array([thumb.shape[1] / original[0], thumb.shape[0] / original[1]], dtype=np.float32)
+        scaled = type(verification)(**{**verification.__dict__, "database_points": verification.database_points * scale})
+        return draw_verification_png(rgb, thumb, scaled)
+
+
+class RerankService:
+    def __init__(self, registry: MapRegistry):
+        self.registry = registry
+        self._rerankers = VersionCache(lambda name, version: MapReranker(registry.get(name, version)))
+
+    def verify(self, map_name: str, version: str, rgb: np.ndarray, candidate_ids: list[int],
+               want_png: bool = False) -> RerankOutput:
+        return self._rerankers.get(map_name, version).verify(rgb, candidate_ids, want_png)

@@ -27,7 +27,7 @@ Public API::
         RefineResult: pose, score, initial_score, status ("ok" | "timeout" | "failed"),
                       converged, message, steps, renders, elapsed_s, stages (per-stage history:
                       steps, renders, scores, render/feature/scoring seconds)
-    PRESETS: "cpu" (EfficientNet-Lite0, <= 536 renders) and "cambridge" (the thesis' published
+    PRESETS: "cpu" (EfficientNet-Lite0, <= 784 renders) and "cambridge" (the thesis' published
              schedule, ResNet-18 from a local checkpoint); Preset / Stage are frozen dataclasses.
     DenseFeatures(backbone="efficientnet_lite0" | "resnet18", weights_path=None)(images, levels)
 

@@ -100,7 +100,7 @@ PRESETS: dict[str, Preset] = {
         min_improvement=1e-4,
         description="thesis schedule for Cambridge Landmarks; needs ResNet-18 weights from a local path",
     ),
-    # Two CPU cores: at most 536 renders, EfficientNet-Lite0 (shipped weights), 128-224 px.
+    # Two CPU cores: at most 784 renders (most at 128 px), EfficientNet-Lite0 (shipped weights).
     # Translation noise is in metres for street-level scenes seen from ~10 m; for other scenes
     # pass scale = (typical camera-to-scene distance) / 10 m.
     "cpu": Preset(
@@ -108,11 +108,11 @@ PRESETS: dict[str, Preset] = {
         backbone="efficientnet_lite0",
         beams=2,
         stages=(
-            Stage(steps=16, candidates=16, keep=2, level="s16", translation_std=(1.5, 1.5, 0.15),
+            Stage(steps=20, candidates=24, keep=2, level="s16", translation_std=(1.5, 1.5, 0.15),
                   rotation_deg=8.0, resolution=128),
             Stage(steps=10, candidates=16, keep=2, level="s8", translation_std=(0.4, 0.4, 0.04),
                   rotation_deg=3.0, resolution=160),
-            Stage(steps=10, candidates=12, keep=1, level="s8", translation_std=(0.12, 0.12, 0.012),
+            Stage(steps=12, candidates=12, keep=1, level="s8", translation_std=(0.12, 0.12, 0.012),
                   rotation_deg=1.0, resolution=224),
         ),
         restart_every=10,

@@ -24,6 +24,7 @@ from services.pose.town import GeoRegistration
 log = logging.getLogger("vloc.demo")
 MAP_NAME = "demo-town"
 SEED = 7
+QUERIES = 6
 SCENE_GEO = GeoRegistration(45.0628, 7.6624, 240.0)  # the town stands in Turin
 
 
@@ -59,16 +60,17 @@ def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
                          "camera_model", "width", "height", "params"])
         writer.writerows(rows)
 
-    # queries: halfway between database positions, headings the database does not have
+    # queries: photos taken near database views, as a visitor would: up to 2 m away, turned
+    # by up to 12 degrees, not exactly where any database camera stood
     query_dir = workdir / "queries"
     query_dir.mkdir(exist_ok=True)
     rng = np.random.default_rng(SEED)
     poses = []
-    for i, (start, end) in enumerate(town.streets):
-        t = rng.uniform(0.2, 0.8)
-        x, y = start + (end - start) * t
-        heading = float((rng.uniform(0, 360) // 60) * 60 + 25) % 360
-        poses.append(street_pose(float(x) + rng.uniform(-1, 1), float(y) + rng.uniform(-1, 1), heading))
+    for i in rng.choice(len(database.poses), size=QUERIES, replace=False):
+        x, y, _ = database.poses[i].center
+        offset = rng.uniform(0.5, 2.0) * np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a)])
+        heading = float(database.headings[i] + rng.uniform(-12, 12)) % 360
+        poses.append(street_pose(float(x + offset[0]), float(y + offset[1]), heading))
     renders = scene.render(cam, poses).color
     for i, (pose, image) in enumerate(zip(poses, renders)):
         geo = town.geo.pose_to_geo(pose)

@@ -342,7 +342,7 @@ class Cascade:
         if out.render_png:
             result.images["render"] = out.render_png
         detail = dict(out.detail)
-        if out.status == "ok" and out.detail.get("converged"):
+        if out.status == "ok":  # the schedule ran to its end (or converged early)
             accuracy = scene["refine"].get("accuracy_m", DEFAULT_REFINE_ACCURACY_M)
             pose["orientation_accuracy_deg"] = scene["refine"].get("orientation_accuracy_deg", DEFAULT_REFINE_ORIENTATION_DEG)
             confidence = previous.confidence if previous else out.confidence

@@ -4,9 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Mesa's EGL + llvmpipe: offscreen OpenGL rendering on the CPU for pose refinement; Redis for
-# the distributed deployment's tests (scripts/test.sh starts a private one)
-system_packages=(libegl1 libgl1-mesa-dri libegl-mesa0 redis-server)
+# Mesa's EGL + llvmpipe: offscreen OpenGL rendering on the CPU for pose refinement. More
+# packages can be named as arguments (scripts/test.sh adds redis-server for its tests).
+system_packages=(libegl1 libgl1-mesa-dri libegl-mesa0)
 missing=()
 for pkg in "${system_packages[@]}" "$@"; do
   dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")

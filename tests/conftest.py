@@ -43,3 +43,13 @@ def corridor_map(shared_data, maps_dir):
 def landmarks_map(shared_data, maps_dir):
     """Flickr photos of five landmarks in four UTM zones, default model."""
     return _build(shared_data, maps_dir, "landmarks")
+
+
+@pytest.fixture(scope="session")
+def town(tmp_path_factory):
+    """The demo town generated and built exactly as `vloc demo` does (all four stages)."""
+    from index_builder.demo import build_demo_map
+
+    workdir = tmp_path_factory.mktemp("town")
+    artifact, queries = build_demo_map(workdir, workdir / "maps")
+    return artifact, queries

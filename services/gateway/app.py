@@ -169,7 +169,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:
             cache.set(answer_key(data, MapRef(result.map.name, result.map.version), opts.model_dump()), json.dumps(body).encode())
-        status = 503 if result.status == "failed" else 200
+        # no answer because a stage is down: 503 (retry later); every other answer is a 200
+        stage_down = any(r.status == "failed" for r in result.stages)
+        status = 503 if result.location is None and stage_down else 200
         return JSONResponse(body, status_code=status)
 
     @app.get("/metrics", include_in_schema=False)

@@ -378,8 +378,8 @@ class Cascade:
     @staticmethod
     def _overall_status(result: LocalizeResult) -> str:
         if result.location is None:
-            failed = [r for r in result.stages if r.status == "failed"]
-            return "failed" if failed else "no_match"
+            unanswered = [r for r in result.stages if r.status in ("failed", "timeout")]
+            return "failed" if unanswered else "no_match"
         if any(r.status in ("failed", "timeout") for r in result.stages):
             return "degraded"  # a finer stage was wanted but is down or out of budget
         produced = next(r for r in result.stages if r.stage == result.location.stage)

@@ -1,0 +1,108 @@
+"""The whole cascade on the demo town (classify -> retrieve -> rerank -> refine) and on real
+photos (re-ranking verifies true matches and rejects a photo from elsewhere)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from index_builder.build import BuildOptions, build_map
+from services.common.datasets import read_vpr_folder
+from services.common.geo import haversine_m
+from services.common.images import read_image_file
+from services.common.registry import MapRegistry
+from services.gateway.cascade import Cascade, LocalizeOptions
+from services.gateway.local import local_stages
+from services.rerank.config import get_preset
+
+
+@pytest.fixture(scope="module")
+def town_cascade(town):
+    artifact, queries = town
+    registry = MapRegistry(artifact.dir.parent.parent)
+    return Cascade(registry, local_stages(registry)), artifact, read_vpr_folder(queries)
+
+
+def stage(result, name):
+    return next(s for s in result.stages if s.stage == name)
+
+
+def test_town_map_declares_every_stage(town):
+    artifact, _ = town
+    m = artifact.manifest
+    assert all(m.stages[s].available for s in ("classify", "retrieve", "rerank", "refine"))
+    assert m.dnc["report"]["trained_cells"] > 10 and m.rerank["preset"] == "xfeat-mnn"
+    assert m.scene["geo"]["lat"] == pytest.approx(45.0628) and m.scene["posed_images"] == len(artifact.images)
+    assert m.calibration["rerank"]["samples"] > 0
+
+
+def test_town_queries_refine_to_decimetres(town_cascade):
+    cascade, artifact, queries = town_cascade
+    errors, headings = [], []
+    for record in queries.records:
+        result = cascade.localize(read_image_file(queries.root / record.path),
+                                  LocalizeOptions(map=artifact.name, budget_ms=120_000))
+        loc = result.location
+        errors.append(haversine_m(record.lat, record.lon, loc.lat, loc.lon))
+        if loc.stage == "refine":
+            assert result.pose["status"] == "ok" and len(result.pose["quaternion_wxyz"]) == 4
+            assert loc.height == pytest.approx(241.6, abs=1.0)  # 1.6 m camera above the 240 m origin
+            headings.append(abs((result.pose["heading_deg"] - record.heading + 180) % 360 - 180))
+    errors = np.array(errors)
+    # measured: 5 of 6 queries within 0.2 m, one in the wrong street (docs/pose.md)
+    assert (errors < 0.5).sum() >= 4, errors
+    assert np.median(headings) < 2.0, headings
+
+
+def test_until_classify_answers_at_cell_level(town_cascade):
+    cascade, artifact, queries = town_cascade
+    record = queries.records[0]
+    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="classify"))
+    assert result.location.stage == "classify"
+    assert result.location.accuracy_m >= 20 * math.sqrt(2) / 2  # never finer than half a cell diagonal
+    assert stage(result, "retrieve").status == "skipped" and "stop after 'classify'" in stage(result, "retrieve").reason
+    assert len(stage(result, "classify").detail["top_cells"]) == 5
+
+
+def test_restricted_retrieval_says_how_much_it_searched(town_cascade):
+    cascade, artifact, queries = town_cascade
+    record = queries.records[1]
+    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="retrieve"))
+    detail = stage(result, "retrieve").detail
+    if stage(result, "classify").status == "ok":
+        assert detail["scope"] == "cells" and detail["searched"] < len(artifact.images)
+    else:
+        assert detail["scope"] == "exhaustive" and "exhaustive retrieval" in detail["fallback"]
+
+
+def test_a_tiny_budget_degrades_honestly(town_cascade):
+    cascade, artifact, queries = town_cascade
+    record = queries.records[0]
+    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=1))
+    assert result.location is None and result.status == "failed"
+    assert all(s.status == "timeout" for s in result.stages), [(s.stage, s.status) for s in result.stages]
+    assert "budget of 1 ms spent" in stage(result, "classify").reason
+
+
+def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_path):
+    maps = tmp_path / "maps"
+    build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
+        progress=False, rerank=get_preset("sift", max_image_size=640), rerank_calibration_queries=18))
+    registry = MapRegistry(maps)
+    cascade = Cascade(registry, local_stages(registry))
+    sacre = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+    result = cascade.localize(read_image_file(sacre), LocalizeOptions(map="lm", until="rerank", want_matches_png=True))
+    report = stage(result, "rerank")
+    assert report.status in ("ok", "low_confidence") and report.detail["verified"] >= 1
+    assert result.location.stage == "rerank" and "sacre_coeur" in result.candidates[0].path
+    assert result.candidates[0].inliers >= 20
+    assert result.images["matches"].startswith(b"\x89PNG")
+    # a San Francisco street photo matches none of the five landmarks
+    elsewhere = sorted((shared_data / "toy_sf" / "queries").glob("*.jpg"))[0]
+    result = cascade.localize(read_image_file(elsewhere), LocalizeOptions(map="lm", until="rerank"))
+    report = stage(result, "rerank")
+    assert report.status == "no_match" and "the retrieval answer stands" in report.reason
+    assert result.location.stage == "retrieve"
+    assert all(c.inliers is not None and c.inliers < 20 for c in result.candidates[:10])

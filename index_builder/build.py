@@ -35,6 +35,9 @@ log = logging.getLogger("vloc.build")
 
 POSITIVE_RADIUS_M = 25.0
 DEFAULT_TOP_CELLS = 10  # cells searched after classification (docs/dnc.md)
+# below this held-out LR@1 the classifier would mostly restrict the search to the wrong cells
+# (typical of small maps, thesis ch. 6): the map then keeps retrieval exhaustive
+MIN_HELDOUT_LR_TO_RESTRICT = 0.5
 
 
 @dataclass
@@ -251,8 +254,13 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained)
     with open(directory / "restricted.npz", "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
+    heldout_lr1 = report["heldout_lr"]["1"]
+    restrict = bool(heldout_lr1 >= MIN_HELDOUT_LR_TO_RESTRICT)
+    if not restrict:
+        log.warning("D&C is weak on this map (held-out LR@1 %.0f%% < %.0f%%): retrieval will stay exhaustive",
+                    100 * heldout_lr1, 100 * MIN_HELDOUT_LR_TO_RESTRICT)
     return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
-            "unreachable_images": restricted.unreachable_images}
+            "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict}
 
 
 def _jsonable(value):

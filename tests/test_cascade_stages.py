@@ -106,3 +106,31 @@ def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_pat
     assert report.status == "no_match" and "the retrieval answer stands" in report.reason
     assert result.location.stage == "retrieve"
     assert all(c.inliers is not None and c.inliers < 20 for c in result.candidates[:10])
+
+
+def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp_path):
+    """Coordinates that have nothing to do with what the photos show (each photo put in one of
+    four cells at random): the classifier cannot learn them, the build notices on its held-out
+    split, and the cascade searches the whole map and says why."""
+    photos = sorted((shared_data / "landmarks" / "database").glob("*.jpg")) + \
+        sorted((shared_data / "toy_sf" / "database").glob("*.jpg"))
+    rng = np.random.default_rng(0)
+    rows = ["path,lat,lon"]
+    for photo in photos:
+        cell = rng.integers(4)
+        rows.append(f"{photo},{45.0 + 0.0005 * (cell // 2) + rng.uniform(0, 1e-4)},{9.0 + 0.0007 * (cell % 2) + rng.uniform(0, 1e-4)}")
+    (tmp_path / "random.csv").write_text("\n".join(rows) + "\n")
+    from services.descriptor.preprocessing import Preprocess
+    from services.index.dnc import DnCConfig
+
+    maps = tmp_path / "maps"
+    built = build_map(tmp_path / "random.csv", maps, "random", BuildOptions(
+        progress=False, preprocess=Preprocess("shorter_side", 256),
+        dnc=DnCConfig(min_images=5, heldout_fraction=0.3)))
+    assert built.manifest.dnc["restrict_retrieval"] is False
+    registry = MapRegistry(maps)
+    cascade = Cascade(registry, local_stages(registry))
+    result = cascade.localize(read_image_file(photos[0]), LocalizeOptions(map="random", until="retrieve"))
+    retrieve = stage(result, "retrieve")
+    assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == len(photos)
+    assert "classification is weak on this map" in retrieve.detail["fallback"]

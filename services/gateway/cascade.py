@@ -171,7 +171,10 @@ class Cascade:
         if report is None and descriptor is not None:
             report = self._classify(map_ref, artifact, descriptor, options, budget, result)
             predicted = report.detail.pop("_cells", None)
-            if report.status == "ok":
+            if predicted is not None and not artifact.manifest.dnc.get("restrict_retrieval", True):
+                lr1 = artifact.manifest.dnc["report"]["heldout_lr"]["1"]
+                fallback = f"classification is weak on this map (held-out LR@1 {100 * lr1:.0f}%): exhaustive retrieval"
+            elif report.status == "ok":
                 cells = predicted
             elif predicted is not None:
                 # a weak classification (typical of small maps) would restrict the search to

@@ -78,7 +78,9 @@ def bench_localize(data: Path, queries: list[Path], map_name: str, repeats: int)
         build_map(data / map_name / "database", maps, map_name, BuildOptions(progress=False))
         port = free_port()
         url = f"http://127.0.0.1:{port}"
-        with running(["serve", "--maps-dir", str(maps), "--port", str(port)], ready_url=url + "/readyz"):
+        # the answer cache would serve the repeated queries: off, to time the stages themselves
+        with running(["serve", "--maps-dir", str(maps), "--port", str(port)], env={"VLOC_CACHE_TTL_S": "0"},
+                     ready_url=url + "/readyz"):
             rows = []
             for rep in range(repeats + 1):
                 for q in queries:

@@ -25,6 +25,8 @@ log = logging.getLogger("vloc.demo")
 MAP_NAME = "demo-town"
 SEED = 7
 QUERIES = 6
+# MCLoc's CPU preset needs ~10 s on two cores after the other stages: give the demo room
+DEMO_BUDGET_MS = 30_000
 SCENE_GEO = GeoRegistration(45.0628, 7.6624, 240.0)  # the town stands in Turin
 
 
@@ -110,18 +112,20 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
 
     registry = MapRegistry(maps_dir)
     cascade = Cascade(registry, local_stages(registry))
-    good = None
+    best, best_rank = None, None
     for record in read_vpr_folder(queries).records:
-        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME))
+        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS))
         loc = result.location
         error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
         log.info("demo query %s: %s, %.1f m from where it was taken (stage %s)", record.note, result.status, error,
                  loc.stage if loc else "-")
-        if error <= 25 and good is None:
-            good = queries / record.path
-    if good is None:
+        # the example to show: a query that went through every stage, then the closest
+        rank = (not (result.status == "ok" and loc and loc.stage == "refine"), error)
+        if error <= 25 and (best_rank is None or rank < best_rank):
+            best, best_rank = queries / record.path, rank
+    if best is None:
         raise RuntimeError("no demo query localized within 25 m: the demo map is broken")
-    return good
+    return best
 
 
 def run_demo(workdir: Path, host: str, port: int, serve: bool = True) -> int:
@@ -131,8 +135,8 @@ def run_demo(workdir: Path, host: str, port: int, serve: bool = True) -> int:
     example = check_demo(maps_dir, queries)
     print(f"\ndemo map {artifact.name}/{artifact.version}: {len(artifact.images)} images, stages "
           + ", ".join(f"{k}={'yes' if v.available else 'no'}" for k, v in artifact.manifest.stages.items()))
-    print(f"\nTry it (in another terminal):\n\n  curl -s -X POST 'http://{host}:{port}/localize?map={MAP_NAME}' "
-          f"-F 'image=@{example}'\n\n  .venv/bin/vloc localize '{example}' --server http://{host}:{port}\n\n"
+    print(f"\nTry it (in another terminal):\n\n  curl -s -X POST 'http://{host}:{port}/localize?map={MAP_NAME}&budget_ms={DEMO_BUDGET_MS}' "
+          f"-F 'image=@{example}'\n\n  .venv/bin/vloc localize '{example}' --budget-ms {DEMO_BUDGET_MS} --server http://{host}:{port}\n\n"
           f"or open http://{host}:{port}/ and drop a photo from {queries}\n")
     if not serve:
         return 0

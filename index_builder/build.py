@@ -35,9 +35,9 @@ log = logging.getLogger("vloc.build")
 
 POSITIVE_RADIUS_M = 25.0
 DEFAULT_TOP_CELLS = 10  # cells searched after classification (docs/dnc.md)
-# below this held-out LR@1 the classifier would mostly restrict the search to the wrong cells
-# (typical of small maps, thesis ch. 6): the map then keeps retrieval exhaustive
-MIN_HELDOUT_LR_TO_RESTRICT = 0.5
+# below this held-out LR@N (N = cells searched) the restricted search would miss the true
+# place too often (typical of small maps, thesis ch. 6): the map then keeps retrieval exhaustive
+MIN_HELDOUT_LR_TO_RESTRICT = 0.9
 
 
 @dataclass
@@ -254,13 +254,16 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained)
     with open(directory / "restricted.npz", "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
-    heldout_lr1 = report["heldout_lr"]["1"]
-    restrict = bool(heldout_lr1 >= MIN_HELDOUT_LR_TO_RESTRICT)
+    # what restricted retrieval needs is the true cell among the top_n searched: judge LR@top_n
+    basis_n = max((n for n in map(int, report["heldout_lr"]) if n <= top_n), default=1)
+    heldout_lr = report["heldout_lr"][str(basis_n)]
+    restrict = bool(heldout_lr >= MIN_HELDOUT_LR_TO_RESTRICT)
     if not restrict:
-        log.warning("D&C is weak on this map (held-out LR@1 %.0f%% < %.0f%%): retrieval will stay exhaustive",
-                    100 * heldout_lr1, 100 * MIN_HELDOUT_LR_TO_RESTRICT)
+        log.warning("D&C is weak on this map (held-out LR@%d %.0f%% < %.0f%%): retrieval will stay exhaustive",
+                    basis_n, 100 * heldout_lr, 100 * MIN_HELDOUT_LR_TO_RESTRICT)
     return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
-            "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict}
+            "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict,
+            "restrict_basis": {"n": basis_n, "heldout_lr": heldout_lr, "min": MIN_HELDOUT_LR_TO_RESTRICT}}
 
 
 def _jsonable(value):

@@ -179,7 +179,8 @@ def cmd_eval(args, settings: Settings) -> int:
     from services.common.mapstore import MapArtifact
 
     artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
-    report = evaluate(artifact, args.queries, args.threshold, out_dir=args.out, progress=not args.quiet)
+    report = evaluate(artifact, args.queries, args.threshold, out_dir=args.out, progress=not args.quiet,
+                      rerank_k=args.rerank_k if args.rerank else None)
     print(format_table(report))
     if args.out:
         print(f"wrote {report['files']['json']} and {report['files']['png']}")
@@ -332,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--threshold", type=float, default=25.0, help="metres within which a prediction is correct (default 25)")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.png")
+    p.add_argument("--rerank", action="store_true", help="also report R@N after re-ranking with the map's local features")
+    p.add_argument("--rerank-k", type=int, default=10, help="candidates re-ranked per query (default 10)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 

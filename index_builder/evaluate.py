@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.datasets import Dataset, load_dataset
+from services.common.errors import InvalidOption
 from services.common.geo import distances_m
 from services.common.mapstore import ImageTable, MapArtifact
 from services.descriptor.service import extractor_for
@@ -63,7 +64,9 @@ def run_retrieval(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarr
 
 
 def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.0, ns=DEFAULT_NS,
-             out_dir: Path | None = None, progress: bool = True, examples: int = 4) -> dict:
+             out_dir: Path | None = None, progress: bool = True, examples: int = 4, rerank_k: int | None = None) -> dict:
+    """Recall of retrieval (and, when the map has them, of D&C and of re-ranking the top
+    ``rerank_k`` candidates with the map's local features)."""
     queries = load_dataset(queries_path)
     for problem in queries.problems:
         log.warning("skipped query %s", problem)
@@ -78,6 +81,13 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
         extra_tables[f"D&C LR"] = classification["LR"]
         extra_tables[f"restricted top-{top_n} cells"] = {
             f"R@{n}": v for n, v in recall_at(restricted.distances <= threshold_m, ns).items()}
+    rerank_report = None
+    if rerank_k:
+        if not artifact.manifest.stages["rerank"].available:
+            raise InvalidOption(f"map {artifact.name} has no local features; build it with --rerank PRESET")
+        reranked, rerank_report = rerank_run(artifact, queries, run, rerank_k, progress)
+        extra_tables[f"re-ranked top-{rerank_k} ({artifact.manifest.rerank['preset']})"] = {
+            f"R@{n}": v for n, v in recall_at(reranked <= threshold_m, ns).items()}
     report = {
         "map": {"name": artifact.name, "version": artifact.version, "images": len(artifact.images)},
         "model": artifact.manifest.model["name"], "model_config": artifact.manifest.model["config"],
@@ -86,6 +96,7 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
         "retrieval": {f"R@{n}": v for n, v in recall_at(hits, ns).items()},
         "extra_tables": extra_tables,
         "classification": classification,
+        "rerank": rerank_report,
         "per_query": [
             {"query": q.path, "top": [artifact.images.path[i] for i in ids[:5] if i >= 0],
              "top1_distance_m": float(d[0]), "hit@1": bool(h[0])}
@@ -101,6 +112,32 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
         plot_eval(report, run, artifact, out_dir / "eval.png", threshold_m, examples)
         report["files"] = {"json": str(out_dir / "eval.json"), "png": str(out_dir / "eval.png")}
     return report
+
+
+def rerank_run(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: int, progress: bool) -> tuple[np.ndarray, dict]:
+    """Distances of the candidates after re-ranking the top ``k`` of each query by verified
+    inliers (candidates past ``k`` keep their retrieval order), and the time it took."""
+    from tqdm import tqdm
+
+    from services.common.images import read_image_file
+    from services.rerank.service import MapReranker
+
+    reranker = MapReranker(artifact)
+    out = run.distances.copy()
+    totals: dict[str, float] = {}
+    verified = 0
+    for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
+        ids = [int(i) for i in run.ids[row, :k] if i >= 0]
+        result = reranker.verify(read_image_file(queries.root / q.path), ids)
+        position = {int(i): col for col, i in enumerate(run.ids[row])}
+        order = [position[v.image_id] for v in result.candidates]
+        out[row, : len(order)] = run.distances[row, order]
+        verified += bool(result.candidates and result.candidates[0].verified)
+        for name, ms in result.detail["timings_ms"].items():
+            totals[name] = totals.get(name, 0.0) + ms
+    n = max(len(queries.records), 1)
+    return out, {"preset": artifact.manifest.rerank["preset"], "k": k, "queries_with_verified_top1": verified,
+                 "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()}}
 
 
 def evaluate_classification(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, threshold_m: float,
@@ -141,4 +178,8 @@ def format_table(report: dict) -> str:
     head = (f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
             f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
             f"threshold {report['threshold_m']:g} m")
-    return head + "\n" + "\n".join(lines) + calib
+    r = report.get("rerank")
+    timing = (f"\nre-ranking ({r['preset']}, K={r['k']}): top-1 verified for {r['queries_with_verified_top1']} of "
+              f"{report['queries']} queries; ms per query " + ", ".join(f"{k} {v}" for k, v in r["ms_per_query"].items())
+              ) if r else ""
+    return head + "\n" + "\n".join(lines) + calib + timing

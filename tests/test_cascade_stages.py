@@ -71,6 +71,8 @@ def test_restricted_retrieval_says_how_much_it_searched(town_cascade):
     record = queries.records[1]
     result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="retrieve"))
     detail = stage(result, "retrieve").detail
+    # held-out LR@10 is 100% on the town: the map restricts its searches
+    assert artifact.manifest.dnc["restrict_retrieval"] is True
     if stage(result, "classify").status == "ok":
         assert detail["scope"] == "cells" and detail["searched"] < len(artifact.images)
     else:
@@ -106,6 +108,14 @@ def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_pat
     assert report.status == "no_match" and "the retrieval answer stands" in report.reason
     assert result.location.stage == "retrieve"
     assert all(c.inliers is not None and c.inliers < 20 for c in result.candidates[:10])
+    # vloc eval --rerank: recall before and after re-ranking the top 10
+    from index_builder.evaluate import evaluate
+    from services.common.mapstore import MapArtifact
+
+    report = evaluate(MapArtifact.open(maps, "lm"), shared_data / "landmarks" / "queries", progress=False, rerank_k=10)
+    before, after = report["retrieval"]["R@1"], report["extra_tables"]["re-ranked top-10 (sift)"]["R@1"]
+    assert after >= before and after >= 60  # measured 40 -> 80 (docs/rerank.md)
+    assert report["rerank"]["queries_with_verified_top1"] >= 3
 
 
 def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp_path):
@@ -126,7 +136,7 @@ def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp
     maps = tmp_path / "maps"
     built = build_map(tmp_path / "random.csv", maps, "random", BuildOptions(
         progress=False, preprocess=Preprocess("shorter_side", 256),
-        dnc=DnCConfig(min_images=5, heldout_fraction=0.3)))
+        dnc=DnCConfig(min_images=5, heldout_fraction=0.3), dnc_top_n=1))
     assert built.manifest.dnc["restrict_retrieval"] is False
     registry = MapRegistry(maps)
     cascade = Cascade(registry, local_stages(registry))

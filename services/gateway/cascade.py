@@ -172,8 +172,9 @@ class Cascade:
             report = self._classify(map_ref, artifact, descriptor, options, budget, result)
             predicted = report.detail.pop("_cells", None)
             if predicted is not None and not artifact.manifest.dnc.get("restrict_retrieval", True):
-                lr1 = artifact.manifest.dnc["report"]["heldout_lr"]["1"]
-                fallback = f"classification is weak on this map (held-out LR@1 {100 * lr1:.0f}%): exhaustive retrieval"
+                basis = artifact.manifest.dnc["restrict_basis"]
+                fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
+                            f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
             elif report.status == "ok":
                 cells = predicted
             elif predicted is not None:

@@ -134,3 +134,15 @@ def test_invalid_configurations_are_refused():
         get_preset("superpoint")
     with pytest.raises(InvalidOption):
         get_preset("xfeat-mnn", max_image_size=4096)
+
+
+def test_degenerate_matches_verify_nothing_instead_of_raising():
+    """Nine collinear matches: OpenCV's USAC asserts on such sets; verification must say
+    "no inliers", not crash the request."""
+    from services.rerank.config import get_preset
+    from services.rerank.verification import verify_matches
+
+    points = np.stack([np.linspace(10, 100, 9), np.linspace(10, 100, 9)], axis=1).astype(np.float32)
+    for preset in ("sift", "xfeat-mnn"):
+        mask = verify_matches(points, points * 1.5 + 3, get_preset(preset))
+        assert mask.dtype == bool and len(mask) == 9

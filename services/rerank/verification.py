@@ -28,16 +28,21 @@ def verify_matches(points_query: np.ndarray, points_database: np.ndarray, config
         return np.zeros(count, dtype=bool)
     source = np.ascontiguousarray(points_query, dtype=np.float32)
     target = np.ascontiguousarray(points_database, dtype=np.float32)
-    if config.geometric_model == "fundamental":
-        model, mask = cv2.findFundamentalMat(
-            source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px, config.ransac_confidence,
-            config.ransac_max_iters,
-        )
-    else:
-        model, mask = cv2.findHomography(
-            source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px,
-            maxIters=config.ransac_max_iters, confidence=config.ransac_confidence,
-        )
+    try:
+        if config.geometric_model == "fundamental":
+            model, mask = cv2.findFundamentalMat(
+                source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px, config.ransac_confidence,
+                config.ransac_max_iters,
+            )
+        else:
+            model, mask = cv2.findHomography(
+                source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px,
+                maxIters=config.ransac_max_iters, confidence=config.ransac_confidence,
+            )
+    except cv2.error:
+        # USAC asserts instead of returning no model on degenerate sets (e.g. a few matches
+        # all on one line, seen on the 160x120 corridor frames): nothing verifies
+        return np.zeros(count, dtype=bool)
     if model is None or mask is None:
         return np.zeros(count, dtype=bool)
     return mask.reshape(-1).astype(bool)

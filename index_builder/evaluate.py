@@ -129,10 +129,11 @@ def rerank_run(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: in
     for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
         ids = [int(i) for i in run.ids[row, :k] if i >= 0]
         result = reranker.verify(read_image_file(queries.root / q.path), ids)
-        position = {int(i): col for col, i in enumerate(run.ids[row])}
-        order = [position[v.image_id] for v in result.candidates]
-        out[row, : len(order)] = run.distances[row, order]
-        verified += bool(result.candidates and result.candidates[0].verified)
+        if result.candidates and result.candidates[0].verified:  # as the cascade: else retrieval stands
+            position = {int(i): col for col, i in enumerate(run.ids[row])}
+            order = [position[v.image_id] for v in result.candidates]
+            out[row, : len(order)] = run.distances[row, order]
+            verified += 1
         for name, ms in result.detail["timings_ms"].items():
             totals[name] = totals.get(name, 0.0) + ms
     n = max(len(queries.records), 1)

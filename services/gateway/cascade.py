@@ -300,13 +300,15 @@ class Cascade:
             return StageReport("rerank", "failed", ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}")
         for v in out.candidates:
             by_id[v.image_id].inliers = v.inliers
-        reranked = [by_id[v.image_id] for v in out.candidates]
-        result.candidates = reranked + result.candidates[len(reranked):]
         detail = {**out.detail, "k": k, "verified": sum(v.verified for v in out.candidates)}
         if out.matches_png:
             result.images["matches"] = out.matches_png
         best = out.candidates[0] if out.candidates else None
-        if best is None or not best.verified:
+        if best is not None and best.verified:
+            # counts below the threshold are noise: only a verified candidate re-orders the list
+            reranked = [by_id[v.image_id] for v in out.candidates]
+            result.candidates = reranked + result.candidates[len(reranked):]
+        else:
             reason = (f"no candidate reached {out.detail.get('min_inliers')} verified inliers "
                       f"(best {best.inliers if best else 0}); the retrieval answer stands")
             return StageReport("rerank", "no_match", ms=_ms(t), reason=reason, detail=detail)

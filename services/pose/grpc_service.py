@@ -7,7 +7,6 @@ import json
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.errors import VlocError
 from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
 from services.common.registry import MapRegistry
 from services.gateway.stages import MapRef, PoseStage
@@ -46,8 +45,6 @@ def serve(settings: Settings, port: int) -> None:
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     stage = local_stages(registry).pose
-    if stage is None:
-        raise VlocError("this build has no in-process pose stage to serve (services/gateway/local.py)")
     servicer = PoseServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_PoseServicer_to_server(servicer, server.server)

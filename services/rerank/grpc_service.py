@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.errors import VlocError
 from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
 from services.common.registry import MapRegistry
 from services.gateway.stages import MapRef, RerankStage
@@ -42,8 +41,6 @@ def serve(settings: Settings, port: int) -> None:
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     stage = local_stages(registry).rerank
-    if stage is None:
-        raise VlocError("this build has no in-process re-rank stage to serve (services/gateway/local.py)")
     servicer = RerankServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)

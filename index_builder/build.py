@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from services.common.calibration import fit_logistic
+from services.common.calibration import fit_logistic, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
@@ -107,10 +107,7 @@ def retrieval_margins(descriptors: np.ndarray, table: ImageTable, store: FaissSt
         if len(ids) == 0:
             continue
         top = ids[0]
-        d_top = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
-                            table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
-        far = sims[d_top > POSITIVE_RADIUS_M]
-        margin = float(sims[0] - far[0]) if len(far) else float(sims[0] - sims[-1])
+        margin = retrieval_margin(table, ids, sims, POSITIVE_RADIUS_M)
         d_truth = distances_m(table.lat[i], table.lon[i], table.east[i], table.north[i], table.zone[i],
                               table.lat[top:top + 1], table.lon[top:top + 1], table.east[top:top + 1],
                               table.north[top:top + 1], table.zone[top:top + 1])[0]

@@ -41,3 +41,17 @@ def apply_calibration(calibration: dict, features) -> float:
     """Probability in [0, 1] for one example (``features`` in the order of ``calibration["features"]``)."""
     x = (np.asarray(features, dtype=np.float64) - calibration["mean"]) / np.asarray(calibration["std"])
     return float(1 / (1 + np.exp(-(x @ np.asarray(calibration["weights"]) + calibration["bias"]))))
+
+
+def retrieval_margin(table, ids: np.ndarray, similarities: np.ndarray, radius_m: float = 25.0) -> float:
+    """The retrieval stage's evidence: similarity of the top candidate minus that of the best
+    candidate more than ``radius_m`` from it (a rival place), or minus the last one when every
+    candidate is near the top. The builder fits the calibration on it and the cascade applies
+    it, so both must compute it here."""
+    from services.common.geo import distances_m
+
+    top = ids[0]
+    d = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
+                    table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
+    far = similarities[d > radius_m]
+    return float(similarities[0] - far[0]) if len(far) else float(similarities[0] - similarities[-1])

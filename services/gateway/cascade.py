@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from services.common.calibration import apply_calibration
+from services.common.calibration import apply_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
-from services.common.geo import distances_m, haversine_m, latlon_to_utm
+from services.common.geo import haversine_m, latlon_to_utm
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.gateway.stages import MapRef, Stages
@@ -370,12 +370,7 @@ class Cascade:
     def _retrieval_confidence(artifact, ids, sims) -> tuple[float, float]:
         """Calibrated P(top-1 within 25 m) from the similarity margin between the top candidate
         and the best candidate more than 25 m away from it (the same feature the builder fit)."""
-        table = artifact.images
-        top = ids[0]
-        d = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
-                        table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
-        far = sims[d > RETRIEVAL_RADIUS_M]
-        margin = float(sims[0] - far[0]) if len(far) else float(sims[0] - sims[-1])
+        margin = retrieval_margin(artifact.images, ids, sims, RETRIEVAL_RADIUS_M)
         calibration = artifact.manifest.calibration.get("retrieve", {})
         if calibration.get("kind") != "logistic":
             return 0.0, margin

@@ -3,12 +3,15 @@ calibrated and monotone, and a model survives save/load bit for bit."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import utm
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import centre_distances_m, localization_recall
 from services.index.dnc import ConfidenceCalibration, DnCConfig, DnCModel, train_dnc
 
@@ -136,11 +139,57 @@ def test_training_is_deterministic_and_subsampling_caps_images_per_cell(data, aa
     assert not np.array_equal(other_seed.weights, first.weights)
 
 
-def test_large_batches_are_predicted_in_chunks_with_the_same_answer(data, aamc, monkeypatch):
-    import services.index.dnc as dnc
-
-    whole = aamc.predict(data[1][0][:300], top_n=5)
-    monkeypatch.setattr(dnc, "PREDICT_CHUNK", 64)
-    chunked = aamc.predict(data[1][0][:300], top_n=5)
+def test_a_batch_gets_the_same_answer_as_single_queries(data, aamc):
+    # the server classifies one query at a time, vloc eval in batches: both must agree
+    x = data[1][0][:40]
+    batch = aamc.predict(x, top_n=5)
+    singles = [aamc.predict(row[None], top_n=5) for row in x]
     for name in ("cells", "probabilities", "scores", "agreement", "margin", "confidence"):
-        assert np.array_equal(getattr(whole, name), getattr(chunked, name)), name
+        assert np.allclose(getattr(batch, name), np.concatenate([getattr(p, name) for p in singles]), atol=1e-6), name
+
+
+def dense_ranking(model, x):
+    """Every class scored by a plain product: what the prototype index must reproduce."""
+    x = x / np.linalg.norm(x, axis=1, keepdims=True)
+    scores = x @ model.weights.T + (model.bias if model.bias is not None else 0)
+    return np.argsort(-scores, axis=1, kind="stable"), np.sort(scores, axis=1)[:, ::-1]
+
+
+@pytest.mark.parametrize("head", ["aamc", "ce"])
+def test_the_hnsw_shortlist_matches_the_dense_ranking(data, head):
+    model = train(data[0], head=head, lr=1e-2 if head == "ce" else 1e-3, epochs=1)
+    assert model.config.prototype_index.startswith("HNSW")
+    x = data[1][0]
+    order, dense_scores = dense_ranking(model, x)
+    prediction = model.predict(x, top_n=10)
+    top1 = np.mean(prediction.cells[:, 0] == model.class_cell[order[:, 0]])
+    top10 = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(prediction.cells, model.class_cell[order[:, :10]])])
+    assert top1 >= 0.99 and top10 >= 0.98, (top1, top10)
+    # scores are the true inner products (CE: bias included through the extra coordinate)
+    same = prediction.cells[:, 0] == model.class_cell[order[:, 0]]
+    assert np.allclose(prediction.scores[same, 0], dense_scores[same, 0], atol=1e-5)
+
+
+def test_a_flat_prototype_index_is_the_exact_ranking(data):
+    exact = train(data[0], epochs=1, prototype_index="Flat", prototype_search="")
+    order, _ = dense_ranking(exact, data[1][0])
+    assert np.array_equal(exact.predict(data[1][0], top_n=10).cells, exact.class_cell[order[:, :10]])
+
+
+def test_bad_prototype_index_options_are_named(data):
+    with pytest.raises(InvalidOption, match="prototype index 'HNSWx'"):
+        train(data[0], epochs=0, prototype_index="HNSWx")
+    with pytest.raises(InvalidOption, match="efSaerch"):
+        train(data[0], epochs=0, prototype_search="efSaerch=64")
+
+
+def test_an_older_model_file_asks_for_a_rebuild(tmp_path, aamc):
+    aamc.save(tmp_path / "dnc.npz")
+    with np.load(tmp_path / "dnc.npz") as arrays:
+        old = {k: arrays[k] for k in arrays.files if k != "prototype_index"}
+    meta = json.loads(str(old["meta_json"]))
+    meta["format_version"] = 1
+    old["meta_json"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "v1.npz", **old)
+    with pytest.raises(MapFormatError, match="rebuild the map with `vloc build --dnc`"):
+        DnCModel.load(tmp_path / "v1.npz")

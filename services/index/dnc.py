@@ -21,7 +21,17 @@ function of two signals measured on a held-out split of the database images:
   cell (the thesis's expert agreement; 30 m by default, just over the 28.3 m between diagonal
   neighbours, so each of the 4 groups can agree with a correct top cell);
 - margin: the top score minus the best score of a cell farther than ``agreement_radius_m``
-  (a rival location, not a neighbour of the same place), among the top ``RIVAL_POOL`` cells.
+  (a rival location, not a neighbour of the same place).
+
+Cells are ranked through a FAISS index over the prototypes (``prototype_index``, a factory
+string; HNSW by default), which returns a shortlist of the ``SHORTLIST`` best classes per query.
+Everything else (top-N, probabilities, each group's best cell, the rival) is read from that
+shortlist. A dense product with every prototype costs O(cells x d) per query, 2.2 ms for the 40k
+cells of a 1M-image map on this machine, 10x more at 10x the area; HNSW answers the same
+shortlist in 0.16 ms (0.06 ms at 4k cells) with the same top cell on the benchmark's queries
+(docs/dnc.md). ``prototype_index="Flat"`` gives the exact shortlist. Probabilities are
+normalised over the shortlist: with ``t = 30`` a class outside the best 64 weighs < e^-6 of the
+top one.
 
 Held-out database images are easier than real queries (same capture conditions), so the
 calibration is optimistic on hard query sets; the held-out figures are reported as such.
@@ -29,13 +39,13 @@ calibration is optimistic on hard query sets; the held-out figures are reported 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import faiss
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -47,10 +57,9 @@ from services.index.cells import (
 )
 
 FORMAT = "vloc-dnc"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # v2: the prototype index is stored with the heads
 HEADS = ("aamc", "ce")
-RIVAL_POOL = 32  # candidates searched for a rival cell when computing the margin
-PREDICT_CHUNK = 1024  # queries scored at once: 1024 x 50k classes is 200 MB of scores
+SHORTLIST = 64  # classes ranked per query; the top-N, group agreement and rival come from them
 
 
 @dataclass
@@ -75,6 +84,12 @@ class DnCConfig:
     max_train_images_per_cell: int | None = None
     agreement_radius_m: float = 30.0
     localized_radius_m: float = 25.0
+    # cell ranking: FAISS factory string over the prototypes, and its search parameters in
+    # faiss.ParameterSpace syntax ("efSearch=64" for HNSW, "nprobe=16" for IVF, "" for Flat).
+    # HNSW16 at efSearch 64 found the exact top cell for every benchmark query at 4k and 40k
+    # cells (docs/dnc.md)
+    prototype_index: str = "HNSW16"
+    prototype_search: str = "efSearch=64"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -102,6 +117,27 @@ def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, mar
     with_margin = target * cos_m - sine * sin_m
     with_margin = torch.where(target > math.cos(math.pi - margin), with_margin, target - math.sin(math.pi - margin) * margin)
     return scale * cosine.scatter(1, labels[:, None], with_margin)
+
+
+def build_prototype_index(weights: np.ndarray, bias: np.ndarray | None, factory: str, search: str) -> faiss.Index:
+    """An inner-product FAISS index over the class weights. A CE head's bias becomes one more
+    coordinate (queries get a 1 there), so ``x . w + b`` is a plain inner product too. Built on
+    one thread: HNSW's graph then depends only on the weights, so a rebuild gives the same map."""
+    vectors = np.ascontiguousarray(weights if bias is None else np.hstack([weights, bias[:, None]]), dtype=np.float32)
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        index = faiss.index_factory(vectors.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
+        if not index.is_trained:
+            index.train(vectors)
+        index.add(vectors)
+        if search:
+            faiss.ParameterSpace().set_index_parameters(index, search)
+    except RuntimeError as exc:  # FAISS reports bad factory strings and parameters this way
+        raise InvalidOption(f"cannot build the prototype index {factory!r} with {search!r}: {exc}".splitlines()[0]) from exc
+    finally:
+        faiss.omp_set_num_threads(threads)
+    return index
 
 
 @dataclass
@@ -182,6 +218,7 @@ class DnCModel:
     group_offsets: np.ndarray  # (G+1,) classes of group g are class_cell[offsets[g]:offsets[g+1]]
     weights: np.ndarray  # (K, d) float32: unit prototypes (AAMC) or linear weights (CE)
     bias: np.ndarray | None  # (K,) for CE
+    prototypes: faiss.Index  # ranks the classes (build_prototype_index)
     calibration: ConfidenceCalibration | None = None
     report: dict = field(default_factory=dict)
 
@@ -189,60 +226,50 @@ class DnCModel:
     def temperature(self) -> float:
         return self.config.scale if self.config.head == "aamc" else 1.0
 
-    def scores(self, descriptors: np.ndarray) -> np.ndarray:
-        """(q, K) class scores; numpy's BLAS is faster than torch for a single query here."""
+    def shortlist(self, descriptors: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scores, classes) of the ``size`` best classes per query, best first; class -1 and
+        score -inf where the index found fewer."""
         x = np.ascontiguousarray(np.atleast_2d(descriptors), dtype=np.float32)
         x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-        out = x @ self.weights.T
         if self.bias is not None:
-            out += self.bias
-        return out
+            x = np.hstack([x, np.ones((len(x), 1), np.float32)])
+        scores, classes = self.prototypes.search(x, size)
+        scores[classes < 0] = -np.inf
+        return scores, classes
 
     def predict(self, descriptors: np.ndarray, top_n: int = 10) -> CellPrediction:
-        """Top cells and confidence per query; large batches go in chunks of ``PREDICT_CHUNK``
-        queries so the (queries x classes) score matrix stays small."""
-        descriptors = np.atleast_2d(descriptors)
-        if len(descriptors) <= PREDICT_CHUNK:
-            return self._predict_chunk(descriptors, top_n)
-        parts = [self._predict_chunk(descriptors[i:i + PREDICT_CHUNK], top_n)
-                 for i in range(0, len(descriptors), PREDICT_CHUNK)]
-        return CellPrediction(*(np.concatenate([getattr(p, f.name) for p in parts])
-                                for f in dataclasses.fields(CellPrediction)))
-
-    def _predict_chunk(self, descriptors: np.ndarray, top_n: int) -> CellPrediction:
-        scores = self.scores(descriptors)
-        n_queries, n_classes = scores.shape
+        """Top cells (-1 padded if the shortlist is short) and confidence per query."""
+        n_classes = len(self.class_cell)
         top_n = min(max(int(top_n), 1), n_classes)
-        pool = min(max(top_n, RIVAL_POOL), n_classes)
-        rows = np.arange(n_queries)[:, None]
-        if pool < n_classes:
-            candidates = np.argpartition(-scores, pool - 1, axis=1)[:, :pool]
-        else:
-            candidates = np.broadcast_to(np.arange(n_classes), (n_queries, n_classes))
-        candidates = np.take_along_axis(candidates, np.argsort(-scores[rows, candidates], axis=1, kind="stable"), 1)
-        ranked_scores = scores[rows, candidates]
+        ranked_scores, candidates = self.shortlist(descriptors, min(max(top_n, SHORTLIST), n_classes))
+        valid = candidates >= 0
+        rows = np.arange(len(candidates))
+        cells = np.where(valid, self.class_cell[candidates], -1)
+        top_cell = cells[:, 0]
 
-        # log-sum-exp over all classes, shifted by the top score (float32 is exact enough there)
-        peak = self.temperature * ranked_scores[:, :1]
-        log_norm = peak + np.log(np.exp(self.temperature * scores - peak).sum(axis=1, keepdims=True, dtype=np.float64))
-        probabilities = np.exp(self.temperature * ranked_scores[:, :top_n] - log_norm)
+        # log-sum-exp over the shortlist, shifted by the top score
+        logits = self.temperature * ranked_scores.astype(np.float64)
+        log_norm = logits[:, :1] + np.log(np.exp(logits - logits[:, :1]).sum(axis=1, keepdims=True))
+        probabilities = np.exp(logits[:, :top_n] - log_norm)
 
-        top_cell = self.class_cell[candidates[:, 0]]
-        group_best = np.stack([
-            self.class_cell[self.group_offsets[g] + scores[:, self.group_offsets[g]:self.group_offsets[g + 1]].argmax(1)]
-            for g in range(len(self.group_offsets) - 1) if self.group_offsets[g + 1] > self.group_offsets[g]
-        ], axis=1)
-        agreement = (cell_to_cell_distances_m(self.cells, top_cell[:, None], group_best)
-                     <= self.config.agreement_radius_m).sum(axis=1)
-        pool_far = cell_to_cell_distances_m(self.cells, top_cell[:, None], self.class_cell[candidates]) > self.config.agreement_radius_m
-        # no rival in the pool: the last pooled score bounds the rival's from above
-        rival = np.where(pool_far.any(1), ranked_scores[rows[:, 0], pool_far.argmax(1)], ranked_scores[:, -1])
-        margin = ranked_scores[:, 0] - rival
+        # each group's best shortlisted cell agrees if it is near the top cell (absent: it does not)
+        class_group = np.searchsorted(self.group_offsets, candidates, side="right") - 1
+        agreement = np.zeros(len(cells), dtype=np.int64)
+        for g in range(len(self.group_offsets) - 1):
+            in_group = valid & (class_group == g)
+            best = np.where(in_group.any(1), cells[rows, in_group.argmax(1)], top_cell)
+            near = cell_to_cell_distances_m(self.cells, top_cell[:, None], best[:, None])[:, 0] <= self.config.agreement_radius_m
+            agreement += near & in_group.any(1)
+        far = valid & (cell_to_cell_distances_m(self.cells, top_cell[:, None], np.where(valid, cells, top_cell[:, None]))
+                       > self.config.agreement_radius_m)
+        # no rival in the shortlist: its last score bounds the rival's from above
+        last = ranked_scores[rows, valid.sum(1) - 1]
+        rival = np.where(far.any(1), ranked_scores[rows, far.argmax(1)], last)
+        margin = ranked_scores[:, 0].astype(np.float64) - rival
         confidence = (self.calibration(agreement, margin) if self.calibration is not None
-                      else np.full(n_queries, np.nan))
-        return CellPrediction(self.class_cell[candidates[:, :top_n]], probabilities.astype(np.float32),
-                              ranked_scores[:, :top_n].astype(np.float32), agreement.astype(np.int64),
-                              margin.astype(np.float64), confidence)
+                      else np.full(len(cells), np.nan))
+        return CellPrediction(cells[:, :top_n], probabilities.astype(np.float32),
+                              ranked_scores[:, :top_n].astype(np.float32), agreement, margin, confidence)
 
     # -- persistence: one npz (arrays + the same metadata as JSON) and a dict for the manifest
 
@@ -259,7 +286,8 @@ class DnCModel:
     def save(self, path: str | Path) -> dict:
         meta = self.manifest_section()
         arrays = {**self.cells.to_arrays(), "class_cell": self.class_cell, "group_offsets": self.group_offsets,
-                  "weights": self.weights, "meta_json": np.array(json.dumps(meta))}
+                  "weights": self.weights, "prototype_index": faiss.serialize_index(self.prototypes),
+                  "meta_json": np.array(json.dumps(meta))}
         if self.bias is not None:
             arrays["bias"] = self.bias
         with open(path, "wb") as handle:  # a file handle: np.savez would append ".npz" to a str path
@@ -272,17 +300,23 @@ class DnCModel:
             with np.load(path, allow_pickle=False) as arrays:
                 meta = json.loads(str(arrays["meta_json"]))
                 if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-                    raise MapFormatError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file",
-                                         format=meta.get("format"), version=meta.get("format_version"))
+                    raise MapFormatError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file; rebuild the map "
+                                         "with `vloc build --dnc`", format=meta.get("format"),
+                                         version=meta.get("format_version"))
                 calibration = meta["calibration"]
+                config = DnCConfig.from_dict(meta["config"])
+                prototypes = faiss.deserialize_index(arrays["prototype_index"])
+                if config.prototype_search:
+                    faiss.ParameterSpace().set_index_parameters(prototypes, config.prototype_search)
                 return cls(
-                    config=DnCConfig.from_dict(meta["config"]), cells=CellTable.from_arrays(arrays),
+                    config=config, cells=CellTable.from_arrays(arrays),
                     class_cell=arrays["class_cell"], group_offsets=arrays["group_offsets"],
                     weights=arrays["weights"], bias=arrays["bias"] if "bias" in arrays else None,
+                    prototypes=prototypes,
                     calibration=ConfidenceCalibration.from_dict(calibration) if calibration else None,
                     report=meta["report"],
                 )
-        except (KeyError, ValueError, OSError) as exc:
+        except (KeyError, ValueError, OSError, RuntimeError) as exc:  # RuntimeError: FAISS
             raise MapFormatError(f"cannot read D&C model {path}: {exc}") from exc
 
 
@@ -363,7 +397,7 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     groups = table.group
-    class_cells, weights, biases, losses = [], [], [], []
+    class_cells, group_weights, group_biases, losses = [], [], [], []
     offsets = [0]
     for g in range(table.n_groups):
         cells_g = np.flatnonzero(selection.trained & (groups == g))
@@ -373,18 +407,21 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
         if len(cells_g):
             w, b, group_losses = _train_group(torch.from_numpy(x_all[rows]), torch.from_numpy(label_of_cell[image_cell[rows]]),
                                               len(cells_g), config, generator)
-            weights.append(w.numpy())
-            biases.append(b.numpy() if b is not None else None)
+            group_weights.append(w.numpy())
+            group_biases.append(b.numpy() if b is not None else None)
             losses.append(group_losses)
         class_cells.append(cells_g)
         offsets.append(offsets[-1] + len(cells_g))
     train_s = time.perf_counter() - started
 
+    weights = np.ascontiguousarray(np.concatenate(group_weights), dtype=np.float32)
+    bias = np.concatenate(group_biases).astype(np.float32) if config.head == "ce" else None
+    started = time.perf_counter()
+    prototypes = build_prototype_index(weights, bias, config.prototype_index, config.prototype_search)
+    index_s = time.perf_counter() - started
     model = DnCModel(
         config=config, cells=table, class_cell=np.concatenate(class_cells).astype(np.int64),
-        group_offsets=np.asarray(offsets, dtype=np.int64),
-        weights=np.ascontiguousarray(np.concatenate(weights), dtype=np.float32),
-        bias=np.concatenate(biases).astype(np.float32) if config.head == "ce" else None,
+        group_offsets=np.asarray(offsets, dtype=np.int64), weights=weights, bias=bias, prototypes=prototypes,
     )
     heldout_rows = np.flatnonzero(heldout)
     east, north, lat, lon = (np.asarray(v, dtype=np.float64) for v in (east, north, lat, lon))
@@ -397,7 +434,7 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
     model.report = {
         **selection.report(),
         "train_images": int(train_mask.sum()), "heldout_images": len(heldout_rows),
-        "train_seconds": round(train_s, 3), "loss_per_epoch_per_group": losses,
+        "train_seconds": round(train_s, 3), "prototype_index_seconds": round(index_s, 3), "loss_per_epoch_per_group": losses,
         "heldout_lr": {str(n): v for n, v in localization_recall(distances, (1, 5, 10, 20), config.localized_radius_m).items()},
         "note": "held-out database images: optimistic for real queries",
     }

@@ -41,10 +41,11 @@ class LoadedIndex:
         if self.dnc is None:
             raise InvalidOption("this map has no Divide&Classify heads; rebuild it with `vloc build --dnc`")
         p = self.dnc.predict(descriptor[None, :], top_n=n)
-        cells = p.cells[0]
+        found = p.cells[0] >= 0  # the prototype index may return fewer than n cells
+        cells = p.cells[0][found]
         lat, lon = self.dnc.cells.centre_latlon
         return CellPrediction(
-            cell_ids=cells.tolist(), probabilities=p.probabilities[0].tolist(),
+            cell_ids=cells.tolist(), probabilities=p.probabilities[0][found].tolist(),
             centres_latlon=list(zip(lat[cells].tolist(), lon[cells].tolist())),
             confidence=float(p.confidence[0]),
             detail={"agreement": int(p.agreement[0]), "groups": self.dnc.cells.n_groups, "margin": float(p.margin[0])},

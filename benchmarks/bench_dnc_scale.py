@@ -17,6 +17,7 @@ Memory per image counts what a server must hold in RAM. Run ``--help`` for the o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -32,8 +33,9 @@ import utm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from index_builder.build import DEFAULT_TOP_CELLS  # noqa: E402
 from services.index.cells import assign_cells, centre_distances_m, localization_recall  # noqa: E402
-from services.index.dnc import DnCConfig, train_dnc  # noqa: E402
+from services.index.dnc import DnCConfig, build_prototype_index, train_dnc  # noqa: E402
 from services.index.restricted import CellRestrictedIndex  # noqa: E402
 
 ZONE, LETTER = 10, "S"  # San Francisco's zone, as in SF-XL
@@ -173,19 +175,24 @@ def run_size(n: int, args) -> list[dict]:
     trained[model.class_cell] = True
     restricted = CellRestrictedIndex.build(db["x"], assignment, trained)
     build_restricted = time.perf_counter() - start
-    heads_bytes = model.weights.nbytes + model.class_cell.nbytes
+    heads_bytes = model.weights.nbytes + model.class_cell.nbytes + faiss.serialize_index(model.prototypes).nbytes
     dnc_bytes = (restricted.memory_bytes() + heads_bytes) / n
     qz, ql = np.full(len(q["x"]), ZONE), np.full(len(q["x"]), LETTER)
-    for top_n in args.top_n:
-        top_n = min(top_n, len(model.class_cell))
-        cls_times, top_cells = time_single_queries(lambda x: model.predict(x, top_n).cells[0], q["x"])
-        lr = localization_recall(centre_distances_m(model.cells, top_cells, q["east"], q["north"], qz, ql, q["lat"], q["lon"]),
+    # the same heads ranked by a dense product with every prototype: what the HNSW replaces
+    dense = dataclasses.replace(model, config=dataclasses.replace(model.config, prototype_index="Flat", prototype_search=""),
+                                prototypes=build_prototype_index(model.weights, model.bias, "Flat", ""))
+    runs = [(top_n, model, "") for top_n in args.top_n] + [(DEFAULT_TOP_CELLS, dense, ", dense cell ranking")]
+    for top_n, heads, label in runs:
+        top_n = min(top_n, len(heads.class_cell))
+        cls_times, top_cells = time_single_queries(lambda x: heads.predict(x, top_n).cells[0], q["x"])
+        lr = localization_recall(centre_distances_m(heads.cells, top_cells, q["east"], q["north"], qz, ql, q["lat"], q["lon"]),
                                  (1, top_n))
-        times, ids = time_single_queries(lambda x: restricted.search(x, model.predict(x, top_n).cells, 1)[1][0, 0], q["x"])
-        add(f"D&C top-{top_n} cells + restricted retrieval", build_restricted, train_dnc_s, times,
+        times, ids = time_single_queries(lambda x: restricted.search(x, heads.predict(x, top_n).cells, 1)[1][0, 0], q["x"])
+        add(f"D&C top-{top_n} cells + restricted retrieval{label}", build_restricted, train_dnc_s, times,
             recall_at_1(db, q, ids), lr[1], dnc_bytes, classify_p50_ms=percentiles_ms(cls_times)[0],
-            **{f"LR@{top_n}": lr[top_n]}, cells=len(model.cells), trained_cells=len(model.class_cell),
-            train_images=model.report["train_images"])
+            **{f"LR@{top_n}": lr[top_n]}, cells=len(heads.cells), trained_cells=len(heads.class_cell),
+            train_images=heads.report["train_images"], prototype_index=heads.config.prototype_index,
+            hnsw_build_s=model.report["prototype_index_seconds"])
     del restricted, model
     return rows
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.common.geo import latlon_to_utm
+from services.common.geo import haversine_m, latlon_to_utm
 from services.index.cells import (
     CellTable, assign_cells, cell_to_cell_distances_m, centre_distances_m, group_of,
     localization_recall, select_training_cells,
@@ -130,3 +130,22 @@ def test_distances_across_zones_use_the_great_circle():
                            [east_side.letter], [48.0], [12.00005])
     assert d[0, 0] < 25.0  # ~7.5 m apart in reality; UTM coordinates of the two zones differ by ~450 km
     assert cell_to_cell_distances_m(assignment.table, [0], [0])[0] == 0.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_cell_to_cell_distances_match_centres_in_either_frame(seed):
+    # cells on both sides of a zone edge and of the equator: UTM within a frame, great circle across
+    rng = np.random.default_rng(seed)
+    lat, lon = rng.uniform(-0.01, 0.01, 60), 12.0 + rng.uniform(-0.01, 0.01, 60)
+    points = [latlon_to_utm(a, b) for a, b in zip(lat, lon)]
+    table = assign_cells([p.east for p in points], [p.north for p in points], [p.zone for p in points],
+                         [p.letter for p in points]).table
+    a, b = rng.integers(0, len(table), 40), rng.integers(0, len(table), 40)
+    c_lat, c_lon = table.centre_latlon
+    same = (table.zone[a] == table.zone[b]) & (table.northern[a] == table.northern[b])
+    expected = np.where(same, np.hypot(table.centre_east[a] - table.centre_east[b], table.centre_north[a] - table.centre_north[b]),
+                        haversine_m(c_lat[a], c_lon[a], c_lat[b], c_lon[b]))
+    got = cell_to_cell_distances_m(table, a, b)
+    assert np.allclose(got, expected, rtol=1e-9, atol=1e-6)
+    assert np.allclose(got, cell_to_cell_distances_m(table, b, a))

@@ -240,7 +240,9 @@ def centre_distances_m(table: CellTable, cell_ids, east, north, zone, letter, la
     c_lat, c_lon = (v[ids] for v in table.centre_latlon)
     out = haversine_m(p_lat, p_lon, c_lat, c_lon)
     same_frame = (table.zone[ids] == p_zone) & (table.northern[ids] == p_northern)
-    planar = np.hypot(table.centre_east[ids] - p_east, table.centre_north[ids] - p_north)
+    # index before computing centres: the centre_* properties cover every cell of the map
+    half = 0.5 * table.cell_size_m
+    planar = np.hypot(table.cx[ids] * table.cell_size_m + half - p_east, table.cy[ids] * table.cell_size_m + half - p_north)
     out = np.where(same_frame, planar, out)
     return np.where(valid, out, np.inf)
 
@@ -248,12 +250,14 @@ def centre_distances_m(table: CellTable, cell_ids, east, north, zone, letter, la
 def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
     """Distance between cell centres (broadcasting), with the same frame rule as above."""
     a_ids, b_ids = np.broadcast_arrays(np.asarray(a_ids, np.int64), np.asarray(b_ids, np.int64))
-    lat, lon = table.centre_latlon
-    out = haversine_m(lat[a_ids], lon[a_ids], lat[b_ids], lon[b_ids])
     same_frame = (table.zone[a_ids] == table.zone[b_ids]) & (table.northern[a_ids] == table.northern[b_ids])
-    planar = np.hypot(table.centre_east[a_ids] - table.centre_east[b_ids],
-                      table.centre_north[a_ids] - table.centre_north[b_ids])
-    return np.where(same_frame, planar, out)
+    # from the cell keys of the pairs only: this runs per query, on maps of any size
+    out = table.cell_size_m * np.hypot(table.cx[a_ids] - table.cx[b_ids], table.cy[a_ids] - table.cy[b_ids])
+    if not same_frame.all():
+        lat, lon = table.centre_latlon
+        a, b = a_ids[~same_frame], b_ids[~same_frame]
+        out[~same_frame] = haversine_m(lat[a], lon[a], lat[b], lon[b])
+    return out
 
 
 def localization_recall(distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = 25.0) -> dict[int, float]:

@@ -252,16 +252,16 @@ class DnCModel:
         log_norm = logits[:, :1] + np.log(np.exp(logits - logits[:, :1]).sum(axis=1, keepdims=True))
         probabilities = np.exp(logits[:, :top_n] - log_norm)
 
-        # each group's best shortlisted cell agrees if it is near the top cell (absent: it does not)
+        # distances from the top cell to every shortlisted cell, computed once for both signals
+        from_top = cell_to_cell_distances_m(self.cells, top_cell[:, None], np.where(valid, cells, top_cell[:, None]))
+        near = valid & (from_top <= self.config.agreement_radius_m)
+        far = valid & ~near
+        # a group agrees when its best shortlisted cell is near the top cell (absent: it does not)
         class_group = np.searchsorted(self.group_offsets, candidates, side="right") - 1
         agreement = np.zeros(len(cells), dtype=np.int64)
         for g in range(len(self.group_offsets) - 1):
             in_group = valid & (class_group == g)
-            best = np.where(in_group.any(1), cells[rows, in_group.argmax(1)], top_cell)
-            near = cell_to_cell_distances_m(self.cells, top_cell[:, None], best[:, None])[:, 0] <= self.config.agreement_radius_m
-            agreement += near & in_group.any(1)
-        far = valid & (cell_to_cell_distances_m(self.cells, top_cell[:, None], np.where(valid, cells, top_cell[:, None]))
-                       > self.config.agreement_radius_m)
+            agreement += in_group.any(1) & near[rows, in_group.argmax(1)]
         # no rival in the shortlist: its last score bounds the rival's from above
         last = ranked_scores[rows, valid.sum(1) - 1]
         rival = np.where(far.any(1), ranked_scores[rows, far.argmax(1)], last)

@@ -35,8 +35,9 @@ log = logging.getLogger("vloc.build")
 
 POSITIVE_RADIUS_M = 25.0
 DEFAULT_TOP_CELLS = 10  # cells searched after classification (docs/dnc.md)
-# below this held-out LR@N (N = cells searched) the restricted search would miss the true
-# place too often (typical of small maps, thesis ch. 6): the map then keeps retrieval exhaustive
+# below this expected recall of the restricted search (held-out LR@N, N = cells searched, times
+# the fraction of images it can reach) it would miss the true place too often (typical of small
+# maps, thesis ch. 6): the map then keeps retrieval exhaustive
 MIN_HELDOUT_LR_TO_RESTRICT = 0.9
 
 
@@ -251,16 +252,22 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained)
     with open(directory / "restricted.npz", "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
-    # what restricted retrieval needs is the true cell among the top_n searched: judge LR@top_n
+    # what restricted retrieval needs is the true cell among the top_n searched (held-out LR@top_n)
+    # and the image to be in a list the search can reach: images of dropped cells with no trained
+    # neighbour never are, and the held-out split cannot see them (it samples trained cells)
     basis_n = max((n for n in map(int, report["heldout_lr"]) if n <= top_n), default=1)
     heldout_lr = report["heldout_lr"][str(basis_n)]
-    restrict = bool(heldout_lr >= MIN_HELDOUT_LR_TO_RESTRICT)
+    reachable = 1.0 - restricted.unreachable_images / len(descriptors)
+    expected = heldout_lr * reachable
+    restrict = bool(expected >= MIN_HELDOUT_LR_TO_RESTRICT)
     if not restrict:
-        log.warning("D&C is weak on this map (held-out LR@%d %.0f%% < %.0f%%): retrieval will stay exhaustive",
-                    basis_n, 100 * heldout_lr, 100 * MIN_HELDOUT_LR_TO_RESTRICT)
+        log.warning("D&C is weak on this map (held-out LR@%d %.0f%% x %.0f%% of images reachable = %.0f%% < %.0f%%): "
+                    "retrieval will stay exhaustive", basis_n, 100 * heldout_lr, 100 * reachable, 100 * expected,
+                    100 * MIN_HELDOUT_LR_TO_RESTRICT)
     return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
             "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict,
-            "restrict_basis": {"n": basis_n, "heldout_lr": heldout_lr, "min": MIN_HELDOUT_LR_TO_RESTRICT}}
+            "restrict_basis": {"n": basis_n, "heldout_lr": heldout_lr, "reachable_fraction": round(reachable, 4),
+                               "expected_recall": round(expected, 4), "min": MIN_HELDOUT_LR_TO_RESTRICT}}
 
 
 def _jsonable(value):

@@ -144,3 +144,27 @@ def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp
     retrieve = stage(result, "retrieve")
     assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == len(photos)
     assert "classification is weak on this map" in retrieve.detail["fallback"]
+
+
+def test_images_no_cell_search_can_reach_keep_retrieval_exhaustive(shared_data, tmp_path):
+    """Landmarks: two of the five landmarks have one database photo each, too few to train a
+    cell (min_images=2) and with no trained neighbour, so a restricted search can never return
+    them. The held-out split cannot see that (it samples trained cells, all classified right);
+    the build must, and keep this map's retrieval exhaustive."""
+    from services.descriptor.preprocessing import Preprocess
+    from services.index.dnc import DnCConfig
+
+    maps = tmp_path / "maps"
+    built = build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
+        progress=False, preprocess=Preprocess("shorter_side", 256), dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
+    section = built.manifest.dnc
+    assert section["unreachable_images"] == 2 and section["report"]["dropped_cells"] == 2
+    assert section["restrict_basis"]["heldout_lr"] == 1.0
+    assert section["restrict_basis"]["reachable_fraction"] == round(16 / 18, 4)
+    assert section["restrict_retrieval"] is False
+    registry = MapRegistry(maps)
+    cascade = Cascade(registry, local_stages(registry))
+    query = sorted((shared_data / "landmarks" / "queries").glob("*.jpg"))[0]
+    retrieve = stage(cascade.localize(read_image_file(query), LocalizeOptions(map="lm", until="retrieve")), "retrieve")
+    assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == 18
+    assert "89% of images reachable by cell" in retrieve.detail["fallback"]

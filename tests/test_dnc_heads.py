@@ -193,3 +193,11 @@ def test_an_older_model_file_asks_for_a_rebuild(tmp_path, aamc):
     np.savez(tmp_path / "v1.npz", **old)
     with pytest.raises(MapFormatError, match="rebuild the map with `vloc build --dnc`"):
         DnCModel.load(tmp_path / "v1.npz")
+
+
+def test_a_held_out_split_too_small_to_calibrate_says_what_to_raise(data):
+    x, east, north, lat, lon = data[0]
+    # places 41, 51, 61 sit 6 m inside their cells, 60 m apart; two images each: 10% of two is none
+    keep = np.r_[410:412, 510:512, 610:612]
+    with pytest.raises(InvalidOption, match="raise heldout_fraction to at least 0.5"):
+        train((x[keep], east[keep], north[keep], lat[keep], lon[keep]), min_images=2)

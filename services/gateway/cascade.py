@@ -174,6 +174,7 @@ class Cascade:
             if predicted is not None and not artifact.manifest.dnc.get("restrict_retrieval", True):
                 basis = artifact.manifest.dnc["restrict_basis"]
                 fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
+                            f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
                             f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
             elif report.status == "ok":
                 cells = predicted

@@ -384,6 +384,12 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
                             **selection.report())
     rng = np.random.default_rng(config.seed)
     heldout = _split_heldout(image_cell, config.heldout_fraction, rng)
+    if not (heldout & selection.image_trained).any():
+        largest = int(assignment.table.image_count.max())
+        raise InvalidOption(
+            f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
+            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
+            heldout_fraction=config.heldout_fraction, largest_cell_images=largest)
     train_mask = selection.image_trained & ~heldout
     if config.max_train_images_per_cell is not None:
         # keep a random max_train_images_per_cell of each cell: shuffle, group by cell (stable

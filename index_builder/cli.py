@@ -310,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dnc", action="store_true", help="train Divide&Classify cell classifiers (the classify stage)")
     p.add_argument("--dnc-config", nargs="*", metavar="KEY=VALUE",
                    help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
-                        "epochs=4 heldout_fraction=0.1 ...")
+                        "epochs=4 heldout_fraction=0.1 prototype_index=HNSW16 prototype_search=efSearch=64 ...")
     p.add_argument("--top-cells", type=int, default=10, help="cells searched after classification (default 10)")
     p.add_argument("--rerank", metavar="PRESET", help="cache local features for the rerank stage: sift, rootsift, orb, "
                                                    "xfeat-mnn, xfeat-lighterglue")

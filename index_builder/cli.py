@@ -187,6 +187,18 @@ def cmd_eval(args, settings: Settings) -> int:
     return 0
 
 
+def cmd_calibrate(args, settings: Settings) -> int:
+    from index_builder.calibrate import calibrate_map
+
+    result = calibrate_map(args.maps_dir or settings.maps_dir, args.map, args.queries, args.version,
+                           progress=not args.quiet, publish=not args.no_publish)
+    print(result.format())
+    print(f"{'published' if not args.no_publish else 'wrote (not published)'} {result.artifact.name}/"
+          f"{result.artifact.version}; evaluate it on other queries: vloc eval QUERIES --map {result.artifact.name}"
+          + (f" --version {result.artifact.version}" if args.no_publish else ""))
+    return 0
+
+
 STAGE_PORTS = {"descriptor": 50061, "index": 50062, "rerank": 50063, "pose": 50064}
 
 
@@ -337,6 +349,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerank-k", type=int, default=10, help="candidates re-ranked per query (default 10)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("calibrate", help="re-fit a map's confidences on geotagged queries (publishes a new version)",
+                       description="The build calibrates confidences on the map's own images, which makes them "
+                                   "optimistic. Given geotagged queries taken apart from the database, this re-fits "
+                                   "the retrieval and Divide&Classify calibrations on them and publishes a new map "
+                                   "version (files hard-linked, nothing re-extracted). Evaluate on other queries.")
+    p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
+    p.add_argument("--map", required=True)
+    p.add_argument("--version", help="version to start from (default: the published one)")
+    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--no-publish", action="store_true", help="write the new version without switching CURRENT to it")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("serve", help="serve maps: the gateway (REST + gRPC) or one stage service (gRPC)",
                        description="`vloc serve` runs the gateway with every stage in this process (embedded). "

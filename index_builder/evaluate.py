@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.calibration import apply_calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import InvalidOption
 from services.common.geo import distances_m
@@ -78,7 +79,7 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
         classification = evaluate_classification(artifact, queries, descriptors, threshold_m, ns)
         top_n = artifact.manifest.dnc["default_top_n"]
         restricted = run_retrieval(artifact, queries, descriptors, max(ns), threshold_m, classification.pop("_cells")[:, :top_n])
-        extra_tables[f"D&C LR"] = classification["LR"]
+        extra_tables["D&C LR"] = classification["LR"]
         extra_tables[f"restricted top-{top_n} cells"] = {
             f"R@{n}": v for n, v in recall_at(restricted.distances <= threshold_m, ns).items()}
     rerank_report = None
@@ -90,6 +91,7 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
             f"R@{n}": v for n, v in recall_at(reranked <= threshold_m, ns).items()}
     report = {
         "map": {"name": artifact.name, "version": artifact.version, "images": len(artifact.images)},
+        "retrieval_confidence": retrieval_confidence(artifact, run, hits[:, 0]),
         "model": artifact.manifest.model["name"], "model_config": artifact.manifest.model["config"],
         "queries": len(queries), "queries_without_positive": int((run.positives == 0).sum()),
         "threshold_m": threshold_m,
@@ -141,6 +143,18 @@ def rerank_run(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: in
                  "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()}}
 
 
+def retrieval_confidence(artifact: MapArtifact, run: RetrievalRun, right: np.ndarray) -> dict | None:
+    """The retrieve stage's calibrated confidence on these queries against how often its top
+    image is right: the build fits it on the map's own images, so it is worth checking."""
+    calibration = artifact.manifest.calibration.get("retrieve", {})
+    if "weights" not in calibration or not len(right):
+        return None
+    confidence = [apply_calibration(calibration, [retrieval_margin(artifact.images, ids[ids >= 0], sims[ids >= 0])])
+                  for ids, sims in zip(run.ids, run.similarities) if (ids >= 0).any()]
+    return {"mean_confidence": float(np.mean(confidence)), "top1_right": float(np.mean(right)),
+            "fitted_on": calibration.get("method", "")}
+
+
 def evaluate_classification(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, threshold_m: float,
                             ns) -> dict:
     """LR@N: a query is localized at N if one of the top-N predicted cell centres is within the
@@ -176,6 +190,9 @@ def format_table(report: dict) -> str:
              f"{100 * c['confident_fraction']:.0f}% of queries confident (>= 0.5)"
              + (f", of which {100 * c['precision_when_confident']:.0f}% correct" if c["precision_when_confident"] is not None else "")
              ) if c else ""
+    rc = report.get("retrieval_confidence")
+    calib = (f"\nretrieval confidence: mean {rc['mean_confidence']:.2f} vs top-1 image correct {100 * rc['top1_right']:.0f}% "
+             f"(calibrated on {rc['fitted_on']})" if rc else "") + calib
     head = (f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
             f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
             f"threshold {report['threshold_m']:g} m")

@@ -1,0 +1,143 @@
+"""``vloc calibrate``: re-fit a map's confidence calibrations on geotagged queries.
+
+The build can only calibrate on the map's own images (leave-one-out retrieval, held-out D&C
+images), which are near-duplicates of each other, so its confidences come out optimistic: on the
+corridor the D&C confidence says 0.99 where the top cell is right for 70% of the queries
+(docs/dnc.md). Queries taken apart from the database (another traversal, other photographers,
+another season) are what a deployed server sees; fitted on them, the confidences say how often
+the answer is right.
+
+The result is a new map version, published like a build: the source version's files are
+hard-linked into it (nothing is re-extracted), ``dnc.npz`` is rewritten with the new D&C
+calibration, and the manifest records where each calibration came from. The source version stays
+as it was, so a bad calibration is undone by pointing ``CURRENT`` back.
+
+Re-fitted: retrieval (margin -> P(top image within 25 m)) and D&C (agreement, margin -> P(top
+cell within 25 m)). The rerank calibration needs local features of every query and stays as built.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.common.calibration import apply_calibration, fit_logistic, retrieval_margin
+from services.common.datasets import load_dataset
+from services.common.errors import InvalidInput
+from services.common.mapstore import MapArtifact, MapWriter
+from services.descriptor.service import extractor_for
+from services.index.cells import centre_distances_m
+from services.index.dnc import ConfidenceCalibration, DnCModel
+
+from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
+from index_builder.evaluate import run_retrieval
+
+log = logging.getLogger("vloc.calibrate")
+RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
+MIN_QUERIES = 10  # fewer cannot fit even the two retrieval parameters with any trust
+
+
+@dataclass
+class StageCalibration:
+    stage: str
+    queries: int
+    right: float  # fraction of the queries whose answer was within the radius
+    mean_before: float  # mean confidence under the map's calibration
+    mean_after: float  # ... under the re-fitted one (in-sample: evaluate on other queries)
+    calibration: dict
+
+
+@dataclass
+class CalibrationResult:
+    artifact: MapArtifact  # the new version
+    source_version: str
+    stages: list[StageCalibration]
+
+    def format(self) -> str:
+        lines = [f"map {self.artifact.name}: {self.source_version} -> {self.artifact.version}",
+                 "| stage | queries | right | mean confidence before | after (in-sample) |", "|---|---|---|---|---|"]
+        lines += [f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {s.mean_before:.2f} | {s.mean_after:.2f} |"
+                  for s in self.stages]
+        return "\n".join(lines)
+
+
+def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
+    table = artifact.images
+    margins, right = [], []
+    for ids, sims, distances in zip(run.ids, run.similarities, run.distances):
+        found = ids >= 0
+        if not found.any():
+            continue
+        margins.append(retrieval_margin(table, ids[found], sims[found], POSITIVE_RADIUS_M))
+        right.append(distances[0] <= POSITIVE_RADIUS_M)
+    margins, right = np.asarray(margins), np.asarray(right, dtype=bool)
+    old = artifact.manifest.calibration.get("retrieve", {})
+    new = fit_logistic(margins[:, None], right, ["margin"])
+    new.update(method=f"{len(right)} geotagged queries ({source})", radius_m=POSITIVE_RADIUS_M)
+    before = [apply_calibration(old, [m]) for m in margins] if "weights" in old else [np.nan]
+    return StageCalibration("retrieve", len(right), float(right.mean()), float(np.mean(before)),
+                            float(np.mean([apply_calibration(new, [m]) for m in margins])), new)
+
+
+def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
+    prediction = model.predict(descriptors, top_n=1)
+    q = queries.records
+    distances = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q],
+                                   [r.zone for r in q], [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+    localized = distances[:, 0] <= model.config.localized_radius_m
+    new = ConfidenceCalibration.fit(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
+    after = new(prediction.agreement, prediction.margin)
+    model.calibration = new
+    model.report["calibrated_on"] = source
+    return StageCalibration("classify", len(localized), float(localized.mean()), float(prediction.confidence.mean()),
+                            float(after.mean()), {**new.to_dict(), "method": f"{len(localized)} geotagged queries ({source})"})
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(source, target)  # map files are never modified in place, so sharing them is safe
+    except OSError:  # a filesystem without hard links: same bytes, more disk
+        shutil.copy2(source, target)
+
+
+def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | None = None,
+                  progress: bool = True, publish: bool = True) -> CalibrationResult:
+    artifact = MapArtifact.open(maps_dir, name, version)
+    queries = load_dataset(Path(queries_path))
+    for problem in queries.problems:
+        log.warning("skipped query %s", problem)
+    if len(queries) < MIN_QUERIES:
+        raise InvalidInput(f"{queries_path}: {len(queries)} usable geotagged queries; calibration needs at least "
+                           f"{MIN_QUERIES}", queries=len(queries))
+    source = f"{queries_path}, against {artifact.version}"
+    descriptors = extract_dataset(queries, extractor_for(artifact), progress, desc="queries")
+    run = run_retrieval(artifact, queries, descriptors, RETRIEVAL_K, POSITIVE_RADIUS_M)
+    stages = [_fit_retrieval(artifact, run, source)]
+    model = DnCModel.load(artifact.path("dnc.npz")) if artifact.manifest.stages["classify"].available else None
+    if model is not None:
+        stages.append(_fit_dnc(model, queries, descriptors, source))
+    for stage in stages:
+        if stage.right in (0.0, 1.0):
+            log.warning("%s: every query was %s, so the calibration cannot learn when the answer fails; add queries "
+                        "of the other kind", stage.stage, "right" if stage.right else "wrong")
+
+    fields = artifact.manifest.model_dump(exclude={"name", "version", "created_at", "files"})
+    fields["calibration"] = {**fields["calibration"], "retrieve": stages[0].calibration}
+    fields["source"] = {**fields.get("source", {}), "calibrated": {"from_version": artifact.version,
+                                                                   "queries": str(queries_path), "count": len(queries)}}
+    with MapWriter(maps_dir, name) as writer:
+        for relpath in artifact.manifest.files:
+            if not (model is not None and relpath == "dnc.npz"):
+                _link_or_copy(artifact.path(relpath), writer.dir / relpath)
+        if model is not None:
+            fields["dnc"] = {**fields["dnc"], **model.save(writer.dir / "dnc.npz")}
+        writer.publish(fields, make_current=publish)
+    new = MapArtifact.open(maps_dir, name, writer.version)
+    log.info("published %s/%s: calibrations re-fitted on %d queries", name, new.version, len(queries))
+    return CalibrationResult(new, artifact.version, stages)

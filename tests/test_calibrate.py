@@ -1,0 +1,106 @@
+"""`vloc calibrate` on the real corridor: confidences re-fitted on one half of the queries are
+honest on the other half, and the result is a proper new map version."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from index_builder.build import BuildOptions, build_map, extract_dataset
+from index_builder.calibrate import calibrate_map
+from index_builder.cli import main as vloc
+from index_builder.evaluate import evaluate, format_table
+from services.common.datasets import load_dataset, read_vpr_folder
+from services.common.errors import InvalidInput
+from services.common.mapstore import MapArtifact, current_version
+from services.descriptor.service import extractor_for
+from services.index.cells import centre_distances_m
+from services.index.dnc import DnCConfig, DnCModel
+
+
+def write_csv(path, records, root):
+    path.write_text("path,lat,lon\n" + "".join(f"{root / r.path},{r.lat},{r.lon}\n" for r in records))
+    return path
+
+
+@pytest.fixture(scope="module")
+def corridor_dnc(shared_data, tmp_path_factory):
+    """A D&C corridor map, and the queries split in two: even frames calibrate, odd ones judge."""
+    tmp = tmp_path_factory.mktemp("calibrate")
+    maps = tmp / "maps"
+    built = build_map(shared_data / "corridor" / "database", maps, "corridor", BuildOptions(
+        progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
+    root = shared_data / "corridor" / "queries"
+    queries = read_vpr_folder(root)
+    even = write_csv(tmp / "even.csv", queries.records[0::2], root)
+    odd = write_csv(tmp / "odd.csv", queries.records[1::2], root)
+    return maps, built.manifest.version, even, odd
+
+
+def dnc_confidence_gap(artifact, queries_csv):
+    """|mean D&C confidence - fraction of top cells within 25 m| on the given queries."""
+    queries = load_dataset(queries_csv)
+    descriptors = extract_dataset(queries, extractor_for(artifact), False)
+    model = DnCModel.load(artifact.path("dnc.npz"))
+    prediction = model.predict(descriptors, top_n=1)
+    q = queries.records
+    d = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q], [r.zone for r in q],
+                           [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])[:, 0]
+    return abs(float(prediction.confidence.mean()) - float((d <= 25).mean())), float((d <= 25).mean())
+
+
+def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
+    maps, built_version, even, odd = corridor_dnc
+    before = MapArtifact.open(maps, "corridor", built_version)
+    result = calibrate_map(maps, "corridor", even, progress=False)
+    after = result.artifact
+    assert result.source_version == built_version and after.version != built_version
+    assert [s.stage for s in result.stages] == ["retrieve", "classify"]
+    assert current_version(maps, "corridor") == after.version
+
+    gap_before, right = dnc_confidence_gap(before, odd)
+    gap_after, _ = dnc_confidence_gap(after, odd)
+    # measured on the odd frames: the build's calibration 0.24 off, re-fitted on the even ones 0.09 off
+    assert gap_before > 0.2, (gap_before, right)
+    assert gap_after < 0.1 and gap_after < gap_before / 2, (gap_before, gap_after)
+
+    # the retrieval confidence too, as `vloc eval` reports it (measured 1.00 -> 0.86 vs 84% right)
+    reports = [evaluate(artifact, odd, progress=False) for artifact in (before, after)]
+    gaps = [abs(r["retrieval_confidence"]["mean_confidence"] - r["retrieval_confidence"]["top1_right"]) for r in reports]
+    assert gaps[1] < 0.08 and gaps[1] < gaps[0] / 2, gaps
+    assert "retrieval confidence: mean" in format_table(reports[1])
+
+    calibration = after.manifest.calibration["retrieve"]
+    assert calibration["method"].startswith("56 geotagged queries") and calibration["weights"]
+    assert after.manifest.dnc["calibration"]["fitted_on"] == 56
+    assert after.manifest.dnc["report"]["calibrated_on"].startswith(str(even))
+    assert after.manifest.source["calibrated"]["from_version"] == built_version
+
+
+def test_the_new_version_is_a_whole_verified_map_sharing_the_files(corridor_dnc):
+    maps, built_version, even, _ = corridor_dnc
+    result = calibrate_map(maps, "corridor", even, version=built_version, progress=False, publish=False)
+    new = MapArtifact.open(maps, "corridor", result.artifact.version, verify=True)  # every sha256 checked
+    old = MapArtifact.open(maps, "corridor", built_version, verify=True)  # and the source untouched
+    assert set(new.manifest.files) == set(old.manifest.files)
+    assert new.path("descriptors.npy").stat().st_ino == old.path("descriptors.npy").stat().st_ino
+    assert new.manifest.files["dnc.npz"]["sha256"] != old.manifest.files["dnc.npz"]["sha256"]
+    assert new.manifest.stages == old.manifest.stages and new.manifest.index == old.manifest.index
+    assert current_version(maps, "corridor") != new.version  # --no-publish
+    assert np.array_equal(new.descriptors(), old.descriptors())
+
+
+def test_too_few_queries_are_refused_with_the_count(shared_data, corridor_dnc):
+    maps, built_version, _, _ = corridor_dnc
+    with pytest.raises(InvalidInput, match="5 usable geotagged queries; calibration needs at least 10"):
+        calibrate_map(maps, "corridor", shared_data / "landmarks" / "queries", progress=False)
+
+
+def test_the_cli_prints_before_and_after(corridor_dnc, capsys):
+    maps, _, even, _ = corridor_dnc
+    assert vloc(["calibrate", str(even), "--map", "corridor", "--maps-dir", str(maps), "--quiet", "--no-publish"]) == 0
+    out = capsys.readouterr().out
+    assert "| classify | 56 |" in out and "| retrieve | 56 |" in out and "vloc eval QUERIES --map corridor --version" in out
+    assert json.loads((maps / "corridor" / out.split(" -> ")[1].split()[0] / "manifest.json").read_text())["name"] == "corridor"

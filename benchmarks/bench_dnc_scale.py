@@ -175,25 +175,33 @@ def run_size(n: int, args) -> list[dict]:
     trained[model.class_cell] = True
     restricted = CellRestrictedIndex.build(db["x"], assignment, trained)
     build_restricted = time.perf_counter() - start
+    start = time.perf_counter()
+    # the same lists holding PQ codes; the float vectors for the re-score would be memory-mapped
+    pq_codec = f"PQ{args.pq_m}"
+    pq_restricted = CellRestrictedIndex.build(db["x"], assignment, trained, codec=pq_codec, rescore=args.cell_rescore)
+    build_pq_restricted = time.perf_counter() - start
     heads_bytes = model.weights.nbytes + model.class_cell.nbytes + faiss.serialize_index(model.prototypes).nbytes
-    dnc_bytes = (restricted.memory_bytes() + heads_bytes) / n
     qz, ql = np.full(len(q["x"]), ZONE), np.full(len(q["x"]), LETTER)
     # the same heads ranked by a dense product with every prototype: what the HNSW replaces
     dense = dataclasses.replace(model, config=dataclasses.replace(model.config, prototype_index="Flat", prototype_search=""),
                                 prototypes=build_prototype_index(model.weights, model.bias, "Flat", ""))
-    runs = [(top_n, model, "") for top_n in args.top_n] + [(DEFAULT_TOP_CELLS, dense, ", dense cell ranking")]
-    for top_n, heads, label in runs:
+    runs = [(top_n, model, restricted, build_restricted, "") for top_n in args.top_n] + [
+        (DEFAULT_TOP_CELLS, dense, restricted, build_restricted, ", dense cell ranking"),
+        (DEFAULT_TOP_CELLS, model, pq_restricted, build_pq_restricted,
+         f", {pq_codec} cell lists + exact re-score of {args.cell_rescore}")]
+    for top_n, heads, index, build_s, label in runs:
         top_n = min(top_n, len(heads.class_cell))
         cls_times, top_cells = time_single_queries(lambda x: heads.predict(x, top_n).cells[0], q["x"])
         lr = localization_recall(centre_distances_m(heads.cells, top_cells, q["east"], q["north"], qz, ql, q["lat"], q["lon"]),
                                  (1, top_n))
-        times, ids = time_single_queries(lambda x: restricted.search(x, heads.predict(x, top_n).cells, 1)[1][0, 0], q["x"])
-        add(f"D&C top-{top_n} cells + restricted retrieval{label}", build_restricted, train_dnc_s, times,
-            recall_at_1(db, q, ids), lr[1], dnc_bytes, classify_p50_ms=percentiles_ms(cls_times)[0],
+        times, ids = time_single_queries(lambda x: index.search(x, heads.predict(x, top_n).cells, 1)[1][0, 0], q["x"])
+        add(f"D&C top-{top_n} cells + restricted retrieval{label}", build_s, train_dnc_s, times,
+            recall_at_1(db, q, ids), lr[1], (index.memory_bytes() + heads_bytes) / n,
+            classify_p50_ms=percentiles_ms(cls_times)[0],
             **{f"LR@{top_n}": lr[top_n]}, cells=len(heads.cells), trained_cells=len(heads.class_cell),
             train_images=heads.report["train_images"], prototype_index=heads.config.prototype_index,
-            hnsw_build_s=model.report["prototype_index_seconds"])
-    del restricted, model
+            hnsw_build_s=model.report["prototype_index_seconds"], cell_lists=index.codec)
+    del restricted, pq_restricted, model
     return rows
 
 
@@ -221,6 +229,7 @@ def main(argv=None) -> int:
     parser.add_argument("--pq-m", type=int, default=64, help="PQ sub-quantizers (bytes per code)")
     parser.add_argument("--nprobe", type=int, default=16)
     parser.add_argument("--rescore", type=int, default=200, help="IVF-PQ shortlist re-scored exactly")
+    parser.add_argument("--cell-rescore", type=int, default=100, help="PQ-coded cell lists: codes re-scored exactly")
     parser.add_argument("--epochs", type=int, default=DnCConfig.epochs)
     parser.add_argument("--train-cap", type=int, default=8,
                         help="AAMC training subsample: at most this many images per cell (bounds CPU time)")

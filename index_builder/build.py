@@ -55,6 +55,7 @@ class BuildOptions:
     calibration_queries: int = 500
     dnc: "DnCConfig | None" = None  # train Divide&Classify heads (vloc build --dnc)
     dnc_top_n: int = DEFAULT_TOP_CELLS
+    cell_lists: str = "Flat"  # codec of the cell-restricted index: Flat (exact) or PQ<m> (+ re-score)
     rerank: "FeatureConfig | None" = None  # cache local features for the re-rank stage
     rerank_k: int = DEFAULT_RERANK_K
     rerank_calibration_queries: int = 60
@@ -193,7 +194,8 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     sections: dict[str, Any] = {}
     if options.dnc is not None:
         t = time.perf_counter()
-        sections["dnc"] = write_dnc(writer.dir, descriptors, table, options.dnc, options.dnc_top_n)
+        sections["dnc"] = write_dnc(writer.dir, descriptors, table, options.dnc, options.dnc_top_n,
+                                    options.cell_lists, options.rescore)
         stages["classify"] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
 
@@ -237,7 +239,8 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     return BuildResult(manifest, writer.published, seconds, problems)
 
 
-def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, config: DnCConfig, top_n: int) -> dict:
+def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, config: DnCConfig, top_n: int,
+              cell_lists: str = "Flat", rescore: int = 200) -> dict:
     """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
     the manifest section."""
     model = train_dnc(descriptors, table.east, table.north, table.zone, np.array(table.letter), table.lat, table.lon, config)
@@ -249,7 +252,7 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     assignment = assign_cells(table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side)
     trained = np.zeros(len(assignment.table), bool)
     trained[model.class_cell] = True
-    restricted = CellRestrictedIndex.build(descriptors, assignment, trained)
+    restricted = CellRestrictedIndex.build(descriptors, assignment, trained, codec=cell_lists, rescore=rescore)
     with open(directory / "restricted.npz", "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
     # what restricted retrieval needs is the true cell among the top_n searched (held-out LR@top_n)
@@ -266,6 +269,8 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
                     100 * MIN_HELDOUT_LR_TO_RESTRICT)
     return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
             "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict,
+            "cell_lists": {"codec": restricted.codec, "rescore": restricted.rescore,
+                           "ram_bytes_per_image": round(restricted.memory_bytes() / len(descriptors), 1)},
             "restrict_basis": {"n": basis_n, "heldout_lr": heldout_lr, "reachable_fraction": round(reachable, 4),
                                "expected_recall": round(expected, 4), "min": MIN_HELDOUT_LR_TO_RESTRICT}}
 

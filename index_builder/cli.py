@@ -72,6 +72,7 @@ def build_options(args):
         preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
         factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
         dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
+        cell_lists=args.cell_lists,
         rerank=get_preset(args.rerank, **parse_kv(args.rerank_config)) if args.rerank else None, rerank_k=args.rerank_k,
         scene=args.scene, scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
         make_current=not args.no_publish, progress=not args.quiet,
@@ -318,12 +319,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca-dim", type=int, help="reduce descriptors with PCA fit on the database")
     p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")
     p.add_argument("--index", default="Flat", help="FAISS index factory string (Flat, IVF1024,PQ32, HNSW32, ...)")
-    p.add_argument("--rescore", type=int, default=200, help="exact re-score of this many candidates for compressed indexes")
+    p.add_argument("--rescore", type=int, default=200, help="exact re-score of this many candidates for compressed indexes and PQ cell lists")
     p.add_argument("--dnc", action="store_true", help="train Divide&Classify cell classifiers (the classify stage)")
     p.add_argument("--dnc-config", nargs="*", metavar="KEY=VALUE",
                    help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
                         "epochs=4 heldout_fraction=0.1 prototype_index=HNSW16 prototype_search=efSearch=64 ...")
     p.add_argument("--top-cells", type=int, default=10, help="cells searched after classification (default 10)")
+    p.add_argument("--cell-lists", default="Flat", metavar="CODEC",
+                   help="what the cell-restricted index stores per image: Flat (raw vectors, exact; default) or PQ<m> "
+                        "(m-byte codes re-scored exactly from the descriptors on disk, --rescore of them; maps of "
+                        "10k+ images)")
     p.add_argument("--rerank", metavar="PRESET", help="cache local features for the rerank stage: sift, rootsift, orb, "
                                                    "xfeat-mnn, xfeat-lighterglue")
     p.add_argument("--rerank-config", nargs="*", metavar="KEY=VALUE", help="override preset fields, e.g. max_keypoints=1024 min_inliers=30")

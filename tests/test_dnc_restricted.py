@@ -4,9 +4,11 @@ searchable through their trained neighbours."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from services.common.errors import InvalidInput, InvalidOption
 from services.index.cells import assign_cells, select_training_cells
 from services.index.restricted import CellRestrictedIndex
 
@@ -89,3 +91,52 @@ def test_round_trip_through_arrays_gives_identical_results(tmp_path):
     for a, b in zip(INDEX.search(queries, cells, 7), loaded.search(queries, cells, 7)):
         assert np.array_equal(a, b)
     assert loaded.unreachable_images == INDEX.unreachable_images
+
+
+# PQ-coded lists: a map big enough to train 8-bit codebooks, with structure for PQ to keep
+PQ_N, PQ_DIM = 12_000, 32
+PQ_RNG = np.random.default_rng(11)
+PQ_CENTRES = PQ_RNG.standard_normal((300, PQ_DIM)).astype(np.float32)
+PQ_PLACE = PQ_RNG.integers(0, 300, PQ_N)
+PQ_X = PQ_CENTRES[PQ_PLACE] + 0.6 * PQ_RNG.standard_normal((PQ_N, PQ_DIM)).astype(np.float32)
+PQ_X /= np.linalg.norm(PQ_X, axis=1, keepdims=True)
+PQ_ASSIGNMENT = assign_cells(PQ_RNG.uniform(500_000, 500_400, PQ_N), PQ_RNG.uniform(4_000_000, 4_000_400, PQ_N),
+                             np.full(PQ_N, 33), np.full(PQ_N, "S"))
+
+
+def test_pq_coded_lists_with_exact_rescore_find_the_brute_force_best():
+    flat = CellRestrictedIndex.build(PQ_X, PQ_ASSIGNMENT)
+    pq = CellRestrictedIndex.build(PQ_X, PQ_ASSIGNMENT, codec="PQ8", rescore=50)
+    assert pq.memory_bytes() < flat.memory_bytes() / 5  # 8 + 8 bytes per image instead of 128 + 8
+    rng = np.random.default_rng(3)
+    queries = PQ_X[rng.choice(PQ_N, 200, replace=False)] + 0.2 * rng.standard_normal((200, PQ_DIM)).astype(np.float32)
+    cells = rng.integers(0, len(PQ_ASSIGNMENT.table), (200, 10))
+    flat_scores, flat_ids = flat.search(queries, cells, 5)
+    pq_scores, pq_ids = pq.search(queries, cells, 5)
+    assert np.mean(pq_ids[:, 0] == flat_ids[:, 0]) >= 0.95
+    # the scores are exact inner products, and only images of the searched cells come back
+    found = pq_ids >= 0
+    exact = np.einsum("qd,qkd->qk", queries, PQ_X[np.maximum(pq_ids, 0)])
+    np.testing.assert_allclose(pq_scores[found], exact[found], rtol=1e-5, atol=1e-5)
+    lists = pq.lists_for(cells)
+    assert all(np.isin(PQ_ASSIGNMENT.image_cell[row[row >= 0]], lists[q]).all() for q, row in enumerate(pq_ids))
+
+
+def test_pq_lists_round_trip_and_need_the_descriptors(tmp_path):
+    pq = CellRestrictedIndex.build(PQ_X, PQ_ASSIGNMENT, codec="PQ8", rescore=50)
+    np.savez(tmp_path / "restricted.npz", **pq.to_arrays())
+    with np.load(tmp_path / "restricted.npz") as arrays:
+        with pytest.raises(InvalidInput, match="PQ8-coded cell lists re-score from the map's descriptors"):
+            CellRestrictedIndex.from_arrays(arrays)
+        loaded = CellRestrictedIndex.from_arrays(arrays, descriptors=PQ_X)
+    cells = np.arange(12).reshape(3, 4)
+    for a, b in zip(pq.search(PQ_X[:3], cells, 7), loaded.search(PQ_X[:3], cells, 7)):
+        assert np.array_equal(a, b)
+    assert loaded.codec == "PQ8" and loaded.rescore == 50
+
+
+def test_bad_codecs_and_maps_too_small_for_pq_are_named():
+    with pytest.raises(InvalidOption, match="'Flat' or 'PQ<m>' with m dividing 32"):
+        CellRestrictedIndex.build(PQ_X, PQ_ASSIGNMENT, codec="PQ7")
+    with pytest.raises(InvalidOption, match="need at least 9,984 images .* this map has 2,500: keep the Flat lists"):
+        CellRestrictedIndex.build(DESCRIPTORS, ASSIGNMENT, codec="PQ8")

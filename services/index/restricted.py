@@ -20,20 +20,43 @@ exhaustive retrieval); :attr:`CellRestrictedIndex.unreachable_images` counts the
 
 The IVF quantizer holds the mean descriptor of each cell, so ``index.search`` with an ``nprobe``
 also works, as a plain IVF over geographic cells (no classifier needed).
+
+Codecs: ``"Flat"`` (default) keeps the raw vectors in the lists: exact, 4 bytes per dimension.
+``"PQ<m>"`` keeps m-byte product-quantisation codes instead (the codebooks trained on the map,
+not residuals: the lists are geographic, not clusters) and re-scores the best ``rescore`` codes
+of the searched cells exactly from the map's float descriptors, memory-mapped from disk as the
+FAISS store's compressed indexes do. At 512-d, PQ64 lists hold 72 bytes per image instead of 2056.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import re
+
 import faiss
 import numpy as np
 import torch
 
-from services.common.errors import InvalidInput
+from services.common.errors import InvalidInput, InvalidOption
 from services.index.cells import CellAssignment
+from services.index.store import exact_rescore
 
 DEFAULT_ATTACH_RADIUS_CELLS = 1
+DEFAULT_RESCORE = 100  # PQ codes re-scored exactly per query
+PQ_TRAINING_IMAGES = 256 * 39  # FAISS's minimum for 8-bit codebooks (39 points per centroid)
+PQ_TRAINING_SAMPLE = 256 * 256  # FAISS's k-means uses at most 256 points per centroid
+
+
+def _codec_index(codec: str, quantizer: faiss.Index, dim: int, n_cells: int) -> faiss.IndexIVF:
+    if codec == "Flat":
+        return faiss.IndexIVFFlat(quantizer, dim, n_cells, faiss.METRIC_INNER_PRODUCT)
+    match = re.fullmatch(r"PQ(\d+)", codec)
+    if not match or dim % int(match[1]):
+        raise InvalidOption(f"cell-list codec must be 'Flat' or 'PQ<m>' with m dividing {dim}, got {codec!r}")
+    index = faiss.IndexIVFPQ(quantizer, dim, n_cells, int(match[1]), 8, faiss.METRIC_INNER_PRODUCT)
+    index.by_residual = False  # codes of the vectors themselves: a cell is not a cluster to subtract
+    return index
 
 
 def _cell_means(descriptors: np.ndarray, image_cell: np.ndarray, n_cells: int) -> np.ndarray:
@@ -75,14 +98,18 @@ def attachment_lists(assignment: CellAssignment, trained: np.ndarray,
 
 @dataclass
 class CellRestrictedIndex:
-    index: faiss.IndexIVFFlat
+    index: faiss.IndexIVF  # IVF-Flat, or IVF-PQ (then ``descriptors`` re-score its shortlist)
     attach_offsets: np.ndarray  # (C+1,) CSR offsets into attach_members
     attach_members: np.ndarray  # cells scanned when a cell is predicted
     unreachable_images: int  # images in untrained cells with no trained neighbour
+    codec: str = "Flat"
+    rescore: int = 0  # PQ: codes re-scored exactly per query
+    descriptors: np.ndarray | None = None  # PQ: the map's float descriptors (memory-mapped)
 
     @classmethod
     def build(cls, descriptors: np.ndarray, assignment: CellAssignment, trained: np.ndarray | None = None,
-              attach_radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS) -> "CellRestrictedIndex":
+              attach_radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS, codec: str = "Flat",
+              rescore: int = DEFAULT_RESCORE, seed: int = 0) -> "CellRestrictedIndex":
         """``descriptors[i]`` is database image i (its FAISS id is i), L2-normalised float32.
         ``trained`` marks the cells a classifier predicts (all cells when None)."""
         descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -94,9 +121,16 @@ class CellRestrictedIndex:
         dim = descriptors.shape[1]
         quantizer = faiss.IndexFlatIP(dim)
         quantizer.add(_cell_means(descriptors, image_cell, n_cells))
-        index = faiss.IndexIVFFlat(quantizer, dim, n_cells, faiss.METRIC_INNER_PRODUCT)
+        index = _codec_index(codec, quantizer, dim, n_cells)
         index.own_fields = True
         quantizer.this.disown()  # the IVF index frees it
+        if codec != "Flat":
+            if len(descriptors) < PQ_TRAINING_IMAGES:
+                raise InvalidOption(f"{codec} cell lists need at least {PQ_TRAINING_IMAGES:,} images to train their "
+                                    f"codebooks; this map has {len(descriptors):,}: keep the Flat lists")
+            rng = np.random.default_rng(seed)
+            sample = rng.choice(len(descriptors), min(len(descriptors), PQ_TRAINING_SAMPLE), replace=False)
+            index.pq.train(descriptors[np.sort(sample)])
         index.is_trained = True  # the lists are given by geography, not learned
         image_ids = np.arange(len(descriptors), dtype=np.int64)  # named: swig_ptr does not keep it alive
         index.add_core(len(descriptors), faiss.swig_ptr(descriptors), faiss.swig_ptr(image_ids),
@@ -105,7 +139,8 @@ class CellRestrictedIndex:
         reachable_cells = np.zeros(n_cells, bool)
         reachable_cells[members[np.repeat(trained, np.diff(offsets))]] = True
         unreachable = int(assignment.table.image_count[~reachable_cells].sum())
-        return cls(index, offsets, members, unreachable)
+        return cls(index, offsets, members, unreachable, codec, 0 if codec == "Flat" else max(rescore, 1),
+                   None if codec == "Flat" else descriptors)
 
     @property
     def ntotal(self) -> int:
@@ -132,24 +167,29 @@ class CellRestrictedIndex:
     def search(self, queries: np.ndarray, cells: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-``k`` database images (inner product) among the images of ``cells[q]`` (and their
         attached cells) for each query ``q``. ``cells`` is (n_queries, n_cells), -1 padded.
-        Returns (scores, ids), (n_queries, k); missing results are id -1, score -inf."""
+        Returns (scores, ids), (n_queries, k); missing results are id -1, score -inf. Scores are
+        exact for either codec (PQ: the best ``rescore`` codes are re-scored)."""
         queries = np.ascontiguousarray(np.atleast_2d(queries), dtype=np.float32)
         lists = self.lists_for(cells)
         if len(lists) != len(queries):
             raise InvalidInput(f"{len(queries)} queries but cells for {len(lists)}")
-        scores = np.empty((len(queries), k), dtype=np.float32)
-        ids = np.empty((len(queries), k), dtype=np.int64)
-        coarse = np.zeros(lists.shape, dtype=np.float32)  # IVF-Flat ignores coarse distances
+        shortlist = max(k, self.rescore)
+        scores = np.empty((len(queries), shortlist), dtype=np.float32)
+        ids = np.empty((len(queries), shortlist), dtype=np.int64)
+        coarse = np.zeros(lists.shape, dtype=np.float32)  # unused: the codes are not residuals
         # per-call parameters instead of index.nprobe: safe when threads search concurrently
         params = faiss.SearchParametersIVF(nprobe=lists.shape[1])
         self.index.search_preassigned_c(
-            len(queries), faiss.swig_ptr(queries), k, faiss.swig_ptr(lists), faiss.swig_ptr(coarse),
+            len(queries), faiss.swig_ptr(queries), shortlist, faiss.swig_ptr(lists), faiss.swig_ptr(coarse),
             faiss.swig_ptr(scores), faiss.swig_ptr(ids), False, params,
         )
+        if self.rescore:
+            ids, scores = exact_rescore(self.descriptors, queries, ids, k)
         return scores, ids
 
     def memory_bytes(self) -> int:
-        """Bytes held: raw vectors and ids in the lists, quantizer, attachment lists."""
+        """Bytes held in RAM: codes (raw vectors for Flat) and ids in the lists, quantizer,
+        attachment lists. PQ's float descriptors for the re-score stay memory-mapped on disk."""
         lists_bytes = self.ntotal * (self.index.code_size + 8)
         return int(lists_bytes + self.index.nlist * self.index.d * 4
                    + self.attach_offsets.nbytes + self.attach_members.nbytes)
@@ -160,10 +200,18 @@ class CellRestrictedIndex:
             prefix + "attach_offsets": self.attach_offsets,
             prefix + "attach_members": self.attach_members,
             prefix + "unreachable_images": np.array(self.unreachable_images, dtype=np.int64),
+            prefix + "codec": np.array(self.codec),
+            prefix + "rescore": np.array(self.rescore, dtype=np.int64),
         }
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "restricted_") -> "CellRestrictedIndex":
+    def from_arrays(cls, arrays, prefix: str = "restricted_", descriptors: np.ndarray | None = None) -> "CellRestrictedIndex":
+        """``descriptors`` (the map's float descriptors) are needed by PQ-coded lists only."""
         index = faiss.deserialize_index(np.asarray(arrays[prefix + "faiss"]))
+        codec = str(arrays[prefix + "codec"]) if prefix + "codec" in arrays else "Flat"  # maps before codecs
+        if codec != "Flat" and descriptors is None:
+            raise InvalidInput(f"{codec}-coded cell lists re-score from the map's descriptors: pass them")
         return cls(index, np.asarray(arrays[prefix + "attach_offsets"]), np.asarray(arrays[prefix + "attach_members"]),
-                   int(arrays[prefix + "unreachable_images"]))
+                   int(arrays[prefix + "unreachable_images"]), codec,
+                   int(arrays[prefix + "rescore"]) if codec != "Flat" else 0,
+                   None if codec == "Flat" else descriptors)

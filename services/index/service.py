@@ -34,7 +34,7 @@ class LoadedIndex:
         if not artifact.manifest.stages["classify"].available:
             return cls(store_from_artifact(artifact), None, None)
         with np.load(artifact.path("restricted.npz")) as arrays:
-            restricted = CellRestrictedIndex.from_arrays(arrays)
+            restricted = CellRestrictedIndex.from_arrays(arrays, descriptors=artifact.descriptors())
         return cls(store_from_artifact(artifact), DnCModel.load(artifact.path("dnc.npz")), restricted)
 
     def classify(self, descriptor: np.ndarray, n: int) -> CellPrediction:

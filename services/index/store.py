@@ -87,15 +87,7 @@ class FaissStore:
         return SearchResult(ids, sims)
 
     def _exact_rescore(self, q: np.ndarray, ids: np.ndarray, k: int) -> SearchResult:
-        out_ids = np.full((len(q), k), -1, dtype=np.int64)
-        out_sims = np.full((len(q), k), -np.inf, dtype=np.float32)
-        for row, (query, cand) in enumerate(zip(q, ids)):
-            cand = cand[cand >= 0]
-            sims = np.asarray(self.descriptors[np.sort(cand)], dtype=np.float32) @ query
-            order = np.argsort(-sims)[:k]
-            out_ids[row, : len(order)] = np.sort(cand)[order]
-            out_sims[row, : len(order)] = sims[order]
-        return SearchResult(out_ids, out_sims)
+        return SearchResult(*exact_rescore(self.descriptors, q, ids, k))
 
     def save(self, path: Path) -> None:
         faiss.write_index(self.index, str(path))
@@ -103,6 +95,21 @@ class FaissStore:
     @classmethod
     def load(cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16) -> "FaissStore":
         return cls(faiss.read_index(str(path)), factory, descriptors, rescore, nprobe)
+
+
+def exact_rescore(descriptors: np.ndarray, queries: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Re-score each query's candidate ``ids`` (-1 padded) by the exact inner product with the
+    float ``descriptors`` (read in sorted order: kind to a memory map); returns the top ``k``
+    as (ids, similarities), -1 / -inf padded."""
+    out_ids = np.full((len(queries), k), -1, dtype=np.int64)
+    out_sims = np.full((len(queries), k), -np.inf, dtype=np.float32)
+    for row, (query, cand) in enumerate(zip(queries, ids)):
+        cand = np.sort(cand[cand >= 0])
+        sims = np.asarray(descriptors[cand], dtype=np.float32) @ query
+        order = np.argsort(-sims, kind="stable")[:k]
+        out_ids[row, : len(order)] = cand[order]
+        out_sims[row, : len(order)] = sims[order]
+    return out_ids, out_sims
 
 
 def _ivf(index: faiss.Index):

@@ -7,12 +7,17 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("VLOC_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
 
 # two cores: keep PyTorch from oversubscribing them when tests run beside other work
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+# CI runs the property tests on a fixed set of examples (`--hypothesis-profile=ci`), so a red CI
+# is a regression, not an unlucky new draw; a developer's run keeps exploring new examples
+settings.register_profile("ci", derandomize=True, print_blob=True)
 
 
 @pytest.fixture(scope="session")

@@ -12,8 +12,10 @@ hard-linked into it (nothing is re-extracted), ``dnc.npz`` is rewritten with the
 calibration, and the manifest records where each calibration came from. The source version stays
 as it was, so a bad calibration is undone by pointing ``CURRENT`` back.
 
-Re-fitted: retrieval (margin -> P(top image within 25 m)) and D&C (agreement, margin -> P(top
-cell within 25 m)). The rerank calibration needs local features of every query and stays as built.
+Re-fitted: retrieval (margin -> P(top image within 25 m)), D&C (agreement, margin -> P(top cell
+within 25 m)) and, where the map has local features, re-ranking (inliers of the best verified
+candidate -> P(within 25 m), and the accuracy radius: 68th percentile of the distances of
+verified answers). Re-ranking extracts each query's local features: the slow part.
 """
 
 from __future__ import annotations
@@ -26,13 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
+from tqdm import tqdm
+
 from services.common.calibration import apply_calibration, fit_logistic, retrieval_margin
 from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
+from services.common.images import read_image_file
 from services.common.mapstore import MapArtifact, MapWriter
 from services.descriptor.service import extractor_for
 from services.index.cells import centre_distances_m
 from services.index.dnc import ConfidenceCalibration, DnCModel
+from services.rerank.calibration import InlierCalibration
+from services.rerank.service import MapReranker
 
 from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
 from index_builder.evaluate import run_retrieval
@@ -61,7 +68,10 @@ class CalibrationResult:
     def format(self) -> str:
         lines = [f"map {self.artifact.name}: {self.source_version} -> {self.artifact.version}",
                  "| stage | queries | right | mean confidence before | after (in-sample) |", "|---|---|---|---|---|"]
-        lines += [f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {s.mean_before:.2f} | {s.mean_after:.2f} |"
+        def shown(value: float) -> str:
+            return "no curve" if np.isnan(value) else f"{value:.2f}"
+
+        lines += [f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} |"
                   for s in self.stages]
         return "\n".join(lines)
 
@@ -98,6 +108,38 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
                             float(after.mean()), {**new.to_dict(), "method": f"{len(localized)} geotagged queries ({source})"})
 
 
+def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
+    """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
+    answer. Its inliers and whether it is right give the curve; verified answers the radius."""
+    reranker = MapReranker(artifact)
+    old = artifact.manifest.calibration.get("rerank", {})
+    k = artifact.manifest.rerank["default_k"]
+    inliers, right, verified_distances = [], [], []
+    for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
+        ids = [int(i) for i in run.ids[row, :k] if i >= 0]
+        best = reranker.verify(read_image_file(queries.root / q.path), ids).candidates[0]
+        distance = float(run.distances[row, ids.index(best.image_id)])
+        inliers.append(best.inliers)
+        right.append(distance <= POSITIVE_RADIUS_M)
+        if best.verified:
+            verified_distances.append(distance)
+    right = np.asarray(right, dtype=bool)
+    before = InlierCalibration.from_dict(old).confidence(inliers) if "intercept" in old else np.nan
+    if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
+        log.warning("rerank: all %d answers were %s; its calibration stays as built", len(right),
+                    "right" if right[0] else "wrong")
+        return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)),
+                                float(np.mean(before)), old)
+    kept = {key: value for key, value in old.items() if key != "reason"}  # "reason": why the build had no curve
+    new = {**kept, **InlierCalibration.fit(inliers, right).to_dict(),
+           "method": f"{len(right)} geotagged queries ({source})", "samples": len(right),
+           "top1_correct": float(right.mean()), "verified": len(verified_distances),
+           "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2) if verified_distances
+           else old.get("accuracy_m", POSITIVE_RADIUS_M)}
+    after = InlierCalibration.from_dict(new).confidence(inliers)
+    return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new)
+
+
 def _link_or_copy(source: Path, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -122,13 +164,16 @@ def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | 
     model = DnCModel.load(artifact.path("dnc.npz")) if artifact.manifest.stages["classify"].available else None
     if model is not None:
         stages.append(_fit_dnc(model, queries, descriptors, source))
+    if artifact.manifest.stages["rerank"].available:
+        stages.append(_fit_rerank(artifact, queries, run, source, progress))
     for stage in stages:
         if stage.right in (0.0, 1.0):
             log.warning("%s: every query was %s, so the calibration cannot learn when the answer fails; add queries "
                         "of the other kind", stage.stage, "right" if stage.right else "wrong")
 
     fields = artifact.manifest.model_dump(exclude={"name", "version", "created_at", "files"})
-    fields["calibration"] = {**fields["calibration"], "retrieve": stages[0].calibration}
+    fields["calibration"] = {**fields["calibration"], "retrieve": stages[0].calibration,
+                             **{s.stage: s.calibration for s in stages if s.stage == "rerank"}}
     fields["source"] = {**fields.get("source", {}), "calibrated": {"from_version": artifact.version,
                                                                    "queries": str(queries_path), "count": len(queries)}}
     with MapWriter(maps_dir, name) as writer:

@@ -18,6 +18,7 @@ from services.common.mapstore import MapArtifact, current_version
 from services.descriptor.service import extractor_for
 from services.index.cells import centre_distances_m
 from services.index.dnc import DnCConfig, DnCModel
+from services.rerank.config import get_preset
 
 
 def write_csv(path, records, root):
@@ -31,7 +32,7 @@ def corridor_dnc(shared_data, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("calibrate")
     maps = tmp / "maps"
     built = build_map(shared_data / "corridor" / "database", maps, "corridor", BuildOptions(
-        progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
+        progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5), rerank=get_preset("sift")))
     root = shared_data / "corridor" / "queries"
     queries = read_vpr_folder(root)
     even = write_csv(tmp / "even.csv", queries.records[0::2], root)
@@ -57,7 +58,7 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     result = calibrate_map(maps, "corridor", even, progress=False)
     after = result.artifact
     assert result.source_version == built_version and after.version != built_version
-    assert [s.stage for s in result.stages] == ["retrieve", "classify"]
+    assert [s.stage for s in result.stages] == ["retrieve", "classify", "rerank"]
     assert current_version(maps, "corridor") == after.version
 
     gap_before, right = dnc_confidence_gap(before, odd)
@@ -71,6 +72,16 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     gaps = [abs(r["retrieval_confidence"]["mean_confidence"] - r["retrieval_confidence"]["top1_right"]) for r in reports]
     assert gaps[1] < 0.08 and gaps[1] < gaps[0] / 2, gaps
     assert "retrieval confidence: mean" in format_table(reports[1])
+
+    # re-ranking: the inlier curve re-fitted on the same queries' best verified candidates
+    rerank = result.stages[2]
+    assert rerank.queries == 56 and 0 < rerank.right < 1
+    assert abs(rerank.mean_after - rerank.right) < 0.05  # a logistic fit matches its base rate
+    assert after.manifest.calibration["rerank"]["method"].startswith("56 geotagged queries")
+    # the build's leave-one-out answers were all right: it had no curve at all; now there is one
+    assert before.manifest.calibration["rerank"]["kind"] == "none"
+    assert after.manifest.calibration["rerank"]["kind"] == "logistic-log1p-inliers"
+    assert "reason" not in after.manifest.calibration["rerank"]
 
     calibration = after.manifest.calibration["retrieve"]
     assert calibration["method"].startswith("56 geotagged queries") and calibration["weights"]
@@ -102,5 +113,5 @@ def test_the_cli_prints_before_and_after(corridor_dnc, capsys):
     maps, _, even, _ = corridor_dnc
     assert vloc(["calibrate", str(even), "--map", "corridor", "--maps-dir", str(maps), "--quiet", "--no-publish"]) == 0
     out = capsys.readouterr().out
-    assert "| classify | 56 |" in out and "| retrieve | 56 |" in out and "vloc eval QUERIES --map corridor --version" in out
+    assert "| classify | 56 |" in out and "| retrieve | 56 |" in out and "| rerank | 56 |" in out and "vloc eval QUERIES --map corridor --version" in out
     assert json.loads((maps / "corridor" / out.split(" -> ")[1].split()[0] / "manifest.json").read_text())["name"] == "corridor"

@@ -86,6 +86,9 @@ class CellTable:
         keys = np.lexsort((self.cy, self.cx, self.northern, self.zone))
         if not np.array_equal(keys, np.arange(len(keys))):
             raise ValueError("cells must be sorted by (zone, hemisphere, cx, cy): ids depend on it")
+        # derived once: distances index them per query, and a property would recompute every cell
+        self.centre_east = (self.cx + 0.5) * self.cell_size_m
+        self.centre_north = (self.cy + 0.5) * self.cell_size_m
         self._latlon: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
@@ -98,14 +101,6 @@ class CellTable:
     @property
     def group(self) -> np.ndarray:
         return group_of(self.cx, self.cy, self.group_side)
-
-    @property
-    def centre_east(self) -> np.ndarray:
-        return (self.cx + 0.5) * self.cell_size_m
-
-    @property
-    def centre_north(self) -> np.ndarray:
-        return (self.cy + 0.5) * self.cell_size_m
 
     @property
     def centre_latlon(self) -> tuple[np.ndarray, np.ndarray]:
@@ -240,9 +235,7 @@ def centre_distances_m(table: CellTable, cell_ids, east, north, zone, letter, la
     c_lat, c_lon = (v[ids] for v in table.centre_latlon)
     out = haversine_m(p_lat, p_lon, c_lat, c_lon)
     same_frame = (table.zone[ids] == p_zone) & (table.northern[ids] == p_northern)
-    # index before computing centres: the centre_* properties cover every cell of the map
-    half = 0.5 * table.cell_size_m
-    planar = np.hypot(table.cx[ids] * table.cell_size_m + half - p_east, table.cy[ids] * table.cell_size_m + half - p_north)
+    planar = np.hypot(table.centre_east[ids] - p_east, table.centre_north[ids] - p_north)
     out = np.where(same_frame, planar, out)
     return np.where(valid, out, np.inf)
 
@@ -251,9 +244,8 @@ def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
     """Distance between cell centres (broadcasting), with the same frame rule as above."""
     a_ids, b_ids = np.broadcast_arrays(np.asarray(a_ids, np.int64), np.asarray(b_ids, np.int64))
     same_frame = (table.zone[a_ids] == table.zone[b_ids]) & (table.northern[a_ids] == table.northern[b_ids])
-    # from the cell keys of the pairs only: this runs per query, on maps of any size
-    out = table.cell_size_m * np.hypot(table.cx[a_ids] - table.cx[b_ids], table.cy[a_ids] - table.cy[b_ids])
-    if not same_frame.all():
+    out = np.hypot(table.centre_east[a_ids] - table.centre_east[b_ids], table.centre_north[a_ids] - table.centre_north[b_ids])
+    if not same_frame.all():  # runs per query: the great circle only where it is needed
         lat, lon = table.centre_latlon
         a, b = a_ids[~same_frame], b_ids[~same_frame]
         out[~same_frame] = haversine_m(lat[a], lon[a], lat[b], lon[b])

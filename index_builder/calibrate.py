@@ -28,21 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-from tqdm import tqdm
-
-from services.common.calibration import apply_calibration, fit_logistic, retrieval_margin
+from services.common.calibration import apply_calibration, fit_logistic
 from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
-from services.common.images import read_image_file
 from services.common.mapstore import MapArtifact, MapWriter
 from services.descriptor.service import extractor_for
-from services.index.cells import centre_distances_m
 from services.index.dnc import ConfidenceCalibration, DnCModel
 from services.rerank.calibration import InlierCalibration
-from services.rerank.service import MapReranker
 
 from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
-from index_builder.evaluate import run_retrieval
+from index_builder.evaluate import query_cell_distances, query_margins, run_retrieval, verify_top_k
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -77,15 +72,8 @@ class CalibrationResult:
 
 
 def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
-    table = artifact.images
-    margins, right = [], []
-    for ids, sims, distances in zip(run.ids, run.similarities, run.distances):
-        found = ids >= 0
-        if not found.any():
-            continue
-        margins.append(retrieval_margin(table, ids[found], sims[found], POSITIVE_RADIUS_M))
-        right.append(distances[0] <= POSITIVE_RADIUS_M)
-    margins, right = np.asarray(margins), np.asarray(right, dtype=bool)
+    rows, margins = query_margins(artifact.images, run)
+    right = run.distances[rows, 0] <= POSITIVE_RADIUS_M
     old = artifact.manifest.calibration.get("retrieve", {})
     new = fit_logistic(margins[:, None], right, ["margin"])
     new.update(method=f"{len(right)} geotagged queries ({source})", radius_m=POSITIVE_RADIUS_M)
@@ -96,9 +84,7 @@ def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
 
 def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
     prediction = model.predict(descriptors, top_n=1)
-    q = queries.records
-    distances = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q],
-                                   [r.zone for r in q], [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+    distances = query_cell_distances(model, prediction.cells, queries)
     localized = distances[:, 0] <= model.config.localized_radius_m
     new = ConfidenceCalibration.fit(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
     after = new(prediction.agreement, prediction.margin)
@@ -111,13 +97,10 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
     """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
     answer. Its inliers and whether it is right give the curve; verified answers the radius."""
-    reranker = MapReranker(artifact)
     old = artifact.manifest.calibration.get("rerank", {})
-    k = artifact.manifest.rerank["default_k"]
     inliers, right, verified_distances = [], [], []
-    for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
-        ids = [int(i) for i in run.ids[row, :k] if i >= 0]
-        best = reranker.verify(read_image_file(queries.root / q.path), ids).candidates[0]
+    for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank["default_k"], progress):
+        best = result.candidates[0]
         distance = float(run.distances[row, ids.index(best.image_id)])
         inliers.append(best.inliers)
         right.append(distance <= POSITIVE_RADIUS_M)
@@ -172,8 +155,9 @@ def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | 
                         "of the other kind", stage.stage, "right" if stage.right else "wrong")
 
     fields = artifact.manifest.model_dump(exclude={"name", "version", "created_at", "files"})
-    fields["calibration"] = {**fields["calibration"], "retrieve": stages[0].calibration,
-                             **{s.stage: s.calibration for s in stages if s.stage == "rerank"}}
+    # classify's calibration lives in dnc.npz (and the manifest's dnc section), written below
+    fields["calibration"] = {**fields["calibration"],
+                             **{s.stage: s.calibration for s in stages if s.stage in ("retrieve", "rerank")}}
     fields["source"] = {**fields.get("source", {}), "calibrated": {"from_version": artifact.version,
                                                                    "queries": str(queries_path), "count": len(queries)}}
     with MapWriter(maps_dir, name) as writer:

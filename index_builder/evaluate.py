@@ -21,6 +21,7 @@ from services.common.geo import distances_m
 from services.common.mapstore import ImageTable, MapArtifact
 from services.descriptor.service import extractor_for
 from services.index.cells import centre_distances_m, localization_recall
+from services.index.dnc import DnCModel
 from services.index.service import LoadedIndex, store_from_artifact
 
 from index_builder.build import extract_dataset
@@ -119,18 +120,10 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = 25.
 def rerank_run(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: int, progress: bool) -> tuple[np.ndarray, dict]:
     """Distances of the candidates after re-ranking the top ``k`` of each query by verified
     inliers (candidates past ``k`` keep their retrieval order), and the time it took."""
-    from tqdm import tqdm
-
-    from services.common.images import read_image_file
-    from services.rerank.service import MapReranker
-
-    reranker = MapReranker(artifact)
     out = run.distances.copy()
     totals: dict[str, float] = {}
     verified = 0
-    for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
-        ids = [int(i) for i in run.ids[row, :k] if i >= 0]
-        result = reranker.verify(read_image_file(queries.root / q.path), ids)
+    for row, _, result in verify_top_k(artifact, queries, run, k, progress):
         if result.candidates and result.candidates[0].verified:  # as the cascade: else retrieval stands
             position = {int(i): col for col, i in enumerate(run.ids[row])}
             order = [position[v.image_id] for v in result.candidates]
@@ -143,14 +136,43 @@ def rerank_run(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: in
                  "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()}}
 
 
+def verify_top_k(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: int, progress: bool):
+    """Each query's top ``k`` retrieved images verified with the map's local features, as the
+    cascade's rerank stage does: yields (row, candidate ids, RerankOutput)."""
+    from tqdm import tqdm
+
+    from services.common.images import read_image_file
+    from services.rerank.service import MapReranker
+
+    reranker = MapReranker(artifact)
+    for row, q in enumerate(tqdm(queries.records, desc="re-rank", unit="query", disable=not progress)):
+        ids = [int(i) for i in run.ids[row, :k] if i >= 0]
+        yield row, ids, reranker.verify(read_image_file(queries.root / q.path), ids)
+
+
+def query_margins(table: ImageTable, run: RetrievalRun) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, margins): the retrieval margin (the retrieve stage's evidence) of every query that
+    got candidates, and which queries those are."""
+    rows = np.flatnonzero((run.ids >= 0).any(axis=1))
+    margins = [retrieval_margin(table, run.ids[r][run.ids[r] >= 0], run.similarities[r][run.ids[r] >= 0]) for r in rows]
+    return rows, np.asarray(margins, dtype=np.float64)
+
+
+def query_cell_distances(model: DnCModel, cells: np.ndarray, queries: Dataset) -> np.ndarray:
+    """Metres from each query to each of its predicted cell centres (inf where a cell is -1)."""
+    q = queries.records
+    return centre_distances_m(model.cells, cells, [r.east for r in q], [r.north for r in q], [r.zone for r in q],
+                              [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+
+
 def retrieval_confidence(artifact: MapArtifact, run: RetrievalRun, right: np.ndarray) -> dict | None:
     """The retrieve stage's calibrated confidence on these queries against how often its top
     image is right: the build fits it on the map's own images, so it is worth checking."""
     calibration = artifact.manifest.calibration.get("retrieve", {})
-    if "weights" not in calibration or not len(right):
+    _, margins = query_margins(artifact.images, run)
+    if "weights" not in calibration or not len(margins):
         return None
-    confidence = [apply_calibration(calibration, [retrieval_margin(artifact.images, ids[ids >= 0], sims[ids >= 0])])
-                  for ids, sims in zip(run.ids, run.similarities) if (ids >= 0).any()]
+    confidence = [apply_calibration(calibration, [m]) for m in margins]
     return {"mean_confidence": float(np.mean(confidence)), "top1_right": float(np.mean(right)),
             "fitted_on": calibration.get("method", "")}
 
@@ -161,9 +183,7 @@ def evaluate_classification(artifact: MapArtifact, queries: Dataset, descriptors
     threshold. Also the calibrated confidence against the truth (is it honest on real queries?)."""
     model = LoadedIndex.from_artifact(artifact).dnc
     prediction = model.predict(descriptors, top_n=max(max(ns), artifact.manifest.dnc["default_top_n"]))
-    q = queries.records
-    distances = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q],
-                                   [r.zone for r in q], [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+    distances = query_cell_distances(model, prediction.cells, queries)
     lr = localization_recall(distances, ns, threshold_m)
     localized = distances[:, 0] <= threshold_m
     confident = prediction.confidence >= 0.5

@@ -11,12 +11,11 @@ import pytest
 from index_builder.build import BuildOptions, build_map, extract_dataset
 from index_builder.calibrate import calibrate_map
 from index_builder.cli import main as vloc
-from index_builder.evaluate import evaluate, format_table
+from index_builder.evaluate import evaluate, format_table, query_cell_distances
 from services.common.datasets import load_dataset, read_vpr_folder
 from services.common.errors import InvalidInput
 from services.common.mapstore import MapArtifact, current_version
 from services.descriptor.service import extractor_for
-from services.index.cells import centre_distances_m
 from services.index.dnc import DnCConfig, DnCModel
 from services.rerank.config import get_preset
 
@@ -46,9 +45,7 @@ def dnc_confidence_gap(artifact, queries_csv):
     descriptors = extract_dataset(queries, extractor_for(artifact), False)
     model = DnCModel.load(artifact.path("dnc.npz"))
     prediction = model.predict(descriptors, top_n=1)
-    q = queries.records
-    d = centre_distances_m(model.cells, prediction.cells, [r.east for r in q], [r.north for r in q], [r.zone for r in q],
-                           [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])[:, 0]
+    d = query_cell_distances(model, prediction.cells, queries)[:, 0]
     return abs(float(prediction.confidence.mean()) - float((d <= 25).mean())), float((d <= 25).mean())
 
 

@@ -358,8 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="re-fit a map's confidences on geotagged queries (publishes a new version)",
                        description="The build calibrates confidences on the map's own images, which makes them "
                                    "optimistic. Given geotagged queries taken apart from the database, this re-fits "
-                                   "the retrieval and Divide&Classify calibrations on them and publishes a new map "
-                                   "version (files hard-linked, nothing re-extracted). Evaluate on other queries.")
+                                   "the retrieval, Divide&Classify and re-ranking calibrations on them and publishes "
+                                   "a new map version (the map's files hard-linked, nothing of the database "
+                                   "re-extracted). Evaluate on other queries.")
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
     p.add_argument("--map", required=True)
     p.add_argument("--version", help="version to start from (default: the published one)")

@@ -12,9 +12,10 @@ with frozen descriptors that is already a nearest-class-mean classifier, and the
 then separates confusable cells; starting from random prototypes needs many more epochs.
 
 Probabilities are ``softmax(t * score)`` over the shortlisted cells (below), ``t`` being the
-training scale ``s`` for AAMC and 1 for the CE head (whose logits already carry their scale). They rank cells; they are not calibrated. The calibrated number is
-``confidence``: P(top cell within ``localized_radius_m`` of the truth), a monotone logistic
-function of two signals measured on a held-out split of the database images:
+training scale ``s`` for AAMC and 1 for the CE head (whose logits already carry their scale).
+They rank cells; they are not calibrated. The calibrated number is ``confidence``: P(top cell
+within ``localized_radius_m`` of the truth), a monotone logistic function of two signals
+measured on a held-out split of the database images:
 
 - agreement: how many of the groups' best cells lie within ``agreement_radius_m`` of the top
   cell (the thesis's expert agreement; 30 m by default, just over the 28.3 m between diagonal
@@ -28,9 +29,9 @@ Everything else (top-N, probabilities, each group's best cell, the rival) is rea
 shortlist. A dense product with every prototype costs O(cells x d) per query, 2.2 ms for the 40k
 cells of a 1M-image map on this machine, 10x more at 10x the area; HNSW answers the same
 shortlist in 0.16 ms (0.06 ms at 4k cells) with the same top cell on the benchmark's queries
-(docs/dnc.md). ``prototype_index="Flat"`` gives the exact shortlist. Leaving the classes past the shortlist out
-of the softmax's normaliser drops terms of ``exp(-t * gap)`` relative to the top cell, ``gap``
-being their score deficit.
+(docs/dnc.md). ``prototype_index="Flat"`` gives the exact shortlist. Leaving the classes past
+the shortlist out of the softmax's normaliser drops terms of ``exp(-t * gap)`` relative to the
+top cell, ``gap`` being their score deficit.
 
 Held-out database images are easier than real queries (same capture conditions), so the
 calibration is optimistic on hard query sets; the held-out figures are reported as such, and

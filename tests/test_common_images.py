@@ -90,3 +90,27 @@ def test_unsupported_format():
     Image.new("RGB", (32, 32)).save(buffer, format="GIF")
     with pytest.raises(InvalidImage, match="GIF is not accepted"):
         decode_image(buffer.getvalue(), **LIMITS)
+
+
+def png_strip(width: int, height: int) -> bytes:
+    """A real PNG of random grey pixels, ``width x height``: small to send, extreme in shape."""
+    buffer = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (height, width), dtype=np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def test_extreme_aspect_ratio_is_refused_from_the_header():
+    # 1.6 MP, well inside the pixel limit: the shape, not the size, is what a resize would blow up
+    with pytest.raises(InvalidImage, match="aspect ratio of 6250:1; at most 20:1"):
+        decode_image(png_strip(100_000, 16), **LIMITS)
+    assert decode_image(png_strip(2000, 100), **LIMITS).shape == (100, 2000, 3)  # 20:1 still decodes
+
+
+@pytest.mark.parametrize("data,error", [
+    (b"RIFF\x00\x00\x00\x00WEBPVP8 " + b"\x00" * 200, InvalidImage),  # WebP over garbage: OSError in open
+    (b"RIFF\xff\xff\xff\x7fWEBPVP8X" + b"\xff" * 64, ImageTooLarge),  # its canvas header says 2^24 x 2^24
+    (b"\x89PNG\r\n\x1a\n" + b"\x00" * 64, InvalidImage),  # a PNG signature without chunks
+])
+def test_garbage_behind_a_real_signature_is_refused(data, error):
+    with pytest.raises(error):
+        decode_image(data, **LIMITS)

@@ -1,12 +1,14 @@
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 import torch
 
 from services.common.errors import ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import CosPlaceNet, build_model
-from services.descriptor.preprocessing import Preprocess
+from services.descriptor.preprocessing import MAX_ASPECT, Preprocess
 
 
 @pytest.fixture(scope="module")
@@ -121,3 +123,23 @@ def test_pca_whitening_reduces_and_normalises():
 def test_preprocessing_modes(mode, shape):
     tensor = Preprocess(mode, 96)(np.zeros((120, 160, 3), np.uint8))
     assert tuple(tensor.shape) == (3, *shape)
+
+
+@given(height=st.integers(16, 20_000), width=st.integers(16, 20_000), size=st.sampled_from([32, 224, 512]),
+       mode=st.sampled_from(["shorter_side", "none", "center_crop", "hard_resize"]))
+def test_preprocessing_output_is_bounded_whatever_the_shape(height, width, size, mode):
+    """The pixels after the resize are bounded before they are allocated (a 16 x 100,000 strip
+    at shorter side 512 would otherwise be 1.6 G pixels)."""
+    preprocess = Preprocess(mode, size)
+    h, w = preprocess.output_shape(height, width)
+    limit = max(MAX_ASPECT * size * size, preprocess.max_side ** 2)
+    assert 1 <= h * w <= limit
+    if mode == "shorter_side" and max(height, width) <= MAX_ASPECT * min(height, width):
+        assert min(h, w) == size  # ordinary photos keep the exact shorter side
+
+
+def test_center_crop_crops_before_resizing():
+    strip = np.zeros((16, 4000, 3), np.uint8)
+    strip[:, 1992:2008] = 255  # the central 16x16 square is white
+    out = Preprocess("center_crop", 64).resize(strip)
+    assert out.shape == (64, 64, 3) and out.min() == 255

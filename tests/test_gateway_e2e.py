@@ -146,3 +146,32 @@ def test_cli_client_prints_the_answer(server, shared_data):
                           "--map", "landmarks"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "location: 48.88671" in out.stdout and "from stage 'retrieve'" in out.stdout
+
+
+def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answering(server, shared_data):
+    """The upload that once took the server down: 1.6 MP, 6250:1, which a shorter-side-512
+    resize would have turned into 1.6 G pixels."""
+    from tests.test_common_images import png_strip
+
+    r = post_bytes(server, png_strip(100_000, 16), {"map": "landmarks", "until": "retrieve"})
+    assert r.status_code == 400 and "aspect ratio" in r.json()["error"]["message"], r.text
+    r = post_bytes(server, png_strip(1900, 100), {"map": "landmarks", "until": "retrieve"})  # 19:1 is served
+    assert r.status_code == 200 and r.json()["location"] is not None, r.text
+    assert post(server, shared_data / "pairs" / "sacre_coeur1.jpg", {"map": "landmarks"}).status_code == 200
+
+
+@pytest.mark.parametrize("options,message", [
+    ("[" * 100_000 + "]" * 100_000, "bytes; at most"),
+    ('{"prior":' * 100 + "1" + "}" * 100, "nests deeper than"),
+    ('{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, "params": [NaN, 1, 80, 60]}}',
+     "finite number"),
+    ('{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, '
+     '"params": [1e308, 1e308, 1e308, -1e308]}}', "focal length"),
+    ('{"map": "landmarks", "init_pose": [Infinity, 0, 0, 0, 0, 0, 0]}', "finite number"),
+    ('{"map": "landmarks", "init_pose": [0, 0, 0, 0, 0, 0, 0]}', "quaternion"),
+    ('{"map": "landmarks", "prior": {"lat": NaN, "lon": 0, "radius_m": 5}}', "finite number"),
+])
+def test_hostile_options_get_a_422_with_the_reason(server, shared_data, options, message):
+    r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
+    assert r.status_code == 422, r.text
+    assert message in r.json()["error"]["message"]

@@ -11,6 +11,10 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 from services.common.errors import ImageTooLarge, InvalidImage
 
 ACCEPTED_FORMATS = {"JPEG", "PNG", "WEBP"}
+# wider than any camera frame or stitched panorama strip: such an image is a strip of pixels,
+# and resizing it for a model multiplies its size (a 16 x 100,000 PNG is 1.6 MP, at shorter
+# side 512 it would be 1.6 G)
+MAX_ASPECT_RATIO = 20
 
 
 def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
@@ -38,6 +42,8 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
     except Image.DecompressionBombError as exc:  # Pillow's own guard, at twice its default limit
         raise ImageTooLarge(f"the image header announces a decompression bomb ({exc}); the limit is {max_pixels} "
                             "pixels. Downscale it before sending.") from None
+    except Exception as exc:  # noqa: BLE001 - a parser of untrusted bytes: whatever it raises, the bytes are bad
+        raise InvalidImage(f"the image header is corrupt ({type(exc).__name__}: {exc}); re-export the photo") from None
     if img.format not in ACCEPTED_FORMATS:
         raise InvalidImage(f"image format {img.format} is not accepted; send JPEG, PNG or WebP")
     width, height = img.size
@@ -49,6 +55,11 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
         )
     if width < 16 or height < 16:
         raise InvalidImage(f"the image is {width}x{height}; at least 16x16 pixels are needed")
+    if max(width, height) > MAX_ASPECT_RATIO * min(width, height):
+        raise InvalidImage(
+            f"the image is {width}x{height}, an aspect ratio of {max(width, height) / min(width, height):.0f}:1; "
+            f"at most {MAX_ASPECT_RATIO}:1 is accepted. Crop it to the part that shows the place.",
+            width=width, height=height, max_aspect_ratio=MAX_ASPECT_RATIO)
     try:
         previous = Image.MAX_IMAGE_PIXELS
         Image.MAX_IMAGE_PIXELS = None  # our own limit was checked above
@@ -58,7 +69,7 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
             Image.MAX_IMAGE_PIXELS = previous
         img = ImageOps.exif_transpose(img)
         rgb = img.convert("RGB")
-    except (OSError, SyntaxError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - decoders raise OSError, SyntaxError, ValueError, struct.error, ...
         raise InvalidImage(f"the {img.format} data is truncated or corrupt ({exc}); re-export the photo") from None
     return np.asarray(rgb, dtype=np.uint8)
 

@@ -8,6 +8,11 @@ Modes (thesis ch. 3.4.8):
 * ``center_crop``: shorter side = ``size``, then the central ``size`` x ``size`` square.
 
 Then RGB to float, ImageNet mean (0.485, 0.456, 0.406) / std (0.229, 0.224, 0.225).
+
+Every output is bounded before it is allocated: an upload's size is limited, but a resize can
+multiply it (a 16 x 100,000 strip at shorter side 512 would be 512 x 3.2M pixels). The longer
+side never exceeds ``MAX_ASPECT x size`` (``max_side`` for ``none``), and ``center_crop`` crops
+before it resizes.
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ import torch
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 MODES = ("none", "shorter_side", "hard_resize", "center_crop")
+# shorter_side keeps the aspect ratio up to this; a wider image is shrunk until its longer side
+# fits, so the output never exceeds MAX_ASPECT x size^2 pixels (1 MP at 512)
+MAX_ASPECT = 4
 
 
 @dataclass(frozen=True)
@@ -44,20 +52,22 @@ class Preprocess:
             return self.size, self.width or self.size
         if self.mode == "center_crop":
             return self.size, self.size
-        target = self.size if self.mode == "shorter_side" else min(self.max_side, max(height, width))
-        scale = target / (min(height, width) if self.mode == "shorter_side" else max(height, width))
-        if self.mode == "none" and scale >= 1:
-            return height, width
+        if self.mode == "shorter_side":
+            scale = min(self.size / min(height, width), MAX_ASPECT * self.size / max(height, width))
+        else:
+            scale = min(1.0, self.max_side / max(height, width))
+            if scale == 1.0:
+                return height, width
         return max(1, round(height * scale)), max(1, round(width * scale))
 
     def resize(self, rgb: np.ndarray) -> np.ndarray:
         height, width = rgb.shape[:2]
         if self.mode == "center_crop":
-            scale = self.size / min(height, width)
-            h, w = max(self.size, round(height * scale)), max(self.size, round(width * scale))
-            resized = _resize(rgb, h, w)
-            top, left = (h - self.size) // 2, (w - self.size) // 2
-            return resized[top:top + self.size, left:left + self.size]
+            # the central square first, then the resize: the same pixels as resizing the whole
+            # image to shorter side ``size`` and cropping, without allocating the whole image
+            side = min(height, width)
+            top, left = (height - side) // 2, (width - side) // 2
+            return _resize(rgb[top:top + side, left:left + side], self.size, self.size)
         h, w = self.output_shape(height, width)
         return rgb if (h, w) == (height, width) else _resize(rgb, h, w)
 

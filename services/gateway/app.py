@@ -27,7 +27,7 @@ from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, No
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_image
 from services.common.mapstore import read_thumbnail
-from services.gateway.cascade import Cascade, LocalizeOptions, LocalizeResult, Prior
+from services.gateway.cascade import Cascade, LocalizeResult
 from services.gateway.stages import MapRef
 from services.gateway.schemas import ErrorOut, LocalizeOut, OptionsIn, describe_validation_error
 
@@ -151,13 +151,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
-        cascade_options = LocalizeOptions(
-            map=name, until=opts.until, budget_ms=opts.budget_ms, top_k=opts.top_k, top_cells=opts.top_cells, rerank_k=opts.rerank_k,
-            init_pose=tuple(opts.init_pose) if opts.init_pose else None,
-            prior=Prior(**opts.prior.model_dump()) if opts.prior else None,
-            intrinsics=opts.intrinsics.model_dump() if opts.intrinsics else None,
-            want_matches_png=opts.matches_png,
-        )
+        cascade_options = opts.to_cascade(name)
         t = time.perf_counter()
         token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
         try:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import grpc
 import numpy as np
+from pydantic import ValidationError
 
 from services.common import metrics
 from services.common.config import Settings
@@ -25,7 +26,8 @@ from services.common.geo import haversine_m, latlon_to_utm
 from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
 from services.common.images import decode_image
 from services.gateway.app import to_response
-from services.gateway.cascade import Cascade, LocalizeOptions, Prior
+from services.gateway.cascade import Cascade, LocalizeOptions
+from services.gateway.schemas import OptionsIn, describe_validation_error
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
 
@@ -33,22 +35,27 @@ SERVICE_NAME = "vloc.v1.Localization"
 
 
 def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_map) -> LocalizeOptions:
-    name = message.map or default_map()
-    if not name:
-        raise InvalidOption("name a map in options.map; this server has no default map")
-    prior = None
+    """The proto's options through the same validation as REST's (``OptionsIn``): proto3 has no
+    "unset" for scalars, so a zero means "the default", as the .proto documents."""
+    fields = {
+        "map": message.map or None, "until": message.until or "refine",
+        "budget_ms": message.budget_ms or settings.default_budget_ms, "top_k": message.top_k or 10,
+        "top_cells": message.top_cells or None, "rerank_k": message.rerank_k or None,
+        "init_pose": list(message.init_pose) or None, "matches_png": message.matches_png,
+    }
     if message.HasField("prior"):
-        prior = Prior(message.prior.lat, message.prior.lon, message.prior.radius_m)
-        if not (-90 <= prior.lat <= 90 and -180 <= prior.lon <= 180 and 0 < prior.radius_m <= 100_000):
-            raise InvalidOption("prior: lat in [-90, 90], lon in [-180, 180], radius_m in (0, 100000]")
-    intrinsics = None
+        fields["prior"] = {"lat": message.prior.lat, "lon": message.prior.lon, "radius_m": message.prior.radius_m}
     if message.HasField("intrinsics"):
         i = message.intrinsics
-        intrinsics = {"model": i.model, "width": i.width, "height": i.height, "params": list(i.params)}
-    return LocalizeOptions(
-        map=name, until=message.until or "refine", budget_ms=message.budget_ms or settings.default_budget_ms,
-        top_k=message.top_k or 10, top_cells=message.top_cells or None, prior=prior, intrinsics=intrinsics,
-        want_matches_png=message.matches_png)
+        fields["intrinsics"] = {"model": i.model, "width": i.width, "height": i.height, "params": list(i.params)}
+    try:
+        opts = OptionsIn.model_validate(fields)
+    except ValidationError as exc:
+        raise InvalidOption(describe_validation_error(exc)) from None
+    name = opts.map or default_map()
+    if not name:
+        raise InvalidOption("name a map in options.map; this server has no default map")
+    return opts.to_cascade(name)
 
 
 def location_to_proto(loc: dict) -> pb.Location:

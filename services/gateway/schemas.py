@@ -8,21 +8,36 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from services.common.errors import InvalidOption
+from services.gateway.cascade import LocalizeOptions, Prior
 
 CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
+# the `options` part of a request is a few hundred bytes; a bound on its size and nesting keeps
+# the JSON parser's work (and its recursion) small whatever a client sends
+MAX_OPTIONS_BYTES = 16 * 1024
+MAX_OPTIONS_DEPTH = 8
+# intrinsics and poses are finite and physically plausible: anything beyond is a client bug, and
+# would reach the renderer and the response as inf/NaN
+MAX_IMAGE_SIDE = 100_000
+MAX_FOCAL_PX = 1e6
+MAX_DISTORTION = 10.0
+MAX_TRANSLATION_M = 1e7
+STRICT_NUMBERS = ConfigDict(allow_inf_nan=False)
 
 
 class PriorIn(BaseModel):
+    model_config = STRICT_NUMBERS
     lat: float = Field(ge=-90, le=90)
     lon: float = Field(ge=-180, le=180)
     radius_m: float = Field(gt=0, le=100_000, description="keep candidates within this distance of the prior")
 
 
 class IntrinsicsIn(BaseModel):
+    model_config = STRICT_NUMBERS
+
     model: str = Field(description="COLMAP camera model, e.g. SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL")
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
-    params: list[float]
+    width: int = Field(gt=0, le=MAX_IMAGE_SIDE)
+    height: int = Field(gt=0, le=MAX_IMAGE_SIDE)
+    params: list[float] = Field(description="COLMAP order: focal length(s) in pixels, principal point, distortion")
 
     @field_validator("model")
     @classmethod
@@ -35,12 +50,22 @@ class IntrinsicsIn(BaseModel):
         expected = CAMERA_MODELS[self.model]
         if len(self.params) != expected:
             raise ValueError(f"{self.model} takes {expected} params, got {len(self.params)}")
+        focals = 2 if self.model in ("PINHOLE", "OPENCV") else 1
+        for f in self.params[:focals]:
+            if not 0 < f <= MAX_FOCAL_PX:
+                raise ValueError(f"focal length {f} px is outside (0, {MAX_FOCAL_PX:g}]")
+        cx, cy = self.params[focals:focals + 2]
+        if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
+            raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")
+        for k in self.params[focals + 2:]:
+            if abs(k) > MAX_DISTORTION:
+                raise ValueError(f"distortion coefficient {k} is outside +-{MAX_DISTORTION:g}")
 
 
 class OptionsIn(BaseModel):
     """Options of ``POST /localize``, as query parameters or as a JSON form part ``options``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     map: str | None = Field(None, description="map name; the server's default map when omitted")
     until: Literal["classify", "retrieve", "rerank", "refine"] = Field(
@@ -55,14 +80,60 @@ class OptionsIn(BaseModel):
     intrinsics: IntrinsicsIn | None = None
     matches_png: bool = Field(False, description="include a PNG of the query beside its best match (base64)")
 
+    @field_validator("init_pose")
+    @classmethod
+    def plausible_pose(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return v
+        if sum(q * q for q in v[:4]) < 1e-12:
+            raise ValueError("the quaternion qw qx qy qz is zero; it must have a length")
+        if any(abs(t) > MAX_TRANSLATION_M for t in v[4:]):
+            raise ValueError(f"the translation is beyond +-{MAX_TRANSLATION_M:g} m")
+        return v
+
+    def to_cascade(self, map_name: str) -> LocalizeOptions:
+        return LocalizeOptions(
+            map=map_name, until=self.until, budget_ms=self.budget_ms, top_k=self.top_k, top_cells=self.top_cells,
+            rerank_k=self.rerank_k, init_pose=tuple(self.init_pose) if self.init_pose else None,
+            prior=Prior(**self.prior.model_dump()) if self.prior else None,
+            intrinsics=self.intrinsics.model_dump() if self.intrinsics else None, want_matches_png=self.matches_png)
+
     @classmethod
     def parse_json(cls, text: str) -> "OptionsIn":
+        if len(text) > MAX_OPTIONS_BYTES:
+            raise InvalidOption(f"the 'options' part is {len(text)} bytes; at most {MAX_OPTIONS_BYTES} are accepted")
+        if json_depth(text) > MAX_OPTIONS_DEPTH:
+            raise InvalidOption(f"the 'options' part nests deeper than {MAX_OPTIONS_DEPTH} levels; "
+                                "it is a flat object with a few small objects inside")
         try:
             return cls.model_validate(json.loads(text))
         except json.JSONDecodeError as exc:
             raise InvalidOption(f"the 'options' part is not valid JSON: {exc}") from None
         except ValidationError as exc:
             raise InvalidOption(describe_validation_error(exc)) from None
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of objects and arrays in ``text``, brackets inside strings ignored
+    (measured before parsing: the parser recurses once per level)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
 
 
 def describe_validation_error(exc: ValidationError) -> str:

@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from index_builder.build import DEFAULT_TOP_CELLS  # noqa: E402
 from services.index.cells import assign_cells, centre_distances_m, localization_recall  # noqa: E402
-from services.index.dnc import DnCConfig, build_prototype_index, train_dnc  # noqa: E402
+from services.index.dnc import DnCConfig, build_prototype_index  # noqa: E402
+from services.index.dnc_train import train_dnc  # noqa: E402
 from services.index.restricted import CellRestrictedIndex  # noqa: E402
 
 ZONE, LETTER = 10, "S"  # San Francisco's zone, as in SF-XL

@@ -27,7 +27,8 @@ from services.descriptor.preprocessing import Preprocess
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
 from index_builder.scene import write_scene
 from services.index.cells import assign_cells
-from services.index.dnc import DnCConfig, train_dnc
+from services.index.dnc import DnCConfig
+from services.index.dnc_train import train_dnc
 from services.index.restricted import CellRestrictedIndex
 from services.index.store import DEFAULT_FACTORY, FaissStore, is_exact
 

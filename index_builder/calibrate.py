@@ -33,7 +33,8 @@ from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
 from services.common.mapstore import MapArtifact, MapWriter
 from services.descriptor.service import extractor_for
-from services.index.dnc import ConfidenceCalibration, DnCModel
+from services.index.dnc import DnCModel
+from services.index.dnc_train import fit_confidence
 from services.rerank.calibration import InlierCalibration
 
 from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
@@ -86,7 +87,7 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
     prediction = model.predict(descriptors, top_n=1)
     distances = query_cell_distances(model, prediction.cells, queries)
     localized = distances[:, 0] <= model.config.localized_radius_m
-    new = ConfidenceCalibration.fit(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
+    new = fit_confidence(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
     after = new(prediction.agreement, prediction.margin)
     model.calibration = new
     model.report["calibrated_on"] = source

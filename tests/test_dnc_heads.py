@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import centre_distances_m, localization_recall
-from services.index.dnc import ConfidenceCalibration, DnCConfig, DnCModel, train_dnc
+from services.index.dnc import ConfidenceCalibration, DnCConfig, DnCModel
+from services.index.dnc_train import fit_confidence, train_dnc
 
 ZONE, LETTER = 33, "S"
 
@@ -115,7 +116,7 @@ def test_fitted_calibration_keeps_weights_non_negative_even_on_anti_correlated_d
     agreement = rng.integers(1, 5, 400)
     margin = rng.uniform(0, 0.3, 400)
     localized = agreement <= 2  # perversely, agreement predicts failure here
-    calibration = ConfidenceCalibration.fit(agreement, margin, localized, n_groups=4)
+    calibration = fit_confidence(agreement, margin, localized, n_groups=4)
     assert calibration.agreement_weight >= 0 and calibration.margin_weight >= 0
     assert ConfidenceCalibration.from_dict(calibration.to_dict()) == calibration
 

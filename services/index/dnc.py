@@ -6,10 +6,9 @@ at inference every group scores the query by cosine ``x . W_g^T`` (both normalis
 scores of all groups are concatenated and ranked, and the top cell over all groups is the
 prediction. A plain linear softmax (cross-entropy) head is kept for comparison (``head="ce"``).
 
-Here the descriptor network is frozen (the map's descriptors are what we have), so training is
-just the heads, on the CPU. Prototypes start from the normalised mean descriptor of their cell:
-with frozen descriptors that is already a nearest-class-mean classifier, and the margin loss
-then separates confusable cells; starting from random prototypes needs many more epochs.
+This module is the serving side (numpy + FAISS): the model, its file, prediction and the
+confidence function. Training the heads and fitting the confidence (torch) live in
+:mod:`services.index.dnc_train`, which the index servers never import.
 
 Probabilities are ``softmax(t * score)`` over the shortlisted cells (below), ``t`` being the
 training scale ``s`` for AAMC and 1 for the CE head (whose logits already carry their scale).
@@ -35,26 +34,23 @@ top cell, ``gap`` being their score deficit.
 
 Held-out database images are easier than real queries (same capture conditions), so the
 calibration is optimistic on hard query sets; the held-out figures are reported as such, and
-``vloc calibrate`` re-fits it on geotagged queries (index_builder/calibrate.py).
+``vloc calibrate`` re-fits it on geotagged queries (index_builder/calibrate.py); both fits are
+:func:`services.index.dnc_train.fit_confidence`.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import faiss
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import (
-    DEFAULT_CELL_SIZE_M, DEFAULT_GROUP_SIDE, DEFAULT_MIN_IMAGES, CellTable, assign_cells,
-    cell_to_cell_distances_m, centre_distances_m, localization_recall, select_training_cells,
+    DEFAULT_CELL_SIZE_M, DEFAULT_GROUP_SIDE, DEFAULT_MIN_IMAGES, CellTable, cell_to_cell_distances_m,
 )
 
 FORMAT = "vloc-dnc"
@@ -108,18 +104,6 @@ class DnCConfig:
         return cls(**values)
 
 
-def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, margin: float) -> torch.Tensor:
-    """``s * cos(theta + m)`` for the true class, ``s * cos(theta)`` elsewhere (ArcFace). Past
-    ``theta = pi - m`` cos(theta + m) would rise again, so it continues linearly there (the
-    usual insightface form)."""
-    cos_m, sin_m = math.cos(margin), math.sin(margin)
-    target = cosine.gather(1, labels[:, None])
-    sine = torch.sqrt((1.0 - target * target).clamp_min(1e-9))
-    with_margin = target * cos_m - sine * sin_m
-    with_margin = torch.where(target > math.cos(math.pi - margin), with_margin, target - math.sin(math.pi - margin) * margin)
-    return scale * cosine.scatter(1, labels[:, None], with_margin)
-
-
 def build_prototype_index(weights: np.ndarray, bias: np.ndarray | None, factory: str, search: str) -> faiss.Index:
     """An inner-product FAISS index over the class weights. A CE head's bias becomes one more
     coordinate (queries get a 1 there), so ``x . w + b`` is a plain inner product too. Built on
@@ -144,7 +128,8 @@ def build_prototype_index(weights: np.ndarray, bias: np.ndarray | None, factory:
 @dataclass
 class ConfidenceCalibration:
     """P(localized) = sigmoid(intercept + a * agreement_fraction + b * margin) with a, b >= 0,
-    hence monotone non-decreasing in both. ``agreement_fraction = (agreement - 1) / (G - 1)``."""
+    hence monotone non-decreasing in both. ``agreement_fraction = (agreement - 1) / (G - 1)``.
+    Fitted by :func:`services.index.dnc_train.fit_confidence`."""
 
     intercept: float
     agreement_weight: float
@@ -162,34 +147,6 @@ class ConfidenceCalibration:
         z = (self.intercept + self.agreement_weight * self.agreement_fraction(agreement)
              + self.margin_weight * np.asarray(margin, dtype=np.float64))
         return 1.0 / (1.0 + np.exp(-z))
-
-    @classmethod
-    def fit(cls, agreement, margin, localized, n_groups: int, l2: float = 1e-3) -> "ConfidenceCalibration":
-        """Maximum likelihood with a small ridge (keeps the weights finite when the held-out
-        split is separable or all one outcome); weights kept non-negative through softplus."""
-        probe = cls(0.0, 0.0, 0.0, n_groups)
-        features = torch.tensor(np.stack([probe.agreement_fraction(agreement), np.asarray(margin, np.float64)], 1))
-        target = torch.tensor(np.asarray(localized, dtype=np.float64))
-        if len(target) == 0:
-            raise InvalidOption("cannot calibrate confidence on an empty held-out split")
-        intercept = torch.zeros(1, dtype=torch.float64, requires_grad=True)
-        raw_weights = torch.zeros(2, dtype=torch.float64, requires_grad=True)
-        optimiser = torch.optim.LBFGS([intercept, raw_weights], max_iter=200, line_search_fn="strong_wolfe")
-
-        def closure():
-            optimiser.zero_grad()
-            weights = F.softplus(raw_weights)
-            loss = F.binary_cross_entropy_with_logits(intercept + features @ weights, target)
-            loss = loss + l2 * (weights.square().sum() + intercept.square().sum())
-            loss.backward()
-            return loss
-
-        optimiser.step(closure)
-        weights = F.softplus(raw_weights).detach().numpy()
-        fitted = cls(float(intercept.item()), float(weights[0]), float(weights[1]), n_groups, len(target),
-                     float(target.mean()))
-        fitted.brier = float(np.mean((fitted(agreement, margin) - target.numpy()) ** 2))
-        return fitted
 
     def to_dict(self) -> dict:
         return {"kind": "logistic(agreement_fraction, margin)", **asdict(self)}
@@ -319,130 +276,3 @@ class DnCModel:
                 )
         except (KeyError, ValueError, OSError, RuntimeError) as exc:  # RuntimeError: FAISS
             raise MapFormatError(f"cannot read D&C model {path}: {exc}") from exc
-
-
-def _split_heldout(image_cell: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
-    """A held-out mask: ``fraction`` of each cell's images (rounded down, at least none), so every
-    trained cell keeps most of its images for training."""
-    heldout = np.zeros(len(image_cell), dtype=bool)
-    order = np.argsort(image_cell, kind="stable")
-    sorted_cells = image_cell[order]
-    starts = np.flatnonzero(np.r_[True, sorted_cells[1:] != sorted_cells[:-1]])
-    stops = np.r_[starts[1:], len(order)]
-    for start, stop in zip(starts, stops):
-        take = int((stop - start) * fraction)
-        if take:
-            heldout[rng.choice(order[start:stop], take, replace=False)] = True
-    return heldout
-
-
-def _train_group(x: torch.Tensor, labels: torch.Tensor, n_classes: int, config: DnCConfig,
-                 generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None, list[float]]:
-    """Train one group's head; returns (weights, bias or None, mean loss per epoch)."""
-    means = torch.zeros((n_classes, x.shape[1]), dtype=torch.float32).index_add_(0, labels, x)
-    weight = torch.nn.Parameter(F.normalize(means, dim=1))
-    params = [weight]
-    bias = None
-    if config.head == "ce":
-        bias = torch.nn.Parameter(torch.zeros(n_classes))
-        params.append(bias)
-    optimiser = torch.optim.Adam(params, lr=config.lr)
-    losses = []
-    for _ in range(config.epochs):
-        order = torch.randperm(len(x), generator=generator)
-        total = 0.0
-        for start in range(0, len(x), config.batch_size):
-            batch = order[start:start + config.batch_size]
-            xb, yb = x[batch], labels[batch]
-            if config.head == "aamc":
-                logits = arcface_logits(xb @ F.normalize(weight, dim=1).T, yb, config.scale, config.margin)
-            else:
-                logits = xb @ weight.T + bias
-            loss = F.cross_entropy(logits, yb)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            total += loss.item() * len(batch)
-        losses.append(total / max(len(x), 1))
-    with torch.no_grad():
-        final = F.normalize(weight, dim=1) if config.head == "aamc" else weight.detach().clone()
-    return final.detach(), (bias.detach().clone() if bias is not None else None), losses
-
-
-def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
-              config: DnCConfig | None = None) -> DnCModel:
-    """Cells, held-out split, one head per group, and the confidence calibration, from the map's
-    database descriptors (row i = image i) and coordinates. Deterministic for a given seed."""
-    config = config or DnCConfig()
-    started = time.perf_counter()
-    x_all = np.ascontiguousarray(descriptors, dtype=np.float32)
-    x_all = x_all / np.maximum(np.linalg.norm(x_all, axis=1, keepdims=True), 1e-12)
-    assignment = assign_cells(east, north, zone, letter, config.cell_size_m, config.group_side)
-    selection = select_training_cells(assignment, config.min_images)
-    table, image_cell = assignment.table, assignment.image_cell
-    if not selection.trained.any():
-        raise InvalidOption(f"no cell has {config.min_images} images: lower min_images or add images",
-                            **selection.report())
-    rng = np.random.default_rng(config.seed)
-    heldout = _split_heldout(image_cell, config.heldout_fraction, rng)
-    if not (heldout & selection.image_trained).any():
-        largest = int(assignment.table.image_count.max())
-        raise InvalidOption(
-            f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
-            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
-            heldout_fraction=config.heldout_fraction, largest_cell_images=largest)
-    train_mask = selection.image_trained & ~heldout
-    if config.max_train_images_per_cell is not None:
-        # keep a random max_train_images_per_cell of each cell: shuffle, group by cell (stable
-        # sort keeps the shuffle inside a cell), rank within the cell
-        pool = rng.permutation(np.flatnonzero(train_mask))
-        pool = pool[np.argsort(image_cell[pool], kind="stable")]
-        pool_cells = image_cell[pool]
-        rank_in_cell = np.arange(len(pool)) - np.searchsorted(pool_cells, pool_cells)
-        train_mask[pool[rank_in_cell >= config.max_train_images_per_cell]] = False
-
-    torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    groups = table.group
-    class_cells, group_weights, group_biases, losses = [], [], [], []
-    offsets = [0]
-    for g in range(table.n_groups):
-        cells_g = np.flatnonzero(selection.trained & (groups == g))
-        rows = np.flatnonzero(train_mask & np.isin(image_cell, cells_g))
-        label_of_cell = np.full(len(table), -1, dtype=np.int64)
-        label_of_cell[cells_g] = np.arange(len(cells_g))
-        if len(cells_g):
-            w, b, group_losses = _train_group(torch.from_numpy(x_all[rows]), torch.from_numpy(label_of_cell[image_cell[rows]]),
-                                              len(cells_g), config, generator)
-            group_weights.append(w.numpy())
-            group_biases.append(b.numpy() if b is not None else None)
-            losses.append(group_losses)
-        class_cells.append(cells_g)
-        offsets.append(offsets[-1] + len(cells_g))
-    train_s = time.perf_counter() - started
-
-    weights = np.ascontiguousarray(np.concatenate(group_weights), dtype=np.float32)
-    bias = np.concatenate(group_biases).astype(np.float32) if config.head == "ce" else None
-    started = time.perf_counter()
-    prototypes = build_prototype_index(weights, bias, config.prototype_index, config.prototype_search)
-    index_s = time.perf_counter() - started
-    model = DnCModel(
-        config=config, cells=table, class_cell=np.concatenate(class_cells).astype(np.int64),
-        group_offsets=np.asarray(offsets, dtype=np.int64), weights=weights, bias=bias, prototypes=prototypes,
-    )
-    heldout_rows = np.flatnonzero(heldout)
-    east, north, lat, lon = (np.asarray(v, dtype=np.float64) for v in (east, north, lat, lon))
-    zone, letter = np.asarray(zone), np.asarray(letter)
-    prediction = model.predict(x_all[heldout_rows], top_n=20)
-    distances = centre_distances_m(table, prediction.cells, east[heldout_rows], north[heldout_rows],
-                                   zone[heldout_rows], letter[heldout_rows], lat[heldout_rows], lon[heldout_rows])
-    localized = distances[:, 0] <= config.localized_radius_m
-    model.calibration = ConfidenceCalibration.fit(prediction.agreement, prediction.margin, localized, table.n_groups)
-    model.report = {
-        **selection.report(),
-        "train_images": int(train_mask.sum()), "heldout_images": len(heldout_rows),
-        "train_seconds": round(train_s, 3), "prototype_index_seconds": round(index_s, 3), "loss_per_epoch_per_group": losses,
-        "heldout_lr": {str(n): v for n, v in localization_recall(distances, (1, 5, 10, 20), config.localized_radius_m).items()},
-        "note": "held-out database images: optimistic for real queries",
-    }
-    return model

@@ -6,6 +6,7 @@ FAISS index -> confidence calibration on held-out database images -> publish ato
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -31,6 +32,7 @@ from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc
 from services.index.restricted import CellRestrictedIndex
 from services.index.store import DEFAULT_FACTORY, FaissStore, is_exact
+from services.rerank.config import FeatureConfig
 
 log = logging.getLogger("vloc.build")
 
@@ -65,6 +67,25 @@ class BuildOptions:
     version: str | None = None
     make_current: bool = True
     progress: bool = True
+
+    def to_dict(self) -> dict:
+        """JSON-ready: nested configurations as dicts, paths as strings, tuples as lists (what a
+        queued build job carries, :class:`index_builder.build_job.BuildJob`)."""
+        return _options_adapter().dump_python(self, mode="json")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> BuildOptions:
+        """The inverse of :meth:`to_dict`, every field checked: a wrong type or an unknown field
+        raises ``pydantic.ValidationError`` (a ``ValueError``), a bad D&C or re-ranking option
+        ``InvalidOption``."""
+        return _options_adapter().validate_python(values)
+
+
+@functools.cache
+def _options_adapter():
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(BuildOptions)
 
 
 @dataclass

@@ -1,0 +1,87 @@
+"""A queued map build (``vloc build --enqueue``, run by ``vloc worker``): the build's typed
+options, not the command line that queued it, so renaming a flag cannot break a job already
+in the queue.
+
+The spec stored with a job is ``BuildJob.model_dump(mode="json")``. ``schema_version`` says
+which shape it has; a worker refuses (fails the job, saying why) a version it does not know and
+the command-line specs older versions queued, rather than guessing what they meant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from index_builder.build import BuildOptions
+from services.common.errors import InvalidInput, VlocError
+
+SCHEMA_VERSION = 1
+
+
+class InvalidBuildJob(InvalidInput):
+    code = "invalid_build_job"
+
+
+class BuildJob(BaseModel):
+    """What a worker builds: the dataset at ``source`` (with ``image_root`` for a CSV's relative
+    paths) into the map ``name`` of the worker's own maps directory, with ``options``. Paths are
+    absolute, as the machine that queued the job saw them: the worker must see the same ones."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    source: str
+    name: str
+    image_root: str | None = None
+    options: BuildOptions
+
+    @classmethod
+    def create(cls, source: Path, name: str, options: BuildOptions, image_root: Path | None = None) -> BuildJob:
+        """The job of one ``vloc build``: paths made absolute here, no progress bar (a worker
+        has no terminal)."""
+        scene = Path(options.scene).resolve() if options.scene else None
+        return cls(source=str(Path(source).resolve()), name=name,
+                   image_root=str(Path(image_root).resolve()) if image_root else None,
+                   options=replace(options, scene=scene, progress=False))
+
+    def to_spec(self) -> dict:
+        """The JSON-ready dict stored as the job's spec."""
+        return self.model_dump(mode="json")
+
+
+def parse_build_job(spec) -> BuildJob:
+    """The queued spec as a :class:`BuildJob`, or :class:`InvalidBuildJob` saying what is wrong
+    with it."""
+    if not isinstance(spec, dict):
+        raise InvalidBuildJob(f"a build job's spec is a JSON object, got {type(spec).__name__}")
+    if "schema_version" not in spec:
+        raise InvalidBuildJob("this job was queued by an older vloc, as command-line options without a "
+                              "schema_version: queue the build again with `vloc build ... --enqueue`")
+    version = spec["schema_version"]
+    if version != SCHEMA_VERSION:
+        raise InvalidBuildJob(f"build job schema_version {version!r} is not one this worker reads (it reads "
+                              f"{SCHEMA_VERSION}): run a worker of the vloc version that queued it, or queue it again")
+    try:
+        return BuildJob.model_validate(spec)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'spec'}: {e['msg']}" for e in exc.errors())
+        raise InvalidBuildJob(f"invalid build job (schema_version {SCHEMA_VERSION}): {problems}") from None
+    except VlocError as exc:  # a D&C or re-ranking option its own checks refuse
+        raise InvalidBuildJob(f"invalid build job: {exc.message}") from None
+
+
+def run_build_job(spec: dict, maps_dir: Path) -> dict:
+    """What a worker does with one job: check the spec, build the map into ``maps_dir``; the
+    job's result."""
+    from index_builder.build import build_map
+
+    job = parse_build_job(spec)
+    options = replace(job.options, progress=False)
+    result = build_map(Path(job.source), Path(maps_dir), job.name, options,
+                       Path(job.image_root) if job.image_root else None)
+    m = result.manifest
+    return {"map": m.name, "version": m.version, "images": m.counts["images"], "published": options.make_current,
+            "skipped": len(result.problems), "seconds": round(result.seconds["total"], 1)}

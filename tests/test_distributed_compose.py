@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from index_builder.cli import STAGE_PORTS, build_parser
+from index_builder.cli import build_parser
+from index_builder.cli.serve import STAGE_PORTS
 
 REPO = Path(__file__).resolve().parents[1]
 

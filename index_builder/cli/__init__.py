@@ -1,0 +1,68 @@
+"""The ``vloc`` command line: build and evaluate maps, serve them, query a server, run the demo.
+
+One module per concern, each adding its subcommands to the parser: :mod:`.build` (build, eval,
+calibrate), :mod:`.serve` (the gateway and the stage services), :mod:`.jobs` (the build queue:
+worker, jobs; ``vloc build --enqueue``), :mod:`.client` (probe, localize) and :mod:`.demo`.
+Each subcommand's function takes the parsed arguments and the settings and returns the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+# FAISS's bundled OpenBLAS misdetects this class of CPU as an old core; naming the core type
+# before numpy/faiss load makes batched search ~4x faster with identical results (REFERENCE.md).
+# Only where nothing else set it: a user's or the machine's own setting wins.
+if "OPENBLAS_CORETYPE" not in os.environ:
+    os.environ["OPENBLAS_CORETYPE"] = "SkylakeX"
+
+from index_builder.cli import build, client, demo, jobs, serve  # noqa: E402
+from services.common.config import Settings  # noqa: E402
+from services.common.errors import VlocError  # noqa: E402
+
+log = logging.getLogger("vloc")
+
+
+def setup_logging(level: str = "INFO", json_lines: bool = False) -> None:
+    from services.common.logs import configure
+
+    configure(level, json_lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vloc", description="vloc: visual localization server and map builder.")
+    parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING")
+    parser.add_argument("--log-json", action="store_true", help="one JSON object per log line")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # the order of `vloc --help`: make and check maps, serve them, queue builds, ask a server, the demo
+    build.add_parsers(sub)
+    serve.add_parsers(sub)
+    jobs.add_parsers(sub)
+    client.add_parsers(sub)
+    demo.add_parsers(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings = Settings()
+    setup_logging(args.log_level or settings.log_level, args.log_json or settings.log_json)
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+    try:
+        return args.func(args, settings)
+    except VlocError as exc:
+        print(f"error: {exc.message}", file=sys.stderr)
+        return 2
+    except (ValueError, FileExistsError) as exc:  # bad option values: say what, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: nothing was published", file=sys.stderr)
+        return 130

@@ -1,0 +1,90 @@
+"""``vloc probe`` and ``vloc localize``: ask a running server, print what it says."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from index_builder.cli.args import parse_floats
+from services.common.config import Settings
+
+
+def cmd_probe(args, settings: Settings) -> int:
+    """Exit 0 when the server is ready: a gRPC health check (``HOST:PORT``) or a GET of a URL."""
+    if args.target.startswith(("http://", "https://")):
+        import httpx
+
+        try:
+            ok = httpx.get(args.target, timeout=args.timeout).status_code == 200
+        except httpx.HTTPError:
+            ok = False
+        print("SERVING" if ok else "NOT_SERVING")
+        return 0 if ok else 1
+    from services.common.grpc_service import check_health
+
+    status = check_health(args.target, args.timeout)
+    print(status)
+    return 0 if status == "SERVING" else 1
+
+
+def cmd_localize(args, settings: Settings) -> int:
+    import httpx
+
+    params = {k: v for k, v in {"map": args.map, "until": args.until, "top_k": args.top_k,
+                                "budget_ms": args.budget_ms}.items() if v is not None}
+    if args.prior:
+        lat, lon, radius = parse_floats(args.prior, 3, "--prior")
+        params.update(prior_lat=lat, prior_lon=lon, prior_radius_m=radius)
+    try:
+        with open(args.image, "rb") as handle:
+            response = httpx.post(f"{args.server.rstrip('/')}/localize", params=params,
+                                  files={"image": (Path(args.image).name, handle)}, timeout=args.timeout)
+    except httpx.HTTPError as exc:
+        print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
+        return 2
+    body = response.json()
+    if args.json:
+        body.pop("images", None)
+        print(json.dumps(body, indent=2))
+    elif "error" in body:
+        print(f"error {response.status_code}: {body['error']['message']}", file=sys.stderr)
+    else:
+        print(describe_answer(body))
+    return 0 if response.status_code == 200 else 1
+
+
+def describe_answer(body: dict) -> str:
+    lines = [f"status: {body['status']}  (map {body['map']['name']}/{body['map']['version']}, request {body['request_id']})"]
+    loc = body.get("location")
+    if loc:
+        lines.append(f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {loc['accuracy_m']:.1f} m "
+                     f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')")
+    if body.get("pose"):
+        p = body["pose"]
+        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m, heading {p.get('heading_deg')}")
+    for s in body["stages"]:
+        lines.append(f"  {s['stage']:<9} {s['status']:<15} conf {s['confidence']:.2f} {s['ms']:8.1f} ms  {s['reason']}")
+    for i, c in enumerate(body["candidates"][:5], 1):
+        inl = f", {c['inliers']} inliers" if c.get("inliers") is not None else ""
+        lines.append(f"  #{i} {c['path']}  sim {c['score']:.3f}{inl}")
+    return "\n".join(lines)
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("probe", help="exit 0 when a server is ready (gRPC health check, or HTTP GET of a URL)")
+    p.add_argument("target", help="HOST:PORT of a gRPC service, or a URL such as http://127.0.0.1:8000/readyz")
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(func=cmd_probe)
+
+    p = sub.add_parser("localize", help="send a photo to a running server and print the answer")
+    p.add_argument("image", help="photo to localize")
+    p.add_argument("--server", default="http://127.0.0.1:8000")
+    p.add_argument("--map")
+    p.add_argument("--until", choices=["classify", "retrieve", "rerank", "refine"])
+    p.add_argument("--top-k", type=int)
+    p.add_argument("--budget-ms", type=int)
+    p.add_argument("--prior", help="LAT,LON,RADIUS_M: only consider candidates within the radius")
+    p.add_argument("--timeout", type=float, default=60.0)
+    p.add_argument("--json", action="store_true", help="print the raw JSON answer")
+    p.set_defaults(func=cmd_localize)

@@ -1,0 +1,144 @@
+"""Queued builds carry typed options (index_builder/build_job.py): a BuildJob survives JSON,
+`vloc build --enqueue` stores one, and a worker fails a spec it cannot read - an argv-style spec
+older versions queued, or an unknown schema_version - with the reason, and goes on."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import redis
+
+from index_builder.build import BuildOptions
+from index_builder.build_job import SCHEMA_VERSION, BuildJob, InvalidBuildJob, parse_build_job, run_build_job
+from index_builder.cli import build_parser, main
+from index_builder.cli.build import build_options
+from services.common.jobs import JobQueue, run_worker
+from services.descriptor.preprocessing import Preprocess
+from services.index.dnc import DnCConfig
+from services.rerank.config import get_preset
+from tests.servers import free_port
+
+# what `vloc build --enqueue` queued before jobs were typed: the parsed command line
+LEGACY_SPEC = {"source": "/data/town", "name": "town", "image_root": None, "model": "effnet-lite0-gem",
+               "model_config": None, "model_weights": None, "resize": "shorter_side:512", "pca_dim": None,
+               "pca_whiten": False, "index": "Flat", "rescore": 200, "dnc": True, "dnc_config": ["epochs=2"],
+               "top_cells": 10, "cell_lists": "Flat", "rerank": None, "rerank_config": None, "rerank_k": 10,
+               "scene": None, "scene_geo": None, "batch_size": 8, "version": None, "no_publish": False}
+
+
+def every_option() -> BuildOptions:
+    return BuildOptions(model_config={"level": "s32"}, preprocess=Preprocess("hard_resize", 480, width=640),
+                        pca_dim=64, pca_whiten=True, factory="IVF16,PQ8", rescore=50, batch_size=4,
+                        dnc=DnCConfig(epochs=2, head="ce"), dnc_top_n=5, cell_lists="PQ8",
+                        rerank=get_preset("sift", max_keypoints=1024), rerank_k=7, scene=Path("/scenes/town.glb"),
+                        scene_geo=(45.0, 7.6, 240.0), version="v1", make_current=False, progress=False)
+
+
+def test_a_build_job_round_trips_through_json():
+    job = BuildJob(source="/data/town", name="town", image_root="/data", options=every_option())
+    spec = json.loads(json.dumps(job.model_dump(mode="json")))
+    assert spec["schema_version"] == SCHEMA_VERSION
+    assert spec["options"]["dnc"]["head"] == "ce" and spec["options"]["scene"] == "/scenes/town.glb"
+    back = parse_build_job(spec)
+    assert back == job
+    assert isinstance(back.options.preprocess, Preprocess) and isinstance(back.options.dnc, DnCConfig)
+    assert back.options.rerank == get_preset("sift", max_keypoints=1024)
+    assert back.options.scene == Path("/scenes/town.glb") and back.options.scene_geo == (45.0, 7.6, 240.0)
+    assert BuildOptions.from_dict(json.loads(json.dumps(every_option().to_dict()))) == every_option()
+
+
+def test_the_job_of_a_command_line_is_its_parsed_options(tmp_path):
+    argv = ["build", str(tmp_path / "images"), "--name", "town", "--resize", "center_crop:384", "--dnc",
+            "--dnc-config", "epochs=2", "--rerank", "sift", "--rerank-config", "max_keypoints=1024",
+            "--scene", "town.glb", "--scene-geo", "45,7.6,240", "--no-publish"]
+    args = build_parser().parse_args(argv)
+    job = BuildJob.create(args.source, args.name, build_options(args), args.image_root)
+    assert job.source == str((tmp_path / "images").resolve()) and job.image_root is None
+    options = parse_build_job(job.to_spec()).options
+    assert options.preprocess == Preprocess("center_crop", 384) and options.dnc == DnCConfig(epochs=2)
+    assert options.rerank.max_keypoints == 1024 and options.scene == Path("town.glb").resolve()
+    assert options.scene_geo == (45.0, 7.6, 240.0) and not options.make_current and not options.progress
+
+
+def test_specs_a_worker_cannot_read_say_why():
+    with pytest.raises(InvalidBuildJob, match="older vloc"):
+        parse_build_job(LEGACY_SPEC)
+    spec = BuildJob(source="/d", name="m", options=BuildOptions()).to_spec()
+    with pytest.raises(InvalidBuildJob, match="schema_version 2 is not one this worker reads"):
+        parse_build_job({**spec, "schema_version": 2})
+    with pytest.raises(InvalidBuildJob, match="options.bogus"):
+        parse_build_job({**spec, "options": {**spec["options"], "bogus": 1}})
+    with pytest.raises(InvalidBuildJob, match="head must be one of"):
+        parse_build_job({**spec, "options": {**spec["options"], "dnc": {"head": "nope"}}})
+    with pytest.raises(InvalidBuildJob, match="JSON object"):
+        parse_build_job(["build", "/d", "--name", "m"])
+
+
+@pytest.fixture(scope="module")
+def redis_url(tmp_path_factory):
+    """A Redis of our own on a spare port, or a spare database of the one scripts/test.sh starts
+    (so this module's worker never takes the distributed tests' jobs)."""
+    if os.environ.get("VLOC_TEST_REDIS_URL"):
+        yield os.environ["VLOC_TEST_REDIS_URL"].rsplit("/", 1)[0] + "/7"
+        return
+    if not shutil.which("redis-server"):
+        pytest.fail("redis-server not found: apt-get install -y redis-server (scripts/setup.sh installs it)")
+    port, pidfile = free_port(), tmp_path_factory.mktemp("redis") / "redis.pid"
+    subprocess.run(["redis-server", "--daemonize", "yes", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                    "--pidfile", str(pidfile)], check=True)
+    try:
+        yield f"redis://127.0.0.1:{port}/0"
+    finally:
+        deadline = time.monotonic() + 10
+        while not pidfile.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if pidfile.exists():
+            subprocess.run(["kill", pidfile.read_text().strip()], check=False)
+
+
+@pytest.fixture
+def queue(redis_url) -> JobQueue:
+    queue = JobQueue.from_url(redis_url)
+    for _ in range(50):  # the server daemonizes before it accepts connections
+        try:
+            queue.client.flushdb()
+            break
+        except redis.ConnectionError:
+            time.sleep(0.1)
+    return queue
+
+
+def test_enqueue_stores_a_build_job(queue, redis_url, tmp_path, capsys):
+    assert main(["build", str(tmp_path), "--name", "town", "--dnc", "--enqueue", "--redis-url", redis_url]) == 0
+    job_id = capsys.readouterr().out.split("queued build job ")[1].split(":")[0]
+    job = queue.get(job_id)
+    assert job["status"] == "queued" and job["spec"]["schema_version"] == SCHEMA_VERSION
+    assert parse_build_job(job["spec"]) == BuildJob.create(tmp_path, "town", BuildOptions(dnc=DnCConfig()))
+
+
+def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_path):
+    legacy = queue.enqueue(LEGACY_SPEC)
+    future = queue.enqueue({**BuildJob(source="/d", name="m", options=BuildOptions()).to_spec(), "schema_version": 9})
+    stop, published = threading.Event(), []
+    worker = threading.Thread(target=run_worker, args=(queue, lambda spec: run_build_job(spec, tmp_path),
+                                                       lambda *v: published.append(v), stop, 0.2))
+    worker.start()
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(queue.get(j)["status"] != "failed" for j in (legacy, future)):
+            time.sleep(0.1)
+    finally:
+        stop.set()
+        worker.join(timeout=10)
+    assert not worker.is_alive()
+    assert queue.get(legacy)["status"] == "failed"
+    assert "queued by an older vloc" in queue.get(legacy)["error"]
+    assert "schema_version 9" in queue.get(future)["error"]
+    assert not published and not any(tmp_path.iterdir()), "nothing was built"

@@ -30,7 +30,7 @@ from services.common.images import read_image_file  # noqa: E402
 from services.common.registry import MapRegistry  # noqa: E402
 from services.descriptor.service import DescriptorService  # noqa: E402
 from services.gateway.remote import RemoteDescriptor, RemoteIndex, StageClient  # noqa: E402
-from services.gateway.stages import MapRef  # noqa: E402
+from services.contracts.stages import MapRef  # noqa: E402
 from services.index.service import IndexService  # noqa: E402
 from tests.servers import free_port  # noqa: E402
 
@@ -91,7 +91,7 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
     local_d, local_i = DescriptorService(registry), IndexService(registry)
     remote_d = RemoteDescriptor(StageClient("descriptor", f"127.0.0.1:{ports['descriptor']}"))
     remote_i = RemoteIndex(StageClient("index", f"127.0.0.1:{ports['index']}"))
-    vector = local_d.extract(map_name, version, rgb)
+    vector = local_d.extract(ref, rgb)
 
     def median_ms(fn):
         fn()
@@ -104,8 +104,8 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
 
     out = {}
     for stage, local, remote in (
-        ("descriptor", lambda: local_d.extract(map_name, version, rgb), lambda: remote_d.extract(ref, rgb, 30)),
-        ("index", lambda: local_i.search(map_name, version, vector, 10), lambda: remote_i.search(ref, vector, 10, None, 30)),
+        ("descriptor", lambda: local_d.extract(ref, rgb), lambda: remote_d.extract(ref, rgb, 30)),
+        ("index", lambda: local_i.search(ref, vector, 10), lambda: remote_i.search(ref, vector, 10, None, 30)),
     ):
         in_process, over_grpc = median_ms(local), median_ms(remote)
         out[stage] = {"in_process_ms": round(in_process, 2), "grpc_ms": round(over_grpc, 2),

@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from services.common.images import read_image_file  # noqa: E402
 from services.pose.colmap import read_colmap_cameras, read_colmap_images, read_colmap_points  # noqa: E402
-from services.pose.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
+from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
 from services.pose.mcloc import get_preset, refine  # noqa: E402
 from services.pose.render import PointCloudScene, load_scene  # noqa: E402
 from services.pose.town import STREET_CAMERA, generate_town, street_pose  # noqa: E402

@@ -19,7 +19,7 @@ import numpy as np
 
 from services.common.geo import haversine_m
 from services.common.images import encode_jpeg
-from services.pose.town import GeoRegistration
+from services.common.georegistration import GeoRegistration
 
 log = logging.getLogger("vloc.demo")
 MAP_NAME = "demo-town"
@@ -107,11 +107,12 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
     from services.common.datasets import read_vpr_folder
     from services.common.images import read_image_file
     from services.common.registry import MapRegistry
-    from services.gateway.cascade import Cascade, LocalizeOptions
-    from services.gateway.local import local_stages
+    from services.contracts.options import LocalizeOptions
+    from services.gateway.cascade import Cascade
+    from services.embedded import in_process_stages
 
     registry = MapRegistry(maps_dir)
-    cascade = Cascade(registry, local_stages(registry))
+    cascade = Cascade(registry, in_process_stages(registry))
     best, best_rank = None, None
     for record in read_vpr_folder(queries).records:
         result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS))
@@ -143,7 +144,7 @@ def run_demo(workdir: Path, host: str, port: int, serve: bool = True) -> int:
     import uvicorn
 
     from services.common.config import Settings
-    from services.gateway.server import build_embedded_app
+    from services.embedded import build_embedded_app
 
     settings = Settings(maps_dir=maps_dir, default_map=MAP_NAME, host=host, port=port)
     uvicorn.run(build_embedded_app(settings), host=host, port=port, log_level="warning")

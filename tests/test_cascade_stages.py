@@ -13,8 +13,9 @@ from services.common.datasets import read_vpr_folder
 from services.common.geo import haversine_m
 from services.common.images import read_image_file
 from services.common.registry import MapRegistry
-from services.gateway.cascade import Cascade, LocalizeOptions
-from services.gateway.local import local_stages
+from services.contracts.options import LocalizeOptions
+from services.gateway.cascade import Cascade
+from services.embedded import in_process_stages
 from services.rerank.config import get_preset
 
 
@@ -22,7 +23,7 @@ from services.rerank.config import get_preset
 def town_cascade(town):
     artifact, queries = town
     registry = MapRegistry(artifact.dir.parent.parent)
-    return Cascade(registry, local_stages(registry)), artifact, read_vpr_folder(queries)
+    return Cascade(registry, in_process_stages(registry)), artifact, read_vpr_folder(queries)
 
 
 def stage(result, name):
@@ -93,9 +94,9 @@ def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_pat
     build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
         progress=False, rerank=get_preset("sift", max_image_size=640), rerank_calibration_queries=18))
     registry = MapRegistry(maps)
-    cascade = Cascade(registry, local_stages(registry))
+    cascade = Cascade(registry, in_process_stages(registry))
     sacre = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
-    result = cascade.localize(read_image_file(sacre), LocalizeOptions(map="lm", until="rerank", want_matches_png=True))
+    result = cascade.localize(read_image_file(sacre), LocalizeOptions(map="lm", until="rerank", matches_png=True))
     report = stage(result, "rerank")
     assert report.status in ("ok", "low_confidence") and report.detail["verified"] >= 1
     assert result.location.stage == "rerank" and "sacre_coeur" in result.candidates[0].path
@@ -139,7 +140,7 @@ def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp
         dnc=DnCConfig(min_images=5, heldout_fraction=0.3), dnc_top_n=1))
     assert built.manifest.dnc["restrict_retrieval"] is False
     registry = MapRegistry(maps)
-    cascade = Cascade(registry, local_stages(registry))
+    cascade = Cascade(registry, in_process_stages(registry))
     result = cascade.localize(read_image_file(photos[0]), LocalizeOptions(map="random", until="retrieve"))
     retrieve = stage(result, "retrieve")
     assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == len(photos)
@@ -163,7 +164,7 @@ def test_images_no_cell_search_can_reach_keep_retrieval_exhaustive(shared_data, 
     assert section["restrict_basis"]["reachable_fraction"] == round(16 / 18, 4)
     assert section["restrict_retrieval"] is False
     registry = MapRegistry(maps)
-    cascade = Cascade(registry, local_stages(registry))
+    cascade = Cascade(registry, in_process_stages(registry))
     query = sorted((shared_data / "landmarks" / "queries").glob("*.jpg"))[0]
     retrieve = stage(cascade.localize(read_image_file(query), LocalizeOptions(map="lm", until="retrieve")), "retrieve")
     assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == 18

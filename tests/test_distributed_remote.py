@@ -14,7 +14,7 @@ from services.common.errors import InvalidOption, StageUnavailable
 from services.common.grpc_service import GrpcServer, check_health
 from services.common.registry import MapRegistry
 from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, StageClient
-from services.gateway.stages import MapRef
+from services.contracts.stages import MapRef
 from services.index.grpc_service import IndexServicer
 from services.index.service import IndexService
 from services.proto_gen.vloc.v1 import stages_pb2_grpc
@@ -70,7 +70,7 @@ def test_remote_index_answers_like_the_in_process_one(index_server, corridor_map
     assert check_health(address) == "SERVING"
     remote = RemoteIndex(StageClient("index", address))
     query = np.load(corridor_map.path / "descriptors.npy")[7]  # database image 7 as the query
-    hits, expected = remote.search(ref, query, 5, timeout_s=5), local.search(ref.name, ref.version, query, 5)
+    hits, expected = remote.search(ref, query, 5, timeout_s=5), local.search(ref, query, 5)
     np.testing.assert_array_equal(hits.ids, expected.ids)
     np.testing.assert_allclose(hits.similarities, expected.similarities, rtol=1e-6)
     assert hits.ids[0] == 7 and hits.detail == expected.detail == {"scope": "exhaustive", "searched": 111}

@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 
 from services.common.config import Settings
 from services.common.grpc_service import check_health
-from services.gateway.server import build_embedded_app
+from services.embedded import build_embedded_app
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
 from tests.servers import free_port

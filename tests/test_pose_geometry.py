@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.common.errors import InvalidInput
-from services.pose.geometry import (
+from services.common.geometry import (
     Camera,
     Pose,
     axis_angle_to_matrix,

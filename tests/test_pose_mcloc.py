@@ -10,7 +10,7 @@ import pytest
 from PIL import Image, ImageFilter
 
 from services.common.errors import InvalidInput, InvalidOption
-from services.pose.geometry import Camera, Pose, pose_errors
+from services.common.geometry import Camera, Pose, pose_errors
 from services.pose.mcloc import PRESETS, Stage, refine
 from services.pose.render import load_scene
 

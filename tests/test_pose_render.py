@@ -1,5 +1,5 @@
 """The moderngl renderer against the PyTorch z-buffer oracle, and against the projection
-conventions of services.pose.geometry."""
+conventions of services.common.geometry."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from services.common.errors import MapFormatError
 from services.pose import render as render_module
-from services.pose.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose
 from services.pose.render import MeshPart, MeshScene, PointCloudScene, RendererUnavailable, load_scene
 from services.pose.zbuffer import rasterize
 

@@ -17,10 +17,8 @@ import time
 from collections import OrderedDict
 from typing import Protocol
 
-import numpy as np
 
 from services.common import metrics
-from services.gateway.stages import DescriptorStage, MapRef
 
 log = logging.getLogger("vloc.cache")
 
@@ -95,7 +93,8 @@ def make_cache(ttl_s: int, redis_url: str | None) -> Cache | None:
     return MemoryCache(ttl_s)
 
 
-def answer_key(image: bytes, map_ref: MapRef, options: dict) -> str:
+def answer_key(image: bytes, map_ref, options: dict) -> str:
+    """``map_ref``: anything with ``name`` and ``version`` (a map reference)."""
     digest = hashlib.sha256(image).hexdigest()
     opts = hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:16]
     return f"vloc:answer:{map_ref.name}:{map_ref.version}:{digest}:{opts}"
@@ -107,23 +106,3 @@ def lookup(cache: Cache | None, kind: str, key: str) -> bytes | None:
     value = cache.get(key)
     metrics.CACHE_LOOKUPS.labels(kind, "hit" if value is not None else "miss").inc()
     return value
-
-
-class CachedDescriptor:
-    """A descriptor stage that remembers descriptors per (decoded pixels, map version): a
-    repeated photo (a retry, another client, a re-run with other options) skips extraction."""
-
-    def __init__(self, stage: DescriptorStage, cache: Cache):
-        self.stage = stage
-        self.cache = cache
-
-    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
-        pixels = hashlib.sha256(np.ascontiguousarray(rgb).data)
-        pixels.update(str(rgb.shape).encode())
-        key = f"vloc:descriptor:{map_ref.name}:{map_ref.version}:{pixels.hexdigest()}"
-        cached = lookup(self.cache, "descriptor", key)
-        if cached is not None:
-            return np.frombuffer(cached, np.float32).copy()
-        vector = self.stage.extract(map_ref, rgb, timeout_s)
-        self.cache.set(key, np.ascontiguousarray(vector, np.float32).tobytes())
-        return vector

@@ -1,6 +1,6 @@
-"""What every vloc gRPC server and client shares: message codecs (images, descriptors, map
-references), the error contract, per-call logging and metrics with the request id, and a server
-bootstrap with health checking, reflection, metrics and graceful shutdown.
+"""What every vloc gRPC server and client shares: the error contract, per-call logging and
+metrics with the request id, and a server bootstrap with health checking, reflection, metrics and
+graceful shutdown. (The messages' codecs are contracts: :mod:`services.contracts.wire`.)
 
 Error contract: a servicer that raises a :class:`VlocError` answers with that error's gRPC
 status and its stable ``code`` in the trailing metadata key ``vloc-error-code``, so the remote
@@ -11,7 +11,6 @@ else is INTERNAL (the client degrades on it).
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import signal
 import threading
@@ -21,16 +20,11 @@ from contextvars import ContextVar
 from typing import Callable, Iterable
 
 import grpc
-import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from services.common import metrics
-from services.common.config import Settings
-from services.common.errors import InvalidImage, InvalidInput, VlocError
-from services.common.images import decode_image
-from services.gateway.stages import MapRef
-from services.proto_gen.vloc.v1 import stages_pb2
+from services.common.errors import VlocError
 
 log = logging.getLogger("vloc.grpc")
 
@@ -45,52 +39,6 @@ ERROR_CODE_KEY = "vloc-error-code"
 MAX_MESSAGE_BYTES = 128 * 1024 * 1024
 MESSAGE_OPTIONS = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
                    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
-
-
-# ------------------------------------------------------------------ codecs
-
-
-def map_ref_to_proto(ref: MapRef) -> stages_pb2.MapRef:
-    return stages_pb2.MapRef(name=ref.name, version=ref.version)
-
-
-def image_to_proto(rgb: np.ndarray) -> stages_pb2.Image:
-    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-    return stages_pb2.Image(raw=stages_pb2.RawImage(rgb=rgb.tobytes(), height=rgb.shape[0], width=rgb.shape[1]))
-
-
-def image_from_proto(image: stages_pb2.Image, settings: Settings) -> np.ndarray:
-    """An RGB uint8 array, with the gateway's limits applied to either form."""
-    kind = image.WhichOneof("data")
-    if kind == "encoded":
-        return decode_image(image.encoded, settings.max_upload_bytes, settings.max_image_pixels)
-    if kind != "raw":
-        raise InvalidImage("the request carries no image")
-    h, w = image.raw.height, image.raw.width
-    if h * w > settings.max_image_pixels:
-        raise InvalidImage(f"the image has {h}x{w} pixels; at most {settings.max_image_pixels} are accepted")
-    if h == 0 or w == 0 or len(image.raw.rgb) != h * w * 3:
-        raise InvalidImage(f"raw image of {len(image.raw.rgb)} bytes does not match its shape {h}x{w}x3")
-    return np.frombuffer(image.raw.rgb, np.uint8).reshape(h, w, 3)
-
-
-def vector_to_proto(vector: np.ndarray) -> stages_pb2.DescriptorVector:
-    vector = np.ascontiguousarray(vector, dtype="<f4").ravel()
-    return stages_pb2.DescriptorVector(float32=vector.tobytes(), dim=len(vector))
-
-
-def vector_from_proto(message: stages_pb2.DescriptorVector) -> np.ndarray:
-    if message.dim == 0 or len(message.float32) != 4 * message.dim:
-        raise InvalidInput(f"descriptor of {len(message.float32)} bytes does not hold {message.dim} float32 values")
-    return np.frombuffer(message.float32, "<f4").astype(np.float32)
-
-
-def detail_to_json(detail: dict) -> str:
-    return json.dumps(detail) if detail else ""
-
-
-def detail_from_json(text: str) -> dict:
-    return json.loads(text) if text else {}
 
 
 # ------------------------------------------------------------------ errors

@@ -6,9 +6,10 @@ import numpy as np
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import (GrpcServer, image_from_proto, rpc, run_until_terminated,
-                                          vector_to_proto)
+from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
+from services.contracts.wire import image_from_proto, vector_to_proto
 from services.common.registry import MapRegistry
+from services.contracts.stages import MapRef
 from services.descriptor.service import DescriptorService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -26,12 +27,12 @@ class DescriptorServicer(stages_pb2_grpc.DescriptorServicer):
     def Extract(self, request, context):
         rgb = image_from_proto(request.image, self.settings)
         version = self.service.registry.resolve(request.map.name, request.map.version or None)
-        vector = self.service.extract(request.map.name, version, rgb)
+        vector = self.service.extract(MapRef(request.map.name, version), rgb)
         metrics.mark_map_version(request.map.name, version)
         return stages_pb2.ExtractResponse(descriptor=vector_to_proto(vector))
 
     def preload(self, name: str, version: str) -> None:
-        self.service.extract(name, version, WARM_UP_IMAGE)
+        self.service.extract(MapRef(name, version), WARM_UP_IMAGE)
         metrics.mark_map_version(name, version)
 
 

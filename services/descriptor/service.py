@@ -10,6 +10,7 @@ from torch import nn
 
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
+from services.contracts.stages import MapRef
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import build_model
 from services.descriptor.preprocessing import Preprocess
@@ -28,6 +29,8 @@ def extractor_for(artifact: MapArtifact, model: nn.Module | None = None) -> Desc
 
 
 class DescriptorService:
+    """The descriptor stage in-process (:class:`services.contracts.stages.DescriptorStage`)."""
+
     def __init__(self, registry: MapRegistry):
         self.registry = registry
         self._models: dict[str, nn.Module] = {}  # maps built with one model share its weights
@@ -40,5 +43,6 @@ class DescriptorService:
             self._models[key] = model_for(artifact)
         return extractor_for(artifact, self._models[key])
 
-    def extract(self, map_name: str, version: str, rgb: np.ndarray) -> np.ndarray:
-        return self._extractors.get(map_name, version).extract(rgb)
+    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
+        # an in-process call cannot be abandoned half-way: the cascade checks its budget between stages
+        return self._extractors.get(map_ref.name, map_ref.version).extract(rgb)

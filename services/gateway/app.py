@@ -18,7 +18,6 @@ from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import ValidationError
 
 from services.common import metrics
 from services.common.cache import Cache, answer_key, lookup
@@ -27,9 +26,11 @@ from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, No
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_image
 from services.common.mapstore import read_thumbnail
-from services.gateway.cascade import Cascade, LocalizeResult
-from services.gateway.stages import MapRef
-from services.gateway.schemas import ErrorOut, LocalizeOut, OptionsIn, describe_validation_error
+from services.contracts.options import LocalizeOptions
+from services.contracts.results import LocalizeResult
+from services.contracts.stages import Stage, StageStatus
+from services.gateway.cascade import Cascade
+from services.gateway.schemas import ErrorOut, LocalizeOut
 
 log = logging.getLogger("vloc.gateway")
 STATIC = Path(__file__).parent / "static"
@@ -43,7 +44,7 @@ def error_response(exc: VlocError, request_id: str | None = None) -> JSONRespons
 
 
 # answers worth remembering: a degraded or failed one must not outlive the outage that caused it
-CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")
+CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")  # AnswerStatus values
 
 
 def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None, jobs=None) -> FastAPI:
@@ -132,39 +133,46 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         request: Request,
         image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
         options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
-        map: str | None = Query(None), until: str = Query("refine"), budget_ms: int = Query(None),
-        top_k: int = Query(10), top_cells: int | None = Query(None), rerank_k: int | None = Query(None), prior_lat: float | None = Query(None), prior_lon: float | None = Query(None),
-        prior_radius_m: float | None = Query(None), matches_png: bool = Query(False),
+        map: str | None = Query(None, description=_doc("map")), until: Stage | None = Query(None, description=_doc("until")),
+        budget_ms: int | None = Query(None, description=_doc("budget_ms") + " (default: the server's)"),
+        top_k: int | None = Query(None, description=_doc("top_k")),
+        top_cells: int | None = Query(None, description=_doc("top_cells")),
+        rerank_k: int | None = Query(None, description=_doc("rerank_k")),
+        prior_lat: float | None = Query(None, description="GPS prior: latitude (with prior_lon and prior_radius_m)"),
+        prior_lon: float | None = Query(None, description="GPS prior: longitude"),
+        prior_radius_m: float | None = Query(None, description="GPS prior: " + _doc("prior")),
+        matches_png: bool | None = Query(None, description=_doc("matches_png")),
     ):
         request_id = request.state.request_id
-        opts = parse_options(options, map, until, budget_ms or settings.default_budget_ms, top_k, top_cells, rerank_k,
-                             prior_lat, prior_lon, prior_radius_m, matches_png)
+        query = {"map": map, "until": until, "budget_ms": budget_ms, "top_k": top_k, "top_cells": top_cells,
+                 "rerank_k": rerank_k, "matches_png": matches_png}
+        opts = parse_options(options, query, (prior_lat, prior_lon, prior_radius_m), settings.default_budget_ms)
         name = opts.map or default_map()
         if not name:
             raise MapNotFound(f"name a map with ?map=...; maps available: {', '.join(registry.names()) or 'none'}")
+        opts = opts.model_copy(update={"map": name})
         data = image.file.read(settings.max_upload_bytes + 1)
         start = t = time.perf_counter()
-        cached = lookup(cache, "answer", answer_key(data, cascade.resolve(name)[0], opts.model_dump())) if cache else None
+        cached = lookup(cache, "answer", answer_key(data, cascade.resolve(name)[0], opts.model_dump(mode="json"))) if cache else None
         if cached is not None:
             body = {**json.loads(cached), "request_id": request_id,
                     "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)}}
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
-        cascade_options = opts.to_cascade(name)
         t = time.perf_counter()
         token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
         try:
-            result = cascade.localize(rgb, cascade_options, request_id, decode_ms=round(decode_ms, 2))
+            result = cascade.localize(rgb, opts, request_id, decode_ms=round(decode_ms, 2))
         finally:
             request_id_var.reset(token)
         result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         body = to_response(result)
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:
-            cache.set(answer_key(data, MapRef(result.map.name, result.map.version), opts.model_dump()), json.dumps(body).encode())
+            cache.set(answer_key(data, result.map, opts.model_dump(mode="json")), json.dumps(body).encode())
         # no answer because a stage is down: 503 (retry later); every other answer is a 200
-        stage_down = any(r.status == "failed" for r in result.stages)
+        stage_down = any(r.status == StageStatus.FAILED for r in result.stages)
         status = 503 if result.location is None and stage_down else 200
         return JSONResponse(body, status_code=status)
 
@@ -182,17 +190,25 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     return app
 
 
-def parse_options(options_json, map, until, budget_ms, top_k, top_cells, rerank_k, prior_lat, prior_lon, prior_radius_m, matches_png) -> OptionsIn:
+def _doc(field: str) -> str:
+    """A query parameter's description: the options model's, which owns it."""
+    return LocalizeOptions.model_fields[field].description or ""
+
+
+def parse_options(options_json: str | None, query: dict, prior: tuple, default_budget_ms: int) -> LocalizeOptions:
+    """The request's options from its JSON part (which, when present, replaces the query
+    parameters) or its query parameters; unset fields take the model's defaults, the budget the
+    server's."""
     if options_json:
-        return OptionsIn.parse_json(options_json)
-    prior_fields = (prior_lat, prior_lon, prior_radius_m)
-    if any(v is not None for v in prior_fields) and not all(v is not None for v in prior_fields):
+        opts = LocalizeOptions.from_json(options_json)
+        return opts if "budget_ms" in opts.model_fields_set else opts.model_copy(update={"budget_ms": default_budget_ms})
+    if any(v is not None for v in prior) and not all(v is not None for v in prior):
         raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
-    try:
-        return OptionsIn(map=map, until=until, budget_ms=budget_ms, top_k=top_k, top_cells=top_cells, rerank_k=rerank_k, matches_png=matches_png,
-                         prior={"lat": prior_lat, "lon": prior_lon, "radius_m": prior_radius_m} if prior_lat is not None else None)
-    except ValidationError as exc:
-        raise InvalidOption(describe_validation_error(exc)) from None
+    fields = {k: v for k, v in query.items() if v is not None}
+    fields.setdefault("budget_ms", default_budget_ms)
+    if prior[0] is not None:
+        fields["prior"] = dict(zip(("lat", "lon", "radius_m"), prior))
+    return LocalizeOptions.validate_fields(fields)
 
 
 def to_response(result: LocalizeResult) -> dict:

@@ -5,6 +5,11 @@ cascade runs stages while the request's budget lasts and up to its ``until`` sta
 with the finest location it reached, naming the stage that produced it. A stage that is not in
 the map, not deployed, out of budget or down is reported as such and the previous stage's
 answer stands — never silently replaced by something that looks finer.
+
+The cascade knows the stages only through :class:`services.contracts.stages.Stages`: in-process
+services (embedded) or gRPC clients (distributed) run the very same code below. One request's
+working state is a :class:`Request`; each stage is one ``_<stage>`` step over it, listed in
+``Cascade.steps`` in :data:`STAGE_ORDER`.
 """
 
 from __future__ import annotations
@@ -13,108 +18,30 @@ import logging
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Callable
 
 import numpy as np
 
 from services.common.calibration import apply_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
+from services.common.georegistration import geo_pose
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
-from services.gateway.stages import MapRef, Stages
-from services.pose.service import geo_pose
+from services.contracts.options import LocalizeOptions
+from services.contracts.results import Candidate, LocalizeResult, Location, StageReport
+from services.contracts.stages import STAGE_ORDER, AnswerStatus, MapRef, Stage, Stages, StageStatus
 
 log = logging.getLogger("vloc.cascade")
 
-STAGE_ORDER = ("classify", "retrieve", "rerank", "refine")
-STATUSES = ("ok", "low_confidence", "no_match", "skipped", "failed", "timeout")  # per stage
-# overall: a stage status, or "degraded" when a wanted stage failed or ran out of budget
-RETRIEVAL_RADIUS_M = 25.0
 LOW_CONFIDENCE = 0.5
 REFINE_RESPONSE_MARGIN_S = 0.05  # keep this much of the budget for the response
 # a converged refinement's accuracy, unless the map states its own: the town benchmark's
 # worst median error from 1-5 m inits is well below these (docs/pose.md)
 DEFAULT_REFINE_ACCURACY_M = 1.0
 DEFAULT_REFINE_ORIENTATION_DEG = 2.0
-
-
-@dataclass
-class Prior:
-    lat: float
-    lon: float
-    radius_m: float
-
-
-@dataclass
-class LocalizeOptions:
-    map: str
-    until: str = "refine"
-    budget_ms: int = 10_000
-    top_k: int = 10
-    top_cells: int | None = None  # cells searched after classification; None: the map's default
-    prior: Prior | None = None
-    rerank_k: int | None = None  # candidates verified; None: the map's default
-    init_pose: tuple | None = None  # (qw, qx, qy, qz, tx, ty, tz) world-to-camera, to refine from
-    intrinsics: dict | None = None
-    want_matches_png: bool = False
-
-    def __post_init__(self):
-        if self.until not in STAGE_ORDER:
-            raise InvalidOption(f"until must be one of {', '.join(STAGE_ORDER)}; got '{self.until}'")
-        if not 1 <= self.top_k <= 100:
-            raise InvalidOption(f"top_k must be between 1 and 100; got {self.top_k}")
-        if self.rerank_k is not None and not 1 <= self.rerank_k <= 100:
-            raise InvalidOption(f"rerank_k must be between 1 and 100; got {self.rerank_k}")
-        if self.top_cells is not None and not 1 <= self.top_cells <= 10_000:
-            raise InvalidOption(f"top_cells must be between 1 and 10000; got {self.top_cells}")
-        if not 1 <= self.budget_ms <= 600_000:
-            raise InvalidOption(f"budget_ms must be between 1 and 600000; got {self.budget_ms}")
-
-
-@dataclass
-class StageReport:
-    stage: str
-    status: str
-    confidence: float = 0.0
-    ms: float = 0.0
-    reason: str = ""
-    detail: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class Candidate:
-    image_id: int
-    path: str
-    lat: float
-    lon: float
-    score: float
-    inliers: int | None = None
-    distance_to_prior_m: float | None = None
-
-
-@dataclass
-class Location:
-    lat: float
-    lon: float
-    utm: dict
-    accuracy_m: float
-    confidence: float
-    stage: str
-    height: float | None = None
-
-
-@dataclass
-class LocalizeResult:
-    request_id: str
-    status: str
-    map: MapRef
-    location: Location | None
-    candidates: list[Candidate]
-    stages: list[StageReport]
-    timings_ms: dict[str, float]
-    pose: dict | None = None
-    images: dict[str, bytes] = field(default_factory=dict)  # PNGs asked for (matches, render)
+UNANSWERED = (StageStatus.FAILED, StageStatus.TIMEOUT)
+DESCRIPTOR_STAGES = (Stage.CLASSIFY, Stage.RETRIEVE)  # the stages that search with the global descriptor
 
 
 class Budget:
@@ -125,10 +52,41 @@ class Budget:
         return max(0.0, self.deadline - time.perf_counter())
 
 
+@dataclass
+class Request:
+    """One request's working state, passed from step to step."""
+
+    rgb: np.ndarray
+    options: LocalizeOptions
+    map_ref: MapRef
+    artifact: MapArtifact
+    budget: Budget
+    result: LocalizeResult
+    descriptor: np.ndarray | None = None
+    descriptor_failure: str = ""  # why the descriptor stage gave none
+    cells: list[int] | None = None  # the cells retrieval is restricted to (a confident classification)
+    fallback: str = ""  # why retrieval is exhaustive although the map has cells
+    reports: dict[Stage, StageReport] = field(default_factory=dict)
+
+    @property
+    def manifest(self):
+        return self.artifact.manifest
+
+    def wants(self, stage: Stage) -> bool:
+        return stage.depth <= self.options.until.depth
+
+
 class Cascade:
     def __init__(self, registry: MapRegistry, stages: Stages):
         self.registry = registry
         self.stages = stages
+        self.steps: dict[Stage, Callable[[Request], StageReport]] = {
+            Stage.CLASSIFY: self._classify, Stage.RETRIEVE: self._retrieve,
+            Stage.RERANK: self._rerank, Stage.REFINE: self._refine,
+        }
+        # the stage service each step needs; a step whose service is not deployed is skipped
+        self.services = {Stage.CLASSIFY: stages.index, Stage.RETRIEVE: stages.index,
+                         Stage.RERANK: stages.rerank, Stage.REFINE: stages.pose}
 
     def resolve(self, name: str) -> tuple[MapRef, MapArtifact]:
         artifact = self.registry.get(name)
@@ -136,123 +94,96 @@ class Cascade:
 
     def localize(self, rgb: np.ndarray, options: LocalizeOptions, request_id: str | None = None,
                  decode_ms: float = 0.0) -> LocalizeResult:
-        request_id = request_id or uuid.uuid4().hex[:16]
-        budget = Budget(options.budget_ms)
+        """``options.map`` must name the map (transports resolve the server's default first)."""
+        if not options.map:
+            raise InvalidOption("name a map: the request gave none and the server has no default map")
         map_ref, artifact = self.resolve(options.map)
-        available = artifact.manifest.stages
-        deepest = STAGE_ORDER.index(options.until)
-        reports: list[StageReport] = []
-        timings = {"decode": decode_ms}
-        result = LocalizeResult(request_id, "failed", map_ref, None, [], reports, timings)
-
-        def not_run(stage: str) -> StageReport | None:
-            """The report of a stage that will not run, or None if it should run."""
-            if STAGE_ORDER.index(stage) > deepest:
-                return StageReport(stage, "skipped", reason=f"request asked to stop after '{options.until}'")
-            if stage in available and not available[stage].available:
-                return StageReport(stage, "skipped", reason=available[stage].reason)
-            if budget.left_s() <= 0:
-                return StageReport(stage, "timeout", reason=f"budget of {options.budget_ms} ms spent before this stage")
-            return None
-
-        # ---- descriptor (shared by classify and retrieve)
-        descriptor = None
-        t = time.perf_counter()
-        try:
-            descriptor = self.stages.descriptor.extract(map_ref, rgb, budget.left_s())
-        except StageUnavailable as exc:
-            reports.append(StageReport("retrieve", "failed", reason=f"descriptor stage unavailable: {exc.message}"))
-        timings["extract"] = _ms(t)
-
-        # ---- classify (Divide&Classify)
-        cells: list[int] | None = None
-        fallback = ""
-        report = not_run("classify")
-        if report is None and descriptor is not None:
-            report = self._classify(map_ref, artifact, descriptor, options, budget, result)
-            predicted = report.detail.pop("_cells", None)
-            if predicted is not None and not artifact.manifest.dnc.get("restrict_retrieval", True):
-                basis = artifact.manifest.dnc["restrict_basis"]
-                fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
-                            f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
-                            f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
-            elif report.status == "ok":
-                cells = predicted
-            elif predicted is not None:
-                # a weak classification (typical of small maps) would restrict the search to
-                # the wrong cells: search everything, and say so
-                fallback = f"classification confidence {report.confidence:.2f} < {LOW_CONFIDENCE}: exhaustive retrieval"
-        if report is not None:
-            reports.append(report)
-
-        # ---- retrieve
-        if descriptor is not None:
-            report = not_run("retrieve") if deepest >= 1 else StageReport(
-                "retrieve", "skipped", reason=f"request asked to stop after '{options.until}'")
-            if report is None:
-                report = self._retrieve(map_ref, artifact, descriptor, cells, options, budget, result)
-                if fallback:
-                    report.detail["fallback"] = fallback
-                timings["search"] = report.ms
-            reports.append(report)
-
-        # ---- rerank
-        rerank_report = not_run("rerank")
-        if rerank_report is None:
-            if self.stages.rerank is None:
-                rerank_report = StageReport("rerank", "skipped", reason="no rerank stage is deployed")
-            elif not result.candidates:
-                rerank_report = StageReport("rerank", "skipped", reason="retrieval gave no candidates to verify")
-            else:
-                rerank_report = self._rerank(map_ref, artifact, rgb, options, budget, result)
-                timings["rerank"] = rerank_report.ms
-        reports.append(rerank_report)
-
-        # ---- refine
-        report = not_run("refine")
-        if report is None:
-            if self.stages.pose is None:
-                report = StageReport("refine", "skipped", reason="no pose stage is deployed")
-            else:
-                report = self._refine(map_ref, artifact, rgb, options, budget, result, rerank_report)
-                timings["refine"] = report.ms
-        reports.append(report)
-
+        result = LocalizeResult(request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [],
+                                {"decode": decode_ms})
+        request = Request(rgb, options, map_ref, artifact, Budget(options.budget_ms), result)
+        for stage in STAGE_ORDER:
+            report = self._not_run(stage, request) or self.steps[stage](request)
+            request.reports[stage] = report
+            result.stages.append(report)
         result.candidates = result.candidates[: options.top_k]
         result.status = self._overall_status(result)
         return result
 
+    def _not_run(self, stage: Stage, request: Request) -> StageReport | None:
+        """The report of a stage that will not run, or None if it should run."""
+        if not request.wants(stage):
+            return StageReport(stage, StageStatus.SKIPPED, reason=f"request asked to stop after '{request.options.until}'")
+        availability = request.manifest.stages.get(stage)
+        if availability is not None and not availability.available:
+            return StageReport(stage, StageStatus.SKIPPED, reason=availability.reason)
+        if self.services[stage] is None:
+            return StageReport(stage, StageStatus.SKIPPED, reason=f"no {stage} stage is deployed")
+        if stage in DESCRIPTOR_STAGES:
+            self._descriptor(request)  # before the budget check: the extraction is this stage's cost
+        if request.budget.left_s() <= 0:
+            return StageReport(stage, StageStatus.TIMEOUT,
+                               reason=f"budget of {request.options.budget_ms} ms spent before this stage")
+        return None
+
+    def _descriptor(self, request: Request) -> np.ndarray | None:
+        """The query's global descriptor, extracted once for classify and retrieve."""
+        if request.descriptor is None and not request.descriptor_failure:
+            t = time.perf_counter()
+            try:
+                request.descriptor = self.stages.descriptor.extract(request.map_ref, request.rgb, request.budget.left_s())
+            except StageUnavailable as exc:
+                request.descriptor_failure = f"descriptor stage unavailable: {exc.message}"
+            request.result.timings_ms["extract"] = _ms(t)
+        return request.descriptor
+
     # ------------------------------------------------------------------ stages
 
-    def _classify(self, map_ref, artifact, descriptor, options, budget, result) -> StageReport:
+    def _classify(self, request: Request) -> StageReport:
+        descriptor = self._descriptor(request)
+        if descriptor is None:
+            return StageReport(Stage.CLASSIFY, StageStatus.FAILED, reason=request.descriptor_failure)
         t = time.perf_counter()
+        dnc = request.manifest.dnc
         try:
-            n = options.top_cells or artifact.manifest.dnc["default_top_n"]
-            prediction = self.stages.index.classify(map_ref, descriptor, n=n, timeout_s=budget.left_s())
+            n = request.options.top_cells or dnc["default_top_n"]
+            prediction = self.stages.index.classify(request.map_ref, descriptor, n=n, timeout_s=request.budget.left_s())
         except StageUnavailable as exc:
-            return StageReport("classify", "failed", ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+            return StageReport(Stage.CLASSIFY, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
         lat, lon = prediction.centres_latlon[0]
-        cell_m = artifact.manifest.dnc["cell_size_m"]
-        status = "ok" if prediction.confidence >= LOW_CONFIDENCE else "low_confidence"
-        result.location = Location(lat, lon, latlon_to_utm(lat, lon).to_dict(),
-                                   accuracy_m=_cell_accuracy(cell_m, prediction.confidence),
-                                   confidence=prediction.confidence, stage="classify")
-        return StageReport("classify", status, prediction.confidence, _ms(t), detail={
+        status = StageStatus.OK if prediction.confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
+        request.result.location = Location(lat, lon, latlon_to_utm(lat, lon).to_dict(),
+                                           accuracy_m=_cell_accuracy(dnc["cell_size_m"], prediction.confidence),
+                                           confidence=prediction.confidence, stage=Stage.CLASSIFY)
+        if not dnc.get("restrict_retrieval", True):
+            basis = dnc["restrict_basis"]
+            request.fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
+                                f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
+                                f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
+        elif status == StageStatus.OK:
+            request.cells = prediction.cell_ids
+        else:
+            # a weak classification (typical of small maps) would restrict the search to the
+            # wrong cells: search everything, and say so
+            request.fallback = f"classification confidence {prediction.confidence:.2f} < {LOW_CONFIDENCE}: exhaustive retrieval"
+        return StageReport(Stage.CLASSIFY, status, prediction.confidence, _ms(t), detail={
             "top_cells": [{"cell": c, "probability": p, "lat": la, "lon": lo}
                           for c, p, (la, lo) in zip(prediction.cell_ids[:5], prediction.probabilities, prediction.centres_latlon)],
-            **prediction.detail, "_cells": prediction.cell_ids,
+            **prediction.detail,
         })
 
-    def _retrieve(self, map_ref, artifact, descriptor, cells, options, budget, result) -> StageReport:
+    def _retrieve(self, request: Request) -> StageReport:
+        descriptor = self._descriptor(request)
+        if descriptor is None:
+            return StageReport(Stage.RETRIEVE, StageStatus.FAILED, reason=request.descriptor_failure)
         t = time.perf_counter()
-        table = artifact.images
+        options, result, table = request.options, request.result, request.artifact.images
         # a prior keeps only candidates inside its radius: fetch more so enough survive
-        wanted = max(options.top_k, self._rerank_k(artifact, options))
+        wanted = max(options.top_k, self._rerank_k(request))
         k = min(len(table), wanted * (10 if options.prior else 1))
         try:
-            hits = self.stages.index.search(map_ref, descriptor, k, cells, timeout_s=budget.left_s())
+            hits = self.stages.index.search(request.map_ref, descriptor, k, request.cells, timeout_s=request.budget.left_s())
         except StageUnavailable as exc:
-            return StageReport("retrieve", "failed", ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+            return StageReport(Stage.RETRIEVE, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
         ids, sims = hits.ids[hits.ids >= 0], hits.similarities[hits.ids >= 0]
         detail = dict(hits.detail)
         if options.prior:
@@ -269,123 +200,143 @@ class Cascade:
                       distance_to_prior_m=None if d is None else float(d))
             for i, s, d in zip(ids, sims, prior_dist)
         ]
+        if request.fallback:
+            detail["fallback"] = request.fallback
+        result.timings_ms["search"] = _ms(t)
         if not len(ids):
             reason = "no database image inside the prior's radius" if options.prior else "the map returned no candidates"
-            return StageReport("retrieve", "no_match", ms=_ms(t), reason=reason, detail=detail)
-        confidence, margin = self._retrieval_confidence(artifact, ids, sims)
+            return StageReport(Stage.RETRIEVE, StageStatus.NO_MATCH, ms=_ms(t), reason=reason, detail=detail)
+        radius_m = retrieval_radius_m(request.artifact)
+        confidence, margin = self._retrieval_confidence(request.artifact, ids, sims, radius_m)
         detail["margin"] = margin
-        top = int(ids[0])
-        result.location = Location(
-            float(table.lat[top]), float(table.lon[top]),
-            {"east": float(table.east[top]), "north": float(table.north[top]), "zone": int(table.zone[top]),
-             "letter": table.letter[top]},
-            accuracy_m=RETRIEVAL_RADIUS_M, confidence=confidence, stage="retrieve",
-        )
-        status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
-        return StageReport("retrieve", status, confidence, _ms(t), detail=detail)
+        result.location = _image_location(table, int(ids[0]), radius_m, confidence, Stage.RETRIEVE)
+        status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
+        return StageReport(Stage.RETRIEVE, status, confidence, _ms(t), detail=detail)
 
-    @staticmethod
-    def _rerank_k(artifact: MapArtifact, options: LocalizeOptions) -> int:
-        if not artifact.manifest.stages["rerank"].available or STAGE_ORDER.index(options.until) < 2:
+    def _rerank_k(self, request: Request) -> int:
+        """Candidates re-ranking will verify (0 when it will not run): retrieval fetches at least these."""
+        availability = request.manifest.stages.get(Stage.RERANK)
+        if availability is None or not availability.available or not request.wants(Stage.RERANK):
             return 0
-        return options.rerank_k or artifact.manifest.rerank["default_k"]
+        return request.options.rerank_k or request.manifest.rerank["default_k"]
 
-    def _rerank(self, map_ref, artifact, rgb, options, budget, result) -> StageReport:
+    def _rerank(self, request: Request) -> StageReport:
+        result, options = request.result, request.options
+        if not result.candidates:
+            return StageReport(Stage.RERANK, StageStatus.SKIPPED, reason="retrieval gave no candidates to verify")
         t = time.perf_counter()
-        k = self._rerank_k(artifact, options)
+        k = self._rerank_k(request)
         by_id = {c.image_id: c for c in result.candidates}
         try:
-            out = self.stages.rerank.verify(map_ref, rgb, [c.image_id for c in result.candidates[:k]],
-                                            want_png=options.want_matches_png, timeout_s=budget.left_s())
+            out = self.stages.rerank.verify(request.map_ref, request.rgb, [c.image_id for c in result.candidates[:k]],
+                                            want_png=options.matches_png, timeout_s=request.budget.left_s())
         except StageUnavailable as exc:
-            return StageReport("rerank", "failed", ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}")
+            return StageReport(Stage.RERANK, StageStatus.FAILED, ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}")
         for v in out.candidates:
             by_id[v.image_id].inliers = v.inliers
         detail = {**out.detail, "k": k, "verified": sum(v.verified for v in out.candidates)}
         if out.matches_png:
             result.images["matches"] = out.matches_png
+        result.timings_ms["rerank"] = _ms(t)
         best = out.candidates[0] if out.candidates else None
-        if best is not None and best.verified:
-            # counts below the threshold are noise: only a verified candidate re-orders the list
-            reranked = [by_id[v.image_id] for v in out.candidates]
-            result.candidates = reranked + result.candidates[len(reranked):]
-        else:
+        if best is None or not best.verified:
             reason = (f"no candidate reached {out.detail.get('min_inliers')} verified inliers "
                       f"(best {best.inliers if best else 0}); the retrieval answer stands")
-            return StageReport("rerank", "no_match", ms=_ms(t), reason=reason, detail=detail)
-        calibration = artifact.manifest.calibration.get("rerank", {})
+            return StageReport(Stage.RERANK, StageStatus.NO_MATCH, ms=_ms(t), reason=reason, detail=detail)
+        # counts below the threshold are noise: only a verified candidate re-orders the list
+        reranked = [by_id[v.image_id] for v in out.candidates]
+        result.candidates = reranked + result.candidates[len(reranked):]
+        calibration = request.manifest.calibration.get("rerank", {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
         confidence = out.confidence if calibration.get("kind") != "none" else float(calibration.get("top1_correct") or 0.0)
-        c = by_id[best.image_id]
-        table = artifact.images
-        i = best.image_id
-        result.location = Location(c.lat, c.lon, {"east": float(table.east[i]), "north": float(table.north[i]),
-                                                  "zone": int(table.zone[i]), "letter": table.letter[i]},
-                                   accuracy_m=float(calibration.get("accuracy_m", RETRIEVAL_RADIUS_M)),
-                                   confidence=confidence, stage="rerank")
-        status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
-        return StageReport("rerank", status, confidence, _ms(t), detail=detail)
+        accuracy_m = float(calibration.get("accuracy_m", retrieval_radius_m(request.artifact)))
+        result.location = _image_location(request.artifact.images, best.image_id, accuracy_m, confidence, Stage.RERANK)
+        status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
+        return StageReport(Stage.RERANK, status, confidence, _ms(t), detail=detail)
 
-    def _refine(self, map_ref, artifact, rgb, options, budget, result, rerank_report) -> StageReport:
-        t = time.perf_counter()
+    def _refine(self, request: Request) -> StageReport:
+        result, options = request.result, request.options
         if options.init_pose is None:
-            if rerank_report.status in ("no_match", "failed"):
-                return StageReport("refine", "skipped", reason=f"re-ranking verified no candidate to start from ({rerank_report.status})")
+            rerank = request.reports.get(Stage.RERANK)
+            if rerank is not None and rerank.status in (StageStatus.NO_MATCH, StageStatus.FAILED):
+                return StageReport(Stage.REFINE, StageStatus.SKIPPED,
+                                   reason=f"re-ranking verified no candidate to start from ({rerank.status})")
             if not result.candidates or result.location is None:
-                return StageReport("refine", "skipped", reason="no candidate to start from")
+                return StageReport(Stage.REFINE, StageStatus.SKIPPED, reason="no candidate to start from")
+        t = time.perf_counter()
         start_id = result.candidates[0].image_id if result.candidates else None
         previous = result.location
+        budget = request.budget
         try:
-            out = self.stages.pose.refine(map_ref, rgb, start_id, options.init_pose, options.intrinsics,
-                                          budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0),
-                                          want_png=options.want_matches_png, timeout_s=budget.left_s())
+            out = self.stages.pose.refine(
+                request.map_ref, request.rgb, start_id, tuple(options.init_pose) if options.init_pose else None,
+                options.intrinsics.model_dump() if options.intrinsics else None,
+                budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0), want_png=options.matches_png,
+                timeout_s=budget.left_s())
         except StageUnavailable as exc:
-            return StageReport("refine", "failed", ms=_ms(t), reason=f"pose stage unavailable: {exc.message}")
+            return StageReport(Stage.REFINE, StageStatus.FAILED, ms=_ms(t), reason=f"pose stage unavailable: {exc.message}")
         except InvalidOption as exc:
-            return StageReport("refine", "skipped", ms=_ms(t), reason=exc.message)
-        scene = artifact.manifest.scene
+            return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
+        scene = request.manifest.scene
         pose = geo_pose(scene["geo"], out.qvec, out.tvec)
         pose.update(score=out.score, steps=out.steps, status=out.status)
         if out.render_png:
             result.images["render"] = out.render_png
+        result.timings_ms["refine"] = _ms(t)
         detail = dict(out.detail)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             accuracy = scene["refine"].get("accuracy_m", DEFAULT_REFINE_ACCURACY_M)
             pose["orientation_accuracy_deg"] = scene["refine"].get("orientation_accuracy_deg", DEFAULT_REFINE_ORIENTATION_DEG)
             confidence = previous.confidence if previous else out.confidence
-            status = "ok" if confidence >= LOW_CONFIDENCE else "low_confidence"
+            status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
             coord = latlon_to_utm(pose["lat"], pose["lon"])
             result.location = Location(pose["lat"], pose["lon"], coord.to_dict(), accuracy_m=accuracy,
-                                       confidence=confidence, stage="refine", height=pose["height"])
+                                       confidence=confidence, stage=Stage.REFINE, height=pose["height"])
             result.pose = pose
-            return StageReport("refine", status, confidence, _ms(t), detail=detail)
+            return StageReport(Stage.REFINE, status, confidence, _ms(t), detail=detail)
         # not converged (or out of time): the pose is reported as what it is; the location of
         # the previous stage stands
         pose["orientation_accuracy_deg"] = None
         result.pose = pose
         reason = "budget spent before convergence" if out.status == "timeout" else out.detail.get("message", "did not converge")
-        return StageReport("refine", "timeout" if out.status == "timeout" else "low_confidence",
+        return StageReport(Stage.REFINE, StageStatus.TIMEOUT if out.status == "timeout" else StageStatus.LOW_CONFIDENCE,
                            out.confidence * (previous.confidence if previous else 1.0), _ms(t), reason=reason, detail=detail)
 
     @staticmethod
-    def _retrieval_confidence(artifact, ids, sims) -> tuple[float, float]:
-        """Calibrated P(top-1 within 25 m) from the similarity margin between the top candidate
-        and the best candidate more than 25 m away from it (the same feature the builder fit)."""
-        margin = retrieval_margin(artifact.images, ids, sims, RETRIEVAL_RADIUS_M)
+    def _retrieval_confidence(artifact: MapArtifact, ids, sims, radius_m: float) -> tuple[float, float]:
+        """Calibrated P(top-1 within the map's radius) from the similarity margin between the top
+        candidate and the best candidate farther than that from it (the feature the builder fit)."""
+        margin = retrieval_margin(artifact.images, ids, sims, radius_m)
         calibration = artifact.manifest.calibration.get("retrieve", {})
         if calibration.get("kind") != "logistic":
             return 0.0, margin
         return apply_calibration(calibration, [margin]), margin
 
     @staticmethod
-    def _overall_status(result: LocalizeResult) -> str:
+    def _overall_status(result: LocalizeResult) -> AnswerStatus:
         if result.location is None:
-            unanswered = [r for r in result.stages if r.status in ("failed", "timeout")]
-            return "failed" if unanswered else "no_match"
-        if any(r.status in ("failed", "timeout") for r in result.stages):
-            return "degraded"  # a finer stage was wanted but is down or out of budget
+            unanswered = [r for r in result.stages if r.status in UNANSWERED]
+            return AnswerStatus.FAILED if unanswered else AnswerStatus.NO_MATCH
+        if any(r.status in UNANSWERED for r in result.stages):
+            return AnswerStatus.DEGRADED  # a finer stage was wanted but is down or out of budget
         produced = next(r for r in result.stages if r.stage == result.location.stage)
-        return produced.status
+        return AnswerStatus(produced.status)
+
+
+def retrieval_radius_m(artifact: MapArtifact) -> float:
+    """The radius a retrieval answer promises: the one its confidence was calibrated for."""
+    return float(artifact.manifest.calibration.get("retrieve", {}).get("radius_m", DEFAULT_RETRIEVAL_RADIUS_M))
+
+
+DEFAULT_RETRIEVAL_RADIUS_M = 25.0  # maps built before the build recorded its radius
+
+
+def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: Stage) -> Location:
+    """The location of database image ``i`` as a stage's answer."""
+    return Location(float(table.lat[i]), float(table.lon[i]),
+                    {"east": float(table.east[i]), "north": float(table.north[i]), "zone": int(table.zone[i]),
+                     "letter": table.letter[i]},
+                    accuracy_m=accuracy_m, confidence=confidence, stage=stage)
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

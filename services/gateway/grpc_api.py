@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import grpc
 import numpy as np
-from pydantic import ValidationError
 
 from services.common import metrics
 from services.common.config import Settings
@@ -26,8 +25,8 @@ from services.common.geo import haversine_m, latlon_to_utm
 from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
 from services.common.images import decode_image
 from services.gateway.app import to_response
-from services.gateway.cascade import Cascade, LocalizeOptions
-from services.gateway.schemas import OptionsIn, describe_validation_error
+from services.contracts.options import LocalizeOptions
+from services.gateway.cascade import Cascade
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
 
@@ -35,27 +34,25 @@ SERVICE_NAME = "vloc.v1.Localization"
 
 
 def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_map) -> LocalizeOptions:
-    """The proto's options through the same validation as REST's (``OptionsIn``): proto3 has no
-    "unset" for scalars, so a zero means "the default", as the .proto documents."""
+    """The proto's options through the same model as REST's: proto3 has no "unset" for
+    scalars, so a zero means "the default", as the .proto documents."""
     fields = {
-        "map": message.map or None, "until": message.until or "refine",
-        "budget_ms": message.budget_ms or settings.default_budget_ms, "top_k": message.top_k or 10,
+        "map": message.map or None, "until": message.until or None,
+        "budget_ms": message.budget_ms or settings.default_budget_ms, "top_k": message.top_k or None,
         "top_cells": message.top_cells or None, "rerank_k": message.rerank_k or None,
         "init_pose": list(message.init_pose) or None, "matches_png": message.matches_png,
     }
+    fields = {k: v for k, v in fields.items() if v is not None}
     if message.HasField("prior"):
         fields["prior"] = {"lat": message.prior.lat, "lon": message.prior.lon, "radius_m": message.prior.radius_m}
     if message.HasField("intrinsics"):
         i = message.intrinsics
         fields["intrinsics"] = {"model": i.model, "width": i.width, "height": i.height, "params": list(i.params)}
-    try:
-        opts = OptionsIn.model_validate(fields)
-    except ValidationError as exc:
-        raise InvalidOption(describe_validation_error(exc)) from None
+    opts = LocalizeOptions.validate_fields(fields)
     name = opts.map or default_map()
     if not name:
         raise InvalidOption("name a map in options.map; this server has no default map")
-    return opts.to_cascade(name)
+    return opts.model_copy(update={"map": name})
 
 
 def location_to_proto(loc: dict) -> pb.Location:

@@ -1,4 +1,4 @@
-"""Stage clients over gRPC: the same stage interface as :mod:`services.gateway.local`, for the
+"""Stage clients over gRPC: the stage interface of :mod:`services.contracts.stages`, for the
 distributed deployment.
 
 Every call
@@ -24,10 +24,10 @@ import numpy as np
 
 from services.common import metrics
 from services.common.errors import StageUnavailable, VlocError
-from services.common.grpc_service import (ERROR_CODE_KEY, MESSAGE_OPTIONS, REQUEST_ID_KEY, detail_from_json,
-                                          error_class, image_to_proto, map_ref_to_proto, request_id_var,
-                                          vector_from_proto, vector_to_proto)
-from services.gateway.stages import (CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages,
+from services.common.grpc_service import ERROR_CODE_KEY, MESSAGE_OPTIONS, REQUEST_ID_KEY, error_class, request_id_var
+from services.contracts.wire import (detail_from_json, image_to_proto, map_ref_to_proto, vector_from_proto,
+                                     vector_to_proto)
+from services.contracts.stages import (CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages,
                                      Verified)
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 

@@ -1,25 +1,16 @@
-"""Wiring: which stage implementations the gateway gets, for each deployment."""
+"""Wiring of the distributed gateway: every stage a gRPC client (the embedded wiring, which
+puts the stages' own services in this process, is :mod:`services.embedded`)."""
 
 from __future__ import annotations
 
 from dataclasses import replace
 
-from services.common.cache import CachedDescriptor, make_cache
+from services.common.cache import make_cache
 from services.common.config import Settings
 from services.common.registry import MapRegistry
 from services.gateway.app import create_app
 from services.gateway.cascade import Cascade
-from services.gateway.local import local_stages
-
-
-def build_embedded_app(settings: Settings):
-    """Every stage in this process, one map registry: the default deployment."""
-    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    cache = make_cache(settings.cache_ttl_s, redis_url=None)  # in memory: embedded needs no Redis
-    stages = local_stages(registry)
-    if cache:
-        stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
-    return create_app(settings, Cascade(registry, stages), cache)
+from services.gateway.descriptor_cache import CachedDescriptor
 
 
 def build_distributed_app(settings: Settings):

@@ -6,9 +6,10 @@ import numpy as np
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import (GrpcServer, detail_to_json, rpc, run_until_terminated,
-                                          vector_from_proto)
+from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
+from services.contracts.wire import detail_to_json, vector_from_proto
 from services.common.registry import MapRegistry
+from services.contracts.stages import MapRef
 from services.index.service import IndexService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -19,23 +20,21 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
     def __init__(self, service: IndexService):
         self.service = service
 
-    def _version(self, ref) -> str:
+    def _map_ref(self, ref) -> MapRef:
         version = self.service.registry.resolve(ref.name, ref.version or None)
         metrics.mark_map_version(ref.name, version)
-        return version
+        return MapRef(ref.name, version)
 
     @rpc("index", "Search")
     def Search(self, request, context):
         cells = list(request.cells) if request.restrict_to_cells else None
-        hits = self.service.search(request.map.name, self._version(request.map), vector_from_proto(request.descriptor),
-                                   request.k, cells)
+        hits = self.service.search(self._map_ref(request.map), vector_from_proto(request.descriptor), request.k, cells)
         return stages_pb2.SearchResponse(ids=hits.ids.tolist(), similarities=hits.similarities.tolist(),
                                          detail_json=detail_to_json(hits.detail))
 
     @rpc("index", "Classify")
     def Classify(self, request, context):
-        p = self.service.classify(request.map.name, self._version(request.map), vector_from_proto(request.descriptor),
-                                  request.n)
+        p = self.service.classify(self._map_ref(request.map), vector_from_proto(request.descriptor), request.n)
         return stages_pb2.ClassifyResponse(
             cell_ids=p.cell_ids, probabilities=p.probabilities, confidence=p.confidence,
             centres=[stages_pb2.LatLon(lat=lat, lon=lon) for lat, lon in p.centres_latlon],
@@ -46,7 +45,7 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
         dim = self.service.registry.get(name, version).manifest.descriptor["dim"]
         probe = np.zeros(dim, np.float32)
         probe[0] = 1.0
-        self.service.search(name, version, probe, 1)
+        self.service.search(MapRef(name, version), probe, 1)
         metrics.mark_map_version(name, version)
 
 

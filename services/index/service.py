@@ -11,7 +11,7 @@ import numpy as np
 from services.common.errors import InvalidOption
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.gateway.stages import CellPrediction, SearchHits
+from services.contracts.stages import CellPrediction, MapRef, SearchHits
 from services.index.dnc import DnCModel
 from services.index.restricted import CellRestrictedIndex
 from services.index.store import FaissStore
@@ -64,13 +64,16 @@ class LoadedIndex:
 
 
 class IndexService:
+    """The index stage in-process (:class:`services.contracts.stages.IndexStage`); ``timeout_s``
+    is the remote client's: an in-process search is not abandoned half-way."""
+
     def __init__(self, registry: MapRegistry):
         self.registry = registry
         self._loaded = VersionCache(lambda name, version: LoadedIndex.from_artifact(registry.get(name, version)))
 
-    def search(self, map_name: str, version: str, descriptor: np.ndarray, k: int,
-               cells: list[int] | None = None) -> SearchHits:
-        return self._loaded.get(map_name, version).search(descriptor, k, cells)
+    def search(self, map_ref: MapRef, descriptor: np.ndarray, k: int, cells: list[int] | None = None,
+               timeout_s: float | None = None) -> SearchHits:
+        return self._loaded.get(map_ref.name, map_ref.version).search(descriptor, k, cells)
 
-    def classify(self, map_name: str, version: str, descriptor: np.ndarray, n: int) -> CellPrediction:
-        return self._loaded.get(map_name, version).classify(descriptor, n)
+    def classify(self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None) -> CellPrediction:
+        return self._loaded.get(map_ref.name, map_ref.version).classify(descriptor, n)

@@ -39,7 +39,7 @@ An environment without EGL raises :class:`RendererUnavailable` naming the Debian
 
 from services.pose.colmap import ColmapImage, read_colmap_cameras, read_colmap_images, read_colmap_points
 from services.pose.features import DenseFeatures, feature_distance
-from services.pose.geometry import Camera, Pose, pose_errors
+from services.common.geometry import Camera, Pose, pose_errors
 from services.pose.mcloc import PRESETS, Preset, RefineResult, Stage, StageHistory, get_preset, refine
 from services.pose.render import (
     MeshPart,

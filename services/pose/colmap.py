@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.errors import MapFormatError
-from services.pose.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose
 
 
 @dataclass

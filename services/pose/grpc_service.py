@@ -1,5 +1,5 @@
 """gRPC transport of the pose stage: ``vloc.v1.Pose`` over the in-process pose stage (the same
-object the embedded gateway calls, from :func:`services.gateway.local.local_stages`)."""
+object the embedded gateway calls in-process)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,11 @@ import json
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
+from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
+from services.contracts.wire import detail_to_json, image_from_proto
 from services.common.registry import MapRegistry
-from services.gateway.stages import MapRef, PoseStage
+from services.pose.service import PoseService
+from services.contracts.stages import MapRef, PoseStage
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
 SERVICE_NAME = "vloc.v1.Pose"
@@ -41,10 +43,8 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
 
 def serve(settings: Settings, port: int) -> None:
     from services.common.jobs import preload_and_watch
-    from services.gateway.local import local_stages
-
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    stage = local_stages(registry).pose
+    stage = PoseService(registry)
     servicer = PoseServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_PoseServicer_to_server(servicer, server.server)

@@ -25,7 +25,7 @@ from PIL import Image
 
 from services.common.errors import InvalidInput, InvalidOption
 from services.pose.features import DenseFeatures, feature_distance
-from services.pose.geometry import Camera, Pose, axis_angle_to_matrix, horizontal_basis, random_unit_vectors
+from services.common.geometry import Camera, Pose, axis_angle_to_matrix, horizontal_basis, random_unit_vectors
 from services.pose.render import Scene
 
 

@@ -32,7 +32,7 @@ from PIL import Image
 
 from services.common.errors import InvalidInput, MapFormatError, VlocError
 from services.pose.colmap import read_colmap_points
-from services.pose.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose
 
 # The EGL/Mesa libraries the renderer needs; named in the error a user sees when they are absent.
 DEBIAN_PACKAGES = "libegl1 libgl1-mesa-dri libegl-mesa0"

@@ -16,11 +16,11 @@ from services.common.errors import InvalidOption
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.gateway.stages import PoseOutput
-from services.pose.geometry import Camera, Pose
+from services.contracts.stages import MapRef, PoseOutput
+from services.common.geometry import Camera, Pose
 from services.pose.mcloc import refine
 from services.pose.render import Scene, load_scene
-from services.pose.town import GeoRegistration
+from services.common.georegistration import GeoRegistration
 
 
 def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
@@ -79,35 +79,22 @@ class MapScene:
         )
 
 
-def geo_pose(geo_section: dict, qvec, tvec) -> dict:
-    """The pose block of a response: centre and camera-to-world rotation in the scene frame,
-    and lat/lon/height/heading. The scene frame is east-north-up, so the camera-to-world
-    quaternion is also the rotation from the camera frame (x right, y down, z forward) to the
-    local ENU tangent frame that GeoPose uses."""
-    pose = Pose(tuple(qvec), tuple(tvec))
-    geo = GeoRegistration(geo_section["lat"], geo_section["lon"], geo_section["height"]).pose_to_geo(pose)
-    w, x, y, z = pose.inverse().qvec
-    return {
-        "frame": "scene (x east, y north, z up, metres)",
-        "position": [float(v) for v in pose.center],
-        "quaternion_wxyz": [float(w), float(x), float(y), float(z)],
-        "world_to_camera": {"qvec": [float(v) for v in qvec], "tvec": [float(v) for v in tvec]},
-        "lat": geo["lat"], "lon": geo["lon"], "height": geo["height"], "heading_deg": round(geo["heading"], 2),
-    }
-
-
 class PoseService:
+    """The refine stage in-process (:class:`services.contracts.stages.PoseStage`); the
+    refinement itself keeps to ``budget_s``."""
+
     def __init__(self, registry: MapRegistry):
         self.registry = registry
         self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vloc-render")
         self._scenes = VersionCache(lambda name, version: MapScene(registry.get(name, version)), keep=2)
 
-    def refine(self, map_name: str, version: str, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
-               intrinsics: dict | None, budget_s: float, want_png: bool = False) -> PoseOutput:
+    def refine(self, map_ref: MapRef, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
+               intrinsics: dict | None, budget_s: float, want_png: bool = False,
+               timeout_s: float | None = None) -> PoseOutput:
         if not math.isfinite(budget_s) or budget_s <= 0:
             raise InvalidOption("no time left in the budget for refinement")
 
         def run() -> PoseOutput:
-            return self._scenes.get(map_name, version).refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
+            return self._scenes.get(map_ref.name, map_ref.version).refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
 
         return self._render_thread.submit(run).result()

@@ -24,61 +24,15 @@ from typing import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from services.pose.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose
+from services.common.georegistration import GeoRegistration
 from services.pose.render import MeshPart, MeshScene
-
-WGS84_A = 6_378_137.0
-WGS84_E2 = 6.69437999014e-3
 
 GROUND_TEXTURE_PX = 1024
 ATLAS_WIDTH = 2048
 FACADE_PX_PER_M = 8.0   # a 1.2 m window is ~10 px: enough for features at street-level distances
 FLOOR_HEIGHT_M = 3.2
 BUILDING_GAP_M = 0.12  # half the gap between neighbouring buildings
-
-
-@dataclass(frozen=True)
-class GeoRegistration:
-    """Local east-north-up frame anchored at (``lat``, ``lon``, ``height``): x east, y north,
-    z up, metres. Conversions use the WGS84 tangent plane at the origin, exact to well under a
-    centimetre over a town of a few hundred metres."""
-
-    lat: float
-    lon: float
-    height: float = 0.0
-
-    def _radii(self) -> tuple[float, float]:
-        sin = math.sin(math.radians(self.lat))
-        denominator = 1.0 - WGS84_E2 * sin * sin
-        meridional = WGS84_A * (1.0 - WGS84_E2) / denominator ** 1.5
-        normal = WGS84_A / math.sqrt(denominator)
-        return meridional, normal * math.cos(math.radians(self.lat))
-
-    def to_latlon(self, points) -> np.ndarray:
-        """(N, 3) local points -> (N, 3) rows of (lat, lon, height)."""
-        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        north_radius, east_radius = self._radii()
-        return np.stack([self.lat + np.degrees(p[:, 1] / north_radius),
-                         self.lon + np.degrees(p[:, 0] / east_radius),
-                         self.height + p[:, 2]], axis=1)
-
-    def from_latlon(self, lat, lon, height) -> np.ndarray:
-        """Inverse of :meth:`to_latlon`: (N, 3) local points."""
-        north_radius, east_radius = self._radii()
-        lat, lon, height = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat, lon, height))
-        return np.stack([np.radians(lon - self.lon) * east_radius, np.radians(lat - self.lat) * north_radius,
-                         height - self.height], axis=1)
-
-    def pose_to_geo(self, pose: Pose) -> dict:
-        """Latitude, longitude, height of the camera and its compass heading (degrees clockwise
-        from north of the viewing direction)."""
-        lat, lon, height = self.to_latlon(pose.center[None])[0]
-        forward = pose.R[2]
-        heading = math.degrees(math.atan2(forward[0], forward[1])) % 360.0
-        return {"lat": float(lat), "lon": float(lon), "height": float(height), "heading": heading}
-
-    def to_dict(self) -> dict:
-        return {"lat": self.lat, "lon": self.lon, "height": self.height, "axes": "x east, y north, z up (metres)"}
 
 
 @dataclass

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.pose.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose
 from services.pose.render import MeshPart
 
 

@@ -1,13 +1,15 @@
 """gRPC transport of the re-rank stage: ``vloc.v1.Rerank`` over the in-process re-rank stage
-(the same object the embedded gateway calls, from :func:`services.gateway.local.local_stages`)."""
+(the same object the embedded gateway calls in-process)."""
 
 from __future__ import annotations
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import GrpcServer, detail_to_json, image_from_proto, rpc, run_until_terminated
+from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
+from services.contracts.wire import detail_to_json, image_from_proto
 from services.common.registry import MapRegistry
-from services.gateway.stages import MapRef, RerankStage
+from services.rerank.service import RerankService
+from services.contracts.stages import MapRef, RerankStage
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
 SERVICE_NAME = "vloc.v1.Rerank"
@@ -37,10 +39,8 @@ class RerankServicer(stages_pb2_grpc.RerankServicer):
 
 def serve(settings: Settings, port: int) -> None:
     from services.common.jobs import preload_and_watch
-    from services.gateway.local import local_stages
-
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    stage = local_stages(registry).rerank
+    stage = RerankService(registry)
     servicer = RerankServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)

@@ -11,7 +11,7 @@ from PIL import Image
 
 from services.common.mapstore import MapArtifact, read_thumbnail
 from services.common.registry import MapRegistry, VersionCache
-from services.gateway.stages import RerankOutput, Verified
+from services.contracts.stages import MapRef, RerankOutput, Verified
 from services.rerank.cache import FeatureCacheReader
 from services.rerank.calibration import InlierCalibration
 from services.rerank.config import FeatureConfig
@@ -62,10 +62,12 @@ class MapReranker:
 
 
 class RerankService:
+    """The re-rank stage in-process (:class:`services.contracts.stages.RerankStage`)."""
+
     def __init__(self, registry: MapRegistry):
         self.registry = registry
         self._rerankers = VersionCache(lambda name, version: MapReranker(registry.get(name, version)))
 
-    def verify(self, map_name: str, version: str, rgb: np.ndarray, candidate_ids: list[int],
-               want_png: bool = False) -> RerankOutput:
-        return self._rerankers.get(map_name, version).verify(rgb, candidate_ids, want_png)
+    def verify(self, map_ref: MapRef, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False,
+               timeout_s: float | None = None) -> RerankOutput:
+        return self._rerankers.get(map_ref.name, map_ref.version).verify(rgb, candidate_ids, want_png)

@@ -1,8 +1,9 @@
 """The one interface between the gateway's cascade and the stages.
 
 Each stage is a small protocol of plain values (numpy arrays, dataclasses), implemented twice:
-in-process (:mod:`services.gateway.local`, the embedded default) and over gRPC (the distributed
-deployment). The cascade only sees :class:`Stages`, so both deployments run the same code.
+by the stage's own service class in-process (``services.<stage>.service``, the embedded
+deployment) and by a gRPC client (:mod:`services.gateway.remote`, the distributed one). The
+cascade only sees :class:`Stages`, so both deployments run the same code.
 
 A remote stage that cannot answer raises :class:`services.common.errors.StageUnavailable`;
 the cascade turns that into a degraded answer, never an error page.
@@ -11,9 +12,48 @@ the cascade turns that into a degraded answer, never an error page.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Protocol
 
 import numpy as np
+
+
+class Stage(StrEnum):
+    """The cascade's stages, coarse to fine: their order is the order of this enum."""
+
+    CLASSIFY = "classify"
+    RETRIEVE = "retrieve"
+    RERANK = "rerank"
+    REFINE = "refine"
+
+    @property
+    def depth(self) -> int:
+        return STAGE_ORDER.index(self)
+
+
+STAGE_ORDER: tuple[Stage, ...] = tuple(Stage)
+
+
+class StageStatus(StrEnum):
+    """What one stage did for one request."""
+
+    OK = "ok"
+    LOW_CONFIDENCE = "low_confidence"
+    NO_MATCH = "no_match"
+    SKIPPED = "skipped"
+    FAILED = "failed"
+    TIMEOUT = "timeout"
+
+
+class AnswerStatus(StrEnum):
+    """A whole answer: the status of the stage that produced its location, or ``degraded`` when
+    a wanted stage failed or ran out of budget and an earlier stage's answer stands."""
+
+    OK = "ok"
+    LOW_CONFIDENCE = "low_confidence"
+    NO_MATCH = "no_match"
+    FAILED = "failed"
+    DEGRADED = "degraded"
 
 
 @dataclass(frozen=True)

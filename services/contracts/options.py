@@ -1,0 +1,164 @@
+"""The options of one localization request: the single owner of their names, defaults and
+bounds. REST query parameters, the REST ``options`` JSON part and the gRPC ``LocalizeOptions``
+message are all validated by :class:`LocalizeOptions`; the cascade reads the same object.
+
+Every number is finite and bounded here, before any stage sees it: a NaN focal length or a
+1e308 translation would otherwise reach the renderer, and the response, as inf/NaN.
+"""
+
+from __future__ import annotations
+
+import json
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from services.common.errors import InvalidOption
+from services.contracts.stages import Stage
+
+# COLMAP camera model -> number of parameters (focal length(s), principal point, distortion)
+CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
+TWO_FOCAL_MODELS = ("PINHOLE", "OPENCV")
+
+# the `options` part of a request is a few hundred bytes; a bound on its size and nesting keeps
+# the JSON parser's work (and its recursion) small whatever a client sends
+MAX_OPTIONS_BYTES = 16 * 1024
+MAX_OPTIONS_DEPTH = 8
+MAX_IMAGE_SIDE = 100_000
+MAX_FOCAL_PX = 1e6
+MAX_DISTORTION = 10.0
+MAX_TRANSLATION_M = 1e7
+MAX_PRIOR_RADIUS_M = 100_000
+MAX_BUDGET_MS = 600_000
+MAX_TOP_K = 100
+MAX_TOP_CELLS = 10_000
+DEFAULT_BUDGET_MS = 10_000
+DEFAULT_TOP_K = 10
+
+STRICT_NUMBERS = ConfigDict(allow_inf_nan=False, extra="forbid")
+
+
+class Prior(BaseModel):
+    model_config = STRICT_NUMBERS
+
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    radius_m: float = Field(gt=0, le=MAX_PRIOR_RADIUS_M, description="keep candidates within this distance of the prior")
+
+
+class Intrinsics(BaseModel):
+    model_config = STRICT_NUMBERS
+
+    model: str = Field(description="COLMAP camera model: " + ", ".join(CAMERA_MODELS))
+    width: int = Field(gt=0, le=MAX_IMAGE_SIDE)
+    height: int = Field(gt=0, le=MAX_IMAGE_SIDE)
+    params: list[float] = Field(description="COLMAP order: focal length(s) in pixels, principal point, distortion")
+
+    @field_validator("model")
+    @classmethod
+    def known_model(cls, v: str) -> str:
+        if v not in CAMERA_MODELS:
+            raise ValueError(f"unknown camera model '{v}'; supported: {', '.join(CAMERA_MODELS)}")
+        return v
+
+    @model_validator(mode="after")
+    def plausible_params(self) -> "Intrinsics":
+        expected = CAMERA_MODELS[self.model]
+        if len(self.params) != expected:
+            raise ValueError(f"{self.model} takes {expected} params, got {len(self.params)}")
+        focals = 2 if self.model in TWO_FOCAL_MODELS else 1
+        for f in self.params[:focals]:
+            if not 0 < f <= MAX_FOCAL_PX:
+                raise ValueError(f"focal length {f} px is outside (0, {MAX_FOCAL_PX:g}]")
+        cx, cy = self.params[focals:focals + 2]
+        if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
+            raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")
+        for k in self.params[focals + 2:]:
+            if abs(k) > MAX_DISTORTION:
+                raise ValueError(f"distortion coefficient {k} is outside +-{MAX_DISTORTION:g}")
+        return self
+
+
+class LocalizeOptions(BaseModel):
+    """Options of a localization request. Omitted fields take the defaults shown; ``map``
+    omitted means the server's default map (the transport resolves it before the cascade)."""
+
+    model_config = STRICT_NUMBERS
+
+    map: str | None = Field(None, description="map name; the server's default map when omitted")
+    until: Stage = Field(Stage.REFINE, description="deepest stage to run; the answer is the finest stage reached")
+    budget_ms: int = Field(DEFAULT_BUDGET_MS, ge=1, le=MAX_BUDGET_MS, description="time budget for the whole cascade")
+    top_k: int = Field(DEFAULT_TOP_K, ge=1, le=MAX_TOP_K, description="candidates returned")
+    top_cells: int | None = Field(None, ge=1, le=MAX_TOP_CELLS,
+                                  description="Divide&Classify: cells searched (default: the map's)")
+    rerank_k: int | None = Field(None, ge=1, le=MAX_TOP_K,
+                                 description="candidates verified by re-ranking (default: the map's)")
+    prior: Prior | None = Field(None, description="a GPS prior: only database images within radius_m are considered")
+    init_pose: list[float] | None = Field(None, min_length=7, max_length=7,
+                                          description="pose to refine from: qw qx qy qz tx ty tz (world-to-camera, map frame)")
+    intrinsics: Intrinsics | None = Field(None, description="the query camera; default: the database camera, scaled")
+    matches_png: bool = Field(False, description="include PNGs (query beside its best match, render at the pose), base64")
+
+    @field_validator("init_pose")
+    @classmethod
+    def plausible_pose(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return v
+        if sum(q * q for q in v[:4]) < 1e-12:
+            raise ValueError("the quaternion qw qx qy qz is zero; it must have a length")
+        if any(abs(t) > MAX_TRANSLATION_M for t in v[4:]):
+            raise ValueError(f"the translation is beyond +-{MAX_TRANSLATION_M:g} m")
+        return v
+
+    @classmethod
+    def validate_fields(cls, fields: dict) -> "LocalizeOptions":
+        """Validated options, or :class:`InvalidOption` (422) naming each field that is wrong."""
+        try:
+            return cls.model_validate(fields)
+        except ValidationError as exc:
+            raise InvalidOption(describe_validation_error(exc)) from None
+
+    @classmethod
+    def from_json(cls, text: str) -> "LocalizeOptions":
+        if len(text) > MAX_OPTIONS_BYTES:
+            raise InvalidOption(f"the 'options' part is {len(text)} bytes; at most {MAX_OPTIONS_BYTES} are accepted")
+        if json_depth(text) > MAX_OPTIONS_DEPTH:
+            raise InvalidOption(f"the 'options' part nests deeper than {MAX_OPTIONS_DEPTH} levels; "
+                               "it is a flat object with a few small objects inside")
+        try:
+            fields = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InvalidOption(f"the 'options' part is not valid JSON: {exc}") from None
+        if not isinstance(fields, dict):
+            raise InvalidOption(f"the 'options' part must be a JSON object, got {type(fields).__name__}")
+        return cls.validate_fields(fields)
+
+
+def json_depth(text: str) -> int:
+    """The deepest nesting of objects and arrays in ``text``, brackets inside strings ignored
+    (measured before parsing: the parser recurses once per level)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "options"
+        parts.append(f"{where}: {err['msg']}")
+    return "invalid options: " + "; ".join(parts)

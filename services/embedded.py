@@ -1,0 +1,43 @@
+"""The embedded deployment: every stage in this process, one map registry, no external service.
+
+The composition root of ``vloc serve``, ``vloc eval`` and the demo: the only module that puts
+the stages' own services behind the cascade. The gateway itself knows them only through
+:class:`services.contracts.stages.Stages`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from services.common.cache import make_cache
+from services.common.config import Settings
+from services.common.registry import MapRegistry
+from services.contracts.stages import Stages
+from services.descriptor.service import DescriptorService
+from services.gateway.app import create_app
+from services.gateway.cascade import Cascade
+from services.gateway.descriptor_cache import CachedDescriptor
+from services.index.service import IndexService
+from services.pose.service import PoseService
+from services.rerank.service import RerankService
+
+
+def in_process_stages(registry: MapRegistry) -> Stages:
+    """Every stage's service in this process, sharing one map registry."""
+    return Stages(descriptor=DescriptorService(registry), index=IndexService(registry),
+                  rerank=RerankService(registry), pose=PoseService(registry))
+
+
+def in_process_cascade(registry: MapRegistry) -> Cascade:
+    """The cascade exactly as ``vloc serve`` runs it, without the HTTP around it."""
+    return Cascade(registry, in_process_stages(registry))
+
+
+def build_embedded_app(settings: Settings):
+    """The REST app over every stage in this process: the default deployment."""
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    cache = make_cache(settings.cache_ttl_s, redis_url=None)  # in memory: embedded needs no Redis
+    stages = in_process_stages(registry)
+    if cache:
+        stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
+    return create_app(settings, Cascade(registry, stages), cache)

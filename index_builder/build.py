@@ -21,12 +21,13 @@ from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
 from services.common.images import read_image_file
-from services.common.mapstore import ImageTable, Manifest, MapWriter, ThumbnailWriter, sha256_file
+from services.common.mapstore import ImageTable, Manifest, MapWriter, sha256_file
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, build_model
 from services.descriptor.preprocessing import Preprocess
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
 from index_builder.scene import write_scene
+from index_builder.thumbnails import ThumbnailWriter
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc

@@ -333,40 +333,10 @@ class MapArtifact:
 
 # --------------------------------------------------------------------------- thumbnails
 
-THUMBNAIL_SIDE = 320
-
-
-class ThumbnailWriter:
-    """Small JPEGs of the database images, packed into one blob with an offsets array, so a
-    map can show its matches (web page, eval pictures) without the original image folder and
-    without one file per image."""
-
-    def __init__(self, directory: Path, count: int):
-        self.directory = Path(directory)
-        self.offsets = np.zeros(count + 1, dtype=np.int64)
-        self._blob = open(self.directory / "thumbnails.bin", "wb")
-        self._written = 0
-
-    def add(self, index: int, rgb: np.ndarray) -> None:
-        from services.common.images import encode_jpeg
-        import cv2
-
-        if index != self._written:
-            raise ValueError("thumbnails must be added in image order")
-        scale = THUMBNAIL_SIDE / max(rgb.shape[:2])
-        if scale < 1:
-            rgb = cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA)
-        data = encode_jpeg(rgb, quality=80)
-        self._blob.write(data)
-        self.offsets[index + 1] = self.offsets[index] + len(data)
-        self._written += 1
-
-    def close(self) -> None:
-        self._blob.close()
-        np.save(self.directory / "thumbnails.idx.npy", self.offsets)
-
 
 def read_thumbnail(artifact: "MapArtifact", index: int) -> bytes:
+    """The JPEG of database image ``index``, from the blob and offsets that
+    :class:`index_builder.thumbnails.ThumbnailWriter` wrote."""
     offsets = np.load(artifact.path("thumbnails.idx.npy"), mmap_mode="r")
     if not 0 <= index < len(offsets) - 1:
         raise MapNotFound(f"map {artifact.name} has no image {index}")

@@ -35,7 +35,7 @@ import numpy as np
 
 from services.common.errors import InvalidInput, MapFormatError, NotFound
 from services.rerank.config import FeatureConfig
-from services.rerank.features import LocalFeatures
+from services.rerank.features import LOCAL_FEATURES, LocalFeatures
 
 FORMAT = "vloc-local-features"
 FORMAT_VERSION = 1
@@ -171,7 +171,7 @@ class FeatureCacheReader:
         self._descriptors = self._map(_descriptor_file(storage), np.dtype(storage), (num_keypoints, dim))
         if int(self._offsets[-1]) != num_keypoints:
             raise MapFormatError(f"{self.directory}: offsets end at {int(self._offsets[-1])}, header says {num_keypoints}")
-        self._float_descriptors = self.config.extractor != "orb"
+        self._float_descriptors = not LOCAL_FEATURES[self.config.extractor].binary
 
     def _map(self, name: str, dtype, shape) -> np.ndarray:
         path = self.directory / name

@@ -18,7 +18,6 @@ from typing import Literal
 
 from services.common.errors import InvalidOption
 
-Extractor = Literal["sift", "rootsift", "orb", "xfeat"]
 Matcher = Literal["mnn", "lighterglue"]
 GeometricModel = Literal["fundamental", "homography"]
 DescriptorStorage = Literal["uint8", "float16"]
@@ -49,7 +48,7 @@ class FeatureConfig:
     """
 
     name: str
-    extractor: Extractor
+    extractor: str  # a key of services.rerank.features.LOCAL_FEATURES
     matcher: Matcher = "mnn"
     max_keypoints: int = 2048
     max_image_size: int = 1024
@@ -64,12 +63,17 @@ class FeatureConfig:
     descriptor_storage: DescriptorStorage = "float16"
 
     def __post_init__(self):
-        if self.extractor not in ("sift", "rootsift", "orb", "xfeat"):
-            raise InvalidOption(f"unknown local feature extractor {self.extractor!r}; use sift, rootsift, orb or xfeat")
+        # the registry lives with the extractors it names (features.py imports this module)
+        from services.rerank.features import LOCAL_FEATURES
+
+        spec = LOCAL_FEATURES.get(self.extractor)
+        if spec is None:
+            raise InvalidOption(f"unknown local feature extractor {self.extractor!r}; use {', '.join(LOCAL_FEATURES)}")
         if self.matcher not in ("mnn", "lighterglue"):
             raise InvalidOption(f"unknown matcher {self.matcher!r}; use mnn or lighterglue")
-        if self.matcher == "lighterglue" and self.extractor != "xfeat":
-            raise InvalidOption("the LighterGlue weights are trained for XFeat features only; use matcher='mnn'")
+        if self.matcher not in spec.matchers:
+            raise InvalidOption(f"{self.extractor} features are matched with {' or '.join(spec.matchers)}, not "
+                                f"{self.matcher} (the LighterGlue weights are trained for XFeat features only)")
         if self.geometric_model not in ("fundamental", "homography"):
             raise InvalidOption(f"unknown geometric model {self.geometric_model!r}; use fundamental or homography")
         if self.max_keypoints < 8:
@@ -81,12 +85,8 @@ class FeatureConfig:
             raise InvalidOption("ratio_test must be in (0, 1] or None")
         if self.ransac_threshold_px <= 0:
             raise InvalidOption("ransac_threshold_px must be positive")
-        if self.extractor == "sift" and self.descriptor_storage != "uint8":
-            raise InvalidOption("store SIFT descriptors as uint8: it is lossless and half the size")
-        if self.extractor == "orb" and self.descriptor_storage != "uint8":
-            raise InvalidOption("ORB descriptors are packed bits and are stored as uint8")
-        if self.extractor in ("rootsift", "xfeat") and self.descriptor_storage != "float16":
-            raise InvalidOption(f"{self.extractor} descriptors are unit-norm floats and are stored as float16")
+        if self.descriptor_storage != spec.storage:
+            raise InvalidOption(f"{self.extractor} descriptors are stored as {spec.storage}: {spec.storage_reason}")
 
     def extraction_key(self) -> dict:
         """The fields that decide the features of an image: cached features are valid for a

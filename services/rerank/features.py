@@ -16,6 +16,7 @@ both paths give the same verdict, bit for bit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -93,17 +94,14 @@ class OpenCVExtractor:
 
     def __init__(self, config: FeatureConfig):
         self.config = config
-        if config.extractor in ("sift", "rootsift"):
-            self._detector = cv2.SIFT_create(nfeatures=config.max_keypoints)
-            self.descriptor_dim = 128
-            self.descriptor_dtype = np.float32
-        elif config.extractor == "orb":
+        spec = LOCAL_FEATURES[config.extractor]
+        self.descriptor_dim = spec.descriptor_dim
+        self.descriptor_dtype = np.uint8 if spec.binary else np.float32
+        if config.extractor == "orb":
             # a lower FAST threshold than the default 20 keeps enough corners on small or dark images
             self._detector = cv2.ORB_create(nfeatures=config.max_keypoints, fastThreshold=10)
-            self.descriptor_dim = 32
-            self.descriptor_dtype = np.uint8
         else:
-            raise ValueError(f"OpenCVExtractor does not extract {config.extractor}")
+            self._detector = cv2.SIFT_create(nfeatures=config.max_keypoints)
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:
         _check_rgb(rgb)
@@ -174,8 +172,30 @@ class XFeatExtractor:
         )
 
 
+@dataclass(frozen=True)
+class LocalFeatureSpec:
+    """One local feature, all the re-rank stage needs of it: how to extract it and how its
+    descriptors are stored in a map and compared. Adding a feature is a module with its
+    extractor (a callable ``rgb -> LocalFeatures`` built from a :class:`FeatureConfig`) and an
+    entry in :data:`LOCAL_FEATURES`; a named preset in ``config.PRESETS`` makes it a CLI choice."""
+
+    extractor: Callable[[FeatureConfig], Callable[[np.ndarray], LocalFeatures]]
+    descriptor_dim: int
+    storage: str  # how a map's feature store keeps the descriptors: "uint8" or "float16"
+    storage_reason: str
+    binary: bool = False  # packed bits compared by Hamming distance (else floats, L2)
+    matchers: tuple[str, ...] = ("mnn",)
+
+
+_UNIT_FLOATS = "unit-norm floats; float16 keeps them within 1e-3 per component"
+LOCAL_FEATURES: dict[str, LocalFeatureSpec] = {
+    "sift": LocalFeatureSpec(OpenCVExtractor, 128, "uint8", "OpenCV's SIFT values are integers 0..255: lossless, half the size"),
+    "rootsift": LocalFeatureSpec(OpenCVExtractor, 128, "float16", _UNIT_FLOATS),
+    "orb": LocalFeatureSpec(OpenCVExtractor, 32, "uint8", "ORB descriptors are packed bits", binary=True),
+    "xfeat": LocalFeatureSpec(XFeatExtractor, 64, "float16", _UNIT_FLOATS, matchers=("mnn", "lighterglue")),
+}
+
+
 def make_extractor(config: FeatureConfig):
     """The extractor for ``config``: a callable ``rgb -> LocalFeatures``."""
-    if config.extractor == "xfeat":
-        return XFeatExtractor(config)
-    return OpenCVExtractor(config)
+    return LOCAL_FEATURES[config.extractor].extractor(config)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from services.rerank.config import FeatureConfig
-from services.rerank.features import LocalFeatures
+from services.rerank.features import LOCAL_FEATURES, LocalFeatures
 
 NO_MATCHES = np.zeros((0, 2), dtype=np.int64)
 
@@ -68,7 +68,7 @@ def mutual_nearest_neighbours(
 class MutualNearestNeighbourMatcher:
     def __init__(self, config: FeatureConfig):
         self.config = config
-        self.binary = config.extractor == "orb"
+        self.binary = LOCAL_FEATURES[config.extractor].binary
 
     def __call__(self, query: LocalFeatures, database: LocalFeatures) -> np.ndarray:
         if len(query) == 0 or len(database) == 0:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from services.common.geo import distances_m
 from services.common.images import read_image_file
 from services.common.mapstore import ImageTable, Manifest, MapWriter, sha256_file
 from services.descriptor.extractor import PCA, DescriptorExtractor
-from services.descriptor.models import DEFAULT_MODEL, build_model
+from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
 from index_builder.scene import write_scene
@@ -50,7 +50,7 @@ class BuildOptions:
     model: str = DEFAULT_MODEL
     model_config: dict[str, Any] = field(default_factory=dict)
     model_weights: str | None = None
-    preprocess: Preprocess = field(default_factory=Preprocess)
+    preprocess: Preprocess | None = None  # None: the model's own (ModelSpec.preprocess)
     pca_dim: int | None = None
     pca_whiten: bool = False
     factory: str = DEFAULT_FACTORY
@@ -168,6 +168,8 @@ def build_map(source: Path, maps_dir: Path, name: str, options: BuildOptions = B
     seconds["ingest"] = time.perf_counter() - start
 
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
+    if options.preprocess is None:
+        options = replace(options, preprocess=MODELS[options.model].preprocess)
     extractor = DescriptorExtractor(model, options.preprocess, batch_size=options.batch_size)
     # everything is written into the writer's staging directory; leaving this block by an
     # exception (or Ctrl-C) deletes it and leaves the published map untouched

@@ -19,7 +19,7 @@ def build_options(args):
 
     return BuildOptions(
         model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
-        preprocess=parse_resize(args.resize), pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
+        preprocess=parse_resize(args.resize) if args.resize else None, pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
         factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
         dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
         cell_lists=args.cell_lists,
@@ -84,7 +84,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", default=DEFAULT_MODEL, choices=list(MODELS), help=f"descriptor model (default {DEFAULT_MODEL})")
     p.add_argument("--model-config", nargs="*", metavar="KEY=VALUE", help="model options, e.g. level=s32 or backbone=resnet18 dim=512")
     p.add_argument("--model-weights", help="local .pth for models that need one (CosPlace/EigenPlaces)")
-    p.add_argument("--resize", default="shorter_side:512", help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none")
+    p.add_argument("--resize", help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none "
+                                    "(default: the model's own; shorter_side:512 for effnet-lite0-gem)")
     p.add_argument("--pca-dim", type=int, help="reduce descriptors with PCA fit on the database")
     p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")
     p.add_argument("--index", default="Flat", help="FAISS index factory string (Flat, IVF1024,PQ32, HNSW32, ...)")

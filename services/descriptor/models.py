@@ -24,6 +24,7 @@ from torch import nn
 from services.common.errors import ModelWeightsError
 from services.descriptor.backbones import EFFNET_LITE0_LEVELS, VGG16, EfficientNetLite0, ResNet
 from services.descriptor.checkpoints import load_checkpoint
+from services.descriptor.preprocessing import Preprocess
 
 
 class L2Norm(nn.Module):
@@ -84,11 +85,16 @@ class CosPlaceNet(nn.Module):
 
 @dataclass(frozen=True)
 class ModelSpec:
+    """One global descriptor model. Adding a model is a module with its ``nn.Module`` and an
+    entry in :data:`MODELS`; its test-time preprocessing is part of it, because a model's
+    recall depends on the resolution it was trained and measured at."""
+
     name: str
     summary: str
     build: Callable[..., nn.Module]
     defaults: dict[str, Any] = field(default_factory=dict)
     needs_weights: bool = False
+    preprocess: Preprocess = field(default_factory=Preprocess)
 
 
 def _build_effnet(level: str = "head", p: float = 3.0, weights: str | None = None) -> nn.Module:
@@ -111,6 +117,8 @@ MODELS: dict[str, ModelSpec] = {
     "effnet-lite0-gem": ModelSpec(
         "effnet-lite0-gem", "EfficientNet-Lite0 ImageNet (shipped) + GeM, off the shelf, 1280-d",
         _build_effnet, {"level": "head", "p": 3.0},
+        # head at shorter side 512: the best R@1 on the corridor of the levels and sizes measured (docs/descriptor.md)
+        preprocess=Preprocess("shorter_side", 512),
     ),
     "cosplace": ModelSpec(
         "cosplace", "CosPlace (ResNet/VGG + GeM + FC), weights from a local .pth",

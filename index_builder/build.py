@@ -21,7 +21,8 @@ from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
 from services.common.images import read_image_file
-from services.common.mapstore import ImageTable, Manifest, MapWriter, sha256_file
+from services.common.manifest import DescriptorSection, DnCSection, IndexSection, Manifest
+from services.common.mapstore import ImageTable, MapWriter, sha256_file
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
@@ -239,10 +240,10 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
 
     weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
     writer.save_images(table)
-    np.save(writer.dir / "descriptors.npy", descriptors.astype(np.float32))
-    store.save(writer.dir / "index.faiss")
+    np.save(writer.dir / DescriptorSection.DESCRIPTORS_FILE, descriptors.astype(np.float32))
+    store.save(writer.dir / IndexSection.INDEX_FILE)
     if pca:
-        pca.save(writer.dir / "pca.npz")
+        pca.save(writer.dir / DescriptorSection.PCA_FILE)
     zones = sorted({f"{z}{l}" for z, l in zip(table.zone.tolist(), table.letter)})
     manifest = writer.publish({
         "model": {"name": options.model, "config": model_config, "weights": options.model_weights,
@@ -273,12 +274,12 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     log.info("D&C: %d cells, %d trained (min %d images: dropped %d cells, %d images); held-out LR@1 %.1f%%",
              len(model.cells), report["trained_cells"], report["min_images"], report["dropped_cells"],
              report["dropped_images"], 100 * report["heldout_lr"]["1"])
-    section = model.save(directory / "dnc.npz")
+    section = model.save(directory / DnCSection.MODEL_FILE)
     assignment = assign_cells(table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side)
     trained = np.zeros(len(assignment.table), bool)
     trained[model.class_cell] = True
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained, codec=cell_lists, rescore=rescore)
-    with open(directory / "restricted.npz", "wb") as handle:
+    with open(directory / DnCSection.CELLS_FILE, "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
     # what restricted retrieval needs is the true cell among the top_n searched (held-out LR@top_n)
     # and the image to be in a list the search can reach: images of dropped cells with no trained

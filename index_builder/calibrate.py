@@ -31,7 +31,9 @@ import numpy as np
 from services.common.calibration import apply_calibration, fit_logistic
 from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
+from services.common.manifest import DnCSection
 from services.common.mapstore import MapArtifact, MapWriter
+from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
 from services.index.dnc import DnCModel
 from services.index.dnc_train import fit_confidence
@@ -100,7 +102,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     answer. Its inliers and whether it is right give the curve; verified answers the radius."""
     old = artifact.manifest.calibration.get("rerank", {})
     inliers, right, verified_distances = [], [], []
-    for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank["default_k"], progress):
+    for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
         best = result.candidates[0]
         distance = float(run.distances[row, ids.index(best.image_id)])
         inliers.append(best.inliers)
@@ -145,10 +147,10 @@ def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | 
     descriptors = extract_dataset(queries, extractor_for(artifact), progress, desc="queries")
     run = run_retrieval(artifact, queries, descriptors, RETRIEVAL_K, POSITIVE_RADIUS_M)
     stages = [_fit_retrieval(artifact, run, source)]
-    model = DnCModel.load(artifact.path("dnc.npz")) if artifact.manifest.stages["classify"].available else None
+    model = DnCModel.load(artifact.path(DnCSection.MODEL_FILE)) if artifact.manifest.stages[Stage.CLASSIFY].available else None
     if model is not None:
         stages.append(_fit_dnc(model, queries, descriptors, source))
-    if artifact.manifest.stages["rerank"].available:
+    if artifact.manifest.stages[Stage.RERANK].available:
         stages.append(_fit_rerank(artifact, queries, run, source, progress))
     for stage in stages:
         if stage.right in (0.0, 1.0):
@@ -163,10 +165,10 @@ def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | 
                                                                    "queries": str(queries_path), "count": len(queries)}}
     with MapWriter(maps_dir, name) as writer:
         for relpath in artifact.manifest.files:
-            if not (model is not None and relpath == "dnc.npz"):
+            if not (model is not None and relpath == DnCSection.MODEL_FILE):
                 _link_or_copy(artifact.path(relpath), writer.dir / relpath)
         if model is not None:
-            fields["dnc"] = {**fields["dnc"], **model.save(writer.dir / "dnc.npz")}
+            fields["dnc"] = {**fields["dnc"], **model.save(writer.dir / DnCSection.MODEL_FILE)}
         writer.publish(fields, make_current=publish)
     new = MapArtifact.open(maps_dir, name, writer.version)
     log.info("published %s/%s: calibrations re-fitted on %d queries", name, new.version, len(queries))

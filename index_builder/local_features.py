@@ -12,24 +12,24 @@ import numpy as np
 from services.common.geo import distances_m
 from services.common.mapstore import ImageTable
 from services.index.store import FaissStore
+from services.common.manifest import RerankSection
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
 from services.rerank.calibration import InlierCalibration
 from services.rerank.config import FeatureConfig
-from services.rerank.features import make_extractor
+from services.rerank.features import LOCAL_FEATURES, make_extractor
 from services.rerank.reranker import Reranker
-from services.rerank.service import FEATURES_DIR
 
 log = logging.getLogger("vloc.build")
 DEFAULT_RERANK_K = 10  # candidates verified per query (docs/rerank.md: cost grows linearly in K)
 RADIUS_M = 25.0
-DESCRIPTOR_DIMS = {"sift": 128, "rootsift": 128, "orb": 32, "xfeat": 64}
 
 
 class LocalFeatureStep:
     def __init__(self, directory: Path, config: FeatureConfig):
         self.config = config
         self.extract = make_extractor(config)
-        self.writer = FeatureCacheWriter(directory / FEATURES_DIR, config, DESCRIPTOR_DIMS[config.extractor])
+        self.writer = FeatureCacheWriter(directory / RerankSection.FEATURES_DIR, config,
+                                         LOCAL_FEATURES[config.extractor].descriptor_dim)
 
     def add(self, index: int, rgb: np.ndarray) -> None:
         self.writer.add(str(index), self.extract(rgb))
@@ -44,7 +44,7 @@ def calibrate_rerank(directory: Path, config: FeatureConfig, table: ImageTable, 
     against its own top-k retrieval (itself excluded); the best candidate's inliers and whether
     it is within 25 m give the calibration, and the distances of verified answers give the
     accuracy radius (68th percentile) that the stage reports."""
-    reranker = Reranker(config, FeatureCacheReader(directory / FEATURES_DIR))
+    reranker = Reranker(config, FeatureCacheReader(directory / RerankSection.FEATURES_DIR))
     rng = np.random.default_rng(seed)
     sample = np.sort(rng.choice(len(table), size=min(samples, len(table)), replace=False))
     result = store.search(descriptors[sample], k + 1)

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from services.common.errors import DatasetError
+from services.common.manifest import SceneSection
 from services.common.mapstore import ImageTable
 
-SCENE_DIR = "scene"
 # files a mesh may reference beside it (materials, textures)
 COMPANION_SUFFIXES = {".mtl", ".png", ".jpg", ".jpeg"}
 
@@ -26,7 +26,7 @@ def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | 
     if geo is None:
         raise DatasetError("a scene model needs its geo-registration (--scene-geo LAT,LON,HEIGHT of the frame's "
                            "origin; axes x east, y north, z up) so refined poses can be given as lat/lon")
-    target = directory / SCENE_DIR
+    target = directory / SceneSection.SCENE_DIR
     target.mkdir()
     shutil.copy2(scene, target / scene.name)
     if scene.suffix.lower() == ".obj":
@@ -34,6 +34,6 @@ def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | 
             if companion.suffix.lower() in COMPANION_SUFFIXES:
                 shutil.copy2(companion, target / companion.name)
     lat, lon, height = geo
-    return {"file": f"{SCENE_DIR}/{scene.name}", "up": [0.0, 0.0, 1.0], "posed_images": posed,
+    return {"file": f"{SceneSection.SCENE_DIR}/{scene.name}", "up": [0.0, 0.0, 1.0], "posed_images": posed,
             "geo": {"type": "enu", "lat": lat, "lon": lon, "height": height, "axes": "x east, y north, z up (metres)"},
             "refine": {"preset": "cpu", "scale": 1.0}}

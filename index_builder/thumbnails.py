@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from services.common.images import encode_jpeg
+from services.common.manifest import THUMBNAIL_OFFSETS_FILE, THUMBNAILS_FILE
 
 THUMBNAIL_SIDE = 320
 
@@ -23,7 +24,7 @@ class ThumbnailWriter:
     def __init__(self, directory: Path, count: int):
         self.directory = Path(directory)
         self.offsets = np.zeros(count + 1, dtype=np.int64)
-        self._blob = open(self.directory / "thumbnails.bin", "wb")
+        self._blob = open(self.directory / THUMBNAILS_FILE, "wb")
         self._written = 0
 
     def add(self, index: int, rgb: np.ndarray) -> None:
@@ -39,4 +40,4 @@ class ThumbnailWriter:
 
     def close(self) -> None:
         self._blob.close()
-        np.save(self.directory / "thumbnails.idx.npy", self.offsets)
+        np.save(self.directory / THUMBNAIL_OFFSETS_FILE, self.offsets)

@@ -82,8 +82,8 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
 
     calibration = after.manifest.calibration["retrieve"]
     assert calibration["method"].startswith("56 geotagged queries") and calibration["weights"]
-    assert after.manifest.dnc["calibration"]["fitted_on"] == 56
-    assert after.manifest.dnc["report"]["calibrated_on"].startswith(str(even))
+    assert after.manifest.dnc.calibration["fitted_on"] == 56
+    assert after.manifest.dnc.report["calibrated_on"].startswith(str(even))
     assert after.manifest.source["calibrated"]["from_version"] == built_version
 
 

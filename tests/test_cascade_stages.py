@@ -73,7 +73,7 @@ def test_restricted_retrieval_says_how_much_it_searched(town_cascade):
     result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="retrieve"))
     detail = stage(result, "retrieve").detail
     # held-out LR@10 is 100% on the town: the map restricts its searches
-    assert artifact.manifest.dnc["restrict_retrieval"] is True
+    assert artifact.manifest.dnc.restrict_retrieval is True
     if stage(result, "classify").status == "ok":
         assert detail["scope"] == "cells" and detail["searched"] < len(artifact.images)
     else:
@@ -138,7 +138,7 @@ def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp
     built = build_map(tmp_path / "random.csv", maps, "random", BuildOptions(
         progress=False, preprocess=Preprocess("shorter_side", 256),
         dnc=DnCConfig(min_images=5, heldout_fraction=0.3), dnc_top_n=1))
-    assert built.manifest.dnc["restrict_retrieval"] is False
+    assert built.manifest.dnc.restrict_retrieval is False
     registry = MapRegistry(maps)
     cascade = Cascade(registry, in_process_stages(registry))
     result = cascade.localize(read_image_file(photos[0]), LocalizeOptions(map="random", until="retrieve"))
@@ -159,10 +159,10 @@ def test_images_no_cell_search_can_reach_keep_retrieval_exhaustive(shared_data, 
     built = build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
         progress=False, preprocess=Preprocess("shorter_side", 256), dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
     section = built.manifest.dnc
-    assert section["unreachable_images"] == 2 and section["report"]["dropped_cells"] == 2
-    assert section["restrict_basis"]["heldout_lr"] == 1.0
-    assert section["restrict_basis"]["reachable_fraction"] == round(16 / 18, 4)
-    assert section["restrict_retrieval"] is False
+    assert section.unreachable_images == 2 and section.report["dropped_cells"] == 2
+    assert section.restrict_basis["heldout_lr"] == 1.0
+    assert section.restrict_basis["reachable_fraction"] == round(16 / 18, 4)
+    assert section.restrict_retrieval is False
     registry = MapRegistry(maps)
     cascade = Cascade(registry, in_process_stages(registry))
     query = sorted((shared_data / "landmarks" / "queries").glob("*.jpg"))[0]

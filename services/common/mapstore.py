@@ -28,42 +28,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.datasets import ImageRecord
 from services.common.errors import MapFormatError, MapNotFound
+from services.common.manifest import (FORMAT, FORMAT_VERSION, IMAGES_FILE, MANIFEST_FILE, THUMBNAIL_OFFSETS_FILE,
+                                      THUMBNAILS_FILE, DescriptorSection, Manifest)
 
-FORMAT = "vloc-map"
-FORMAT_VERSION = 1
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-STAGES = ("classify", "retrieve", "rerank", "refine")
-
-
-class StageAvailability(BaseModel):
-    available: bool
-    reason: str = ""
-
-
-class Manifest(BaseModel):
-    """Everything a server needs to know to load and trust a map. Stage-specific sections
-    (``dnc``, ``rerank``, ``scene``...) are optional and added by the stages that use them."""
-
-    model_config = ConfigDict(extra="allow")
-
-    format: str = FORMAT
-    format_version: int = FORMAT_VERSION
-    name: str
-    version: str
-    created_at: str
-    model: dict[str, Any] = Field(description="descriptor model: name, config, weights_sha256")
-    descriptor: dict[str, Any] = Field(description="dim, raw_dim, pca, preprocessing")
-    index: dict[str, Any] = Field(description="FAISS factory string, metric, ntotal, rescore")
-    counts: dict[str, Any]
-    frame: dict[str, Any] = Field(description="coordinate frame: wgs84 + the UTM zones present")
-    stages: dict[str, StageAvailability]
-    calibration: dict[str, Any] = Field(default_factory=dict, description="confidence calibrations per stage")
-    source: dict[str, Any] = Field(default_factory=dict)
-    files: dict[str, dict[str, Any]] = Field(default_factory=dict, description="relative path -> sha256, bytes")
 
 
 def check_map_name(name: str) -> str:
@@ -177,7 +148,7 @@ class MapWriter:
     """Stage a new map version and publish it atomically.
 
     >>> with MapWriter(maps_dir, "city") as writer:
-    ...     writer.save_images(table); np.save(writer.dir / "descriptors.npy", x)
+    ...     writer.save_images(table); np.save(writer.dir / DescriptorSection.DESCRIPTORS_FILE, x)
     ...     writer.publish(manifest_fields)
 
     Leaving the block without :meth:`publish` (an exception, Ctrl-C) deletes the staging
@@ -202,20 +173,20 @@ class MapWriter:
             shutil.rmtree(self.dir, ignore_errors=True)
 
     def save_images(self, table: ImageTable) -> None:
-        table.write_csv(self.dir / "images.csv")
+        table.write_csv(self.dir / IMAGES_FILE)
 
     def publish(self, fields: dict[str, Any], make_current: bool = True) -> Manifest:
         files = {}
         for path in sorted(p for p in self.dir.rglob("*") if p.is_file()):
             files[str(path.relative_to(self.dir))] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
-        if "images.csv" not in files:
+        if IMAGES_FILE not in files:
             raise MapFormatError("a map needs images.csv; call save_images() before publish()")
         manifest = Manifest(
             name=self.name, version=self.version,
             created_at=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             files=files, **fields,
         )
-        _write_atomic(self.dir / "manifest.json", manifest.model_dump_json(indent=2).encode())
+        _write_atomic(self.dir / MANIFEST_FILE, manifest.model_dump_json(indent=2).encode())
         _fsync_dir(self.dir)
         final = self.map_dir / self.version
         os.rename(self.dir, final)
@@ -246,7 +217,7 @@ def _fsync_dir(path: Path) -> None:
 def set_current(maps_dir: Path, name: str, version: str) -> None:
     """Point ``CURRENT`` at ``version`` atomically (also used to roll back)."""
     map_dir = Path(maps_dir) / check_map_name(name)
-    if not (map_dir / version / "manifest.json").is_file():
+    if not (map_dir / version / MANIFEST_FILE).is_file():
         raise MapNotFound(f"map {name} has no published version {version}")
     _write_atomic(map_dir / "CURRENT", (version + "\n").encode())
     _fsync_dir(map_dir)
@@ -276,7 +247,7 @@ def list_map_names(maps_dir: Path) -> list[str]:
 
 def list_versions(maps_dir: Path, name: str) -> list[str]:
     map_dir = Path(maps_dir) / check_map_name(name)
-    return sorted(p.name for p in map_dir.iterdir() if not p.name.startswith(".") and (p / "manifest.json").is_file())
+    return sorted(p.name for p in map_dir.iterdir() if not p.name.startswith(".") and (p / MANIFEST_FILE).is_file())
 
 
 class MapArtifact:
@@ -285,7 +256,7 @@ class MapArtifact:
     def __init__(self, directory: Path, manifest: Manifest):
         self.dir = Path(directory)
         self.manifest = manifest
-        self.images = ImageTable.read_csv(self.dir / "images.csv")
+        self.images = ImageTable.read_csv(self.dir / IMAGES_FILE)
         if len(self.images) != manifest.counts.get("images"):
             raise MapFormatError(f"{self.dir}: images.csv has {len(self.images)} rows, the manifest says {manifest.counts.get('images')}")
 
@@ -304,13 +275,13 @@ class MapArtifact:
 
     def descriptors(self) -> np.ndarray:
         """Database descriptors (N, D) float32, memory-mapped: they are paged in on demand."""
-        return np.load(self.path("descriptors.npy"), mmap_mode="r")
+        return np.load(self.path(DescriptorSection.DESCRIPTORS_FILE), mmap_mode="r")
 
     @classmethod
     def open(cls, maps_dir: Path, name: str, version: str | None = None, verify: bool = True) -> "MapArtifact":
         version = version or current_version(maps_dir, name)
         directory = Path(maps_dir) / name / version
-        manifest_path = directory / "manifest.json"
+        manifest_path = directory / MANIFEST_FILE
         if not manifest_path.is_file():
             raise MapNotFound(f"map {name} has no version {version}", map=name, version=version)
         try:
@@ -337,9 +308,9 @@ class MapArtifact:
 def read_thumbnail(artifact: "MapArtifact", index: int) -> bytes:
     """The JPEG of database image ``index``, from the blob and offsets that
     :class:`index_builder.thumbnails.ThumbnailWriter` wrote."""
-    offsets = np.load(artifact.path("thumbnails.idx.npy"), mmap_mode="r")
+    offsets = np.load(artifact.path(THUMBNAIL_OFFSETS_FILE), mmap_mode="r")
     if not 0 <= index < len(offsets) - 1:
         raise MapNotFound(f"map {artifact.name} has no image {index}")
-    with open(artifact.path("thumbnails.bin"), "rb") as handle:
+    with open(artifact.path(THUMBNAILS_FILE), "rb") as handle:
         handle.seek(int(offsets[index]))
         return handle.read(int(offsets[index + 1] - offsets[index]))

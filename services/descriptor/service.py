@@ -3,7 +3,6 @@ configuration recorded in its manifest."""
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 from torch import nn
@@ -18,14 +17,14 @@ from services.descriptor.preprocessing import Preprocess
 
 def model_for(artifact: MapArtifact) -> nn.Module:
     info = artifact.manifest.model
-    return build_model(info["name"], weights=info.get("weights"), **info["config"])[0]
+    return build_model(info.name, weights=info.weights, **info.config)[0]
 
 
 def extractor_for(artifact: MapArtifact, model: nn.Module | None = None) -> DescriptorExtractor:
     """The exact extractor the map was built with (model, preprocessing, PCA)."""
     desc = artifact.manifest.descriptor
-    pca = PCA.load(artifact.path("pca.npz")) if desc.get("pca") else None
-    return DescriptorExtractor(model or model_for(artifact), Preprocess(**desc["preprocessing"]), pca)
+    pca = PCA.load(artifact.path(desc.PCA_FILE)) if desc.pca else None
+    return DescriptorExtractor(model or model_for(artifact), Preprocess(**desc.preprocessing), pca)
 
 
 class DescriptorService:
@@ -38,7 +37,7 @@ class DescriptorService:
 
     def _load(self, name: str, version: str) -> DescriptorExtractor:
         artifact = self.registry.get(name, version)
-        key = json.dumps(artifact.manifest.model, sort_keys=True)
+        key = artifact.manifest.model.model_dump_json()
         if key not in self._models:
             self._models[key] = model_for(artifact)
         return extractor_for(artifact, self._models[key])

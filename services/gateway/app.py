@@ -108,7 +108,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
                 out.append({"name": name, "error": exc.to_dict()})
                 continue
             out.append({"name": name, "version": m.version, "images": m.counts["images"], "created_at": m.created_at,
-                        "model": m.model["name"], "stages": {k: v.model_dump() for k, v in m.stages.items()},
+                        "model": m.model.name, "stages": {k: v.model_dump() for k, v in m.stages.items()},
                         "default": name == default_map()})
         return {"maps": out}
 

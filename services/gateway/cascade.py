@@ -145,17 +145,17 @@ class Cascade:
         t = time.perf_counter()
         dnc = request.manifest.dnc
         try:
-            n = request.options.top_cells or dnc["default_top_n"]
+            n = request.options.top_cells or dnc.default_top_n
             prediction = self.stages.index.classify(request.map_ref, descriptor, n=n, timeout_s=request.budget.left_s())
         except StageUnavailable as exc:
             return StageReport(Stage.CLASSIFY, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
         lat, lon = prediction.centres_latlon[0]
         status = StageStatus.OK if prediction.confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
         request.result.location = Location(lat, lon, latlon_to_utm(lat, lon).to_dict(),
-                                           accuracy_m=_cell_accuracy(dnc["cell_size_m"], prediction.confidence),
+                                           accuracy_m=_cell_accuracy(dnc.cell_size_m, prediction.confidence),
                                            confidence=prediction.confidence, stage=Stage.CLASSIFY)
-        if not dnc.get("restrict_retrieval", True):
-            basis = dnc["restrict_basis"]
+        if not dnc.restrict_retrieval:
+            basis = dnc.restrict_basis
             request.fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
                                 f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
                                 f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
@@ -206,7 +206,7 @@ class Cascade:
         if not len(ids):
             reason = "no database image inside the prior's radius" if options.prior else "the map returned no candidates"
             return StageReport(Stage.RETRIEVE, StageStatus.NO_MATCH, ms=_ms(t), reason=reason, detail=detail)
-        radius_m = retrieval_radius_m(request.artifact)
+        radius_m = request.manifest.retrieval_radius_m
         confidence, margin = self._retrieval_confidence(request.artifact, ids, sims, radius_m)
         detail["margin"] = margin
         result.location = _image_location(table, int(ids[0]), radius_m, confidence, Stage.RETRIEVE)
@@ -218,7 +218,7 @@ class Cascade:
         availability = request.manifest.stages.get(Stage.RERANK)
         if availability is None or not availability.available or not request.wants(Stage.RERANK):
             return 0
-        return request.options.rerank_k or request.manifest.rerank["default_k"]
+        return request.options.rerank_k or request.manifest.rerank.default_k
 
     def _rerank(self, request: Request) -> StageReport:
         result, options = request.result, request.options
@@ -249,7 +249,7 @@ class Cascade:
         calibration = request.manifest.calibration.get("rerank", {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
         confidence = out.confidence if calibration.get("kind") != "none" else float(calibration.get("top1_correct") or 0.0)
-        accuracy_m = float(calibration.get("accuracy_m", retrieval_radius_m(request.artifact)))
+        accuracy_m = float(calibration.get("accuracy_m", request.manifest.retrieval_radius_m))
         result.location = _image_location(request.artifact.images, best.image_id, accuracy_m, confidence, Stage.RERANK)
         status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
         return StageReport(Stage.RERANK, status, confidence, _ms(t), detail=detail)
@@ -278,15 +278,17 @@ class Cascade:
         except InvalidOption as exc:
             return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
         scene = request.manifest.scene
-        pose = geo_pose(scene["geo"], out.qvec, out.tvec)
+        pose = geo_pose(scene.geo, out.qvec, out.tvec)
         pose.update(score=out.score, steps=out.steps, status=out.status)
         if out.render_png:
             result.images["render"] = out.render_png
         result.timings_ms["refine"] = _ms(t)
         detail = dict(out.detail)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
-            accuracy = scene["refine"].get("accuracy_m", DEFAULT_REFINE_ACCURACY_M)
-            pose["orientation_accuracy_deg"] = scene["refine"].get("orientation_accuracy_deg", DEFAULT_REFINE_ORIENTATION_DEG)
+            stated = scene.refine
+            accuracy = DEFAULT_REFINE_ACCURACY_M if stated.accuracy_m is None else stated.accuracy_m
+            pose["orientation_accuracy_deg"] = (DEFAULT_REFINE_ORIENTATION_DEG if stated.orientation_accuracy_deg is None
+                                                else stated.orientation_accuracy_deg)
             confidence = previous.confidence if previous else out.confidence
             status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
             coord = latlon_to_utm(pose["lat"], pose["lon"])
@@ -321,14 +323,6 @@ class Cascade:
             return AnswerStatus.DEGRADED  # a finer stage was wanted but is down or out of budget
         produced = next(r for r in result.stages if r.stage == result.location.stage)
         return AnswerStatus(produced.status)
-
-
-def retrieval_radius_m(artifact: MapArtifact) -> float:
-    """The radius a retrieval answer promises: the one its confidence was calibrated for."""
-    return float(artifact.manifest.calibration.get("retrieve", {}).get("radius_m", DEFAULT_RETRIEVAL_RADIUS_M))
-
-
-DEFAULT_RETRIEVAL_RADIUS_M = 25.0  # maps built before the build recorded its radius
 
 
 def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: Stage) -> Location:

@@ -42,7 +42,7 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
 
     def preload(self, name: str, version: str) -> None:
         """Load the version's FAISS index (and D&C heads) before a request needs them."""
-        dim = self.service.registry.get(name, version).manifest.descriptor["dim"]
+        dim = self.service.registry.get(name, version).manifest.descriptor.dim
         probe = np.zeros(dim, np.float32)
         probe[0] = 1.0
         self.service.search(MapRef(name, version), probe, 1)

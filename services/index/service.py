@@ -11,7 +11,7 @@ import numpy as np
 from services.common.errors import InvalidOption
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import CellPrediction, MapRef, SearchHits
+from services.contracts.stages import CellPrediction, MapRef, SearchHits, Stage
 from services.index.dnc import DnCModel
 from services.index.restricted import CellRestrictedIndex
 from services.index.store import FaissStore
@@ -19,8 +19,7 @@ from services.index.store import FaissStore
 
 def store_from_artifact(artifact: MapArtifact) -> FaissStore:
     spec = artifact.manifest.index
-    return FaissStore.load(artifact.path("index.faiss"), spec["factory"], artifact.descriptors(),
-                           spec.get("rescore", 0), spec.get("nprobe", 16))
+    return FaissStore.load(artifact.path(spec.INDEX_FILE), spec.factory, artifact.descriptors(), spec.rescore, spec.nprobe)
 
 
 @dataclass
@@ -31,11 +30,12 @@ class LoadedIndex:
 
     @classmethod
     def from_artifact(cls, artifact: MapArtifact) -> "LoadedIndex":
-        if not artifact.manifest.stages["classify"].available:
+        dnc = artifact.manifest.dnc
+        if dnc is None or not artifact.manifest.stages[Stage.CLASSIFY].available:
             return cls(store_from_artifact(artifact), None, None)
-        with np.load(artifact.path("restricted.npz")) as arrays:
+        with np.load(artifact.path(dnc.CELLS_FILE)) as arrays:
             restricted = CellRestrictedIndex.from_arrays(arrays, descriptors=artifact.descriptors())
-        return cls(store_from_artifact(artifact), DnCModel.load(artifact.path("dnc.npz")), restricted)
+        return cls(store_from_artifact(artifact), DnCModel.load(artifact.path(dnc.MODEL_FILE)), restricted)
 
     def classify(self, descriptor: np.ndarray, n: int) -> CellPrediction:
         if self.dnc is None:

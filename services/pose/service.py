@@ -46,8 +46,8 @@ class MapScene:
         section = artifact.manifest.scene
         self.artifact = artifact
         self.section = section
-        self.scene: Scene = load_scene(artifact.path(section["file"]), up=section.get("up"))
-        geo = section["geo"]
+        self.scene: Scene = load_scene(artifact.path(section.file), up=section.up)
+        geo = section.geo
         self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
 
     def refine(self, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None, intrinsics: dict | None,
@@ -61,9 +61,9 @@ class MapScene:
         else:
             raise InvalidOption("no initial pose: the best candidate has no pose and the request gave none")
         camera, intrinsics_source = camera_for_query(rgb, intrinsics, table.cameras[init_image_id] if init_image_id is not None else None)
-        settings = self.section.get("refine", {})
-        result = refine(rgb, camera, start, self.scene, preset=settings.get("preset", "cpu"), seed=0,
-                        budget_s=budget_s, scale=settings.get("scale", 1.0))
+        settings = self.section.refine
+        result = refine(rgb, camera, start, self.scene, preset=settings.preset, seed=0, budget_s=budget_s,
+                        scale=settings.scale)
         pose = result.pose
         png = encode_png(self.scene.render(camera, [pose]).color[0]) if want_png else None
         improvement = 1.0 - result.score / result.initial_score if result.initial_score > 0 else 0.0

@@ -18,8 +18,6 @@ from services.rerank.config import FeatureConfig
 from services.rerank.drawing import draw_verification_png
 from services.rerank.reranker import Reranker
 
-FEATURES_DIR = "local_features"
-
 
 class MapReranker:
     """One map version's re-ranker. OpenCV detectors hold state, so calls are serialised;
@@ -29,8 +27,8 @@ class MapReranker:
         section = artifact.manifest.rerank
         calibration = artifact.manifest.calibration.get("rerank")
         self.artifact = artifact
-        self.config = FeatureConfig.from_dict(section["config"])
-        self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / FEATURES_DIR),
+        self.config = FeatureConfig.from_dict(section.config)
+        self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR),
                                  InlierCalibration.from_dict(calibration) if calibration and "intercept" in calibration else None)
         self._lock = threading.Lock()
 

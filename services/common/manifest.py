@@ -1,0 +1,136 @@
+"""What a map's ``manifest.json`` says, section by section, with the names of the files each
+section owns. One typed section per stage, so a reader writes ``manifest.dnc.default_top_n``,
+not a string key, and a file name is written down once (``DnCSection.MODEL_FILE``).
+
+Sections keep fields they do not know (``extra="allow"``): a map written by a newer vloc, or a
+section's free-form report, loads unchanged. Format version 1 is today's layout; a change that
+old readers cannot read bumps :data:`FORMAT_VERSION` and comes with a migration of the old one.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+FORMAT = "vloc-map"
+FORMAT_VERSION = 1
+IMAGES_FILE = "images.csv"
+MANIFEST_FILE = "manifest.json"
+THUMBNAILS_FILE = "thumbnails.bin"
+THUMBNAIL_OFFSETS_FILE = "thumbnails.idx.npy"
+DEFAULT_RADIUS_M = 25.0  # the place-recognition convention: a prediction within 25 m is right
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class StageAvailability(BaseModel):
+    available: bool
+    reason: str = ""
+
+
+class ModelSection(Section):
+    """The global descriptor model: a name in ``services.descriptor.models.MODELS`` and its config."""
+
+    name: str
+    config: dict[str, Any] = Field(default_factory=dict)
+    weights: str | None = None
+    weights_sha256: str | None = None
+
+
+class DescriptorSection(Section):
+    DESCRIPTORS_FILE: ClassVar[str] = "descriptors.npy"
+    PCA_FILE: ClassVar[str] = "pca.npz"
+
+    dim: int
+    raw_dim: int
+    pca: dict[str, Any] | None = None
+    preprocessing: dict[str, Any]
+    dtype: str = "float32"
+    normalised: bool = True
+
+
+class IndexSection(Section):
+    INDEX_FILE: ClassVar[str] = "index.faiss"
+
+    factory: str
+    metric: str = "inner_product"
+    ntotal: int
+    rescore: int = 0
+    nprobe: int = 16
+
+
+class DnCSection(Section):
+    """Divide&Classify heads (``dnc.npz``) and the cell-restricted index (``restricted.npz``)."""
+
+    MODEL_FILE: ClassVar[str] = "dnc.npz"
+    CELLS_FILE: ClassVar[str] = "restricted.npz"
+
+    default_top_n: int
+    cell_size_m: float
+    unreachable_images: int = 0
+    # False when held-out LR@N x the reachable fraction is too low: retrieval stays exhaustive
+    restrict_retrieval: bool = True
+    restrict_basis: dict[str, Any] | None = None
+    cell_lists: dict[str, Any] | None = None
+
+
+class RerankSection(Section):
+    FEATURES_DIR: ClassVar[str] = "local_features"
+
+    preset: str
+    config: dict[str, Any]
+    default_k: int
+    store: dict[str, Any] | None = None
+
+
+class RefineSettings(Section):
+    preset: str = "cpu"
+    scale: float = 1.0
+    accuracy_m: float | None = None
+    orientation_accuracy_deg: float | None = None
+
+
+class SceneSection(Section):
+    """The scene model of the refine stage and its geo-registration (an ENU frame)."""
+
+    SCENE_DIR: ClassVar[str] = "scene"
+
+    file: str
+    up: list[float] | None = None
+    posed_images: int | None = None
+    geo: dict[str, Any]
+    refine: RefineSettings = Field(default_factory=RefineSettings)
+
+
+class Manifest(BaseModel):
+    """Everything a server needs to know to load and trust a map. Stage sections (``dnc``,
+    ``rerank``, ``scene``) are present when the map was built with that stage."""
+
+    model_config = ConfigDict(extra="allow")
+
+    format: str = FORMAT
+    format_version: int = FORMAT_VERSION
+    name: str
+    version: str
+    created_at: str
+    model: ModelSection
+    descriptor: DescriptorSection
+    index: IndexSection
+    counts: dict[str, Any]
+    frame: dict[str, Any] = Field(description="coordinate frame: wgs84 + the UTM zones present")
+    stages: dict[str, StageAvailability]
+    calibration: dict[str, dict[str, Any]] = Field(default_factory=dict, description="confidence calibrations per stage")
+    source: dict[str, Any] = Field(default_factory=dict)
+    files: dict[str, dict[str, Any]] = Field(default_factory=dict, description="relative path -> sha256, bytes")
+    dnc: DnCSection | None = None
+    rerank: RerankSection | None = None
+    scene: SceneSection | None = None
+
+    @property
+    def retrieval_radius_m(self) -> float:
+        """The radius a retrieval answer promises: the one its confidence was calibrated for."""
+        return float(self.calibration.get("retrieve", {}).get("radius_m", DEFAULT_RADIUS_M))
+

@@ -12,7 +12,7 @@ from services.common.errors import MapFormatError
 from services.pose import render as render_module
 from services.common.geometry import Camera, Pose
 from services.pose.render import MeshPart, MeshScene, PointCloudScene, RendererUnavailable, load_scene
-from services.pose.zbuffer import rasterize
+from tests.zbuffer_oracle import rasterize
 
 
 @pytest.fixture(scope="module")

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from services.common.calibration import fit_logistic, retrieval_margin
+from services.common.calibration import Calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
 from services.common.images import read_image_file
-from services.common.manifest import DescriptorSection, DnCSection, IndexSection, Manifest
+from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
 from services.common.mapstore import ImageTable, MapWriter, sha256_file
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
@@ -38,7 +38,7 @@ from services.rerank.config import FeatureConfig
 
 log = logging.getLogger("vloc.build")
 
-POSITIVE_RADIUS_M = 25.0
+POSITIVE_RADIUS_M = DEFAULT_RADIUS_M  # what the build calibrates retrieval for (recorded as radius_m)
 DEFAULT_TOP_CELLS = 10  # cells searched after classification (docs/dnc.md)
 # below this expected recall of the restricted search (held-out LR@N, N = cells searched, times
 # the fraction of images it can reach) it would miss the true place too often (typical of small
@@ -148,7 +148,7 @@ def calibrate_retrieval(descriptors, table, store, n: int, seed: int = 0) -> dic
     features, correct = retrieval_margins(descriptors, table, store, sample)
     if len(correct) == 0:
         return {"kind": "none", "reason": "a map of one image has nothing to calibrate on"}
-    calibration = fit_logistic(features[:, 1:2], correct, ["margin"])
+    calibration = Calibration.fit({"margin": features[:, 1]}, correct).to_dict()
     calibration["method"] = "leave-one-out on database images"
     calibration["radius_m"] = POSITIVE_RADIUS_M
     return calibration

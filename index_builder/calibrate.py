@@ -28,16 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.calibration import apply_calibration, fit_logistic
+from services.common.calibration import Calibration, is_calibration
 from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
 from services.common.manifest import DnCSection
 from services.common.mapstore import MapArtifact, MapWriter
 from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
-from services.index.dnc import DnCModel
+from services.index.dnc import DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence
-from services.rerank.calibration import InlierCalibration
+from services.rerank.calibration import fit_inlier_calibration
 
 from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
 from index_builder.evaluate import query_cell_distances, query_margins, run_retrieval, verify_top_k
@@ -75,14 +75,14 @@ class CalibrationResult:
 
 
 def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
-    rows, margins = query_margins(artifact.images, run)
+    rows, margins = query_margins(artifact.images, run, POSITIVE_RADIUS_M)
     right = run.distances[rows, 0] <= POSITIVE_RADIUS_M
     old = artifact.manifest.calibration.get("retrieve", {})
-    new = fit_logistic(margins[:, None], right, ["margin"])
-    new.update(method=f"{len(right)} geotagged queries ({source})", radius_m=POSITIVE_RADIUS_M)
-    before = [apply_calibration(old, [m]) for m in margins] if "weights" in old else [np.nan]
+    fitted = Calibration.fit({"margin": margins}, right)
+    new = {**fitted.to_dict(), "method": f"{len(right)} geotagged queries ({source})", "radius_m": POSITIVE_RADIUS_M}
+    before = Calibration.from_dict(old).probability(margin=margins) if is_calibration(old) else np.nan
     return StageCalibration("retrieve", len(right), float(right.mean()), float(np.mean(before)),
-                            float(np.mean([apply_calibration(new, [m]) for m in margins])), new)
+                            float(np.mean(fitted.probability(margin=margins))), new)
 
 
 def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
@@ -90,7 +90,8 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
     distances = query_cell_distances(model, prediction.cells, queries)
     localized = distances[:, 0] <= model.config.localized_radius_m
     new = fit_confidence(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
-    after = new(prediction.agreement, prediction.margin)
+    after = new.probability(agreement_fraction=agreement_fraction(prediction.agreement, model.cells.n_groups),
+                            margin=prediction.margin)
     model.calibration = new
     model.report["calibrated_on"] = source
     return StageCalibration("classify", len(localized), float(localized.mean()), float(prediction.confidence.mean()),
@@ -110,19 +111,20 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
         if best.verified:
             verified_distances.append(distance)
     right = np.asarray(right, dtype=bool)
-    before = InlierCalibration.from_dict(old).confidence(inliers) if "intercept" in old else np.nan
+    before = Calibration.from_dict(old).probability(inliers=inliers) if is_calibration(old) else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
         log.warning("rerank: all %d answers were %s; its calibration stays as built", len(right),
                     "right" if right[0] else "wrong")
         return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)),
                                 float(np.mean(before)), old)
-    kept = {key: value for key, value in old.items() if key != "reason"}  # "reason": why the build had no curve
-    new = {**kept, **InlierCalibration.fit(inliers, right).to_dict(),
+    # the build's report stays; its curve (and "reason": why it had none) is replaced
+    kept = {key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")}
+    new = {**kept, **fit_inlier_calibration(inliers, right).to_dict(),
            "method": f"{len(right)} geotagged queries ({source})", "samples": len(right),
            "top1_correct": float(right.mean()), "verified": len(verified_distances),
            "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2) if verified_distances
            else old.get("accuracy_m", POSITIVE_RADIUS_M)}
-    after = InlierCalibration.from_dict(new).confidence(inliers)
+    after = Calibration.from_dict(new).probability(inliers=inliers)
     return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new)
 
 

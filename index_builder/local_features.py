@@ -12,16 +12,15 @@ import numpy as np
 from services.common.geo import distances_m
 from services.common.mapstore import ImageTable
 from services.index.store import FaissStore
-from services.common.manifest import RerankSection
+from services.common.manifest import DEFAULT_RADIUS_M, RerankSection
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
-from services.rerank.calibration import InlierCalibration
+from services.rerank.calibration import fit_inlier_calibration
 from services.rerank.config import FeatureConfig
 from services.rerank.features import LOCAL_FEATURES, make_extractor
 from services.rerank.reranker import Reranker
 
 log = logging.getLogger("vloc.build")
 DEFAULT_RERANK_K = 10  # candidates verified per query (docs/rerank.md: cost grows linearly in K)
-RADIUS_M = 25.0
 
 
 class LocalFeatureStep:
@@ -60,16 +59,16 @@ def calibrate_rerank(directory: Path, config: FeatureConfig, table: ImageTable, 
                         table.lat[j:j + 1], table.lon[j:j + 1], table.east[j:j + 1], table.north[j:j + 1],
                         table.zone[j:j + 1])[0]
         inliers.append(best.inliers)
-        correct.append(d <= RADIUS_M)
+        correct.append(d <= DEFAULT_RADIUS_M)
         if best.verified:
             verified_distances.append(d)
     correct = np.array(correct, dtype=bool)
     out = {"method": "leave-one-out on database images", "samples": len(correct), "k": k,
            "top1_correct": float(correct.mean()) if len(correct) else None,
            "verified": len(verified_distances),
-           "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2) if verified_distances else RADIUS_M}
+           "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2) if verified_distances else DEFAULT_RADIUS_M}
     if len(correct) >= 2 and correct.min() != correct.max():
-        out.update(InlierCalibration.fit(inliers, correct).to_dict())
+        out.update(fit_inlier_calibration(inliers, correct).to_dict())
     else:
         out.update({"kind": "none", "reason": "held-out answers were all right or all wrong: nothing to fit"})
     log.info("re-rank calibration: %d samples, %.0f%% top-1 correct, accuracy %.1f m (68th percentile of verified)",

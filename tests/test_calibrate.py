@@ -77,12 +77,13 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     assert after.manifest.calibration["rerank"]["method"].startswith("56 geotagged queries")
     # the build's leave-one-out answers were all right: it had no curve at all; now there is one
     assert before.manifest.calibration["rerank"]["kind"] == "none"
-    assert after.manifest.calibration["rerank"]["kind"] == "logistic-log1p-inliers"
+    assert after.manifest.calibration["rerank"]["kind"] == "logistic"
+    assert after.manifest.calibration["rerank"]["transforms"] == ["log1p"]
     assert "reason" not in after.manifest.calibration["rerank"]
 
     calibration = after.manifest.calibration["retrieve"]
     assert calibration["method"].startswith("56 geotagged queries") and calibration["weights"]
-    assert after.manifest.dnc.calibration["fitted_on"] == 56
+    assert after.manifest.dnc.calibration["n"] == 56
     assert after.manifest.dnc.report["calibrated_on"].startswith(str(even))
     assert after.manifest.source["calibrated"]["from_version"] == built_version
 

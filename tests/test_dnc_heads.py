@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import centre_distances_m, localization_recall
-from services.index.dnc import ConfidenceCalibration, DnCConfig, DnCModel
+from services.common.calibration import Calibration
+from services.index.dnc import DnCConfig, DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence, train_dnc
 
 ZONE, LETTER = 33, "S"
@@ -99,16 +100,21 @@ def test_confidence_separates_right_from_wrong_answers(data, aamc):
     assert prediction.confidence[right].mean() > prediction.confidence[~right].mean() + 0.05
     brier = np.mean((prediction.confidence - right) ** 2)
     assert brier < right.mean() * (1 - right.mean())  # better than always saying the base rate
-    assert aamc.calibration.fitted_on == aamc.report["heldout_images"] > 0
+    assert aamc.calibration.n == aamc.report["heldout_images"] > 0
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.floats(-5, 5), st.floats(0, 20), st.floats(0, 20), st.integers(1, 4), st.integers(1, 4),
        st.floats(0, 2), st.floats(0, 2))
 def test_calibration_is_monotone(intercept, wa, wm, a1, a2, m1, m2):
-    calibration = ConfidenceCalibration(intercept, wa, wm, n_groups=4)
+    calibration = Calibration(("agreement_fraction", "margin"), (wa, wm), intercept, (0.0, 0.0), (1.0, 1.0),
+                              ("identity", "identity"))
     (lo_a, hi_a), (lo_m, hi_m) = sorted((a1, a2)), sorted((m1, m2))
-    assert calibration(hi_a, hi_m) >= calibration(lo_a, lo_m)
+
+    def p(a, m):
+        return calibration.probability(agreement_fraction=agreement_fraction(a, 4), margin=m)
+
+    assert p(hi_a, hi_m) >= p(lo_a, lo_m)
 
 
 def test_fitted_calibration_keeps_weights_non_negative_even_on_anti_correlated_data():
@@ -117,8 +123,8 @@ def test_fitted_calibration_keeps_weights_non_negative_even_on_anti_correlated_d
     margin = rng.uniform(0, 0.3, 400)
     localized = agreement <= 2  # perversely, agreement predicts failure here
     calibration = fit_confidence(agreement, margin, localized, n_groups=4)
-    assert calibration.agreement_weight >= 0 and calibration.margin_weight >= 0
-    assert ConfidenceCalibration.from_dict(calibration.to_dict()) == calibration
+    assert calibration.weights[0] == 0.0 and calibration.weights[1] >= 0  # agreement held at 0: it predicts failure
+    assert Calibration.from_dict(calibration.to_dict()) == calibration
 
 
 def test_save_load_round_trip_and_determinism(tmp_path, data, aamc):

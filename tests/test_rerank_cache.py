@@ -9,7 +9,7 @@ import pytest
 
 from services.common.errors import InvalidInput, MapFormatError, NotFound
 from services.common.images import read_image_file
-from services.rerank import FeatureCacheReader, FeatureCacheWriter, InlierCalibration, Reranker, get_preset
+from services.rerank import FeatureCacheReader, FeatureCacheWriter, Reranker, fit_inlier_calibration, get_preset
 from services.rerank.features import OpenCVExtractor, downscale
 
 NAMES = ("DSC_0410.JPG", "DSC_0411.JPG", "sacre_coeur1.jpg", "sacre_coeur2.jpg")
@@ -84,7 +84,7 @@ def test_rerank_through_the_store_matches_re_extracting(store, images):
 
 def test_calibration_gives_confidence_to_verifications(store, images):
     preset, _, reader = store
-    calibration = InlierCalibration.fit([0, 5, 10, 12, 40, 80, 200, 400], [0, 0, 0, 0, 1, 1, 1, 1])
+    calibration = fit_inlier_calibration([0, 5, 10, 12, 40, 80, 200, 400], [0, 0, 0, 0, 1, 1, 1, 1])
     result = Reranker(preset, reader, calibration).rerank(images["DSC_0410.JPG"], ["DSC_0411.JPG", "sacre_coeur1.jpg"])
     confident, doubtful = result.verifications
     assert confident.confidence > 0.9 > 0.5 > doubtful.confidence

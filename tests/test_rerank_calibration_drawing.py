@@ -10,7 +10,8 @@ from PIL import Image
 
 from services.common.errors import InvalidInput
 from services.common.images import read_image_file
-from services.rerank import InlierCalibration, Reranker, draw_verification_png
+from services.common.calibration import Calibration
+from services.rerank import Reranker, draw_verification_png, fit_inlier_calibration
 
 
 def sample(rng, size=400):
@@ -22,39 +23,46 @@ def sample(rng, size=400):
 
 def test_fit_is_monotone_and_separates():
     inliers, correct = sample(np.random.default_rng(0))
-    calibration = InlierCalibration.fit(inliers, correct)
-    curve = calibration.confidence(np.arange(0, 2000))
+    calibration = fit_inlier_calibration(inliers, correct)
+    curve = calibration.probability(inliers=np.arange(0, 2000))
     assert np.all((curve >= 0) & (curve <= 1))
     assert np.all(np.diff(curve) >= 0)
-    assert calibration.confidence(5) < 0.1 and calibration.confidence(300) > 0.95
-    predicted = calibration.confidence(inliers) > 0.5
+    assert calibration.probability(inliers=5) < 0.1 and calibration.probability(inliers=300) > 0.95
+    predicted = calibration.probability(inliers=inliers) > 0.5
     assert (predicted == correct).mean() > 0.9
 
 
 def test_separable_data_gives_a_finite_curve():
-    calibration = InlierCalibration.fit([1, 3, 8, 60, 100, 300], [0, 0, 0, 1, 1, 1])
-    assert np.isfinite(calibration.slope) and 0 < calibration.slope < 100
-    assert calibration.confidence(3) < 0.5 < calibration.confidence(60)
+    calibration = fit_inlier_calibration([1, 3, 8, 60, 100, 300], [0, 0, 0, 1, 1, 1])
+    assert np.isfinite(calibration.weights[0]) and 0 < calibration.weights[0] < 100
+    assert calibration.probability(inliers=3) < 0.5 < calibration.probability(inliers=60)
 
 
 def test_decreasing_evidence_never_makes_confidence_drop():
     # a (nonsensical) set where more inliers came with more errors: the slope is held at 0
-    calibration = InlierCalibration.fit([100, 200, 300, 1, 2, 3], [0, 0, 0, 1, 1, 0])
-    assert calibration.slope == 0.0
-    assert calibration.confidence(0) == pytest.approx(calibration.confidence(1000)) == pytest.approx(1 / 3)
+    calibration = fit_inlier_calibration([100, 200, 300, 1, 2, 3], [0, 0, 0, 1, 1, 0])
+    assert calibration.weights == (0.0,)
+    assert calibration.probability(inliers=0) == pytest.approx(calibration.probability(inliers=1000)) == pytest.approx(1 / 3)
 
 
 def test_round_trip_through_a_dict():
-    calibration = InlierCalibration.fit(*sample(np.random.default_rng(1)))
-    again = InlierCalibration.from_dict(calibration.to_dict())
+    calibration = fit_inlier_calibration(*sample(np.random.default_rng(1)))
+    again = Calibration.from_dict(calibration.to_dict())
     assert again == calibration
-    with pytest.raises(InvalidInput):
-        InlierCalibration.from_dict({"kind": "isotonic"})
+    with pytest.raises(InvalidInput, match="unknown calibration kind 'isotonic'"):
+        Calibration.from_dict({"kind": "isotonic"})
+
+
+def test_a_curve_stored_before_the_shared_type_reads_the_same():
+    """Format-1 maps stored the re-ranking curve as intercept + slope * log1p(inliers)."""
+    legacy = Calibration.from_dict({"kind": "logistic-log1p-inliers", "intercept": -4.0, "slope": 1.5, "num_samples": 60})
+    inliers = np.array([0, 10, 50, 400])
+    assert np.allclose(legacy.probability(inliers=inliers), 1 / (1 + np.exp(-(-4.0 + 1.5 * np.log1p(inliers)))))
 
 
 def test_one_class_is_refused():
-    with pytest.raises(InvalidInput):
-        InlierCalibration.fit([1, 2, 3], [1, 1, 1])
+    with pytest.raises(InvalidInput, match="both correct and wrong"):
+        fit_inlier_calibration([1, 2, 3], [1, 1, 1])
 
 
 def test_png_decodes_at_the_expected_size(shared_data):

@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.common.calibration import apply_calibration, retrieval_margin
+from services.common.calibration import Calibration, is_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.georegistration import geo_pose
@@ -248,7 +248,7 @@ class Cascade:
         result.candidates = reranked + result.candidates[len(reranked):]
         calibration = request.manifest.calibration.get("rerank", {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
-        confidence = out.confidence if calibration.get("kind") != "none" else float(calibration.get("top1_correct") or 0.0)
+        confidence = out.confidence if is_calibration(calibration) else float(calibration.get("top1_correct") or 0.0)
         accuracy_m = float(calibration.get("accuracy_m", request.manifest.retrieval_radius_m))
         result.location = _image_location(request.artifact.images, best.image_id, accuracy_m, confidence, Stage.RERANK)
         status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
@@ -309,10 +309,10 @@ class Cascade:
         """Calibrated P(top-1 within the map's radius) from the similarity margin between the top
         candidate and the best candidate farther than that from it (the feature the builder fit)."""
         margin = retrieval_margin(artifact.images, ids, sims, radius_m)
-        calibration = artifact.manifest.calibration.get("retrieve", {})
-        if calibration.get("kind") != "logistic":
+        calibration = artifact.manifest.calibration.get("retrieve")
+        if not is_calibration(calibration):
             return 0.0, margin
-        return apply_calibration(calibration, [margin]), margin
+        return Calibration.from_dict(calibration).probability(margin=margin), margin
 
     @staticmethod
     def _overall_status(result: LocalizeResult) -> AnswerStatus:

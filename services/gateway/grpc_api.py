@@ -21,6 +21,7 @@ import numpy as np
 from services.common import metrics
 from services.common.config import Settings
 from services.common.errors import InvalidOption, VlocError
+from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
 from services.common.images import decode_image
@@ -98,7 +99,7 @@ class SequenceFusion:
     so their errors are not independent: averaging them does not earn a tighter radius), and
     its confidence their mean."""
 
-    def __init__(self, window: int = 5, agreement_m: float = 25.0):
+    def __init__(self, window: int = 5, agreement_m: float = DEFAULT_RADIUS_M):
         self.agreement_m = agreement_m
         self.history: deque[dict] = deque(maxlen=window)
 

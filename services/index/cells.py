@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import utm as _utm
 
+from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.errors import InvalidOption
 from services.common.geo import haversine_m
 
@@ -252,7 +253,7 @@ def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
     return out
 
 
-def localization_recall(distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = 25.0) -> dict[int, float]:
+def localization_recall(distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = DEFAULT_RADIUS_M) -> dict[int, float]:
     """LR@N (thesis ch. 6): the fraction of queries with a prediction among their first N (columns
     of ``distances_m``, best first) within ``threshold_m``. Queries without a prediction count as
     misses; N beyond the number of predictions uses all of them."""

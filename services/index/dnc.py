@@ -35,7 +35,8 @@ top cell, ``gap`` being their score deficit.
 Held-out database images are easier than real queries (same capture conditions), so the
 calibration is optimistic on hard query sets; the held-out figures are reported as such, and
 ``vloc calibrate`` re-fits it on geotagged queries (index_builder/calibrate.py); both fits are
-:func:`services.index.dnc_train.fit_confidence`.
+:func:`services.index.dnc_train.fit_confidence`, a :class:`services.common.calibration.Calibration`
+like every stage's.
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from services.common.manifest import DEFAULT_RADIUS_M
+from services.common.calibration import Calibration
 from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import (
     DEFAULT_CELL_SIZE_M, DEFAULT_GROUP_SIDE, DEFAULT_MIN_IMAGES, CellTable, cell_to_cell_distances_m,
@@ -80,7 +83,7 @@ class DnCConfig:
     # subsample large maps: at most this many training images per cell (None: all of them)
     max_train_images_per_cell: int | None = None
     agreement_radius_m: float = 30.0
-    localized_radius_m: float = 25.0
+    localized_radius_m: float = DEFAULT_RADIUS_M
     # cell ranking: FAISS factory string over the prototypes, and its search parameters in
     # faiss.ParameterSpace syntax ("efSearch=64" for HNSW, "nprobe=16" for IVF, "" for Flat).
     # HNSW16 at efSearch 64 found the exact top cell for every benchmark query at 4k and 40k
@@ -125,35 +128,10 @@ def build_prototype_index(weights: np.ndarray, bias: np.ndarray | None, factory:
     return index
 
 
-@dataclass
-class ConfidenceCalibration:
-    """P(localized) = sigmoid(intercept + a * agreement_fraction + b * margin) with a, b >= 0,
-    hence monotone non-decreasing in both. ``agreement_fraction = (agreement - 1) / (G - 1)``.
-    Fitted by :func:`services.index.dnc_train.fit_confidence`."""
-
-    intercept: float
-    agreement_weight: float
-    margin_weight: float
-    n_groups: int
-    fitted_on: int = 0
-    positive_rate: float = float("nan")
-    brier: float = float("nan")
-
-    def agreement_fraction(self, agreement) -> np.ndarray:
-        agreement = np.asarray(agreement, dtype=np.float64)
-        return (agreement - 1.0) / (self.n_groups - 1) if self.n_groups > 1 else np.zeros_like(agreement)
-
-    def __call__(self, agreement, margin) -> np.ndarray:
-        z = (self.intercept + self.agreement_weight * self.agreement_fraction(agreement)
-             + self.margin_weight * np.asarray(margin, dtype=np.float64))
-        return 1.0 / (1.0 + np.exp(-z))
-
-    def to_dict(self) -> dict:
-        return {"kind": "logistic(agreement_fraction, margin)", **asdict(self)}
-
-    @classmethod
-    def from_dict(cls, values: dict) -> "ConfidenceCalibration":
-        return cls(**{k: v for k, v in values.items() if k != "kind"})
+def agreement_fraction(agreement, n_groups: int) -> np.ndarray:
+    """The calibration's first feature: ``(agreement - 1) / (G - 1)`` in [0, 1] (0 with one group)."""
+    agreement = np.asarray(agreement, dtype=np.float64)
+    return (agreement - 1.0) / (n_groups - 1) if n_groups > 1 else np.zeros_like(agreement)
 
 
 @dataclass
@@ -177,7 +155,7 @@ class DnCModel:
     weights: np.ndarray  # (K, d) float32: unit prototypes (AAMC) or linear weights (CE)
     bias: np.ndarray | None  # (K,) for CE
     prototypes: faiss.Index  # ranks the classes (build_prototype_index)
-    calibration: ConfidenceCalibration | None = None
+    calibration: Calibration | None = None  # P(localized) from agreement_fraction and margin
     report: dict = field(default_factory=dict)
 
     @property
@@ -224,8 +202,9 @@ class DnCModel:
         last = ranked_scores[rows, valid.sum(1) - 1]
         rival = np.where(far.any(1), ranked_scores[rows, far.argmax(1)], last)
         margin = ranked_scores[:, 0].astype(np.float64) - rival
-        confidence = (self.calibration(agreement, margin) if self.calibration is not None
-                      else np.full(len(cells), np.nan))
+        confidence = (self.calibration.probability(agreement_fraction=agreement_fraction(agreement, self.cells.n_groups),
+                                                   margin=margin)
+                      if self.calibration is not None else np.full(len(cells), np.nan))
         return CellPrediction(cells[:, :top_n], probabilities.astype(np.float32),
                               ranked_scores[:, :top_n].astype(np.float32), agreement, margin, confidence)
 
@@ -271,7 +250,7 @@ class DnCModel:
                     class_cell=arrays["class_cell"], group_offsets=arrays["group_offsets"],
                     weights=arrays["weights"], bias=arrays["bias"] if "bias" in arrays else None,
                     prototypes=prototypes,
-                    calibration=ConfidenceCalibration.from_dict(calibration) if calibration else None,
+                    calibration=Calibration.from_dict(calibration) if calibration else None,
                     report=meta["report"],
                 )
         except (KeyError, ValueError, OSError, RuntimeError) as exc:  # RuntimeError: FAISS

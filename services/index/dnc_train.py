@@ -21,9 +21,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from services.common.calibration import Calibration
 from services.common.errors import InvalidOption
 from services.index.cells import assign_cells, centre_distances_m, localization_recall, select_training_cells
-from services.index.dnc import ConfidenceCalibration, DnCConfig, DnCModel, build_prototype_index
+from services.index.dnc import DnCConfig, DnCModel, agreement_fraction, build_prototype_index
 
 
 def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, margin: float) -> torch.Tensor:
@@ -38,33 +39,12 @@ def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, mar
     return scale * cosine.scatter(1, labels[:, None], with_margin)
 
 
-def fit_confidence(agreement, margin, localized, n_groups: int, l2: float = 1e-3) -> ConfidenceCalibration:
-    """The :class:`ConfidenceCalibration` of P(localized) on (agreement, margin): maximum
-    likelihood with a small ridge (keeps the weights finite when the held-out split is separable
-    or all one outcome); weights kept non-negative through softplus."""
-    probe = ConfidenceCalibration(0.0, 0.0, 0.0, n_groups)
-    features = torch.tensor(np.stack([probe.agreement_fraction(agreement), np.asarray(margin, np.float64)], 1))
-    target = torch.tensor(np.asarray(localized, dtype=np.float64))
-    if len(target) == 0:
+def fit_confidence(agreement, margin, localized, n_groups: int) -> Calibration:
+    """P(localized) on (agreement fraction, margin): the shared :class:`Calibration` (monotone
+    logistic, weights >= 0, a small ridge that keeps them finite on a separable split)."""
+    if len(localized) == 0:
         raise InvalidOption("cannot calibrate confidence on an empty held-out split")
-    intercept = torch.zeros(1, dtype=torch.float64, requires_grad=True)
-    raw_weights = torch.zeros(2, dtype=torch.float64, requires_grad=True)
-    optimiser = torch.optim.LBFGS([intercept, raw_weights], max_iter=200, line_search_fn="strong_wolfe")
-
-    def closure():
-        optimiser.zero_grad()
-        weights = F.softplus(raw_weights)
-        loss = F.binary_cross_entropy_with_logits(intercept + features @ weights, target)
-        loss = loss + l2 * (weights.square().sum() + intercept.square().sum())
-        loss.backward()
-        return loss
-
-    optimiser.step(closure)
-    weights = F.softplus(raw_weights).detach().numpy()
-    fitted = ConfidenceCalibration(float(intercept.item()), float(weights[0]), float(weights[1]), n_groups,
-                                   len(target), float(target.mean()))
-    fitted.brier = float(np.mean((fitted(agreement, margin) - target.numpy()) ** 2))
-    return fitted
+    return Calibration.fit({"agreement_fraction": agreement_fraction(agreement, n_groups), "margin": margin}, localized)
 
 
 def _split_heldout(image_cell: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:

@@ -4,11 +4,11 @@ Public API (algorithm only; no transport here)::
 
     from services.rerank import (PRESETS, get_preset, FeatureConfig, LocalFeatures, make_extractor,
         FeatureCacheWriter, FeatureCacheReader, Reranker, Verification, RerankResult,
-        InlierCalibration, draw_verification_png)
+        fit_inlier_calibration, draw_verification_png)
 """
 
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
-from services.rerank.calibration import InlierCalibration
+from services.rerank.calibration import fit_inlier_calibration
 from services.rerank.config import PRESETS, FeatureConfig, get_preset
 from services.rerank.drawing import draw_correspondences, draw_verification_png
 from services.rerank.features import LocalFeatures, make_extractor
@@ -19,5 +19,5 @@ from services.rerank.verification import verify_matches
 __all__ = [
     "PRESETS", "FeatureConfig", "get_preset", "LocalFeatures", "make_extractor", "make_matcher",
     "verify_matches", "FeatureCacheWriter", "FeatureCacheReader", "Reranker", "RerankResult",
-    "Verification", "InlierCalibration", "draw_correspondences", "draw_verification_png",
+    "Verification", "fit_inlier_calibration", "draw_correspondences", "draw_verification_png",
 ]

@@ -15,7 +15,7 @@ import numpy as np
 
 from services.common.errors import MapFormatError
 from services.rerank.cache import FeatureCacheReader
-from services.rerank.calibration import InlierCalibration
+from services.common.calibration import Calibration
 from services.rerank.config import FeatureConfig, get_preset
 from services.rerank.features import LocalFeatures, make_extractor
 from services.rerank.matching import make_matcher
@@ -80,7 +80,7 @@ class Reranker:
         self,
         feature_config: FeatureConfig | str,
         cache_reader: FeatureCacheReader | None = None,
-        calibration: InlierCalibration | None = None,
+        calibration: Calibration | None = None,
     ):
         self.config = get_preset(feature_config) if isinstance(feature_config, str) else feature_config
         if cache_reader is not None and cache_reader.header["extraction"] != self.config.extraction_key():
@@ -113,7 +113,7 @@ class Reranker:
             matches=len(pairs),
             inliers=inliers,
             verified=inliers >= threshold,
-            confidence=self.calibration.confidence(inliers) if self.calibration else None,
+            confidence=self.calibration.probability(inliers=inliers) if self.calibration else None,
             query_points=query.to_original(points_query[inlier_mask]),
             database_points=database.to_original(points_database[inlier_mask]),
         )

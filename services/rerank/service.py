@@ -13,7 +13,7 @@ from services.common.mapstore import MapArtifact, read_thumbnail
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef, RerankOutput, Verified
 from services.rerank.cache import FeatureCacheReader
-from services.rerank.calibration import InlierCalibration
+from services.common.calibration import Calibration, is_calibration
 from services.rerank.config import FeatureConfig
 from services.rerank.drawing import draw_verification_png
 from services.rerank.reranker import Reranker
@@ -29,7 +29,7 @@ class MapReranker:
         self.artifact = artifact
         self.config = FeatureConfig.from_dict(section.config)
         self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR),
-                                 InlierCalibration.from_dict(calibration) if calibration and "intercept" in calibration else None)
+                                 Calibration.from_dict(calibration) if is_calibration(calibration) else None)
         self._lock = threading.Lock()
 
     def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:

@@ -135,7 +135,7 @@ def agreement_fraction(agreement, n_groups: int) -> np.ndarray:
 
 
 @dataclass
-class CellPrediction:
+class CellScores:
     """Per query (rows): top cells best first, their probabilities, and the confidence signals."""
 
     cells: np.ndarray  # (q, N) int64 cell ids into the model's CellTable
@@ -173,7 +173,7 @@ class DnCModel:
         scores[classes < 0] = -np.inf
         return scores, classes
 
-    def predict(self, descriptors: np.ndarray, top_n: int = 10) -> CellPrediction:
+    def predict(self, descriptors: np.ndarray, top_n: int = 10) -> CellScores:
         """Top cells (-1 padded if the shortlist is short) and confidence per query."""
         n_classes = len(self.class_cell)
         top_n = min(max(int(top_n), 1), n_classes)
@@ -205,7 +205,7 @@ class DnCModel:
         confidence = (self.calibration.probability(agreement_fraction=agreement_fraction(agreement, self.cells.n_groups),
                                                    margin=margin)
                       if self.calibration is not None else np.full(len(cells), np.nan))
-        return CellPrediction(cells[:, :top_n], probabilities.astype(np.float32),
+        return CellScores(cells[:, :top_n], probabilities.astype(np.float32),
                               ranked_scores[:, :top_n].astype(np.float32), agreement, margin, confidence)
 
     # -- persistence: one npz (arrays + the same metadata as JSON) and a dict for the manifest

@@ -22,16 +22,6 @@ def is_exact(factory: str) -> bool:
     return factory.strip() in ("Flat", "IDMap,Flat")
 
 
-def suggest_factory(n: int) -> str:
-    """FAISS's guidance for unit-norm descriptors of a map of ``n`` images (REFERENCE.md)."""
-    if n < 200_000:
-        return "Flat"
-    if n < 1_000_000:
-        lists = 2 ** round(math.log2(8 * math.sqrt(n)))
-        return f"IVF{lists},PQ32"
-    return "IVF65536_HNSW32,PQ32" if n < 10_000_000 else "IVF262144_HNSW32,PQ32"
-
-
 @dataclass
 class SearchResult:
     ids: np.ndarray  # (B, k) int64, -1 where fewer than k exist

@@ -8,7 +8,6 @@ searched by inner product (= cosine similarity).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 

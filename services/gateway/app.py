@@ -167,7 +167,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         finally:
             request_id_var.reset(token)
         result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
-        body = to_response(result)
+        body = validated(to_response(result))
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:
             cache.set(answer_key(data, result.map, opts.model_dump(mode="json")), json.dumps(body).encode())
@@ -209,6 +209,13 @@ def parse_options(options_json: str | None, query: dict, prior: tuple, default_b
     if prior[0] is not None:
         fields["prior"] = dict(zip(("lat", "lon", "radius_m"), prior))
     return LocalizeOptions.validate_fields(fields)
+
+
+def validated(body: dict) -> dict:
+    """The response body checked against the declared schema (``LocalizeOut``) before it is sent:
+    the handler returns a ``JSONResponse`` (for its 503 and cache headers), which FastAPI would
+    not validate. A mismatch is a server bug and fails loudly here, never reaching a client."""
+    return LocalizeOut.model_validate(body).model_dump(mode="json", exclude_unset=True)
 
 
 def to_response(result: LocalizeResult) -> dict:

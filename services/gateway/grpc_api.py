@@ -25,7 +25,7 @@ from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
 from services.common.images import decode_image
-from services.gateway.app import to_response
+from services.gateway.app import to_response, validated
 from services.contracts.options import LocalizeOptions
 from services.gateway.cascade import Cascade
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
@@ -142,7 +142,7 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         finally:
             request_id_var.reset(token)
         metrics.LOCALIZE_SECONDS.labels("grpc", result.status).observe(time.perf_counter() - start)
-        return to_response(result)
+        return validated(to_response(result))
 
     @staticmethod
     def _abort(context, exc: VlocError):

@@ -1,5 +1,6 @@
-"""Pictures for ``vloc eval``: the recall curve, and a few queries beside their top
-predictions, framed green (within the threshold) or red (wrong)."""
+"""Pictures for ``vloc eval``: the recall curves (the server's answers solid, stage diagnostics
+dashed), and a few queries beside the answer's top candidates, framed green (within the
+threshold) or red (wrong)."""
 
 from __future__ import annotations
 
@@ -25,16 +26,22 @@ def _show(ax, rgb, title, colour=None):
             spine.set_linewidth(4)
 
 
-def plot_eval(report: dict, run, artifact, path: Path, threshold_m: float, examples: int = 4, top: int = 3) -> None:
-    n_examples = min(examples, len(run.queries.records))
+def plot_eval(report: dict, queries, artifact, path: Path, threshold_m: float, examples: int = 4, top: int = 3) -> None:
+    """``report``: :func:`index_builder.evaluate.evaluate`'s; the examples are its per-query
+    answers (``report["per_query"]``), what the server answered; ``queries``: their dataset."""
+    answers = report["per_query"]
+    n_examples = min(examples, len(answers))
     fig = plt.figure(figsize=(3 + 2.2 * (top + 1), 3 + 2.0 * n_examples))
     grid = fig.add_gridspec(n_examples + 1, top + 1, height_ratios=[1.4] + [1] * n_examples)
 
     ax = fig.add_subplot(grid[0, :])
-    curves = {"retrieval": report["retrieval"], **report.get("extra_tables", {})}
-    for label, values in curves.items():
+    curves = [("answer until retrieve", report["retrieval"], "-")]
+    curves += [(f"answer until rerank: {name}", values, "-")
+               for name, values in report.get("extra_tables", {}).items()]
+    curves += [(f"{name} (diagnostic)", values, "--") for name, values in report.get("diagnostics", {}).items()]
+    for label, values, style in curves:
         ns = [int(k.split("@")[1]) for k in values]
-        ax.plot(ns, list(values.values()), marker="o", label=label)
+        ax.plot(ns, list(values.values()), style, marker="o", label=label)
     ax.set_xscale("log")
     ax.set_xticks(ns)
     ax.set_xticklabels([str(n) for n in ns])
@@ -43,22 +50,22 @@ def plot_eval(report: dict, run, artifact, path: Path, threshold_m: float, examp
     ax.set_ylabel(f"recall@N (%), {threshold_m:g} m")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title(f"{artifact.name}/{artifact.version}: {report['queries']} queries, {report['map']['images']} database images")
+    ax.set_title(f"{artifact.name}/{artifact.version}: {report['queries']} queries, "
+                 f"{report['map']['images']} database images")
 
     # show the wrong ones first: they are what a person wants to look at
-    order = np.argsort(run.distances[:, 0] <= threshold_m, kind="stable")[:n_examples]
+    order = np.argsort([a["hit@1"] for a in answers], kind="stable")[:n_examples]
+    image_root = Path(artifact.manifest.source.get("path", ""))
     for row, q in enumerate(order, start=1):
-        query = run.queries.records[q]
-        _show(fig.add_subplot(grid[row, 0]), read_image_file(run.queries.root / query.path), "query\n" + Path(query.path).name[-28:])
-        for col in range(top):
-            db = int(run.ids[q, col])
-            if db < 0:
-                continue
-            dist = run.distances[q, col]
-            rgb = read_image_file(Path(artifact.manifest.source.get("path", "")) / artifact.images.path[db]) \
-                if (Path(artifact.manifest.source.get("path", "")) / artifact.images.path[db]).is_file() else None
+        answer = answers[q]
+        _show(fig.add_subplot(grid[row, 0]), read_image_file(queries.root / answer["query"]),
+              f"query ({answer['stage'] or 'no answer'}, {answer['status']})\n" + Path(answer["query"]).name[-28:])
+        for col, (image_path, score, dist) in enumerate(zip(answer["paths"], answer["scores"], answer["distances_m"])):
+            if col >= top:
+                break
+            rgb = read_image_file(image_root / image_path) if (image_root / image_path).is_file() else None
             ax = fig.add_subplot(grid[row, col + 1])
-            title = f"#{col + 1} sim {run.similarities[q, col]:.2f}, {dist:.0f} m"
+            title = f"#{col + 1} sim {score:.2f}, {dist:.0f} m"
             if rgb is None:
                 ax.text(0.5, 0.5, "image not on disk", ha="center", va="center")
                 rgb = np.zeros((2, 2, 3), np.uint8)

@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from index_builder.cli import main
 from index_builder.evaluate import evaluate
@@ -12,13 +11,20 @@ from services.common.mapstore import MapArtifact, current_version
 
 def test_corridor_recall_with_the_default_model(corridor_map, shared_data, maps_dir, tmp_path):
     artifact = MapArtifact.open(maps_dir, "corridor")
-    assert artifact.manifest.counts["images"] == 111 and artifact.manifest.descriptor["dim"] == 1280
+    assert artifact.manifest.counts["images"] == 111 and artifact.manifest.descriptor.dim == 1280
     report = evaluate(artifact, shared_data / "corridor" / "queries", out_dir=tmp_path, progress=False)
-    r = report["retrieval"]
+    r = report["retrieval"]  # the server's answers (the cascade until retrieve)
     # measured 84.7 / 100 / 100 (docs/descriptor.md); off-the-shelf ImageNet features
     assert r["R@1"] >= 80 and r["R@5"] >= 97 and r["R@10"] >= 99
     assert report["queries"] == 111 and report["queries_without_positive"] == 0
-    assert json.loads((tmp_path / "eval.json").read_text())["retrieval"] == r
+    # no D&C on this map: the server searches the whole index, so the answers are its recall
+    assert report["answer"]["retrieve_scope"] == {"exhaustive": 111} and report["answer"]["timeouts"] == 0
+    assert report["diagnostics"] == {"exhaustive retrieval": r}
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    assert saved["retrieval"] == r and len(saved["per_query"]) == 111
+    first = saved["per_query"][0]
+    assert first["stage"] == "retrieve" and first["status"] in ("ok", "low_confidence")
+    assert len(first["image_ids"]) == 20 and first["location"]["lat"] == first["truth"]["lat"]
     png = (tmp_path / "eval.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 20_000
 
@@ -47,7 +53,8 @@ def test_cli_build_and_eval(shared_data, tmp_path, capsys):
     assert main(["eval", str(shared_data / "landmarks" / "queries"), "--map", "lm", "--maps-dir", str(maps),
                  "--out", str(tmp_path / "ev"), "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "| retrieval |" in out and "R@1" in out and (tmp_path / "ev" / "eval.png").is_file()
+    assert "| answer     | until retrieve       |" in out and "| diagnostic | exhaustive retrieval |" in out
+    assert "R@1" in out and (tmp_path / "ev" / "eval.png").is_file()
     # a second build with --no-publish leaves the served version alone
     assert main(["build", str(shared_data / "landmarks" / "database"), "--name", "lm", "--maps-dir", str(maps),
                  "--resize", "shorter_side:256", "--no-publish", "--quiet"]) == 0

@@ -52,7 +52,7 @@ def cmd_eval(args, settings: Settings) -> int:
 
     artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
     report = evaluate(artifact, args.queries, args.threshold, out_dir=args.out, progress=not args.quiet,
-                      rerank_k=args.rerank_k if args.rerank else None)
+                      rerank=args.rerank, rerank_k=args.rerank_k)
     print(format_table(report))
     if args.out:
         print(f"wrote {report['files']['json']} and {report['files']['png']}")
@@ -113,15 +113,21 @@ def add_parsers(sub) -> None:
     p.add_argument("--redis-url", help="Redis holding the job queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_build)
 
-    p = sub.add_parser("eval", help="recall@N of a map on geotagged queries, with a table, JSON and a PNG")
+    p = sub.add_parser("eval", help="recall@N of a map on geotagged queries, with a table, JSON and a PNG",
+                       description="Localize every query with the cascade exactly as `vloc serve` answers it "
+                                   "(in-process stages, until retrieve; with --rerank also until rerank) and score "
+                                   "the answers' candidates: R@N. Also prints stage diagnostics that no answer is "
+                                   "made of (the exhaustive index alone, the D&C classifier alone, its top cells "
+                                   "always searched). eval.json keeps every query's answer.")
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
     p.add_argument("--map", required=True)
     p.add_argument("--version", help="map version (default: the published one)")
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--threshold", type=float, default=25.0, help="metres within which a prediction is correct (default 25)")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.png")
-    p.add_argument("--rerank", action="store_true", help="also report R@N after re-ranking with the map's local features")
-    p.add_argument("--rerank-k", type=int, default=10, help="candidates re-ranked per query (default 10)")
+    p.add_argument("--rerank", action="store_true",
+                   help="also run the cascade until rerank (the map's local features) and report those answers")
+    p.add_argument("--rerank-k", type=int, help="candidates re-ranked per query (default: the map's, as the server)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 

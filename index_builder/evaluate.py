@@ -1,7 +1,7 @@
 """``vloc eval``: recall@N of a map on a folder of geotagged queries.
 
 The end-to-end numbers are the server's answers: every query goes through the cascade with
-in-process stages (:func:`services.embedded.in_process_cascade`, what ``vloc serve`` runs), so
+in-process stages (:func:`services.embedded.in_process_stages`, what ``vloc serve`` runs), so
 they include each of its decisions — D&C restricting the search or its exhaustive fallback,
 re-ranking re-ordering only when a candidate verifies. A query is a hit at N if any of the
 answer's top-N candidates lies within the threshold (25 m by default) of it; queries without any
@@ -205,17 +205,16 @@ def answer_summary(answers: list[dict], options: LocalizeOptions, threshold_m: f
     }
 
 
-def rerank_summary(artifact: MapArtifact, results: list[LocalizeResult]) -> dict:
-    """What the rerank stage did inside the cascade: how many answers it produced (a verified
-    top candidate) and its time per query."""
+def rerank_summary(artifact: MapArtifact, results: list[LocalizeResult], k: int) -> dict:
+    """What the rerank stage did inside the cascade (verifying ``k`` candidates): how many
+    answers it produced (a verified top candidate) and its time per query."""
     reports = [r for result in results for r in result.stages if r.stage == Stage.RERANK]
     totals: dict[str, float] = {}
     for report in reports:
         for name, ms in report.detail.get("timings_ms", {}).items():
             totals[name] = totals.get(name, 0.0) + ms
-    ran = [r for r in reports if "k" in r.detail]
     n = max(len(results), 1)
-    return {"preset": artifact.manifest.rerank.preset, "k": ran[0].detail["k"] if ran else None,
+    return {"preset": artifact.manifest.rerank.preset, "k": k,
             "queries_with_verified_top1": sum(r.status in VERIFIED for r in reports),
             "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()}}
 
@@ -245,7 +244,8 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = DEF
         options = answer_options(artifact, Stage.RERANK, max(ns), rerank_k)
         results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
         retrieve_recall, answer = answer["recall"], answer_summary(answers, options, threshold_m, ns)
-        rerank_report = rerank_summary(artifact, results)
+        # the k the cascade verifies: the request's, else the map's (Cascade._rerank_k)
+        rerank_report = rerank_summary(artifact, results, rerank_k or artifact.manifest.rerank.default_k)
         extra_tables[f"re-ranked top-{rerank_report['k']} ({rerank_report['preset']})"] = answer["recall"]
     else:
         retrieve_recall = answer["recall"]

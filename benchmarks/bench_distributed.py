@@ -28,16 +28,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.common.grpc_service import check_health  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
 from services.common.registry import MapRegistry  # noqa: E402
+from services.contracts.stages import MapRef  # noqa: E402
 from services.descriptor.service import DescriptorService  # noqa: E402
 from services.gateway.remote import RemoteDescriptor, RemoteIndex, StageClient  # noqa: E402
-from services.contracts.stages import MapRef  # noqa: E402
 from services.index.service import IndexService  # noqa: E402
 from tests.servers import free_port  # noqa: E402
 
 
 def start(args: list[str], env: dict) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "index_builder.cli", *args], env={**os.environ, **env},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.Popen(
+        [sys.executable, "-m", "index_builder.cli", *args],
+        env={**os.environ, **env},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def wait(check, timeout_s=180):
@@ -55,8 +59,12 @@ def wait(check, timeout_s=180):
 def post(url: str, image: Path, map_name: str) -> float:
     start = time.perf_counter()
     with open(image, "rb") as handle:
-        r = httpx.post(f"{url}/localize", params={"map": map_name, "until": "retrieve"},
-                       files={"image": (image.name, handle)}, timeout=120)
+        r = httpx.post(
+            f"{url}/localize",
+            params={"map": map_name, "until": "retrieve"},
+            files={"image": (image.name, handle)},
+            timeout=120,
+        )
     r.raise_for_status()
     return (time.perf_counter() - start) * 1000
 
@@ -108,8 +116,11 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
         ("index", lambda: local_i.search(ref, vector, 10), lambda: remote_i.search(ref, vector, 10, None, 30)),
     ):
         in_process, over_grpc = median_ms(local), median_ms(remote)
-        out[stage] = {"in_process_ms": round(in_process, 2), "grpc_ms": round(over_grpc, 2),
-                      "overhead_ms": round(over_grpc - in_process, 2)}
+        out[stage] = {
+            "in_process_ms": round(in_process, 2),
+            "grpc_ms": round(over_grpc, 2),
+            "overhead_ms": round(over_grpc - in_process, 2),
+        }
     out["image_bytes"] = int(np.prod(rgb.shape))
     return out
 
@@ -127,10 +138,22 @@ def main() -> None:
     env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0"}
     ports = {"descriptor": free_port(), "index": free_port()}
     rest_embedded, rest_distributed = free_port(), free_port()
-    procs = [start(["serve", "--port", str(rest_embedded)], env),
-             *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
-             start(["serve", "--port", str(rest_distributed), "--descriptor", f"127.0.0.1:{ports['descriptor']}",
-                    "--index", f"127.0.0.1:{ports['index']}"], env)]
+    procs = [
+        start(["serve", "--port", str(rest_embedded)], env),
+        *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
+        start(
+            [
+                "serve",
+                "--port",
+                str(rest_distributed),
+                "--descriptor",
+                f"127.0.0.1:{ports['descriptor']}",
+                "--index",
+                f"127.0.0.1:{ports['index']}",
+            ],
+            env,
+        ),
+    ]
     try:
         embedded, distributed = f"http://127.0.0.1:{rest_embedded}", f"http://127.0.0.1:{rest_distributed}"
         for port in ports.values():
@@ -139,13 +162,16 @@ def main() -> None:
             wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200)
         image = images[len(images) // 2]
         result = {"machine": f"{os.cpu_count()} cores", "map": args.map, "image": image.name}
-        result["latency_ms"] = {"embedded": round(latency(embedded, image, args.map, args.requests), 1),
-                                "distributed": round(latency(distributed, image, args.map, args.requests), 1)}
+        result["latency_ms"] = {
+            "embedded": round(latency(embedded, image, args.map, args.requests), 1),
+            "distributed": round(latency(distributed, image, args.map, args.requests), 1),
+        }
         result["latency_ratio"] = round(result["latency_ms"]["distributed"] / result["latency_ms"]["embedded"], 3)
         result["per_hop"] = hop_overhead(args.maps_dir, args.map, image, ports, args.requests)
         result["throughput_rps"] = {
             mode: {c: round(throughput(url, images, args.map, c, args.seconds), 2) for c in (1, 4, 16)}
-            for mode, url in (("embedded", embedded), ("distributed", distributed))}
+            for mode, url in (("embedded", embedded), ("distributed", distributed))
+        }
     finally:
         for p in procs:
             p.terminate()

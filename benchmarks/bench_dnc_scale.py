@@ -45,8 +45,16 @@ RADIUS_M = 25.0
 
 
 class StructuredCity:
-    def __init__(self, n_database: int, dim: int, views: int, place_spacing_m: float, block_m: float,
-                 distractors: float, seed: int):
+    def __init__(
+        self,
+        n_database: int,
+        dim: int,
+        views: int,
+        place_spacing_m: float,
+        block_m: float,
+        distractors: float,
+        seed: int,
+    ):
         self.rng = np.random.default_rng(seed)
         self.dim, self.views, self.distractors = dim, views, distractors
         n_places = math.ceil(n_database / views)
@@ -77,7 +85,9 @@ class StructuredCity:
         x = np.empty((len(place), self.dim), dtype=np.float32)
         for start in range(0, len(place), 65536):  # chunks keep the temporaries small at 1M
             rows = slice(start, start + 65536)
-            chunk = self.centres[look_like[rows]] + noise * self.rng.standard_normal((len(look_like[rows]), self.dim), dtype=np.float32)
+            chunk = self.centres[look_like[rows]] + noise * self.rng.standard_normal(
+                (len(look_like[rows]), self.dim), dtype=np.float32
+            )
             chunk += 3.0 * self.rng.standard_normal((len(chunk), len(self.nuisance)), dtype=np.float32) @ self.nuisance
             x[rows] = chunk / np.linalg.norm(chunk, axis=1, keepdims=True)
         lat, lon = utm.to_latlon(east, north, ZONE, LETTER)
@@ -126,9 +136,21 @@ def run_size(n: int, args) -> list[dict]:
 
     def add(method, build_s, train_s, times, r1, lr1, bytes_per_image, **extra):
         p50, p95 = percentiles_ms(times)
-        rows.append({"database": n, "method": method, "p50_ms": p50, "p95_ms": p95, "R@1": r1, "LR@1": lr1,
-                     "bytes_per_image": bytes_per_image, "build_s": build_s, "train_s": train_s,
-                     "queries_timed": len(times), **extra})
+        rows.append(
+            {
+                "database": n,
+                "method": method,
+                "p50_ms": p50,
+                "p95_ms": p95,
+                "R@1": r1,
+                "LR@1": lr1,
+                "bytes_per_image": bytes_per_image,
+                "build_s": build_s,
+                "train_s": train_s,
+                "queries_timed": len(times),
+                **extra,
+            }
+        )
         print(f"[{n}] {method}: p50 {p50:.2f} ms p95 {p95:.2f} ms R@1 {r1:.3f}", flush=True)
 
     # exhaustive
@@ -138,8 +160,15 @@ def run_size(n: int, args) -> list[dict]:
     flat_build = time.perf_counter() - start
     flat_q = q["x"][: args.flat_queries]
     times, ids = time_single_queries(lambda x: flat.search(x, 1)[1][0, 0], flat_q)
-    add("Flat (exhaustive)", flat_build, 0.0, times, recall_at_1(db, {k: v[: len(flat_q)] for k, v in q.items()}, ids),
-        None, args.dim * 4)
+    add(
+        "Flat (exhaustive)",
+        flat_build,
+        0.0,
+        times,
+        recall_at_1(db, {k: v[: len(flat_q)] for k, v in q.items()}, ids),
+        None,
+        args.dim * 4,
+    )
     del flat
 
     # IVF-PQ with exact re-score of its shortlist from the float vectors
@@ -159,9 +188,16 @@ def run_size(n: int, args) -> list[dict]:
         return shortlist[np.argmax(db["x"][shortlist] @ x[0])]
 
     times, ids = time_single_queries(ivfpq_rescored, q["x"])
-    add(f"IVF{nlist},PQ{args.pq_m} nprobe {args.nprobe} + exact re-score of {args.rescore}", build_pq, train_pq, times,
-        recall_at_1(db, q, ids), None, args.pq_m + 8,
-        note="re-score reads float vectors: memory-mapped from disk, not counted")
+    add(
+        f"IVF{nlist},PQ{args.pq_m} nprobe {args.nprobe} + exact re-score of {args.rescore}",
+        build_pq,
+        train_pq,
+        times,
+        recall_at_1(db, q, ids),
+        None,
+        args.pq_m + 8,
+        note="re-score reads float vectors: memory-mapped from disk, not counted",
+    )
     del ivfpq
 
     # Divide&Classify: AAMC heads + IVF whose lists are the cells
@@ -184,24 +220,45 @@ def run_size(n: int, args) -> list[dict]:
     heads_bytes = model.weights.nbytes + model.class_cell.nbytes + faiss.serialize_index(model.prototypes).nbytes
     qz, ql = np.full(len(q["x"]), ZONE), np.full(len(q["x"]), LETTER)
     # the same heads ranked by a dense product with every prototype: what the HNSW replaces
-    dense = dataclasses.replace(model, config=dataclasses.replace(model.config, prototype_index="Flat", prototype_search=""),
-                                prototypes=build_prototype_index(model.weights, model.bias, "Flat", ""))
+    dense = dataclasses.replace(
+        model,
+        config=dataclasses.replace(model.config, prototype_index="Flat", prototype_search=""),
+        prototypes=build_prototype_index(model.weights, model.bias, "Flat", ""),
+    )
     runs = [(top_n, model, restricted, build_restricted, "") for top_n in args.top_n] + [
         (DEFAULT_TOP_CELLS, dense, restricted, build_restricted, ", dense cell ranking"),
-        (DEFAULT_TOP_CELLS, model, pq_restricted, build_pq_restricted,
-         f", {pq_codec} cell lists + exact re-score of {args.cell_rescore}")]
+        (
+            DEFAULT_TOP_CELLS,
+            model,
+            pq_restricted,
+            build_pq_restricted,
+            f", {pq_codec} cell lists + exact re-score of {args.cell_rescore}",
+        ),
+    ]
     for top_n, heads, index, build_s, label in runs:
         top_n = min(top_n, len(heads.class_cell))
         cls_times, top_cells = time_single_queries(lambda x: heads.predict(x, top_n).cells[0], q["x"])
-        lr = localization_recall(centre_distances_m(heads.cells, top_cells, q["east"], q["north"], qz, ql, q["lat"], q["lon"]),
-                                 (1, top_n))
+        lr = localization_recall(
+            centre_distances_m(heads.cells, top_cells, q["east"], q["north"], qz, ql, q["lat"], q["lon"]), (1, top_n)
+        )
         times, ids = time_single_queries(lambda x: index.search(x, heads.predict(x, top_n).cells, 1)[1][0, 0], q["x"])
-        add(f"D&C top-{top_n} cells + restricted retrieval{label}", build_s, train_dnc_s, times,
-            recall_at_1(db, q, ids), lr[1], (index.memory_bytes() + heads_bytes) / n,
+        add(
+            f"D&C top-{top_n} cells + restricted retrieval{label}",
+            build_s,
+            train_dnc_s,
+            times,
+            recall_at_1(db, q, ids),
+            lr[1],
+            (index.memory_bytes() + heads_bytes) / n,
             classify_p50_ms=percentiles_ms(cls_times)[0],
-            **{f"LR@{top_n}": lr[top_n]}, cells=len(heads.cells), trained_cells=len(heads.class_cell),
-            train_images=heads.report["train_images"], prototype_index=heads.config.prototype_index,
-            hnsw_build_s=model.report["prototype_index_seconds"], cell_lists=index.codec)
+            **{f"LR@{top_n}": lr[top_n]},
+            cells=len(heads.cells),
+            trained_cells=len(heads.class_cell),
+            train_images=heads.report["train_images"],
+            prototype_index=heads.config.prototype_index,
+            hnsw_build_s=model.report["prototype_index_seconds"],
+            cell_lists=index.codec,
+        )
     del restricted, pq_restricted, model
     return rows
 
@@ -211,8 +268,10 @@ def markdown(rows: list[dict]) -> str:
     lines = [head]
     for r in rows:
         lr = "" if r["LR@1"] is None else f"{r['LR@1']:.3f}"
-        lines.append(f"| {r['database']:,} | {r['method']} | {r['p50_ms']:.2f} | {r['p95_ms']:.2f} | {r['R@1']:.3f} | {lr} | "
-                     f"{r['bytes_per_image']:.0f} | {r['build_s']:.1f} | {r['train_s']:.1f} |")
+        lines.append(
+            f"| {r['database']:,} | {r['method']} | {r['p50_ms']:.2f} | {r['p95_ms']:.2f} | {r['R@1']:.3f} | {lr} | "
+            f"{r['bytes_per_image']:.0f} | {r['build_s']:.1f} | {r['train_s']:.1f} |"
+        )
     return "\n".join(lines)
 
 
@@ -232,8 +291,12 @@ def main(argv=None) -> int:
     parser.add_argument("--rescore", type=int, default=200, help="IVF-PQ shortlist re-scored exactly")
     parser.add_argument("--cell-rescore", type=int, default=100, help="PQ-coded cell lists: codes re-scored exactly")
     parser.add_argument("--epochs", type=int, default=DnCConfig.epochs)
-    parser.add_argument("--train-cap", type=int, default=8,
-                        help="AAMC training subsample: at most this many images per cell (bounds CPU time)")
+    parser.add_argument(
+        "--train-cap",
+        type=int,
+        default=8,
+        help="AAMC training subsample: at most this many images per cell (bounds CPU time)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=Path("bench_dnc_scale.json"))
     args = parser.parse_args(argv)
@@ -247,9 +310,14 @@ def main(argv=None) -> int:
     estimate = {r["method"]: r["bytes_per_image"] * 10_000_000 / 2**30 for r in largest}
     result = {
         "command": " ".join([sys.executable, *sys.argv]),
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"), "faiss": faiss.__version__,
-                    "torch": torch.__version__, "numpy": np.__version__},
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
+            "faiss": faiss.__version__,
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+        },
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "rows": rows,
         "estimate_10M_GiB": estimate,

@@ -52,7 +52,7 @@ def bench_throughput(folder: Path, batch_size: int, repeats: int) -> dict:
     tensors = [preprocess(read_image_file(dataset.root / r.path)) for r in dataset.records]
     shape = tensors[0].shape
     same = [t for t in tensors if t.shape == shape]
-    batches = [torch.stack(same[i:i + batch_size]) for i in range(0, len(same), batch_size)]
+    batches = [torch.stack(same[i : i + batch_size]) for i in range(0, len(same), batch_size)]
     bare_s = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -62,9 +62,14 @@ def bench_throughput(folder: Path, batch_size: int, repeats: int) -> dict:
     n, n_same = len(dataset), len(same)
     builder_ips = n / statistics.median(builder_s)
     bare_ips = n_same / statistics.median(bare_s)
-    return {"images": n, "input_shape": list(shape), "batch_size": batch_size,
-            "builder_images_per_s": round(builder_ips, 2), "bare_forward_images_per_s": round(bare_ips, 2),
-            "builder_over_bare": round(builder_ips / bare_ips, 3)}
+    return {
+        "images": n,
+        "input_shape": list(shape),
+        "batch_size": batch_size,
+        "builder_images_per_s": round(builder_ips, 2),
+        "bare_forward_images_per_s": round(bare_ips, 2),
+        "builder_over_bare": round(builder_ips / bare_ips, 3),
+    }
 
 
 def bench_localize(data: Path, queries: list[Path], map_name: str, repeats: int) -> dict:
@@ -79,21 +84,35 @@ def bench_localize(data: Path, queries: list[Path], map_name: str, repeats: int)
         port = free_port()
         url = f"http://127.0.0.1:{port}"
         # the answer cache would serve the repeated queries: off, to time the stages themselves
-        with running(["serve", "--maps-dir", str(maps), "--port", str(port)], env={"VLOC_CACHE_TTL_S": "0"},
-                     ready_url=url + "/readyz"):
+        with running(
+            ["serve", "--maps-dir", str(maps), "--port", str(port)],
+            env={"VLOC_CACHE_TTL_S": "0"},
+            ready_url=url + "/readyz",
+        ):
             rows = []
             for rep in range(repeats + 1):
                 for q in queries:
                     data_bytes = q.read_bytes()
                     t = time.perf_counter()
-                    r = httpx.post(f"{url}/localize", params={"map": map_name, "until": "retrieve"},
-                                   files={"image": (q.name, data_bytes)}, timeout=120)
+                    r = httpx.post(
+                        f"{url}/localize",
+                        params={"map": map_name, "until": "retrieve"},
+                        files={"image": (q.name, data_bytes)},
+                        timeout=120,
+                    )
                     total = (time.perf_counter() - t) * 1000
                     if rep == 0:
                         continue  # warm-up round (model load, caches)
                     tm = r.json()["timings_ms"]
-                    rows.append({"decode": tm["decode"], "extract": tm["extract"], "search": tm["search"],
-                                 "cascade": tm["cascade"], "total_client": total})
+                    rows.append(
+                        {
+                            "decode": tm["decode"],
+                            "extract": tm["extract"],
+                            "search": tm["search"],
+                            "cascade": tm["cascade"],
+                            "total_client": total,
+                        }
+                    )
     out = {}
     for key in ("decode", "extract", "search", "cascade", "total_client"):
         values = [row[key] for row in rows]
@@ -116,10 +135,11 @@ def main() -> None:
 
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-                   f"torch {torch.__version__}",
+        f"torch {torch.__version__}",
         "throughput_corridor": bench_throughput(args.data / "corridor" / "database", args.batch_size, args.repeats),
-        "localize_landmarks": bench_localize(args.data, sorted((args.data / "landmarks" / "queries").glob("*.jpg")),
-                                             "landmarks", args.repeats),
+        "localize_landmarks": bench_localize(
+            args.data, sorted((args.data / "landmarks" / "queries").glob("*.jpg")), "landmarks", args.repeats
+        ),
     }
     text = json.dumps(result, indent=2)
     print(text)

@@ -32,9 +32,9 @@ from PIL import Image, ImageFilter
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
 from services.pose.colmap import read_colmap_cameras, read_colmap_images, read_colmap_points  # noqa: E402
-from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
 from services.pose.mcloc import get_preset, refine  # noqa: E402
 from services.pose.render import PointCloudScene, load_scene  # noqa: E402
 from services.pose.town import STREET_CAMERA, generate_town, street_pose  # noqa: E402
@@ -58,8 +58,12 @@ def run_case(query, camera, truth, init, scene, preset, seed, **kwargs):
 def summarise_cell(rows, unit_scale, t_ok, r_ok):
     t = np.array([r[0] for r in rows]) / unit_scale
     r = np.array([r[1] for r in rows])
-    return {"median_t": float(np.median(t)), "median_r_deg": float(np.median(r)),
-            "converged": float(np.mean((t < t_ok) & (r < r_ok))), "trials": len(rows)}
+    return {
+        "median_t": float(np.median(t)),
+        "median_r_deg": float(np.median(r)),
+        "converged": float(np.mean((t < t_ok) & (r < r_ok))),
+        "trials": len(rows),
+    }
 
 
 def mesh_matrix(args, timings):
@@ -76,14 +80,20 @@ def mesh_matrix(args, timings):
             rows = []
             for trial in range(args.trials):
                 init = truth.offset(rng, fraction * distance, degrees)
-                t, r, result = run_case(query, camera, truth, init, scene, args.preset, trial,
-                                        scale=distance / 10, vertical_ratio=1.0)
+                t, r, result = run_case(
+                    query, camera, truth, init, scene, args.preset, trial, scale=distance / 10, vertical_ratio=1.0
+                )
                 rows.append((t, r))
                 timings.append(result)
             cells[f"{int(fraction * 100)}%/{int(degrees)}deg"] = summarise_cell(rows, distance, 0.02, 2.0)
             print(f"mesh {fraction:.0%} {degrees:.0f} deg: {cells[list(cells)[-1]]}", flush=True)
-    return {"scene": "cow.obj", "distance": distance, "units": "fraction of camera-to-object distance",
-            "success": "< 2% and < 2 deg", "cells": cells}
+    return {
+        "scene": "cow.obj",
+        "distance": distance,
+        "units": "fraction of camera-to-object distance",
+        "success": "< 2% and < 2 deg",
+        "cells": cells,
+    }
 
 
 def town_matrix(args, timings):
@@ -108,16 +118,17 @@ def town_matrix(args, timings):
                 timings.append(result)
             cells[f"{metres:g}m/{int(degrees)}deg"] = summarise_cell(rows, 1.0, 0.25, 2.0)
             print(f"town {metres:g} m {degrees:.0f} deg: {cells[list(cells)[-1]]}", flush=True)
-    return {"scene": "procedural town seed 0", "units": "metres", "success": "< 0.25 m and < 2 deg",
-            "cells": cells}
+    return {"scene": "procedural town seed 0", "units": "metres", "success": "< 0.25 m and < 2 deg", "cells": cells}
 
 
 def render_throughput(args):
     out = {}
     cow = load_scene(args.data / "meshes" / "cow" / "cow.obj", up=(0, 1, 0))
     town = generate_town(seed=0).scene()
-    views = {"cow (5.9k triangles)": (cow, Pose.look_at(cow.origin + [0.0, 0.5, 1.5], cow.origin, cow.up)),
-             f"town ({town.triangle_count} triangles)": (town, street_pose(-21.0, -30.0, 0.0))}
+    views = {
+        "cow (5.9k triangles)": (cow, Pose.look_at(cow.origin + [0.0, 0.5, 1.5], cow.origin, cow.up)),
+        f"town ({town.triangle_count} triangles)": (town, street_pose(-21.0, -30.0, 0.0)),
+    }
     for name, (scene, pose) in views.items():
         for long_side in (128, 224, 320):
             camera = STREET_CAMERA.scaled_to(long_side)
@@ -139,11 +150,18 @@ def step_timings(results):
     scoring = sum(h.scoring_s for r in results for h in r.stages)
     renders = sum(r.renders for r in results)
     elapsed = [r.elapsed_s for r in results]
-    return {"refines": len(results), "steps": steps, "renders": renders,
-            "ms_per_step": {"render": 1000 * render / steps, "features": 1000 * features / steps,
-                            "scoring": 1000 * scoring / steps},
-            "ms_per_render_incl_features": 1000 * (render + features + scoring) / renders,
-            "refine_s": {"median": float(np.median(elapsed)), "p90": float(np.percentile(elapsed, 90))}}
+    return {
+        "refines": len(results),
+        "steps": steps,
+        "renders": renders,
+        "ms_per_step": {
+            "render": 1000 * render / steps,
+            "features": 1000 * features / steps,
+            "scoring": 1000 * scoring / steps,
+        },
+        "ms_per_render_incl_features": 1000 * (render + features + scoring) / renders,
+        "refine_s": {"median": float(np.median(elapsed)), "p90": float(np.percentile(elapsed, 90))},
+    }
 
 
 def maupertuis(args):
@@ -163,12 +181,19 @@ def maupertuis(args):
             median_depth = float(np.median(depth[depth > 0]))
             offset = 0.1 * base.extent
             init = image.pose.offset(rng, offset, 5.0)
-            result = refine(query, camera, init, scene, preset=args.preset, seed=0, scale=median_depth / 10,
-                            vertical_ratio=1.0)
+            result = refine(
+                query, camera, init, scene, preset=args.preset, seed=0, scale=median_depth / 10, vertical_ratio=1.0
+            )
             before = pose_errors(init, image.pose)
             after = pose_errors(result.pose, image.pose)
-            run = {"image": image.name, "splat_radius": scene.radius, "before_m_deg": before, "after_m_deg": after,
-                   "status": result.status, "seconds": result.elapsed_s}
+            run = {
+                "image": image.name,
+                "splat_radius": scene.radius,
+                "before_m_deg": before,
+                "after_m_deg": after,
+                "status": result.status,
+                "seconds": result.elapsed_s,
+            }
             out["runs"].append(run)
             print(f"maupertuis {image.name} radius x{radius_factor:g}: {before} -> {after}", flush=True)
     return out
@@ -180,29 +205,49 @@ def markdown(report) -> str:
         if key not in report:
             continue
         block = report[key]
-        lines += [f"### Convergence: {block['scene']} (success {block['success']}; {args_trials(block)} trials per cell)",
-                  "", "| initial error | median final t | median final rot | converged |", "|---|---|---|---|"]
+        lines += [
+            f"### Convergence: {block['scene']} (success {block['success']}; {args_trials(block)} trials per cell)",
+            "",
+            "| initial error | median final t | median final rot | converged |",
+            "|---|---|---|---|",
+        ]
         for cell, v in block["cells"].items():
             t = f"{100 * v['median_t']:.2f} %" if key == "mesh" else f"{v['median_t']:.3f} m"
             lines.append(f"| {cell} | {t} | {v['median_r_deg']:.2f} deg | {100 * v['converged']:.0f} % |")
         lines.append("")
     if "timing" in report:
         t = report["timing"]
-        lines += ["### Time per step and per refine", "", "| render | features | scoring | ms/render (all) | refine median | refine p90 |",
-                  "|---|---|---|---|---|---|",
-                  f"| {t['ms_per_step']['render']:.0f} ms | {t['ms_per_step']['features']:.0f} ms | "
-                  f"{t['ms_per_step']['scoring']:.1f} ms | {t['ms_per_render_incl_features']:.1f} | "
-                  f"{t['refine_s']['median']:.1f} s | {t['refine_s']['p90']:.1f} s |", ""]
+        lines += [
+            "### Time per step and per refine",
+            "",
+            "| render | features | scoring | ms/render (all) | refine median | refine p90 |",
+            "|---|---|---|---|---|---|",
+            f"| {t['ms_per_step']['render']:.0f} ms | {t['ms_per_step']['features']:.0f} ms | "
+            f"{t['ms_per_step']['scoring']:.1f} ms | {t['ms_per_render_incl_features']:.1f} | "
+            f"{t['refine_s']['median']:.1f} s | {t['refine_s']['p90']:.1f} s |",
+            "",
+        ]
     if "renders" in report:
-        lines += ["### Rendering throughput (batches of 16, tiled)", "", "| scene, size | ms/view | views/s |", "|---|---|---|"]
+        lines += [
+            "### Rendering throughput (batches of 16, tiled)",
+            "",
+            "| scene, size | ms/view | views/s |",
+            "|---|---|---|",
+        ]
         lines += [f"| {k} | {v['ms_per_view']:.1f} | {v['views_per_s']:.0f} |" for k, v in report["renders"].items()]
         lines.append("")
     if "maupertuis" in report:
-        lines += ["### maupertuis (real photos vs 1039 splats), init 10 % of extent + 5 deg", "",
-                  "| image | splat radius | before (m, deg) | after (m, deg) |", "|---|---|---|---|"]
+        lines += [
+            "### maupertuis (real photos vs 1039 splats), init 10 % of extent + 5 deg",
+            "",
+            "| image | splat radius | before (m, deg) | after (m, deg) |",
+            "|---|---|---|---|",
+        ]
         for run in report["maupertuis"]["runs"]:
             b, a = run["before_m_deg"], run["after_m_deg"]
-            lines.append(f"| {run['image']} | {run['splat_radius']:.3f} | {b[0]:.2f}, {b[1]:.1f} | {a[0]:.2f}, {a[1]:.1f} |")
+            lines.append(
+                f"| {run['image']} | {run['splat_radius']:.3f} | {b[0]:.2f}, {b[1]:.1f} | {a[0]:.2f}, {a[1]:.1f} |"
+            )
     return "\n".join(lines)
 
 
@@ -215,17 +260,28 @@ def main(argv=None) -> int:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data", help="the shared/data folder")
     parser.add_argument("--preset", default="cpu", help="refinement preset (default: cpu)")
     parser.add_argument("--trials", type=int, default=3, help="random initialisations per matrix cell")
-    parser.add_argument("--parts", default="renders,mesh,town,maupertuis",
-                        help="comma-separated subset of: renders, mesh, town, maupertuis")
+    parser.add_argument(
+        "--parts",
+        default="renders,mesh,town,maupertuis",
+        help="comma-separated subset of: renders, mesh, town, maupertuis",
+    )
     parser.add_argument("--maupertuis-images", type=int, default=4, help="how many of the 4 photos to refine")
     parser.add_argument("--out", type=Path, default=Path("pose_bench.json"), help="JSON report path")
     args = parser.parse_args(argv)
     get_preset(args.preset)
     parts = set(args.parts.split(","))
-    report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                          "cpus": os.cpu_count(), "python": platform.python_version(),
-                          "load_average_at_start": os.getloadavg()},
-              "preset": args.preset, "trials": args.trials, "command": " ".join(sys.argv)}
+    report = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_at_start": os.getloadavg(),
+        },
+        "preset": args.preset,
+        "trials": args.trials,
+        "command": " ".join(sys.argv),
+    }
     started = time.perf_counter()
     timings = []
     if "renders" in parts:

@@ -64,7 +64,9 @@ def build_store(reranker: Reranker, database, directory: Path) -> tuple[FeatureC
 
 def candidates_for(database, k: int) -> list[tuple[str, np.ndarray]]:
     """K candidates, the database repeated under suffixed ids when it is smaller than K."""
-    return [(f"{database[i % len(database)][0]}#{i // len(database)}", database[i % len(database)][1]) for i in range(k)]
+    return [
+        (f"{database[i % len(database)][0]}#{i // len(database)}", database[i % len(database)][1]) for i in range(k)
+    ]
 
 
 def time_cached(reranker: Reranker, query_rgb, candidate_ids) -> dict:
@@ -101,8 +103,12 @@ def separation(preset: str, data: Path) -> dict:
     features = {path: base.extract(read_image_file(path)) for path in queries + database}
     pairs = [(q, d, landmark_of(q) == landmark_of(d)) for q in queries for d in database]
     pair_dir = data / "pairs"
-    for first, second, same in [("DSC_0410.JPG", "DSC_0411.JPG", True), ("sacre_coeur1.jpg", "sacre_coeur2.jpg", True),
-                                ("sacre_coeur1.jpg", "DSC_0410.JPG", False), ("sacre_coeur2.jpg", "DSC_0411.JPG", False)]:
+    for first, second, same in [
+        ("DSC_0410.JPG", "DSC_0411.JPG", True),
+        ("sacre_coeur1.jpg", "sacre_coeur2.jpg", True),
+        ("sacre_coeur1.jpg", "DSC_0410.JPG", False),
+        ("sacre_coeur2.jpg", "DSC_0411.JPG", False),
+    ]:
         for name in (first, second):
             features.setdefault(pair_dir / name, base.extract(read_image_file(pair_dir / name)))
         pairs.append((pair_dir / first, pair_dir / second, same))
@@ -116,10 +122,14 @@ def separation(preset: str, data: Path) -> dict:
         auc = float(((positives[:, None] > negatives[None]) + 0.5 * (positives[:, None] == negatives[None])).mean())
         threshold = reranker.config.min_inliers
         out[label] = {
-            "matching_pairs": len(positives), "non_matching_pairs": len(negatives),
-            "matching_median": float(np.median(positives)), "matching_min": float(positives.min()),
-            "non_matching_median": float(np.median(negatives)), "non_matching_max": float(negatives.max()),
-            "auc": auc, "min_inliers": threshold,
+            "matching_pairs": len(positives),
+            "non_matching_pairs": len(negatives),
+            "matching_median": float(np.median(positives)),
+            "matching_min": float(positives.min()),
+            "non_matching_median": float(np.median(negatives)),
+            "non_matching_max": float(negatives.max()),
+            "auc": auc,
+            "min_inliers": threshold,
             "recall_at_threshold": float((positives >= threshold).mean()),
             "false_positive_rate_at_threshold": float((negatives >= threshold).mean()),
         }
@@ -127,8 +137,12 @@ def separation(preset: str, data: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, default=REPO_ROOT.parent / "shared" / "data", help="the shared/data folder")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--data", type=Path, default=REPO_ROOT.parent / "shared" / "data", help="the shared/data folder"
+    )
     parser.add_argument("--presets", nargs="+", default=["sift", "xfeat-mnn", "xfeat-lighterglue"])
     parser.add_argument("--ks", nargs="+", type=int, default=[10, 25, 100], help="candidates per query")
     parser.add_argument("--queries", type=int, default=2, help="landmark queries timed per K (averaged)")
@@ -141,9 +155,16 @@ def main(argv=None) -> int:
     query_paths = sorted((args.data / "landmarks" / "queries").glob("*.jpg"))[: args.queries]
     queries = [read_image_file(path) for path in query_paths]
     report = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "torch_threads": args.threads, "python": platform.python_version()},
-        "database_images": len(database), "queries": [p.name for p in query_paths], "timing": {}, "separation": {},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "torch_threads": args.threads,
+            "python": platform.python_version(),
+        },
+        "database_images": len(database),
+        "queries": [p.name for p in query_paths],
+        "timing": {},
+        "separation": {},
     }
     rows = []
     for preset in args.presets:
@@ -155,8 +176,12 @@ def main(argv=None) -> int:
             store_input = list({image_id: rgb for image_id, rgb in expanded}.items())
             reader, build_s_per_image = build_store(reranker, store_input, Path(directory) / "store")
             cached_reranker = Reranker(preset, reader)
-            entry = {"bytes_per_image": reader.bytes_per_image, "build_seconds_per_image": build_s_per_image,
-                     "keypoints_per_image": reader.header["num_keypoints"] / len(reader), "by_k": {}}
+            entry = {
+                "bytes_per_image": reader.bytes_per_image,
+                "build_seconds_per_image": build_s_per_image,
+                "keypoints_per_image": reader.header["num_keypoints"] / len(reader),
+                "by_k": {},
+            }
             for k in args.ks:
                 candidates = expanded[:k]
                 ids = [image_id for image_id, _ in candidates]
@@ -165,30 +190,41 @@ def main(argv=None) -> int:
                 ratio = fresh["total"] / cached["total"]
                 entry["by_k"][k] = {"cached_ms": cached, "re_extracting_ms": fresh, "speedup": ratio}
                 rows.append((preset, k, cached, fresh, ratio, reader.bytes_per_image))
-                print(f"{preset} K={k}: cached {cached['total']:.0f} ms, re-extracting {fresh['total']:.0f} ms, x{ratio:.1f}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"{preset} K={k}: cached {cached['total']:.0f} ms, re-extracting {fresh['total']:.0f} ms, x{ratio:.1f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
         report["timing"][preset] = entry
         report["separation"][preset] = separation(preset, args.data)
         args.json.write_text(json.dumps(report, indent=2))  # after each preset: a long run keeps what it measured
 
-    print("| preset | K | cached total ms | query extr. | loading | matching | verification | re-extracting total ms | "
-          "(query + db extr. / matching / verification) | speedup | store KB/image |")
+    print(
+        "| preset | K | cached total ms | query extr. | loading | matching | verification | re-extracting total ms | "
+        "(query + db extr. / matching / verification) | speedup | store KB/image |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for preset, k, cached, fresh, ratio, bytes_per_image in rows:
-        print(f"| {preset} | {k} | {cached['total']:.0f} | {cached['query_extraction']:.0f} | {cached['loading']:.1f} | "
-              f"{cached['matching']:.0f} | {cached['verification']:.0f} | {fresh['total']:.0f} | "
-              f"{fresh['query_extraction'] + fresh['database_extraction']:.0f} / {fresh['matching']:.0f} / "
-              f"{fresh['verification']:.0f} | {ratio:.1f}x | {bytes_per_image / 1024:.1f} |")
+        print(
+            f"| {preset} | {k} | {cached['total']:.0f} | {cached['query_extraction']:.0f} | {cached['loading']:.1f} | "
+            f"{cached['matching']:.0f} | {cached['verification']:.0f} | {fresh['total']:.0f} | "
+            f"{fresh['query_extraction'] + fresh['database_extraction']:.0f} / {fresh['matching']:.0f} / "
+            f"{fresh['verification']:.0f} | {ratio:.1f}x | {bytes_per_image / 1024:.1f} |"
+        )
     print()
-    print("| preset | model | matching pairs: median / min inliers | non-matching: median / max | AUC | "
-          "recall / false positives at min_inliers |")
+    print(
+        "| preset | model | matching pairs: median / min inliers | non-matching: median / max | AUC | "
+        "recall / false positives at min_inliers |"
+    )
     print("|---|---|---|---|---|---|")
     for preset, models in report["separation"].items():
         for label, s in models.items():
-            print(f"| {preset} | {label} | {s['matching_median']:.0f} / {s['matching_min']:.0f} (n={s['matching_pairs']}) | "
-                  f"{s['non_matching_median']:.0f} / {s['non_matching_max']:.0f} (n={s['non_matching_pairs']}) | "
-                  f"{s['auc']:.3f} | {s['recall_at_threshold']:.2f} / {s['false_positive_rate_at_threshold']:.2f} "
-                  f"(>= {s['min_inliers']}) |")
+            print(
+                f"| {preset} | {label} | {s['matching_median']:.0f} / {s['matching_min']:.0f} (n={s['matching_pairs']}) | "
+                f"{s['non_matching_median']:.0f} / {s['non_matching_max']:.0f} (n={s['non_matching_pairs']}) | "
+                f"{s['auc']:.3f} | {s['recall_at_threshold']:.2f} / {s['false_positive_rate_at_threshold']:.2f} "
+                f"(>= {s['min_inliers']}) |"
+            )
     args.json.write_text(json.dumps(report, indent=2))
     print(f"\nwrote {args.json}", file=sys.stderr)
     return 0

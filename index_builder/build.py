@@ -16,6 +16,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
+from index_builder.scene import write_scene
+from index_builder.thumbnails import ThumbnailWriter
 from services.common.calibration import Calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
@@ -26,9 +29,6 @@ from services.common.mapstore import ImageTable, MapWriter, sha256_file
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
-from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
-from index_builder.scene import write_scene
-from index_builder.thumbnails import ThumbnailWriter
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc
@@ -58,10 +58,10 @@ class BuildOptions:
     rescore: int = 200
     batch_size: int = 8
     calibration_queries: int = 500
-    dnc: "DnCConfig | None" = None  # train Divide&Classify heads (vloc build --dnc)
+    dnc: DnCConfig | None = None  # train Divide&Classify heads (vloc build --dnc)
     dnc_top_n: int = DEFAULT_TOP_CELLS
     cell_lists: str = "Flat"  # codec of the cell-restricted index: Flat (exact) or PQ<m> (+ re-score)
-    rerank: "FeatureConfig | None" = None  # cache local features for the re-rank stage
+    rerank: FeatureConfig | None = None  # cache local features for the re-rank stage
     rerank_k: int = DEFAULT_RERANK_K
     rerank_calibration_queries: int = 60
     scene: Path | None = None  # mesh or point cloud for the refine stage (needs database poses)
@@ -98,8 +98,9 @@ class BuildResult:
     problems: list[str]
 
 
-def extract_dataset(dataset: Dataset, extractor: DescriptorExtractor, progress: bool = True, desc: str = "descriptors",
-                    on_image=None) -> np.ndarray:
+def extract_dataset(
+    dataset: Dataset, extractor: DescriptorExtractor, progress: bool = True, desc: str = "descriptors", on_image=None
+) -> np.ndarray:
     """Descriptors of every image of ``dataset``; ``on_image(i, rgb)`` sees each decoded image
     once (the builder makes thumbnails there instead of decoding twice)."""
     records = dataset.records
@@ -118,8 +119,9 @@ def extract_dataset(dataset: Dataset, extractor: DescriptorExtractor, progress: 
         return extractor.extract_stream(len(records), load, bar)
 
 
-def retrieval_margins(descriptors: np.ndarray, table: ImageTable, store: FaissStore, sample: np.ndarray,
-                      k: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def retrieval_margins(
+    descriptors: np.ndarray, table: ImageTable, store: FaissStore, sample: np.ndarray, k: int = 20
+) -> tuple[np.ndarray, np.ndarray]:
     """Leave-one-out retrieval on database images: for each sampled image, search the map
     without itself and record (top similarity, margin to the best candidate > 25 m from the
     top one) and whether the top one is within 25 m. Near-duplicates make this optimistic;
@@ -134,9 +136,18 @@ def retrieval_margins(descriptors: np.ndarray, table: ImageTable, store: FaissSt
             continue
         top = ids[0]
         margin = retrieval_margin(table, ids, sims, POSITIVE_RADIUS_M)
-        d_truth = distances_m(table.lat[i], table.lon[i], table.east[i], table.north[i], table.zone[i],
-                              table.lat[top:top + 1], table.lon[top:top + 1], table.east[top:top + 1],
-                              table.north[top:top + 1], table.zone[top:top + 1])[0]
+        d_truth = distances_m(
+            table.lat[i],
+            table.lon[i],
+            table.east[i],
+            table.north[i],
+            table.zone[i],
+            table.lat[top : top + 1],
+            table.lon[top : top + 1],
+            table.east[top : top + 1],
+            table.north[top : top + 1],
+            table.zone[top : top + 1],
+        )[0]
         features.append((float(sims[0]), margin))
         correct.append(d_truth <= POSITIVE_RADIUS_M)
     return np.array(features).reshape(-1, 2), np.array(correct, dtype=bool)
@@ -154,8 +165,9 @@ def calibrate_retrieval(descriptors, table, store, n: int, seed: int = 0) -> dic
     return calibration
 
 
-def build_map(source: Path, maps_dir: Path, name: str, options: BuildOptions = BuildOptions(),
-              image_root: Path | None = None) -> BuildResult:
+def build_map(
+    source: Path, maps_dir: Path, name: str, options: BuildOptions = BuildOptions(), image_root: Path | None = None
+) -> BuildResult:
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     dataset = load_dataset(Path(source), image_root)
@@ -178,8 +190,9 @@ def build_map(source: Path, maps_dir: Path, name: str, options: BuildOptions = B
         return _build_into(writer, source, dataset, table, problems, extractor, model_config, options, seconds, start)
 
 
-def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, model_config, options,
-                seconds, start) -> BuildResult:
+def _build_into(
+    writer: MapWriter, source, dataset, table, problems, extractor, model_config, options, seconds, start
+) -> BuildResult:
     thumbnails = ThumbnailWriter(writer.dir, len(table))
     local = LocalFeatureStep(writer.dir, options.rerank) if options.rerank else None
 
@@ -198,7 +211,9 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     pca = None
     if options.pca_dim:
         if options.pca_dim > min(raw.shape):
-            raise DatasetError(f"--pca-dim {options.pca_dim} needs at least that many images and descriptor dims; have {raw.shape}")
+            raise DatasetError(
+                f"--pca-dim {options.pca_dim} needs at least that many images and descriptor dims; have {raw.shape}"
+            )
         pca = PCA.fit(raw, options.pca_dim, options.pca_whiten)
         descriptors = pca(raw)
     else:
@@ -220,18 +235,24 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     sections: dict[str, Any] = {}
     if options.dnc is not None:
         t = time.perf_counter()
-        sections["dnc"] = write_dnc(writer.dir, descriptors, table, options.dnc, options.dnc_top_n,
-                                    options.cell_lists, options.rescore)
+        sections["dnc"] = write_dnc(
+            writer.dir, descriptors, table, options.dnc, options.dnc_top_n, options.cell_lists, options.rescore
+        )
         stages["classify"] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
 
     calibrations = {"retrieve": calibration}
     if local:
         t = time.perf_counter()
-        calibrations["rerank"] = calibrate_rerank(writer.dir, options.rerank, table, descriptors, store,
-                                                  options.rerank_calibration_queries, options.rerank_k)
-        sections["rerank"] = {"preset": options.rerank.name, "config": options.rerank.to_dict(),
-                              "default_k": options.rerank_k, "store": local_header}
+        calibrations["rerank"] = calibrate_rerank(
+            writer.dir, options.rerank, table, descriptors, store, options.rerank_calibration_queries, options.rerank_k
+        )
+        sections["rerank"] = {
+            "preset": options.rerank.name,
+            "config": options.rerank.to_dict(),
+            "default_k": options.rerank_k,
+            "store": local_header,
+        }
         stages["rerank"] = {"available": True}
         seconds["rerank_calibrate"] = time.perf_counter() - t
     if options.scene:
@@ -244,38 +265,71 @@ def _build_into(writer: MapWriter, source, dataset, table, problems, extractor, 
     store.save(writer.dir / IndexSection.INDEX_FILE)
     if pca:
         pca.save(writer.dir / DescriptorSection.PCA_FILE)
-    zones = sorted({f"{z}{l}" for z, l in zip(table.zone.tolist(), table.letter)})
-    manifest = writer.publish({
-        "model": {"name": options.model, "config": model_config, "weights": options.model_weights,
-                  "weights_sha256": weights_sha},
-        "descriptor": {"dim": int(descriptors.shape[1]), "raw_dim": int(raw.shape[1]),
-                       "pca": {"dim": pca.dim, "whiten": pca.whiten} if pca else None,
-                       "preprocessing": options.preprocess.to_dict(), "dtype": "float32", "normalised": True},
-        "index": {"factory": options.factory, "metric": "inner_product", "ntotal": store.ntotal,
-                  "rescore": 0 if is_exact(options.factory) else options.rescore},
-        "counts": {"images": len(table), "skipped": len(problems), "zones": zones},
-        "frame": {"type": "wgs84", "utm_zones": zones},
-        "stages": stages,
-        "calibration": calibrations,
-        "source": {"path": str(source), "reader": dataset.source, "options": _jsonable(asdict(options))},
-        **sections,
-    }, make_current=options.make_current)
+    zones = sorted({f"{zone}{letter}" for zone, letter in zip(table.zone.tolist(), table.letter)})
+    manifest = writer.publish(
+        {
+            "model": {
+                "name": options.model,
+                "config": model_config,
+                "weights": options.model_weights,
+                "weights_sha256": weights_sha,
+            },
+            "descriptor": {
+                "dim": int(descriptors.shape[1]),
+                "raw_dim": int(raw.shape[1]),
+                "pca": {"dim": pca.dim, "whiten": pca.whiten} if pca else None,
+                "preprocessing": options.preprocess.to_dict(),
+                "dtype": "float32",
+                "normalised": True,
+            },
+            "index": {
+                "factory": options.factory,
+                "metric": "inner_product",
+                "ntotal": store.ntotal,
+                "rescore": 0 if is_exact(options.factory) else options.rescore,
+            },
+            "counts": {"images": len(table), "skipped": len(problems), "zones": zones},
+            "frame": {"type": "wgs84", "utm_zones": zones},
+            "stages": stages,
+            "calibration": calibrations,
+            "source": {"path": str(source), "reader": dataset.source, "options": _jsonable(asdict(options))},
+            **sections,
+        },
+        make_current=options.make_current,
+    )
     seconds["total"] = time.perf_counter() - start
     log.info("published map %s/%s (%d images) in %.1f s", writer.name, manifest.version, len(table), seconds["total"])
     return BuildResult(manifest, writer.published, seconds, problems)
 
 
-def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, config: DnCConfig, top_n: int,
-              cell_lists: str = "Flat", rescore: int = 200) -> dict:
+def write_dnc(
+    directory: Path,
+    descriptors: np.ndarray,
+    table: ImageTable,
+    config: DnCConfig,
+    top_n: int,
+    cell_lists: str = "Flat",
+    rescore: int = 200,
+) -> dict:
     """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
     the manifest section."""
-    model = train_dnc(descriptors, table.east, table.north, table.zone, np.array(table.letter), table.lat, table.lon, config)
+    model = train_dnc(
+        descriptors, table.east, table.north, table.zone, np.array(table.letter), table.lat, table.lon, config
+    )
     report = model.report
-    log.info("D&C: %d cells, %d trained (min %d images: dropped %d cells, %d images); held-out LR@1 %.1f%%",
-             len(model.cells), report["trained_cells"], report["min_images"], report["dropped_cells"],
-             report["dropped_images"], 100 * report["heldout_lr"]["1"])
+    log.info(
+        "D&C: %d cells, %d trained (min %d images: dropped %d cells, %d images); held-out LR@1 %.1f%%",
+        len(model.cells),
+        report["trained_cells"],
+        report["min_images"],
+        report["dropped_cells"],
+        report["dropped_images"],
+        100 * report["heldout_lr"]["1"],
+    )
     section = model.save(directory / DnCSection.MODEL_FILE)
-    assignment = assign_cells(table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side)
+    assignment = assign_cells(
+        table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side
+    )
     trained = np.zeros(len(assignment.table), bool)
     trained[model.class_cell] = True
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained, codec=cell_lists, rescore=rescore)
@@ -290,15 +344,34 @@ def write_dnc(directory: Path, descriptors: np.ndarray, table: ImageTable, confi
     expected = heldout_lr * reachable
     restrict = bool(expected >= MIN_HELDOUT_LR_TO_RESTRICT)
     if not restrict:
-        log.warning("D&C is weak on this map (held-out LR@%d %.0f%% x %.0f%% of images reachable = %.0f%% < %.0f%%): "
-                    "retrieval will stay exhaustive", basis_n, 100 * heldout_lr, 100 * reachable, 100 * expected,
-                    100 * MIN_HELDOUT_LR_TO_RESTRICT)
-    return {**section, "default_top_n": top_n, "cell_size_m": config.cell_size_m,
-            "unreachable_images": restricted.unreachable_images, "restrict_retrieval": restrict,
-            "cell_lists": {"codec": restricted.codec, "rescore": restricted.rescore,
-                           "ram_bytes_per_image": round(restricted.memory_bytes() / len(descriptors), 1)},
-            "restrict_basis": {"n": basis_n, "heldout_lr": heldout_lr, "reachable_fraction": round(reachable, 4),
-                               "expected_recall": round(expected, 4), "min": MIN_HELDOUT_LR_TO_RESTRICT}}
+        log.warning(
+            "D&C is weak on this map (held-out LR@%d %.0f%% x %.0f%% of images reachable = %.0f%% < %.0f%%): "
+            "retrieval will stay exhaustive",
+            basis_n,
+            100 * heldout_lr,
+            100 * reachable,
+            100 * expected,
+            100 * MIN_HELDOUT_LR_TO_RESTRICT,
+        )
+    return {
+        **section,
+        "default_top_n": top_n,
+        "cell_size_m": config.cell_size_m,
+        "unreachable_images": restricted.unreachable_images,
+        "restrict_retrieval": restrict,
+        "cell_lists": {
+            "codec": restricted.codec,
+            "rescore": restricted.rescore,
+            "ram_bytes_per_image": round(restricted.memory_bytes() / len(descriptors), 1),
+        },
+        "restrict_basis": {
+            "n": basis_n,
+            "heldout_lr": heldout_lr,
+            "reachable_fraction": round(reachable, 4),
+            "expected_recall": round(expected, 4),
+            "min": MIN_HELDOUT_LR_TO_RESTRICT,
+        },
+    }
 
 
 def _jsonable(value):

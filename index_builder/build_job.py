@@ -43,9 +43,12 @@ class BuildJob(BaseModel):
         """The job of one ``vloc build``: paths made absolute here, no progress bar (a worker
         has no terminal)."""
         scene = Path(options.scene).resolve() if options.scene else None
-        return cls(source=str(Path(source).resolve()), name=name,
-                   image_root=str(Path(image_root).resolve()) if image_root else None,
-                   options=replace(options, scene=scene, progress=False))
+        return cls(
+            source=str(Path(source).resolve()),
+            name=name,
+            image_root=str(Path(image_root).resolve()) if image_root else None,
+            options=replace(options, scene=scene, progress=False),
+        )
 
     def to_spec(self) -> dict:
         """The JSON-ready dict stored as the job's spec."""
@@ -58,12 +61,16 @@ def parse_build_job(spec) -> BuildJob:
     if not isinstance(spec, dict):
         raise InvalidBuildJob(f"a build job's spec is a JSON object, got {type(spec).__name__}")
     if "schema_version" not in spec:
-        raise InvalidBuildJob("this job was queued by an older vloc, as command-line options without a "
-                              "schema_version: queue the build again with `vloc build ... --enqueue`")
+        raise InvalidBuildJob(
+            "this job was queued by an older vloc, as command-line options without a "
+            "schema_version: queue the build again with `vloc build ... --enqueue`"
+        )
     version = spec["schema_version"]
     if version != SCHEMA_VERSION:
-        raise InvalidBuildJob(f"build job schema_version {version!r} is not one this worker reads (it reads "
-                              f"{SCHEMA_VERSION}): run a worker of the vloc version that queued it, or queue it again")
+        raise InvalidBuildJob(
+            f"build job schema_version {version!r} is not one this worker reads (it reads "
+            f"{SCHEMA_VERSION}): run a worker of the vloc version that queued it, or queue it again"
+        )
     try:
         return BuildJob.model_validate(spec)
     except ValidationError as exc:
@@ -80,8 +87,15 @@ def run_build_job(spec: dict, maps_dir: Path) -> dict:
 
     job = parse_build_job(spec)
     options = replace(job.options, progress=False)
-    result = build_map(Path(job.source), Path(maps_dir), job.name, options,
-                       Path(job.image_root) if job.image_root else None)
+    result = build_map(
+        Path(job.source), Path(maps_dir), job.name, options, Path(job.image_root) if job.image_root else None
+    )
     m = result.manifest
-    return {"map": m.name, "version": m.version, "images": m.counts["images"], "published": options.make_current,
-            "skipped": len(result.problems), "seconds": round(result.seconds["total"], 1)}
+    return {
+        "map": m.name,
+        "version": m.version,
+        "images": m.counts["images"],
+        "published": options.make_current,
+        "skipped": len(result.problems),
+        "seconds": round(result.seconds["total"], 1),
+    }

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
+from index_builder.evaluate import query_cell_distances, query_margins, run_retrieval, verify_top_k
 from services.common.calibration import Calibration, is_calibration
 from services.common.datasets import load_dataset
 from services.common.errors import InvalidInput
@@ -38,9 +40,6 @@ from services.descriptor.service import extractor_for
 from services.index.dnc import DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence
 from services.rerank.calibration import fit_inlier_calibration
-
-from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
-from index_builder.evaluate import query_cell_distances, query_margins, run_retrieval, verify_top_k
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -64,13 +63,19 @@ class CalibrationResult:
     stages: list[StageCalibration]
 
     def format(self) -> str:
-        lines = [f"map {self.artifact.name}: {self.source_version} -> {self.artifact.version}",
-                 "| stage | queries | right | mean confidence before | after (in-sample) |", "|---|---|---|---|---|"]
+        lines = [
+            f"map {self.artifact.name}: {self.source_version} -> {self.artifact.version}",
+            "| stage | queries | right | mean confidence before | after (in-sample) |",
+            "|---|---|---|---|---|",
+        ]
+
         def shown(value: float) -> str:
             return "no curve" if np.isnan(value) else f"{value:.2f}"
 
-        lines += [f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} |"
-                  for s in self.stages]
+        lines += [
+            f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} |"
+            for s in self.stages
+        ]
         return "\n".join(lines)
 
 
@@ -81,8 +86,14 @@ def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
     fitted = Calibration.fit({"margin": margins}, right)
     new = {**fitted.to_dict(), "method": f"{len(right)} geotagged queries ({source})", "radius_m": POSITIVE_RADIUS_M}
     before = Calibration.from_dict(old).probability(margin=margins) if is_calibration(old) else np.nan
-    return StageCalibration("retrieve", len(right), float(right.mean()), float(np.mean(before)),
-                            float(np.mean(fitted.probability(margin=margins))), new)
+    return StageCalibration(
+        "retrieve",
+        len(right),
+        float(right.mean()),
+        float(np.mean(before)),
+        float(np.mean(fitted.probability(margin=margins))),
+        new,
+    )
 
 
 def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
@@ -90,12 +101,19 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
     distances = query_cell_distances(model, prediction.cells, queries)
     localized = distances[:, 0] <= model.config.localized_radius_m
     new = fit_confidence(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
-    after = new.probability(agreement_fraction=agreement_fraction(prediction.agreement, model.cells.n_groups),
-                            margin=prediction.margin)
+    after = new.probability(
+        agreement_fraction=agreement_fraction(prediction.agreement, model.cells.n_groups), margin=prediction.margin
+    )
     model.calibration = new
     model.report["calibrated_on"] = source
-    return StageCalibration("classify", len(localized), float(localized.mean()), float(prediction.confidence.mean()),
-                            float(after.mean()), {**new.to_dict(), "method": f"{len(localized)} geotagged queries ({source})"})
+    return StageCalibration(
+        "classify",
+        len(localized),
+        float(localized.mean()),
+        float(prediction.confidence.mean()),
+        float(after.mean()),
+        {**new.to_dict(), "method": f"{len(localized)} geotagged queries ({source})"},
+    )
 
 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
@@ -113,19 +131,33 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     right = np.asarray(right, dtype=bool)
     before = Calibration.from_dict(old).probability(inliers=inliers) if is_calibration(old) else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
-        log.warning("rerank: all %d answers were %s; its calibration stays as built", len(right),
-                    "right" if right[0] else "wrong")
-        return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)),
-                                float(np.mean(before)), old)
+        log.warning(
+            "rerank: all %d answers were %s; its calibration stays as built",
+            len(right),
+            "right" if right[0] else "wrong",
+        )
+        return StageCalibration(
+            "rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(before)), old
+        )
     # the build's report stays; its curve (and "reason": why it had none) is replaced
-    kept = {key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")}
-    new = {**kept, **fit_inlier_calibration(inliers, right).to_dict(),
-           "method": f"{len(right)} geotagged queries ({source})", "samples": len(right),
-           "top1_correct": float(right.mean()), "verified": len(verified_distances),
-           "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2) if verified_distances
-           else old.get("accuracy_m", POSITIVE_RADIUS_M)}
+    kept = {
+        key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")
+    }
+    new = {
+        **kept,
+        **fit_inlier_calibration(inliers, right).to_dict(),
+        "method": f"{len(right)} geotagged queries ({source})",
+        "samples": len(right),
+        "top1_correct": float(right.mean()),
+        "verified": len(verified_distances),
+        "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2)
+        if verified_distances
+        else old.get("accuracy_m", POSITIVE_RADIUS_M),
+    }
     after = Calibration.from_dict(new).probability(inliers=inliers)
-    return StageCalibration("rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new)
+    return StageCalibration(
+        "rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new
+    )
 
 
 def _link_or_copy(source: Path, target: Path) -> None:
@@ -136,35 +168,55 @@ def _link_or_copy(source: Path, target: Path) -> None:
         shutil.copy2(source, target)
 
 
-def calibrate_map(maps_dir: Path, name: str, queries_path: Path, version: str | None = None,
-                  progress: bool = True, publish: bool = True) -> CalibrationResult:
+def calibrate_map(
+    maps_dir: Path,
+    name: str,
+    queries_path: Path,
+    version: str | None = None,
+    progress: bool = True,
+    publish: bool = True,
+) -> CalibrationResult:
     artifact = MapArtifact.open(maps_dir, name, version)
     queries = load_dataset(Path(queries_path))
     for problem in queries.problems:
         log.warning("skipped query %s", problem)
     if len(queries) < MIN_QUERIES:
-        raise InvalidInput(f"{queries_path}: {len(queries)} usable geotagged queries; calibration needs at least "
-                           f"{MIN_QUERIES}", queries=len(queries))
+        raise InvalidInput(
+            f"{queries_path}: {len(queries)} usable geotagged queries; calibration needs at least {MIN_QUERIES}",
+            queries=len(queries),
+        )
     source = f"{queries_path}, against {artifact.version}"
     descriptors = extract_dataset(queries, extractor_for(artifact), progress, desc="queries")
     run = run_retrieval(artifact, queries, descriptors, RETRIEVAL_K, POSITIVE_RADIUS_M)
     stages = [_fit_retrieval(artifact, run, source)]
-    model = DnCModel.load(artifact.path(DnCSection.MODEL_FILE)) if artifact.manifest.stages[Stage.CLASSIFY].available else None
+    model = (
+        DnCModel.load(artifact.path(DnCSection.MODEL_FILE))
+        if artifact.manifest.stages[Stage.CLASSIFY].available
+        else None
+    )
     if model is not None:
         stages.append(_fit_dnc(model, queries, descriptors, source))
     if artifact.manifest.stages[Stage.RERANK].available:
         stages.append(_fit_rerank(artifact, queries, run, source, progress))
     for stage in stages:
         if stage.right in (0.0, 1.0):
-            log.warning("%s: every query was %s, so the calibration cannot learn when the answer fails; add queries "
-                        "of the other kind", stage.stage, "right" if stage.right else "wrong")
+            log.warning(
+                "%s: every query was %s, so the calibration cannot learn when the answer fails; add queries "
+                "of the other kind",
+                stage.stage,
+                "right" if stage.right else "wrong",
+            )
 
     fields = artifact.manifest.model_dump(exclude={"name", "version", "created_at", "files"})
     # classify's calibration lives in dnc.npz (and the manifest's dnc section), written below
-    fields["calibration"] = {**fields["calibration"],
-                             **{s.stage: s.calibration for s in stages if s.stage in ("retrieve", "rerank")}}
-    fields["source"] = {**fields.get("source", {}), "calibrated": {"from_version": artifact.version,
-                                                                   "queries": str(queries_path), "count": len(queries)}}
+    fields["calibration"] = {
+        **fields["calibration"],
+        **{s.stage: s.calibration for s in stages if s.stage in ("retrieve", "rerank")},
+    }
+    fields["source"] = {
+        **fields.get("source", {}),
+        "calibrated": {"from_version": artifact.version, "queries": str(queries_path), "count": len(queries)},
+    }
     with MapWriter(maps_dir, name) as writer:
         for relpath in artifact.manifest.files:
             if not (model is not None and relpath == DnCSection.MODEL_FILE):

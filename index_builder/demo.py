@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from services.common.geo import haversine_m
-from services.common.images import encode_jpeg
 from services.common.georegistration import GeoRegistration
+from services.common.images import encode_jpeg
 
 log = logging.getLogger("vloc.demo")
 MAP_NAME = "demo-town"
@@ -34,7 +34,9 @@ def vpr_name(lat: float, lon: float, heading: float, note: str) -> str:
     from services.common.geo import latlon_to_utm
 
     c = latlon_to_utm(lat, lon)
-    return f"@{c.east:010.2f}@{c.north:010.2f}@{c.zone}@{c.letter}@{lat:.7f}@{lon:.7f}@@@{heading:03.0f}@@@@@{note}@.jpg"
+    return (
+        f"@{c.east:010.2f}@{c.north:010.2f}@{c.zone}@{c.letter}@{lat:.7f}@{lon:.7f}@@@{heading:03.0f}@@@@@{note}@.jpg"
+    )
 
 
 def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
@@ -53,13 +55,42 @@ def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
     for name, image, geo in zip(database.names, database.images, database.geo_records()):
         path = image_dir / name.replace(".png", ".jpg")
         path.write_bytes(encode_jpeg(image, quality=92))
-        rows.append([f"database/{path.name}", geo["lat"], geo["lon"], geo["heading"], *geo["qvec"], *geo["tvec"],
-                     cam.model, cam.width, cam.height, " ".join(str(p) for p in cam.params)])
+        rows.append(
+            [
+                f"database/{path.name}",
+                geo["lat"],
+                geo["lon"],
+                geo["heading"],
+                *geo["qvec"],
+                *geo["tvec"],
+                cam.model,
+                cam.width,
+                cam.height,
+                " ".join(str(p) for p in cam.params),
+            ]
+        )
     csv_path = workdir / "database.csv"
     with open(csv_path, "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["path", "lat", "lon", "heading", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
-                         "camera_model", "width", "height", "params"])
+        writer.writerow(
+            [
+                "path",
+                "lat",
+                "lon",
+                "heading",
+                "qw",
+                "qx",
+                "qy",
+                "qz",
+                "tx",
+                "ty",
+                "tz",
+                "camera_model",
+                "width",
+                "height",
+                "params",
+            ]
+        )
         writer.writerows(rows)
 
     # queries: photos taken near database views, as a visitor would: up to 2 m away, turned
@@ -96,8 +127,13 @@ def build_demo_map(workdir: Path, maps_dir: Path):
     from services.rerank.config import get_preset
 
     geo = (SCENE_GEO.lat, SCENE_GEO.lon, SCENE_GEO.height)
-    options = BuildOptions(preprocess=Preprocess("shorter_side", 240), dnc=DnCConfig(),
-                           rerank=get_preset("xfeat-mnn"), scene=scene_path, scene_geo=geo)
+    options = BuildOptions(
+        preprocess=Preprocess("shorter_side", 240),
+        dnc=DnCConfig(),
+        rerank=get_preset("xfeat-mnn"),
+        scene=scene_path,
+        scene_geo=geo,
+    )
     build_map(csv_path, maps_dir, MAP_NAME, options)
     return MapArtifact.open(maps_dir, MAP_NAME), queries
 
@@ -108,18 +144,25 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
     from services.common.images import read_image_file
     from services.common.registry import MapRegistry
     from services.contracts.options import LocalizeOptions
-    from services.gateway.cascade import Cascade
     from services.embedded import in_process_stages
+    from services.gateway.cascade import Cascade
 
     registry = MapRegistry(maps_dir)
     cascade = Cascade(registry, in_process_stages(registry))
     best, best_rank = None, None
     for record in read_vpr_folder(queries).records:
-        result = cascade.localize(read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS))
+        result = cascade.localize(
+            read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS)
+        )
         loc = result.location
         error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
-        log.info("demo query %s: %s, %.1f m from where it was taken (stage %s)", record.note, result.status, error,
-                 loc.stage if loc else "-")
+        log.info(
+            "demo query %s: %s, %.1f m from where it was taken (stage %s)",
+            record.note,
+            result.status,
+            error,
+            loc.stage if loc else "-",
+        )
         # the example to show: a query that went through every stage, then the closest
         rank = (not (result.status == "ok" and loc and loc.stage == "refine"), error)
         if error <= 25 and (best_rank is None or rank < best_rank):
@@ -134,11 +177,15 @@ def run_demo(workdir: Path, host: str, port: int, serve: bool = True) -> int:
     maps_dir = workdir / "maps"
     artifact, queries = build_demo_map(workdir, maps_dir)
     example = check_demo(maps_dir, queries)
-    print(f"\ndemo map {artifact.name}/{artifact.version}: {len(artifact.images)} images, stages "
-          + ", ".join(f"{k}={'yes' if v.available else 'no'}" for k, v in artifact.manifest.stages.items()))
-    print(f"\nTry it (in another terminal):\n\n  curl -s -X POST 'http://{host}:{port}/localize?map={MAP_NAME}&budget_ms={DEMO_BUDGET_MS}' "
-          f"-F 'image=@{example}'\n\n  .venv/bin/vloc localize '{example}' --budget-ms {DEMO_BUDGET_MS} --server http://{host}:{port}\n\n"
-          f"or open http://{host}:{port}/ and drop a photo from {queries}\n")
+    print(
+        f"\ndemo map {artifact.name}/{artifact.version}: {len(artifact.images)} images, stages "
+        + ", ".join(f"{k}={'yes' if v.available else 'no'}" for k, v in artifact.manifest.stages.items())
+    )
+    print(
+        f"\nTry it (in another terminal):\n\n  curl -s -X POST 'http://{host}:{port}/localize?map={MAP_NAME}&budget_ms={DEMO_BUDGET_MS}' "
+        f"-F 'image=@{example}'\n\n  .venv/bin/vloc localize '{example}' --budget-ms {DEMO_BUDGET_MS} --server http://{host}:{port}\n\n"
+        f"or open http://{host}:{port}/ and drop a photo from {queries}\n"
+    )
     if not serve:
         return 0
     import uvicorn

@@ -60,8 +60,14 @@ def recall_at(hits: np.ndarray, ns) -> dict[int, float]:
     return {n: float(100.0 * hits[:, :n].any(axis=1).mean()) if len(hits) else 0.0 for n in ns}
 
 
-def run_retrieval(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, k: int, threshold_m: float,
-                  cells: np.ndarray | None = None) -> RetrievalRun:
+def run_retrieval(
+    artifact: MapArtifact,
+    queries: Dataset,
+    descriptors: np.ndarray,
+    k: int,
+    threshold_m: float,
+    cells: np.ndarray | None = None,
+) -> RetrievalRun:
     """Top-``k`` retrieval of every query: exhaustive, or restricted to ``cells[q]``."""
     if cells is None:
         result = store_from_artifact(artifact).search(descriptors, k)
@@ -115,8 +121,13 @@ class _RecordedDescriptor:
 def answer_options(artifact: MapArtifact, until: Stage, top_k: int, rerank_k: int | None = None) -> LocalizeOptions:
     """What ``vloc eval`` asks the cascade for: the same request a client would POST, with a
     budget no stage runs out of (the answer must not depend on the machine's load)."""
-    return LocalizeOptions(map=artifact.name, until=until, top_k=top_k, budget_ms=MAX_BUDGET_MS,
-                           rerank_k=rerank_k if until == Stage.RERANK else None)
+    return LocalizeOptions(
+        map=artifact.name,
+        until=until,
+        top_k=top_k,
+        budget_ms=MAX_BUDGET_MS,
+        rerank_k=rerank_k if until == Stage.RERANK else None,
+    )
 
 
 def score_answer(table: ImageTable, q, result: LocalizeResult, threshold_m: float) -> dict:
@@ -124,18 +135,33 @@ def score_answer(table: ImageTable, q, result: LocalizeResult, threshold_m: floa
     candidate's distance (its lat/lon, UTM where its zone is the query's, as everywhere in eval)
     and the answer location's."""
     ids = [c.image_id for c in result.candidates]
-    distances = distances_m(q.lat, q.lon, q.east, q.north, q.zone, [c.lat for c in result.candidates],
-                            [c.lon for c in result.candidates], table.east[ids], table.north[ids], table.zone[ids])
+    distances = distances_m(
+        q.lat,
+        q.lon,
+        q.east,
+        q.north,
+        q.zone,
+        [c.lat for c in result.candidates],
+        [c.lon for c in result.candidates],
+        table.east[ids],
+        table.north[ids],
+        table.zone[ids],
+    )
     loc = result.location
     retrieve = next((r for r in result.stages if r.stage == Stage.RETRIEVE), None)
     return {
-        "query": q.path, "truth": {"lat": q.lat, "lon": q.lon},
-        "status": str(result.status), "stage": str(loc.stage) if loc else None,
+        "query": q.path,
+        "truth": {"lat": q.lat, "lon": q.lon},
+        "status": str(result.status),
+        "stage": str(loc.stage) if loc else None,
         "location": {"lat": loc.lat, "lon": loc.lon} if loc else None,
-        "confidence": loc.confidence if loc else None, "accuracy_m": loc.accuracy_m if loc else None,
+        "confidence": loc.confidence if loc else None,
+        "accuracy_m": loc.accuracy_m if loc else None,
         "error_m": float(haversine_m(q.lat, q.lon, loc.lat, loc.lon)) if loc else None,
-        "image_ids": ids, "paths": [c.path for c in result.candidates],
-        "scores": [c.score for c in result.candidates], "distances_m": [float(d) for d in distances],
+        "image_ids": ids,
+        "paths": [c.path for c in result.candidates],
+        "scores": [c.score for c in result.candidates],
+        "distances_m": [float(d) for d in distances],
         "hit@1": bool(len(ids) and distances[0] <= threshold_m),
         "stages": {str(r.stage): str(r.status) for r in result.stages},
         "retrieve_scope": retrieve.detail.get("scope") if retrieve else None,
@@ -154,8 +180,14 @@ def eval_cascade(artifact: MapArtifact) -> tuple[Cascade, _RecordedDescriptor]:
     return Cascade(registry, replace(stages, descriptor=recorded)), recorded
 
 
-def run_cascade(cascade: Cascade, recorded: _RecordedDescriptor, queries: Dataset, options: LocalizeOptions,
-                threshold_m: float, progress: bool) -> tuple[list[LocalizeResult], list[dict]]:
+def run_cascade(
+    cascade: Cascade,
+    recorded: _RecordedDescriptor,
+    queries: Dataset,
+    options: LocalizeOptions,
+    threshold_m: float,
+    progress: bool,
+) -> tuple[list[LocalizeResult], list[dict]]:
     """Every query through the cascade, one request each, as a client would POST it: the
     results and their scored per-query answers."""
     from tqdm import tqdm
@@ -164,8 +196,9 @@ def run_cascade(cascade: Cascade, recorded: _RecordedDescriptor, queries: Datase
 
     table = cascade.registry.get(options.map).images
     results, answers = [], []
-    for row, q in enumerate(tqdm(queries.records, desc=f"localize (until {options.until})", unit="query",
-                                 disable=not progress)):
+    for row, q in enumerate(
+        tqdm(queries.records, desc=f"localize (until {options.until})", unit="query", disable=not progress)
+    ):
         path = queries.root / q.path
         try:
             rgb = read_image_file(path)
@@ -177,8 +210,9 @@ def run_cascade(cascade: Cascade, recorded: _RecordedDescriptor, queries: Datase
         answers.append(score_answer(table, q, result, threshold_m))
     timeouts = sum(r.status == StageStatus.TIMEOUT for result in results for r in result.stages)
     if timeouts:  # the budget is the largest a request may ask for: a stage that hit it is stuck
-        log.warning("%d stage runs hit the %d ms budget; those answers are an earlier stage's", timeouts,
-                    options.budget_ms)
+        log.warning(
+            "%d stage runs hit the %d ms budget; those answers are an earlier stage's", timeouts, options.budget_ms
+        )
     return results, answers
 
 
@@ -214,14 +248,25 @@ def rerank_summary(artifact: MapArtifact, results: list[LocalizeResult], k: int)
         for name, ms in report.detail.get("timings_ms", {}).items():
             totals[name] = totals.get(name, 0.0) + ms
     n = max(len(results), 1)
-    return {"preset": artifact.manifest.rerank.preset, "k": k,
-            "queries_with_verified_top1": sum(r.status in VERIFIED for r in reports),
-            "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()}}
+    return {
+        "preset": artifact.manifest.rerank.preset,
+        "k": k,
+        "queries_with_verified_top1": sum(r.status in VERIFIED for r in reports),
+        "ms_per_query": {name: round(ms / n, 1) for name, ms in totals.items()},
+    }
 
 
-def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = DEFAULT_RADIUS_M, ns=DEFAULT_NS,
-             out_dir: Path | None = None, progress: bool = True, examples: int = 4, rerank_k: int | None = None,
-             rerank: bool = False) -> dict:
+def evaluate(
+    artifact: MapArtifact,
+    queries_path: Path,
+    threshold_m: float = DEFAULT_RADIUS_M,
+    ns=DEFAULT_NS,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    examples: int = 4,
+    rerank_k: int | None = None,
+    rerank: bool = False,
+) -> dict:
     """The server's answers on geotagged queries, and stage diagnostics.
 
     ``report["retrieval"]`` is R@N of the cascade's answer until retrieve; with ``rerank`` (or a
@@ -263,12 +308,15 @@ def evaluate(artifact: MapArtifact, queries_path: Path, threshold_m: float = DEF
         restricted = run_retrieval(artifact, queries, descriptors, max(ns), threshold_m, cells)
         diagnostics["D&C LR"] = classification["LR"]
         diagnostics[f"restricted top-{top_n} cells"] = {
-            f"R@{n}": v for n, v in recall_at(restricted.distances <= threshold_m, ns).items()}
+            f"R@{n}": v for n, v in recall_at(restricted.distances <= threshold_m, ns).items()
+        }
     report = {
         "map": {"name": artifact.name, "version": artifact.version, "images": len(artifact.images)},
         "retrieval_confidence": retrieval_confidence(artifact, run, run.distances[:, 0] <= threshold_m),
-        "model": artifact.manifest.model.name, "model_config": artifact.manifest.model.config,
-        "queries": len(queries), "queries_without_positive": int((run.positives == 0).sum()),
+        "model": artifact.manifest.model.name,
+        "model_config": artifact.manifest.model.config,
+        "queries": len(queries),
+        "queries_without_positive": int((run.positives == 0).sum()),
         "threshold_m": threshold_m,
         "retrieval": retrieve_recall,
         "extra_tables": extra_tables,
@@ -307,16 +355,26 @@ def query_margins(table: ImageTable, run: RetrievalRun, radius_m: float) -> tupl
     """(rows, margins): the retrieval margin (the retrieve stage's evidence, rivals farther than
     ``radius_m``) of every query that got candidates, and which queries those are."""
     rows = np.flatnonzero((run.ids >= 0).any(axis=1))
-    margins = [retrieval_margin(table, run.ids[r][run.ids[r] >= 0], run.similarities[r][run.ids[r] >= 0], radius_m)
-               for r in rows]
+    margins = [
+        retrieval_margin(table, run.ids[r][run.ids[r] >= 0], run.similarities[r][run.ids[r] >= 0], radius_m)
+        for r in rows
+    ]
     return rows, np.asarray(margins, dtype=np.float64)
 
 
 def query_cell_distances(model: DnCModel, cells: np.ndarray, queries: Dataset) -> np.ndarray:
     """Metres from each query to each of its predicted cell centres (inf where a cell is -1)."""
     q = queries.records
-    return centre_distances_m(model.cells, cells, [r.east for r in q], [r.north for r in q], [r.zone for r in q],
-                              [r.letter for r in q], [r.lat for r in q], [r.lon for r in q])
+    return centre_distances_m(
+        model.cells,
+        cells,
+        [r.east for r in q],
+        [r.north for r in q],
+        [r.zone for r in q],
+        [r.letter for r in q],
+        [r.lat for r in q],
+        [r.lon for r in q],
+    )
 
 
 def retrieval_confidence(artifact: MapArtifact, run: RetrievalRun, right: np.ndarray) -> dict | None:
@@ -327,12 +385,16 @@ def retrieval_confidence(artifact: MapArtifact, run: RetrievalRun, right: np.nda
     if not is_calibration(calibration) or not len(margins):
         return None
     confidence = Calibration.from_dict(calibration).probability(margin=np.asarray(margins))
-    return {"mean_confidence": float(np.mean(confidence)), "top1_right": float(np.mean(right)),
-            "fitted_on": calibration.get("method", "")}
+    return {
+        "mean_confidence": float(np.mean(confidence)),
+        "top1_right": float(np.mean(right)),
+        "fitted_on": calibration.get("method", ""),
+    }
 
 
-def evaluate_classification(artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, threshold_m: float,
-                            ns) -> dict:
+def evaluate_classification(
+    artifact: MapArtifact, queries: Dataset, descriptors: np.ndarray, threshold_m: float, ns
+) -> dict:
     """LR@N: a query is localized at N if one of the top-N predicted cell centres is within the
     threshold. Also the calibrated confidence against the truth (is it honest on real queries?)."""
     model = LoadedIndex.from_artifact(artifact).dnc
@@ -364,30 +426,50 @@ def format_table(report: dict) -> str:
     widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
     lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |" for r in rows]
     lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    head = (f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
-            f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
-            f"threshold {report['threshold_m']:g} m")
+    head = (
+        f"map {report['map']['name']}/{report['map']['version']} ({report['map']['images']} images), "
+        f"{report['queries']} queries ({report['queries_without_positive']} without a positive), "
+        f"threshold {report['threshold_m']:g} m"
+    )
 
     def counts(values: dict) -> str:
         return ", ".join(f"{k} {v}" for k, v in sorted(values.items(), key=lambda kv: -kv[1]))
 
-    summary = (f"\nanswers (the cascade until {answer['options']['until']}, top_k {answer['options']['top_k']}): "
-               f"status {counts(answer['status'])}; from stage {counts(answer['stage'])}; retrieval searched "
-               f"{counts(answer['retrieve_scope'])}; location within {report['threshold_m']:g} m for "
-               f"{answer['located']:.1f}%" + (f", mean confidence {answer['mean_confidence']:.2f}"
-                                             if answer["mean_confidence"] is not None else ""))
+    summary = (
+        f"\nanswers (the cascade until {answer['options']['until']}, top_k {answer['options']['top_k']}): "
+        f"status {counts(answer['status'])}; from stage {counts(answer['stage'])}; retrieval searched "
+        f"{counts(answer['retrieve_scope'])}; location within {report['threshold_m']:g} m for "
+        f"{answer['located']:.1f}%"
+        + (f", mean confidence {answer['mean_confidence']:.2f}" if answer["mean_confidence"] is not None else "")
+    )
     c = report.get("classification")
-    calib = (f"\nD&C confidence: mean {c['mean_confidence']:.2f} vs top-1 cell correct "
-             f"{100 * c['top1_localized']:.0f}%; {100 * c['confident_fraction']:.0f}% of queries confident (>= 0.5)"
-             + (f", of which {100 * c['precision_when_confident']:.0f}% correct"
-                if c["precision_when_confident"] is not None else "")
-             ) if c else ""
+    calib = (
+        (
+            f"\nD&C confidence: mean {c['mean_confidence']:.2f} vs top-1 cell correct "
+            f"{100 * c['top1_localized']:.0f}%; {100 * c['confident_fraction']:.0f}% of queries confident (>= 0.5)"
+            + (
+                f", of which {100 * c['precision_when_confident']:.0f}% correct"
+                if c["precision_when_confident"] is not None
+                else ""
+            )
+        )
+        if c
+        else ""
+    )
     rc = report.get("retrieval_confidence")
-    calib = (f"\nretrieval confidence: mean {rc['mean_confidence']:.2f} vs top-1 image correct "
-             f"{100 * rc['top1_right']:.0f}% (exhaustive retrieval; calibrated on {rc['fitted_on']})"
-             if rc else "") + calib
+    calib = (
+        f"\nretrieval confidence: mean {rc['mean_confidence']:.2f} vs top-1 image correct "
+        f"{100 * rc['top1_right']:.0f}% (exhaustive retrieval; calibrated on {rc['fitted_on']})"
+        if rc
+        else ""
+    ) + calib
     r = report.get("rerank")
-    timing = (f"\nre-ranking ({r['preset']}, K={r['k']}): top-1 verified for {r['queries_with_verified_top1']} of "
-              f"{report['queries']} queries; ms per query "
-              + ", ".join(f"{k} {v}" for k, v in r["ms_per_query"].items())) if r else ""
+    timing = (
+        (
+            f"\nre-ranking ({r['preset']}, K={r['k']}): top-1 verified for {r['queries_with_verified_top1']} of "
+            f"{report['queries']} queries; ms per query " + ", ".join(f"{k} {v}" for k, v in r["ms_per_query"].items())
+        )
+        if r
+        else ""
+    )
     return head + "\n" + "\n".join(lines) + summary + calib + timing

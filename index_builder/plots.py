@@ -36,8 +36,7 @@ def plot_eval(report: dict, queries, artifact, path: Path, threshold_m: float, e
 
     ax = fig.add_subplot(grid[0, :])
     curves = [("answer until retrieve", report["retrieval"], "-")]
-    curves += [(f"answer until rerank: {name}", values, "-")
-               for name, values in report.get("extra_tables", {}).items()]
+    curves += [(f"answer until rerank: {name}", values, "-") for name, values in report.get("extra_tables", {}).items()]
     curves += [(f"{name} (diagnostic)", values, "--") for name, values in report.get("diagnostics", {}).items()]
     for label, values, style in curves:
         ns = [int(k.split("@")[1]) for k in values]
@@ -50,16 +49,20 @@ def plot_eval(report: dict, queries, artifact, path: Path, threshold_m: float, e
     ax.set_ylabel(f"recall@N (%), {threshold_m:g} m")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    ax.set_title(f"{artifact.name}/{artifact.version}: {report['queries']} queries, "
-                 f"{report['map']['images']} database images")
+    ax.set_title(
+        f"{artifact.name}/{artifact.version}: {report['queries']} queries, {report['map']['images']} database images"
+    )
 
     # show the wrong ones first: they are what a person wants to look at
     order = np.argsort([a["hit@1"] for a in answers], kind="stable")[:n_examples]
     image_root = Path(artifact.manifest.source.get("path", ""))
     for row, q in enumerate(order, start=1):
         answer = answers[q]
-        _show(fig.add_subplot(grid[row, 0]), read_image_file(queries.root / answer["query"]),
-              f"query ({answer['stage'] or 'no answer'}, {answer['status']})\n" + Path(answer["query"]).name[-28:])
+        _show(
+            fig.add_subplot(grid[row, 0]),
+            read_image_file(queries.root / answer["query"]),
+            f"query ({answer['stage'] or 'no answer'}, {answer['status']})\n" + Path(answer["query"]).name[-28:],
+        )
         for col, (image_path, score, dist) in enumerate(zip(answer["paths"], answer["scores"], answer["distances_m"])):
             if col >= top:
                 break

@@ -21,11 +21,15 @@ def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | 
         raise DatasetError(f"scene model {scene} does not exist")
     posed = int(np.isfinite(table.qvec).all(axis=1).sum())
     if posed == 0:
-        raise DatasetError("a scene model needs database poses to start refinement from: give the CSV "
-                           "qw,qx,qy,qz,tx,ty,tz and camera_model,width,height,params columns")
+        raise DatasetError(
+            "a scene model needs database poses to start refinement from: give the CSV "
+            "qw,qx,qy,qz,tx,ty,tz and camera_model,width,height,params columns"
+        )
     if geo is None:
-        raise DatasetError("a scene model needs its geo-registration (--scene-geo LAT,LON,HEIGHT of the frame's "
-                           "origin; axes x east, y north, z up) so refined poses can be given as lat/lon")
+        raise DatasetError(
+            "a scene model needs its geo-registration (--scene-geo LAT,LON,HEIGHT of the frame's "
+            "origin; axes x east, y north, z up) so refined poses can be given as lat/lon"
+        )
     target = directory / SceneSection.SCENE_DIR
     target.mkdir()
     shutil.copy2(scene, target / scene.name)
@@ -34,6 +38,10 @@ def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | 
             if companion.suffix.lower() in COMPANION_SUFFIXES:
                 shutil.copy2(companion, target / companion.name)
     lat, lon, height = geo
-    return {"file": f"{SceneSection.SCENE_DIR}/{scene.name}", "up": [0.0, 0.0, 1.0], "posed_images": posed,
-            "geo": {"type": "enu", "lat": lat, "lon": lon, "height": height, "axes": "x east, y north, z up (metres)"},
-            "refine": {"preset": "cpu", "scale": 1.0}}
+    return {
+        "file": f"{SceneSection.SCENE_DIR}/{scene.name}",
+        "up": [0.0, 0.0, 1.0],
+        "posed_images": posed,
+        "geo": {"type": "enu", "lat": lat, "lon": lon, "height": height, "axes": "x east, y north, z up (metres)"},
+        "refine": {"preset": "cpu", "scale": 1.0},
+    }

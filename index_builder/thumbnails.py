@@ -32,7 +32,9 @@ class ThumbnailWriter:
             raise ValueError("thumbnails must be added in image order")
         scale = THUMBNAIL_SIDE / max(rgb.shape[:2])
         if scale < 1:
-            rgb = cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+            rgb = cv2.resize(
+                rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA
+            )
         data = encode_jpeg(rgb, quality=80)
         self._blob.write(data)
         self.offsets[index + 1] = self.offsets[index] + len(data)

@@ -3,6 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh redis-server
+./scripts/lint.sh
 # the distributed tests need a real Redis: a private one on a spare port, gone when the tests end
 redis_dir=$(mktemp -d)
 redis_port=$(.venv/bin/python -c "import socket; s = socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")

@@ -24,8 +24,12 @@ from services.rerank.service import RerankService
 
 def in_process_stages(registry: MapRegistry) -> Stages:
     """Every stage's service in this process, sharing one map registry."""
-    return Stages(descriptor=DescriptorService(registry), index=IndexService(registry),
-                  rerank=RerankService(registry), pose=PoseService(registry))
+    return Stages(
+        descriptor=DescriptorService(registry),
+        index=IndexService(registry),
+        rerank=RerankService(registry),
+        pose=PoseService(registry),
+    )
 
 
 def in_process_cascade(registry: MapRegistry) -> Cascade:

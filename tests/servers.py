@@ -20,18 +20,29 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def running(args: list[str], env: dict | None = None, ready_url: str | None = None, timeout_s: float = 120.0,
-            log_path: Path | None = None):
+def running(
+    args: list[str],
+    env: dict | None = None,
+    ready_url: str | None = None,
+    timeout_s: float = 120.0,
+    log_path: Path | None = None,
+):
     """Run ``python -m index_builder.cli ARGS`` until the block ends; wait for ``ready_url``."""
     log = open(log_path, "wb") if log_path else subprocess.DEVNULL
-    proc = subprocess.Popen([sys.executable, "-m", "index_builder.cli", *args], env={**os.environ, **(env or {})},
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "index_builder.cli", *args],
+        env={**os.environ, **(env or {})},
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         if ready_url:
             deadline = time.monotonic() + timeout_s
             while True:
                 if proc.poll() is not None:
-                    raise RuntimeError(f"server exited with {proc.returncode}: {log_path.read_text() if log_path else ''}")
+                    raise RuntimeError(
+                        f"server exited with {proc.returncode}: {log_path.read_text() if log_path else ''}"
+                    )
                 try:
                     if httpx.get(ready_url, timeout=2).status_code == 200:
                         break

@@ -46,18 +46,63 @@ def test_retrieval_calibration_is_stored_and_sane(corridor_map):
 
 def test_cli_build_and_eval(shared_data, tmp_path, capsys):
     maps = tmp_path / "maps"
-    assert main(["build", str(shared_data / "landmarks" / "database"), "--name", "lm", "--maps-dir", str(maps),
-                 "--resize", "shorter_side:256", "--index", "HNSW32", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "build",
+                str(shared_data / "landmarks" / "database"),
+                "--name",
+                "lm",
+                "--maps-dir",
+                str(maps),
+                "--resize",
+                "shorter_side:256",
+                "--index",
+                "HNSW32",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "published lm/" in capsys.readouterr().out
     first = current_version(maps, "lm")
-    assert main(["eval", str(shared_data / "landmarks" / "queries"), "--map", "lm", "--maps-dir", str(maps),
-                 "--out", str(tmp_path / "ev"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(shared_data / "landmarks" / "queries"),
+                "--map",
+                "lm",
+                "--maps-dir",
+                str(maps),
+                "--out",
+                str(tmp_path / "ev"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "| answer     | until retrieve       |" in out and "| diagnostic | exhaustive retrieval |" in out
     assert "R@1" in out and (tmp_path / "ev" / "eval.png").is_file()
     # a second build with --no-publish leaves the served version alone
-    assert main(["build", str(shared_data / "landmarks" / "database"), "--name", "lm", "--maps-dir", str(maps),
-                 "--resize", "shorter_side:256", "--no-publish", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "build",
+                str(shared_data / "landmarks" / "database"),
+                "--name",
+                "lm",
+                "--maps-dir",
+                str(maps),
+                "--resize",
+                "shorter_side:256",
+                "--no-publish",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert current_version(maps, "lm") == first
 
 
@@ -66,8 +111,22 @@ def test_cli_errors_are_one_clear_line(shared_data, tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main(["build", str(shared_data / "toy_sf" / "database"), "--name", "x", "--maps-dir", str(tmp_path)]) == 2
     assert "no geotagged images" in capsys.readouterr().err
-    assert main(["build", str(shared_data / "corridor" / "database"), "--name", "x", "--maps-dir", str(tmp_path),
-                 "--index", "NotAnIndex", "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "build",
+                str(shared_data / "corridor" / "database"),
+                "--name",
+                "x",
+                "--maps-dir",
+                str(tmp_path),
+                "--index",
+                "NotAnIndex",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "invalid FAISS index factory string 'NotAnIndex'" in capsys.readouterr().err
     assert not (tmp_path / "x" / "CURRENT").exists()
     assert main(["eval", str(shared_data / "corridor" / "queries"), "--map", "nope", "--maps-dir", str(tmp_path)]) == 2

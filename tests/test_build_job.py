@@ -26,19 +26,53 @@ from services.rerank.config import get_preset
 from tests.servers import free_port
 
 # what `vloc build --enqueue` queued before jobs were typed: the parsed command line
-LEGACY_SPEC = {"source": "/data/town", "name": "town", "image_root": None, "model": "effnet-lite0-gem",
-               "model_config": None, "model_weights": None, "resize": "shorter_side:512", "pca_dim": None,
-               "pca_whiten": False, "index": "Flat", "rescore": 200, "dnc": True, "dnc_config": ["epochs=2"],
-               "top_cells": 10, "cell_lists": "Flat", "rerank": None, "rerank_config": None, "rerank_k": 10,
-               "scene": None, "scene_geo": None, "batch_size": 8, "version": None, "no_publish": False}
+LEGACY_SPEC = {
+    "source": "/data/town",
+    "name": "town",
+    "image_root": None,
+    "model": "effnet-lite0-gem",
+    "model_config": None,
+    "model_weights": None,
+    "resize": "shorter_side:512",
+    "pca_dim": None,
+    "pca_whiten": False,
+    "index": "Flat",
+    "rescore": 200,
+    "dnc": True,
+    "dnc_config": ["epochs=2"],
+    "top_cells": 10,
+    "cell_lists": "Flat",
+    "rerank": None,
+    "rerank_config": None,
+    "rerank_k": 10,
+    "scene": None,
+    "scene_geo": None,
+    "batch_size": 8,
+    "version": None,
+    "no_publish": False,
+}
 
 
 def every_option() -> BuildOptions:
-    return BuildOptions(model_config={"level": "s32"}, preprocess=Preprocess("hard_resize", 480, width=640),
-                        pca_dim=64, pca_whiten=True, factory="IVF16,PQ8", rescore=50, batch_size=4,
-                        dnc=DnCConfig(epochs=2, head="ce"), dnc_top_n=5, cell_lists="PQ8",
-                        rerank=get_preset("sift", max_keypoints=1024), rerank_k=7, scene=Path("/scenes/town.glb"),
-                        scene_geo=(45.0, 7.6, 240.0), version="v1", make_current=False, progress=False)
+    return BuildOptions(
+        model_config={"level": "s32"},
+        preprocess=Preprocess("hard_resize", 480, width=640),
+        pca_dim=64,
+        pca_whiten=True,
+        factory="IVF16,PQ8",
+        rescore=50,
+        batch_size=4,
+        dnc=DnCConfig(epochs=2, head="ce"),
+        dnc_top_n=5,
+        cell_lists="PQ8",
+        rerank=get_preset("sift", max_keypoints=1024),
+        rerank_k=7,
+        scene=Path("/scenes/town.glb"),
+        scene_geo=(45.0, 7.6, 240.0),
+        version="v1",
+        make_current=False,
+        progress=False,
+    )
 
 
 def test_a_build_job_round_trips_through_json():
@@ -55,9 +89,26 @@ def test_a_build_job_round_trips_through_json():
 
 
 def test_the_job_of_a_command_line_is_its_parsed_options(tmp_path):
-    argv = ["build", str(tmp_path / "images"), "--name", "town", "--resize", "center_crop:384", "--dnc",
-            "--dnc-config", "epochs=2", "--rerank", "sift", "--rerank-config", "max_keypoints=1024",
-            "--scene", "town.glb", "--scene-geo", "45,7.6,240", "--no-publish"]
+    argv = [
+        "build",
+        str(tmp_path / "images"),
+        "--name",
+        "town",
+        "--resize",
+        "center_crop:384",
+        "--dnc",
+        "--dnc-config",
+        "epochs=2",
+        "--rerank",
+        "sift",
+        "--rerank-config",
+        "max_keypoints=1024",
+        "--scene",
+        "town.glb",
+        "--scene-geo",
+        "45,7.6,240",
+        "--no-publish",
+    ]
     args = build_parser().parse_args(argv)
     job = BuildJob.create(args.source, args.name, build_options(args), args.image_root)
     assert job.source == str((tmp_path / "images").resolve()) and job.image_root is None
@@ -91,8 +142,22 @@ def redis_url(tmp_path_factory):
     if not shutil.which("redis-server"):
         pytest.fail("redis-server not found: apt-get install -y redis-server (scripts/setup.sh installs it)")
     port, pidfile = free_port(), tmp_path_factory.mktemp("redis") / "redis.pid"
-    subprocess.run(["redis-server", "--daemonize", "yes", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                    "--pidfile", str(pidfile)], check=True)
+    subprocess.run(
+        [
+            "redis-server",
+            "--daemonize",
+            "yes",
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--pidfile",
+            str(pidfile),
+        ],
+        check=True,
+    )
     try:
         yield f"redis://127.0.0.1:{port}/0"
     finally:
@@ -127,8 +192,10 @@ def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_pat
     legacy = queue.enqueue(LEGACY_SPEC)
     future = queue.enqueue({**BuildJob(source="/d", name="m", options=BuildOptions()).to_spec(), "schema_version": 9})
     stop, published = threading.Event(), []
-    worker = threading.Thread(target=run_worker, args=(queue, lambda spec: run_build_job(spec, tmp_path),
-                                                       lambda *v: published.append(v), stop, 0.2))
+    worker = threading.Thread(
+        target=run_worker,
+        args=(queue, lambda spec: run_build_job(spec, tmp_path), lambda *v: published.append(v), stop, 0.2),
+    )
     worker.start()
     try:
         deadline = time.monotonic() + 30

@@ -30,8 +30,12 @@ def corridor_dnc(shared_data, tmp_path_factory):
     """A D&C corridor map, and the queries split in two: even frames calibrate, odd ones judge."""
     tmp = tmp_path_factory.mktemp("calibrate")
     maps = tmp / "maps"
-    built = build_map(shared_data / "corridor" / "database", maps, "corridor", BuildOptions(
-        progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5), rerank=get_preset("sift")))
+    built = build_map(
+        shared_data / "corridor" / "database",
+        maps,
+        "corridor",
+        BuildOptions(progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5), rerank=get_preset("sift")),
+    )
     root = shared_data / "corridor" / "queries"
     queries = read_vpr_folder(root)
     even = write_csv(tmp / "even.csv", queries.records[0::2], root)
@@ -66,7 +70,9 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
 
     # the retrieval confidence too, as `vloc eval` reports it (measured 1.00 -> 0.86 vs 84% right)
     reports = [evaluate(artifact, odd, progress=False) for artifact in (before, after)]
-    gaps = [abs(r["retrieval_confidence"]["mean_confidence"] - r["retrieval_confidence"]["top1_right"]) for r in reports]
+    gaps = [
+        abs(r["retrieval_confidence"]["mean_confidence"] - r["retrieval_confidence"]["top1_right"]) for r in reports
+    ]
     assert gaps[1] < 0.08 and gaps[1] < gaps[0] / 2, gaps
     assert "retrieval confidence: mean" in format_table(reports[1])
 
@@ -111,5 +117,13 @@ def test_the_cli_prints_before_and_after(corridor_dnc, capsys):
     maps, _, even, _ = corridor_dnc
     assert vloc(["calibrate", str(even), "--map", "corridor", "--maps-dir", str(maps), "--quiet", "--no-publish"]) == 0
     out = capsys.readouterr().out
-    assert "| classify | 56 |" in out and "| retrieve | 56 |" in out and "| rerank | 56 |" in out and "vloc eval QUERIES --map corridor --version" in out
-    assert json.loads((maps / "corridor" / out.split(" -> ")[1].split()[0] / "manifest.json").read_text())["name"] == "corridor"
+    assert (
+        "| classify | 56 |" in out
+        and "| retrieve | 56 |" in out
+        and "| rerank | 56 |" in out
+        and "vloc eval QUERIES --map corridor --version" in out
+    )
+    assert (
+        json.loads((maps / "corridor" / out.split(" -> ")[1].split()[0] / "manifest.json").read_text())["name"]
+        == "corridor"
+    )

@@ -14,8 +14,8 @@ from services.common.geo import haversine_m
 from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
-from services.gateway.cascade import Cascade
 from services.embedded import in_process_stages
+from services.gateway.cascade import Cascade
 from services.rerank.config import get_preset
 
 
@@ -34,8 +34,8 @@ def test_town_map_declares_every_stage(town):
     artifact, _ = town
     m = artifact.manifest
     assert all(m.stages[s].available for s in ("classify", "retrieve", "rerank", "refine"))
-    assert m.dnc["report"]["trained_cells"] > 10 and m.rerank["preset"] == "xfeat-mnn"
-    assert m.scene["geo"]["lat"] == pytest.approx(45.0628) and m.scene["posed_images"] == len(artifact.images)
+    assert m.dnc.report["trained_cells"] > 10 and m.rerank.preset == "xfeat-mnn"
+    assert m.scene.geo["lat"] == pytest.approx(45.0628) and m.scene.posed_images == len(artifact.images)
     assert m.calibration["rerank"]["samples"] > 0
 
 
@@ -43,8 +43,9 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     cascade, artifact, queries = town_cascade
     errors, headings = [], []
     for record in queries.records:
-        result = cascade.localize(read_image_file(queries.root / record.path),
-                                  LocalizeOptions(map=artifact.name, budget_ms=120_000))
+        result = cascade.localize(
+            read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=120_000)
+        )
         loc = result.location
         errors.append(haversine_m(record.lat, record.lon, loc.lat, loc.lon))
         if loc.stage == "refine":
@@ -60,7 +61,9 @@ def test_town_queries_refine_to_decimetres(town_cascade):
 def test_until_classify_answers_at_cell_level(town_cascade):
     cascade, artifact, queries = town_cascade
     record = queries.records[0]
-    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="classify"))
+    result = cascade.localize(
+        read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="classify")
+    )
     assert result.location.stage == "classify"
     assert result.location.accuracy_m >= 20 * math.sqrt(2) / 2  # never finer than half a cell diagonal
     assert stage(result, "retrieve").status == "skipped" and "stop after 'classify'" in stage(result, "retrieve").reason
@@ -70,7 +73,9 @@ def test_until_classify_answers_at_cell_level(town_cascade):
 def test_restricted_retrieval_says_how_much_it_searched(town_cascade):
     cascade, artifact, queries = town_cascade
     record = queries.records[1]
-    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="retrieve"))
+    result = cascade.localize(
+        read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, until="retrieve")
+    )
     detail = stage(result, "retrieve").detail
     # held-out LR@10 is 100% on the town: the map restricts its searches
     assert artifact.manifest.dnc.restrict_retrieval is True
@@ -83,7 +88,9 @@ def test_restricted_retrieval_says_how_much_it_searched(town_cascade):
 def test_a_tiny_budget_degrades_honestly(town_cascade):
     cascade, artifact, queries = town_cascade
     record = queries.records[0]
-    result = cascade.localize(read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=1))
+    result = cascade.localize(
+        read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=1)
+    )
     assert result.location is None and result.status == "failed"
     assert all(s.status == "timeout" for s in result.stages), [(s.stage, s.status) for s in result.stages]
     assert "budget of 1 ms spent" in stage(result, "classify").reason
@@ -91,8 +98,12 @@ def test_a_tiny_budget_degrades_honestly(town_cascade):
 
 def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_path):
     maps = tmp_path / "maps"
-    build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
-        progress=False, rerank=get_preset("sift", max_image_size=640), rerank_calibration_queries=18))
+    build_map(
+        shared_data / "landmarks" / "database",
+        maps,
+        "lm",
+        BuildOptions(progress=False, rerank=get_preset("sift", max_image_size=640), rerank_calibration_queries=18),
+    )
     registry = MapRegistry(maps)
     cascade = Cascade(registry, in_process_stages(registry))
     sacre = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
@@ -123,21 +134,32 @@ def test_weak_classification_falls_back_to_exhaustive_retrieval(shared_data, tmp
     """Coordinates that have nothing to do with what the photos show (each photo put in one of
     four cells at random): the classifier cannot learn them, the build notices on its held-out
     split, and the cascade searches the whole map and says why."""
-    photos = sorted((shared_data / "landmarks" / "database").glob("*.jpg")) + \
-        sorted((shared_data / "toy_sf" / "database").glob("*.jpg"))
+    photos = sorted((shared_data / "landmarks" / "database").glob("*.jpg")) + sorted(
+        (shared_data / "toy_sf" / "database").glob("*.jpg")
+    )
     rng = np.random.default_rng(0)
     rows = ["path,lat,lon"]
     for photo in photos:
         cell = rng.integers(4)
-        rows.append(f"{photo},{45.0 + 0.0005 * (cell // 2) + rng.uniform(0, 1e-4)},{9.0 + 0.0007 * (cell % 2) + rng.uniform(0, 1e-4)}")
+        rows.append(
+            f"{photo},{45.0 + 0.0005 * (cell // 2) + rng.uniform(0, 1e-4)},{9.0 + 0.0007 * (cell % 2) + rng.uniform(0, 1e-4)}"
+        )
     (tmp_path / "random.csv").write_text("\n".join(rows) + "\n")
     from services.descriptor.preprocessing import Preprocess
     from services.index.dnc import DnCConfig
 
     maps = tmp_path / "maps"
-    built = build_map(tmp_path / "random.csv", maps, "random", BuildOptions(
-        progress=False, preprocess=Preprocess("shorter_side", 256),
-        dnc=DnCConfig(min_images=5, heldout_fraction=0.3), dnc_top_n=1))
+    built = build_map(
+        tmp_path / "random.csv",
+        maps,
+        "random",
+        BuildOptions(
+            progress=False,
+            preprocess=Preprocess("shorter_side", 256),
+            dnc=DnCConfig(min_images=5, heldout_fraction=0.3),
+            dnc_top_n=1,
+        ),
+    )
     assert built.manifest.dnc.restrict_retrieval is False
     registry = MapRegistry(maps)
     cascade = Cascade(registry, in_process_stages(registry))
@@ -156,8 +178,16 @@ def test_images_no_cell_search_can_reach_keep_retrieval_exhaustive(shared_data, 
     from services.index.dnc import DnCConfig
 
     maps = tmp_path / "maps"
-    built = build_map(shared_data / "landmarks" / "database", maps, "lm", BuildOptions(
-        progress=False, preprocess=Preprocess("shorter_side", 256), dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
+    built = build_map(
+        shared_data / "landmarks" / "database",
+        maps,
+        "lm",
+        BuildOptions(
+            progress=False,
+            preprocess=Preprocess("shorter_side", 256),
+            dnc=DnCConfig(min_images=2, heldout_fraction=0.5),
+        ),
+    )
     section = built.manifest.dnc
     assert section.unreachable_images == 2 and section.report["dropped_cells"] == 2
     assert section.restrict_basis["heldout_lr"] == 1.0

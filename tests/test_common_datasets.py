@@ -1,5 +1,3 @@
-import io
-
 import pytest
 from PIL import Image
 
@@ -54,8 +52,9 @@ def test_images_paths_listing_is_used_instead_of_globbing(tmp_path):
 def test_csv_with_a_bad_row(tmp_path):
     for name in ("a.jpg", "b.jpg", "c.jpg"):
         Image.new("RGB", (20, 20)).save(tmp_path / name)
-    (tmp_path / "map.csv").write_text("path,lat,lon,heading\na.jpg,45.0,9.0,90\nb.jpg,north,9.0,\nc.jpg,45.1,9.1,\n"
-                                      "gone.jpg,45.2,9.2,\n")
+    (tmp_path / "map.csv").write_text(
+        "path,lat,lon,heading\na.jpg,45.0,9.0,90\nb.jpg,north,9.0,\nc.jpg,45.1,9.1,\ngone.jpg,45.2,9.2,\n"
+    )
     ds = read_csv(tmp_path / "map.csv")
     assert [r.path for r in ds.records] == ["a.jpg", "c.jpg"] and ds.records[0].heading == 90.0
     assert ds.problems[0].file == "map.csv:3" and "north" in ds.problems[0].reason
@@ -76,7 +75,9 @@ def test_exif_gps(tmp_path):
     Image.new("RGB", (32, 32)).save(tmp_path / "nogps.jpg")
     ds = load_dataset(tmp_path)
     assert ds.source == "exif" and len(ds) == 1
-    assert ds.records[0].lat == pytest.approx(48.88671, abs=1e-5) and ds.records[0].lon == pytest.approx(2.34310, abs=1e-5)
+    assert ds.records[0].lat == pytest.approx(48.88671, abs=1e-5) and ds.records[0].lon == pytest.approx(
+        2.34310, abs=1e-5
+    )
     assert ds.problems[0].file == "nogps.jpg"
 
 

@@ -38,8 +38,18 @@ def test_distance_across_a_zone_boundary_uses_the_great_circle():
     # two points 20 m apart either side of the 6 deg E boundary between zones 31 and 32
     west, east = latlon_to_utm(45.0, 5.99987), latlon_to_utm(45.0, 6.00013)
     assert (west.zone, east.zone) == (31, 32)
-    d = distances_m(45.0, 5.99987, west.east, west.north, west.zone,
-                    np.array([45.0]), np.array([6.00013]), np.array([east.east]), np.array([east.north]), np.array([east.zone]))
+    d = distances_m(
+        45.0,
+        5.99987,
+        west.east,
+        west.north,
+        west.zone,
+        np.array([45.0]),
+        np.array([6.00013]),
+        np.array([east.east]),
+        np.array([east.north]),
+        np.array([east.zone]),
+    )
     assert d[0] == pytest.approx(20.5, abs=0.5)
     # their raw UTM coordinates are hundreds of km apart: using them would be wrong
     assert math.hypot(west.east - east.east, west.north - east.north) > 100_000

@@ -14,14 +14,19 @@ LIMITS = dict(max_bytes=20 * 1024 * 1024, max_pixels=40_000_000)
 
 def png_bomb(width: int, height: int) -> bytes:
     """A valid 8-bit greyscale PNG of ``width x height`` zeros, a few hundred KB on disk."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
     comp = zlib.compressobj(9)
     row = b"\x00" * (width + 1)
     body = b"".join(comp.compress(row * 1000) for _ in range(height // 1000)) + comp.flush()
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)) + \
-        chunk(b"IDAT", body) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", body)
+        + chunk(b"IEND", b"")
+    )
 
 
 def jpeg(rgb: np.ndarray, **save) -> bytes:
@@ -95,7 +100,9 @@ def test_unsupported_format():
 def png_strip(width: int, height: int) -> bytes:
     """A real PNG of random grey pixels, ``width x height``: small to send, extreme in shape."""
     buffer = io.BytesIO()
-    Image.fromarray(np.random.default_rng(0).integers(0, 255, (height, width), dtype=np.uint8)).save(buffer, format="PNG")
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (height, width), dtype=np.uint8)).save(
+        buffer, format="PNG"
+    )
     return buffer.getvalue()
 
 
@@ -106,11 +113,14 @@ def test_extreme_aspect_ratio_is_refused_from_the_header():
     assert decode_image(png_strip(2000, 100), **LIMITS).shape == (100, 2000, 3)  # 20:1 still decodes
 
 
-@pytest.mark.parametrize("data,error", [
-    (b"RIFF\x00\x00\x00\x00WEBPVP8 " + b"\x00" * 200, InvalidImage),  # WebP over garbage: OSError in open
-    (b"RIFF\xff\xff\xff\x7fWEBPVP8X" + b"\xff" * 64, ImageTooLarge),  # its canvas header says 2^24 x 2^24
-    (b"\x89PNG\r\n\x1a\n" + b"\x00" * 64, InvalidImage),  # a PNG signature without chunks
-])
+@pytest.mark.parametrize(
+    "data,error",
+    [
+        (b"RIFF\x00\x00\x00\x00WEBPVP8 " + b"\x00" * 200, InvalidImage),  # WebP over garbage: OSError in open
+        (b"RIFF\xff\xff\xff\x7fWEBPVP8X" + b"\xff" * 64, ImageTooLarge),  # its canvas header says 2^24 x 2^24
+        (b"\x89PNG\r\n\x1a\n" + b"\x00" * 64, InvalidImage),  # a PNG signature without chunks
+    ],
+)
 def test_garbage_behind_a_real_signature_is_refused(data, error):
     with pytest.raises(error):
         decode_image(data, **LIMITS)

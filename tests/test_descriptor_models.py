@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
+import torch
 from hypothesis import given
 from hypothesis import strategies as st
-import torch
 
 from services.common.errors import ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
@@ -19,8 +19,15 @@ def cosplace_r18_state():
 
 def test_cosplace_key_layout_matches_the_released_checkpoints(cosplace_r18_state):
     keys = set(cosplace_r18_state)
-    assert {"backbone.0.weight", "backbone.1.running_mean", "backbone.4.0.conv1.weight", "backbone.7.1.bn2.bias",
-            "aggregation.1.p", "aggregation.3.weight", "aggregation.3.bias"} <= keys
+    assert {
+        "backbone.0.weight",
+        "backbone.1.running_mean",
+        "backbone.4.0.conv1.weight",
+        "backbone.7.1.bn2.bias",
+        "aggregation.1.p",
+        "aggregation.3.weight",
+        "aggregation.3.bias",
+    } <= keys
     assert cosplace_r18_state["aggregation.3.weight"].shape == (512, 512)
     assert cosplace_r18_state["aggregation.1.p"].shape == (1,)
 
@@ -49,14 +56,18 @@ def test_wrong_keys_are_named(tmp_path, cosplace_r18_state):
     state["aggregation.9.weight"] = torch.zeros(1)
     path = tmp_path / "bad.pth"
     torch.save(state, path)
-    with pytest.raises(ModelWeightsError, match=r"missing keys: aggregation\.3\.bias; unexpected keys: aggregation\.9\.weight"):
+    with pytest.raises(
+        ModelWeightsError, match=r"missing keys: aggregation\.3\.bias; unexpected keys: aggregation\.9\.weight"
+    ):
         build_model("cosplace", weights=str(path), backbone="resnet18", dim=512)
 
 
 def test_wrong_architecture_is_named_by_shape(tmp_path, cosplace_r18_state):
     path = tmp_path / "r18.pth"
     torch.save(cosplace_r18_state, path)
-    with pytest.raises(ModelWeightsError, match=r"wrong shapes: aggregation\.3\.weight \(512, 512\) != \(2048, 2048\)|missing keys"):
+    with pytest.raises(
+        ModelWeightsError, match=r"wrong shapes: aggregation\.3\.weight \(512, 512\) != \(2048, 2048\)|missing keys"
+    ):
         build_model("cosplace", weights=str(path), backbone="resnet50", dim=2048)
 
 
@@ -119,20 +130,27 @@ def test_pca_whitening_reduces_and_normalises():
         assert y.shape == (300, 16) and np.allclose(np.linalg.norm(y, axis=1), 1, atol=1e-5)
 
 
-@pytest.mark.parametrize("mode,shape", [("shorter_side", (96, 128)), ("hard_resize", (96, 96)), ("center_crop", (96, 96)), ("none", (120, 160))])
+@pytest.mark.parametrize(
+    "mode,shape",
+    [("shorter_side", (96, 128)), ("hard_resize", (96, 96)), ("center_crop", (96, 96)), ("none", (120, 160))],
+)
 def test_preprocessing_modes(mode, shape):
     tensor = Preprocess(mode, 96)(np.zeros((120, 160, 3), np.uint8))
     assert tuple(tensor.shape) == (3, *shape)
 
 
-@given(height=st.integers(16, 20_000), width=st.integers(16, 20_000), size=st.sampled_from([32, 224, 512]),
-       mode=st.sampled_from(["shorter_side", "none", "center_crop", "hard_resize"]))
+@given(
+    height=st.integers(16, 20_000),
+    width=st.integers(16, 20_000),
+    size=st.sampled_from([32, 224, 512]),
+    mode=st.sampled_from(["shorter_side", "none", "center_crop", "hard_resize"]),
+)
 def test_preprocessing_output_is_bounded_whatever_the_shape(height, width, size, mode):
     """The pixels after the resize are bounded before they are allocated (a 16 x 100,000 strip
     at shorter side 512 would otherwise be 1.6 G pixels)."""
     preprocess = Preprocess(mode, size)
     h, w = preprocess.output_shape(height, width)
-    limit = max(MAX_ASPECT * size * size, preprocess.max_side ** 2)
+    limit = max(MAX_ASPECT * size * size, preprocess.max_side**2)
     assert 1 <= h * w <= limit
     if mode == "shorter_side" and max(height, width) <= MAX_ASPECT * min(height, width):
         assert min(h, w) == size  # ordinary photos keep the exact shorter side

@@ -39,8 +39,12 @@ def test_every_role_runs_and_every_command_parses(compose):
         if healthcheck:
             assert healthcheck[:3] == ["CMD", "vloc", "probe"], name
     for subcommand in sorted({s["command"][1] for s in services.values()} | {"probe"}):
-        out = subprocess.run([sys.executable, "-m", "index_builder.cli", subcommand, "--help"],
-                             capture_output=True, text=True, timeout=60)
+        out = subprocess.run(
+            [sys.executable, "-m", "index_builder.cli", subcommand, "--help"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert out.returncode == 0, out.stderr
 
 

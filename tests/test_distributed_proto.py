@@ -12,10 +12,15 @@ GENERATED = REPO / "services" / "proto_gen"
 
 
 def test_checked_in_generated_code_is_up_to_date(tmp_path):
-    subprocess.run([str(REPO / "scripts" / "gen_proto.sh"), str(tmp_path)], check=True, env={"PYTHON": sys.executable, "PATH": "/usr/bin:/bin"})
+    subprocess.run(
+        [str(REPO / "scripts" / "gen_proto.sh"), str(tmp_path)],
+        check=True,
+        env={"PYTHON": sys.executable, "PATH": "/usr/bin:/bin"},
+    )
     fresh = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
-    checked_in = sorted(p.relative_to(GENERATED) for p in GENERATED.rglob("*")
-                        if p.is_file() and "__pycache__" not in p.parts)
+    checked_in = sorted(
+        p.relative_to(GENERATED) for p in GENERATED.rglob("*") if p.is_file() and "__pycache__" not in p.parts
+    )
     assert fresh == checked_in, "services/proto_gen/ lists other files than scripts/gen_proto.sh makes"
     stale = [str(p) for p in fresh if not filecmp.cmp(tmp_path / p, GENERATED / p, shallow=False)]
     assert not stale, f"stale generated code {stale}: run ./scripts/gen_proto.sh and commit the result"

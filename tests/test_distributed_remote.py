@@ -13,8 +13,8 @@ from services.common.cache import MemoryCache
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.grpc_service import GrpcServer, check_health
 from services.common.registry import MapRegistry
-from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, StageClient
 from services.contracts.stages import MapRef
+from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, StageClient
 from services.index.grpc_service import IndexServicer
 from services.index.service import IndexService
 from services.proto_gen.vloc.v1 import stages_pb2_grpc

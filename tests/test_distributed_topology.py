@@ -35,8 +35,22 @@ def start_redis(workdir: Path):
     if not shutil.which("redis-server"):
         pytest.fail("redis-server not found: apt-get install -y redis-server (scripts/setup.sh installs it)")
     port, pidfile = free_port(), workdir / "redis.pid"
-    subprocess.run(["redis-server", "--daemonize", "yes", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                    "--pidfile", str(pidfile)], check=True)
+    subprocess.run(
+        [
+            "redis-server",
+            "--daemonize",
+            "yes",
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--pidfile",
+            str(pidfile),
+        ],
+        check=True,
+    )
     return f"redis://127.0.0.1:{port}/0", pidfile
 
 
@@ -47,10 +61,14 @@ class Process:
         self.name, self.args, self.env, self.log = name, args, env, logdir / f"{name}.log"
         self.proc = None
 
-    def start(self) -> "Process":
+    def start(self) -> Process:
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "index_builder.cli", *self.args],
-                                         env={**os.environ, **self.env}, stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "index_builder.cli", *self.args],
+                env={**os.environ, **self.env},
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         return self
 
     def wait_ready(self, check, timeout_s: float = 180) -> None:
@@ -78,6 +96,7 @@ def http_ready(url: str):
             return httpx.get(url, timeout=2).status_code == 200
         except httpx.HTTPError:
             return False
+
     return check
 
 
@@ -87,15 +106,34 @@ def topology(corridor_map, landmarks_map, maps_dir, tmp_path_factory):
     private_maps = work / "maps"
     shutil.copytree(maps_dir, private_maps)  # this module publishes versions: keep other modules' maps intact
     redis_url, redis_pid = start_redis(work)
-    env = {"VLOC_MAPS_DIR": str(private_maps), "VLOC_REDIS_URL": redis_url, "OMP_NUM_THREADS": "1",
-           "VLOC_STAGE_COOLDOWN_S": "1"}
+    env = {
+        "VLOC_MAPS_DIR": str(private_maps),
+        "VLOC_REDIS_URL": redis_url,
+        "OMP_NUM_THREADS": "1",
+        "VLOC_STAGE_COOLDOWN_S": "1",
+    }
     ports = {"descriptor": free_port(), "index": free_port()}
-    stages = {role: Process(role, ["serve", role, "--port", str(port), "--metrics-port", str(free_port())], env, work)
-              for role, port in ports.items()}
+    stages = {
+        role: Process(role, ["serve", role, "--port", str(port), "--metrics-port", str(free_port())], env, work)
+        for role, port in ports.items()
+    }
     rest, public = free_port(), free_port()
-    gateway = Process("gateway", ["serve", "--port", str(rest), "--grpc-port", str(public),
-                                  "--descriptor", f"127.0.0.1:{ports['descriptor']}",
-                                  "--index", f"127.0.0.1:{ports['index']}"], env, work)
+    gateway = Process(
+        "gateway",
+        [
+            "serve",
+            "--port",
+            str(rest),
+            "--grpc-port",
+            str(public),
+            "--descriptor",
+            f"127.0.0.1:{ports['descriptor']}",
+            "--index",
+            f"127.0.0.1:{ports['index']}",
+        ],
+        env,
+        work,
+    )
     worker = Process("worker", ["worker"], env, work)
     everything = [*stages.values(), gateway, worker]
     try:
@@ -104,8 +142,16 @@ def topology(corridor_map, landmarks_map, maps_dir, tmp_path_factory):
         for role, p in stages.items():
             p.wait_ready(lambda port=ports[role]: check_health(f"127.0.0.1:{port}") == "SERVING")
         gateway.wait_ready(http_ready(f"http://127.0.0.1:{rest}/readyz"))
-        yield {"url": f"http://127.0.0.1:{rest}", "grpc": f"127.0.0.1:{public}", "stages": stages, "ports": ports,
-               "maps": private_maps, "redis_url": redis_url, "env": env, "work": work}
+        yield {
+            "url": f"http://127.0.0.1:{rest}",
+            "grpc": f"127.0.0.1:{public}",
+            "stages": stages,
+            "ports": ports,
+            "maps": private_maps,
+            "redis_url": redis_url,
+            "env": env,
+            "work": work,
+        }
     finally:
         for p in everything:
             p.stop()
@@ -126,13 +172,15 @@ def assert_same_answer(a: dict, b: dict) -> None:
     """Two answers to the same request agree, up to float noise: the descriptor is computed
     in another process (other thread counts sum in another order)."""
     assert (a["status"], a["map"]) == (b["status"], b["map"])
-    assert {k: v for k, v in a["location"].items() if k != "confidence"} == \
-        {k: v for k, v in b["location"].items() if k != "confidence"}
+    assert {k: v for k, v in a["location"].items() if k != "confidence"} == {
+        k: v for k, v in b["location"].items() if k != "confidence"
+    }
     assert a["location"]["confidence"] == pytest.approx(b["location"]["confidence"], abs=1e-4)
     assert [c["image_id"] for c in a["candidates"]] == [c["image_id"] for c in b["candidates"]]
     assert [c["score"] for c in a["candidates"]] == pytest.approx([c["score"] for c in b["candidates"]], abs=1e-5)
-    assert [(s["stage"], s["status"], s["reason"]) for s in a["stages"]] == \
-        [(s["stage"], s["status"], s["reason"]) for s in b["stages"]]
+    assert [(s["stage"], s["status"], s["reason"]) for s in a["stages"]] == [
+        (s["stage"], s["status"], s["reason"]) for s in b["stages"]
+    ]
     assert [s["confidence"] for s in a["stages"]] == pytest.approx([s["confidence"] for s in b["stages"]], abs=1e-4)
 
 
@@ -153,20 +201,26 @@ def test_public_grpc_api_mirrors_rest_and_streams_sequences(topology, shared_dat
     rest = localize(topology["url"], image, map="corridor", top_k=3).json()
     with grpc.insecure_channel(topology["grpc"]) as channel:
         stub = localization_pb2_grpc.LocalizationStub(channel)
-        reply = stub.Localize(pb.LocalizeRequest(image=image.read_bytes(), options=pb.LocalizeOptions(map="corridor", top_k=3)),
-                              timeout=60)
+        reply = stub.Localize(
+            pb.LocalizeRequest(image=image.read_bytes(), options=pb.LocalizeOptions(map="corridor", top_k=3)),
+            timeout=60,
+        )
         assert reply.status == rest["status"] and reply.location.stage == rest["location"]["stage"]
         assert [c.image_id for c in reply.candidates] == [c["image_id"] for c in rest["candidates"]]
         assert abs(reply.location.lat - rest["location"]["lat"]) < 1e-9
-        frames = [pb.Frame(image=q.read_bytes(), index=i, options=pb.LocalizeOptions(map="corridor"))
-                  for i, q in enumerate(queries(shared_data, "corridor")[60:63])]
+        frames = [
+            pb.Frame(image=q.read_bytes(), index=i, options=pb.LocalizeOptions(map="corridor"))
+            for i, q in enumerate(queries(shared_data, "corridor")[60:63])
+        ]
         updates = list(stub.LocalizeSequence(iter(frames), timeout=120))
         assert [u.index for u in updates] == [0, 1, 2] and all(u.frame.status == "ok" for u in updates)
         assert not updates[0].HasField("fused")  # one frame is not a sequence
         fused = [u for u in updates if u.HasField("fused")]
         assert all(u.fused.stage == "sequence" and u.agreeing_frames >= 2 for u in fused)
         with pytest.raises(grpc.RpcError) as err:
-            stub.Localize(pb.LocalizeRequest(image=b"not an image", options=pb.LocalizeOptions(map="corridor")), timeout=30)
+            stub.Localize(
+                pb.LocalizeRequest(image=b"not an image", options=pb.LocalizeOptions(map="corridor")), timeout=30
+            )
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
 
 
@@ -198,8 +252,13 @@ def test_a_killed_stage_degrades_answers_and_they_recover(topology, shared_data)
 
 
 def enqueue_build(topology, source: Path, name: str) -> str:
-    out = subprocess.run([sys.executable, "-m", "index_builder.cli", "build", str(source), "--name", name, "--enqueue"],
-                         env={**os.environ, **topology["env"]}, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "index_builder.cli", "build", str(source), "--name", name, "--enqueue"],
+        env={**os.environ, **topology["env"]},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     return out.stdout.split("queued build job ")[1].split(":")[0]
 
@@ -228,8 +287,13 @@ def test_an_enqueued_build_runs_on_the_worker_and_is_served(topology, shared_dat
     job = wait_for_job(topology, job_id)
     assert job["status"] == "done", job.get("error")
     assert job["result"]["map"] == "corridor-mini" and job["result"]["images"] == 23
-    cli = subprocess.run([sys.executable, "-m", "index_builder.cli", "jobs", job_id], env={**os.environ, **topology["env"]},
-                         capture_output=True, text=True, timeout=60)
+    cli = subprocess.run(
+        [sys.executable, "-m", "index_builder.cli", "jobs", job_id],
+        env={**os.environ, **topology["env"]},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert cli.returncode == 0 and '"status": "done"' in cli.stdout
     r = localize(topology["url"], queries(shared_data, "corridor")[50], map="corridor-mini")
     assert r.status_code == 200 and r.json()["map"]["version"] == job["result"]["version"]

@@ -9,8 +9,13 @@ from hypothesis import strategies as st
 
 from services.common.geo import haversine_m, latlon_to_utm
 from services.index.cells import (
-    CellTable, assign_cells, cell_to_cell_distances_m, centre_distances_m, group_of,
-    localization_recall, select_training_cells,
+    CellTable,
+    assign_cells,
+    cell_to_cell_distances_m,
+    centre_distances_m,
+    group_of,
+    localization_recall,
+    select_training_cells,
 )
 
 # latitudes inside UTM, longitudes anywhere; includes points a hair from zone edges (every 6 deg)
@@ -24,8 +29,12 @@ points = st.lists(st.tuples(latitudes, longitudes), min_size=1, max_size=40)
 
 def utm_columns(latlon):
     coords = [latlon_to_utm(lat, lon) for lat, lon in latlon]
-    return (np.array([c.east for c in coords]), np.array([c.north for c in coords]),
-            np.array([c.zone for c in coords]), np.array([c.letter for c in coords]))
+    return (
+        np.array([c.east for c in coords]),
+        np.array([c.north for c in coords]),
+        np.array([c.zone for c in coords]),
+        np.array([c.letter for c in coords]),
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -49,14 +58,18 @@ def test_every_point_lies_in_its_cell_and_the_centre_maps_back(latlon, size, sid
 
 
 @settings(max_examples=80, deadline=None)
-@given(st.lists(st.tuples(st.floats(0, 2e6), st.floats(0, 1e7)), min_size=2, max_size=60),
-       st.sampled_from([10.0, 20.0]), st.integers(2, 3))
+@given(
+    st.lists(st.tuples(st.floats(0, 2e6), st.floats(0, 1e7)), min_size=2, max_size=60),
+    st.sampled_from([10.0, 20.0]),
+    st.integers(2, 3),
+)
 def test_cells_of_one_group_never_touch(en, size, side):
     east, north = (np.array(v) for v in zip(*en))
     table = assign_cells(east, north, np.full(len(en), 32), np.full(len(en), "U"), size, side).table
     # the thesis's definition of the group, written on metres
-    expected = (np.floor(np.mod(table.centre_east, size * side) / size) * side
-                + np.floor(np.mod(table.centre_north, size * side) / size))
+    expected = np.floor(np.mod(table.centre_east, size * side) / size) * side + np.floor(
+        np.mod(table.centre_north, size * side) / size
+    )
     assert np.array_equal(table.group, expected.astype(int))
     for g in np.unique(table.group):
         ids = np.flatnonzero(table.group == g)
@@ -94,12 +107,18 @@ def test_band_letters_of_one_hemisphere_share_cells():
 
 def test_table_round_trips_through_npz(tmp_path):
     rng = np.random.default_rng(1)
-    assignment = assign_cells(rng.uniform(4e5, 4.01e5, 500), rng.uniform(5e6, 5.001e6, 500),
-                              rng.choice([32, 33], 500), rng.choice(["T", "H"], 500))
+    assignment = assign_cells(
+        rng.uniform(4e5, 4.01e5, 500),
+        rng.uniform(5e6, 5.001e6, 500),
+        rng.choice([32, 33], 500),
+        rng.choice(["T", "H"], 500),
+    )
     np.savez(tmp_path / "cells.npz", **assignment.table.to_arrays())
     with np.load(tmp_path / "cells.npz") as arrays:
         loaded = CellTable.from_arrays(arrays)
-    assert [loaded.describe(i) for i in range(len(loaded))] == [assignment.table.describe(i) for i in range(len(loaded))]
+    assert [loaded.describe(i) for i in range(len(loaded))] == [
+        assignment.table.describe(i) for i in range(len(loaded))
+    ]
 
 
 def test_unsorted_table_is_refused():
@@ -126,8 +145,16 @@ def test_distances_across_zones_use_the_great_circle():
     # a cell just west of the 12 deg E edge (zone 32) and a query just east of it (zone 33)
     west, east_side = latlon_to_utm(48.0, 11.99995), latlon_to_utm(48.0, 12.00005)
     assignment = assign_cells([west.east], [west.north], [west.zone], [west.letter])
-    d = centre_distances_m(assignment.table, [[0]], [east_side.east], [east_side.north], [east_side.zone],
-                           [east_side.letter], [48.0], [12.00005])
+    d = centre_distances_m(
+        assignment.table,
+        [[0]],
+        [east_side.east],
+        [east_side.north],
+        [east_side.zone],
+        [east_side.letter],
+        [48.0],
+        [12.00005],
+    )
     assert d[0, 0] < 25.0  # ~7.5 m apart in reality; UTM coordinates of the two zones differ by ~450 km
     assert cell_to_cell_distances_m(assignment.table, [0], [0])[0] == 0.0
 
@@ -139,13 +166,17 @@ def test_cell_to_cell_distances_match_centres_in_either_frame(seed):
     rng = np.random.default_rng(seed)
     lat, lon = rng.uniform(-0.01, 0.01, 60), 12.0 + rng.uniform(-0.01, 0.01, 60)
     points = [latlon_to_utm(a, b) for a, b in zip(lat, lon)]
-    table = assign_cells([p.east for p in points], [p.north for p in points], [p.zone for p in points],
-                         [p.letter for p in points]).table
+    table = assign_cells(
+        [p.east for p in points], [p.north for p in points], [p.zone for p in points], [p.letter for p in points]
+    ).table
     a, b = rng.integers(0, len(table), 40), rng.integers(0, len(table), 40)
     c_lat, c_lon = table.centre_latlon
     same = (table.zone[a] == table.zone[b]) & (table.northern[a] == table.northern[b])
-    expected = np.where(same, np.hypot(table.centre_east[a] - table.centre_east[b], table.centre_north[a] - table.centre_north[b]),
-                        haversine_m(c_lat[a], c_lon[a], c_lat[b], c_lon[b]))
+    expected = np.where(
+        same,
+        np.hypot(table.centre_east[a] - table.centre_east[b], table.centre_north[a] - table.centre_north[b]),
+        haversine_m(c_lat[a], c_lon[a], c_lat[b], c_lon[b]),
+    )
     got = cell_to_cell_distances_m(table, a, b)
     assert np.allclose(got, expected, rtol=1e-9, atol=1e-6)
     assert np.allclose(got, cell_to_cell_distances_m(table, b, a))

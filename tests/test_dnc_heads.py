@@ -11,9 +11,9 @@ import utm
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from services.common.calibration import Calibration
 from services.common.errors import InvalidOption, MapFormatError
 from services.index.cells import centre_distances_m, localization_recall
-from services.common.calibration import Calibration
 from services.index.dnc import DnCConfig, DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence, train_dnc
 
@@ -92,8 +92,9 @@ def test_prediction_is_well_formed(data, aamc):
 def test_confidence_separates_right_from_wrong_answers(data, aamc):
     x, east, north, lat, lon = data[1]
     prediction = aamc.predict(x, top_n=1)
-    d = centre_distances_m(aamc.cells, prediction.cells, east, north, np.full(len(x), ZONE),
-                           np.full(len(x), LETTER), lat, lon)[:, 0]
+    d = centre_distances_m(
+        aamc.cells, prediction.cells, east, north, np.full(len(x), ZONE), np.full(len(x), LETTER), lat, lon
+    )[:, 0]
     right = d <= 25
     # calibrated: on average it says how often it is right; and it ranks right above wrong
     assert abs(prediction.confidence.mean() - right.mean()) < 0.05
@@ -104,11 +105,19 @@ def test_confidence_separates_right_from_wrong_answers(data, aamc):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(-5, 5), st.floats(0, 20), st.floats(0, 20), st.integers(1, 4), st.integers(1, 4),
-       st.floats(0, 2), st.floats(0, 2))
+@given(
+    st.floats(-5, 5),
+    st.floats(0, 20),
+    st.floats(0, 20),
+    st.integers(1, 4),
+    st.integers(1, 4),
+    st.floats(0, 2),
+    st.floats(0, 2),
+)
 def test_calibration_is_monotone(intercept, wa, wm, a1, a2, m1, m2):
-    calibration = Calibration(("agreement_fraction", "margin"), (wa, wm), intercept, (0.0, 0.0), (1.0, 1.0),
-                              ("identity", "identity"))
+    calibration = Calibration(
+        ("agreement_fraction", "margin"), (wa, wm), intercept, (0.0, 0.0), (1.0, 1.0), ("identity", "identity")
+    )
     (lo_a, hi_a), (lo_m, hi_m) = sorted((a1, a2)), sorted((m1, m2))
 
     def p(a, m):

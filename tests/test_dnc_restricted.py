@@ -57,9 +57,12 @@ def test_a_predicted_cell_also_scans_its_untrained_neighbours():
     untrained = np.flatnonzero(~SELECTION.trained)
     assert len(untrained) and SELECTION.trained.any()
     cell = untrained[0]
-    neighbours = table.ids_of(np.full(8, table.zone[cell]), np.full(8, table.northern[cell]),
-                              table.cx[cell] + np.array([-1, -1, -1, 0, 0, 1, 1, 1]),
-                              table.cy[cell] + np.array([-1, 0, 1, -1, 1, -1, 0, 1]))
+    neighbours = table.ids_of(
+        np.full(8, table.zone[cell]),
+        np.full(8, table.northern[cell]),
+        table.cx[cell] + np.array([-1, -1, -1, 0, 0, 1, 1, 1]),
+        table.cy[cell] + np.array([-1, 0, 1, -1, 1, -1, 0, 1]),
+    )
     trained_neighbour = next(n for n in neighbours if n >= 0 and SELECTION.trained[n])
     lists = INDEX.lists_for([[trained_neighbour]])[0]
     assert cell in lists and trained_neighbour in lists
@@ -100,8 +103,12 @@ PQ_CENTRES = PQ_RNG.standard_normal((300, PQ_DIM)).astype(np.float32)
 PQ_PLACE = PQ_RNG.integers(0, 300, PQ_N)
 PQ_X = PQ_CENTRES[PQ_PLACE] + 0.6 * PQ_RNG.standard_normal((PQ_N, PQ_DIM)).astype(np.float32)
 PQ_X /= np.linalg.norm(PQ_X, axis=1, keepdims=True)
-PQ_ASSIGNMENT = assign_cells(PQ_RNG.uniform(500_000, 500_400, PQ_N), PQ_RNG.uniform(4_000_000, 4_000_400, PQ_N),
-                             np.full(PQ_N, 33), np.full(PQ_N, "S"))
+PQ_ASSIGNMENT = assign_cells(
+    PQ_RNG.uniform(500_000, 500_400, PQ_N),
+    PQ_RNG.uniform(4_000_000, 4_000_400, PQ_N),
+    np.full(PQ_N, 33),
+    np.full(PQ_N, "S"),
+)
 
 
 def test_pq_coded_lists_with_exact_rescore_find_the_brute_force_best():

@@ -31,8 +31,12 @@ def corridor_dnc(shared_data, tmp_path_factory):
     """The corridor with D&C cells, as docs/dnc.md builds it ("Real fixtures"): the map
     restricts retrieval to the classified cells."""
     maps = tmp_path_factory.mktemp("eval-vs-serve") / "maps"
-    built = build_map(shared_data / "corridor" / "database", maps, "corridor", BuildOptions(
-        progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5)))
+    built = build_map(
+        shared_data / "corridor" / "database",
+        maps,
+        "corridor",
+        BuildOptions(progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.5)),
+    )
     assert built.manifest.dnc.restrict_retrieval is True
     return maps
 
@@ -40,8 +44,9 @@ def corridor_dnc(shared_data, tmp_path_factory):
 @pytest.fixture(scope="module")
 def eval_report(corridor_dnc, shared_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval-out")
-    report = evaluate(MapArtifact.open(corridor_dnc, "corridor"), shared_data / "corridor" / "queries",
-                      out_dir=out, progress=False)
+    report = evaluate(
+        MapArtifact.open(corridor_dnc, "corridor"), shared_data / "corridor" / "queries", out_dir=out, progress=False
+    )
     return report, json.loads((out / "eval.json").read_text())
 
 
@@ -52,12 +57,18 @@ def served(corridor_dnc, shared_data, tmp_path_factory):
     log = tmp_path_factory.mktemp("logs") / "serve.log"
     root = shared_data / "corridor" / "queries"
     answers = {}
-    with running(["serve", "--port", str(port), "--maps-dir", str(corridor_dnc)],
-                 ready_url=f"http://127.0.0.1:{port}/readyz", log_path=log):
+    with running(
+        ["serve", "--port", str(port), "--maps-dir", str(corridor_dnc)],
+        ready_url=f"http://127.0.0.1:{port}/readyz",
+        log_path=log,
+    ):
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as client:
             for record in read_vpr_folder(root).records:
-                response = client.post("/localize", files={"image": ("q.jpg", (root / record.path).read_bytes())},
-                                       data={"options": json.dumps(OPTIONS)})
+                response = client.post(
+                    "/localize",
+                    files={"image": ("q.jpg", (root / record.path).read_bytes())},
+                    data={"options": json.dumps(OPTIONS)},
+                )
                 assert response.status_code == 200, response.text
                 answers[record.path] = response.json()
     return answers
@@ -80,8 +91,10 @@ def test_every_answer_is_the_servers(eval_report, served):
         assert answer["scores"] == pytest.approx([c["score"] for c in body["candidates"]], abs=1e-6), where
         assert answer["status"] == body["status"], where
         assert answer["stage"] == body["location"]["stage"], where
-        assert (answer["location"]["lat"], answer["location"]["lon"]) == \
-            (body["location"]["lat"], body["location"]["lon"]), where
+        assert (answer["location"]["lat"], answer["location"]["lon"]) == (
+            body["location"]["lat"],
+            body["location"]["lon"],
+        ), where
         assert answer["stages"] == {s["stage"]: s["status"] for s in body["stages"]}, where
         retrieve = next(s for s in body["stages"] if s["stage"] == "retrieve")
         assert answer["retrieve_scope"] == retrieve["detail"]["scope"], where
@@ -92,12 +105,15 @@ def test_recall_is_the_servers_answers_scored(eval_report, served, shared_data):
     report, _ = eval_report
     truth = {r.path: (r.lat, r.lon) for r in read_vpr_folder(shared_data / "corridor" / "queries").records}
     for n in (1, 5, 10, 20):
-        hits = [any(haversine_m(*truth[path], c["lat"], c["lon"]) <= 25.0 for c in body["candidates"][:n])
-                for path, body in served.items()]
+        hits = [
+            any(haversine_m(*truth[path], c["lat"], c["lon"]) <= 25.0 for c in body["candidates"][:n])
+            for path, body in served.items()
+        ]
         assert report["retrieval"][f"R@{n}"] == pytest.approx(100.0 * sum(hits) / len(hits)), n
     # the D&C map restricted the server's search to the classified cells, and eval's with it
-    scopes = [next(s for s in body["stages"] if s["stage"] == "retrieve")["detail"]["scope"]
-              for body in served.values()]
+    scopes = [
+        next(s for s in body["stages"] if s["stage"] == "retrieve")["detail"]["scope"] for body in served.values()
+    ]
     assert report["answer"]["retrieve_scope"] == {scope: scopes.count(scope) for scope in set(scopes)}
     assert "cells" in scopes
     # docs/dnc.md: on this map the restricted search answers as the exhaustive one

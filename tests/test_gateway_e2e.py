@@ -17,8 +17,11 @@ from tests.test_common_images import png_bomb
 def server(corridor_map, landmarks_map, maps_dir, tmp_path_factory):
     port = free_port()
     log = tmp_path_factory.mktemp("logs") / "gateway.log"
-    with running(["serve", "--port", str(port), "--maps-dir", str(maps_dir)], ready_url=f"http://127.0.0.1:{port}/readyz",
-                 log_path=log):
+    with running(
+        ["serve", "--port", str(port), "--maps-dir", str(maps_dir)],
+        ready_url=f"http://127.0.0.1:{port}/readyz",
+        log_path=log,
+    ):
         yield f"http://127.0.0.1:{port}"
 
 
@@ -87,16 +90,23 @@ def test_maps_health_and_docs(server):
     assert page.status_code == 200 and "Localize" in page.text
 
 
-@pytest.mark.parametrize("case,status,code,message", [
-    ("truncated", 400, "invalid_image", "truncated or corrupt"),
-    ("text", 400, "invalid_image", "not an image"),
-    ("bomb", 413, "image_too_large", "decompression bomb"),
-    ("empty", 400, "invalid_image", "empty"),
-])
+@pytest.mark.parametrize(
+    "case,status,code,message",
+    [
+        ("truncated", 400, "invalid_image", "truncated or corrupt"),
+        ("text", 400, "invalid_image", "not an image"),
+        ("bomb", 413, "image_too_large", "decompression bomb"),
+        ("empty", 400, "invalid_image", "empty"),
+    ],
+)
 def test_bad_uploads_get_a_clear_4xx(server, shared_data, case, status, code, message):
     photo = (shared_data / "pairs" / "sacre_coeur1.jpg").read_bytes()
-    data = {"truncated": photo[: len(photo) // 3], "text": b"this is not an image\n" * 50,
-            "bomb": png_bomb(20000, 20000), "empty": b""}[case]
+    data = {
+        "truncated": photo[: len(photo) // 3],
+        "text": b"this is not an image\n" * 50,
+        "bomb": png_bomb(20000, 20000),
+        "empty": b"",
+    }[case]
     r = post_bytes(server, data, {"map": "landmarks"})
     assert r.status_code == status, r.text
     assert r.json()["error"]["code"] == code and message in r.json()["error"]["message"]
@@ -107,15 +117,18 @@ def test_oversized_upload_is_refused_before_reading(server):
     assert r.status_code == 413 and "limited to" in r.json()["error"]["message"]
 
 
-@pytest.mark.parametrize("params,message", [
-    ({"map": "atlantis"}, "unknown map 'atlantis'; maps available: corridor, landmarks"),
-    ({"map": "landmarks", "until": "teleport"}, "until"),
-    ({"map": "landmarks", "top_k": 0}, "top_k"),
-    ({"map": "landmarks", "budget_ms": -5}, "budget_ms"),
-    ({"map": "landmarks", "prior_lat": 10}, "a prior needs all of prior_lat, prior_lon and prior_radius_m"),
-    ({"map": "landmarks", "prior_lat": 95, "prior_lon": 0, "prior_radius_m": 10}, "prior.lat"),
-    ({}, "name a map with ?map=..."),
-])
+@pytest.mark.parametrize(
+    "params,message",
+    [
+        ({"map": "atlantis"}, "unknown map 'atlantis'; maps available: corridor, landmarks"),
+        ({"map": "landmarks", "until": "teleport"}, "until"),
+        ({"map": "landmarks", "top_k": 0}, "top_k"),
+        ({"map": "landmarks", "budget_ms": -5}, "budget_ms"),
+        ({"map": "landmarks", "prior_lat": 10}, "a prior needs all of prior_lat, prior_lon and prior_radius_m"),
+        ({"map": "landmarks", "prior_lat": 95, "prior_lon": 0, "prior_radius_m": 10}, "prior.lat"),
+        ({}, "name a map with ?map=..."),
+    ],
+)
 def test_bad_options_get_a_clear_4xx(server, shared_data, params, message):
     r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", params)
     assert r.status_code in (404, 422), r.text
@@ -142,8 +155,12 @@ def test_cli_client_prints_the_answer(server, shared_data):
     import sys
 
     q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
-    out = subprocess.run([sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server,
-                          "--map", "landmarks"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server, "--map", "landmarks"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert "location: 48.88671" in out.stdout and "from stage 'retrieve'" in out.stdout
 
@@ -160,17 +177,25 @@ def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answerin
     assert post(server, shared_data / "pairs" / "sacre_coeur1.jpg", {"map": "landmarks"}).status_code == 200
 
 
-@pytest.mark.parametrize("options,message", [
-    ("[" * 100_000 + "]" * 100_000, "bytes; at most"),
-    ('{"prior":' * 100 + "1" + "}" * 100, "nests deeper than"),
-    ('{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, "params": [NaN, 1, 80, 60]}}',
-     "finite number"),
-    ('{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, '
-     '"params": [1e308, 1e308, 1e308, -1e308]}}', "focal length"),
-    ('{"map": "landmarks", "init_pose": [Infinity, 0, 0, 0, 0, 0, 0]}', "finite number"),
-    ('{"map": "landmarks", "init_pose": [0, 0, 0, 0, 0, 0, 0]}', "quaternion"),
-    ('{"map": "landmarks", "prior": {"lat": NaN, "lon": 0, "radius_m": 5}}', "finite number"),
-])
+@pytest.mark.parametrize(
+    "options,message",
+    [
+        ("[" * 100_000 + "]" * 100_000, "bytes; at most"),
+        ('{"prior":' * 100 + "1" + "}" * 100, "nests deeper than"),
+        (
+            '{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, "params": [NaN, 1, 80, 60]}}',
+            "finite number",
+        ),
+        (
+            '{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 160, "height": 120, '
+            '"params": [1e308, 1e308, 1e308, -1e308]}}',
+            "focal length",
+        ),
+        ('{"map": "landmarks", "init_pose": [Infinity, 0, 0, 0, 0, 0, 0]}', "finite number"),
+        ('{"map": "landmarks", "init_pose": [0, 0, 0, 0, 0, 0, 0]}', "quaternion"),
+        ('{"map": "landmarks", "prior": {"lat": NaN, "lon": 0, "radius_m": 5}}', "finite number"),
+    ],
+)
 def test_hostile_options_get_a_422_with_the_reason(server, shared_data, options, message):
     r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
     assert r.status_code == 422, r.text

@@ -7,17 +7,30 @@ from services.common.datasets import ImageRecord
 from services.common.errors import MapFormatError, MapNotFound
 from services.common.mapstore import ImageTable, MapArtifact, MapWriter, current_version, list_versions
 
-FIELDS = dict(model={"name": "m", "config": {}}, descriptor={"dim": 4, "raw_dim": 4, "preprocessing": {}},
-              index={"factory": "Flat", "ntotal": 2},
-              counts={"images": 2}, frame={"type": "wgs84"}, stages={"retrieve": {"available": True}})
+FIELDS = dict(
+    model={"name": "m", "config": {}},
+    descriptor={"dim": 4, "raw_dim": 4, "preprocessing": {}},
+    index={"factory": "Flat", "ntotal": 2},
+    counts={"images": 2},
+    frame={"type": "wgs84"},
+    stages={"retrieve": {"available": True}},
+)
 
 
 def table() -> ImageTable:
-    return ImageTable.from_records([
-        ImageRecord.from_latlon("a.jpg", 45.0, 9.0, heading=10.0),
-        ImageRecord.from_latlon("b.jpg", 45.1, 9.1, qvec=(1.0, 0.0, 0.0, 0.0), tvec=(1.0, 2.0, 3.0),
-                                camera={"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}),
-    ])
+    return ImageTable.from_records(
+        [
+            ImageRecord.from_latlon("a.jpg", 45.0, 9.0, heading=10.0),
+            ImageRecord.from_latlon(
+                "b.jpg",
+                45.1,
+                9.1,
+                qvec=(1.0, 0.0, 0.0, 0.0),
+                tvec=(1.0, 2.0, 3.0),
+                camera={"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]},
+            ),
+        ]
+    )
 
 
 def publish(maps_dir, version):
@@ -95,26 +108,71 @@ def test_a_manifest_written_before_the_typed_sections_reads_unchanged():
     from services.common.manifest import Manifest
 
     written = {
-        "format": "vloc-map", "format_version": 1, "name": "town", "version": "v1", "created_at": "2026-12-13T19:47:25+00:00",
-        "model": {"name": "effnet-lite0-gem", "config": {"level": "head", "p": 3.0}, "weights": None, "weights_sha256": None},
-        "descriptor": {"dim": 1280, "raw_dim": 1280, "pca": None, "dtype": "float32", "normalised": True,
-                       "preprocessing": {"mode": "shorter_side", "size": 512, "width": None, "max_side": 1024}},
+        "format": "vloc-map",
+        "format_version": 1,
+        "name": "town",
+        "version": "v1",
+        "created_at": "2026-12-13T19:47:25+00:00",
+        "model": {
+            "name": "effnet-lite0-gem",
+            "config": {"level": "head", "p": 3.0},
+            "weights": None,
+            "weights_sha256": None,
+        },
+        "descriptor": {
+            "dim": 1280,
+            "raw_dim": 1280,
+            "pca": None,
+            "dtype": "float32",
+            "normalised": True,
+            "preprocessing": {"mode": "shorter_side", "size": 512, "width": None, "max_side": 1024},
+        },
         "index": {"factory": "Flat", "metric": "inner_product", "ntotal": 48, "rescore": 0},
-        "counts": {"images": 48, "skipped": 0, "zones": ["32T"]}, "frame": {"type": "wgs84", "utm_zones": ["32T"]},
-        "stages": {"classify": {"available": True}, "retrieve": {"available": True}, "rerank": {"available": True},
-                   "refine": {"available": True}},
-        "calibration": {"retrieve": {"kind": "logistic", "features": ["margin"], "mean": [0.1], "std": [0.1],
-                                     "weights": [1.0], "bias": 0.0, "radius_m": 25.0}},
-        "dnc": {"format": "vloc-dnc", "format_version": 2, "report": {"dropped_cells": 1}, "default_top_n": 10,
-                "cell_size_m": 20.0, "unreachable_images": 0, "restrict_retrieval": True,
-                "restrict_basis": {"n": 10, "heldout_lr": 1.0, "reachable_fraction": 1.0, "min": 0.9}},
+        "counts": {"images": 48, "skipped": 0, "zones": ["32T"]},
+        "frame": {"type": "wgs84", "utm_zones": ["32T"]},
+        "stages": {
+            "classify": {"available": True},
+            "retrieve": {"available": True},
+            "rerank": {"available": True},
+            "refine": {"available": True},
+        },
+        "calibration": {
+            "retrieve": {
+                "kind": "logistic",
+                "features": ["margin"],
+                "mean": [0.1],
+                "std": [0.1],
+                "weights": [1.0],
+                "bias": 0.0,
+                "radius_m": 25.0,
+            }
+        },
+        "dnc": {
+            "format": "vloc-dnc",
+            "format_version": 2,
+            "report": {"dropped_cells": 1},
+            "default_top_n": 10,
+            "cell_size_m": 20.0,
+            "unreachable_images": 0,
+            "restrict_retrieval": True,
+            "restrict_basis": {"n": 10, "heldout_lr": 1.0, "reachable_fraction": 1.0, "min": 0.9},
+        },
         "rerank": {"preset": "xfeat-mnn", "config": {"name": "xfeat-mnn"}, "default_k": 10, "store": {"images": 48}},
-        "scene": {"file": "scene/town.obj", "up": [0.0, 0.0, 1.0], "posed_images": 48, "refine": {"preset": "cpu", "scale": 1.0},
-                  "geo": {"type": "enu", "lat": 45.0628, "lon": 7.6624, "height": 240.0}},
+        "scene": {
+            "file": "scene/town.obj",
+            "up": [0.0, 0.0, 1.0],
+            "posed_images": 48,
+            "refine": {"preset": "cpu", "scale": 1.0},
+            "geo": {"type": "enu", "lat": 45.0628, "lon": 7.6624, "height": 240.0},
+        },
     }
     manifest = Manifest.model_validate(written)
     assert manifest.dnc.default_top_n == 10 and manifest.dnc.report == {"dropped_cells": 1}
-    assert manifest.rerank.default_k == 10 and manifest.scene.refine.preset == "cpu" and manifest.scene.refine.accuracy_m is None
+    assert (
+        manifest.rerank.default_k == 10
+        and manifest.scene.refine.preset == "cpu"
+        and manifest.scene.refine.accuracy_m is None
+    )
     assert manifest.index.nprobe == 16 and manifest.retrieval_radius_m == 25.0  # a default where the file had none
     dumped = manifest.model_dump()
     for section in ("model", "descriptor", "calibration", "dnc", "rerank", "counts"):

@@ -92,8 +92,10 @@ def test_resnet18_loads_torchvision_and_cosplace_layouts(tmp_path, layout):
     torch.save(state, path)
     features = DenseFeatures("resnet18", weights_path=path)
     images = random_images(1, 64, 64)
-    x = (torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0 - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) \
-        / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = (
+        torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+        - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    ) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.inference_mode():
         expected = torch.nn.functional.normalize(model.forward_levels(x, ["layer3"])["layer3"], dim=1)
     got = features(images, "layer3")["layer3"]

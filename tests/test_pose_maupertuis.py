@@ -46,7 +46,7 @@ def test_rendered_splats_land_on_the_observed_keypoints(model):
             if point_id < 0:
                 continue
             u, v = (keypoint * scale).astype(int)
-            window = decoded[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+            window = decoded[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
             hits += int((window == row_of[int(point_id)]).any())
             total += 1
         # a point can hide behind a nearer splat: most, not all, observations are visible

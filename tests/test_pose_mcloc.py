@@ -16,7 +16,8 @@ from services.pose.render import load_scene
 
 # a two-stage schedule small enough for behaviour tests (not accuracy)
 TINY = dataclasses.replace(
-    PRESETS["cpu"], name="tiny",
+    PRESETS["cpu"],
+    name="tiny",
     stages=(Stage(4, 6, 2, "s16", (1.0, 1.0, 0.1), 5.0, 96), Stage(3, 4, 1, "s8", (0.3, 0.3, 0.03), 2.0, 96)),
 )
 
@@ -48,8 +49,7 @@ def test_cow_refines_from_10_and_25_percent_and_5_and_10_degrees(cow_setup):
     for index, (fraction, degrees) in enumerate([(0.10, 5.0), (0.10, 10.0), (0.25, 5.0), (0.25, 10.0)]):
         init = truth.offset(np.random.default_rng(100 + index), fraction * distance, degrees)
         # an object seen from all sides has no preferred vertical: isotropic translation noise
-        result = refine(query, camera, init, scene, preset="cpu", seed=index, scale=distance / 10,
-                        vertical_ratio=1.0)
+        result = refine(query, camera, init, scene, preset="cpu", seed=index, scale=distance / 10, vertical_ratio=1.0)
         assert result.status == "ok"
         assert result.score < result.initial_score
         translation, rotation = pose_errors(result.pose, truth)
@@ -105,6 +105,9 @@ def test_invalid_requests_are_rejected(cow_setup):
 def test_cambridge_preset_is_the_published_schedule():
     cambridge = PRESETS["cambridge"]
     assert cambridge.beams == 2 and cambridge.backbone == "resnet18" and cambridge.restart_every == 20
-    published = [(40, 52, 2, "layer3", (1.2, 1.2, 0.1), 10.0, 320), (30, 40, 2, "layer2", (0.4, 0.4, 0.04), 4.0, 320),
-                 (60, 32, 1, "layer2", (0.15, 0.15, 0.02), 1.5, 480)]
+    published = [
+        (40, 52, 2, "layer3", (1.2, 1.2, 0.1), 10.0, 320),
+        (30, 40, 2, "layer2", (0.4, 0.4, 0.04), 4.0, 320),
+        (60, 32, 1, "layer2", (0.15, 0.15, 0.02), 1.5, 480),
+    ]
     assert [dataclasses.astuple(s) for s in cambridge.stages] == published

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.common.errors import MapFormatError
-from services.pose import render as render_module
 from services.common.geometry import Camera, Pose
+from services.pose import render as render_module
 from services.pose.render import MeshPart, MeshScene, PointCloudScene, RendererUnavailable, load_scene
 from tests.zbuffer_oracle import rasterize
 
@@ -44,8 +44,11 @@ def test_mesh_render_matches_the_zbuffer_oracle(cow):
 
 
 def test_vertex_coloured_triangle_agrees_with_the_oracle():
-    part = MeshPart(np.array([[-1.0, -1.0, 5.0], [1.5, -1.0, 5.0], [-1.0, 1.5, 6.0]]), np.array([[0, 1, 2]]),
-                    vertex_colors=np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))
+    part = MeshPart(
+        np.array([[-1.0, -1.0, 5.0], [1.5, -1.0, 5.0], [-1.0, 1.5, 6.0]]),
+        np.array([[0, 1, 2]]),
+        vertex_colors=np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
+    )
     scene = MeshScene([part])
     camera = Camera.pinhole(64, 48, 40.0)
     pose = Pose((1, 0, 0, 0), (0, 0, 0))
@@ -81,8 +84,11 @@ def test_rendered_points_land_where_the_projection_says(seed):
     if depth[0] <= 0.5 or not (2 <= pixel[0, 0] < camera.width - 2 and 2 <= pixel[0, 1] < camera.height - 2):
         return  # behind the camera or outside the image: nothing to compare
     # a splat of ~1 pixel, coloured white, beside a far bright anchor point (keeps bounds sane)
-    scene = PointCloudScene(np.vstack([point, [[50.0, 50.0, 50.0]]]), np.array([[255, 255, 255], [9, 9, 9]], np.uint8),
-                            radius=0.5 * depth[0] / camera.fx)
+    scene = PointCloudScene(
+        np.vstack([point, [[50.0, 50.0, 50.0]]]),
+        np.array([[255, 255, 255], [9, 9, 9]], np.uint8),
+        radius=0.5 * depth[0] / camera.fx,
+    )
     batch = scene.render(camera, pose, depth=True)
     drawn = np.argwhere(batch.color[0, :, :, 0] == 255)
     assert len(drawn) >= 1
@@ -91,8 +97,10 @@ def test_rendered_points_land_where_the_projection_says(seed):
     assert batch.depth[0][tuple(drawn[0])] == pytest.approx(depth[0], rel=1e-5)
 
 
-@pytest.mark.parametrize("relpath, up", [("Duck.glb", None), ("BoxTextured.glb", None),
-                                         ("fuze/fuze.obj", (0, 0, 1)), ("CesiumMilkTruck.glb", None)])
+@pytest.mark.parametrize(
+    "relpath, up",
+    [("Duck.glb", None), ("BoxTextured.glb", None), ("fuze/fuze.obj", (0, 0, 1)), ("CesiumMilkTruck.glb", None)],
+)
 def test_meshes_load_with_their_textures(shared_data, relpath, up):
     scene = load_scene(shared_data / "meshes" / relpath, up=up)
     batch = scene.render(Camera.pinhole(96, 72, 90.0), view_of(scene), depth=True)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageFilter
 
-from services.common.georegistration import GeoRegistration
 from services.common.geometry import axis_angle_to_matrix, pose_errors, random_unit_vectors
+from services.common.georegistration import GeoRegistration
 from services.pose.mcloc import refine
 from services.pose.render import load_scene
 from services.pose.town import (

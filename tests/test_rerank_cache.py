@@ -78,7 +78,9 @@ def test_rerank_through_the_store_matches_re_extracting(store, images):
     assert set(result.timings_ms) == {"query_extraction", "loading", "matching", "verification", "total"}
     assert result.timings_ms["query_extraction"] > 0
     for verification in result.verifications:
-        fresh = reranker.verify_pair(reranker.extract(images[query]), reranker.extract(images[verification.image_id]))[0]
+        fresh = reranker.verify_pair(reranker.extract(images[query]), reranker.extract(images[verification.image_id]))[
+            0
+        ]
         assert (verification.matches, verification.inliers) == (fresh.matches, fresh.inliers)
 
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from services.common.calibration import Calibration
 from services.common.errors import InvalidInput
 from services.common.images import read_image_file
-from services.common.calibration import Calibration
 from services.rerank import Reranker, draw_verification_png, fit_inlier_calibration
 
 
@@ -42,7 +42,11 @@ def test_decreasing_evidence_never_makes_confidence_drop():
     # a (nonsensical) set where more inliers came with more errors: the slope is held at 0
     calibration = fit_inlier_calibration([100, 200, 300, 1, 2, 3], [0, 0, 0, 1, 1, 0])
     assert calibration.weights == (0.0,)
-    assert calibration.probability(inliers=0) == pytest.approx(calibration.probability(inliers=1000)) == pytest.approx(1 / 3)
+    assert (
+        calibration.probability(inliers=0)
+        == pytest.approx(calibration.probability(inliers=1000))
+        == pytest.approx(1 / 3)
+    )
 
 
 def test_round_trip_through_a_dict():
@@ -55,7 +59,9 @@ def test_round_trip_through_a_dict():
 
 def test_a_curve_stored_before_the_shared_type_reads_the_same():
     """Format-1 maps stored the re-ranking curve as intercept + slope * log1p(inliers)."""
-    legacy = Calibration.from_dict({"kind": "logistic-log1p-inliers", "intercept": -4.0, "slope": 1.5, "num_samples": 60})
+    legacy = Calibration.from_dict(
+        {"kind": "logistic-log1p-inliers", "intercept": -4.0, "slope": 1.5, "num_samples": 60}
+    )
     inliers = np.array([0, 10, 50, 400])
     assert np.allclose(legacy.probability(inliers=inliers), 1 / (1 + np.exp(-(-4.0 + 1.5 * np.log1p(inliers)))))
 
@@ -69,7 +75,9 @@ def test_png_decodes_at_the_expected_size(shared_data):
     query = read_image_file(shared_data / "pairs" / "DSC_0410.JPG")
     database = read_image_file(shared_data / "pairs" / "sacre_coeur1.jpg")  # another aspect ratio
     reranker = Reranker("orb")
-    verification = reranker.verify_pair(reranker.extract(query), reranker.extract(read_image_file(shared_data / "pairs" / "DSC_0411.JPG")))[0]
+    verification = reranker.verify_pair(
+        reranker.extract(query), reranker.extract(read_image_file(shared_data / "pairs" / "DSC_0411.JPG"))
+    )[0]
     png = draw_verification_png(query, database, verification, height=300)
     decoded = Image.open(io.BytesIO(png))
     assert decoded.format == "PNG" and decoded.mode == "RGB"

@@ -18,7 +18,10 @@ from services.rerank import FeatureConfig, Reranker, get_preset
 @pytest.fixture(scope="module")
 def images(shared_data):
     pairs = shared_data / "pairs"
-    return {name: read_image_file(pairs / name) for name in ("DSC_0410.JPG", "DSC_0411.JPG", "sacre_coeur1.jpg", "sacre_coeur2.jpg")}
+    return {
+        name: read_image_file(pairs / name)
+        for name in ("DSC_0410.JPG", "DSC_0411.JPG", "sacre_coeur1.jpg", "sacre_coeur2.jpg")
+    }
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,9 @@ TRANSFORMS = {
 
 
 # measured: SIFT 325 inliers of 396 matches; XFeat+LighterGlue 561 of 712
-@pytest.mark.parametrize("preset, at_least", [("sift", 250), ("orb", 150), ("xfeat-mnn", 420), ("xfeat-lighterglue", 420)])
+@pytest.mark.parametrize(
+    "preset, at_least", [("sift", 250), ("orb", 150), ("xfeat-mnn", 420), ("xfeat-lighterglue", 420)]
+)
 def test_matching_pair_verifies_with_many_inliers(images, preset, at_least):
     verification = verify(Reranker(preset), images["DSC_0410.JPG"], images["DSC_0411.JPG"])
     assert verification.verified

@@ -29,13 +29,18 @@ class CornerSiftExtractor:
         scores = np.array([k.response for k in keypoints], np.float32)
         keep = np.argsort(-scores, kind="stable")[: self.config.max_keypoints]
         xy = np.array([k.pt for k in keypoints], np.float32)[keep].astype(np.float16).astype(np.float32)
-        return LocalFeatures(xy, descriptors[keep], scores[keep], (work.shape[1], work.shape[0]), (rgb.shape[1], rgb.shape[0]))
+        return LocalFeatures(
+            xy, descriptors[keep], scores[keep], (work.shape[1], work.shape[0]), (rgb.shape[1], rgb.shape[0])
+        )
 
 
 @pytest.fixture
 def corners(monkeypatch):
-    monkeypatch.setitem(LOCAL_FEATURES, "corner-sift",
-                        LocalFeatureSpec(CornerSiftExtractor, 128, "uint8", "SIFT values are integers 0..255"))
+    monkeypatch.setitem(
+        LOCAL_FEATURES,
+        "corner-sift",
+        LocalFeatureSpec(CornerSiftExtractor, 128, "uint8", "SIFT values are integers 0..255"),
+    )
     return FeatureConfig(name="corner-sift", extractor="corner-sift", descriptor_storage="uint8")
 
 

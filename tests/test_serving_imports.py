@@ -22,7 +22,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BUILD_ONLY = ("torch", "cv2", "matplotlib")  # the builder's: training, image resizing, plots
 
 # runs first in the child: records the first import of each watched package, then lets it happen
-_GUARD = '''
+_GUARD = """
 import json, sys
 
 WATCHED = set(json.loads(sys.argv[1]))
@@ -45,12 +45,12 @@ class _RecordFirstImport:
         return None  # record only: the import proceeds and the code under test runs unchanged
 
 sys.meta_path.insert(0, _RecordFirstImport())
-'''
+"""
 
-_REPORT = '''
+_REPORT = """
 print("IMPORT-REPORT " + json.dumps({"loaded": sorted(m for m in WATCHED if m in sys.modules), "first": _FIRST,
                                      "notes": NOTES}))
-'''
+"""
 
 
 def run_guarded(body: str, watched: tuple[str, ...], tmp_path: Path) -> dict:
@@ -59,23 +59,37 @@ def run_guarded(body: str, watched: tuple[str, ...], tmp_path: Path) -> dict:
     maps = tmp_path / "maps"
     maps.mkdir()
     code = _GUARD + f"MAPS = {str(maps)!r}\nNOTES = {{}}\n" + textwrap.dedent(body) + _REPORT
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
-           "OMP_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]),
+        "OMP_NUM_THREADS": "1",
+    }
     for key in [k for k in env if k.startswith("VLOC_")]:  # the child's Settings come from the body alone
         del env[key]
-    proc = subprocess.run([sys.executable, "-c", code, json.dumps(watched)], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=180, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(watched)],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
     assert proc.returncode == 0, f"the child process failed:\n{proc.stdout}\n{proc.stderr}"
     line = next(line for line in proc.stdout.splitlines() if line.startswith("IMPORT-REPORT "))
     return json.loads(line.removeprefix("IMPORT-REPORT "))
 
 
 def explain(report: dict, packages) -> str:
-    return "; ".join(f"{p} imported by {report['first'][p]['imported_by']} while importing "
-                     f"{' <- '.join(report['first'][p]['while_importing'])}" for p in packages if p in report["first"])
+    return "; ".join(
+        f"{p} imported by {report['first'][p]['imported_by']} while importing "
+        f"{' <- '.join(report['first'][p]['while_importing'])}"
+        for p in packages
+        if p in report["first"]
+    )
 
 
-INDEX_SERVICE = '''
+INDEX_SERVICE = """
 import grpc
 from services.common.grpc_service import GrpcServer, check_health
 from services.common.jobs import preload_and_watch
@@ -103,7 +117,7 @@ try:
             NOTES["search"] = exc.code().name
 finally:
     server.stop(0)
-'''
+"""
 
 
 def test_the_index_service_starts_without_torch(tmp_path):
@@ -113,7 +127,7 @@ def test_the_index_service_starts_without_torch(tmp_path):
     assert not report["loaded"], f"the index service loaded {report['loaded']}: {explain(report, report['loaded'])}"
 
 
-DISTRIBUTED_GATEWAY = '''
+DISTRIBUTED_GATEWAY = """
 from fastapi.testclient import TestClient
 from services.common.config import Settings
 from services.gateway.server import build_distributed_app
@@ -124,7 +138,7 @@ app = build_distributed_app(settings)
 with TestClient(app) as client:  # runs the app's startup and shutdown
     NOTES["healthz"] = client.get("/healthz").status_code
     NOTES["maps"] = client.get("/maps").status_code
-'''
+"""
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,9 @@ from services.common.geometry import Camera, Pose
 from services.pose.render import MeshPart
 
 
-def rasterize(part: MeshPart, camera: Camera, pose: Pose, near: float = 1e-6,
-              tile: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def rasterize(
+    part: MeshPart, camera: Camera, pose: Pose, near: float = 1e-6, tile: int = 16
+) -> tuple[np.ndarray, np.ndarray]:
     """Render one mesh part: (colour (H, W, 3) uint8, depth (H, W) float32, 0 where empty)."""
     cam_points = torch.from_numpy(pose.transform(part.vertices))
     faces = torch.from_numpy(np.asarray(part.faces, dtype=np.int64))
@@ -24,8 +25,8 @@ def rasterize(part: MeshPart, camera: Camera, pose: Pose, near: float = 1e-6,
     pixels = torch.from_numpy(camera.project(cam_points.numpy()))
     keep = (z[faces] > near).all(dim=1)
     faces = faces[keep]
-    corners = pixels[faces]                 # (F, 3, 2)
-    inv_z = 1.0 / z[faces]                  # (F, 3)
+    corners = pixels[faces]  # (F, 3, 2)
+    inv_z = 1.0 / z[faces]  # (F, 3)
     a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     valid = area.abs() > 1e-12
@@ -39,23 +40,29 @@ def rasterize(part: MeshPart, camera: Camera, pose: Pose, near: float = 1e-6,
     best_weights = torch.zeros((pixel_count, 3), dtype=torch.float64)
 
     def edge(p, q, r):  # twice the signed area of (p, q, r), r broadcast over pixels
-        return (q[None, :, 0] - p[None, :, 0]) * (r[:, None, 1] - p[None, :, 1]) - \
-               (q[None, :, 1] - p[None, :, 1]) * (r[:, None, 0] - p[None, :, 0])
+        return (q[None, :, 0] - p[None, :, 0]) * (r[:, None, 1] - p[None, :, 1]) - (q[None, :, 1] - p[None, :, 1]) * (
+            r[:, None, 0] - p[None, :, 0]
+        )
 
     # tiles of pixels, each tested only against the triangles whose bounding box touches it
     for top in range(0, camera.height, tile):
         for left in range(0, camera.width, tile):
-            vs, us = torch.meshgrid(torch.arange(top, min(top + tile, camera.height), dtype=torch.float64) + 0.5,
-                                    torch.arange(left, min(left + tile, camera.width), dtype=torch.float64) + 0.5,
-                                    indexing="ij")
+            vs, us = torch.meshgrid(
+                torch.arange(top, min(top + tile, camera.height), dtype=torch.float64) + 0.5,
+                torch.arange(left, min(left + tile, camera.width), dtype=torch.float64) + 0.5,
+                indexing="ij",
+            )
             p = torch.stack([us.reshape(-1), vs.reshape(-1)], dim=1)
-            near_tile = ((hi[:, 0] >= p[0, 0]) & (lo[:, 0] <= p[-1, 0]) &
-                         (hi[:, 1] >= p[0, 1]) & (lo[:, 1] <= p[-1, 1])).nonzero().reshape(-1)
+            near_tile = (
+                ((hi[:, 0] >= p[0, 0]) & (lo[:, 0] <= p[-1, 0]) & (hi[:, 1] >= p[0, 1]) & (lo[:, 1] <= p[-1, 1]))
+                .nonzero()
+                .reshape(-1)
+            )
             if len(near_tile) == 0:
                 continue
             ta, tb, tc = a[near_tile], b[near_tile], c[near_tile]
             t_area, t_inv_z = area[near_tile], inv_z[near_tile]
-            w0 = edge(tb, tc, p) / t_area       # screen-space barycentrics, (P, F)
+            w0 = edge(tb, tc, p) / t_area  # screen-space barycentrics, (P, F)
             w1 = edge(tc, ta, p) / t_area
             w2 = 1.0 - w0 - w1
             inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
@@ -72,7 +79,7 @@ def rasterize(part: MeshPart, camera: Camera, pose: Pose, near: float = 1e-6,
 
     hit = best_face >= 0
     color = torch.zeros((pixel_count, 3), dtype=torch.float64)
-    corner_ids = faces[best_face[hit]]      # (hits, 3) vertex indices
+    corner_ids = faces[best_face[hit]]  # (hits, 3) vertex indices
     weights = best_weights[hit]
     base = torch.tensor(part.base_color[:3], dtype=torch.float64)
     if part.texture is not None and part.uv is not None:

@@ -36,6 +36,8 @@ def parse_resize(text: str):
 
     mode, _, size = text.partition(":")
     try:
-        return Preprocess(mode=mode, size=int(size) if size else 512)
+        return Preprocess(mode=mode, **({"size": int(size)} if size else {}))
     except ValueError as exc:
-        raise SystemExit(f"--resize: {exc} (examples: shorter_side:512, hard_resize:480, center_crop:384, none)")
+        raise SystemExit(
+            f"--resize: {exc} (examples: shorter_side:512, hard_resize:480, center_crop:384, none)"
+        ) from None

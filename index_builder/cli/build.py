@@ -8,6 +8,7 @@ from pathlib import Path
 
 from index_builder.cli.args import parse_floats, parse_kv, parse_resize
 from services.common.config import Settings
+from services.common.manifest import DEFAULT_RADIUS_M
 
 
 def build_options(args):
@@ -18,14 +19,25 @@ def build_options(args):
     from services.rerank.config import get_preset
 
     return BuildOptions(
-        model=args.model, model_config=parse_kv(args.model_config), model_weights=args.model_weights,
-        preprocess=parse_resize(args.resize) if args.resize else None, pca_dim=args.pca_dim, pca_whiten=args.pca_whiten,
-        factory=args.index, rescore=args.rescore, batch_size=args.batch_size, version=args.version,
-        dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None, dnc_top_n=args.top_cells,
+        model=args.model,
+        model_config=parse_kv(args.model_config),
+        model_weights=args.model_weights,
+        preprocess=parse_resize(args.resize) if args.resize else None,
+        pca_dim=args.pca_dim,
+        pca_whiten=args.pca_whiten,
+        factory=args.index,
+        rescore=args.rescore,
+        batch_size=args.batch_size,
+        version=args.version,
+        dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None,
+        dnc_top_n=args.top_cells,
         cell_lists=args.cell_lists,
-        rerank=get_preset(args.rerank, **parse_kv(args.rerank_config)) if args.rerank else None, rerank_k=args.rerank_k,
-        scene=args.scene, scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
-        make_current=not args.no_publish, progress=not args.quiet,
+        rerank=get_preset(args.rerank, **parse_kv(args.rerank_config)) if args.rerank else None,
+        rerank_k=args.rerank_k,
+        scene=args.scene,
+        scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
+        make_current=not args.no_publish,
+        progress=not args.quiet,
     )
 
 
@@ -40,8 +52,10 @@ def cmd_build(args, settings: Settings) -> int:
 
     result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, build_options(args), args.image_root)
     m = result.manifest
-    print(f"published {m.name}/{m.version}: {m.counts['images']} images, {m.descriptor['dim']}-d, "
-          f"index {m.index['factory']}, {len(result.problems)} skipped, {result.seconds['total']:.1f} s")
+    print(
+        f"published {m.name}/{m.version}: {m.counts['images']} images, {m.descriptor.dim}-d, "
+        f"index {m.index.factory}, {len(result.problems)} skipped, {result.seconds['total']:.1f} s"
+    )
     print(f"  at {result.path}")
     return 0
 
@@ -51,8 +65,15 @@ def cmd_eval(args, settings: Settings) -> int:
     from services.common.mapstore import MapArtifact
 
     artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
-    report = evaluate(artifact, args.queries, args.threshold, out_dir=args.out, progress=not args.quiet,
-                      rerank=args.rerank, rerank_k=args.rerank_k)
+    report = evaluate(
+        artifact,
+        args.queries,
+        args.threshold,
+        out_dir=args.out,
+        progress=not args.quiet,
+        rerank=args.rerank,
+        rerank_k=args.rerank_k,
+    )
     print(format_table(report))
     if args.out:
         print(f"wrote {report['files']['json']} and {report['files']['png']}")
@@ -62,81 +83,143 @@ def cmd_eval(args, settings: Settings) -> int:
 def cmd_calibrate(args, settings: Settings) -> int:
     from index_builder.calibrate import calibrate_map
 
-    result = calibrate_map(args.maps_dir or settings.maps_dir, args.map, args.queries, args.version,
-                           progress=not args.quiet, publish=not args.no_publish)
+    result = calibrate_map(
+        args.maps_dir or settings.maps_dir,
+        args.map,
+        args.queries,
+        args.version,
+        progress=not args.quiet,
+        publish=not args.no_publish,
+    )
     print(result.format())
-    print(f"{'published' if not args.no_publish else 'wrote (not published)'} {result.artifact.name}/"
-          f"{result.artifact.version}; evaluate it on other queries: vloc eval QUERIES --map {result.artifact.name}"
-          + (f" --version {result.artifact.version}" if args.no_publish else ""))
+    print(
+        f"{'published' if not args.no_publish else 'wrote (not published)'} {result.artifact.name}/"
+        f"{result.artifact.version}; evaluate it on other queries: vloc eval QUERIES --map {result.artifact.name}"
+        + (f" --version {result.artifact.version}" if args.no_publish else "")
+    )
     return 0
 
 
 def add_parsers(sub) -> None:
     from services.descriptor.models import DEFAULT_MODEL, MODELS
 
-    p = sub.add_parser("build", help="build and publish a map from geotagged images",
-                       description="Read a dataset (VPR-named images, a CSV path,lat,lon[,heading], or EXIF GPS), "
-                                   "extract global descriptors, build the FAISS index and publish the map atomically.")
+    p = sub.add_parser(
+        "build",
+        help="build and publish a map from geotagged images",
+        description="Read a dataset (VPR-named images, a CSV path,lat,lon[,heading], or EXIF GPS), "
+        "extract global descriptors, build the FAISS index and publish the map atomically.",
+    )
     p.add_argument("source", type=Path, help="image folder (VPR names or EXIF GPS) or CSV file")
     p.add_argument("--name", required=True, help="map name (letters, digits, . _ -)")
     p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
     p.add_argument("--image-root", type=Path, help="folder the CSV's paths are relative to (default: the CSV's folder)")
-    p.add_argument("--model", default=DEFAULT_MODEL, choices=list(MODELS), help=f"descriptor model (default {DEFAULT_MODEL})")
-    p.add_argument("--model-config", nargs="*", metavar="KEY=VALUE", help="model options, e.g. level=s32 or backbone=resnet18 dim=512")
+    p.add_argument(
+        "--model", default=DEFAULT_MODEL, choices=list(MODELS), help=f"descriptor model (default {DEFAULT_MODEL})"
+    )
+    p.add_argument(
+        "--model-config",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="model options, e.g. level=s32 or backbone=resnet18 dim=512",
+    )
     p.add_argument("--model-weights", help="local .pth for models that need one (CosPlace/EigenPlaces)")
-    p.add_argument("--resize", help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none "
-                                    "(default: the model's own; shorter_side:512 for effnet-lite0-gem)")
+    p.add_argument(
+        "--resize",
+        help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none "
+        "(default: the model's own; shorter_side:512 for effnet-lite0-gem)",
+    )
     p.add_argument("--pca-dim", type=int, help="reduce descriptors with PCA fit on the database")
     p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")
     p.add_argument("--index", default="Flat", help="FAISS index factory string (Flat, IVF1024,PQ32, HNSW32, ...)")
-    p.add_argument("--rescore", type=int, default=200, help="exact re-score of this many candidates for compressed indexes and PQ cell lists")
+    p.add_argument(
+        "--rescore",
+        type=int,
+        default=200,
+        help="exact re-score of this many candidates for compressed indexes and PQ cell lists",
+    )
     p.add_argument("--dnc", action="store_true", help="train Divide&Classify cell classifiers (the classify stage)")
-    p.add_argument("--dnc-config", nargs="*", metavar="KEY=VALUE",
-                   help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
-                        "epochs=4 heldout_fraction=0.1 prototype_index=HNSW16 prototype_search=efSearch=64 ...")
+    p.add_argument(
+        "--dnc-config",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="D&C options: cell_size_m=20 group_side=2 min_images=10 head=aamc|ce scale=30 margin=0.2 "
+        "epochs=4 heldout_fraction=0.1 prototype_index=HNSW16 prototype_search=efSearch=64 ...",
+    )
     p.add_argument("--top-cells", type=int, default=10, help="cells searched after classification (default 10)")
-    p.add_argument("--cell-lists", default="Flat", metavar="CODEC",
-                   help="what the cell-restricted index stores per image: Flat (raw vectors, exact; default) or PQ<m> "
-                        "(m-byte codes re-scored exactly from the descriptors on disk, --rescore of them; maps of "
-                        "10k+ images)")
-    p.add_argument("--rerank", metavar="PRESET", help="cache local features for the rerank stage: sift, rootsift, orb, "
-                                                   "xfeat-mnn, xfeat-lighterglue")
-    p.add_argument("--rerank-config", nargs="*", metavar="KEY=VALUE", help="override preset fields, e.g. max_keypoints=1024 min_inliers=30")
+    p.add_argument(
+        "--cell-lists",
+        default="Flat",
+        metavar="CODEC",
+        help="what the cell-restricted index stores per image: Flat (raw vectors, exact; default) or PQ<m> "
+        "(m-byte codes re-scored exactly from the descriptors on disk, --rescore of them; maps of "
+        "10k+ images)",
+    )
+    p.add_argument(
+        "--rerank",
+        metavar="PRESET",
+        help="cache local features for the rerank stage: sift, rootsift, orb, xfeat-mnn, xfeat-lighterglue",
+    )
+    p.add_argument(
+        "--rerank-config",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="override preset fields, e.g. max_keypoints=1024 min_inliers=30",
+    )
     p.add_argument("--rerank-k", type=int, default=10, help="candidates verified per query by default (default 10)")
-    p.add_argument("--scene", type=Path, help="mesh (.obj/.glb/.ply) or points3D.txt for the refine stage; needs database poses")
-    p.add_argument("--scene-geo", metavar="LAT,LON,HEIGHT", help="WGS84 origin of the scene frame (x east, y north, z up)")
+    p.add_argument(
+        "--scene", type=Path, help="mesh (.obj/.glb/.ply) or points3D.txt for the refine stage; needs database poses"
+    )
+    p.add_argument(
+        "--scene-geo", metavar="LAT,LON,HEIGHT", help="WGS84 origin of the scene frame (x east, y north, z up)"
+    )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--version", help="version name (default: a UTC timestamp)")
     p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--enqueue", action="store_true", help="queue the build for a `vloc worker` instead of running it here")
+    p.add_argument(
+        "--enqueue", action="store_true", help="queue the build for a `vloc worker` instead of running it here"
+    )
     p.add_argument("--redis-url", help="Redis holding the job queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_build)
 
-    p = sub.add_parser("eval", help="recall@N of a map on geotagged queries, with a table, JSON and a PNG",
-                       description="Localize every query with the cascade exactly as `vloc serve` answers it "
-                                   "(in-process stages, until retrieve; with --rerank also until rerank) and score "
-                                   "the answers' candidates: R@N. Also prints stage diagnostics that no answer is "
-                                   "made of (the exhaustive index alone, the D&C classifier alone, its top cells "
-                                   "always searched). eval.json keeps every query's answer.")
+    p = sub.add_parser(
+        "eval",
+        help="recall@N of a map on geotagged queries, with a table, JSON and a PNG",
+        description="Localize every query with the cascade exactly as `vloc serve` answers it "
+        "(in-process stages, until retrieve; with --rerank also until rerank) and score "
+        "the answers' candidates: R@N. Also prints stage diagnostics that no answer is "
+        "made of (the exhaustive index alone, the D&C classifier alone, its top cells "
+        "always searched). eval.json keeps every query's answer.",
+    )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
     p.add_argument("--map", required=True)
     p.add_argument("--version", help="map version (default: the published one)")
     p.add_argument("--maps-dir", type=Path)
-    p.add_argument("--threshold", type=float, default=25.0, help="metres within which a prediction is correct (default 25)")
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=DEFAULT_RADIUS_M,
+        help=f"metres within which a prediction is correct (default {DEFAULT_RADIUS_M:g})",
+    )
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.png")
-    p.add_argument("--rerank", action="store_true",
-                   help="also run the cascade until rerank (the map's local features) and report those answers")
+    p.add_argument(
+        "--rerank",
+        action="store_true",
+        help="also run the cascade until rerank (the map's local features) and report those answers",
+    )
     p.add_argument("--rerank-k", type=int, help="candidates re-ranked per query (default: the map's, as the server)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("calibrate", help="re-fit a map's confidences on geotagged queries (publishes a new version)",
-                       description="The build calibrates confidences on the map's own images, which makes them "
-                                   "optimistic. Given geotagged queries taken apart from the database, this re-fits "
-                                   "the retrieval, Divide&Classify and re-ranking calibrations on them and publishes "
-                                   "a new map version (the map's files hard-linked, nothing of the database "
-                                   "re-extracted). Evaluate on other queries.")
+    p = sub.add_parser(
+        "calibrate",
+        help="re-fit a map's confidences on geotagged queries (publishes a new version)",
+        description="The build calibrates confidences on the map's own images, which makes them "
+        "optimistic. Given geotagged queries taken apart from the database, this re-fits "
+        "the retrieval, Divide&Classify and re-ranking calibrations on them and publishes "
+        "a new map version (the map's files hard-linked, nothing of the database "
+        "re-extracted). Evaluate on other queries.",
+    )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
     p.add_argument("--map", required=True)
     p.add_argument("--version", help="version to start from (default: the published one)")

@@ -31,15 +31,22 @@ def cmd_probe(args, settings: Settings) -> int:
 def cmd_localize(args, settings: Settings) -> int:
     import httpx
 
-    params = {k: v for k, v in {"map": args.map, "until": args.until, "top_k": args.top_k,
-                                "budget_ms": args.budget_ms}.items() if v is not None}
+    params = {
+        k: v
+        for k, v in {"map": args.map, "until": args.until, "top_k": args.top_k, "budget_ms": args.budget_ms}.items()
+        if v is not None
+    }
     if args.prior:
         lat, lon, radius = parse_floats(args.prior, 3, "--prior")
         params.update(prior_lat=lat, prior_lon=lon, prior_radius_m=radius)
     try:
         with open(args.image, "rb") as handle:
-            response = httpx.post(f"{args.server.rstrip('/')}/localize", params=params,
-                                  files={"image": (Path(args.image).name, handle)}, timeout=args.timeout)
+            response = httpx.post(
+                f"{args.server.rstrip('/')}/localize",
+                params=params,
+                files={"image": (Path(args.image).name, handle)},
+                timeout=args.timeout,
+            )
     except httpx.HTTPError as exc:
         print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
         return 2
@@ -55,11 +62,15 @@ def cmd_localize(args, settings: Settings) -> int:
 
 
 def describe_answer(body: dict) -> str:
-    lines = [f"status: {body['status']}  (map {body['map']['name']}/{body['map']['version']}, request {body['request_id']})"]
+    lines = [
+        f"status: {body['status']}  (map {body['map']['name']}/{body['map']['version']}, request {body['request_id']})"
+    ]
     loc = body.get("location")
     if loc:
-        lines.append(f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {loc['accuracy_m']:.1f} m "
-                     f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')")
+        lines.append(
+            f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {loc['accuracy_m']:.1f} m "
+            f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')"
+        )
     if body.get("pose"):
         p = body["pose"]
         lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m, heading {p.get('heading_deg')}")

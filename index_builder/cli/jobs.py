@@ -20,7 +20,9 @@ log = logging.getLogger("vloc")
 def require_redis(args, settings: Settings) -> str:
     url = getattr(args, "redis_url", None) or settings.redis_url
     if not url:
-        raise SystemExit("error: no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL")
+        raise SystemExit(
+            "error: no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL"
+        )
     return url
 
 
@@ -48,8 +50,12 @@ def cmd_worker(args, settings: Settings) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):  # finish the build in progress, take no new one
         signal.signal(sig, lambda *_: stop.set())
     log.info("worker: building queued maps into %s", settings.maps_dir)
-    run_worker(queue, lambda spec: run_build_job(spec, settings.maps_dir),
-               lambda name, version: publish_map_version(queue.client, name, version), stop)
+    run_worker(
+        queue,
+        lambda spec: run_build_job(spec, settings.maps_dir),
+        lambda name, version: publish_map_version(queue.client, name, version),
+        stop,
+    )
     return 0
 
 
@@ -63,8 +69,10 @@ def cmd_jobs(args, settings: Settings) -> int:
     for job in queue.recent(args.limit):
         outcome = job.get("error") or (f"{job['result']['map']}/{job['result']['version']}" if "result" in job else "")
         spec = job["spec"] if isinstance(job["spec"], dict) else {}
-        print(f"{job['id']}  {job['status']:<8} {spec.get('name', '?'):<16} {str(spec.get('source', '?'))[-50:]:<50}  "
-              f"{outcome}")
+        print(
+            f"{job['id']}  {job['status']:<8} {spec.get('name', '?'):<16} {str(spec.get('source', '?'))[-50:]:<50}  "
+            f"{outcome}"
+        )
     return 0
 
 

@@ -16,11 +16,25 @@ STAGE_PORTS = {"descriptor": 50061, "index": 50062, "rerank": 50063, "pose": 500
 def cmd_serve(args, settings: Settings) -> int:
     import uvicorn
 
-    settings = settings.model_copy(update={k: v for k, v in {
-        "maps_dir": args.maps_dir, "default_map": args.map, "host": args.host,
-        "port": args.port if args.role == "gateway" else None, "grpc_port": args.grpc_port,
-        "metrics_port": args.metrics_port, "descriptor_addr": args.descriptor, "index_addr": args.index,
-        "rerank_addr": args.rerank, "pose_addr": args.pose, "redis_url": args.redis_url}.items() if v is not None})
+    settings = settings.model_copy(
+        update={
+            k: v
+            for k, v in {
+                "maps_dir": args.maps_dir,
+                "default_map": args.map,
+                "host": args.host,
+                "port": args.port if args.role == "gateway" else None,
+                "grpc_port": args.grpc_port,
+                "metrics_port": args.metrics_port,
+                "descriptor_addr": args.descriptor,
+                "index_addr": args.index,
+                "rerank_addr": args.rerank,
+                "pose_addr": args.pose,
+                "redis_url": args.redis_url,
+            }.items()
+            if v is not None
+        }
+    )
     if args.role != "gateway":
         return serve_stage(args.role, settings, args.port or settings.grpc_port or STAGE_PORTS[args.role])
 
@@ -36,12 +50,21 @@ def cmd_serve(args, settings: Settings) -> int:
         public_grpc = public_grpc_server(app.state.cascade, settings, app.state.default_map, settings.grpc_port).start()
         public_grpc.set_serving()
         log.info("public gRPC API vloc.v1.Localization on port %d", public_grpc.port)
-    log.info("serving maps from %s on http://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
-             settings.maps_dir, settings.host, settings.port,
-             "stages over gRPC" if distributed else "every stage in this process")
+    log.info(
+        "serving maps from %s on http://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
+        settings.maps_dir,
+        settings.host,
+        settings.port,
+        "stages over gRPC" if distributed else "every stage in this process",
+    )
     # uvicorn stops on SIGTERM after the requests in flight finish (up to grace_s)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning",
-                timeout_graceful_shutdown=int(settings.grace_s))
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level="warning",
+        timeout_graceful_shutdown=int(settings.grace_s),
+    )
     if public_grpc:
         public_grpc.stop(settings.grace_s)
     return 0
@@ -60,18 +83,23 @@ def serve_stage(role: str, settings: Settings, port: int) -> int:
 
 
 def add_parsers(sub) -> None:
-    p = sub.add_parser("serve", help="serve maps: the gateway (REST + gRPC) or one stage service (gRPC)",
-                       description="`vloc serve` runs the gateway with every stage in this process (embedded). "
-                                   "Given stage addresses, the gateway calls the stages over gRPC instead "
-                                   "(distributed, docs/distributed.md); `vloc serve descriptor|index|rerank|pose` "
-                                   "runs one stage service.")
+    p = sub.add_parser(
+        "serve",
+        help="serve maps: the gateway (REST + gRPC) or one stage service (gRPC)",
+        description="`vloc serve` runs the gateway with every stage in this process (embedded). "
+        "Given stage addresses, the gateway calls the stages over gRPC instead "
+        "(distributed, docs/distributed.md); `vloc serve descriptor|index|rerank|pose` "
+        "runs one stage service.",
+    )
     p.add_argument("role", nargs="?", default="gateway", choices=["gateway", *STAGE_PORTS], help="what to serve")
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--map", help="default map for requests that name none")
     p.add_argument("--host", help="gateway: REST interface (stage services listen on $VLOC_GRPC_HOST)")
     p.add_argument("--port", type=int, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")
     p.add_argument("--grpc-port", type=int, help="gateway: port of the public gRPC API vloc.v1.Localization")
-    p.add_argument("--metrics-port", type=int, help="stage service: Prometheus metrics port (the gateway serves /metrics)")
+    p.add_argument(
+        "--metrics-port", type=int, help="stage service: Prometheus metrics port (the gateway serves /metrics)"
+    )
     for stage in STAGE_PORTS:
         p.add_argument(f"--{stage}", metavar="HOST:PORT", help=f"gateway: address of the {stage} service")
     p.add_argument("--redis-url", help="Redis for the shared cache, the build queue and map notifications")

@@ -17,7 +17,6 @@ import time
 from collections import OrderedDict
 from typing import Protocol
 
-
 from services.common import metrics
 
 log = logging.getLogger("vloc.cache")

@@ -41,15 +41,23 @@ class Calibration:
         if missing:
             raise InvalidInput(f"this calibration needs the features {', '.join(sorted(missing))}")
         z = np.asarray(self.bias, dtype=np.float64)
-        for name, weight, mean, std, transform in zip(self.features, self.weights, self.mean, self.std, self.transforms):
+        for name, weight, mean, std, transform in zip(
+            self.features, self.weights, self.mean, self.std, self.transforms
+        ):
             x = TRANSFORMS[transform](np.asarray(features[name], dtype=np.float64))
             z = z + weight * (x - mean) / std
         p = 1.0 / (1.0 + np.exp(-z))
         return float(p) if np.ndim(p) == 0 else p
 
     @classmethod
-    def fit(cls, features: dict[str, np.ndarray], correct, transforms: dict[str, str] | None = None,
-            l2: float = 1e-2, iterations: int = 50) -> Calibration:
+    def fit(
+        cls,
+        features: dict[str, np.ndarray],
+        correct,
+        transforms: dict[str, str] | None = None,
+        l2: float = 1e-2,
+        iterations: int = 50,
+    ) -> Calibration:
         """Maximum likelihood with an L2 penalty on the (standardised) weights, the bias free.
         A feature whose unconstrained weight would be negative (it predicts failure) is held at
         0 and the rest refit, so the fit is the monotone optimum, not a clipped one."""
@@ -59,7 +67,9 @@ class Calibration:
         y = np.asarray(correct, dtype=np.float64).reshape(-1)
         if len(y) == 0:
             raise InvalidInput("calibration needs at least one held-out example")
-        x = np.stack([TRANSFORMS[t](np.asarray(features[n], dtype=np.float64).reshape(-1)) for n, t in zip(names, chosen)], 1)
+        x = np.stack(
+            [TRANSFORMS[t](np.asarray(features[n], dtype=np.float64).reshape(-1)) for n, t in zip(names, chosen)], 1
+        )
         if len(x) != len(y):
             raise InvalidInput(f"{len(x)} feature rows but {len(y)} outcomes")
         mean, std = x.mean(axis=0), x.std(axis=0) + 1e-9
@@ -72,13 +82,29 @@ class Calibration:
             free[np.flatnonzero(free)[np.argmin(weights)]] = False
         full = np.zeros(len(names))
         full[free] = weights
-        return cls(names, tuple(float(w) for w in full), float(bias), tuple(float(m) for m in mean),
-                   tuple(float(s) for s in std), chosen, n=int(len(y)), positives=int(y.sum()))
+        return cls(
+            names,
+            tuple(float(w) for w in full),
+            float(bias),
+            tuple(float(m) for m in mean),
+            tuple(float(s) for s in std),
+            chosen,
+            n=int(len(y)),
+            positives=int(y.sum()),
+        )
 
     def to_dict(self) -> dict:
-        return {"kind": KIND, "features": list(self.features), "transforms": list(self.transforms),
-                "mean": list(self.mean), "std": list(self.std), "weights": list(self.weights), "bias": self.bias,
-                "n": self.n, "positives": self.positives}
+        return {
+            "kind": KIND,
+            "features": list(self.features),
+            "transforms": list(self.transforms),
+            "mean": list(self.mean),
+            "std": list(self.std),
+            "weights": list(self.weights),
+            "bias": self.bias,
+            "n": self.n,
+            "positives": self.positives,
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> Calibration:
@@ -88,19 +114,42 @@ class Calibration:
         kind = data.get("kind")
         if kind == KIND:
             names = tuple(data["features"])
-            return cls(names, tuple(data["weights"]), float(data["bias"]), tuple(data["mean"]), tuple(data["std"]),
-                       tuple(data.get("transforms") or ("identity",) * len(names)),
-                       int(data.get("n", 0)), int(data.get("positives", 0)))
+            return cls(
+                names,
+                tuple(data["weights"]),
+                float(data["bias"]),
+                tuple(data["mean"]),
+                tuple(data["std"]),
+                tuple(data.get("transforms") or ("identity",) * len(names)),
+                int(data.get("n", 0)),
+                int(data.get("positives", 0)),
+            )
         if kind == "logistic-log1p-inliers":
-            return cls(("inliers",), (float(data["slope"]),), float(data["intercept"]), (0.0,), (1.0,), ("log1p",),
-                       int(data.get("num_samples", 0)))
+            return cls(
+                ("inliers",),
+                (float(data["slope"]),),
+                float(data["intercept"]),
+                (0.0,),
+                (1.0,),
+                ("log1p",),
+                int(data.get("num_samples", 0)),
+            )
         if kind == "logistic(agreement_fraction, margin)":
             n = int(data.get("fitted_on", 0))
             rate = data.get("positive_rate")
-            return cls(("agreement_fraction", "margin"), (float(data["agreement_weight"]), float(data["margin_weight"])),
-                       float(data["intercept"]), (0.0, 0.0), (1.0, 1.0), ("identity", "identity"), n,
-                       int(round(rate * n)) if rate is not None and np.isfinite(rate) else 0)
-        raise InvalidInput(f"unknown calibration kind {kind!r}; this vloc reads {KIND!r}: rebuild or recalibrate the map")
+            return cls(
+                ("agreement_fraction", "margin"),
+                (float(data["agreement_weight"]), float(data["margin_weight"])),
+                float(data["intercept"]),
+                (0.0, 0.0),
+                (1.0, 1.0),
+                ("identity", "identity"),
+                n,
+                int(round(rate * n)) if rate is not None and np.isfinite(rate) else 0,
+            )
+        raise InvalidInput(
+            f"unknown calibration kind {kind!r}; this vloc reads {KIND!r}: rebuild or recalibrate the map"
+        )
 
 
 def is_calibration(data: dict | None) -> bool:
@@ -131,7 +180,17 @@ def retrieval_margin(table, ids: np.ndarray, similarities: np.ndarray, radius_m:
     from services.common.geo import distances_m
 
     top = ids[0]
-    d = distances_m(table.lat[top], table.lon[top], table.east[top], table.north[top], table.zone[top],
-                    table.lat[ids], table.lon[ids], table.east[ids], table.north[ids], table.zone[ids])
+    d = distances_m(
+        table.lat[top],
+        table.lon[top],
+        table.east[top],
+        table.north[top],
+        table.zone[top],
+        table.lat[ids],
+        table.lon[ids],
+        table.east[ids],
+        table.north[ids],
+        table.zone[ids],
+    )
     far = similarities[d > radius_m]
     return float(similarities[0] - far[0]) if len(far) else float(similarities[0] - similarities[-1])

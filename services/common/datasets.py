@@ -43,7 +43,7 @@ class ImageRecord:
     camera: dict | None = None  # {"model": "PINHOLE", "width": W, "height": H, "params": [...]}
 
     @classmethod
-    def from_latlon(cls, path: str, lat: float, lon: float, **extra) -> "ImageRecord":
+    def from_latlon(cls, path: str, lat: float, lon: float, **extra) -> ImageRecord:
         coord = latlon_to_utm(lat, lon)
         return cls(path, lat, lon, coord.east, coord.north, coord.zone, coord.letter, **extra)
 
@@ -136,7 +136,9 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
         reader = csv.DictReader(handle)
         missing = {"path", "lat", "lon"} - set(reader.fieldnames or [])
         if missing:
-            raise DatasetError(f"{csv_path}: the header lacks column(s) {sorted(missing)}; expected path,lat,lon[,heading]")
+            raise DatasetError(
+                f"{csv_path}: the header lacks column(s) {sorted(missing)}; expected path,lat,lon[,heading]"
+            )
         for line_no, row in enumerate(reader, start=2):
             where = f"{csv_path.name}:{line_no}"
             try:
@@ -151,7 +153,9 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
                     extra["qvec"], extra["tvec"] = tuple(values[:4]), tuple(values[4:])
                 if row.get("camera_model"):
                     extra["camera"] = {
-                        "model": row["camera_model"], "width": int(row["width"]), "height": int(row["height"]),
+                        "model": row["camera_model"],
+                        "width": int(row["width"]),
+                        "height": int(row["height"]),
                         "params": [float(v) for v in row["params"].split()],
                     }
                 dataset.records.append(ImageRecord.from_latlon(row["path"], lat, lon, **extra))

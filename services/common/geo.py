@@ -51,8 +51,16 @@ def haversine_m(lat1, lon1, lat2, lon2) -> np.ndarray:
 
 
 def distances_m(
-    lat: float, lon: float, east: float, north: float, zone: int,
-    db_lat: np.ndarray, db_lon: np.ndarray, db_east: np.ndarray, db_north: np.ndarray, db_zone: np.ndarray,
+    lat: float,
+    lon: float,
+    east: float,
+    north: float,
+    zone: int,
+    db_lat: np.ndarray,
+    db_lon: np.ndarray,
+    db_east: np.ndarray,
+    db_north: np.ndarray,
+    db_zone: np.ndarray,
 ) -> np.ndarray:
     """Distance from one point to many: UTM Euclidean where the zone is shared, great circle
     elsewhere."""

@@ -12,8 +12,8 @@ Everything here is float64 numpy; batched helpers take arrays with a leading bat
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -40,9 +40,15 @@ def quat_to_matrix(qvec) -> np.ndarray:
     w, x, y, z = np.moveaxis(q, -1, 0)
     rot = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     )
@@ -61,15 +67,18 @@ def matrix_to_quat(rot) -> np.ndarray:
     m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
     m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
     m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
-    k = np.stack(
-        [
-            np.stack([m00 - m11 - m22, m10 + m01, m20 + m02, m21 - m12], -1),
-            np.stack([m10 + m01, m11 - m00 - m22, m21 + m12, m02 - m20], -1),
-            np.stack([m20 + m02, m21 + m12, m22 - m00 - m11, m10 - m01], -1),
-            np.stack([m21 - m12, m02 - m20, m10 - m01, m00 + m11 + m22], -1),
-        ],
-        axis=1,
-    ) / 3.0
+    k = (
+        np.stack(
+            [
+                np.stack([m00 - m11 - m22, m10 + m01, m20 + m02, m21 - m12], -1),
+                np.stack([m10 + m01, m11 - m00 - m22, m21 + m12, m02 - m20], -1),
+                np.stack([m20 + m02, m21 + m12, m22 - m00 - m11, m10 - m01], -1),
+                np.stack([m21 - m12, m02 - m20, m10 - m01, m00 + m11 + m22], -1),
+            ],
+            axis=1,
+        )
+        / 3.0
+    )
     _, vectors = np.linalg.eigh(k)
     xyzw = vectors[:, :, -1]  # eigenvector of the largest eigenvalue
     q = np.concatenate([xyzw[:, 3:4], xyzw[:, :3]], axis=1)
@@ -117,9 +126,7 @@ class Camera:
 
     def __post_init__(self):
         if self.model not in CAMERA_MODELS:
-            raise InvalidInput(
-                f"camera model {self.model!r} is not supported; use one of {sorted(CAMERA_MODELS)}"
-            )
+            raise InvalidInput(f"camera model {self.model!r} is not supported; use one of {sorted(CAMERA_MODELS)}")
         expected = len(CAMERA_MODELS[self.model])
         if len(self.params) != expected:
             raise InvalidInput(
@@ -133,7 +140,7 @@ class Camera:
             raise InvalidInput(f"focal length must be positive, got fx={self.fx}, fy={self.fy}")
 
     @classmethod
-    def from_colmap_line(cls, line: str) -> "Camera":
+    def from_colmap_line(cls, line: str) -> Camera:
         """Parse a ``cameras.txt`` line ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`` (id dropped)."""
         fields = line.split()
         if len(fields) < 5:
@@ -141,12 +148,22 @@ class Camera:
         return cls(fields[1], int(fields[2]), int(fields[3]), tuple(float(v) for v in fields[4:]))
 
     @classmethod
-    def pinhole(cls, width: int, height: int, fx: float, fy: float | None = None,
-                cx: float | None = None, cy: float | None = None) -> "Camera":
+    def pinhole(
+        cls,
+        width: int,
+        height: int,
+        fx: float,
+        fy: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+    ) -> Camera:
         """A PINHOLE camera; the principal point defaults to the image centre."""
-        return cls("PINHOLE", width, height, (fx, fx if fy is None else fy,
-                                              width / 2 if cx is None else cx,
-                                              height / 2 if cy is None else cy))
+        return cls(
+            "PINHOLE",
+            width,
+            height,
+            (fx, fx if fy is None else fy, width / 2 if cx is None else cx, height / 2 if cy is None else cy),
+        )
 
     @property
     def fx(self) -> float:
@@ -175,14 +192,13 @@ class Camera:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
-    def resized(self, width: int, height: int) -> "Camera":
+    def resized(self, width: int, height: int) -> Camera:
         """The same camera for the image resized to ``width`` x ``height`` (a PINHOLE camera;
         distortion terms are dropped, as the renderers ignore them anyway)."""
         sx, sy = width / self.width, height / self.height
-        return Camera("PINHOLE", int(width), int(height),
-                      (self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy))
+        return Camera("PINHOLE", int(width), int(height), (self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy))
 
-    def scaled_to(self, long_side: int) -> "Camera":
+    def scaled_to(self, long_side: int) -> Camera:
         """The camera resized so that its longer side is ``long_side`` pixels, aspect kept."""
         factor = long_side / max(self.width, self.height)
         return self.resized(max(1, round(self.width * factor)), max(1, round(self.height * factor)))
@@ -218,17 +234,17 @@ class Pose:
         object.__setattr__(self, "tvec", tuple(float(v) for v in t))
 
     @classmethod
-    def from_rt(cls, rotation, translation) -> "Pose":
+    def from_rt(cls, rotation, translation) -> Pose:
         return cls(tuple(matrix_to_quat(rotation)), tuple(np.asarray(translation, dtype=np.float64)))
 
     @classmethod
-    def from_center(cls, rotation, center) -> "Pose":
+    def from_center(cls, rotation, center) -> Pose:
         """Pose from the world-to-camera rotation and the camera centre in world coordinates."""
         rotation = np.asarray(rotation, dtype=np.float64)
         return cls.from_rt(rotation, -rotation @ np.asarray(center, dtype=np.float64))
 
     @classmethod
-    def from_colmap_line(cls, line: str) -> tuple[int, "Pose", int, str]:
+    def from_colmap_line(cls, line: str) -> tuple[int, Pose, int, str]:
         """Parse an ``images.txt`` pose line: returns (image id, pose, camera id, name)."""
         fields = line.split()
         if len(fields) < 10:
@@ -237,7 +253,7 @@ class Pose:
         return int(fields[0]), cls(tuple(values[:4]), tuple(values[4:])), int(fields[8]), " ".join(fields[9:])
 
     @classmethod
-    def look_at(cls, eye, target, up=(0.0, 0.0, 1.0)) -> "Pose":
+    def look_at(cls, eye, target, up=(0.0, 0.0, 1.0)) -> Pose:
         """Camera at ``eye`` looking at ``target``, image "up" as close to world ``up`` as
         possible (camera y axis points down, away from ``up``)."""
         eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
@@ -271,11 +287,11 @@ class Pose:
         out[:3, :3], out[:3, 3] = self.R, self.t
         return out
 
-    def inverse(self) -> "Pose":
+    def inverse(self) -> Pose:
         """Camera-to-world as a pose (maps camera coordinates to world coordinates)."""
         return Pose.from_rt(self.R.T, self.center)
 
-    def compose(self, other: "Pose") -> "Pose":
+    def compose(self, other: Pose) -> Pose:
         """``self ∘ other``: apply ``other`` first, then ``self``."""
         return Pose.from_rt(self.R @ other.R, self.R @ other.t + self.t)
 
@@ -288,13 +304,13 @@ class Pose:
         cam = self.transform(points_world)
         return camera.project(cam), cam[:, 2]
 
-    def moved(self, center_offset, rotation_delta=None) -> "Pose":
+    def moved(self, center_offset, rotation_delta=None) -> Pose:
         """This camera moved by ``center_offset`` (world frame) and turned about its own
         centre by the camera-frame rotation ``rotation_delta`` (3x3)."""
         rot = self.R if rotation_delta is None else np.asarray(rotation_delta) @ self.R
         return Pose.from_center(rot, self.center + np.asarray(center_offset, dtype=np.float64))
 
-    def offset(self, rng: np.random.Generator, translation: float, rotation_deg: float) -> "Pose":
+    def offset(self, rng: np.random.Generator, translation: float, rotation_deg: float) -> Pose:
         """A pose exactly ``translation`` away (random direction) and ``rotation_deg`` turned
         (random axis, about the camera centre): the controlled initial errors of experiments."""
         direction = random_unit_vectors(rng, 1)[0]
@@ -309,8 +325,7 @@ def pose_errors(estimate: Pose, truth: Pose) -> tuple[float, float]:
     """(translation error, rotation error in degrees): the distance between camera centres in
     scene units and the angle of the relative rotation, the metrics of the localization
     literature."""
-    return (float(np.linalg.norm(estimate.center - truth.center)),
-            float(rotation_angle_deg(estimate.R, truth.R)))
+    return (float(np.linalg.norm(estimate.center - truth.center)), float(rotation_angle_deg(estimate.R, truth.R)))
 
 
 def horizontal_basis(up: Sequence[float]) -> np.ndarray:

@@ -28,7 +28,7 @@ class GeoRegistration:
     def _radii(self) -> tuple[float, float]:
         sin = math.sin(math.radians(self.lat))
         denominator = 1.0 - WGS84_E2 * sin * sin
-        meridional = WGS84_A * (1.0 - WGS84_E2) / denominator ** 1.5
+        meridional = WGS84_A * (1.0 - WGS84_E2) / denominator**1.5
         normal = WGS84_A / math.sqrt(denominator)
         return meridional, normal * math.cos(math.radians(self.lat))
 
@@ -36,16 +36,23 @@ class GeoRegistration:
         """(N, 3) local points -> (N, 3) rows of (lat, lon, height)."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
         north_radius, east_radius = self._radii()
-        return np.stack([self.lat + np.degrees(p[:, 1] / north_radius),
-                         self.lon + np.degrees(p[:, 0] / east_radius),
-                         self.height + p[:, 2]], axis=1)
+        return np.stack(
+            [
+                self.lat + np.degrees(p[:, 1] / north_radius),
+                self.lon + np.degrees(p[:, 0] / east_radius),
+                self.height + p[:, 2],
+            ],
+            axis=1,
+        )
 
     def from_latlon(self, lat, lon, height) -> np.ndarray:
         """Inverse of :meth:`to_latlon`: (N, 3) local points."""
         north_radius, east_radius = self._radii()
         lat, lon, height = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat, lon, height))
-        return np.stack([np.radians(lon - self.lon) * east_radius, np.radians(lat - self.lat) * north_radius,
-                         height - self.height], axis=1)
+        return np.stack(
+            [np.radians(lon - self.lon) * east_radius, np.radians(lat - self.lat) * north_radius, height - self.height],
+            axis=1,
+        )
 
     def pose_to_geo(self, pose: Pose) -> dict:
         """Latitude, longitude, height of the camera and its compass heading (degrees clockwise
@@ -72,5 +79,8 @@ def geo_pose(geo_section: dict, qvec, tvec) -> dict:
         "position": [float(v) for v in pose.center],
         "quaternion_wxyz": [float(w), float(x), float(y), float(z)],
         "world_to_camera": {"qvec": [float(v) for v in qvec], "tvec": [float(v) for v in tvec]},
-        "lat": geo["lat"], "lon": geo["lon"], "height": geo["height"], "heading_deg": round(geo["heading"], 2),
+        "lat": geo["lat"],
+        "lon": geo["lon"],
+        "height": geo["height"],
+        "heading_deg": round(geo["heading"], 2),
     }

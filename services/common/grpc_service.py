@@ -15,9 +15,9 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterable
 from concurrent import futures
 from contextvars import ContextVar
-from typing import Callable, Iterable
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -37,8 +37,10 @@ ERROR_CODE_KEY = "vloc-error-code"
 # raw RGB travels uncompressed between stages (encoding would cost more than loopback or a
 # cluster network saves): allow the largest image the gateway accepts (40 Mpx x 3 bytes)
 MAX_MESSAGE_BYTES = 128 * 1024 * 1024
-MESSAGE_OPTIONS = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-                   ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
+MESSAGE_OPTIONS = [
+    ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+]
 
 
 # ------------------------------------------------------------------ errors
@@ -113,7 +115,9 @@ class GrpcServer:
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         self.service_names = list(service_names)
-        reflection.enable_server_reflection([*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server)
+        reflection.enable_server_reflection(
+            [*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server
+        )
         self.port = self.server.add_insecure_port(f"{host}:{port}")
         self._set_status(health_pb2.HealthCheckResponse.NOT_SERVING)
 
@@ -121,7 +125,7 @@ class GrpcServer:
         for name in ("", *self.service_names):
             self.health.set(name, status)
 
-    def start(self) -> "GrpcServer":
+    def start(self) -> GrpcServer:
         self.server.start()
         return self
 
@@ -159,8 +163,9 @@ def check_health(address: str, timeout_s: float = 2.0, service: str = "") -> str
     code name when it does not answer (``vloc probe``, compose health checks, tests)."""
     with grpc.insecure_channel(address) as channel:
         try:
-            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service),
-                                                              timeout=timeout_s)
+            reply = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=service), timeout=timeout_s
+            )
         except grpc.RpcError as exc:
             return exc.code().name
         return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)

@@ -30,7 +30,8 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
         raise ImageTooLarge(
             f"the upload is {len(data)} bytes; the limit is {max_bytes} bytes. "
             "Resize or recompress the photo (1-2 megapixels is plenty for localization).",
-            size_bytes=len(data), limit_bytes=max_bytes,
+            size_bytes=len(data),
+            limit_bytes=max_bytes,
         )
     try:
         with warnings.catch_warnings():
@@ -40,8 +41,10 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
     except UnidentifiedImageError:
         raise InvalidImage("the upload is not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
     except Image.DecompressionBombError as exc:  # Pillow's own guard, at twice its default limit
-        raise ImageTooLarge(f"the image header announces a decompression bomb ({exc}); the limit is {max_pixels} "
-                            "pixels. Downscale it before sending.") from None
+        raise ImageTooLarge(
+            f"the image header announces a decompression bomb ({exc}); the limit is {max_pixels} "
+            "pixels. Downscale it before sending."
+        ) from None
     except Exception as exc:  # noqa: BLE001 - a parser of untrusted bytes: whatever it raises, the bytes are bad
         raise InvalidImage(f"the image header is corrupt ({type(exc).__name__}: {exc}); re-export the photo") from None
     if img.format not in ACCEPTED_FORMATS:
@@ -51,7 +54,9 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
         raise ImageTooLarge(
             f"the image is {width}x{height} = {width * height} pixels; the limit is {max_pixels}. "
             "Downscale it before sending.",
-            width=width, height=height, limit_pixels=max_pixels,
+            width=width,
+            height=height,
+            limit_pixels=max_pixels,
         )
     if width < 16 or height < 16:
         raise InvalidImage(f"the image is {width}x{height}; at least 16x16 pixels are needed")
@@ -59,7 +64,10 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
         raise InvalidImage(
             f"the image is {width}x{height}, an aspect ratio of {max(width, height) / min(width, height):.0f}:1; "
             f"at most {MAX_ASPECT_RATIO}:1 is accepted. Crop it to the part that shows the place.",
-            width=width, height=height, max_aspect_ratio=MAX_ASPECT_RATIO)
+            width=width,
+            height=height,
+            max_aspect_ratio=MAX_ASPECT_RATIO,
+        )
     try:
         previous = Image.MAX_IMAGE_PIXELS
         Image.MAX_IMAGE_PIXELS = None  # our own limit was checked above

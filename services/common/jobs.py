@@ -19,7 +19,7 @@ import socket
 import threading
 import time
 import uuid
-from typing import Callable
+from collections.abc import Callable
 
 from services.common.errors import NotFound, VlocError
 from services.common.registry import MapRegistry
@@ -47,7 +47,7 @@ class JobQueue:
         self.client = client
 
     @classmethod
-    def from_url(cls, url: str) -> "JobQueue":
+    def from_url(cls, url: str) -> JobQueue:
         return cls(redis_client(url))
 
     def enqueue(self, spec: dict, kind: str = "build") -> str:
@@ -55,8 +55,10 @@ class JobQueue:
         key = f"vloc:job:{job_id}"
         now = time.time()
         with self.client.pipeline() as pipe:
-            pipe.hset(key, mapping={"id": job_id, "kind": kind, "spec": json.dumps(spec), "status": "queued",
-                                    "enqueued_at": now})
+            pipe.hset(
+                key,
+                mapping={"id": job_id, "kind": kind, "spec": json.dumps(spec), "status": "queued", "enqueued_at": now},
+            )
             pipe.expire(key, JOB_TTL_S)
             pipe.zadd(RECENT_KEY, {job_id: now})
             pipe.rpush(QUEUE_KEY, job_id)
@@ -93,8 +95,13 @@ class JobQueue:
         self.client.hset(f"vloc:job:{job_id}", mapping=encoded)
 
 
-def run_worker(queue: JobQueue, execute: Callable[[dict], dict], notify: Callable[[str, str], None],
-               stop: threading.Event, poll_s: float = 2.0) -> None:
+def run_worker(
+    queue: JobQueue,
+    execute: Callable[[dict], dict],
+    notify: Callable[[str, str], None],
+    stop: threading.Event,
+    poll_s: float = 2.0,
+) -> None:
     """Run jobs until ``stop`` is set. ``execute(spec)`` builds and returns ``{"map", "version",
     ...}``; ``notify(map, version)`` announces the published version. A failed build marks its
     job failed with the reason and the worker goes on."""

@@ -122,7 +122,9 @@ class Manifest(BaseModel):
     counts: dict[str, Any]
     frame: dict[str, Any] = Field(description="coordinate frame: wgs84 + the UTM zones present")
     stages: dict[str, StageAvailability]
-    calibration: dict[str, dict[str, Any]] = Field(default_factory=dict, description="confidence calibrations per stage")
+    calibration: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="confidence calibrations per stage"
+    )
     source: dict[str, Any] = Field(default_factory=dict)
     files: dict[str, dict[str, Any]] = Field(default_factory=dict, description="relative path -> sha256, bytes")
     dnc: DnCSection | None = None
@@ -133,4 +135,3 @@ class Manifest(BaseModel):
     def retrieval_radius_m(self) -> float:
         """The radius a retrieval answer promises: the one its confidence was calibrated for."""
         return float(self.calibration.get("retrieve", {}).get("radius_m", DEFAULT_RADIUS_M))
-

@@ -31,8 +31,16 @@ import numpy as np
 
 from services.common.datasets import ImageRecord
 from services.common.errors import MapFormatError, MapNotFound
-from services.common.manifest import (FORMAT, FORMAT_VERSION, IMAGES_FILE, MANIFEST_FILE, THUMBNAIL_OFFSETS_FILE,
-                                      THUMBNAILS_FILE, DescriptorSection, Manifest)
+from services.common.manifest import (
+    FORMAT,
+    FORMAT_VERSION,
+    IMAGES_FILE,
+    MANIFEST_FILE,
+    THUMBNAIL_OFFSETS_FILE,
+    THUMBNAILS_FILE,
+    DescriptorSection,
+    Manifest,
+)
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
@@ -52,14 +60,32 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 
 
 def new_version() -> str:
-    return dt.datetime.now(dt.timezone.utc).strftime("v%Y%m%d-%H%M%S-%f")
+    return dt.datetime.now(dt.UTC).strftime("v%Y%m%d-%H%M%S-%f")
 
 
 # --------------------------------------------------------------------------- image table
 
 IMAGE_COLUMNS = [
-    "id", "path", "lat", "lon", "east", "north", "zone", "letter", "heading",
-    "qw", "qx", "qy", "qz", "tx", "ty", "tz", "camera_model", "width", "height", "params",
+    "id",
+    "path",
+    "lat",
+    "lon",
+    "east",
+    "north",
+    "zone",
+    "letter",
+    "heading",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "tx",
+    "ty",
+    "tz",
+    "camera_model",
+    "width",
+    "height",
+    "params",
 ]
 
 
@@ -86,7 +112,7 @@ class ImageTable:
         return bool(np.isfinite(self.qvec[i]).all())
 
     @classmethod
-    def from_records(cls, records: list[ImageRecord]) -> "ImageTable":
+    def from_records(cls, records: list[ImageRecord]) -> ImageTable:
         nan4, nan3 = (np.nan,) * 4, (np.nan,) * 3
         return cls(
             path=[r.path for r in records],
@@ -109,35 +135,59 @@ class ImageTable:
             for i in range(len(self)):
                 cam = self.cameras[i] or {}
                 pose = [repr(float(v)) if np.isfinite(v) else "" for v in (*self.qvec[i], *self.tvec[i])]
-                writer.writerow([
-                    i, self.path[i], repr(float(self.lat[i])), repr(float(self.lon[i])),
-                    repr(float(self.east[i])), repr(float(self.north[i])), int(self.zone[i]), self.letter[i],
-                    "" if np.isnan(self.heading[i]) else repr(float(self.heading[i])), *pose,
-                    cam.get("model", ""), cam.get("width", ""), cam.get("height", ""),
-                    " ".join(repr(float(v)) for v in cam.get("params", [])),
-                ])
+                writer.writerow(
+                    [
+                        i,
+                        self.path[i],
+                        repr(float(self.lat[i])),
+                        repr(float(self.lon[i])),
+                        repr(float(self.east[i])),
+                        repr(float(self.north[i])),
+                        int(self.zone[i]),
+                        self.letter[i],
+                        "" if np.isnan(self.heading[i]) else repr(float(self.heading[i])),
+                        *pose,
+                        cam.get("model", ""),
+                        cam.get("width", ""),
+                        cam.get("height", ""),
+                        " ".join(repr(float(v)) for v in cam.get("params", [])),
+                    ]
+                )
 
     @classmethod
-    def read_csv(cls, path: Path) -> "ImageTable":
+    def read_csv(cls, path: Path) -> ImageTable:
         records = []
         with open(path, newline="") as handle:
             for expected_id, row in enumerate(csv.DictReader(handle)):
                 if int(row["id"]) != expected_id:
-                    raise MapFormatError(f"{path}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})")
+                    raise MapFormatError(
+                        f"{path}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})"
+                    )
                 pose = [row[c] for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]
                 has_pose = all(pose)
                 camera = None
                 if row["camera_model"]:
-                    camera = {"model": row["camera_model"], "width": int(row["width"]), "height": int(row["height"]),
-                              "params": [float(v) for v in row["params"].split()]}
-                records.append(ImageRecord(
-                    path=row["path"], lat=float(row["lat"]), lon=float(row["lon"]),
-                    east=float(row["east"]), north=float(row["north"]), zone=int(row["zone"]), letter=row["letter"],
-                    heading=float(row["heading"]) if row["heading"] else None,
-                    qvec=tuple(float(v) for v in pose[:4]) if has_pose else None,
-                    tvec=tuple(float(v) for v in pose[4:]) if has_pose else None,
-                    camera=camera,
-                ))
+                    camera = {
+                        "model": row["camera_model"],
+                        "width": int(row["width"]),
+                        "height": int(row["height"]),
+                        "params": [float(v) for v in row["params"].split()],
+                    }
+                records.append(
+                    ImageRecord(
+                        path=row["path"],
+                        lat=float(row["lat"]),
+                        lon=float(row["lon"]),
+                        east=float(row["east"]),
+                        north=float(row["north"]),
+                        zone=int(row["zone"]),
+                        letter=row["letter"],
+                        heading=float(row["heading"]) if row["heading"] else None,
+                        qvec=tuple(float(v) for v in pose[:4]) if has_pose else None,
+                        tvec=tuple(float(v) for v in pose[4:]) if has_pose else None,
+                        camera=camera,
+                    )
+                )
         return cls.from_records(records)
 
 
@@ -162,7 +212,7 @@ class MapWriter:
         self.dir = self.map_dir / f".staging-{self.version}-{os.getpid()}"
         self.published: Path | None = None
 
-    def __enter__(self) -> "MapWriter":
+    def __enter__(self) -> MapWriter:
         if (self.map_dir / self.version).exists():
             raise FileExistsError(f"map {self.name} already has a version {self.version}")
         self.dir.mkdir(parents=True)
@@ -182,9 +232,11 @@ class MapWriter:
         if IMAGES_FILE not in files:
             raise MapFormatError("a map needs images.csv; call save_images() before publish()")
         manifest = Manifest(
-            name=self.name, version=self.version,
-            created_at=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            files=files, **fields,
+            name=self.name,
+            version=self.version,
+            created_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            files=files,
+            **fields,
         )
         _write_atomic(self.dir / MANIFEST_FILE, manifest.model_dump_json(indent=2).encode())
         _fsync_dir(self.dir)
@@ -258,7 +310,9 @@ class MapArtifact:
         self.manifest = manifest
         self.images = ImageTable.read_csv(self.dir / IMAGES_FILE)
         if len(self.images) != manifest.counts.get("images"):
-            raise MapFormatError(f"{self.dir}: images.csv has {len(self.images)} rows, the manifest says {manifest.counts.get('images')}")
+            raise MapFormatError(
+                f"{self.dir}: images.csv has {len(self.images)} rows, the manifest says {manifest.counts.get('images')}"
+            )
 
     @property
     def name(self) -> str:
@@ -278,7 +332,7 @@ class MapArtifact:
         return np.load(self.path(DescriptorSection.DESCRIPTORS_FILE), mmap_mode="r")
 
     @classmethod
-    def open(cls, maps_dir: Path, name: str, version: str | None = None, verify: bool = True) -> "MapArtifact":
+    def open(cls, maps_dir: Path, name: str, version: str | None = None, verify: bool = True) -> MapArtifact:
         version = version or current_version(maps_dir, name)
         directory = Path(maps_dir) / name / version
         manifest_path = directory / MANIFEST_FILE
@@ -305,7 +359,7 @@ class MapArtifact:
 # --------------------------------------------------------------------------- thumbnails
 
 
-def read_thumbnail(artifact: "MapArtifact", index: int) -> bytes:
+def read_thumbnail(artifact: MapArtifact, index: int) -> bytes:
     """The JPEG of database image ``index``, from the blob and offsets that
     :class:`index_builder.thumbnails.ThumbnailWriter` wrote."""
     offsets = np.load(artifact.path(THUMBNAIL_OFFSETS_FILE), mmap_mode="r")

@@ -12,23 +12,32 @@ from prometheus_client import Counter, Gauge, Histogram, start_http_server
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60)
 
 RPC_SECONDS = Histogram(
-    "vloc_rpc_seconds", "Time a stage service spent answering one call", ["service", "method", "code"],
-    buckets=LATENCY_BUCKETS)
+    "vloc_rpc_seconds",
+    "Time a stage service spent answering one call",
+    ["service", "method", "code"],
+    buckets=LATENCY_BUCKETS,
+)
 STAGE_CALL_SECONDS = Histogram(
-    "vloc_stage_call_seconds", "Time the gateway waited for one stage call, transport included",
-    ["stage", "method", "outcome"], buckets=LATENCY_BUCKETS)
+    "vloc_stage_call_seconds",
+    "Time the gateway waited for one stage call, transport included",
+    ["stage", "method", "outcome"],
+    buckets=LATENCY_BUCKETS,
+)
 STAGE_ERRORS = Counter(
-    "vloc_stage_errors_total", "Stage calls that failed, by gRPC status code (as seen by the caller)",
-    ["stage", "method", "code"])
-BREAKER_OPEN = Gauge(
-    "vloc_stage_breaker_open", "1 while the gateway fails fast on a stage that just failed", ["stage"])
+    "vloc_stage_errors_total",
+    "Stage calls that failed, by gRPC status code (as seen by the caller)",
+    ["stage", "method", "code"],
+)
+BREAKER_OPEN = Gauge("vloc_stage_breaker_open", "1 while the gateway fails fast on a stage that just failed", ["stage"])
 LOCALIZE_SECONDS = Histogram(
-    "vloc_localize_seconds", "Whole localize requests, by overall status", ["api", "status"], buckets=LATENCY_BUCKETS)
+    "vloc_localize_seconds", "Whole localize requests, by overall status", ["api", "status"], buckets=LATENCY_BUCKETS
+)
 CACHE_LOOKUPS = Counter("vloc_cache_lookups_total", "Cache lookups", ["kind", "result"])
 MAP_VERSION_LAST_USED = Gauge(
     "vloc_map_version_last_used_timestamp_seconds",
     "When this process last served (or pre-loaded) a map version; the versions it has loaded",
-    ["map", "version"])
+    ["map", "version"],
+)
 
 
 def mark_map_version(name: str, version: str) -> None:

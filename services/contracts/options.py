@@ -42,7 +42,9 @@ class Prior(BaseModel):
 
     lat: float = Field(ge=-90, le=90)
     lon: float = Field(ge=-180, le=180)
-    radius_m: float = Field(gt=0, le=MAX_PRIOR_RADIUS_M, description="keep candidates within this distance of the prior")
+    radius_m: float = Field(
+        gt=0, le=MAX_PRIOR_RADIUS_M, description="keep candidates within this distance of the prior"
+    )
 
 
 class Intrinsics(BaseModel):
@@ -61,7 +63,7 @@ class Intrinsics(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def plausible_params(self) -> "Intrinsics":
+    def plausible_params(self) -> Intrinsics:
         expected = CAMERA_MODELS[self.model]
         if len(self.params) != expected:
             raise ValueError(f"{self.model} takes {expected} params, got {len(self.params)}")
@@ -69,10 +71,10 @@ class Intrinsics(BaseModel):
         for f in self.params[:focals]:
             if not 0 < f <= MAX_FOCAL_PX:
                 raise ValueError(f"focal length {f} px is outside (0, {MAX_FOCAL_PX:g}]")
-        cx, cy = self.params[focals:focals + 2]
+        cx, cy = self.params[focals : focals + 2]
         if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
             raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")
-        for k in self.params[focals + 2:]:
+        for k in self.params[focals + 2 :]:
             if abs(k) > MAX_DISTORTION:
                 raise ValueError(f"distortion coefficient {k} is outside +-{MAX_DISTORTION:g}")
         return self
@@ -88,15 +90,23 @@ class LocalizeOptions(BaseModel):
     until: Stage = Field(Stage.REFINE, description="deepest stage to run; the answer is the finest stage reached")
     budget_ms: int = Field(DEFAULT_BUDGET_MS, ge=1, le=MAX_BUDGET_MS, description="time budget for the whole cascade")
     top_k: int = Field(DEFAULT_TOP_K, ge=1, le=MAX_TOP_K, description="candidates returned")
-    top_cells: int | None = Field(None, ge=1, le=MAX_TOP_CELLS,
-                                  description="Divide&Classify: cells searched (default: the map's)")
-    rerank_k: int | None = Field(None, ge=1, le=MAX_TOP_K,
-                                 description="candidates verified by re-ranking (default: the map's)")
+    top_cells: int | None = Field(
+        None, ge=1, le=MAX_TOP_CELLS, description="Divide&Classify: cells searched (default: the map's)"
+    )
+    rerank_k: int | None = Field(
+        None, ge=1, le=MAX_TOP_K, description="candidates verified by re-ranking (default: the map's)"
+    )
     prior: Prior | None = Field(None, description="a GPS prior: only database images within radius_m are considered")
-    init_pose: list[float] | None = Field(None, min_length=7, max_length=7,
-                                          description="pose to refine from: qw qx qy qz tx ty tz (world-to-camera, map frame)")
+    init_pose: list[float] | None = Field(
+        None,
+        min_length=7,
+        max_length=7,
+        description="pose to refine from: qw qx qy qz tx ty tz (world-to-camera, map frame)",
+    )
     intrinsics: Intrinsics | None = Field(None, description="the query camera; default: the database camera, scaled")
-    matches_png: bool = Field(False, description="include PNGs (query beside its best match, render at the pose), base64")
+    matches_png: bool = Field(
+        False, description="include PNGs (query beside its best match, render at the pose), base64"
+    )
 
     @field_validator("init_pose")
     @classmethod
@@ -110,7 +120,7 @@ class LocalizeOptions(BaseModel):
         return v
 
     @classmethod
-    def validate_fields(cls, fields: dict) -> "LocalizeOptions":
+    def validate_fields(cls, fields: dict) -> LocalizeOptions:
         """Validated options, or :class:`InvalidOption` (422) naming each field that is wrong."""
         try:
             return cls.model_validate(fields)
@@ -118,12 +128,14 @@ class LocalizeOptions(BaseModel):
             raise InvalidOption(describe_validation_error(exc)) from None
 
     @classmethod
-    def from_json(cls, text: str) -> "LocalizeOptions":
+    def from_json(cls, text: str) -> LocalizeOptions:
         if len(text) > MAX_OPTIONS_BYTES:
             raise InvalidOption(f"the 'options' part is {len(text)} bytes; at most {MAX_OPTIONS_BYTES} are accepted")
         if json_depth(text) > MAX_OPTIONS_DEPTH:
-            raise InvalidOption(f"the 'options' part nests deeper than {MAX_OPTIONS_DEPTH} levels; "
-                               "it is a flat object with a few small objects inside")
+            raise InvalidOption(
+                f"the 'options' part nests deeper than {MAX_OPTIONS_DEPTH} levels; "
+                "it is a flat object with a few small objects inside"
+            )
         try:
             fields = json.loads(text)
         except json.JSONDecodeError as exc:

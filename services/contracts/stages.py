@@ -111,22 +111,43 @@ class DescriptorStage(Protocol):
 
 
 class IndexStage(Protocol):
-    def search(self, map_ref: MapRef, descriptor: np.ndarray, k: int, cells: list[int] | None = None,
-               timeout_s: float | None = None) -> SearchHits: ...
+    def search(
+        self,
+        map_ref: MapRef,
+        descriptor: np.ndarray,
+        k: int,
+        cells: list[int] | None = None,
+        timeout_s: float | None = None,
+    ) -> SearchHits: ...
 
-    def classify(self, map_ref: MapRef, descriptor: np.ndarray, n: int,
-                 timeout_s: float | None = None) -> CellPrediction: ...
+    def classify(
+        self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None
+    ) -> CellPrediction: ...
 
 
 class RerankStage(Protocol):
-    def verify(self, map_ref: MapRef, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False,
-               timeout_s: float | None = None) -> RerankOutput: ...
+    def verify(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        candidate_ids: list[int],
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> RerankOutput: ...
 
 
 class PoseStage(Protocol):
-    def refine(self, map_ref: MapRef, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
-               intrinsics: dict | None, budget_s: float, want_png: bool = False,
-               timeout_s: float | None = None) -> PoseOutput: ...
+    def refine(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        init_image_id: int | None,
+        init_pose: tuple | None,
+        intrinsics: dict | None,
+        budget_s: float,
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> PoseOutput: ...
 
 
 @dataclass

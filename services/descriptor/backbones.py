@@ -15,14 +15,13 @@ global descriptor uses one level; the pose refiner uses a pyramid.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import torch
 from torch import nn
 
 from services.common.errors import ModelWeightsError
-
 
 # --------------------------------------------------------------------------- EfficientNet-Lite0
 
@@ -183,9 +182,7 @@ class ResNet(nn.Sequential):
         super().__init__(*modules)
         self.arch = arch
         self.out_channels = inplanes
-        self.levels = {
-            f"layer{i + 1}": (4 + i, 64 * 2**i * block.expansion, 4 * 2**i) for i in range(last_layer)
-        }
+        self.levels = {f"layer{i + 1}": (4 + i, 64 * 2**i * block.expansion, 4 * 2**i) for i in range(last_layer)}
 
     def forward_levels(self, x: torch.Tensor, levels: Sequence[str]) -> dict[str, torch.Tensor]:
         wanted = {name: self.levels[name][0] for name in _check_levels(levels, self.levels)}
@@ -211,7 +208,7 @@ def torchvision_to_trunk_keys(state: dict[str, torch.Tensor]) -> dict[str, torch
             continue
         for old, new in prefix.items():
             if key.startswith(old):
-                renamed[new + key[len(old):]] = value
+                renamed[new + key[len(old) :]] = value
                 break
         else:
             renamed[key] = value

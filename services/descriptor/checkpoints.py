@@ -28,9 +28,11 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
                 obj = obj[key]
                 break
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        raise ModelWeightsError(f"{path} holds no state_dict (expected a dict of tensors, optionally under 'model_state_dict')")
+        raise ModelWeightsError(
+            f"{path} holds no state_dict (expected a dict of tensors, optionally under 'model_state_dict')"
+        )
     if obj and all(k.startswith("module.") for k in obj):
-        obj = {k[len("module."):]: v for k, v in obj.items()}
+        obj = {k[len("module.") :]: v for k, v in obj.items()}
     return obj
 
 
@@ -42,6 +44,7 @@ def load_checkpoint(model: nn.Module, path: Path) -> None:
     unexpected = sorted(set(state) - set(expected))
     wrong_shape = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
     if missing or unexpected or wrong_shape:
+
         def show(keys: list[str]) -> str:
             return ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
 
@@ -51,8 +54,14 @@ def load_checkpoint(model: nn.Module, path: Path) -> None:
         if unexpected:
             parts.append(f"unexpected keys: {show(unexpected)}")
         if wrong_shape:
-            parts.append("wrong shapes: " + show([f"{k} {tuple(state[k].shape)} != {tuple(expected[k].shape)}" for k in wrong_shape]))
-        raise ModelWeightsError(f"{path} does not fit {type(model).__name__}: " + "; ".join(parts),
-                                missing=missing, unexpected=unexpected, wrong_shape=wrong_shape)
+            parts.append(
+                "wrong shapes: "
+                + show([f"{k} {tuple(state[k].shape)} != {tuple(expected[k].shape)}" for k in wrong_shape])
+            )
+        raise ModelWeightsError(
+            f"{path} does not fit {type(model).__name__}: " + "; ".join(parts),
+            missing=missing,
+            unexpected=unexpected,
+            wrong_shape=wrong_shape,
+        )
     model.load_state_dict(state, strict=True)
-

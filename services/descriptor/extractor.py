@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -27,7 +27,7 @@ class PCA:
         return self.components.shape[0]
 
     @classmethod
-    def fit(cls, x: np.ndarray, dim: int, whiten: bool = False) -> "PCA":
+    def fit(cls, x: np.ndarray, dim: int, whiten: bool = False) -> PCA:
         x = np.asarray(x, dtype=np.float64)
         if dim > min(x.shape):
             raise ValueError(f"PCA to {dim} dims needs at least {dim} images and input dims; have {x.shape}")
@@ -47,7 +47,7 @@ class PCA:
         np.savez(path, mean=self.mean, components=self.components, whiten=self.whiten)
 
     @classmethod
-    def load(cls, path: Path) -> "PCA":
+    def load(cls, path: Path) -> PCA:
         data = np.load(path)
         return cls(data["mean"], data["components"], bool(data["whiten"]))
 

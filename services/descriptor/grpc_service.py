@@ -7,9 +7,9 @@ import numpy as np
 from services.common import metrics
 from services.common.config import Settings
 from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
-from services.contracts.wire import image_from_proto, vector_to_proto
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
+from services.contracts.wire import image_from_proto, vector_to_proto
 from services.descriptor.service import DescriptorService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -43,4 +43,6 @@ def serve(settings: Settings, port: int) -> None:
     servicer = DescriptorServicer(DescriptorService(registry), settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_DescriptorServicer_to_server(servicer, server.server)
-    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))
+    run_until_terminated(
+        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+    )

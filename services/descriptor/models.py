@@ -13,9 +13,10 @@ Every model maps a normalised ``(B, 3, H, W)`` batch to ``(B, D)`` unit-norm des
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -115,18 +116,26 @@ def _build_cosplace(backbone: str = "resnet50", dim: int = 2048, weights: str | 
 
 MODELS: dict[str, ModelSpec] = {
     "effnet-lite0-gem": ModelSpec(
-        "effnet-lite0-gem", "EfficientNet-Lite0 ImageNet (shipped) + GeM, off the shelf, 1280-d",
-        _build_effnet, {"level": "head", "p": 3.0},
+        "effnet-lite0-gem",
+        "EfficientNet-Lite0 ImageNet (shipped) + GeM, off the shelf, 1280-d",
+        _build_effnet,
+        {"level": "head", "p": 3.0},
         # head at shorter side 512: the best R@1 on the corridor of the levels and sizes measured (docs/descriptor.md)
         preprocess=Preprocess("shorter_side", 512),
     ),
     "cosplace": ModelSpec(
-        "cosplace", "CosPlace (ResNet/VGG + GeM + FC), weights from a local .pth",
-        _build_cosplace, {"backbone": "resnet50", "dim": 2048}, needs_weights=True,
+        "cosplace",
+        "CosPlace (ResNet/VGG + GeM + FC), weights from a local .pth",
+        _build_cosplace,
+        {"backbone": "resnet50", "dim": 2048},
+        needs_weights=True,
     ),
     "eigenplaces": ModelSpec(
-        "eigenplaces", "EigenPlaces (same network as CosPlace), weights from a local .pth",
-        _build_cosplace, {"backbone": "resnet50", "dim": 2048}, needs_weights=True,
+        "eigenplaces",
+        "EigenPlaces (same network as CosPlace), weights from a local .pth",
+        _build_cosplace,
+        {"backbone": "resnet50", "dim": 2048},
+        needs_weights=True,
     ),
 }
 

@@ -67,7 +67,7 @@ class Preprocess:
             # image to shorter side ``size`` and cropping, without allocating the whole image
             side = min(height, width)
             top, left = (height - side) // 2, (width - side) // 2
-            return _resize(rgb[top:top + side, left:left + side], self.size, self.size)
+            return _resize(rgb[top : top + side, left : left + side], self.size, self.size)
         h, w = self.output_shape(height, width)
         return rgb if (h, w) == (height, width) else _resize(rgb, h, w)
 

@@ -3,7 +3,6 @@ configuration recorded in its manifest."""
 
 from __future__ import annotations
 
-
 import numpy as np
 from torch import nn
 

@@ -51,9 +51,10 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     """``cache``: answers by (image bytes, map version, options); ``jobs``: the build queue
     (:class:`services.common.jobs.JobQueue`, distributed deployment) behind ``GET /jobs/{id}``."""
     app = FastAPI(
-        title="vloc", version="0.1.0",
+        title="vloc",
+        version="0.1.0",
         description="Where was this picture taken? POST a photo to /localize; the cascade answers with a "
-                    "location (and a 6-DoF pose where the map has a 3D model), its accuracy and confidence.",
+        "location (and a 6-DoF pose where the map has a 3D model), its accuracy and confidence.",
     )
     app.state.cascade = cascade
     registry = cascade.registry
@@ -64,7 +65,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
-        parts = [f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {e['msg']}" for e in exc.errors()]
+        parts = [
+            f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {e['msg']}" for e in exc.errors()
+        ]
         return error_response(InvalidOption("invalid request: " + "; ".join(parts)))
 
     @app.middleware("http")
@@ -73,14 +76,24 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         length = request.headers.get("content-length")
         # refuse an oversized body before reading it (the multipart parser would spool it)
         if length and length.isdigit() and int(length) > settings.max_upload_bytes + 64 * 1024:
-            return error_response(ImageTooLarge(
-                f"the request is {length} bytes; uploads are limited to {settings.max_upload_bytes} bytes. "
-                "Resize or recompress the photo."), request.state.request_id)
+            return error_response(
+                ImageTooLarge(
+                    f"the request is {length} bytes; uploads are limited to {settings.max_upload_bytes} bytes. "
+                    "Resize or recompress the photo."
+                ),
+                request.state.request_id,
+            )
         start = time.perf_counter()
         response = await call_next(request)
         response.headers["x-request-id"] = request.state.request_id
-        log.info("%s %s -> %d in %.1f ms", request.method, request.url.path, response.status_code,
-                 (time.perf_counter() - start) * 1000, extra={"request_id": request.state.request_id})
+        log.info(
+            "%s %s -> %d in %.1f ms",
+            request.method,
+            request.url.path,
+            response.status_code,
+            (time.perf_counter() - start) * 1000,
+            extra={"request_id": request.state.request_id},
+        )
         return response
 
     @app.get("/", include_in_schema=False)
@@ -107,16 +120,30 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             except VlocError as exc:
                 out.append({"name": name, "error": exc.to_dict()})
                 continue
-            out.append({"name": name, "version": m.version, "images": m.counts["images"], "created_at": m.created_at,
-                        "model": m.model.name, "stages": {k: v.model_dump() for k, v in m.stages.items()},
-                        "default": name == default_map()})
+            out.append(
+                {
+                    "name": name,
+                    "version": m.version,
+                    "images": m.counts["images"],
+                    "created_at": m.created_at,
+                    "model": m.model.name,
+                    "stages": {k: v.model_dump() for k, v in m.stages.items()},
+                    "default": name == default_map(),
+                }
+            )
         return {"maps": out}
 
-    @app.get("/maps/{name}/images/{image_id}/thumbnail", summary="JPEG thumbnail of a database image",
-             responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}})
+    @app.get(
+        "/maps/{name}/images/{image_id}/thumbnail",
+        summary="JPEG thumbnail of a database image",
+        responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}},
+    )
     def thumbnail(name: str, image_id: int, version: str | None = None):
-        return Response(read_thumbnail(registry.get(name, version), image_id), media_type="image/jpeg",
-                        headers={"cache-control": "public, max-age=86400"})
+        return Response(
+            read_thumbnail(registry.get(name, version), image_id),
+            media_type="image/jpeg",
+            headers={"cache-control": "public, max-age=86400"},
+        )
 
     def default_map() -> str | None:
         if settings.default_map:
@@ -126,14 +153,24 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
 
     app.state.default_map = default_map  # the public gRPC API resolves maps the same way
 
-    @app.post("/localize", response_model=LocalizeOut, response_model_exclude_none=True,
-              summary="localize a photo", responses={400: {"model": ErrorOut}, 404: {"model": ErrorOut},
-                                                     413: {"model": ErrorOut}, 422: {"model": ErrorOut}})
+    @app.post(
+        "/localize",
+        response_model=LocalizeOut,
+        response_model_exclude_none=True,
+        summary="localize a photo",
+        responses={
+            400: {"model": ErrorOut},
+            404: {"model": ErrorOut},
+            413: {"model": ErrorOut},
+            422: {"model": ErrorOut},
+        },
+    )
     def localize(
         request: Request,
         image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
         options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
-        map: str | None = Query(None, description=_doc("map")), until: Stage | None = Query(None, description=_doc("until")),
+        map: str | None = Query(None, description=_doc("map")),
+        until: Stage | None = Query(None, description=_doc("until")),
         budget_ms: int | None = Query(None, description=_doc("budget_ms") + " (default: the server's)"),
         top_k: int | None = Query(None, description=_doc("top_k")),
         top_cells: int | None = Query(None, description=_doc("top_cells")),
@@ -144,8 +181,15 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         matches_png: bool | None = Query(None, description=_doc("matches_png")),
     ):
         request_id = request.state.request_id
-        query = {"map": map, "until": until, "budget_ms": budget_ms, "top_k": top_k, "top_cells": top_cells,
-                 "rerank_k": rerank_k, "matches_png": matches_png}
+        query = {
+            "map": map,
+            "until": until,
+            "budget_ms": budget_ms,
+            "top_k": top_k,
+            "top_cells": top_cells,
+            "rerank_k": rerank_k,
+            "matches_png": matches_png,
+        }
         opts = parse_options(options, query, (prior_lat, prior_lon, prior_radius_m), settings.default_budget_ms)
         name = opts.map or default_map()
         if not name:
@@ -153,10 +197,17 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         opts = opts.model_copy(update={"map": name})
         data = image.file.read(settings.max_upload_bytes + 1)
         start = t = time.perf_counter()
-        cached = lookup(cache, "answer", answer_key(data, cascade.resolve(name)[0], opts.model_dump(mode="json"))) if cache else None
+        cached = (
+            lookup(cache, "answer", answer_key(data, cascade.resolve(name)[0], opts.model_dump(mode="json")))
+            if cache
+            else None
+        )
         if cached is not None:
-            body = {**json.loads(cached), "request_id": request_id,
-                    "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)}}
+            body = {
+                **json.loads(cached),
+                "request_id": request_id,
+                "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)},
+            }
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
         decode_ms = (time.perf_counter() - t) * 1000
@@ -180,8 +231,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     def prometheus_metrics():
         return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/jobs/{job_id}", summary="status of a map-build job (vloc build --enqueue)",
-             responses={404: {"model": ErrorOut}})
+    @app.get(
+        "/jobs/{job_id}",
+        summary="status of a map-build job (vloc build --enqueue)",
+        responses={404: {"model": ErrorOut}},
+    )
     def job_status(job_id: str):
         if jobs is None:
             raise NotFound("this gateway has no build queue (it runs without Redis: set VLOC_REDIS_URL)")
@@ -201,7 +255,9 @@ def parse_options(options_json: str | None, query: dict, prior: tuple, default_b
     server's."""
     if options_json:
         opts = LocalizeOptions.from_json(options_json)
-        return opts if "budget_ms" in opts.model_fields_set else opts.model_copy(update={"budget_ms": default_budget_ms})
+        return (
+            opts if "budget_ms" in opts.model_fields_set else opts.model_copy(update={"budget_ms": default_budget_ms})
+        )
     if any(v is not None for v in prior) and not all(v is not None for v in prior):
         raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
     fields = {k: v for k, v in query.items() if v is not None}
@@ -221,10 +277,13 @@ def validated(body: dict) -> dict:
 def to_response(result: LocalizeResult) -> dict:
     base = f"/maps/{result.map.name}/images"
     body = {
-        "request_id": result.request_id, "status": result.status,
+        "request_id": result.request_id,
+        "status": result.status,
         "location": asdict(result.location) if result.location else None,
-        "candidates": [{**asdict(c), "thumbnail": f"{base}/{c.image_id}/thumbnail?version={result.map.version}"}
-                       for c in result.candidates],
+        "candidates": [
+            {**asdict(c), "thumbnail": f"{base}/{c.image_id}/thumbnail?version={result.map.version}"}
+            for c in result.candidates
+        ],
         "stages": [asdict(s) for s in result.stages],
         "timings_ms": result.timings_ms,
         "map": {"name": result.map.name, "version": result.map.version},
@@ -240,8 +299,12 @@ def geopose(result: LocalizeResult) -> dict:
     pose, loc = result.pose, result.location
     w, x, y, z = pose["quaternion_wxyz"]
     return {
-        "id": result.request_id, "timestamp": int(time.time() * 1000), "type": "geopose",
+        "id": result.request_id,
+        "timestamp": int(time.time() * 1000),
+        "type": "geopose",
         "accuracy": {"position": loc.accuracy_m, "orientation": pose["orientation_accuracy_deg"]},
-        "geopose": {"position": {"lat": pose["lat"], "lon": pose["lon"], "h": pose["height"]},
-                    "quaternion": {"x": x, "y": y, "z": z, "w": w}},
+        "geopose": {
+            "position": {"lat": pose["lat"], "lon": pose["lon"], "h": pose["height"]},
+            "quaternion": {"x": x, "y": y, "z": z, "w": w},
+        },
     }

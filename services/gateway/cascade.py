@@ -17,8 +17,8 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -81,25 +81,33 @@ class Cascade:
         self.registry = registry
         self.stages = stages
         self.steps: dict[Stage, Callable[[Request], StageReport]] = {
-            Stage.CLASSIFY: self._classify, Stage.RETRIEVE: self._retrieve,
-            Stage.RERANK: self._rerank, Stage.REFINE: self._refine,
+            Stage.CLASSIFY: self._classify,
+            Stage.RETRIEVE: self._retrieve,
+            Stage.RERANK: self._rerank,
+            Stage.REFINE: self._refine,
         }
         # the stage service each step needs; a step whose service is not deployed is skipped
-        self.services = {Stage.CLASSIFY: stages.index, Stage.RETRIEVE: stages.index,
-                         Stage.RERANK: stages.rerank, Stage.REFINE: stages.pose}
+        self.services = {
+            Stage.CLASSIFY: stages.index,
+            Stage.RETRIEVE: stages.index,
+            Stage.RERANK: stages.rerank,
+            Stage.REFINE: stages.pose,
+        }
 
     def resolve(self, name: str) -> tuple[MapRef, MapArtifact]:
         artifact = self.registry.get(name)
         return MapRef(artifact.name, artifact.version), artifact
 
-    def localize(self, rgb: np.ndarray, options: LocalizeOptions, request_id: str | None = None,
-                 decode_ms: float = 0.0) -> LocalizeResult:
+    def localize(
+        self, rgb: np.ndarray, options: LocalizeOptions, request_id: str | None = None, decode_ms: float = 0.0
+    ) -> LocalizeResult:
         """``options.map`` must name the map (transports resolve the server's default first)."""
         if not options.map:
             raise InvalidOption("name a map: the request gave none and the server has no default map")
         map_ref, artifact = self.resolve(options.map)
-        result = LocalizeResult(request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [],
-                                {"decode": decode_ms})
+        result = LocalizeResult(
+            request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [], {"decode": decode_ms}
+        )
         request = Request(rgb, options, map_ref, artifact, Budget(options.budget_ms), result)
         for stage in STAGE_ORDER:
             report = self._not_run(stage, request) or self.steps[stage](request)
@@ -112,7 +120,9 @@ class Cascade:
     def _not_run(self, stage: Stage, request: Request) -> StageReport | None:
         """The report of a stage that will not run, or None if it should run."""
         if not request.wants(stage):
-            return StageReport(stage, StageStatus.SKIPPED, reason=f"request asked to stop after '{request.options.until}'")
+            return StageReport(
+                stage, StageStatus.SKIPPED, reason=f"request asked to stop after '{request.options.until}'"
+            )
         availability = request.manifest.stages.get(stage)
         if availability is not None and not availability.available:
             return StageReport(stage, StageStatus.SKIPPED, reason=availability.reason)
@@ -121,8 +131,9 @@ class Cascade:
         if stage in DESCRIPTOR_STAGES:
             self._descriptor(request)  # before the budget check: the extraction is this stage's cost
         if request.budget.left_s() <= 0:
-            return StageReport(stage, StageStatus.TIMEOUT,
-                               reason=f"budget of {request.options.budget_ms} ms spent before this stage")
+            return StageReport(
+                stage, StageStatus.TIMEOUT, reason=f"budget of {request.options.budget_ms} ms spent before this stage"
+            )
         return None
 
     def _descriptor(self, request: Request) -> np.ndarray | None:
@@ -130,7 +141,9 @@ class Cascade:
         if request.descriptor is None and not request.descriptor_failure:
             t = time.perf_counter()
             try:
-                request.descriptor = self.stages.descriptor.extract(request.map_ref, request.rgb, request.budget.left_s())
+                request.descriptor = self.stages.descriptor.extract(
+                    request.map_ref, request.rgb, request.budget.left_s()
+                )
             except StageUnavailable as exc:
                 request.descriptor_failure = f"descriptor stage unavailable: {exc.message}"
             request.result.timings_ms["extract"] = _ms(t)
@@ -148,28 +161,49 @@ class Cascade:
             n = request.options.top_cells or dnc.default_top_n
             prediction = self.stages.index.classify(request.map_ref, descriptor, n=n, timeout_s=request.budget.left_s())
         except StageUnavailable as exc:
-            return StageReport(Stage.CLASSIFY, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+            return StageReport(
+                Stage.CLASSIFY, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}"
+            )
         lat, lon = prediction.centres_latlon[0]
         status = StageStatus.OK if prediction.confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
-        request.result.location = Location(lat, lon, latlon_to_utm(lat, lon).to_dict(),
-                                           accuracy_m=_cell_accuracy(dnc.cell_size_m, prediction.confidence),
-                                           confidence=prediction.confidence, stage=Stage.CLASSIFY)
+        request.result.location = Location(
+            lat,
+            lon,
+            latlon_to_utm(lat, lon).to_dict(),
+            accuracy_m=_cell_accuracy(dnc.cell_size_m, prediction.confidence),
+            confidence=prediction.confidence,
+            stage=Stage.CLASSIFY,
+        )
         if not dnc.restrict_retrieval:
             basis = dnc.restrict_basis
-            request.fallback = (f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
-                                f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
-                                f"< {100 * basis['min']:.0f}%): exhaustive retrieval")
+            request.fallback = (
+                f"classification is weak on this map (held-out LR@{basis['n']} {100 * basis['heldout_lr']:.0f}% "
+                f"x {100 * basis['reachable_fraction']:.0f}% of images reachable by cell "
+                f"< {100 * basis['min']:.0f}%): exhaustive retrieval"
+            )
         elif status == StageStatus.OK:
             request.cells = prediction.cell_ids
         else:
             # a weak classification (typical of small maps) would restrict the search to the
             # wrong cells: search everything, and say so
-            request.fallback = f"classification confidence {prediction.confidence:.2f} < {LOW_CONFIDENCE}: exhaustive retrieval"
-        return StageReport(Stage.CLASSIFY, status, prediction.confidence, _ms(t), detail={
-            "top_cells": [{"cell": c, "probability": p, "lat": la, "lon": lo}
-                          for c, p, (la, lo) in zip(prediction.cell_ids[:5], prediction.probabilities, prediction.centres_latlon)],
-            **prediction.detail,
-        })
+            request.fallback = (
+                f"classification confidence {prediction.confidence:.2f} < {LOW_CONFIDENCE}: exhaustive retrieval"
+            )
+        return StageReport(
+            Stage.CLASSIFY,
+            status,
+            prediction.confidence,
+            _ms(t),
+            detail={
+                "top_cells": [
+                    {"cell": c, "probability": p, "lat": la, "lon": lo}
+                    for c, p, (la, lo) in zip(
+                        prediction.cell_ids[:5], prediction.probabilities, prediction.centres_latlon
+                    )
+                ],
+                **prediction.detail,
+            },
+        )
 
     def _retrieve(self, request: Request) -> StageReport:
         descriptor = self._descriptor(request)
@@ -181,9 +215,13 @@ class Cascade:
         wanted = max(options.top_k, self._rerank_k(request))
         k = min(len(table), wanted * (10 if options.prior else 1))
         try:
-            hits = self.stages.index.search(request.map_ref, descriptor, k, request.cells, timeout_s=request.budget.left_s())
+            hits = self.stages.index.search(
+                request.map_ref, descriptor, k, request.cells, timeout_s=request.budget.left_s()
+            )
         except StageUnavailable as exc:
-            return StageReport(Stage.RETRIEVE, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}")
+            return StageReport(
+                Stage.RETRIEVE, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}"
+            )
         ids, sims = hits.ids[hits.ids >= 0], hits.similarities[hits.ids >= 0]
         detail = dict(hits.detail)
         if options.prior:
@@ -196,15 +234,23 @@ class Cascade:
             prior_dist = [None] * len(ids)
         ids, sims = ids[:wanted], sims[:wanted]
         result.candidates = [
-            Candidate(int(i), table.path[i], float(table.lat[i]), float(table.lon[i]), float(s),
-                      distance_to_prior_m=None if d is None else float(d))
+            Candidate(
+                int(i),
+                table.path[i],
+                float(table.lat[i]),
+                float(table.lon[i]),
+                float(s),
+                distance_to_prior_m=None if d is None else float(d),
+            )
             for i, s, d in zip(ids, sims, prior_dist)
         ]
         if request.fallback:
             detail["fallback"] = request.fallback
         result.timings_ms["search"] = _ms(t)
         if not len(ids):
-            reason = "no database image inside the prior's radius" if options.prior else "the map returned no candidates"
+            reason = (
+                "no database image inside the prior's radius" if options.prior else "the map returned no candidates"
+            )
             return StageReport(Stage.RETRIEVE, StageStatus.NO_MATCH, ms=_ms(t), reason=reason, detail=detail)
         radius_m = request.manifest.retrieval_radius_m
         confidence, margin = self._retrieval_confidence(request.artifact, ids, sims, radius_m)
@@ -228,10 +274,17 @@ class Cascade:
         k = self._rerank_k(request)
         by_id = {c.image_id: c for c in result.candidates}
         try:
-            out = self.stages.rerank.verify(request.map_ref, request.rgb, [c.image_id for c in result.candidates[:k]],
-                                            want_png=options.matches_png, timeout_s=request.budget.left_s())
+            out = self.stages.rerank.verify(
+                request.map_ref,
+                request.rgb,
+                [c.image_id for c in result.candidates[:k]],
+                want_png=options.matches_png,
+                timeout_s=request.budget.left_s(),
+            )
         except StageUnavailable as exc:
-            return StageReport(Stage.RERANK, StageStatus.FAILED, ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}")
+            return StageReport(
+                Stage.RERANK, StageStatus.FAILED, ms=_ms(t), reason=f"rerank stage unavailable: {exc.message}"
+            )
         for v in out.candidates:
             by_id[v.image_id].inliers = v.inliers
         detail = {**out.detail, "k": k, "verified": sum(v.verified for v in out.candidates)}
@@ -240,12 +293,14 @@ class Cascade:
         result.timings_ms["rerank"] = _ms(t)
         best = out.candidates[0] if out.candidates else None
         if best is None or not best.verified:
-            reason = (f"no candidate reached {out.detail.get('min_inliers')} verified inliers "
-                      f"(best {best.inliers if best else 0}); the retrieval answer stands")
+            reason = (
+                f"no candidate reached {out.detail.get('min_inliers')} verified inliers "
+                f"(best {best.inliers if best else 0}); the retrieval answer stands"
+            )
             return StageReport(Stage.RERANK, StageStatus.NO_MATCH, ms=_ms(t), reason=reason, detail=detail)
         # counts below the threshold are noise: only a verified candidate re-orders the list
         reranked = [by_id[v.image_id] for v in out.candidates]
-        result.candidates = reranked + result.candidates[len(reranked):]
+        result.candidates = reranked + result.candidates[len(reranked) :]
         calibration = request.manifest.calibration.get("rerank", {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
         confidence = out.confidence if is_calibration(calibration) else float(calibration.get("top1_correct") or 0.0)
@@ -259,8 +314,11 @@ class Cascade:
         if options.init_pose is None:
             rerank = request.reports.get(Stage.RERANK)
             if rerank is not None and rerank.status in (StageStatus.NO_MATCH, StageStatus.FAILED):
-                return StageReport(Stage.REFINE, StageStatus.SKIPPED,
-                                   reason=f"re-ranking verified no candidate to start from ({rerank.status})")
+                return StageReport(
+                    Stage.REFINE,
+                    StageStatus.SKIPPED,
+                    reason=f"re-ranking verified no candidate to start from ({rerank.status})",
+                )
             if not result.candidates or result.location is None:
                 return StageReport(Stage.REFINE, StageStatus.SKIPPED, reason="no candidate to start from")
         t = time.perf_counter()
@@ -269,12 +327,19 @@ class Cascade:
         budget = request.budget
         try:
             out = self.stages.pose.refine(
-                request.map_ref, request.rgb, start_id, tuple(options.init_pose) if options.init_pose else None,
+                request.map_ref,
+                request.rgb,
+                start_id,
+                tuple(options.init_pose) if options.init_pose else None,
                 options.intrinsics.model_dump() if options.intrinsics else None,
-                budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0), want_png=options.matches_png,
-                timeout_s=budget.left_s())
+                budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0),
+                want_png=options.matches_png,
+                timeout_s=budget.left_s(),
+            )
         except StageUnavailable as exc:
-            return StageReport(Stage.REFINE, StageStatus.FAILED, ms=_ms(t), reason=f"pose stage unavailable: {exc.message}")
+            return StageReport(
+                Stage.REFINE, StageStatus.FAILED, ms=_ms(t), reason=f"pose stage unavailable: {exc.message}"
+            )
         except InvalidOption as exc:
             return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
         scene = request.manifest.scene
@@ -287,22 +352,42 @@ class Cascade:
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             stated = scene.refine
             accuracy = DEFAULT_REFINE_ACCURACY_M if stated.accuracy_m is None else stated.accuracy_m
-            pose["orientation_accuracy_deg"] = (DEFAULT_REFINE_ORIENTATION_DEG if stated.orientation_accuracy_deg is None
-                                                else stated.orientation_accuracy_deg)
+            pose["orientation_accuracy_deg"] = (
+                DEFAULT_REFINE_ORIENTATION_DEG
+                if stated.orientation_accuracy_deg is None
+                else stated.orientation_accuracy_deg
+            )
             confidence = previous.confidence if previous else out.confidence
             status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
             coord = latlon_to_utm(pose["lat"], pose["lon"])
-            result.location = Location(pose["lat"], pose["lon"], coord.to_dict(), accuracy_m=accuracy,
-                                       confidence=confidence, stage=Stage.REFINE, height=pose["height"])
+            result.location = Location(
+                pose["lat"],
+                pose["lon"],
+                coord.to_dict(),
+                accuracy_m=accuracy,
+                confidence=confidence,
+                stage=Stage.REFINE,
+                height=pose["height"],
+            )
             result.pose = pose
             return StageReport(Stage.REFINE, status, confidence, _ms(t), detail=detail)
         # not converged (or out of time): the pose is reported as what it is; the location of
         # the previous stage stands
         pose["orientation_accuracy_deg"] = None
         result.pose = pose
-        reason = "budget spent before convergence" if out.status == "timeout" else out.detail.get("message", "did not converge")
-        return StageReport(Stage.REFINE, StageStatus.TIMEOUT if out.status == "timeout" else StageStatus.LOW_CONFIDENCE,
-                           out.confidence * (previous.confidence if previous else 1.0), _ms(t), reason=reason, detail=detail)
+        reason = (
+            "budget spent before convergence"
+            if out.status == "timeout"
+            else out.detail.get("message", "did not converge")
+        )
+        return StageReport(
+            Stage.REFINE,
+            StageStatus.TIMEOUT if out.status == "timeout" else StageStatus.LOW_CONFIDENCE,
+            out.confidence * (previous.confidence if previous else 1.0),
+            _ms(t),
+            reason=reason,
+            detail=detail,
+        )
 
     @staticmethod
     def _retrieval_confidence(artifact: MapArtifact, ids, sims, radius_m: float) -> tuple[float, float]:
@@ -327,10 +412,19 @@ class Cascade:
 
 def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: Stage) -> Location:
     """The location of database image ``i`` as a stage's answer."""
-    return Location(float(table.lat[i]), float(table.lon[i]),
-                    {"east": float(table.east[i]), "north": float(table.north[i]), "zone": int(table.zone[i]),
-                     "letter": table.letter[i]},
-                    accuracy_m=accuracy_m, confidence=confidence, stage=stage)
+    return Location(
+        float(table.lat[i]),
+        float(table.lon[i]),
+        {
+            "east": float(table.east[i]),
+            "north": float(table.north[i]),
+            "zone": int(table.zone[i]),
+            "letter": table.letter[i],
+        },
+        accuracy_m=accuracy_m,
+        confidence=confidence,
+        stage=stage,
+    )
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

@@ -21,12 +21,12 @@ import numpy as np
 from services.common import metrics
 from services.common.config import Settings
 from services.common.errors import InvalidOption, VlocError
-from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
 from services.common.images import decode_image
-from services.gateway.app import to_response, validated
+from services.common.manifest import DEFAULT_RADIUS_M
 from services.contracts.options import LocalizeOptions
+from services.gateway.app import to_response, validated
 from services.gateway.cascade import Cascade
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
@@ -38,10 +38,14 @@ def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_
     """The proto's options through the same model as REST's: proto3 has no "unset" for
     scalars, so a zero means "the default", as the .proto documents."""
     fields = {
-        "map": message.map or None, "until": message.until or None,
-        "budget_ms": message.budget_ms or settings.default_budget_ms, "top_k": message.top_k or None,
-        "top_cells": message.top_cells or None, "rerank_k": message.rerank_k or None,
-        "init_pose": list(message.init_pose) or None, "matches_png": message.matches_png,
+        "map": message.map or None,
+        "until": message.until or None,
+        "budget_ms": message.budget_ms or settings.default_budget_ms,
+        "top_k": message.top_k or None,
+        "top_cells": message.top_cells or None,
+        "rerank_k": message.rerank_k or None,
+        "init_pose": list(message.init_pose) or None,
+        "matches_png": message.matches_png,
     }
     fields = {k: v for k, v in fields.items() if v is not None}
     if message.HasField("prior"):
@@ -57,28 +61,55 @@ def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_
 
 
 def location_to_proto(loc: dict) -> pb.Location:
-    return pb.Location(lat=loc["lat"], lon=loc["lon"], height=loc.get("height"), utm=pb.UTM(**loc["utm"]),
-                       accuracy_m=loc["accuracy_m"], confidence=loc["confidence"], stage=loc["stage"])
+    return pb.Location(
+        lat=loc["lat"],
+        lon=loc["lon"],
+        height=loc.get("height"),
+        utm=pb.UTM(**loc["utm"]),
+        accuracy_m=loc["accuracy_m"],
+        confidence=loc["confidence"],
+        stage=loc["stage"],
+    )
 
 
 def response_to_proto(body: dict) -> pb.LocalizeResponse:
     """The REST response body (``app.to_response``) as the gRPC message, field for field."""
-    out = pb.LocalizeResponse(request_id=body["request_id"], status=body["status"],
-                              map=pb.MapVersion(**body["map"]), timings_ms=body["timings_ms"])
+    out = pb.LocalizeResponse(
+        request_id=body["request_id"],
+        status=body["status"],
+        map=pb.MapVersion(**body["map"]),
+        timings_ms=body["timings_ms"],
+    )
     if body["location"]:
         out.location.CopyFrom(location_to_proto(body["location"]))
     for c in body["candidates"]:
         out.candidates.add(**c)
     for s in body["stages"]:
-        out.stages.add(stage=s["stage"], status=s["status"], confidence=s["confidence"], ms=s["ms"], reason=s["reason"],
-                       detail_json=json.dumps(s["detail"]) if s["detail"] else "")
+        out.stages.add(
+            stage=s["stage"],
+            status=s["status"],
+            confidence=s["confidence"],
+            ms=s["ms"],
+            reason=s["reason"],
+            detail_json=json.dumps(s["detail"]) if s["detail"] else "",
+        )
     if body.get("pose"):
         p = body["pose"]
-        out.pose.CopyFrom(pb.CameraPose(
-            frame=p["frame"], position=p["position"], quaternion_wxyz=p["quaternion_wxyz"],
-            world_qvec=p["world_to_camera"]["qvec"], world_tvec=p["world_to_camera"]["tvec"],
-            lat=p.get("lat"), lon=p.get("lon"), height=p.get("height"), heading_deg=p.get("heading_deg"),
-            score=p["score"], steps=p["steps"]))
+        out.pose.CopyFrom(
+            pb.CameraPose(
+                frame=p["frame"],
+                position=p["position"],
+                quaternion_wxyz=p["quaternion_wxyz"],
+                world_qvec=p["world_to_camera"]["qvec"],
+                world_tvec=p["world_to_camera"]["tvec"],
+                lat=p.get("lat"),
+                lon=p.get("lon"),
+                height=p.get("height"),
+                heading_deg=p.get("heading_deg"),
+                score=p["score"],
+                steps=p["steps"],
+            )
+        )
     return out
 
 
@@ -119,8 +150,13 @@ class SequenceFusion:
         weights = np.asarray([max(loc["confidence"], 1e-3) for loc in agreeing])
         lat = float(np.average([loc["lat"] for loc in agreeing], weights=weights))
         lon = float(np.average([loc["lon"] for loc in agreeing], weights=weights))
-        return FusedLocation(lat, lon, max(loc["accuracy_m"] for loc in agreeing),
-                             float(np.mean([loc["confidence"] for loc in agreeing])), len(agreeing))
+        return FusedLocation(
+            lat,
+            lon,
+            max(loc["accuracy_m"] for loc in agreeing),
+            float(np.mean([loc["confidence"] for loc in agreeing])),
+            len(agreeing),
+        )
 
 
 class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
@@ -150,7 +186,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         context.abort(grpc.StatusCode[exc.grpc_status], exc.message)
 
     def Localize(self, request, context):
-        request_id = request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
+        request_id = (
+            request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
+        )
         try:
             return response_to_proto(self._localize(request.image, request.options, request_id))
         except VlocError as exc:
@@ -170,9 +208,16 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             update = pb.LocationUpdate(index=frame.index, frame=response_to_proto(body))
             fused = fusion.add(body["location"])
             if fused:
-                update.fused.CopyFrom(pb.Location(
-                    lat=fused.lat, lon=fused.lon, utm=pb.UTM(**latlon_to_utm(fused.lat, fused.lon).to_dict()),
-                    accuracy_m=fused.accuracy_m, confidence=fused.confidence, stage="sequence"))
+                update.fused.CopyFrom(
+                    pb.Location(
+                        lat=fused.lat,
+                        lon=fused.lon,
+                        utm=pb.UTM(**latlon_to_utm(fused.lat, fused.lon).to_dict()),
+                        accuracy_m=fused.accuracy_m,
+                        confidence=fused.confidence,
+                        stage="sequence",
+                    )
+                )
                 update.agreeing_frames = fused.frames
             yield update
 
@@ -180,5 +225,6 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 def public_grpc_server(cascade: Cascade, settings: Settings, default_map, port: int) -> GrpcServer:
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     localization_pb2_grpc.add_LocalizationServicer_to_server(
-        LocalizationServicer(cascade, settings, default_map), server.server)
+        LocalizationServicer(cascade, settings, default_map), server.server
+    )
     return server

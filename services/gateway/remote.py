@@ -25,19 +25,33 @@ import numpy as np
 from services.common import metrics
 from services.common.errors import StageUnavailable, VlocError
 from services.common.grpc_service import ERROR_CODE_KEY, MESSAGE_OPTIONS, REQUEST_ID_KEY, error_class, request_id_var
-from services.contracts.wire import (detail_from_json, image_to_proto, map_ref_to_proto, vector_from_proto,
-                                     vector_to_proto)
-from services.contracts.stages import (CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages,
-                                     Verified)
+from services.contracts.stages import CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages, Verified
+from services.contracts.wire import (
+    detail_from_json,
+    image_to_proto,
+    map_ref_to_proto,
+    vector_from_proto,
+    vector_to_proto,
+)
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
 # a down peer should be noticed again quickly once it is back: gRPC's default reconnect backoff
 # grows to two minutes, far longer than any request's budget
-CHANNEL_OPTIONS = [*MESSAGE_OPTIONS, ("grpc.initial_reconnect_backoff_ms", 100),
-                   ("grpc.min_reconnect_backoff_ms", 100), ("grpc.max_reconnect_backoff_ms", 1000)]
+CHANNEL_OPTIONS = [
+    *MESSAGE_OPTIONS,
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.min_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", 1000),
+]
 # codes that say the stage itself is unwell (not the request): they open the breaker
-STAGE_FAULTS = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN,
-                grpc.StatusCode.UNIMPLEMENTED, grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.DATA_LOSS}
+STAGE_FAULTS = {
+    grpc.StatusCode.UNAVAILABLE,
+    grpc.StatusCode.INTERNAL,
+    grpc.StatusCode.UNKNOWN,
+    grpc.StatusCode.UNIMPLEMENTED,
+    grpc.StatusCode.RESOURCE_EXHAUSTED,
+    grpc.StatusCode.DATA_LOSS,
+}
 # a restarting service or a dropped connection comes back within a few hundred ms; a service
 # that is down stays down: retry briefly, then let the breaker answer for it
 FIRST_BACKOFF_S = 0.05
@@ -131,7 +145,11 @@ class StageClient:
             except grpc.RpcError as err:
                 code = err.code()
                 metrics.STAGE_ERRORS.labels(self.stage, method, code.name).inc()
-                if code == grpc.StatusCode.UNAVAILABLE and retries < MAX_RETRIES and deadline - time.monotonic() > backoff:
+                if (
+                    code == grpc.StatusCode.UNAVAILABLE
+                    and retries < MAX_RETRIES
+                    and deadline - time.monotonic() > backoff
+                ):
                     time.sleep(backoff)
                     backoff, retries = backoff * 2, retries + 1
                     continue
@@ -175,21 +193,40 @@ class RemoteIndex:
         self.client = client
         self.stub = stages_pb2_grpc.IndexStub(client.channel)
 
-    def search(self, map_ref: MapRef, descriptor: np.ndarray, k: int, cells: list[int] | None = None,
-               timeout_s: float | None = None) -> SearchHits:
-        request = stages_pb2.SearchRequest(map=map_ref_to_proto(map_ref), descriptor=vector_to_proto(descriptor), k=k,
-                                           cells=cells or [], restrict_to_cells=cells is not None)
+    def search(
+        self,
+        map_ref: MapRef,
+        descriptor: np.ndarray,
+        k: int,
+        cells: list[int] | None = None,
+        timeout_s: float | None = None,
+    ) -> SearchHits:
+        request = stages_pb2.SearchRequest(
+            map=map_ref_to_proto(map_ref),
+            descriptor=vector_to_proto(descriptor),
+            k=k,
+            cells=cells or [],
+            restrict_to_cells=cells is not None,
+        )
         reply = self.client.call("Search", self.stub.Search, request, timeout_s)
-        return SearchHits(np.asarray(reply.ids, np.int64), np.asarray(reply.similarities, np.float32),
-                          detail_from_json(reply.detail_json))
+        return SearchHits(
+            np.asarray(reply.ids, np.int64),
+            np.asarray(reply.similarities, np.float32),
+            detail_from_json(reply.detail_json),
+        )
 
-    def classify(self, map_ref: MapRef, descriptor: np.ndarray, n: int,
-                 timeout_s: float | None = None) -> CellPrediction:
+    def classify(
+        self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None
+    ) -> CellPrediction:
         request = stages_pb2.ClassifyRequest(map=map_ref_to_proto(map_ref), descriptor=vector_to_proto(descriptor), n=n)
         reply = self.client.call("Classify", self.stub.Classify, request, timeout_s)
-        return CellPrediction(list(reply.cell_ids), list(reply.probabilities),
-                              [(c.lat, c.lon) for c in reply.centres], reply.confidence,
-                              detail_from_json(reply.detail_json))
+        return CellPrediction(
+            list(reply.cell_ids),
+            list(reply.probabilities),
+            [(c.lat, c.lon) for c in reply.centres],
+            reply.confidence,
+            detail_from_json(reply.detail_json),
+        )
 
 
 class RemoteRerank:
@@ -197,13 +234,24 @@ class RemoteRerank:
         self.client = client
         self.stub = stages_pb2_grpc.RerankStub(client.channel)
 
-    def verify(self, map_ref: MapRef, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False,
-               timeout_s: float | None = None) -> RerankOutput:
-        request = stages_pb2.VerifyRequest(map=map_ref_to_proto(map_ref), image=image_to_proto(rgb),
-                                           candidate_ids=candidate_ids, want_png=want_png)
+    def verify(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        candidate_ids: list[int],
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> RerankOutput:
+        request = stages_pb2.VerifyRequest(
+            map=map_ref_to_proto(map_ref), image=image_to_proto(rgb), candidate_ids=candidate_ids, want_png=want_png
+        )
         reply = self.client.call("Verify", self.stub.Verify, request, timeout_s)
-        return RerankOutput([Verified(v.image_id, v.matches, v.inliers, v.verified) for v in reply.candidates],
-                            reply.confidence, detail_from_json(reply.detail_json), reply.matches_png or None)
+        return RerankOutput(
+            [Verified(v.image_id, v.matches, v.inliers, v.verified) for v in reply.candidates],
+            reply.confidence,
+            detail_from_json(reply.detail_json),
+            reply.matches_png or None,
+        )
 
 
 class RemotePose:
@@ -211,20 +259,42 @@ class RemotePose:
         self.client = client
         self.stub = stages_pb2_grpc.PoseStub(client.channel)
 
-    def refine(self, map_ref: MapRef, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
-               intrinsics: dict | None, budget_s: float, want_png: bool = False,
-               timeout_s: float | None = None) -> PoseOutput:
+    def refine(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        init_image_id: int | None,
+        init_pose: tuple | None,
+        intrinsics: dict | None,
+        budget_s: float,
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> PoseOutput:
         request = stages_pb2.PoseRequest(
-            map=map_ref_to_proto(map_ref), image=image_to_proto(rgb), init_image_id=init_image_id,
-            init_pose=list(init_pose or ()), intrinsics_json=json.dumps(intrinsics) if intrinsics else "",
-            budget_s=budget_s, want_png=want_png)
+            map=map_ref_to_proto(map_ref),
+            image=image_to_proto(rgb),
+            init_image_id=init_image_id,
+            init_pose=list(init_pose or ()),
+            intrinsics_json=json.dumps(intrinsics) if intrinsics else "",
+            budget_s=budget_s,
+            want_png=want_png,
+        )
         reply = self.client.call("Refine", self.stub.Refine, request, timeout_s)
-        return PoseOutput(tuple(reply.qvec), tuple(reply.tvec), reply.score, reply.steps, reply.status,
-                          reply.confidence, detail_from_json(reply.detail_json), reply.render_png or None)
+        return PoseOutput(
+            tuple(reply.qvec),
+            tuple(reply.tvec),
+            reply.score,
+            reply.steps,
+            reply.status,
+            reply.confidence,
+            detail_from_json(reply.detail_json),
+            reply.render_png or None,
+        )
 
 
-def remote_stages(descriptor: str, index: str, rerank: str | None = None, pose: str | None = None,
-                  cooldown_s: float = 2.0) -> Stages:
+def remote_stages(
+    descriptor: str, index: str, rerank: str | None = None, pose: str | None = None, cooldown_s: float = 2.0
+) -> Stages:
     """Stage clients for the given ``host:port`` addresses; re-rank and pose are optional
     (an absent one is reported as not deployed)."""
     return Stages(

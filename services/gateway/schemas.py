@@ -7,6 +7,7 @@ from pydantic import BaseModel, Field
 
 from services.contracts.stages import AnswerStatus, Stage, StageStatus
 
+
 class UTMOut(BaseModel):
     east: float
     north: float

@@ -22,11 +22,18 @@ def build_distributed_app(settings: Settings):
     from services.gateway.remote import remote_stages
 
     if not (settings.descriptor_addr and settings.index_addr):
-        raise InvalidOption("a distributed gateway needs at least the descriptor and index addresses "
-                            "(--descriptor HOST:PORT --index HOST:PORT, or VLOC_DESCRIPTOR_ADDR / VLOC_INDEX_ADDR)")
+        raise InvalidOption(
+            "a distributed gateway needs at least the descriptor and index addresses "
+            "(--descriptor HOST:PORT --index HOST:PORT, or VLOC_DESCRIPTOR_ADDR / VLOC_INDEX_ADDR)"
+        )
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    stages = remote_stages(settings.descriptor_addr, settings.index_addr, settings.rerank_addr, settings.pose_addr,
-                           settings.stage_cooldown_s)
+    stages = remote_stages(
+        settings.descriptor_addr,
+        settings.index_addr,
+        settings.rerank_addr,
+        settings.pose_addr,
+        settings.stage_cooldown_s,
+    )
     cache = make_cache(settings.cache_ttl_s, settings.redis_url)
     if cache:
         stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))

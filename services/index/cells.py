@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import utm as _utm
 
-from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.errors import InvalidOption
 from services.common.geo import haversine_m
+from services.common.manifest import DEFAULT_RADIUS_M
 
 DEFAULT_CELL_SIZE_M = 20.0
 DEFAULT_GROUP_SIDE = 2  # N: N*N groups
@@ -113,8 +113,11 @@ class CellTable:
             for zone, northern in np.unique(frames, axis=0):
                 rows = (self.zone == zone) & (self.northern == bool(northern))
                 lat[rows], lon[rows] = _utm.to_latlon(
-                    self.centre_east[rows], self.centre_north[rows], int(zone),
-                    northern=bool(northern), strict=False,
+                    self.centre_east[rows],
+                    self.centre_north[rows],
+                    int(zone),
+                    northern=bool(northern),
+                    strict=False,
                 )
             self._latlon = (lat, lon)
         return self._latlon
@@ -149,11 +152,20 @@ class CellTable:
         lat, lon = self.centre_latlon
         return {
             "id": int(cell_id),
-            "key": [int(self.zone[cell_id]), "N" if self.northern[cell_id] else "S",
-                    int(self.cx[cell_id]), int(self.cy[cell_id])],
-            "centre": {"east": float(self.centre_east[cell_id]), "north": float(self.centre_north[cell_id]),
-                       "zone": int(self.zone[cell_id]), "letter": str(self.centre_letter[cell_id])},
-            "lat": float(lat[cell_id]), "lon": float(lon[cell_id]),
+            "key": [
+                int(self.zone[cell_id]),
+                "N" if self.northern[cell_id] else "S",
+                int(self.cx[cell_id]),
+                int(self.cy[cell_id]),
+            ],
+            "centre": {
+                "east": float(self.centre_east[cell_id]),
+                "north": float(self.centre_north[cell_id]),
+                "zone": int(self.zone[cell_id]),
+                "letter": str(self.centre_letter[cell_id]),
+            },
+            "lat": float(lat[cell_id]),
+            "lon": float(lon[cell_id]),
             "group": int(self.group[cell_id]),
             "image_count": int(self.image_count[cell_id]),
         }
@@ -164,7 +176,7 @@ class CellTable:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "cells_") -> "CellTable":
+    def from_arrays(cls, arrays, prefix: str = "cells_") -> CellTable:
         cell_size_m, group_side = arrays[prefix + "grid"]
         return cls(float(cell_size_m), int(group_side), *(arrays[prefix + name] for name in _TABLE_ARRAYS))
 
@@ -177,8 +189,9 @@ class CellAssignment:
     image_cell: np.ndarray  # (n_images,) int64 cell ids
 
 
-def assign_cells(east, north, zone, letter, cell_size_m: float = DEFAULT_CELL_SIZE_M,
-                 group_side: int = DEFAULT_GROUP_SIDE) -> CellAssignment:
+def assign_cells(
+    east, north, zone, letter, cell_size_m: float = DEFAULT_CELL_SIZE_M, group_side: int = DEFAULT_GROUP_SIDE
+) -> CellAssignment:
     """Put database images into cells; ids come from the sorted keys, not from input order."""
     _check_grid(cell_size_m, group_side)
     east = np.asarray(east, dtype=np.float64)
@@ -204,8 +217,12 @@ class TrainingSelection:
     dropped_images: int
 
     def report(self) -> dict:
-        return {"min_images": self.min_images, "trained_cells": int(self.trained.sum()),
-                "dropped_cells": self.dropped_cells, "dropped_images": self.dropped_images}
+        return {
+            "min_images": self.min_images,
+            "trained_cells": int(self.trained.sum()),
+            "dropped_cells": self.dropped_cells,
+            "dropped_images": self.dropped_images,
+        }
 
 
 def select_training_cells(assignment: CellAssignment, min_images: int = DEFAULT_MIN_IMAGES) -> TrainingSelection:
@@ -215,8 +232,11 @@ def select_training_cells(assignment: CellAssignment, min_images: int = DEFAULT_
     trained = assignment.table.image_count >= min_images
     image_trained = trained[assignment.image_cell]
     return TrainingSelection(
-        min_images=int(min_images), trained=trained, image_trained=image_trained,
-        dropped_cells=int((~trained).sum()), dropped_images=int((~image_trained).sum()),
+        min_images=int(min_images),
+        trained=trained,
+        image_trained=image_trained,
+        dropped_cells=int((~trained).sum()),
+        dropped_images=int((~image_trained).sum()),
     )
 
 
@@ -245,7 +265,9 @@ def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
     """Distance between cell centres (broadcasting), with the same frame rule as above."""
     a_ids, b_ids = np.broadcast_arrays(np.asarray(a_ids, np.int64), np.asarray(b_ids, np.int64))
     same_frame = (table.zone[a_ids] == table.zone[b_ids]) & (table.northern[a_ids] == table.northern[b_ids])
-    out = np.hypot(table.centre_east[a_ids] - table.centre_east[b_ids], table.centre_north[a_ids] - table.centre_north[b_ids])
+    out = np.hypot(
+        table.centre_east[a_ids] - table.centre_east[b_ids], table.centre_north[a_ids] - table.centre_north[b_ids]
+    )
     if not same_frame.all():  # runs per query: the great circle only where it is needed
         lat, lon = table.centre_latlon
         a, b = a_ids[~same_frame], b_ids[~same_frame]
@@ -253,7 +275,9 @@ def cell_to_cell_distances_m(table: CellTable, a_ids, b_ids) -> np.ndarray:
     return out
 
 
-def localization_recall(distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = DEFAULT_RADIUS_M) -> dict[int, float]:
+def localization_recall(
+    distances_m: np.ndarray, ns=(1, 5, 10, 20), threshold_m: float = DEFAULT_RADIUS_M
+) -> dict[int, float]:
     """LR@N (thesis ch. 6): the fraction of queries with a prediction among their first N (columns
     of ``distances_m``, best first) within ``threshold_m``. Queries without a prediction count as
     misses; N beyond the number of predictions uses all of them."""

@@ -49,11 +49,15 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.calibration import Calibration
 from services.common.errors import InvalidOption, MapFormatError
+from services.common.manifest import DEFAULT_RADIUS_M
 from services.index.cells import (
-    DEFAULT_CELL_SIZE_M, DEFAULT_GROUP_SIDE, DEFAULT_MIN_IMAGES, CellTable, cell_to_cell_distances_m,
+    DEFAULT_CELL_SIZE_M,
+    DEFAULT_GROUP_SIDE,
+    DEFAULT_MIN_IMAGES,
+    CellTable,
+    cell_to_cell_distances_m,
 )
 
 FORMAT = "vloc-dnc"
@@ -96,14 +100,16 @@ class DnCConfig:
         if self.head not in HEADS:
             raise InvalidOption(f"head must be one of {HEADS}, got {self.head!r}")
         if not 0.0 < self.heldout_fraction < 1.0:
-            raise InvalidOption(f"heldout_fraction must be in (0, 1): calibration needs held-out images, got {self.heldout_fraction}")
+            raise InvalidOption(
+                f"heldout_fraction must be in (0, 1): calibration needs held-out images, got {self.heldout_fraction}"
+            )
         if self.scale <= 0 or not 0.0 <= self.margin < math.pi / 2:
             raise InvalidOption(f"need scale > 0 and 0 <= margin < pi/2, got s={self.scale}, m={self.margin}")
         if self.epochs < 0 or self.lr <= 0 or self.batch_size < 1:
             raise InvalidOption("need epochs >= 0, lr > 0 and batch_size >= 1")
 
     @classmethod
-    def from_dict(cls, values: dict) -> "DnCConfig":
+    def from_dict(cls, values: dict) -> DnCConfig:
         return cls(**values)
 
 
@@ -122,7 +128,9 @@ def build_prototype_index(weights: np.ndarray, bias: np.ndarray | None, factory:
         if search:
             faiss.ParameterSpace().set_index_parameters(index, search)
     except RuntimeError as exc:  # FAISS reports bad factory strings and parameters this way
-        raise InvalidOption(f"cannot build the prototype index {factory!r} with {search!r}: {exc}".splitlines()[0]) from exc
+        raise InvalidOption(
+            f"cannot build the prototype index {factory!r} with {search!r}: {exc}".splitlines()[0]
+        ) from exc
     finally:
         faiss.omp_set_num_threads(threads)
     return index
@@ -202,19 +210,31 @@ class DnCModel:
         last = ranked_scores[rows, valid.sum(1) - 1]
         rival = np.where(far.any(1), ranked_scores[rows, far.argmax(1)], last)
         margin = ranked_scores[:, 0].astype(np.float64) - rival
-        confidence = (self.calibration.probability(agreement_fraction=agreement_fraction(agreement, self.cells.n_groups),
-                                                   margin=margin)
-                      if self.calibration is not None else np.full(len(cells), np.nan))
-        return CellScores(cells[:, :top_n], probabilities.astype(np.float32),
-                              ranked_scores[:, :top_n].astype(np.float32), agreement, margin, confidence)
+        confidence = (
+            self.calibration.probability(
+                agreement_fraction=agreement_fraction(agreement, self.cells.n_groups), margin=margin
+            )
+            if self.calibration is not None
+            else np.full(len(cells), np.nan)
+        )
+        return CellScores(
+            cells[:, :top_n],
+            probabilities.astype(np.float32),
+            ranked_scores[:, :top_n].astype(np.float32),
+            agreement,
+            margin,
+            confidence,
+        )
 
     # -- persistence: one npz (arrays + the same metadata as JSON) and a dict for the manifest
 
     def manifest_section(self) -> dict:
         return {
-            "format": FORMAT, "format_version": FORMAT_VERSION,
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
             "config": asdict(self.config),
-            "cells": len(self.cells), "classes": int(len(self.class_cell)),
+            "cells": len(self.cells),
+            "classes": int(len(self.class_cell)),
             "classes_per_group": np.diff(self.group_offsets).astype(int).tolist(),
             "calibration": self.calibration.to_dict() if self.calibration else None,
             "report": self.report,
@@ -222,9 +242,14 @@ class DnCModel:
 
     def save(self, path: str | Path) -> dict:
         meta = self.manifest_section()
-        arrays = {**self.cells.to_arrays(), "class_cell": self.class_cell, "group_offsets": self.group_offsets,
-                  "weights": self.weights, "prototype_index": faiss.serialize_index(self.prototypes),
-                  "meta_json": np.array(json.dumps(meta))}
+        arrays = {
+            **self.cells.to_arrays(),
+            "class_cell": self.class_cell,
+            "group_offsets": self.group_offsets,
+            "weights": self.weights,
+            "prototype_index": faiss.serialize_index(self.prototypes),
+            "meta_json": np.array(json.dumps(meta)),
+        }
         if self.bias is not None:
             arrays["bias"] = self.bias
         with open(path, "wb") as handle:  # a file handle: np.savez would append ".npz" to a str path
@@ -232,23 +257,28 @@ class DnCModel:
         return meta
 
     @classmethod
-    def load(cls, path: str | Path) -> "DnCModel":
+    def load(cls, path: str | Path) -> DnCModel:
         try:
             with np.load(path, allow_pickle=False) as arrays:
                 meta = json.loads(str(arrays["meta_json"]))
                 if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-                    raise MapFormatError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} file; rebuild the map "
-                                         "with `vloc build --dnc`", format=meta.get("format"),
-                                         version=meta.get("format_version"))
+                    raise MapFormatError(
+                        f"{path} is not a {FORMAT} v{FORMAT_VERSION} file; rebuild the map with `vloc build --dnc`",
+                        format=meta.get("format"),
+                        version=meta.get("format_version"),
+                    )
                 calibration = meta["calibration"]
                 config = DnCConfig.from_dict(meta["config"])
                 prototypes = faiss.deserialize_index(arrays["prototype_index"])
                 if config.prototype_search:
                     faiss.ParameterSpace().set_index_parameters(prototypes, config.prototype_search)
                 return cls(
-                    config=config, cells=CellTable.from_arrays(arrays),
-                    class_cell=arrays["class_cell"], group_offsets=arrays["group_offsets"],
-                    weights=arrays["weights"], bias=arrays["bias"] if "bias" in arrays else None,
+                    config=config,
+                    cells=CellTable.from_arrays(arrays),
+                    class_cell=arrays["class_cell"],
+                    group_offsets=arrays["group_offsets"],
+                    weights=arrays["weights"],
+                    bias=arrays["bias"] if "bias" in arrays else None,
                     prototypes=prototypes,
                     calibration=Calibration.from_dict(calibration) if calibration else None,
                     report=meta["report"],

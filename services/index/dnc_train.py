@@ -35,7 +35,9 @@ def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, mar
     target = cosine.gather(1, labels[:, None])
     sine = torch.sqrt((1.0 - target * target).clamp_min(1e-9))
     with_margin = target * cos_m - sine * sin_m
-    with_margin = torch.where(target > math.cos(math.pi - margin), with_margin, target - math.sin(math.pi - margin) * margin)
+    with_margin = torch.where(
+        target > math.cos(math.pi - margin), with_margin, target - math.sin(math.pi - margin) * margin
+    )
     return scale * cosine.scatter(1, labels[:, None], with_margin)
 
 
@@ -62,8 +64,9 @@ def _split_heldout(image_cell: np.ndarray, fraction: float, rng: np.random.Gener
     return heldout
 
 
-def _train_group(x: torch.Tensor, labels: torch.Tensor, n_classes: int, config: DnCConfig,
-                 generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor | None, list[float]]:
+def _train_group(
+    x: torch.Tensor, labels: torch.Tensor, n_classes: int, config: DnCConfig, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor | None, list[float]]:
     """Train one group's head; returns (weights, bias or None, mean loss per epoch)."""
     means = torch.zeros((n_classes, x.shape[1]), dtype=torch.float32).index_add_(0, labels, x)
     weight = torch.nn.Parameter(F.normalize(means, dim=1))
@@ -78,7 +81,7 @@ def _train_group(x: torch.Tensor, labels: torch.Tensor, n_classes: int, config: 
         order = torch.randperm(len(x), generator=generator)
         total = 0.0
         for start in range(0, len(x), config.batch_size):
-            batch = order[start:start + config.batch_size]
+            batch = order[start : start + config.batch_size]
             xb, yb = x[batch], labels[batch]
             if config.head == "aamc":
                 logits = arcface_logits(xb @ F.normalize(weight, dim=1).T, yb, config.scale, config.margin)
@@ -95,8 +98,9 @@ def _train_group(x: torch.Tensor, labels: torch.Tensor, n_classes: int, config: 
     return final.detach(), (bias.detach().clone() if bias is not None else None), losses
 
 
-def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
-              config: DnCConfig | None = None) -> DnCModel:
+def train_dnc(
+    descriptors: np.ndarray, east, north, zone, letter, lat, lon, config: DnCConfig | None = None
+) -> DnCModel:
     """Cells, held-out split, one head per group, and the confidence calibration, from the map's
     database descriptors (row i = image i) and coordinates. Deterministic for a given seed."""
     config = config or DnCConfig()
@@ -107,8 +111,9 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
     selection = select_training_cells(assignment, config.min_images)
     table, image_cell = assignment.table, assignment.image_cell
     if not selection.trained.any():
-        raise InvalidOption(f"no cell has {config.min_images} images: lower min_images or add images",
-                            **selection.report())
+        raise InvalidOption(
+            f"no cell has {config.min_images} images: lower min_images or add images", **selection.report()
+        )
     rng = np.random.default_rng(config.seed)
     heldout = _split_heldout(image_cell, config.heldout_fraction, rng)
     if not (heldout & selection.image_trained).any():
@@ -116,7 +121,9 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
         raise InvalidOption(
             f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
             f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
-            heldout_fraction=config.heldout_fraction, largest_cell_images=largest)
+            heldout_fraction=config.heldout_fraction,
+            largest_cell_images=largest,
+        )
     train_mask = selection.image_trained & ~heldout
     if config.max_train_images_per_cell is not None:
         # keep a random max_train_images_per_cell of each cell: shuffle, group by cell (stable
@@ -138,8 +145,13 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
         label_of_cell = np.full(len(table), -1, dtype=np.int64)
         label_of_cell[cells_g] = np.arange(len(cells_g))
         if len(cells_g):
-            w, b, group_losses = _train_group(torch.from_numpy(x_all[rows]), torch.from_numpy(label_of_cell[image_cell[rows]]),
-                                              len(cells_g), config, generator)
+            w, b, group_losses = _train_group(
+                torch.from_numpy(x_all[rows]),
+                torch.from_numpy(label_of_cell[image_cell[rows]]),
+                len(cells_g),
+                config,
+                generator,
+            )
             group_weights.append(w.numpy())
             group_biases.append(b.numpy() if b is not None else None)
             losses.append(group_losses)
@@ -153,22 +165,40 @@ def train_dnc(descriptors: np.ndarray, east, north, zone, letter, lat, lon,
     prototypes = build_prototype_index(weights, bias, config.prototype_index, config.prototype_search)
     index_s = time.perf_counter() - started
     model = DnCModel(
-        config=config, cells=table, class_cell=np.concatenate(class_cells).astype(np.int64),
-        group_offsets=np.asarray(offsets, dtype=np.int64), weights=weights, bias=bias, prototypes=prototypes,
+        config=config,
+        cells=table,
+        class_cell=np.concatenate(class_cells).astype(np.int64),
+        group_offsets=np.asarray(offsets, dtype=np.int64),
+        weights=weights,
+        bias=bias,
+        prototypes=prototypes,
     )
     heldout_rows = np.flatnonzero(heldout)
     east, north, lat, lon = (np.asarray(v, dtype=np.float64) for v in (east, north, lat, lon))
     zone, letter = np.asarray(zone), np.asarray(letter)
     prediction = model.predict(x_all[heldout_rows], top_n=20)
-    distances = centre_distances_m(table, prediction.cells, east[heldout_rows], north[heldout_rows],
-                                   zone[heldout_rows], letter[heldout_rows], lat[heldout_rows], lon[heldout_rows])
+    distances = centre_distances_m(
+        table,
+        prediction.cells,
+        east[heldout_rows],
+        north[heldout_rows],
+        zone[heldout_rows],
+        letter[heldout_rows],
+        lat[heldout_rows],
+        lon[heldout_rows],
+    )
     localized = distances[:, 0] <= config.localized_radius_m
     model.calibration = fit_confidence(prediction.agreement, prediction.margin, localized, table.n_groups)
     model.report = {
         **selection.report(),
-        "train_images": int(train_mask.sum()), "heldout_images": len(heldout_rows),
-        "train_seconds": round(train_s, 3), "prototype_index_seconds": round(index_s, 3), "loss_per_epoch_per_group": losses,
-        "heldout_lr": {str(n): v for n, v in localization_recall(distances, (1, 5, 10, 20), config.localized_radius_m).items()},
+        "train_images": int(train_mask.sum()),
+        "heldout_images": len(heldout_rows),
+        "train_seconds": round(train_s, 3),
+        "prototype_index_seconds": round(index_s, 3),
+        "loss_per_epoch_per_group": losses,
+        "heldout_lr": {
+            str(n): v for n, v in localization_recall(distances, (1, 5, 10, 20), config.localized_radius_m).items()
+        },
         "note": "held-out database images: optimistic for real queries",
     }
     return model

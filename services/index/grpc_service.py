@@ -7,9 +7,9 @@ import numpy as np
 from services.common import metrics
 from services.common.config import Settings
 from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
-from services.contracts.wire import detail_to_json, vector_from_proto
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
+from services.contracts.wire import detail_to_json, vector_from_proto
 from services.index.service import IndexService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -29,16 +29,20 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
     def Search(self, request, context):
         cells = list(request.cells) if request.restrict_to_cells else None
         hits = self.service.search(self._map_ref(request.map), vector_from_proto(request.descriptor), request.k, cells)
-        return stages_pb2.SearchResponse(ids=hits.ids.tolist(), similarities=hits.similarities.tolist(),
-                                         detail_json=detail_to_json(hits.detail))
+        return stages_pb2.SearchResponse(
+            ids=hits.ids.tolist(), similarities=hits.similarities.tolist(), detail_json=detail_to_json(hits.detail)
+        )
 
     @rpc("index", "Classify")
     def Classify(self, request, context):
         p = self.service.classify(self._map_ref(request.map), vector_from_proto(request.descriptor), request.n)
         return stages_pb2.ClassifyResponse(
-            cell_ids=p.cell_ids, probabilities=p.probabilities, confidence=p.confidence,
+            cell_ids=p.cell_ids,
+            probabilities=p.probabilities,
+            confidence=p.confidence,
             centres=[stages_pb2.LatLon(lat=lat, lon=lon) for lat, lon in p.centres_latlon],
-            detail_json=detail_to_json(p.detail))
+            detail_json=detail_to_json(p.detail),
+        )
 
     def preload(self, name: str, version: str) -> None:
         """Load the version's FAISS index (and D&C heads) before a request needs them."""
@@ -56,4 +60,6 @@ def serve(settings: Settings, port: int) -> None:
     servicer = IndexServicer(IndexService(registry))
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_IndexServicer_to_server(servicer, server.server)
-    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))
+    run_until_terminated(
+        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+    )

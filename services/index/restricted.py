@@ -30,9 +30,8 @@ FAISS store's compressed indexes do. At 512-d, PQ64 lists hold 72 bytes per imag
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import re
+from dataclasses import dataclass
 
 import faiss
 import numpy as np
@@ -72,8 +71,9 @@ def _cell_means(descriptors: np.ndarray, image_cell: np.ndarray, n_cells: int, c
     return sums / np.maximum(np.linalg.norm(sums, axis=1, keepdims=True), 1e-12)
 
 
-def attachment_lists(assignment: CellAssignment, trained: np.ndarray,
-                     radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS) -> tuple[np.ndarray, np.ndarray]:
+def attachment_lists(
+    assignment: CellAssignment, trained: np.ndarray, radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS
+) -> tuple[np.ndarray, np.ndarray]:
     """For each cell, the cells to scan when it is predicted: itself, plus (for a trained cell)
     the untrained cells within ``radius_cells`` on either axis in the same UTM frame.
 
@@ -87,8 +87,12 @@ def attachment_lists(assignment: CellAssignment, trained: np.ndarray,
         for dy in range(-radius_cells, radius_cells + 1):
             if (dx, dy) == (0, 0) or len(untrained_ids) == 0:
                 continue
-            neighbour = table.ids_of(table.zone[untrained_ids], table.northern[untrained_ids],
-                                     table.cx[untrained_ids] + dx, table.cy[untrained_ids] + dy)
+            neighbour = table.ids_of(
+                table.zone[untrained_ids],
+                table.northern[untrained_ids],
+                table.cx[untrained_ids] + dx,
+                table.cy[untrained_ids] + dy,
+            )
             ok = neighbour >= 0
             ok[ok] = trained[neighbour[ok]]
             owners.append(neighbour[ok])
@@ -112,9 +116,16 @@ class CellRestrictedIndex:
     descriptors: np.ndarray | None = None  # PQ: the map's float descriptors (memory-mapped)
 
     @classmethod
-    def build(cls, descriptors: np.ndarray, assignment: CellAssignment, trained: np.ndarray | None = None,
-              attach_radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS, codec: str = "Flat",
-              rescore: int = DEFAULT_RESCORE, seed: int = 0) -> "CellRestrictedIndex":
+    def build(
+        cls,
+        descriptors: np.ndarray,
+        assignment: CellAssignment,
+        trained: np.ndarray | None = None,
+        attach_radius_cells: int = DEFAULT_ATTACH_RADIUS_CELLS,
+        codec: str = "Flat",
+        rescore: int = DEFAULT_RESCORE,
+        seed: int = 0,
+    ) -> CellRestrictedIndex:
         """``descriptors[i]`` is database image i (its FAISS id is i), L2-normalised float32.
         ``trained`` marks the cells a classifier predicts (all cells when None)."""
         descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -131,21 +142,31 @@ class CellRestrictedIndex:
         quantizer.this.disown()  # the IVF index frees it
         if codec != "Flat":
             if len(descriptors) < PQ_TRAINING_IMAGES:
-                raise InvalidOption(f"{codec} cell lists need at least {PQ_TRAINING_IMAGES:,} images to train their "
-                                    f"codebooks; this map has {len(descriptors):,}: keep the Flat lists")
+                raise InvalidOption(
+                    f"{codec} cell lists need at least {PQ_TRAINING_IMAGES:,} images to train their "
+                    f"codebooks; this map has {len(descriptors):,}: keep the Flat lists"
+                )
             rng = np.random.default_rng(seed)
             sample = rng.choice(len(descriptors), min(len(descriptors), PQ_TRAINING_SAMPLE), replace=False)
             index.pq.train(descriptors[np.sort(sample)])
         index.is_trained = True  # the lists are given by geography, not learned
         image_ids = np.arange(len(descriptors), dtype=np.int64)  # named: swig_ptr does not keep it alive
-        index.add_core(len(descriptors), faiss.swig_ptr(descriptors), faiss.swig_ptr(image_ids),
-                       faiss.swig_ptr(image_cell))
+        index.add_core(
+            len(descriptors), faiss.swig_ptr(descriptors), faiss.swig_ptr(image_ids), faiss.swig_ptr(image_cell)
+        )
         offsets, members = attachment_lists(assignment, trained, attach_radius_cells)
         reachable_cells = np.zeros(n_cells, bool)
         reachable_cells[members[np.repeat(trained, np.diff(offsets))]] = True
         unreachable = int(assignment.table.image_count[~reachable_cells].sum())
-        return cls(index, offsets, members, unreachable, codec, 0 if codec == "Flat" else max(rescore, 1),
-                   None if codec == "Flat" else descriptors)
+        return cls(
+            index,
+            offsets,
+            members,
+            unreachable,
+            codec,
+            0 if codec == "Flat" else max(rescore, 1),
+            None if codec == "Flat" else descriptors,
+        )
 
     @property
     def ntotal(self) -> int:
@@ -159,7 +180,9 @@ class CellRestrictedIndex:
         for row in cells:
             row = row[row >= 0]
             if (row >= len(self.attach_offsets) - 1).any():
-                raise InvalidInput(f"cell id {int(row.max())} is not in this map ({len(self.attach_offsets) - 1} cells)")
+                raise InvalidInput(
+                    f"cell id {int(row.max())} is not in this map ({len(self.attach_offsets) - 1} cells)"
+                )
             starts, stops = self.attach_offsets[row], self.attach_offsets[row + 1]
             spans = [self.attach_members[a:b] for a, b in zip(starts, stops)]
             per_query.append(np.unique(np.concatenate(spans)) if spans else np.empty(0, np.int64))
@@ -185,8 +208,15 @@ class CellRestrictedIndex:
         # per-call parameters instead of index.nprobe: safe when threads search concurrently
         params = faiss.SearchParametersIVF(nprobe=lists.shape[1])
         self.index.search_preassigned_c(
-            len(queries), faiss.swig_ptr(queries), shortlist, faiss.swig_ptr(lists), faiss.swig_ptr(coarse),
-            faiss.swig_ptr(scores), faiss.swig_ptr(ids), False, params,
+            len(queries),
+            faiss.swig_ptr(queries),
+            shortlist,
+            faiss.swig_ptr(lists),
+            faiss.swig_ptr(coarse),
+            faiss.swig_ptr(scores),
+            faiss.swig_ptr(ids),
+            False,
+            params,
         )
         if self.rescore:
             ids, scores = exact_rescore(self.descriptors, queries, ids, k)
@@ -196,8 +226,9 @@ class CellRestrictedIndex:
         """Bytes held in RAM: codes (raw vectors for Flat) and ids in the lists, quantizer,
         attachment lists. PQ's float descriptors for the re-score stay memory-mapped on disk."""
         lists_bytes = self.ntotal * (self.index.code_size + 8)
-        return int(lists_bytes + self.index.nlist * self.index.d * 4
-                   + self.attach_offsets.nbytes + self.attach_members.nbytes)
+        return int(
+            lists_bytes + self.index.nlist * self.index.d * 4 + self.attach_offsets.nbytes + self.attach_members.nbytes
+        )
 
     def to_arrays(self, prefix: str = "restricted_") -> dict[str, np.ndarray]:
         return {
@@ -210,13 +241,20 @@ class CellRestrictedIndex:
         }
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str = "restricted_", descriptors: np.ndarray | None = None) -> "CellRestrictedIndex":
+    def from_arrays(
+        cls, arrays, prefix: str = "restricted_", descriptors: np.ndarray | None = None
+    ) -> CellRestrictedIndex:
         """``descriptors`` (the map's float descriptors) are needed by PQ-coded lists only."""
         index = faiss.deserialize_index(np.asarray(arrays[prefix + "faiss"]))
         codec = str(arrays[prefix + "codec"]) if prefix + "codec" in arrays else "Flat"  # maps before codecs
         if codec != "Flat" and descriptors is None:
             raise InvalidInput(f"{codec}-coded cell lists re-score from the map's descriptors: pass them")
-        return cls(index, np.asarray(arrays[prefix + "attach_offsets"]), np.asarray(arrays[prefix + "attach_members"]),
-                   int(arrays[prefix + "unreachable_images"]), codec,
-                   int(arrays[prefix + "rescore"]) if codec != "Flat" else 0,
-                   None if codec == "Flat" else descriptors)
+        return cls(
+            index,
+            np.asarray(arrays[prefix + "attach_offsets"]),
+            np.asarray(arrays[prefix + "attach_members"]),
+            int(arrays[prefix + "unreachable_images"]),
+            codec,
+            int(arrays[prefix + "rescore"]) if codec != "Flat" else 0,
+            None if codec == "Flat" else descriptors,
+        )

@@ -19,7 +19,9 @@ from services.index.store import FaissStore
 
 def store_from_artifact(artifact: MapArtifact) -> FaissStore:
     spec = artifact.manifest.index
-    return FaissStore.load(artifact.path(spec.INDEX_FILE), spec.factory, artifact.descriptors(), spec.rescore, spec.nprobe)
+    return FaissStore.load(
+        artifact.path(spec.INDEX_FILE), spec.factory, artifact.descriptors(), spec.rescore, spec.nprobe
+    )
 
 
 @dataclass
@@ -29,7 +31,7 @@ class LoadedIndex:
     restricted: CellRestrictedIndex | None
 
     @classmethod
-    def from_artifact(cls, artifact: MapArtifact) -> "LoadedIndex":
+    def from_artifact(cls, artifact: MapArtifact) -> LoadedIndex:
         dnc = artifact.manifest.dnc
         if dnc is None or not artifact.manifest.stages[Stage.CLASSIFY].available:
             return cls(store_from_artifact(artifact), None, None)
@@ -45,7 +47,8 @@ class LoadedIndex:
         cells = p.cells[0][found]
         lat, lon = self.dnc.cells.centre_latlon
         return CellPrediction(
-            cell_ids=cells.tolist(), probabilities=p.probabilities[0][found].tolist(),
+            cell_ids=cells.tolist(),
+            probabilities=p.probabilities[0][found].tolist(),
             centres_latlon=list(zip(lat[cells].tolist(), lon[cells].tolist())),
             confidence=float(p.confidence[0]),
             detail={"agreement": int(p.agreement[0]), "groups": self.dnc.cells.n_groups, "margin": float(p.margin[0])},
@@ -54,7 +57,9 @@ class LoadedIndex:
     def search(self, descriptor: np.ndarray, k: int, cells: list[int] | None) -> SearchHits:
         if cells is None:
             result = self.store.search(descriptor[None, :], k)
-            return SearchHits(result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": self.store.ntotal})
+            return SearchHits(
+                result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": self.store.ntotal}
+            )
         if self.restricted is None:
             raise InvalidOption("this map has no cells to restrict the search to; rebuild it with `vloc build --dnc`")
         scores, ids = self.restricted.search(descriptor[None, :], np.asarray([cells]), k)
@@ -71,9 +76,17 @@ class IndexService:
         self.registry = registry
         self._loaded = VersionCache(lambda name, version: LoadedIndex.from_artifact(registry.get(name, version)))
 
-    def search(self, map_ref: MapRef, descriptor: np.ndarray, k: int, cells: list[int] | None = None,
-               timeout_s: float | None = None) -> SearchHits:
+    def search(
+        self,
+        map_ref: MapRef,
+        descriptor: np.ndarray,
+        k: int,
+        cells: list[int] | None = None,
+        timeout_s: float | None = None,
+    ) -> SearchHits:
         return self._loaded.get(map_ref.name, map_ref.version).search(descriptor, k, cells)
 
-    def classify(self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None) -> CellPrediction:
+    def classify(
+        self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None
+    ) -> CellPrediction:
         return self._loaded.get(map_ref.name, map_ref.version).classify(descriptor, n)

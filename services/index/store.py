@@ -49,7 +49,9 @@ class FaissStore:
             ivf.nprobe = nprobe
 
     @classmethod
-    def build(cls, descriptors: np.ndarray, factory: str = DEFAULT_FACTORY, rescore: int = 200, seed: int = 0) -> "FaissStore":
+    def build(
+        cls, descriptors: np.ndarray, factory: str = DEFAULT_FACTORY, rescore: int = 200, seed: int = 0
+    ) -> FaissStore:
         x = np.ascontiguousarray(descriptors, dtype=np.float32)
         try:
             index = faiss.index_factory(x.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
@@ -82,11 +84,13 @@ class FaissStore:
         faiss.write_index(self.index, str(path))
 
     @classmethod
-    def load(cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16) -> "FaissStore":
+    def load(cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16) -> FaissStore:
         return cls(faiss.read_index(str(path)), factory, descriptors, rescore, nprobe)
 
 
-def exact_rescore(descriptors: np.ndarray, queries: np.ndarray, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def exact_rescore(
+    descriptors: np.ndarray, queries: np.ndarray, ids: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Re-score each query's candidate ``ids`` (-1 padded) by the exact inner product with the
     float ``descriptors`` (read in sorted order: kind to a memory map); returns the top ``k``
     as (ids, similarities), -1 / -inf padded."""

@@ -37,9 +37,9 @@ Public API::
 An environment without EGL raises :class:`RendererUnavailable` naming the Debian packages.
 """
 
+from services.common.geometry import Camera, Pose, pose_errors
 from services.pose.colmap import ColmapImage, read_colmap_cameras, read_colmap_images, read_colmap_points
 from services.pose.features import DenseFeatures, feature_distance
-from services.common.geometry import Camera, Pose, pose_errors
 from services.pose.mcloc import PRESETS, Preset, RefineResult, Stage, StageHistory, get_preset, refine
 from services.pose.render import (
     MeshPart,
@@ -52,9 +52,27 @@ from services.pose.render import (
 )
 
 __all__ = [
-    "Camera", "Pose", "pose_errors",
-    "Scene", "MeshScene", "MeshPart", "PointCloudScene", "RenderBatch", "RendererUnavailable",
-    "load_scene", "read_colmap_points", "read_colmap_cameras", "read_colmap_images", "ColmapImage",
-    "DenseFeatures", "feature_distance",
-    "PRESETS", "Preset", "Stage", "StageHistory", "RefineResult", "get_preset", "refine",
+    "Camera",
+    "Pose",
+    "pose_errors",
+    "Scene",
+    "MeshScene",
+    "MeshPart",
+    "PointCloudScene",
+    "RenderBatch",
+    "RendererUnavailable",
+    "load_scene",
+    "read_colmap_points",
+    "read_colmap_cameras",
+    "read_colmap_images",
+    "ColmapImage",
+    "DenseFeatures",
+    "feature_distance",
+    "PRESETS",
+    "Preset",
+    "Stage",
+    "StageHistory",
+    "RefineResult",
+    "get_preset",
+    "refine",
 ]

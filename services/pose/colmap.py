@@ -17,8 +17,8 @@ class ColmapImage:
     name: str
     camera_id: int
     pose: Pose
-    keypoints: np.ndarray   # (K, 2) pixel coordinates of the 2D observations
-    point_ids: np.ndarray   # (K,) id of the 3D point each one observes, -1 for none
+    keypoints: np.ndarray  # (K, 2) pixel coordinates of the 2D observations
+    point_ids: np.ndarray  # (K,) id of the 3D point each one observes, -1 for none
 
 
 def _data_lines(path: Path):

@@ -16,8 +16,8 @@ its unit feature vectors and the query's (0 = identical, 2 = opposite; lower is 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -37,7 +37,7 @@ def _unwrap_state_dict(state) -> dict[str, torch.Tensor]:
         state = state["model_state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ModelWeightsError("the checkpoint is not a state dict of tensors (nor one under 'model_state_dict')")
-    return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state.items()}
+    return {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in state.items()}
 
 
 def resnet18_trunk_state(state) -> dict[str, torch.Tensor]:
@@ -45,7 +45,7 @@ def resnet18_trunk_state(state) -> dict[str, torch.Tensor]:
     (``0.weight`` .. ``6.1.bn2.bias``); layer4, classifier and aggregation keys are dropped."""
     state = _unwrap_state_dict(state)
     if any(k.startswith("backbone.") for k in state):  # CosPlace / EigenPlaces
-        state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+        state = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
     elif any(k.startswith(("conv1.", "layer1.")) for k in state):  # torchvision
         state = torchvision_to_trunk_keys(state)
     deepest = 4 + len(RESNET18_LEVELS) - 1  # trunk index of layer3
@@ -75,7 +75,8 @@ def load_resnet18(weights_path: str | Path | None) -> ResNet:
         raise ModelWeightsError(
             f"{path.name} does not fit ResNet-18: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, "
             f"unexpected {result.unexpected_keys[:8]}{'...' if len(result.unexpected_keys) > 8 else ''}",
-            missing=missing, unexpected=result.unexpected_keys,
+            missing=missing,
+            unexpected=result.unexpected_keys,
         )
     return model
 
@@ -83,12 +84,16 @@ def load_resnet18(weights_path: str | Path | None) -> ResNet:
 class DenseFeatures:
     """A frozen CNN that turns RGB images into L2-normalised feature maps at named levels."""
 
-    def __init__(self, backbone: str = "efficientnet_lite0", weights_path: str | Path | None = None,
-                 bf16: bool = False):
+    def __init__(
+        self, backbone: str = "efficientnet_lite0", weights_path: str | Path | None = None, bf16: bool = False
+    ):
         if backbone == "efficientnet_lite0":
             self.model = EfficientNetLite0(weights_path=weights_path)
-            self.levels = {name: (ch, stride) for name, (_, ch, stride) in EfficientNetLite0.levels.items()
-                           if name in ("s4", "s8", "s16", "s32")}
+            self.levels = {
+                name: (ch, stride)
+                for name, (_, ch, stride) in EfficientNetLite0.levels.items()
+                if name in ("s4", "s8", "s16", "s32")
+            }
         elif backbone == "resnet18":
             self.model = load_resnet18(weights_path)
             self.levels = {name: spec[1:] for name, spec in self.model.levels.items()}
@@ -107,8 +112,9 @@ class DenseFeatures:
             raise InvalidOption(f"feature level {level!r} is not one of {self.backbone}'s {list(self.levels)}")
 
     @torch.inference_mode()
-    def __call__(self, images: np.ndarray | torch.Tensor, levels: Sequence[str] | str,
-                 batch_size: int = 32) -> dict[str, torch.Tensor]:
+    def __call__(
+        self, images: np.ndarray | torch.Tensor, levels: Sequence[str] | str, batch_size: int = 32
+    ) -> dict[str, torch.Tensor]:
         """Feature maps ``{level: (N, C, h, w) float32}``, unit length over C, for uint8 RGB
         images (N, H, W, 3) or one image (H, W, 3)."""
         levels = [levels] if isinstance(levels, str) else list(levels)
@@ -119,7 +125,7 @@ class DenseFeatures:
             images = images[None]
         out: dict[str, list[torch.Tensor]] = {level: [] for level in levels}
         for start in range(0, len(images), batch_size):
-            x = images[start:start + batch_size].permute(0, 3, 1, 2).float()
+            x = images[start : start + batch_size].permute(0, 3, 1, 2).float()
             x = ((x - self._mean) / self._std).contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
                 maps = self.model.forward_levels(x, levels)

@@ -8,10 +8,10 @@ import json
 from services.common import metrics
 from services.common.config import Settings
 from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
-from services.contracts.wire import detail_to_json, image_from_proto
 from services.common.registry import MapRegistry
-from services.pose.service import PoseService
 from services.contracts.stages import MapRef, PoseStage
+from services.contracts.wire import detail_to_json, image_from_proto
+from services.pose.service import PoseService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
 SERVICE_NAME = "vloc.v1.Pose"
@@ -28,13 +28,26 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
         ref = MapRef(request.map.name, self.registry.resolve(request.map.name, request.map.version or None))
         rgb = image_from_proto(request.image, self.settings)
         out = self.stage.refine(
-            ref, rgb, request.init_image_id if request.HasField("init_image_id") else None,
-            tuple(request.init_pose) or None, json.loads(request.intrinsics_json) if request.intrinsics_json else None,
-            request.budget_s, request.want_png, context.time_remaining())
+            ref,
+            rgb,
+            request.init_image_id if request.HasField("init_image_id") else None,
+            tuple(request.init_pose) or None,
+            json.loads(request.intrinsics_json) if request.intrinsics_json else None,
+            request.budget_s,
+            request.want_png,
+            context.time_remaining(),
+        )
         metrics.mark_map_version(ref.name, ref.version)
         return stages_pb2.PoseResponse(
-            qvec=out.qvec, tvec=out.tvec, score=out.score, steps=out.steps, status=out.status,
-            confidence=out.confidence, detail_json=detail_to_json(out.detail), render_png=out.render_png or b"")
+            qvec=out.qvec,
+            tvec=out.tvec,
+            score=out.score,
+            steps=out.steps,
+            status=out.status,
+            confidence=out.confidence,
+            detail_json=detail_to_json(out.detail),
+            render_png=out.render_png or b"",
+        )
 
     def preload(self, name: str, version: str) -> None:
         self.registry.get(name, version)
@@ -43,9 +56,12 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
 
 def serve(settings: Settings, port: int) -> None:
     from services.common.jobs import preload_and_watch
+
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     stage = PoseService(registry)
     servicer = PoseServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_PoseServicer_to_server(servicer, server.server)
-    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))
+    run_until_terminated(
+        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+    )

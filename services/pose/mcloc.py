@@ -16,16 +16,16 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image
 
 from services.common.errors import InvalidInput, InvalidOption
-from services.pose.features import DenseFeatures, feature_distance
 from services.common.geometry import Camera, Pose, axis_angle_to_matrix, horizontal_basis, random_unit_vectors
+from services.pose.features import DenseFeatures, feature_distance
 from services.pose.render import Scene
 
 
@@ -88,12 +88,33 @@ PRESETS: dict[str, Preset] = {
         backbone="resnet18",
         beams=2,
         stages=(
-            Stage(steps=40, candidates=52, keep=2, level="layer3", translation_std=(1.2, 1.2, 0.1),
-                  rotation_deg=10.0, resolution=320),
-            Stage(steps=30, candidates=40, keep=2, level="layer2", translation_std=(0.4, 0.4, 0.04),
-                  rotation_deg=4.0, resolution=320),
-            Stage(steps=60, candidates=32, keep=1, level="layer2", translation_std=(0.15, 0.15, 0.02),
-                  rotation_deg=1.5, resolution=480),
+            Stage(
+                steps=40,
+                candidates=52,
+                keep=2,
+                level="layer3",
+                translation_std=(1.2, 1.2, 0.1),
+                rotation_deg=10.0,
+                resolution=320,
+            ),
+            Stage(
+                steps=30,
+                candidates=40,
+                keep=2,
+                level="layer2",
+                translation_std=(0.4, 0.4, 0.04),
+                rotation_deg=4.0,
+                resolution=320,
+            ),
+            Stage(
+                steps=60,
+                candidates=32,
+                keep=1,
+                level="layer2",
+                translation_std=(0.15, 0.15, 0.02),
+                rotation_deg=1.5,
+                resolution=480,
+            ),
         ),
         restart_every=20,
         patience=20,
@@ -108,12 +129,33 @@ PRESETS: dict[str, Preset] = {
         backbone="efficientnet_lite0",
         beams=2,
         stages=(
-            Stage(steps=20, candidates=24, keep=2, level="s16", translation_std=(1.5, 1.5, 0.15),
-                  rotation_deg=8.0, resolution=128),
-            Stage(steps=10, candidates=16, keep=2, level="s8", translation_std=(0.4, 0.4, 0.04),
-                  rotation_deg=3.0, resolution=160),
-            Stage(steps=12, candidates=12, keep=1, level="s8", translation_std=(0.12, 0.12, 0.012),
-                  rotation_deg=1.0, resolution=224),
+            Stage(
+                steps=20,
+                candidates=24,
+                keep=2,
+                level="s16",
+                translation_std=(1.5, 1.5, 0.15),
+                rotation_deg=8.0,
+                resolution=128,
+            ),
+            Stage(
+                steps=10,
+                candidates=16,
+                keep=2,
+                level="s8",
+                translation_std=(0.4, 0.4, 0.04),
+                rotation_deg=3.0,
+                resolution=160,
+            ),
+            Stage(
+                steps=12,
+                candidates=12,
+                keep=1,
+                level="s8",
+                translation_std=(0.12, 0.12, 0.012),
+                rotation_deg=1.0,
+                resolution=224,
+            ),
         ),
         restart_every=10,
         patience=8,
@@ -164,10 +206,18 @@ class RefineResult:
     stages: list[StageHistory]
 
     def to_dict(self) -> dict:
-        return {"pose": self.pose.to_dict(), "score": self.score, "initial_score": self.initial_score,
-                "status": self.status, "converged": self.converged, "message": self.message,
-                "steps": self.steps, "renders": self.renders, "elapsed_s": self.elapsed_s,
-                "stages": [s.to_dict() for s in self.stages]}
+        return {
+            "pose": self.pose.to_dict(),
+            "score": self.score,
+            "initial_score": self.initial_score,
+            "status": self.status,
+            "converged": self.converged,
+            "message": self.message,
+            "steps": self.steps,
+            "renders": self.renders,
+            "elapsed_s": self.elapsed_s,
+            "stages": [s.to_dict() for s in self.stages],
+        }
 
 
 _extractor_lock = threading.Lock()
@@ -201,8 +251,15 @@ def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
 class _Scorer:
     """Renders poses and scores them against the query at one level and resolution."""
 
-    def __init__(self, scene: Scene, extractor: DenseFeatures, query: np.ndarray, camera: Camera,
-                 stage: Stage, history: StageHistory):
+    def __init__(
+        self,
+        scene: Scene,
+        extractor: DenseFeatures,
+        query: np.ndarray,
+        camera: Camera,
+        stage: Stage,
+        history: StageHistory,
+    ):
         self.scene, self.extractor, self.level, self.history = scene, extractor, stage.level, history
         self.camera = camera.scaled_to(stage.resolution)
         query_small = _resize(query, self.camera.width, self.camera.height)
@@ -233,15 +290,22 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return axis_angle_to_matrix(axis, np.arctan2(sin, cos))
 
 
-def _perturb(rng: np.random.Generator, rotations: np.ndarray, centers: np.ndarray, count: int,
-             basis: np.ndarray, translation_std: np.ndarray, rotation_deg: float,
-             pivot_depth: float | None) -> tuple[np.ndarray, np.ndarray]:
+def _perturb(
+    rng: np.random.Generator,
+    rotations: np.ndarray,
+    centers: np.ndarray,
+    count: int,
+    basis: np.ndarray,
+    translation_std: np.ndarray,
+    rotation_deg: float,
+    pivot_depth: float | None,
+) -> tuple[np.ndarray, np.ndarray]:
     """``count`` children of the parents (cycled): world-to-camera rotations and centres.
 
     With ``pivot_depth``, a moved camera is first re-aimed so that the point ``pivot_depth``
     ahead of its parent stays on the same ray, then turned by the random rotation."""
     parent = np.arange(count) % len(rotations)
-    noise = rng.normal(size=(count, 3)) * translation_std   # along (e1, e2, up)
+    noise = rng.normal(size=(count, 3)) * translation_std  # along (e1, e2, up)
     new_centers = centers[parent] + noise @ basis
     base = rotations[parent]
     if pivot_depth is not None:
@@ -259,11 +323,20 @@ def _translations(rotations: np.ndarray, centers: np.ndarray) -> np.ndarray:
     return -np.einsum("nij,nj->ni", rotations, centers)
 
 
-def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene, preset: str | Preset = "cpu",
-           seed: int = 0, budget_s: float | None = None, scale: float = 1.0,
-           up: Sequence[float] | None = None, vertical_ratio: float | None = None,
-           extractor: DenseFeatures | None = None,
-           weights_path: str | Path | None = None) -> RefineResult:
+def refine(
+    query_rgb: np.ndarray,
+    camera: Camera,
+    init_pose: Pose,
+    scene: Scene,
+    preset: str | Preset = "cpu",
+    seed: int = 0,
+    budget_s: float | None = None,
+    scale: float = 1.0,
+    up: Sequence[float] | None = None,
+    vertical_ratio: float | None = None,
+    extractor: DenseFeatures | None = None,
+    weights_path: str | Path | None = None,
+) -> RefineResult:
     """Refine ``init_pose`` of the query image (H, W, 3 uint8 RGB, ``camera`` its intrinsics) by
     render-and-compare against ``scene``.
 
@@ -284,8 +357,10 @@ def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene,
         raise InvalidInput(f"the query must be an HxWx3 uint8 RGB image, got {query_rgb.shape} {query_rgb.dtype}")
     height, width = query_rgb.shape[:2]
     if abs(width / height - camera.width / camera.height) > 0.01 * camera.width / camera.height:
-        raise InvalidInput(f"the query is {width}x{height} but the camera is {camera.width}x{camera.height}: "
-                           "the aspect ratios differ, so these intrinsics do not describe this image")
+        raise InvalidInput(
+            f"the query is {width}x{height} but the camera is {camera.width}x{camera.height}: "
+            "the aspect ratios differ, so these intrinsics do not describe this image"
+        )
     if not scale > 0:
         raise InvalidInput(f"scale must be positive, got {scale}")
     if budget_s is not None and not budget_s > 0:
@@ -304,8 +379,18 @@ def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene,
     coverage_camera = camera.scaled_to(preset.stages[0].resolution)
     coverage = scene.render(coverage_camera, init_pose, depth=True).depth[0]
     if not (coverage > 0).any():
-        return RefineResult(init_pose, float("nan"), float("nan"), "failed", False,
-                            "the scene model is not visible from the initial pose", 0, 1, elapsed(), [])
+        return RefineResult(
+            init_pose,
+            float("nan"),
+            float("nan"),
+            "failed",
+            False,
+            "the scene model is not visible from the initial pose",
+            0,
+            1,
+            elapsed(),
+            [],
+        )
     pivot_depth = float(np.median(coverage[coverage > 0])) if preset.aim_at_pivot else None
 
     # each beam: (rotations (k,3,3), centres (k,3), scores (k,)), sorted best first
@@ -330,15 +415,16 @@ def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene,
         # deal the pool out best first: beam b gets ranks b, b + B, ... (all share a lone pose)
         beams = []
         for b in range(preset.beams):
-            ranks = order[b::preset.beams] if len(order) >= preset.beams else order
+            ranks = order[b :: preset.beams] if len(order) >= preset.beams else order
             ranks = ranks[: stage.keep]
             beams.append((pool_rotations[ranks], pool_centers[ranks], pool_scores[ranks]))
         best = min(float(s[0]) for _, _, s in beams)
         history.start_score = best
         history.best_scores.append(best)
         stale = 0
-        per_beam = [stage.candidates // preset.beams + (b < stage.candidates % preset.beams)
-                    for b in range(preset.beams)]
+        per_beam = [
+            stage.candidates // preset.beams + (b < stage.candidates % preset.beams) for b in range(preset.beams)
+        ]
         for step in range(stage.steps):
             if budget_s is not None and elapsed() > budget_s:
                 history.ended_by, status = "timeout", "timeout"
@@ -347,16 +433,18 @@ def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene,
             t_std = np.asarray(stage.translation_std, dtype=np.float64) * scale * strength
             if vertical_ratio is not None:
                 t_std[2] = vertical_ratio * 0.5 * (t_std[0] + t_std[1])
-            children = [_perturb(rng, r, c, n, basis, t_std, stage.rotation_deg * strength, pivot_depth)
-                        for (r, c, _), n in zip(beams, per_beam)]
+            children = [
+                _perturb(rng, r, c, n, basis, t_std, stage.rotation_deg * strength, pivot_depth)
+                for (r, c, _), n in zip(beams, per_beam)
+            ]
             rotations = np.concatenate([r for r, _ in children])
             centers = np.concatenate([c for _, c in children])
             scores = score(rotations, _translations(rotations, centers))
             offset = 0
             for b, ((r, c, s), n) in enumerate(zip(beams, per_beam)):
-                all_r = np.concatenate([r, rotations[offset:offset + n]])
-                all_c = np.concatenate([c, centers[offset:offset + n]])
-                all_s = np.concatenate([s, scores[offset:offset + n]])
+                all_r = np.concatenate([r, rotations[offset : offset + n]])
+                all_c = np.concatenate([c, centers[offset : offset + n]])
+                all_s = np.concatenate([s, scores[offset : offset + n]])
                 top = np.argsort(all_s, kind="stable")[: stage.keep]
                 beams[b] = (all_r[top], all_c[top], all_s[top])
                 offset += n
@@ -378,12 +466,34 @@ def refine(query_rgb: np.ndarray, camera: Camera, init_pose: Pose, scene: Scene,
         converged = history.ended_by == "converged" and stage_index == len(preset.stages) - 1
 
     if not beams:  # the budget ran out before the first stage scored anything
-        return RefineResult(init_pose, float("nan"), initial_score, "timeout", False,
-                            "the time budget ran out before the first step", 0, 1, elapsed(), histories)
+        return RefineResult(
+            init_pose,
+            float("nan"),
+            initial_score,
+            "timeout",
+            False,
+            "the time budget ran out before the first step",
+            0,
+            1,
+            elapsed(),
+            histories,
+        )
     winner = min(range(len(beams)), key=lambda b: beams[b][2][0])
     rot, center, best_score = beams[winner][0][0], beams[winner][1][0], float(beams[winner][2][0])
     renders = 1 + sum(h.renders for h in histories)
-    message = {"ok": "converged" if converged else "schedule finished",
-               "timeout": f"time budget of {budget_s} s spent; returning the best pose so far"}[status]
-    return RefineResult(Pose.from_center(rot, center), best_score, initial_score, status, converged, message,
-                        total_steps, renders, elapsed(), histories)
+    message = {
+        "ok": "converged" if converged else "schedule finished",
+        "timeout": f"time budget of {budget_s} s spent; returning the best pose so far",
+    }[status]
+    return RefineResult(
+        Pose.from_center(rot, center),
+        best_score,
+        initial_score,
+        status,
+        converged,
+        message,
+        total_steps,
+        renders,
+        elapsed(),
+        histories,
+    )

@@ -23,16 +23,16 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image
 
 from services.common.errors import InvalidInput, MapFormatError, VlocError
-from services.pose.colmap import read_colmap_points
 from services.common.geometry import Camera, Pose
+from services.pose.colmap import read_colmap_points
 
 # The EGL/Mesa libraries the renderer needs; named in the error a user sees when they are absent.
 DEBIAN_PACKAGES = "libegl1 libgl1-mesa-dri libegl-mesa0"
@@ -165,8 +165,10 @@ class Scene:
                 self._framebuffers.pop(oldest).release()
             ctx = self._ctx
             fbo = ctx.framebuffer(
-                color_attachments=[ctx.renderbuffer((width, height), 4),
-                                   ctx.renderbuffer((width, height), 1, dtype="f4")],
+                color_attachments=[
+                    ctx.renderbuffer((width, height), 4),
+                    ctx.renderbuffer((width, height), 1, dtype="f4"),
+                ],
                 depth_attachment=ctx.depth_renderbuffer((width, height)),
             )
             self._framebuffers[key] = fbo
@@ -224,11 +226,11 @@ class Scene:
                 rgba = np.frombuffer(fbo.read(components=4, attachment=0), dtype=np.uint8)
                 rgba = rgba.reshape(rows, height, cols, width, 4).transpose(0, 2, 1, 3, 4)
                 rgba = rgba.reshape(rows * cols, height, width, 4)[: len(sheet)]
-                colors[sheet.start:sheet.stop] = rgba[..., :3]
+                colors[sheet.start : sheet.stop] = rgba[..., :3]
                 if depth:
                     z = np.frombuffer(fbo.read(components=1, attachment=1, dtype="f4"), dtype=np.float32)
                     z = z.reshape(rows, height, cols, width).transpose(0, 2, 1, 3)
-                    depths[sheet.start:sheet.stop] = z.reshape(rows * cols, height, width)[: len(sheet)]
+                    depths[sheet.start : sheet.stop] = z.reshape(rows * cols, height, width)[: len(sheet)]
         return RenderBatch(colors, depths)
 
     def _set_view(self, world_to_camera: np.ndarray, proj: np.ndarray, camera: Camera) -> None:
@@ -282,9 +284,9 @@ class MeshPart:
     """One draw call: triangles with either a texture (``uv`` + ``texture``) or per-vertex
     colours, times a constant ``base_color`` (RGBA in [0, 1])."""
 
-    vertices: np.ndarray            # (V, 3) float world coordinates
-    faces: np.ndarray               # (F, 3) int
-    uv: np.ndarray | None = None    # (V, 2), OpenGL convention: v = 0 at the image bottom
+    vertices: np.ndarray  # (V, 3) float world coordinates
+    faces: np.ndarray  # (F, 3) int
+    uv: np.ndarray | None = None  # (V, 2), OpenGL convention: v = 0 at the image bottom
     texture: np.ndarray | None = None  # (H, W, 3|4) uint8, top row first
     vertex_colors: np.ndarray | None = None  # (V, 3) float in [0, 1]
     base_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
@@ -308,14 +310,19 @@ class MeshScene(Scene):
                 corners = np.asarray(part.faces, dtype=np.int64).reshape(-1)
                 position = (np.asarray(part.vertices, dtype=np.float64)[corners] - self.origin).astype("f4")
                 uv = np.zeros((len(corners), 2), "f4") if part.uv is None else np.asarray(part.uv, "f4")[corners]
-                color = (np.ones((len(corners), 3), "f4") if part.vertex_colors is None
-                         else np.asarray(part.vertex_colors, "f4")[corners, :3])
+                color = (
+                    np.ones((len(corners), 3), "f4")
+                    if part.vertex_colors is None
+                    else np.asarray(part.vertex_colors, "f4")[corners, :3]
+                )
                 data = np.concatenate([position, uv, color], axis=1).astype("f4")
                 vbo = ctx.buffer(data.tobytes())
                 vao = ctx.vertex_array(self._program, [(vbo, "3f 2f 3f", "in_position", "in_uv", "in_color")])
                 texture = None
                 if part.texture is not None and part.uv is not None:
-                    image = np.ascontiguousarray(np.asarray(part.texture, dtype=np.uint8)[::-1])  # v=0 is the bottom row
+                    image = np.ascontiguousarray(
+                        np.asarray(part.texture, dtype=np.uint8)[::-1]
+                    )  # v=0 is the bottom row
                     channels = image.shape[2] if image.ndim == 3 else 1
                     texture = ctx.texture((image.shape[1], image.shape[0]), channels, image.tobytes(), alignment=1)
                     texture.build_mipmaps()  # far views minify a lot; mipmaps avoid texture aliasing
@@ -383,10 +390,10 @@ def nearest_neighbour_distances(points: np.ndarray, sample: int = 4000, seed: in
     queries = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
     out = np.empty(len(queries))
     for start in range(0, len(queries), 256):
-        chunk = queries[start:start + 256]
+        chunk = queries[start : start + 256]
         d2 = ((chunk[:, None, :] - points[None]) ** 2).sum(-1)
         d2[d2 == 0] = np.inf  # the point itself (and exact duplicates)
-        out[start:start + 256] = np.sqrt(d2.min(1))
+        out[start : start + 256] = np.sqrt(d2.min(1))
     return out[np.isfinite(out)]
 
 
@@ -397,8 +404,14 @@ class PointCloudScene(Scene):
 
     kind = "points"
 
-    def __init__(self, points: np.ndarray, colors: np.ndarray, radius: float | None = None,
-                 up: Sequence[float] = (0.0, 0.0, 1.0), max_size_px: float = 64.0):
+    def __init__(
+        self,
+        points: np.ndarray,
+        colors: np.ndarray,
+        radius: float | None = None,
+        up: Sequence[float] = (0.0, 0.0, 1.0),
+        max_size_px: float = 64.0,
+    ):
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         colors = np.asarray(colors)
         if colors.shape != points.shape:
@@ -417,7 +430,9 @@ class PointCloudScene(Scene):
         with gl_current() as ctx:
             self._program = ctx.program(vertex_shader=_POINT_VERTEX_SHADER, fragment_shader=_POINT_FRAGMENT_SHADER)
             data = np.concatenate([(points - self.origin).astype("f4"), colors01], axis=1).astype("f4")
-            self._vao = ctx.vertex_array(self._program, [(ctx.buffer(data.tobytes()), "3f 3f", "in_position", "in_color")])
+            self._vao = ctx.vertex_array(
+                self._program, [(ctx.buffer(data.tobytes()), "3f 3f", "in_position", "in_color")]
+            )
 
     def _draw(self, world_to_camera: np.ndarray, camera: Camera) -> None:
         self._ctx.enable(self._ctx.PROGRAM_POINT_SIZE)
@@ -463,12 +478,19 @@ def _part_from_trimesh(mesh, transform: np.ndarray) -> MeshPart:
             factor = getattr(material, "diffuse", None)
             if image is not None:
                 factor = None  # OBJ: the texture is the colour (Kd usually repeats it as white or grey)
-        return MeshPart(vertices, faces, uv=np.asarray(visual.uv, dtype=np.float64),
-                        texture=_image_array(image), base_color=_color01(factor))
+        return MeshPart(
+            vertices,
+            faces,
+            uv=np.asarray(visual.uv, dtype=np.float64),
+            texture=_image_array(image),
+            base_color=_color01(factor),
+        )
     if visual.kind == "texture":  # a material without UVs: its flat colour
         material = visual.material
         factor = getattr(material, "baseColorFactor", None)
-        return MeshPart(vertices, faces, base_color=_color01(factor if factor is not None else getattr(material, "diffuse", None)))
+        return MeshPart(
+            vertices, faces, base_color=_color01(factor if factor is not None else getattr(material, "diffuse", None))
+        )
     if visual.kind in ("vertex", "face"):
         colors = np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
         return MeshPart(vertices, faces, vertex_colors=colors)
@@ -510,14 +532,18 @@ def load_scene(path: str | Path, up: Sequence[float] | None = None, splat_radius
         if isinstance(geometry, trimesh.PointCloud):
             pts = np.asarray(geometry.vertices) @ transform[:3, :3].T + transform[:3, 3]
             colors = getattr(geometry, "colors", None)
-            colors = (np.asarray(colors)[:, :3].astype(np.uint8) if colors is not None and len(colors)
-                      else np.full((len(pts), 3), 180, np.uint8))
+            colors = (
+                np.asarray(colors)[:, :3].astype(np.uint8)
+                if colors is not None and len(colors)
+                else np.full((len(pts), 3), 180, np.uint8)
+            )
             clouds.append((pts, colors))
         elif isinstance(geometry, trimesh.Trimesh):
             parts.append(_part_from_trimesh(geometry, np.asarray(transform)))
     if parts:
         return MeshScene(parts, up=up)
     if clouds:
-        return PointCloudScene(np.concatenate([c[0] for c in clouds]), np.concatenate([c[1] for c in clouds]),
-                               radius=splat_radius, up=up)
+        return PointCloudScene(
+            np.concatenate([c[0] for c in clouds]), np.concatenate([c[1] for c in clouds]), radius=splat_radius, up=up
+        )
     raise MapFormatError(f"the scene model {path.name} holds no triangles or points")

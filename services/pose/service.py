@@ -13,14 +13,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from services.common.errors import InvalidOption
+from services.common.geometry import Camera, Pose
+from services.common.georegistration import GeoRegistration
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef, PoseOutput
-from services.common.geometry import Camera, Pose
 from services.pose.mcloc import refine
 from services.pose.render import Scene, load_scene
-from services.common.georegistration import GeoRegistration
 
 
 def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
@@ -31,8 +31,12 @@ def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: 
         camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
         source = "request"
     elif database_camera:
-        camera = Camera(database_camera["model"], database_camera["width"], database_camera["height"],
-                        list(database_camera["params"]))
+        camera = Camera(
+            database_camera["model"],
+            database_camera["width"],
+            database_camera["height"],
+            list(database_camera["params"]),
+        )
         source = "assumed: the database camera, scaled to the query size"
     else:
         raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
@@ -50,8 +54,15 @@ class MapScene:
         geo = section.geo
         self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
 
-    def refine(self, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None, intrinsics: dict | None,
-               budget_s: float, want_png: bool) -> PoseOutput:
+    def refine(
+        self,
+        rgb: np.ndarray,
+        init_image_id: int | None,
+        init_pose: tuple | None,
+        intrinsics: dict | None,
+        budget_s: float,
+        want_png: bool,
+    ) -> PoseOutput:
         table = self.artifact.images
         if init_pose is not None:
             start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), "request"
@@ -60,21 +71,35 @@ class MapScene:
             origin = f"database image {init_image_id}"
         else:
             raise InvalidOption("no initial pose: the best candidate has no pose and the request gave none")
-        camera, intrinsics_source = camera_for_query(rgb, intrinsics, table.cameras[init_image_id] if init_image_id is not None else None)
+        camera, intrinsics_source = camera_for_query(
+            rgb, intrinsics, table.cameras[init_image_id] if init_image_id is not None else None
+        )
         settings = self.section.refine
-        result = refine(rgb, camera, start, self.scene, preset=settings.preset, seed=0, budget_s=budget_s,
-                        scale=settings.scale)
+        result = refine(
+            rgb, camera, start, self.scene, preset=settings.preset, seed=0, budget_s=budget_s, scale=settings.scale
+        )
         pose = result.pose
         png = encode_png(self.scene.render(camera, [pose]).color[0]) if want_png else None
         improvement = 1.0 - result.score / result.initial_score if result.initial_score > 0 else 0.0
         geo = self.geo.pose_to_geo(pose)
         return PoseOutput(
-            qvec=tuple(float(v) for v in pose.qvec), tvec=tuple(float(v) for v in pose.tvec), score=float(result.score),
-            steps=result.steps, status=result.status, confidence=float(np.clip(improvement, 0.0, 1.0)),
-            detail={"init": origin, "intrinsics": intrinsics_source, "renders": result.renders,
-                    "initial_score": float(result.initial_score), "converged": result.converged,
-                    "message": result.message, "elapsed_s": round(result.elapsed_s, 3), "geo": geo,
-                    "moved_m": float(np.linalg.norm(pose.center - start.center))},
+            qvec=tuple(float(v) for v in pose.qvec),
+            tvec=tuple(float(v) for v in pose.tvec),
+            score=float(result.score),
+            steps=result.steps,
+            status=result.status,
+            confidence=float(np.clip(improvement, 0.0, 1.0)),
+            detail={
+                "init": origin,
+                "intrinsics": intrinsics_source,
+                "renders": result.renders,
+                "initial_score": float(result.initial_score),
+                "converged": result.converged,
+                "message": result.message,
+                "elapsed_s": round(result.elapsed_s, 3),
+                "geo": geo,
+                "moved_m": float(np.linalg.norm(pose.center - start.center)),
+            },
             render_png=png,
         )
 
@@ -88,13 +113,23 @@ class PoseService:
         self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vloc-render")
         self._scenes = VersionCache(lambda name, version: MapScene(registry.get(name, version)), keep=2)
 
-    def refine(self, map_ref: MapRef, rgb: np.ndarray, init_image_id: int | None, init_pose: tuple | None,
-               intrinsics: dict | None, budget_s: float, want_png: bool = False,
-               timeout_s: float | None = None) -> PoseOutput:
+    def refine(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        init_image_id: int | None,
+        init_pose: tuple | None,
+        intrinsics: dict | None,
+        budget_s: float,
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> PoseOutput:
         if not math.isfinite(budget_s) or budget_s <= 0:
             raise InvalidOption("no time left in the budget for refinement")
 
         def run() -> PoseOutput:
-            return self._scenes.get(map_ref.name, map_ref.version).refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
+            return self._scenes.get(map_ref.name, map_ref.version).refine(
+                rgb, init_image_id, init_pose, intrinsics, budget_s, want_png
+            )
 
         return self._render_thread.submit(run).result()

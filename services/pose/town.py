@@ -17,9 +17,9 @@ same bytes.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -30,7 +30,7 @@ from services.pose.render import MeshPart, MeshScene
 
 GROUND_TEXTURE_PX = 1024
 ATLAS_WIDTH = 2048
-FACADE_PX_PER_M = 8.0   # a 1.2 m window is ~10 px: enough for features at street-level distances
+FACADE_PX_PER_M = 8.0  # a 1.2 m window is ~10 px: enough for features at street-level distances
 FLOOR_HEIGHT_M = 3.2
 BUILDING_GAP_M = 0.12  # half the gap between neighbouring buildings
 
@@ -115,8 +115,10 @@ def _facade(rng: np.random.Generator, style: _Style, width_m: float, height_m: f
         if rng.uniform() < 0.35:  # a door
             mid = (left + right) / 2
             draw.rectangle((mid - 0.5 * ppm, ground_top + 0.3 * floor_px, mid + 0.5 * ppm, h), fill=style.frame)
-            draw.rectangle((mid - 0.4 * ppm, ground_top + 0.35 * floor_px, mid + 0.4 * ppm, h),
-                           fill=tuple(int(c * 0.5) for c in style.sign))
+            draw.rectangle(
+                (mid - 0.4 * ppm, ground_top + 0.35 * floor_px, mid + 0.4 * ppm, h),
+                fill=tuple(int(c * 0.5) for c in style.sign),
+            )
         else:
             draw.rectangle((left, ground_top + 0.3 * floor_px, right, h - 0.1 * floor_px), fill=style.window)
     # a cornice line between floors
@@ -126,8 +128,9 @@ def _facade(rng: np.random.Generator, style: _Style, width_m: float, height_m: f
     return image
 
 
-def _ground_texture(rng: np.random.Generator, size_m: float, street_lines: Sequence[float],
-                    street_width: float) -> Image.Image:
+def _ground_texture(
+    rng: np.random.Generator, size_m: float, street_lines: Sequence[float], street_width: float
+) -> Image.Image:
     px = GROUND_TEXTURE_PX
     scale = px / size_m
     image = _noisy(rng, (px, px), (96, 128, 72), 14.0)  # courtyards: grass
@@ -162,10 +165,14 @@ def _ground_texture(rng: np.random.Generator, size_m: float, street_lines: Seque
             for k in range(-4, 5):
                 offset = k * 1.1 * scale
                 edge = street_width / 2 * scale
-                draw.rectangle((x + offset - 0.3 * scale, y - edge - 2.5 * scale, x + offset + 0.3 * scale, y - edge),
-                               fill=(225, 225, 220))
-                draw.rectangle((x + offset - 0.3 * scale, y + edge, x + offset + 0.3 * scale, y + edge + 2.5 * scale),
-                               fill=(225, 225, 220))
+                draw.rectangle(
+                    (x + offset - 0.3 * scale, y - edge - 2.5 * scale, x + offset + 0.3 * scale, y - edge),
+                    fill=(225, 225, 220),
+                )
+                draw.rectangle(
+                    (x + offset - 0.3 * scale, y + edge, x + offset + 0.3 * scale, y + edge + 2.5 * scale),
+                    fill=(225, 225, 220),
+                )
     return image
 
 
@@ -193,13 +200,17 @@ class _Atlas:
         return np.asarray(sheet), height
 
 
-def generate_town(seed: int = 0, block_size: float = 30.0, street_width: float = 12.0,
-                  geo: GeoRegistration = GeoRegistration(45.0628, 7.6624, 240.0)) -> Town:
+def generate_town(
+    seed: int = 0,
+    block_size: float = 30.0,
+    street_width: float = 12.0,
+    geo: GeoRegistration = GeoRegistration(45.0628, 7.6624, 240.0),
+) -> Town:
     """Build the town mesh in memory (deterministic in ``seed``). The default geo-registration
     puts it in Turin."""
     rng = np.random.default_rng(seed)
     pitch = block_size + street_width
-    street_lines = [-pitch / 2, pitch / 2]          # the two interior streets each way: '#'
+    street_lines = [-pitch / 2, pitch / 2]  # the two interior streets each way: '#'
     size_m = 3 * pitch
     atlas = _Atlas(ATLAS_WIDTH)
     walls: list[tuple[np.ndarray, tuple[int, int, int, int]]] = []  # (4 corners, atlas box)
@@ -217,16 +228,21 @@ def generate_town(seed: int = 0, block_size: float = 30.0, street_width: float =
                     # neighbours never share a wall plane (coplanar walls z-fight): a gap between
                     # them and a setback from the street that differs from the gap
                     setback = float(rng.choice([0.0, 0.25, 0.5]))
-                    footprint = _footprint(side, position + BUILDING_GAP_M, width - 2 * BUILDING_GAP_M,
-                                           depth, setback, x0, y0, block_size)
+                    footprint = _footprint(
+                        side, position + BUILDING_GAP_M, width - 2 * BUILDING_GAP_M, depth, setback, x0, y0, block_size
+                    )
                     style = _building_style(rng)
                     for k in range(4):
                         a, b = footprint[k], footprint[(k + 1) % 4]
                         length = float(np.linalg.norm(b - a))
                         box = atlas.add(_facade(rng, style, length, height))
                         walls.append((np.array([[*a, 0.0], [*b, 0.0], [*b, height], [*a, height]]), box))
-                    roofs.append((np.array([[*p, height] for p in footprint]),
-                                  _hsv_to_rgb(rng.uniform(0, 0.1), rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.5))))
+                    roofs.append(
+                        (
+                            np.array([[*p, height] for p in footprint]),
+                            _hsv_to_rgb(rng.uniform(0, 0.1), rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.5)),
+                        )
+                    )
                     building_count += 1
                     position += width
     roof_boxes = [atlas.add(Image.new("RGB", (4, 4), color)) for _, color in roofs]
@@ -243,9 +259,12 @@ def generate_town(seed: int = 0, block_size: float = 30.0, street_width: float =
     buildings = MeshPart(np.array(vertices), np.array(faces), uv=np.array(uvs), texture=atlas_image)
 
     half = size_m / 2
-    ground = MeshPart(np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]),
-                      np.array([[0, 1, 2], [0, 2, 3]]), uv=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]),
-                      texture=np.asarray(_ground_texture(rng, size_m, street_lines, street_width)))
+    ground = MeshPart(
+        np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+        uv=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]),
+        texture=np.asarray(_ground_texture(rng, size_m, street_lines, street_width)),
+    )
     margin = street_width  # cameras stop before the town's edge
     streets = []
     for line in street_lines:
@@ -256,8 +275,9 @@ def generate_town(seed: int = 0, block_size: float = 30.0, street_width: float =
     return town
 
 
-def _footprint(side: int, position: float, width: float, depth: float, setback: float, x0: float, y0: float,
-               block_size: float) -> np.ndarray:
+def _footprint(
+    side: int, position: float, width: float, depth: float, setback: float, x0: float, y0: float, block_size: float
+) -> np.ndarray:
     """Counter-clockwise footprint corners of a building on ``side`` (0 south, 1 east, 2 north,
     3 west) of the block with south-west corner (x0, y0), ``position`` metres along the side,
     its front ``setback`` metres behind the block edge."""
@@ -267,8 +287,12 @@ def _footprint(side: int, position: float, width: float, depth: float, setback: 
     elif side == 1:
         corners = [(s - f, position), (s - f, position + width), (s - b, position + width), (s - b, position)]
     elif side == 2:
-        corners = [(s - position, s - f), (s - position - width, s - f), (s - position - width, s - b),
-                   (s - position, s - b)]
+        corners = [
+            (s - position, s - f),
+            (s - position - width, s - f),
+            (s - position - width, s - b),
+            (s - position, s - b),
+        ]
     else:
         corners = [(f, s - position), (f, s - position - width), (b, s - position - width), (b, s - position)]
     return np.array(corners, dtype=np.float64) + [x0, y0]
@@ -283,7 +307,8 @@ def write_town(town: Town, folder: str | Path) -> Path:
     for part, name in zip(town.parts, names):
         Image.fromarray(part.texture).save(folder / f"{name}.png", optimize=False)
     (folder / "town.mtl").write_text(
-        "".join(f"newmtl {n}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {n}.png\n\n" for n in names), encoding="utf-8")
+        "".join(f"newmtl {n}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {n}.png\n\n" for n in names), encoding="utf-8"
+    )
     lines = [f"# vloc procedural town, seed {town.seed}; x east, y north, z up (metres)", "mtllib town.mtl"]
     offset = 0
     for part, name in zip(town.parts, names):
@@ -291,8 +316,10 @@ def write_town(town: Town, folder: str | Path) -> Path:
         lines += [f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in part.vertices]
         lines += [f"vt {u:.6f} {v:.6f}" for u, v in part.uv]
         lines.append(f"usemtl {name}")
-        lines += [f"f {a + offset + 1}/{a + offset + 1} {b + offset + 1}/{b + offset + 1} {c + offset + 1}/{c + offset + 1}"
-                  for a, b, c in part.faces]
+        lines += [
+            f"f {a + offset + 1}/{a + offset + 1} {b + offset + 1}/{b + offset + 1} {c + offset + 1}/{c + offset + 1}"
+            for a, b, c in part.faces
+        ]
         offset += len(part.vertices)
     path = folder / "town.obj"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -314,11 +341,11 @@ STREET_CAMERA = Camera.pinhole(320, 240, 240.0)  # ~67 degrees horizontal field 
 
 @dataclass
 class StreetDatabase:
-    images: np.ndarray        # (N, H, W, 3) uint8
-    poses: list[Pose]         # COLMAP world-to-camera
+    images: np.ndarray  # (N, H, W, 3) uint8
+    poses: list[Pose]  # COLMAP world-to-camera
     camera: Camera
     names: list[str]
-    headings: np.ndarray      # compass degrees
+    headings: np.ndarray  # compass degrees
     geo: GeoRegistration
 
     def geo_records(self) -> list[dict]:
@@ -331,9 +358,14 @@ class StreetDatabase:
         return out
 
 
-def render_street_database(town: Town, scene: MeshScene | None = None, spacing: float = 4.0,
-                           headings: Sequence[float] = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0),
-                           camera: Camera = STREET_CAMERA, height: float = 1.6) -> StreetDatabase:
+def render_street_database(
+    town: Town,
+    scene: MeshScene | None = None,
+    spacing: float = 4.0,
+    headings: Sequence[float] = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0),
+    camera: Camera = STREET_CAMERA,
+    height: float = 1.6,
+) -> StreetDatabase:
     """Street-level views every ``spacing`` metres along the town's streets, at each heading."""
     scene = scene or town.scene()
     poses, names, heading_list = [], [], []

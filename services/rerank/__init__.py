@@ -17,7 +17,19 @@ from services.rerank.reranker import Reranker, RerankResult, Verification
 from services.rerank.verification import verify_matches
 
 __all__ = [
-    "PRESETS", "FeatureConfig", "get_preset", "LocalFeatures", "make_extractor", "make_matcher",
-    "verify_matches", "FeatureCacheWriter", "FeatureCacheReader", "Reranker", "RerankResult",
-    "Verification", "fit_inlier_calibration", "draw_correspondences", "draw_verification_png",
+    "PRESETS",
+    "FeatureConfig",
+    "get_preset",
+    "LocalFeatures",
+    "make_extractor",
+    "make_matcher",
+    "verify_matches",
+    "FeatureCacheWriter",
+    "FeatureCacheReader",
+    "Reranker",
+    "RerankResult",
+    "Verification",
+    "fit_inlier_calibration",
+    "draw_correspondences",
+    "draw_verification_png",
 ]

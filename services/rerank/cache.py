@@ -65,7 +65,12 @@ class FeatureCacheWriter:
         self._offsets = [0]
         self._files = {
             name: open(self.directory / name, "wb")
-            for name in ("sizes.int32", "keypoints.float16", "scores.float16", _descriptor_file(config.descriptor_storage))
+            for name in (
+                "sizes.int32",
+                "keypoints.float16",
+                "scores.float16",
+                _descriptor_file(config.descriptor_storage),
+            )
         }
         self._closed = False
 
@@ -78,16 +83,26 @@ class FeatureCacheWriter:
             raise InvalidInput(f"image id {image_id!r} was added twice")
         descriptors = np.asarray(features.descriptors)
         if descriptors.ndim != 2 or descriptors.shape[1] != self.descriptor_dim:
-            raise InvalidInput(f"descriptors of {image_id} are {descriptors.shape}, expected (N, {self.descriptor_dim})")
-        if self.descriptor_dtype == np.uint8 and descriptors.size and (
-            descriptors.min() < 0 or descriptors.max() > 255 or not np.array_equal(descriptors, np.round(descriptors))
+            raise InvalidInput(
+                f"descriptors of {image_id} are {descriptors.shape}, expected (N, {self.descriptor_dim})"
+            )
+        if (
+            self.descriptor_dtype == np.uint8
+            and descriptors.size
+            and (
+                descriptors.min() < 0
+                or descriptors.max() > 255
+                or not np.array_equal(descriptors, np.round(descriptors))
+            )
         ):
             raise InvalidInput(f"descriptors of {image_id} are not integers in 0..255 and cannot be stored as uint8")
         count = len(features.keypoints)
         self._files["sizes.int32"].write(
             np.array([*features.image_size, *features.original_size], dtype=np.int32).tobytes()
         )
-        self._files["keypoints.float16"].write(np.asarray(features.keypoints, dtype=np.float16).reshape(count, 2).tobytes())
+        self._files["keypoints.float16"].write(
+            np.asarray(features.keypoints, dtype=np.float16).reshape(count, 2).tobytes()
+        )
         self._files["scores.float16"].write(np.asarray(features.scores, dtype=np.float16).reshape(count).tobytes())
         self._files[_descriptor_file(self.config.descriptor_storage)].write(
             descriptors.astype(self.descriptor_dtype).tobytes()
@@ -170,7 +185,9 @@ class FeatureCacheReader:
         storage = self.header["descriptor_dtype"]
         self._descriptors = self._map(_descriptor_file(storage), np.dtype(storage), (num_keypoints, dim))
         if int(self._offsets[-1]) != num_keypoints:
-            raise MapFormatError(f"{self.directory}: offsets end at {int(self._offsets[-1])}, header says {num_keypoints}")
+            raise MapFormatError(
+                f"{self.directory}: offsets end at {int(self._offsets[-1])}, header says {num_keypoints}"
+            )
         self._float_descriptors = not LOCAL_FEATURES[self.config.extractor].binary
 
     def _map(self, name: str, dtype, shape) -> np.ndarray:
@@ -201,7 +218,8 @@ class FeatureCacheReader:
         except KeyError:
             raise NotFound(
                 f"database image {image_id!r} has no cached local features; the map's feature store and "
-                "image table disagree: rebuild the map", image_id=image_id,
+                "image table disagree: rebuild the map",
+                image_id=image_id,
             ) from None
         start, end = int(self._offsets[row]), int(self._offsets[row + 1])
         width, height, original_width, original_height = (int(v) for v in self._sizes[row])

@@ -72,8 +72,10 @@ class FeatureConfig:
         if self.matcher not in ("mnn", "lighterglue"):
             raise InvalidOption(f"unknown matcher {self.matcher!r}; use mnn or lighterglue")
         if self.matcher not in spec.matchers:
-            raise InvalidOption(f"{self.extractor} features are matched with {' or '.join(spec.matchers)}, not "
-                                f"{self.matcher} (the LighterGlue weights are trained for XFeat features only)")
+            raise InvalidOption(
+                f"{self.extractor} features are matched with {' or '.join(spec.matchers)}, not "
+                f"{self.matcher} (the LighterGlue weights are trained for XFeat features only)"
+            )
         if self.geometric_model not in ("fundamental", "homography"):
             raise InvalidOption(f"unknown geometric model {self.geometric_model!r}; use fundamental or homography")
         if self.max_keypoints < 8:
@@ -102,14 +104,14 @@ class FeatureConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "FeatureConfig":
+    def from_dict(cls, data: dict) -> FeatureConfig:
         known = {field.name for field in dataclasses.fields(cls)}
         unknown = set(data) - known
         if unknown:
             raise InvalidOption(f"unknown re-ranking option(s): {', '.join(sorted(unknown))}")
         return cls(**data)
 
-    def replace(self, **changes) -> "FeatureConfig":
+    def replace(self, **changes) -> FeatureConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -120,11 +122,19 @@ PRESETS: dict[str, FeatureConfig] = {
     "orb": FeatureConfig(name="orb", extractor="orb", ratio_test=0.8, min_inliers=20, descriptor_storage="uint8"),
     # LighterGlue does its own filtering: no ratio test
     "xfeat-lighterglue": FeatureConfig(
-        name="xfeat-lighterglue", extractor="xfeat", matcher="lighterglue", ratio_test=None, min_inliers=25,
+        name="xfeat-lighterglue",
+        extractor="xfeat",
+        matcher="lighterglue",
+        ratio_test=None,
+        min_inliers=25,
     ),
     # XFeat's own matcher: mutual NN with cosine similarity > 0.82, i.e. L2 distance < 0.6
     "xfeat-mnn": FeatureConfig(
-        name="xfeat-mnn", extractor="xfeat", matcher="mnn", ratio_test=None, max_descriptor_distance=0.6,
+        name="xfeat-mnn",
+        extractor="xfeat",
+        matcher="mnn",
+        ratio_test=None,
+        max_descriptor_distance=0.6,
         min_inliers=25,
     ),
 }

@@ -25,7 +25,9 @@ def draw_correspondences(
     """
     scale_query = height / query_rgb.shape[0]
     scale_database = height / database_rgb.shape[0]
-    left = cv2.resize(query_rgb, (max(1, round(query_rgb.shape[1] * scale_query)), height), interpolation=cv2.INTER_AREA)
+    left = cv2.resize(
+        query_rgb, (max(1, round(query_rgb.shape[1] * scale_query)), height), interpolation=cv2.INTER_AREA
+    )
     right = cv2.resize(
         database_rgb, (max(1, round(database_rgb.shape[1] * scale_database)), height), interpolation=cv2.INTER_AREA
     )
@@ -37,7 +39,9 @@ def draw_correspondences(
         query_points, database_points = query_points[chosen], database_points[chosen]
     # a fixed hue cycle tells neighbouring lines apart without randomness (same picture every time)
     hues = (np.arange(len(query_points)) * 37 % 180).astype(np.uint8)
-    colours = cv2.cvtColor(np.stack([hues, np.full_like(hues, 255), np.full_like(hues, 255)], 1)[None], cv2.COLOR_HSV2RGB)[0]
+    colours = cv2.cvtColor(
+        np.stack([hues, np.full_like(hues, 255), np.full_like(hues, 255)], 1)[None], cv2.COLOR_HSV2RGB
+    )[0]
     offset = left.shape[1]
     for (qx, qy), (dx, dy), colour in zip(query_points, database_points, colours):
         start = (int(round(qx * scale_query)), int(round(qy * scale_query)))

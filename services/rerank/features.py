@@ -15,8 +15,8 @@ both paths give the same verdict, bit for bit.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -189,7 +189,9 @@ class LocalFeatureSpec:
 
 _UNIT_FLOATS = "unit-norm floats; float16 keeps them within 1e-3 per component"
 LOCAL_FEATURES: dict[str, LocalFeatureSpec] = {
-    "sift": LocalFeatureSpec(OpenCVExtractor, 128, "uint8", "OpenCV's SIFT values are integers 0..255: lossless, half the size"),
+    "sift": LocalFeatureSpec(
+        OpenCVExtractor, 128, "uint8", "OpenCV's SIFT values are integers 0..255: lossless, half the size"
+    ),
     "rootsift": LocalFeatureSpec(OpenCVExtractor, 128, "float16", _UNIT_FLOATS),
     "orb": LocalFeatureSpec(OpenCVExtractor, 32, "uint8", "ORB descriptors are packed bits", binary=True),
     "xfeat": LocalFeatureSpec(XFeatExtractor, 64, "float16", _UNIT_FLOATS, matchers=("mnn", "lighterglue")),

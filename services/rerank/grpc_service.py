@@ -6,11 +6,11 @@ from __future__ import annotations
 from services.common import metrics
 from services.common.config import Settings
 from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
-from services.contracts.wire import detail_to_json, image_from_proto
 from services.common.registry import MapRegistry
-from services.rerank.service import RerankService
 from services.contracts.stages import MapRef, RerankStage
+from services.contracts.wire import detail_to_json, image_from_proto
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
+from services.rerank.service import RerankService
 
 SERVICE_NAME = "vloc.v1.Rerank"
 
@@ -28,9 +28,14 @@ class RerankServicer(stages_pb2_grpc.RerankServicer):
         out = self.stage.verify(ref, rgb, list(request.candidate_ids), request.want_png, context.time_remaining())
         metrics.mark_map_version(ref.name, ref.version)
         return stages_pb2.VerifyResponse(
-            candidates=[stages_pb2.Verified(image_id=v.image_id, matches=v.matches, inliers=v.inliers, verified=v.verified)
-                        for v in out.candidates],
-            confidence=out.confidence, detail_json=detail_to_json(out.detail), matches_png=out.matches_png or b"")
+            candidates=[
+                stages_pb2.Verified(image_id=v.image_id, matches=v.matches, inliers=v.inliers, verified=v.verified)
+                for v in out.candidates
+            ],
+            confidence=out.confidence,
+            detail_json=detail_to_json(out.detail),
+            matches_png=out.matches_png or b"",
+        )
 
     def preload(self, name: str, version: str) -> None:
         self.registry.get(name, version)
@@ -39,9 +44,12 @@ class RerankServicer(stages_pb2_grpc.RerankServicer):
 
 def serve(settings: Settings, port: int) -> None:
     from services.common.jobs import preload_and_watch
+
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     stage = RerankService(registry)
     servicer = RerankServicer(stage, registry, settings)
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)
-    run_until_terminated(server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url))
+    run_until_terminated(
+        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+    )

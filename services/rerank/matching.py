@@ -75,8 +75,11 @@ class MutualNearestNeighbourMatcher:
             return NO_MATCHES
         with torch.inference_mode():
             return mutual_nearest_neighbours(
-                _as_matrix(query.descriptors, self.binary), _as_matrix(database.descriptors, self.binary), self.binary,
-                self.config.ratio_test, self.config.max_descriptor_distance,
+                _as_matrix(query.descriptors, self.binary),
+                _as_matrix(database.descriptors, self.binary),
+                self.binary,
+                self.config.ratio_test,
+                self.config.max_descriptor_distance,
             )
 
 

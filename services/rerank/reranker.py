@@ -8,14 +8,14 @@ instead of the published protocol's 2K extractions.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
+from services.common.calibration import Calibration
 from services.common.errors import MapFormatError
 from services.rerank.cache import FeatureCacheReader
-from services.common.calibration import Calibration
 from services.rerank.config import FeatureConfig, get_preset
 from services.rerank.features import LocalFeatures, make_extractor
 from services.rerank.matching import make_matcher
@@ -43,8 +43,11 @@ class Verification:
 
     def to_dict(self) -> dict:
         return {
-            "image_id": self.image_id, "matches": self.matches, "inliers": self.inliers,
-            "verified": self.verified, "confidence": self.confidence,
+            "image_id": self.image_id,
+            "matches": self.matches,
+            "inliers": self.inliers,
+            "verified": self.verified,
+            "confidence": self.confidence,
         }
 
 
@@ -119,7 +122,9 @@ class Reranker:
         )
         return verification, (matched - started) * 1e3, (verified_at - matched) * 1e3
 
-    def rerank(self, query_rgb: np.ndarray, candidate_ids: Sequence[str], min_inliers: int | None = None) -> RerankResult:
+    def rerank(
+        self, query_rgb: np.ndarray, candidate_ids: Sequence[str], min_inliers: int | None = None
+    ) -> RerankResult:
         """Extract the query's features once and verify it against each candidate's cached features."""
         started = time.perf_counter()
         query = self.extract(query_rgb)

@@ -9,11 +9,11 @@ import threading
 import numpy as np
 from PIL import Image
 
+from services.common.calibration import Calibration, is_calibration
 from services.common.mapstore import MapArtifact, read_thumbnail
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef, RerankOutput, Verified
 from services.rerank.cache import FeatureCacheReader
-from services.common.calibration import Calibration, is_calibration
 from services.rerank.config import FeatureConfig
 from services.rerank.drawing import draw_verification_png
 from services.rerank.reranker import Reranker
@@ -28,8 +28,11 @@ class MapReranker:
         calibration = artifact.manifest.calibration.get("rerank")
         self.artifact = artifact
         self.config = FeatureConfig.from_dict(section.config)
-        self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR),
-                                 Calibration.from_dict(calibration) if is_calibration(calibration) else None)
+        self.reranker = Reranker(
+            self.config,
+            FeatureCacheReader(artifact.dir / section.FEATURES_DIR),
+            Calibration.from_dict(calibration) if is_calibration(calibration) else None,
+        )
         self._lock = threading.Lock()
 
     def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:
@@ -43,19 +46,26 @@ class MapReranker:
         return RerankOutput(
             candidates=[Verified(int(v.image_id), v.matches, v.inliers, v.verified) for v in result.verifications],
             confidence=confidence,
-            detail={"preset": self.config.name, "min_inliers": self.config.min_inliers,
-                    "query_keypoints": result.query_keypoints,
-                    "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()}},
+            detail={
+                "preset": self.config.name,
+                "min_inliers": self.config.min_inliers,
+                "query_keypoints": result.query_keypoints,
+                "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()},
+            },
             matches_png=png,
         )
 
     def _draw(self, rgb: np.ndarray, verification) -> bytes:
         """The query beside the matched database image (its stored thumbnail: the map does not
         keep full-size images), inliers drawn; points are scaled into the thumbnail."""
-        thumb = np.asarray(Image.open(io.BytesIO(read_thumbnail(self.artifact, int(verification.image_id)))).convert("RGB"))
+        thumb = np.asarray(
+            Image.open(io.BytesIO(read_thumbnail(self.artifact, int(verification.image_id)))).convert("RGB")
+        )
         original = self.reranker.cache.get(verification.image_id).original_size
         scale = np.array([thumb.shape[1] / original[0], thumb.shape[0] / original[1]], dtype=np.float32)
-        scaled = type(verification)(**{**verification.__dict__, "database_points": verification.database_points * scale})
+        scaled = type(verification)(
+            **{**verification.__dict__, "database_points": verification.database_points * scale}
+        )
         return draw_verification_png(rgb, thumb, scaled)
 
 
@@ -66,6 +76,12 @@ class RerankService:
         self.registry = registry
         self._rerankers = VersionCache(lambda name, version: MapReranker(registry.get(name, version)))
 
-    def verify(self, map_ref: MapRef, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False,
-               timeout_s: float | None = None) -> RerankOutput:
+    def verify(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        candidate_ids: list[int],
+        want_png: bool = False,
+        timeout_s: float | None = None,
+    ) -> RerankOutput:
         return self._rerankers.get(map_ref.name, map_ref.version).verify(rgb, candidate_ids, want_png)

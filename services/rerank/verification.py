@@ -31,13 +31,21 @@ def verify_matches(points_query: np.ndarray, points_database: np.ndarray, config
     try:
         if config.geometric_model == "fundamental":
             model, mask = cv2.findFundamentalMat(
-                source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px, config.ransac_confidence,
+                source,
+                target,
+                cv2.USAC_MAGSAC,
+                config.ransac_threshold_px,
+                config.ransac_confidence,
                 config.ransac_max_iters,
             )
         else:
             model, mask = cv2.findHomography(
-                source, target, cv2.USAC_MAGSAC, config.ransac_threshold_px,
-                maxIters=config.ransac_max_iters, confidence=config.ransac_confidence,
+                source,
+                target,
+                cv2.USAC_MAGSAC,
+                config.ransac_threshold_px,
+                maxIters=config.ransac_max_iters,
+                confidence=config.ransac_confidence,
             )
     except cv2.error:
         # USAC asserts instead of returning no model on degenerate sets (e.g. a few matches

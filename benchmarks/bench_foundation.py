@@ -29,8 +29,7 @@ from index_builder.build import BuildOptions, build_map, extract_dataset  # noqa
 from services.common.datasets import load_dataset  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
 from services.descriptor.extractor import DescriptorExtractor  # noqa: E402
-from services.descriptor.models import build_model  # noqa: E402
-from services.descriptor.preprocessing import Preprocess  # noqa: E402
+from services.descriptor.models import MODELS, build_model  # noqa: E402
 
 
 def percentile(values, q):
@@ -40,7 +39,7 @@ def percentile(values, q):
 def bench_throughput(folder: Path, batch_size: int, repeats: int) -> dict:
     dataset = load_dataset(folder)
     model, _ = build_model("effnet-lite0-gem")
-    preprocess = Preprocess()
+    preprocess = MODELS["effnet-lite0-gem"].preprocess  # what `vloc build` uses for this model
     extractor = DescriptorExtractor(model, preprocess, batch_size=batch_size)
     extract_dataset(dataset, extractor, progress=False)  # warm-up
     builder_s = []

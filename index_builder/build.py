@@ -26,6 +26,7 @@ from services.common.geo import distances_m
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
 from services.common.mapstore import ImageTable, MapWriter, sha256_file
+from services.contracts.stages import Stage
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
@@ -227,10 +228,10 @@ def _build_into(
     seconds["calibrate"] = time.perf_counter() - t
 
     stages = {
-        "classify": {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
-        "retrieve": {"available": True},
-        "rerank": {"available": False, "reason": "map built without local features"},
-        "refine": {"available": False, "reason": "map has no scene model for pose refinement"},
+        Stage.CLASSIFY: {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
+        Stage.RETRIEVE: {"available": True},
+        Stage.RERANK: {"available": False, "reason": "map built without local features"},
+        Stage.REFINE: {"available": False, "reason": "map has no scene model for pose refinement"},
     }
     sections: dict[str, Any] = {}
     if options.dnc is not None:
@@ -238,7 +239,7 @@ def _build_into(
         sections["dnc"] = write_dnc(
             writer.dir, descriptors, table, options.dnc, options.dnc_top_n, options.cell_lists, options.rescore
         )
-        stages["classify"] = {"available": True}
+        stages[Stage.CLASSIFY] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
 
     calibrations = {"retrieve": calibration}
@@ -253,11 +254,11 @@ def _build_into(
             "default_k": options.rerank_k,
             "store": local_header,
         }
-        stages["rerank"] = {"available": True}
+        stages[Stage.RERANK] = {"available": True}
         seconds["rerank_calibrate"] = time.perf_counter() - t
     if options.scene:
         sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
-        stages["refine"] = {"available": True}
+        stages[Stage.REFINE] = {"available": True}
 
     weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
     writer.save_images(table)

@@ -48,7 +48,7 @@ MIN_QUERIES = 10  # fewer cannot fit even the two retrieval parameters with any 
 
 @dataclass
 class StageCalibration:
-    stage: str
+    stage: Stage
     queries: int
     right: float  # fraction of the queries whose answer was within the radius
     mean_before: float  # mean confidence under the map's calibration
@@ -82,12 +82,12 @@ class CalibrationResult:
 def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
     rows, margins = query_margins(artifact.images, run, POSITIVE_RADIUS_M)
     right = run.distances[rows, 0] <= POSITIVE_RADIUS_M
-    old = artifact.manifest.calibration.get("retrieve", {})
+    old = artifact.manifest.calibration.get(Stage.RETRIEVE, {})
     fitted = Calibration.fit({"margin": margins}, right)
     new = {**fitted.to_dict(), "method": f"{len(right)} geotagged queries ({source})", "radius_m": POSITIVE_RADIUS_M}
     before = Calibration.from_dict(old).probability(margin=margins) if is_calibration(old) else np.nan
     return StageCalibration(
-        "retrieve",
+        Stage.RETRIEVE,
         len(right),
         float(right.mean()),
         float(np.mean(before)),
@@ -107,7 +107,7 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
     model.calibration = new
     model.report["calibrated_on"] = source
     return StageCalibration(
-        "classify",
+        Stage.CLASSIFY,
         len(localized),
         float(localized.mean()),
         float(prediction.confidence.mean()),
@@ -119,7 +119,7 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
     """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
     answer. Its inliers and whether it is right give the curve; verified answers the radius."""
-    old = artifact.manifest.calibration.get("rerank", {})
+    old = artifact.manifest.calibration.get(Stage.RERANK, {})
     inliers, right, verified_distances = [], [], []
     for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
         best = result.candidates[0]
@@ -137,7 +137,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
             "right" if right[0] else "wrong",
         )
         return StageCalibration(
-            "rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(before)), old
+            Stage.RERANK, len(right), float(right.mean()), float(np.mean(before)), float(np.mean(before)), old
         )
     # the build's report stays; its curve (and "reason": why it had none) is replaced
     kept = {
@@ -156,7 +156,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     }
     after = Calibration.from_dict(new).probability(inliers=inliers)
     return StageCalibration(
-        "rerank", len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new
+        Stage.RERANK, len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new
     )
 
 
@@ -211,7 +211,7 @@ def calibrate_map(
     # classify's calibration lives in dnc.npz (and the manifest's dnc section), written below
     fields["calibration"] = {
         **fields["calibration"],
-        **{s.stage: s.calibration for s in stages if s.stage in ("retrieve", "rerank")},
+        **{s.stage: s.calibration for s in stages if s.stage in (Stage.RETRIEVE, Stage.RERANK)},
     }
     fields["source"] = {
         **fields.get("source", {}),

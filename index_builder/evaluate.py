@@ -275,7 +275,7 @@ def evaluate(
     ``report["per_query"]`` describe the deepest of these runs; ``report["diagnostics"]`` are
     the single stages' recalls that no answer is made of."""
     rerank = rerank or rerank_k is not None
-    if rerank and not artifact.manifest.stages["rerank"].available:
+    if rerank and not artifact.manifest.stages[Stage.RERANK].available:
         raise InvalidOption(f"map {artifact.name} has no local features; build it with --rerank PRESET")
     queries = load_dataset(queries_path)
     for problem in queries.problems:
@@ -301,7 +301,7 @@ def evaluate(
     exhaustive = recall_at(run.distances <= threshold_m, ns)
     diagnostics = {"exhaustive retrieval": {f"R@{n}": v for n, v in exhaustive.items()}}
     classification = None
-    if artifact.manifest.stages["classify"].available:
+    if artifact.manifest.stages[Stage.CLASSIFY].available:
         classification = evaluate_classification(artifact, queries, descriptors, threshold_m, ns)
         top_n = artifact.manifest.dnc.default_top_n
         cells = classification.pop("_cells")[:, :top_n]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from index_builder.cli.args import parse_floats
 from services.common.config import Settings
+from services.contracts.stages import STAGE_ORDER
 
 
 def cmd_probe(args, settings: Settings) -> int:
@@ -92,7 +93,7 @@ def add_parsers(sub) -> None:
     p.add_argument("image", help="photo to localize")
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--map")
-    p.add_argument("--until", choices=["classify", "retrieve", "rerank", "refine"])
+    p.add_argument("--until", choices=[stage.value for stage in STAGE_ORDER])
     p.add_argument("--top-k", type=int)
     p.add_argument("--budget-ms", type=int)
     p.add_argument("--prior", help="LAT,LON,RADIUS_M: only consider candidates within the radius")

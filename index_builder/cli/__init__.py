@@ -1,7 +1,7 @@
 """The ``vloc`` command line: build and evaluate maps, serve them, query a server, run the demo.
 
 One module per concern, each adding its subcommands to the parser: :mod:`.build` (build, eval,
-calibrate), :mod:`.serve` (the gateway and the stage services), :mod:`.jobs` (the build queue:
+calibrate), :mod:`.serve` (the gateway and the stage services), :mod:`.keys` (API keys), :mod:`.jobs` (the build queue:
 worker, jobs; ``vloc build --enqueue``), :mod:`.client` (probe, localize) and :mod:`.demo`.
 Each subcommand's function takes the parsed arguments and the settings and returns the exit code.
 """
@@ -19,7 +19,7 @@ import sys
 if "OPENBLAS_CORETYPE" not in os.environ:
     os.environ["OPENBLAS_CORETYPE"] = "SkylakeX"
 
-from index_builder.cli import build, client, demo, jobs, serve  # noqa: E402
+from index_builder.cli import build, certs, client, demo, jobs, keys, serve  # noqa: E402
 from services.common.config import Settings  # noqa: E402
 from services.common.errors import VlocError  # noqa: E402
 
@@ -40,9 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
     # the order of `vloc --help`: make and check maps, serve them, queue builds, ask a server, the demo
     build.add_parsers(sub)
     serve.add_parsers(sub)
+    keys.add_parsers(sub)
     jobs.add_parsers(sub)
     client.add_parsers(sub)
     demo.add_parsers(sub)
+    certs.add_parsers(sub)
     return parser
 
 

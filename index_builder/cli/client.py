@@ -12,19 +12,26 @@ from services.contracts.stages import STAGE_ORDER
 
 
 def cmd_probe(args, settings: Settings) -> int:
-    """Exit 0 when the server is ready: a gRPC health check (``HOST:PORT``) or a GET of a URL."""
+    """Exit 0 when the server is ready: a gRPC health check (``HOST:PORT``) or a GET of a URL;
+    with the process's TLS settings (VLOC_TLS_*) it speaks TLS, presenting its certificate."""
+    from services.common.tls import TlsFiles
+
+    tls = TlsFiles.from_settings(settings)
     if args.target.startswith(("http://", "https://")):
+        import ssl
+
         import httpx
 
         try:
-            ok = httpx.get(args.target, timeout=args.timeout).status_code == 200
+            verify = ssl.create_default_context(cafile=str(tls.ca)) if tls and tls.ca else True
+            ok = httpx.get(args.target, timeout=args.timeout, verify=verify).status_code == 200
         except httpx.HTTPError:
             ok = False
         print("SERVING" if ok else "NOT_SERVING")
         return 0 if ok else 1
     from services.common.grpc_service import check_health
 
-    status = check_health(args.target, args.timeout)
+    status = check_health(args.target, args.timeout, credentials=tls.channel_credentials() if tls else None)
     print(status)
     return 0 if status == "SERVING" else 1
 

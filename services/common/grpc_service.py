@@ -24,7 +24,9 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from services.common import metrics
+from services.common.config import Settings
 from services.common.errors import VlocError
+from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc.grpc")
 
@@ -108,9 +110,17 @@ class GrpcServer:
     """A gRPC server with the standard health service, reflection and graceful shutdown.
 
     Health is NOT_SERVING until :meth:`set_serving` (stage services call it once their maps are
-    loaded, so a probe or a compose health check waits for a warm service)."""
+    loaded, so a probe or a compose health check waits for a warm service). ``credentials``:
+    TLS (:mod:`services.common.tls`); plaintext without."""
 
-    def __init__(self, port: int, service_names: Iterable[str], host: str = "0.0.0.0", workers: int = 8):
+    def __init__(
+        self,
+        port: int,
+        service_names: Iterable[str],
+        host: str = "0.0.0.0",
+        workers: int = 8,
+        credentials: grpc.ServerCredentials | None = None,
+    ):
         self.server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers), options=MESSAGE_OPTIONS)
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -118,7 +128,12 @@ class GrpcServer:
         reflection.enable_server_reflection(
             [*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server
         )
-        self.port = self.server.add_insecure_port(f"{host}:{port}")
+        address = f"{host}:{port}"
+        self.port = (
+            self.server.add_secure_port(address, credentials)
+            if credentials is not None
+            else self.server.add_insecure_port(address)
+        )
         self._set_status(health_pb2.HealthCheckResponse.NOT_SERVING)
 
     def _set_status(self, status) -> None:
@@ -137,6 +152,19 @@ class GrpcServer:
         calls in flight finish for up to ``grace_s`` seconds."""
         self.health.enter_graceful_shutdown()
         self.server.stop(grace_s).wait()
+
+
+def stage_server(settings: Settings, port: int, service_name: str) -> GrpcServer:
+    """The gRPC server of one stage service: mutual TLS when the deployment has certificates
+    (only a client with a certificate of the deployment's CA, the gateway, may call it)."""
+    tls = TlsFiles.from_settings(settings)
+    return GrpcServer(
+        port,
+        [service_name],
+        settings.grpc_host,
+        settings.grpc_workers,
+        tls.server_credentials(client_auth=True) if tls else None,
+    )
 
 
 def run_until_terminated(server: GrpcServer, grace_s: float, warm_up: Callable[[], None] | None = None) -> None:
@@ -158,10 +186,14 @@ def run_until_terminated(server: GrpcServer, grace_s: float, warm_up: Callable[[
     server.stop(grace_s)
 
 
-def check_health(address: str, timeout_s: float = 2.0, service: str = "") -> str:
+def check_health(
+    address: str, timeout_s: float = 2.0, service: str = "", credentials: grpc.ChannelCredentials | None = None
+) -> str:
     """The health status of a gRPC server (``SERVING``, ``NOT_SERVING``, ...), or the gRPC error
-    code name when it does not answer (``vloc probe``, compose health checks, tests)."""
-    with grpc.insecure_channel(address) as channel:
+    code name when it does not answer (``vloc probe``, compose health checks, tests).
+    ``credentials``: for a server behind (mutual) TLS."""
+    channel = grpc.secure_channel(address, credentials) if credentials is not None else grpc.insecure_channel(address)
+    with channel:
         try:
             reply = health_pb2_grpc.HealthStub(channel).Check(
                 health_pb2.HealthCheckRequest(service=service), timeout=timeout_s

@@ -6,7 +6,7 @@ import numpy as np
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import GrpcServer, rpc, run_until_terminated
+from services.common.grpc_service import rpc, run_until_terminated, stage_server
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
 from services.contracts.wire import image_from_proto, vector_to_proto
@@ -41,7 +41,7 @@ def serve(settings: Settings, port: int) -> None:
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     servicer = DescriptorServicer(DescriptorService(registry), settings)
-    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    server = stage_server(settings, port, SERVICE_NAME)
     stages_pb2_grpc.add_DescriptorServicer_to_server(servicer, server.server)
     run_until_terminated(
         server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)

@@ -105,10 +105,17 @@ class CircuitBreaker:
 class StageClient:
     """One stage service at one address: a channel, a breaker and the call policy above."""
 
-    def __init__(self, stage: str, address: str, cooldown_s: float = 2.0):
+    def __init__(
+        self, stage: str, address: str, cooldown_s: float = 2.0, credentials: grpc.ChannelCredentials | None = None
+    ):
+        """``credentials``: mutual TLS with the stage (:mod:`services.common.tls`); plaintext without."""
         self.stage = stage
         self.address = address
-        self.channel = grpc.insecure_channel(address, options=CHANNEL_OPTIONS)
+        self.channel = (
+            grpc.secure_channel(address, credentials, options=CHANNEL_OPTIONS)
+            if credentials is not None
+            else grpc.insecure_channel(address, options=CHANNEL_OPTIONS)
+        )
         self.breaker = CircuitBreaker(cooldown_s)
 
     def call(self, method: str, rpc, request, timeout_s: float | None):
@@ -293,13 +300,22 @@ class RemotePose:
 
 
 def remote_stages(
-    descriptor: str, index: str, rerank: str | None = None, pose: str | None = None, cooldown_s: float = 2.0
+    descriptor: str,
+    index: str,
+    rerank: str | None = None,
+    pose: str | None = None,
+    cooldown_s: float = 2.0,
+    credentials: grpc.ChannelCredentials | None = None,
 ) -> Stages:
     """Stage clients for the given ``host:port`` addresses; re-rank and pose are optional
     (an absent one is reported as not deployed)."""
+
+    def client(stage: str, address: str) -> StageClient:
+        return StageClient(stage, address, cooldown_s, credentials)
+
     return Stages(
-        descriptor=RemoteDescriptor(StageClient("descriptor", descriptor, cooldown_s)),
-        index=RemoteIndex(StageClient("index", index, cooldown_s)),
-        rerank=RemoteRerank(StageClient("rerank", rerank, cooldown_s)) if rerank else None,
-        pose=RemotePose(StageClient("pose", pose, cooldown_s)) if pose else None,
+        descriptor=RemoteDescriptor(client("descriptor", descriptor)),
+        index=RemoteIndex(client("index", index)),
+        rerank=RemoteRerank(client("rerank", rerank)) if rerank else None,
+        pose=RemotePose(client("pose", pose)) if pose else None,
     )

@@ -8,6 +8,7 @@ from dataclasses import replace
 from services.common.cache import make_cache
 from services.common.config import Settings
 from services.common.registry import MapRegistry
+from services.common.tls import TlsFiles
 from services.gateway.app import create_app
 from services.gateway.cascade import Cascade
 from services.gateway.descriptor_cache import CachedDescriptor
@@ -27,12 +28,14 @@ def build_distributed_app(settings: Settings):
             "(--descriptor HOST:PORT --index HOST:PORT, or VLOC_DESCRIPTOR_ADDR / VLOC_INDEX_ADDR)"
         )
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    tls = TlsFiles.from_settings(settings)  # the gateway's certificate opens the stages' mutual TLS
     stages = remote_stages(
         settings.descriptor_addr,
         settings.index_addr,
         settings.rerank_addr,
         settings.pose_addr,
         settings.stage_cooldown_s,
+        tls.channel_credentials() if tls else None,
     )
     cache = make_cache(settings.cache_ttl_s, settings.redis_url)
     if cache:

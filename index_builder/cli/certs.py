@@ -1,0 +1,42 @@
+"""``vloc certs DIR``: a CA and one certificate per service for TLS and mutual TLS
+(:mod:`index_builder.certs`, :mod:`services.common.tls`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.common.config import Settings
+
+
+def cmd_certs(args, settings: Settings) -> int:
+    from index_builder.certs import make_certificates
+
+    services = [s for s in args.services.split(",") if s]
+    written = make_certificates(Path(args.directory), services, [h for h in args.hosts.split(",") if h])
+    print(
+        f"wrote {written['ca']} (the CA; ca.key beside it signs, keep it off the servers) and, per service, "
+        f"<name>.pem / <name>.key for: {', '.join(services)}"
+    )
+    print(
+        "serve with VLOC_TLS_CERT=<dir>/<name>.pem VLOC_TLS_KEY=<dir>/<name>.key VLOC_TLS_CA=<dir>/ca.pem "
+        "(stage services then require the gateway's certificate)"
+    )
+    return 0
+
+
+def add_parsers(sub) -> None:
+    from index_builder.certs import DEFAULT_SERVICES
+
+    p = sub.add_parser(
+        "certs",
+        help="make a CA and per-service certificates for TLS between and in front of the services",
+        description="Write ca.pem and, for each service, <service>.pem/.key valid for its compose host "
+        "name, localhost and 127.0.0.1 (server and client auth), for a self-contained "
+        "deployment; production deployments use their own PKI.",
+    )
+    p.add_argument("directory", help="folder to write the PEM files into (created)")
+    p.add_argument(
+        "--services", default=",".join(DEFAULT_SERVICES), help="comma-separated names (default: %(default)s)"
+    )
+    p.add_argument("--hosts", default="", help="extra DNS names every certificate is valid for, comma-separated")
+    p.set_defaults(func=cmd_certs)

@@ -1,0 +1,66 @@
+"""TLS for the public endpoints and mutual TLS between the gateway and the stage services.
+
+Three PEM files, named by Settings (``VLOC_TLS_CERT``, ``VLOC_TLS_KEY``, ``VLOC_TLS_CA``):
+
+* cert + key: this process's identity, served on REST (uvicorn) and on every gRPC server it runs;
+* CA: the authority the deployment's certificates are signed by. A gRPC server given a CA
+  requires its clients to present a certificate signed by it (mutual TLS: only the gateway
+  reaches the stages); the gateway's stage clients verify the stages against it and present
+  their own certificate.
+
+``vloc certs DIR`` makes a CA and one certificate per service for a compose deployment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+
+from services.common.errors import InvalidOption
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    cert: Path
+    key: Path
+    ca: Path | None = None
+
+    @classmethod
+    def from_settings(cls, settings) -> TlsFiles | None:
+        """None when TLS is off (no cert configured); a clear error when half configured."""
+        cert, key, ca = settings.tls_cert, settings.tls_key, settings.tls_ca
+        if not cert and not key:
+            if ca:
+                raise InvalidOption(
+                    "VLOC_TLS_CA is set but VLOC_TLS_CERT / VLOC_TLS_KEY are not: mutual TLS needs "
+                    "this process's own certificate too (make them with `vloc certs DIR`)"
+                )
+            return None
+        if not (cert and key):
+            raise InvalidOption(
+                "TLS needs both VLOC_TLS_CERT and VLOC_TLS_KEY (PEM files; `vloc certs DIR` makes them)"
+            )
+        files = cls(Path(cert), Path(key), Path(ca) if ca else None)
+        for path in (files.cert, files.key, files.ca):
+            if path is not None and not path.is_file():
+                raise InvalidOption(f"TLS file {path} does not exist")
+        return files
+
+    def _read(self) -> tuple[bytes, bytes, bytes | None]:
+        return self.key.read_bytes(), self.cert.read_bytes(), self.ca.read_bytes() if self.ca else None
+
+    def server_credentials(self, client_auth: bool) -> grpc.ServerCredentials:
+        """``client_auth``: require a client certificate signed by the CA (the stage services:
+        only the gateway may call them); the public API authenticates clients by API key."""
+        key, cert, ca = self._read()
+        if client_auth and ca is None:
+            raise InvalidOption("mutual TLS needs VLOC_TLS_CA, the CA the gateway's certificate is signed by")
+        return grpc.ssl_server_credentials(
+            [(key, cert)], root_certificates=ca if client_auth else None, require_client_auth=client_auth
+        )
+
+    def channel_credentials(self) -> grpc.ChannelCredentials:
+        key, cert, ca = self._read()
+        return grpc.ssl_channel_credentials(root_certificates=ca, private_key=key, certificate_chain=cert)

@@ -1,0 +1,104 @@
+"""TLS in front of the public endpoints and mutual TLS between the gateway and a stage, on real
+servers with certificates made by `vloc certs` (the CLI, run as a user would)."""
+
+from __future__ import annotations
+
+import ssl
+import subprocess
+import sys
+import time
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from services.common.grpc_service import check_health
+from services.common.tls import TlsFiles
+from services.contracts.stages import MapRef
+from services.gateway.remote import RemoteIndex, StageClient
+from tests.servers import free_port, running
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("certs")
+    done = subprocess.run(
+        [sys.executable, "-m", "index_builder.cli", "certs", str(directory)], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    return directory
+
+
+def tls_env(certs, name: str) -> dict:
+    return {
+        "VLOC_TLS_CERT": str(certs / f"{name}.pem"),
+        "VLOC_TLS_KEY": str(certs / f"{name}.key"),
+        "VLOC_TLS_CA": str(certs / "ca.pem"),
+    }
+
+
+def wait_serving(address: str, credentials, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while check_health(address, credentials=credentials) != "SERVING":
+        assert time.monotonic() < deadline, f"{address} not SERVING over TLS after {timeout_s} s"
+        time.sleep(0.3)
+
+
+def test_rest_and_public_grpc_over_tls(certs, corridor_map, maps_dir, tmp_path):
+    port, grpc_port = free_port(), free_port()
+    ca = ssl.create_default_context(cafile=str(certs / "ca.pem"))
+    with running(
+        ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir)],
+        env=tls_env(certs, "gateway"),
+        log_path=tmp_path / "gateway.log",
+    ):
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"https://127.0.0.1:{port}/readyz", verify=ca, timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, (tmp_path / "gateway.log").read_text()
+            time.sleep(0.3)
+        with pytest.raises(httpx.HTTPError):  # plaintext is not served beside TLS
+            httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5)
+        with pytest.raises(httpx.HTTPError):  # a client that does not trust the deployment's CA
+            httpx.get(f"https://127.0.0.1:{port}/readyz", timeout=5)
+        # the public API: TLS, no client certificate needed (clients authenticate with API keys)
+        public = grpc.ssl_channel_credentials(root_certificates=(certs / "ca.pem").read_bytes())
+        with grpc.secure_channel(f"localhost:{grpc_port}", public) as channel:
+            reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+            assert reply.status == health_pb2.HealthCheckResponse.SERVING
+        assert check_health(f"127.0.0.1:{grpc_port}") != "SERVING"  # plaintext gRPC is refused
+
+
+def test_a_stage_answers_only_the_deployments_certificates(certs, corridor_map, maps_dir, tmp_path):
+    port = free_port()
+    env = {**tls_env(certs, "index"), "VLOC_MAPS_DIR": str(maps_dir)}
+    gateway = TlsFiles(certs / "gateway.pem", certs / "gateway.key", certs / "ca.pem").channel_credentials()
+    with running(["serve", "index", "--port", str(port)], env=env, log_path=tmp_path / "index.log"):
+        wait_serving(f"localhost:{port}", gateway)
+        ref = MapRef("corridor", corridor_map.manifest.version)
+        query = np.load(corridor_map.path / "descriptors.npy")[3]
+        hits = RemoteIndex(StageClient("index", f"localhost:{port}", credentials=gateway)).search(
+            ref, query, 3, timeout_s=10
+        )
+        assert int(hits.ids[0]) == 3  # the database image itself, through mutual TLS
+        # a client that trusts the CA but has no certificate of its own is turned away at the handshake
+        anonymous = grpc.ssl_channel_credentials(root_certificates=(certs / "ca.pem").read_bytes())
+        assert check_health(f"localhost:{port}", credentials=anonymous) == "UNAVAILABLE"
+        assert check_health(f"127.0.0.1:{port}") == "UNAVAILABLE"  # and so is plaintext
+
+
+def test_half_configured_tls_says_what_is_missing(certs):
+    from services.common.config import Settings
+    from services.common.errors import InvalidOption
+
+    with pytest.raises(InvalidOption, match="both VLOC_TLS_CERT and VLOC_TLS_KEY"):
+        TlsFiles.from_settings(Settings(tls_cert=certs / "gateway.pem"))
+    with pytest.raises(InvalidOption, match="needs this process's own certificate"):
+        TlsFiles.from_settings(Settings(tls_ca=certs / "ca.pem"))
+    assert TlsFiles.from_settings(Settings()) is None

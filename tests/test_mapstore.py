@@ -177,3 +177,28 @@ def test_a_manifest_written_before_the_typed_sections_reads_unchanged():
     dumped = manifest.model_dump()
     for section in ("model", "descriptor", "calibration", "dnc", "rerank", "counts"):
         assert {k: v for k, v in dumped[section].items() if k in written[section]} == written[section], section
+
+
+def test_a_corrupt_publish_is_refused_and_the_version_before_keeps_serving(tmp_path, caplog):
+    from services.common.errors import MapFormatError
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    registry = MapRegistry(tmp_path)
+    assert registry.get("city").version == "v1"
+    publish(tmp_path, "v2")
+    descriptors = tmp_path / "city" / "v2" / "descriptors.npy"
+    descriptors.write_bytes(descriptors.read_bytes()[:-4] + b"\x00\x00\x80\x7f")  # same size, other bytes
+    with caplog.at_level("ERROR", logger="vloc.maps"):
+        assert registry.get("city").version == "v1"  # CURRENT says v2; v2 fails its checksum
+        assert registry.get("city").version == "v1"
+    refused = [r for r in caplog.records if "refused" in r.getMessage()]
+    assert len(refused) == 1 and "still serving v1" in refused[0].getMessage()  # said once, not per request
+    assert "does not match its checksum" in registry.refused()["city/v2"]
+    with pytest.raises(MapFormatError, match="corrupt"):
+        registry.get("city", "v2")  # asked for by name, the bad version is not silently replaced
+    restarted = MapRegistry(tmp_path)  # a process started after the bad publish serves the newest good one
+    assert restarted.get("city").version == "v1" and list(restarted.refused()) == ["city/v2"]
+    (tmp_path / "city" / "v1" / "images.csv").unlink()
+    with pytest.raises(MapFormatError):
+        MapRegistry(tmp_path).get("city")  # with no version that opens, the error reaches the caller

@@ -32,6 +32,9 @@ BREAKER_OPEN = Gauge("vloc_stage_breaker_open", "1 while the gateway fails fast 
 LOCALIZE_SECONDS = Histogram(
     "vloc_localize_seconds", "Whole localize requests, by overall status", ["api", "status"], buckets=LATENCY_BUCKETS
 )
+MAPS_REFUSED = Counter(
+    "vloc_maps_refused_total", "Published map versions refused (corrupt, incomplete); the previous one serves", ["map"]
+)
 CACHE_LOOKUPS = Counter("vloc_cache_lookups_total", "Cache lookups", ["kind", "result"])
 MAP_VERSION_LAST_USED = Gauge(
     "vloc_map_version_last_used_timestamp_seconds",

@@ -47,7 +47,9 @@ def cmd_serve(args, settings: Settings) -> int:
     if settings.grpc_port:
         from services.gateway.grpc_api import public_grpc_server
 
-        public_grpc = public_grpc_server(app.state.cascade, settings, app.state.default_map, settings.grpc_port).start()
+        public_grpc = public_grpc_server(
+            app.state.cascade, settings, app.state.default_map, settings.grpc_port, app.state.auth
+        ).start()
         public_grpc.set_serving()
         log.info("public gRPC API vloc.v1.Localization on port %d", public_grpc.port)
     log.info(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -38,6 +39,11 @@ class Settings(BaseSettings):
     stage_cooldown_s: float = Field(2.0, gt=0, description="after a stage fails, fail fast this long before probing it")
     redis_url: str | None = Field(None, description="Redis for the shared cache, build jobs and map notifications")
     cache_ttl_s: int = Field(300, ge=0, description="lifetime of cached descriptors and answers; 0 disables the cache")
+
+    # public endpoints (README "Keys and limits"): API keys, per-key rate limits, CORS
+    auth: Literal["off", "required"] = Field("off", description="required: data endpoints need an API key")
+    keys_file: Path | None = Field(None, description="JSON file of API keys (`vloc keys create`); re-read on change")
+    cors_origins: str = Field("", description="comma-separated origins allowed by CORS; empty: no CORS headers")
 
 
 @lru_cache(maxsize=1)

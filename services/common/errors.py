@@ -3,6 +3,8 @@ can act on. Transports (REST, gRPC, CLI) translate them; algorithm code only rai
 
 from __future__ import annotations
 
+import math
+
 
 class VlocError(Exception):
     """Base class. ``code`` is stable (clients switch on it); ``message`` says what to do."""
@@ -15,6 +17,10 @@ class VlocError(Exception):
         super().__init__(message)
         self.message = message
         self.detail = detail
+
+    def headers(self) -> dict[str, str]:
+        """Response headers this error sets (REST); gRPC sends them as trailing metadata."""
+        return {}
 
     def to_dict(self) -> dict:
         out = {"code": self.code, "message": self.message}
@@ -81,3 +87,38 @@ class StageUnavailable(VlocError):
     code = "stage_unavailable"
     http_status = 503
     grpc_status = "UNAVAILABLE"
+
+
+class Unauthenticated(VlocError):
+    """No API key, or one this server does not know (or that was revoked)."""
+
+    code = "unauthenticated"
+    http_status = 401
+    grpc_status = "UNAUTHENTICATED"
+
+    def headers(self) -> dict[str, str]:
+        return {"WWW-Authenticate": 'Bearer realm="vloc"'}
+
+
+class PermissionDenied(VlocError):
+    """A valid key asked for something outside its scope (a map it is not granted)."""
+
+    code = "permission_denied"
+    http_status = 403
+    grpc_status = "PERMISSION_DENIED"
+
+
+class RateLimited(VlocError):
+    """A key over its rate or its daily quota; ``retry_after_s`` says when a request would pass."""
+
+    code = "rate_limited"
+    http_status = 429
+    grpc_status = "RESOURCE_EXHAUSTED"
+
+    def __init__(self, message: str, retry_after_s: float, **detail):
+        # whole seconds, rounded up: a client that waits that long finds a token
+        self.retry_after_s = max(1, math.ceil(retry_after_s - 1e-9))
+        super().__init__(message, retry_after_s=self.retry_after_s, **detail)
+
+    def headers(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}

@@ -29,6 +29,7 @@ from services.common.mapstore import read_thumbnail
 from services.contracts.options import LocalizeOptions
 from services.contracts.results import LocalizeResult
 from services.contracts.stages import Stage, StageStatus
+from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
 from services.gateway.schemas import ErrorOut, LocalizeOut
 
@@ -40,7 +41,7 @@ def error_response(exc: VlocError, request_id: str | None = None) -> JSONRespons
     body = {"error": exc.to_dict()}
     if request_id:
         body["request_id"] = request_id
-    return JSONResponse(body, status_code=exc.http_status)
+    return JSONResponse(body, status_code=exc.http_status, headers=exc.headers())
 
 
 # answers worth remembering: a degraded or failed one must not outlive the outage that caused it
@@ -58,6 +59,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     )
     app.state.cascade = cascade
     registry = cascade.registry
+    # API keys (VLOC_AUTH): registered before the request-id middleware below, so it runs inside it
+    auth = Auth.from_settings(settings)
+    install(app, auth, error_response)
 
     @app.exception_handler(VlocError)
     async def vloc_error(request: Request, exc: VlocError):
@@ -112,9 +116,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         return {"status": "ready", "maps": names}
 
     @app.get("/maps", summary="published maps with their current version and stages")
-    def maps():
+    def maps(request: Request):
         out = []
         for name in registry.names():
+            if not auth.visible(request_key(request), name):  # a key sees the maps it may query
+                continue
             try:
                 m = registry.get(name).manifest
             except VlocError as exc:
@@ -138,7 +144,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         summary="JPEG thumbnail of a database image",
         responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}},
     )
-    def thumbnail(name: str, image_id: int, version: str | None = None):
+    def thumbnail(request: Request, name: str, image_id: int, version: str | None = None):
+        auth.authorize(request_key(request), name)
         return Response(
             read_thumbnail(registry.get(name, version), image_id),
             media_type="image/jpeg",
@@ -194,6 +201,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         name = opts.map or default_map()
         if not name:
             raise MapNotFound(f"name a map with ?map=...; maps available: {', '.join(registry.names()) or 'none'}")
+        auth.authorize(request_key(request), name)
         opts = opts.model_copy(update={"map": name})
         data = image.file.read(settings.max_upload_bytes + 1)
         start = t = time.perf_counter()
@@ -241,6 +249,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             raise NotFound("this gateway has no build queue (it runs without Redis: set VLOC_REDIS_URL)")
         return jobs.get(job_id)
 
+    install_cors(app, settings)  # last: the outermost middleware, so errors carry CORS headers too
     return app
 
 

@@ -27,6 +27,7 @@ from services.common.images import decode_image
 from services.common.manifest import DEFAULT_RADIUS_M
 from services.contracts.options import LocalizeOptions
 from services.gateway.app import to_response, validated
+from services.gateway.auth import Auth
 from services.gateway.cascade import Cascade
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
@@ -160,12 +161,18 @@ class SequenceFusion:
 
 
 class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
-    def __init__(self, cascade: Cascade, settings: Settings, default_map):
+    def __init__(self, cascade: Cascade, settings: Settings, default_map, auth: Auth | None = None):
         self.cascade = cascade
         self.settings = settings
         self.default_map = default_map
+        self.auth = auth or Auth.from_settings(settings)
 
-    def _localize(self, image: bytes, options: pb.LocalizeOptions, request_id: str) -> dict:
+    def _authenticate(self, context):
+        return self.auth.authenticate(dict(context.invocation_metadata()).get("authorization"), api="grpc")
+
+    def _localize(self, image: bytes, options: pb.LocalizeOptions, request_id: str, key=None) -> dict:
+        self.auth.authorize(key, options.map or self.default_map(), api="grpc")
+        self.auth.charge(key, api="grpc")  # one token per localization (per frame of a sequence)
         start = time.perf_counter()
         rgb = decode_image(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
         decode_ms = round((time.perf_counter() - start) * 1000, 2)
@@ -182,7 +189,8 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
     @staticmethod
     def _abort(context, exc: VlocError):
-        context.set_trailing_metadata(((ERROR_CODE_KEY, exc.code),))
+        # the REST headers (retry-after, www-authenticate) as trailing metadata
+        context.set_trailing_metadata(((ERROR_CODE_KEY, exc.code), *((k.lower(), v) for k, v in exc.headers().items())))
         context.abort(grpc.StatusCode[exc.grpc_status], exc.message)
 
     def Localize(self, request, context):
@@ -190,7 +198,8 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
         )
         try:
-            return response_to_proto(self._localize(request.image, request.options, request_id))
+            key = self._authenticate(context)
+            return response_to_proto(self._localize(request.image, request.options, request_id, key))
         except VlocError as exc:
             self._abort(context, exc)
 
@@ -198,11 +207,15 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         stream_id = dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:12]
         fusion = SequenceFusion()
         options = None
+        try:
+            key = self._authenticate(context)  # before the first frame is read
+        except VlocError as exc:
+            self._abort(context, exc)
         for frame in request_iterator:
             if options is None and frame.HasField("options"):
                 options = frame.options
             try:
-                body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}")
+                body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key)
             except VlocError as exc:
                 self._abort(context, exc)
             update = pb.LocationUpdate(index=frame.index, frame=response_to_proto(body))
@@ -222,9 +235,12 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             yield update
 
 
-def public_grpc_server(cascade: Cascade, settings: Settings, default_map, port: int) -> GrpcServer:
+def public_grpc_server(
+    cascade: Cascade, settings: Settings, default_map, port: int, auth: Auth | None = None
+) -> GrpcServer:
+    """``auth``: the REST app's (``app.state.auth``), so both APIs share one key store and buckets."""
     server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
     localization_pb2_grpc.add_LocalizationServicer_to_server(
-        LocalizationServicer(cascade, settings, default_map), server.server
+        LocalizationServicer(cascade, settings, default_map, auth), server.server
     )
     return server

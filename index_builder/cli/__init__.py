@@ -1,7 +1,7 @@
 """The ``vloc`` command line: build and evaluate maps, serve them, query a server, run the demo.
 
 One module per concern, each adding its subcommands to the parser: :mod:`.build` (build, eval,
-calibrate), :mod:`.serve` (the gateway and the stage services), :mod:`.keys` (API keys), :mod:`.keys` (API keys), :mod:`.jobs` (the build queue:
+calibrate), :mod:`.serve` (the gateway and the stage services), :mod:`.keys` (API keys), :mod:`.jobs` (the build queue:
 worker, jobs; ``vloc build --enqueue``), :mod:`.client` (probe, localize) and :mod:`.demo`.
 Each subcommand's function takes the parsed arguments and the settings and returns the exit code.
 """
@@ -40,7 +40,6 @@ def build_parser() -> argparse.ArgumentParser:
     # the order of `vloc --help`: make and check maps, serve them, queue builds, ask a server, the demo
     build.add_parsers(sub)
     serve.add_parsers(sub)
-    keys.add_parsers(sub)
     keys.add_parsers(sub)
     jobs.add_parsers(sub)
     client.add_parsers(sub)

@@ -66,6 +66,12 @@ services:
               "--descriptor", "descriptor:50061", "--index", "index:50062",
               "--rerank", "rerank:50063", "--pose", "pose:50064"]
     ports: ["8000:8000", "50051:50051"]
+    # API keys on (README "Keys and limits"): docker compose exec gateway vloc keys create --name app
+    volumes: [maps:/maps, ./data:/data:ro, keys:/keys]
+    environment:
+      <<: *vloc-env
+      VLOC_AUTH: required
+      VLOC_KEYS_FILE: /keys/keys.json
     healthcheck: {<<: *grpc-health, test: ["CMD", "vloc", "probe", "http://127.0.0.1:8000/readyz"], start_period: 20s}
     depends_on:
       redis: {condition: service_healthy}
@@ -84,3 +90,4 @@ services:
 volumes:
   maps: {}
   redis: {}
+  keys: {}

@@ -5,8 +5,8 @@
 
 Runs as root (it mounts a small tmpfs for the disk-full case). Copies the map into a 256 MiB
 tmpfs, starts Redis, the descriptor and index services and a gateway over them, and keeps
-``--clients`` threads posting real query photos (`until=retrieve`, answer cache on) the whole
-time. Then, one after the other, with a settle period between:
+``--clients`` threads posting real query photos (`until=retrieve`, each one byte different so
+that no answer comes from the cache) the whole time. Then, one after the other, with a settle period between:
 
 1. the index service is killed (SIGKILL) and restarted;
 2. the descriptor service is killed and restarted;
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -73,11 +74,15 @@ class Load:
                 n += len(self._threads)
                 start, event = time.perf_counter(), self.event
                 outcome = {"event": event}
+                # one byte of the entropy data changed per request: the answer cache misses, every
+                # request does the work (and the Redis cache is still written and read)
+                photo = bytearray(self.images[n % len(self.images)])
+                photo[-3] = (photo[-3] + n) % 256
                 try:
                     r = client.post(
                         f"{self.url}/localize",
                         params={"map": self.map_name, "until": "retrieve"},
-                        files={"image": ("q.jpg", self.images[n % len(self.images)])},
+                        files={"image": ("q.jpg", bytes(photo))},
                     )
                     body = r.json()
                     outcome["status"] = r.status_code
@@ -237,8 +242,9 @@ def main() -> None:
         for o in load.outcomes:
             counts.setdefault(o["event"], {}).setdefault(o["kind"], 0)
             counts[o["event"]][o["kind"]] += 1
-            if o["kind"] != "ok":
-                reasons.setdefault(o["event"], set()).add(o.get("reason", "")[:160])
+            if o["kind"] != "ok":  # one line per kind of reason: countdowns and ports stripped
+                reason = re.sub(r"[0-9.]+", "N", o.get("reason", ""))[:110]
+                reasons.setdefault(o["event"], set()).add(reason)
         result = {
             "machine": f"{os.cpu_count()} cores",
             "clients": args.clients,

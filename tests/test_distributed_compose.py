@@ -31,7 +31,7 @@ def option(command: list[str], flag: str) -> str:
 
 def test_every_role_runs_and_every_command_parses(compose):
     services = vloc_services(compose)
-    assert set(services) == {"gateway", *STAGE_PORTS, "worker"}
+    assert set(services) == {"gateway", *STAGE_PORTS, "worker", "certs"}
     parser = build_parser()
     for name, service in services.items():
         parser.parse_args(service["command"][1:])  # exits (fails the test) on an unknown option
@@ -57,7 +57,7 @@ def test_addresses_ports_and_health_checks_agree(compose):
         port = option(command, "--port")
         assert option(gateway, f"--{stage}") == f"{stage}:{port}", "the gateway calls the stage where it listens"
         assert services[stage]["healthcheck"]["test"][-1] == f"127.0.0.1:{port}"
-    assert services["gateway"]["healthcheck"]["test"][-1] == f"http://127.0.0.1:{option(gateway, '--port')}/readyz"
+    assert services["gateway"]["healthcheck"]["test"][-1] == f"https://127.0.0.1:{option(gateway, '--port')}/readyz"
     published = {p.split(":")[1] for p in services["gateway"]["ports"]}
     assert published == {option(gateway, "--port"), option(gateway, "--grpc-port")}
     metrics_ports = [option(services[s]["command"], "--metrics-port") for s in STAGE_PORTS]
@@ -68,6 +68,7 @@ def test_addresses_ports_and_health_checks_agree(compose):
 
 def test_shared_maps_volume_and_redis(compose):
     services = vloc_services(compose)
+    services.pop("certs")  # the one-shot that makes the certificates needs neither maps nor Redis
     assert "maps" in compose["volumes"]
     for name, service in services.items():
         env = service["environment"]
@@ -84,3 +85,23 @@ def test_dockerfile_installs_cpu_torch_and_mesa():
     text = (REPO / "docker" / "Dockerfile").read_text()
     assert "download.pytorch.org/whl/cpu" in text and "torch==2.13.0" in text
     assert all(pkg in text for pkg in ("libegl1", "libgl1-mesa-dri", "libegl-mesa0"))
+
+
+def test_mutual_tls_between_the_gateway_and_the_stages(compose):
+    """Each long-running service presents its own certificate (made by the one-shot certs service,
+    named as the host the others reach it by) and trusts the deployment's CA; the gateway's
+    REST health check speaks https."""
+    from index_builder.certs import DEFAULT_SERVICES
+
+    services = vloc_services(compose)
+    certs = services.pop("certs")
+    assert certs["command"][:3] == ["vloc", "certs", "/certs"] and "--keep" in certs["command"]
+    assert "certs:/certs" in certs["volumes"]
+    for name, service in services.items():
+        env = service["environment"]
+        assert name in DEFAULT_SERVICES, f"vloc certs makes no certificate for {name}"
+        assert env["VLOC_TLS_CERT"] == f"/certs/{name}.pem" and env["VLOC_TLS_KEY"] == f"/certs/{name}.key", name
+        assert env["VLOC_TLS_CA"] == "/certs/ca.pem", name
+        assert "certs:/certs:ro" in service["volumes"], name
+        assert service["depends_on"]["certs"]["condition"] == "service_completed_successfully", name
+    assert services["gateway"]["healthcheck"]["test"][-1].startswith("https://")

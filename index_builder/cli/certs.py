@@ -11,6 +11,9 @@ from services.common.config import Settings
 def cmd_certs(args, settings: Settings) -> int:
     from index_builder.certs import make_certificates
 
+    if args.keep and (Path(args.directory) / "ca.pem").is_file():
+        print(f"{args.directory}/ca.pem exists: keeping the certificates there (--keep)")
+        return 0
     services = [s for s in args.services.split(",") if s]
     written = make_certificates(Path(args.directory), services, [h for h in args.hosts.split(",") if h])
     print(
@@ -38,5 +41,6 @@ def add_parsers(sub) -> None:
     p.add_argument(
         "--services", default=",".join(DEFAULT_SERVICES), help="comma-separated names (default: %(default)s)"
     )
+    p.add_argument("--keep", action="store_true", help="do nothing when DIR already holds a CA (compose's one-shot)")
     p.add_argument("--hosts", default="", help="extra DNS names every certificate is valid for, comma-separated")
     p.set_defaults(func=cmd_certs)

@@ -48,10 +48,13 @@ def cmd_serve(args, settings: Settings) -> int:
         from services.gateway.grpc_api import public_grpc_server
 
         public_grpc = public_grpc_server(
-            app.state.cascade, settings, app.state.default_map, settings.grpc_port, app.state.auth
+            app.state.cascade, settings, app.state.default_map, settings.grpc_port, app.state.auth, app.state.admission
         ).start()
-        public_grpc.set_serving()
         log.info("public gRPC API vloc.v1.Localization on port %d", public_grpc.port)
+    from services.gateway.warmup import start_gateway_readiness
+
+    # /readyz 503 and the public gRPC health NOT_SERVING until a localization per map has run
+    start_gateway_readiness(app, settings, public_grpc)
     log.info(
         "serving maps from %s on http://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
         settings.maps_dir,

@@ -17,6 +17,8 @@ import time
 from collections import OrderedDict
 from typing import Protocol
 
+from prometheus_client import Counter
+
 from services.common import metrics
 
 log = logging.getLogger("vloc.cache")
@@ -58,27 +60,73 @@ class MemoryCache:
                 self._items.popitem(last=False)
 
 
+CACHE_FAILURES = Counter(
+    "vloc_cache_failures_total",
+    "Cache operations that failed (Redis unreachable or erroring); the request went on without the cache",
+    ["op"],
+)
+
+
 class RedisCache:
-    def __init__(self, client, ttl_s: int):
+    """Redis behind the never-fail rule: an error is a miss (or a lost write), counted in
+    ``vloc_cache_failures_total``, logged once when the outage starts and once when it ends.
+    During an outage the cache is skipped for ``retry_s`` after each failure, so a Redis that
+    hangs costs one socket timeout per ``retry_s``, not one per request."""
+
+    def __init__(self, client, ttl_s: int, retry_s: float = 2.0, clock=time.monotonic):
         self.client = client
         self.ttl_s = ttl_s
+        self.retry_s = retry_s
+        self._clock = clock
+        self._down_since: float | None = None
+        self._skip_until = 0.0
+        self._lock = threading.Lock()
+
+    def _usable(self) -> bool:
+        return self._down_since is None or self._clock() >= self._skip_until
+
+    def _failed(self, op: str, exc: Exception) -> None:
+        CACHE_FAILURES.labels(op).inc()
+        with self._lock:
+            self._skip_until = self._clock() + self.retry_s
+            if self._down_since is None:
+                self._down_since = self._clock()
+                log.warning("cache unavailable, answering without it until it is back: %s: %s", op, exc)
+
+    def _succeeded(self) -> None:
+        if self._down_since is None:
+            return
+        with self._lock:
+            if self._down_since is not None:
+                log.warning("cache reachable again after %.1f s", self._clock() - self._down_since)
+                self._down_since = None
 
     def get(self, key: str) -> bytes | None:
         import redis
 
-        try:
-            return self.client.get(key)
-        except redis.RedisError as exc:
-            log.warning("cache read failed (answering without the cache): %s", exc)
+        if not self._usable():
+            CACHE_FAILURES.labels("skipped").inc()
             return None
+        try:
+            value = self.client.get(key)
+        except redis.RedisError as exc:
+            self._failed("get", exc)
+            return None
+        self._succeeded()
+        return value
 
     def set(self, key: str, value: bytes) -> None:
         import redis
 
+        if not self._usable():
+            CACHE_FAILURES.labels("skipped").inc()
+            return
         try:
             self.client.set(key, value, ex=self.ttl_s)
         except redis.RedisError as exc:
-            log.warning("cache write failed: %s", exc)
+            self._failed("set", exc)
+            return
+        self._succeeded()
 
 
 def make_cache(ttl_s: int, redis_url: str | None) -> Cache | None:

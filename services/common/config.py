@@ -40,6 +40,16 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(None, description="Redis for the shared cache, build jobs and map notifications")
     cache_ttl_s: int = Field(300, ge=0, description="lifetime of cached descriptors and answers; 0 disables the cache")
 
+    # back-pressure and health (services/common/admission.py, services/common/readiness.py)
+    max_in_flight: int | None = Field(
+        None,
+        ge=1,
+        description="concurrent localizations (gateway, REST and gRPC together) or calls (stage service) per "
+        "process; beyond it 429 / RESOURCE_EXHAUSTED at once. None: twice the cores",
+    )
+    max_queued: int = Field(0, ge=0, description="callers that may wait for a free slot (within their deadline)")
+    map_check_s: float = Field(5.0, gt=0, description="how often a server re-checks that its maps are readable")
+
     # public endpoints (README "Keys and limits"): API keys, per-key rate limits, CORS
     auth: Literal["off", "required"] = Field("off", description="required: data endpoints need an API key")
     keys_file: Path | None = Field(None, description="JSON file of API keys (`vloc keys create`); re-read on change")

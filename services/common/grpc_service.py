@@ -43,6 +43,20 @@ MESSAGE_OPTIONS = [
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
 ]
+# every vloc server and stage client sizes its limits to what its calls carry: an image-carrying
+# call (Extract, Verify, Refine, the public Localize) the largest accepted image, every other
+# message (descriptors, ids, scores, JSON details) far less; beyond it: RESOURCE_EXHAUSTED
+SMALL_MESSAGE_BYTES = 4 * 1024 * 1024
+MESSAGE_OVERHEAD_BYTES = 1024 * 1024  # the fields around an image, its PNGs in a reply
+
+
+def image_message_bytes(max_image_pixels: int) -> int:
+    """The largest message carrying one raw RGB image of at most ``max_image_pixels``."""
+    return 3 * max_image_pixels + MESSAGE_OVERHEAD_BYTES
+
+
+def message_options(receive_bytes: int, send_bytes: int) -> list[tuple[str, int]]:
+    return [("grpc.max_receive_message_length", receive_bytes), ("grpc.max_send_message_length", send_bytes)]
 
 
 # ------------------------------------------------------------------ errors
@@ -120,8 +134,19 @@ class GrpcServer:
         host: str = "0.0.0.0",
         workers: int = 8,
         credentials: grpc.ServerCredentials | None = None,
+        admission=None,
+        message_bytes: tuple[int, int] | None = None,
     ):
-        self.server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers), options=MESSAGE_OPTIONS)
+        """``admission``: an :class:`~services.common.admission.Admission` every unary call
+        but health and reflection passes (the pool gets threads beyond its limit for those);
+        ``message_bytes``: (receive, send) limits, by default :data:`MAX_MESSAGE_BYTES`."""
+        from services.common.admission import AdmissionInterceptor, server_threads
+
+        self.server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=server_threads(workers, admission)),
+            interceptors=[AdmissionInterceptor(admission)] if admission else None,
+            options=message_options(*message_bytes) if message_bytes else MESSAGE_OPTIONS,
+        )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         self.service_names = list(service_names)
@@ -154,33 +179,47 @@ class GrpcServer:
         self.server.stop(grace_s).wait()
 
 
-def stage_server(settings: Settings, port: int, service_name: str) -> GrpcServer:
+def stage_server(settings: Settings, port: int, service_name: str, carries_images: bool = False) -> GrpcServer:
     """The gRPC server of one stage service: mutual TLS when the deployment has certificates
-    (only a client with a certificate of the deployment's CA, the gateway, may call it)."""
+    (only a client with a certificate of the deployment's CA, the gateway, may call it), at most
+    ``settings.max_in_flight`` calls at a time, messages bounded by what its calls carry
+    (``carries_images``: raw images in, PNGs out; else descriptors and ids only)."""
+    from services.common.admission import Admission
+
     tls = TlsFiles.from_settings(settings)
+    size = image_message_bytes(settings.max_image_pixels) if carries_images else SMALL_MESSAGE_BYTES
     return GrpcServer(
         port,
         [service_name],
         settings.grpc_host,
         settings.grpc_workers,
         tls.server_credentials(client_auth=True) if tls else None,
+        admission=Admission(service_name.rsplit(".", 1)[-1].lower(), settings.max_in_flight, settings.max_queued),
+        message_bytes=(size, size),
     )
 
 
-def run_until_terminated(server: GrpcServer, grace_s: float, warm_up: Callable[[], None] | None = None) -> None:
+def run_until_terminated(
+    server: GrpcServer, grace_s: float, warm_up: Callable[[], None] | None = None, readiness=None
+) -> None:
     """Serve until SIGTERM or SIGINT, then shut down gracefully. ``warm_up`` (loading the
-    maps) runs after the port is open, and the service reports SERVING when it is done."""
+    maps) runs after the port is open, and the service reports SERVING when it is done.
+    ``readiness`` (a :class:`~services.common.readiness.MapReadiness`, stage services) instead
+    warms every map and owns the health status from then on: SERVING only while it serves a map."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     server.start()
     log.info("gRPC %s listening on port %d", ", ".join(server.service_names), server.port)
-    if warm_up:
-        try:
-            warm_up()
-        except VlocError as exc:  # a map that cannot load must not keep the service down for others
-            log.warning("warm-up incomplete: %s", exc.message)
-    server.set_serving()
+    if readiness is not None:
+        readiness.start()
+    else:
+        if warm_up:
+            try:
+                warm_up()
+            except VlocError as exc:  # a map that cannot load must not keep the service down for others
+                log.warning("warm-up incomplete: %s", exc.message)
+        server.set_serving()
     stop.wait()
     log.info("shutting down: finishing calls in flight (up to %.0f s)", grace_s)
     server.stop(grace_s)

@@ -20,6 +20,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.common import metrics
+from services.common.admission import Admission
 from services.common.cache import Cache, answer_key, lookup
 from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
@@ -58,6 +59,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         "location (and a 6-DoF pose where the map has a 3D model), its accuracy and confidence.",
     )
     app.state.cascade = cascade
+    # at most max_in_flight localizations at once, REST and the public gRPC API together
+    app.state.admission = admission = Admission("gateway", settings.max_in_flight, settings.max_queued)
+    app.state.readiness = None  # a MapReadiness once `vloc serve` starts the warm-up (gateway/warmup.py)
     registry = cascade.registry
     # API keys (VLOC_AUTH): registered before the request-id middleware below, so it runs inside it
     auth = Auth.from_settings(settings)
@@ -108,8 +112,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="readiness: at least one map can be served")
+    @app.get("/readyz", summary="readiness: the maps are loaded and warm; at least one can be served")
     def readyz():
+        if app.state.readiness is not None:
+            ready, body = app.state.readiness.report()
+            return body if ready else JSONResponse(body, 503)
         names = registry.names()
         if not names:
             return JSONResponse({"status": "not_ready", "reason": f"no published map under {registry.maps_dir}"}, 503)
@@ -170,6 +177,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             404: {"model": ErrorOut},
             413: {"model": ErrorOut},
             422: {"model": ErrorOut},
+            429: {"model": ErrorOut, "description": "overloaded: more localizations in flight than the server admits"},
         },
     )
     def localize(
@@ -217,14 +225,16 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
                 "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)},
             }
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
-        rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
-        decode_ms = (time.perf_counter() - t) * 1000
-        t = time.perf_counter()
+        admission.acquire(opts.budget_ms / 1000, "rest")  # beyond the limit: 429 at once (cache hits pass)
         token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
         try:
+            rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
+            decode_ms = (time.perf_counter() - t) * 1000
+            t = time.perf_counter()
             result = cascade.localize(rgb, opts, request_id, decode_ms=round(decode_ms, 2))
         finally:
             request_id_var.reset(token)
+            admission.release()
         result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         body = validated(to_response(result))
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)

@@ -19,10 +19,18 @@ import grpc
 import numpy as np
 
 from services.common import metrics
+from services.common.admission import Admission, server_threads
 from services.common.config import Settings
 from services.common.errors import InvalidOption, VlocError
 from services.common.geo import haversine_m, latlon_to_utm
-from services.common.grpc_service import ERROR_CODE_KEY, REQUEST_ID_KEY, GrpcServer, request_id_var
+from services.common.grpc_service import (
+    ERROR_CODE_KEY,
+    MESSAGE_OVERHEAD_BYTES,
+    REQUEST_ID_KEY,
+    GrpcServer,
+    image_message_bytes,
+    request_id_var,
+)
 from services.common.images import decode_image
 from services.common.manifest import DEFAULT_RADIUS_M
 from services.contracts.options import LocalizeOptions
@@ -161,11 +169,13 @@ class SequenceFusion:
 
 
 class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
-    def __init__(self, cascade: Cascade, settings: Settings, default_map, auth: Auth | None = None):
+    def __init__(self, cascade: Cascade, settings: Settings, default_map, auth: Auth | None = None, admission=None):
         self.cascade = cascade
         self.settings = settings
         self.default_map = default_map
         self.auth = auth or Auth.from_settings(settings)
+        # the REST app's (app.state.admission): one in-flight limit for both APIs
+        self.admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
 
     def _authenticate(self, context):
         return self.auth.authenticate(dict(context.invocation_metadata()).get("authorization"), api="grpc")
@@ -174,9 +184,13 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         self.auth.authorize(key, options.map or self.default_map(), api="grpc")
         self.auth.charge(key, api="grpc")  # one token per localization (per frame of a sequence)
         start = time.perf_counter()
+        opts = options_from_proto(options, self.settings, self.default_map)
+        with self.admission.slot(opts.budget_ms / 1000, "grpc"):  # RESOURCE_EXHAUSTED at once beyond it
+            return self._run(image, opts, request_id, start)
+
+    def _run(self, image: bytes, opts: LocalizeOptions, request_id: str, start: float) -> dict:
         rgb = decode_image(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
         decode_ms = round((time.perf_counter() - start) * 1000, 2)
-        opts = options_from_proto(options, self.settings, self.default_map)
         token = request_id_var.set(request_id)
         try:
             t = time.perf_counter()
@@ -236,11 +250,20 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
 
 def public_grpc_server(
-    cascade: Cascade, settings: Settings, default_map, port: int, auth: Auth | None = None
+    cascade: Cascade, settings: Settings, default_map, port: int, auth: Auth | None = None, admission=None
 ) -> GrpcServer:
-    """``auth``: the REST app's (``app.state.auth``), so both APIs share one key store and buckets."""
-    server = GrpcServer(port, [SERVICE_NAME], settings.grpc_host, settings.grpc_workers)
+    """``auth``: the REST app's (``app.state.auth``), so both APIs share one key store and buckets;
+    ``admission``: the REST app's (``app.state.admission``), so both share one in-flight limit."""
+    admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
+    upload = settings.max_upload_bytes + MESSAGE_OVERHEAD_BYTES  # an encoded photo in, JSON and PNGs out
+    server = GrpcServer(
+        port,
+        [SERVICE_NAME],
+        settings.grpc_host,
+        server_threads(settings.grpc_workers, admission),  # threads beyond the limit answer health checks
+        message_bytes=(upload, max(upload, image_message_bytes(settings.max_image_pixels) // 3)),
+    )
     localization_pb2_grpc.add_LocalizationServicer_to_server(
-        LocalizationServicer(cascade, settings, default_map, auth), server.server
+        LocalizationServicer(cascade, settings, default_map, auth, admission), server.server
     )
     return server

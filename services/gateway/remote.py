@@ -10,7 +10,8 @@ Every call
 - turns every failure into :class:`StageUnavailable` (down, too slow, broken), which the cascade
   reports as a failed stage and degrades on; an error that is the stage's verdict on the input
   (INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, with vloc's error code in the trailers)
-  is re-raised as the same typed error the in-process stage raises.
+  is re-raised as the same typed error the in-process stage raises; RESOURCE_EXHAUSTED (the
+  stage is over its in-flight limit) degrades the request without opening the breaker.
 """
 
 from __future__ import annotations
@@ -24,7 +25,16 @@ import numpy as np
 
 from services.common import metrics
 from services.common.errors import StageUnavailable, VlocError
-from services.common.grpc_service import ERROR_CODE_KEY, MESSAGE_OPTIONS, REQUEST_ID_KEY, error_class, request_id_var
+from services.common.grpc_service import (
+    ERROR_CODE_KEY,
+    MESSAGE_OPTIONS,
+    REQUEST_ID_KEY,
+    SMALL_MESSAGE_BYTES,
+    error_class,
+    image_message_bytes,
+    message_options,
+    request_id_var,
+)
 from services.contracts.stages import CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages, Verified
 from services.contracts.wire import (
     detail_from_json,
@@ -37,19 +47,18 @@ from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
 # a down peer should be noticed again quickly once it is back: gRPC's default reconnect backoff
 # grows to two minutes, far longer than any request's budget
-CHANNEL_OPTIONS = [
-    *MESSAGE_OPTIONS,
+RECONNECT_OPTIONS = [
     ("grpc.initial_reconnect_backoff_ms", 100),
     ("grpc.min_reconnect_backoff_ms", 100),
     ("grpc.max_reconnect_backoff_ms", 1000),
 ]
+CHANNEL_OPTIONS = [*MESSAGE_OPTIONS, *RECONNECT_OPTIONS]  # a client built without message_bytes
 # codes that say the stage itself is unwell (not the request): they open the breaker
 STAGE_FAULTS = {
     grpc.StatusCode.UNAVAILABLE,
     grpc.StatusCode.INTERNAL,
     grpc.StatusCode.UNKNOWN,
     grpc.StatusCode.UNIMPLEMENTED,
-    grpc.StatusCode.RESOURCE_EXHAUSTED,
     grpc.StatusCode.DATA_LOSS,
 }
 # a restarting service or a dropped connection comes back within a few hundred ms; a service
@@ -102,19 +111,30 @@ class CircuitBreaker:
             self._probing = False
 
 
+class StageOverloaded(StageUnavailable):
+    """The stage refused the call at once (RESOURCE_EXHAUSTED): this request degrades."""
+
+
 class StageClient:
     """One stage service at one address: a channel, a breaker and the call policy above."""
 
     def __init__(
-        self, stage: str, address: str, cooldown_s: float = 2.0, credentials: grpc.ChannelCredentials | None = None
+        self,
+        stage: str,
+        address: str,
+        cooldown_s: float = 2.0,
+        credentials: grpc.ChannelCredentials | None = None,
+        message_bytes: tuple[int, int] | None = None,
     ):
-        """``credentials``: mutual TLS with the stage (:mod:`services.common.tls`); plaintext without."""
+        """``credentials``: mutual TLS with the stage (:mod:`services.common.tls`); plaintext without.
+        ``message_bytes``: (receive, send) limits, what this stage's calls carry."""
         self.stage = stage
         self.address = address
+        options = [*message_options(*message_bytes), *RECONNECT_OPTIONS] if message_bytes else CHANNEL_OPTIONS
         self.channel = (
-            grpc.secure_channel(address, credentials, options=CHANNEL_OPTIONS)
+            grpc.secure_channel(address, credentials, options=options)
             if credentials is not None
-            else grpc.insecure_channel(address, options=CHANNEL_OPTIONS)
+            else grpc.insecure_channel(address, options=options)
         )
         self.breaker = CircuitBreaker(cooldown_s)
 
@@ -123,6 +143,9 @@ class StageClient:
         outcome = "ok"
         try:
             return self._call(method, rpc, request, DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s)
+        except StageOverloaded:
+            outcome = "overloaded"
+            raise
         except StageUnavailable:
             outcome = "unavailable"
             raise
@@ -170,6 +193,19 @@ class StageClient:
             # too slow for this request's budget: not evidence that the stage is down
             self.breaker.released()
             return StageUnavailable(f"{where} did not answer within {timeout_s * 1000:.0f} ms")
+        if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+            # the stage is over its in-flight limit (vloc-error-code "overloaded") or a message
+            # is over a size limit: an answer, not a fault. Degrade this request only, and do
+            # not retry (that adds load) or open the breaker: an overloaded stage is not a broken
+            # one, and failing every request fast for the cool-down would turn its partial
+            # overload (the excess refused, the rest served) into a full outage that leaves
+            # its capacity idle. It answered, so it is up: that closes a half-open breaker.
+            trailers = dict(err.trailing_metadata() or ())
+            if trailers.get(ERROR_CODE_KEY) == "overloaded":
+                self.breaker.succeeded()
+                return StageOverloaded(f"{where} is overloaded: {err.details()}")
+            self.breaker.released()
+            return StageOverloaded(f"{where}: RESOURCE_EXHAUSTED: {err.details()}")
         if code in STAGE_FAULTS:
             reason = f"{code.name}: {err.details()}"
             self.breaker.failed(reason)
@@ -306,16 +342,20 @@ def remote_stages(
     pose: str | None = None,
     cooldown_s: float = 2.0,
     credentials: grpc.ChannelCredentials | None = None,
+    max_image_pixels: int = 40_000_000,
 ) -> Stages:
     """Stage clients for the given ``host:port`` addresses; re-rank and pose are optional
-    (an absent one is reported as not deployed)."""
+    (an absent one is reported as not deployed). Message limits (receive, send) mirror the
+    stage servers': raw images of at most ``max_image_pixels`` go out to descriptor, re-rank and
+    pose (PNGs come back from the last two), descriptors and ids only to and from the index."""
+    image, small = image_message_bytes(max_image_pixels), SMALL_MESSAGE_BYTES
 
-    def client(stage: str, address: str) -> StageClient:
-        return StageClient(stage, address, cooldown_s, credentials)
+    def client(stage: str, address: str, message_bytes: tuple[int, int]) -> StageClient:
+        return StageClient(stage, address, cooldown_s, credentials, message_bytes)
 
     return Stages(
-        descriptor=RemoteDescriptor(client("descriptor", descriptor)),
-        index=RemoteIndex(client("index", index)),
-        rerank=RemoteRerank(client("rerank", rerank)) if rerank else None,
-        pose=RemotePose(client("pose", pose)) if pose else None,
+        descriptor=RemoteDescriptor(client("descriptor", descriptor, (small, image))),
+        index=RemoteIndex(client("index", index, (small, small))),
+        rerank=RemoteRerank(client("rerank", rerank, (image, image))) if rerank else None,
+        pose=RemotePose(client("pose", pose, (image, image))) if pose else None,
     )

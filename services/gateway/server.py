@@ -36,6 +36,7 @@ def build_distributed_app(settings: Settings):
         settings.pose_addr,
         settings.stage_cooldown_s,
         tls.channel_credentials() if tls else None,
+        settings.max_image_pixels,
     )
     cache = make_cache(settings.cache_ttl_s, settings.redis_url)
     if cache:

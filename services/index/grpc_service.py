@@ -54,12 +54,12 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.jobs import preload_and_watch
+    from services.common.readiness import stage_readiness
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     servicer = IndexServicer(IndexService(registry))
     server = stage_server(settings, port, SERVICE_NAME)
     stages_pb2_grpc.add_IndexServicer_to_server(servicer, server.server)
     run_until_terminated(
-        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
     )

@@ -43,13 +43,13 @@ class RerankServicer(stages_pb2_grpc.RerankServicer):
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.jobs import preload_and_watch
+    from services.common.readiness import stage_readiness
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     stage = RerankService(registry)
     servicer = RerankServicer(stage, registry, settings)
-    server = stage_server(settings, port, SERVICE_NAME)
+    server = stage_server(settings, port, SERVICE_NAME, carries_images=True)
     stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)
     run_until_terminated(
-        server, settings.grace_s, lambda: preload_and_watch(registry, servicer.preload, settings.redis_url)
+        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
     )

@@ -1,0 +1,48 @@
+"""The gateway's warm-up: one localization per map through the whole deployment (embedded: the
+model, the index and the map load in this process; distributed: every stage answers over its
+channel) before ``/readyz`` says ready and the public gRPC health says SERVING
+(:mod:`services.common.readiness`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.errors import StageUnavailable
+from services.common.readiness import MapReadiness, grpc_health
+from services.contracts.options import LocalizeOptions
+from services.contracts.stages import Stage, StageStatus
+
+# a grey frame: it runs the descriptor and a search like any photo (its answer is thrown away)
+WARM_UP_IMAGE = np.full((120, 160, 3), 127, np.uint8)
+WARM_UP_BUDGET_MS = 60_000  # the first request loads the model and the index: be patient
+
+
+def warm_localization(cascade):
+    """``warm(name, version)``: one localization of :data:`WARM_UP_IMAGE` up to retrieval;
+    raises when a stage failed (down, broken map), which leaves that map not ready."""
+
+    def warm(name: str, version: str) -> None:
+        options = LocalizeOptions.validate_fields(
+            {"map": name, "until": Stage.RETRIEVE, "budget_ms": WARM_UP_BUDGET_MS}
+        )
+        result = cascade.localize(WARM_UP_IMAGE, options, request_id=f"warm-up-{name}")
+        failed = [f"{r.stage}: {r.reason}" for r in result.stages if r.status == StageStatus.FAILED]
+        if failed:
+            raise StageUnavailable("; ".join(failed))
+
+    return warm
+
+
+def start_gateway_readiness(app, settings, public_grpc=None) -> MapReadiness:
+    """Warm every map up in the background (``/readyz`` answers 503 meanwhile) and keep
+    checking them; the public gRPC server's health follows."""
+    readiness = MapReadiness(
+        app.state.cascade.registry,
+        warm_localization(app.state.cascade),
+        ready_without_maps=False,
+        on_change=grpc_health(public_grpc) if public_grpc is not None else None,
+        check_s=settings.map_check_s,
+    )
+    app.state.readiness = readiness
+    readiness.start(background=True)
+    return readiness

@@ -7,6 +7,8 @@ FAISS index -> confidence calibration on held-out database images -> publish ato
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -16,16 +18,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from index_builder.chunks import DEFAULT_CHUNK_SIZE, ExtractionChunks
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
 from index_builder.scene import write_scene
-from index_builder.thumbnails import ThumbnailWriter
+from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
 from services.common.calibration import Calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
-from services.common.mapstore import ImageTable, MapWriter, sha256_file
+from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
 from services.contracts.stages import Stage
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
@@ -58,6 +61,7 @@ class BuildOptions:
     factory: str = DEFAULT_FACTORY
     rescore: int = 200
     batch_size: int = 8
+    chunk_size: int = DEFAULT_CHUNK_SIZE  # images per saved extraction chunk of a resumable build
     calibration_queries: int = 500
     dnc: DnCConfig | None = None  # train Divide&Classify heads (vloc build --dnc)
     dnc_top_n: int = DEFAULT_TOP_CELLS
@@ -97,27 +101,106 @@ class BuildResult:
     path: Path
     seconds: dict[str, float]
     problems: list[str]
+    chunks: dict[str, int] = field(default_factory=dict)  # resumable builds: {"total", "reused"}
+
+
+def read_dataset_image(dataset: Dataset, i: int) -> np.ndarray:
+    path = dataset.root / dataset.records[i].path
+    try:
+        return read_image_file(path)
+    except (OSError, VlocError) as exc:  # a build stops on an unreadable image, naming it
+        raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
 
 
 def extract_dataset(
-    dataset: Dataset, extractor: DescriptorExtractor, progress: bool = True, desc: str = "descriptors", on_image=None
+    dataset: Dataset,
+    extractor: DescriptorExtractor,
+    progress: bool = True,
+    desc: str = "descriptors",
+    on_image=None,
+    start: int = 0,
+    stop: int | None = None,
+    bar=None,
 ) -> np.ndarray:
-    """Descriptors of every image of ``dataset``; ``on_image(i, rgb)`` sees each decoded image
-    once (the builder makes thumbnails there instead of decoding twice)."""
-    records = dataset.records
+    """Descriptors of the images ``start:stop`` (default: every image) of ``dataset``;
+    ``on_image(i, rgb)`` sees each decoded image once (the builder makes thumbnails there
+    instead of decoding twice). ``bar``: a tqdm bar to advance instead of a new one."""
+    stop = len(dataset.records) if stop is None else stop
 
     def load(i: int) -> np.ndarray:
-        path = dataset.root / records[i].path
-        try:
-            rgb = read_image_file(path)
-        except (OSError, VlocError) as exc:  # a build stops on an unreadable image, naming it
-            raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
+        rgb = read_dataset_image(dataset, start + i)
         if on_image:
-            on_image(i, rgb)
+            on_image(start + i, rgb)
         return rgb
 
-    with tqdm(total=len(records), desc=desc, unit="img", disable=not progress, dynamic_ncols=True) as bar:
-        return extractor.extract_stream(len(records), load, bar)
+    if bar is not None:
+        return extractor.extract_stream(stop - start, load, bar)
+    with tqdm(total=stop - start, desc=desc, unit="img", disable=not progress, dynamic_ncols=True) as bar:
+        return extractor.extract_stream(stop - start, load, bar)
+
+
+def work_key(source: Path, image_root: Path | None, name: str, options: BuildOptions, dataset: Dataset) -> str:
+    """What a resumable build's saved chunks depend on: the source, the options (all but the
+    progress bar) and the image list (paths, sizes, modification times): a re-run of the same
+    job finds its chunks, a changed dataset or option starts afresh."""
+    images = []
+    for record in dataset.records:
+        st = (dataset.root / record.path).stat()
+        images.append((str(record.path), st.st_size, st.st_mtime_ns))
+    options_dict = {k: v for k, v in options.to_dict().items() if k != "progress"}
+    blob = json.dumps(
+        {
+            "source": str(source),
+            "image_root": str(image_root) if image_root else None,
+            "name": name,
+            "options": options_dict,
+            "images": images,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def extract_in_chunks(
+    dataset: Dataset, extractor: DescriptorExtractor, chunks: ExtractionChunks, thumbnails, local, progress, on_progress
+) -> np.ndarray:
+    """:func:`extract_dataset` chunk by chunk, each chunk's descriptors and thumbnails saved as
+    it finishes; chunks a crashed run of the same build saved are loaded, not extracted again
+    (with re-ranking, their images are decoded again for the local features)."""
+    parts = []
+    with tqdm(total=len(dataset), desc="descriptors", unit="img", disable=not progress, dynamic_ncols=True) as bar:
+        for c in range(chunks.count):
+            lo, hi = chunks.bounds(c)
+            saved = chunks.load(c)
+            if saved is not None:
+                descriptors, encoded = saved
+                for i, data in zip(range(lo, hi), encoded):
+                    thumbnails.add_encoded(i, data)
+                    if local:
+                        local.add(i, read_dataset_image(dataset, i))
+                bar.update(hi - lo)
+            else:
+                encoded = []
+
+                def on_image(i: int, rgb: np.ndarray, encoded=encoded) -> None:
+                    encoded.append(encode_thumbnail(rgb))
+                    thumbnails.add_encoded(i, encoded[-1])
+                    if local:
+                        local.add(i, rgb)
+
+                descriptors = extract_dataset(dataset, extractor, on_image=on_image, start=lo, stop=hi, bar=bar)
+                chunks.save(c, descriptors, encoded)
+            parts.append(descriptors)
+            if on_progress:
+                on_progress({"chunks_done": c + 1, "chunks_total": chunks.count, "chunks_reused": chunks.reused})
+    log.info(
+        "extraction: %d chunks of %d images, %d reused from an earlier run, %d extracted",
+        chunks.count,
+        chunks.size,
+        chunks.reused,
+        chunks.count - chunks.reused,
+    )
+    return np.concatenate(parts) if parts else np.empty((0, extractor.model.dim), np.float32)
 
 
 def retrieval_margins(
@@ -167,8 +250,18 @@ def calibrate_retrieval(descriptors, table, store, n: int, seed: int = 0) -> dic
 
 
 def build_map(
-    source: Path, maps_dir: Path, name: str, options: BuildOptions = BuildOptions(), image_root: Path | None = None
+    source: Path,
+    maps_dir: Path,
+    name: str,
+    options: BuildOptions = BuildOptions(),
+    image_root: Path | None = None,
+    resume: bool = False,
+    on_progress=None,
 ) -> BuildResult:
+    """Build and publish the map ``name``. ``resume``: extract in chunks of
+    ``options.chunk_size`` saved in a work directory (``<maps>/<name>/.work-<key>``, see
+    :func:`work_key`) so that a re-run after a crash extracts only what is missing; it is removed
+    once the map is published. ``on_progress(dict)`` sees each finished chunk."""
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     dataset = load_dataset(Path(source), image_root)
@@ -179,6 +272,12 @@ def build_map(
         log.warning("... and %d more skipped files", len(problems) - 20)
     log.info("dataset %s: %d images (%s), %d skipped", source, len(dataset), dataset.source, len(problems))
     table = ImageTable.from_records(dataset.records)
+    chunks = None
+    if resume:
+        key = work_key(Path(source), image_root, name, options, dataset)
+        chunks = ExtractionChunks(
+            Path(maps_dir) / check_map_name(name) / f".work-{key}", len(table), options.chunk_size
+        )
     seconds["ingest"] = time.perf_counter() - start
 
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
@@ -188,11 +287,39 @@ def build_map(
     # everything is written into the writer's staging directory; leaving this block by an
     # exception (or Ctrl-C) deletes it and leaves the published map untouched
     with MapWriter(maps_dir, name, options.version) as writer:
-        return _build_into(writer, source, dataset, table, problems, extractor, model_config, options, seconds, start)
+        result = _build_into(
+            writer,
+            source,
+            dataset,
+            table,
+            problems,
+            extractor,
+            model_config,
+            options,
+            seconds,
+            start,
+            chunks,
+            on_progress,
+        )
+    if chunks:
+        result.chunks = {"total": chunks.count, "reused": chunks.reused, "size": chunks.size}
+        chunks.remove()  # published: nothing left to resume
+    return result
 
 
 def _build_into(
-    writer: MapWriter, source, dataset, table, problems, extractor, model_config, options, seconds, start
+    writer: MapWriter,
+    source,
+    dataset,
+    table,
+    problems,
+    extractor,
+    model_config,
+    options,
+    seconds,
+    start,
+    chunks: ExtractionChunks | None = None,
+    on_progress=None,
 ) -> BuildResult:
     thumbnails = ThumbnailWriter(writer.dir, len(table))
     local = LocalFeatureStep(writer.dir, options.rerank) if options.rerank else None
@@ -203,7 +330,10 @@ def _build_into(
             local.add(i, rgb)
 
     t = time.perf_counter()
-    raw = extract_dataset(dataset, extractor, options.progress, on_image=on_image)
+    if chunks is not None:
+        raw = extract_in_chunks(dataset, extractor, chunks, thumbnails, local, options.progress, on_progress)
+    else:
+        raw = extract_dataset(dataset, extractor, options.progress, on_image=on_image)
     thumbnails.close()
     local_header = local.close() if local else None
     seconds["extract"] = time.perf_counter() - t

@@ -80,15 +80,22 @@ def parse_build_job(spec) -> BuildJob:
         raise InvalidBuildJob(f"invalid build job: {exc.message}") from None
 
 
-def run_build_job(spec: dict, maps_dir: Path) -> dict:
-    """What a worker does with one job: check the spec, build the map into ``maps_dir``; the
-    job's result."""
+def run_build_job(spec: dict, maps_dir: Path, on_progress=None) -> dict:
+    """What a worker does with one job: check the spec, build the map into ``maps_dir``,
+    resuming from the chunks a crashed run of the same job finished; the job's result.
+    ``on_progress(dict)`` sees the extraction's progress (chunks done, reused)."""
     from index_builder.build import build_map
 
     job = parse_build_job(spec)
     options = replace(job.options, progress=False)
     result = build_map(
-        Path(job.source), Path(maps_dir), job.name, options, Path(job.image_root) if job.image_root else None
+        Path(job.source),
+        Path(maps_dir),
+        job.name,
+        options,
+        Path(job.image_root) if job.image_root else None,
+        resume=True,
+        on_progress=on_progress,
     )
     m = result.manifest
     return {
@@ -98,4 +105,73 @@ def run_build_job(spec: dict, maps_dir: Path) -> dict:
         "published": options.make_current,
         "skipped": len(result.problems),
         "seconds": round(result.seconds["total"], 1),
+        "chunks": result.chunks,
     }
+
+
+# the maps directory of this worker process (``vloc worker --maps-dir``), set before RQ forks
+# the work horse that calls run_queued_build; None: the settings' (VLOC_MAPS_DIR)
+WORKER_MAPS_DIR: Path | None = None
+
+
+def _die_with_parent() -> None:
+    """RQ runs a job in a forked work horse of its own process group: if the worker is killed,
+    the build must die with it (not publish behind the back of the job RQ has since re-queued
+    or failed). Linux only; elsewhere a no-op."""
+    import ctypes
+    import os
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the worker died before the call
+        os._exit(1)
+
+
+def run_queued_build(spec: dict) -> dict:
+    """The function RQ calls for a job queued by ``vloc build --enqueue``
+    (:data:`services.common.jobs.BUILD_FUNCTION`): builds into the worker's maps directory,
+    keeps its progress in the job's meta, announces the published version."""
+    import logging
+
+    from rq import get_current_job
+
+    from services.common.config import Settings
+    from services.common.jobs import publish_map_version
+
+    log = logging.getLogger("vloc.worker")
+    current = get_current_job()
+    if current is not None:
+        _die_with_parent()
+    maps_dir = WORKER_MAPS_DIR or Settings().maps_dir
+    name = spec.get("name", "?") if isinstance(spec, dict) else "?"
+    job_id = current.id if current else "-"
+    attempt = 1 + len(current.meta.get("interruptions", [])) if current else 1
+    log.info("job %s: building map %s into %s (attempt %d)", job_id, name, maps_dir, attempt)
+
+    def on_progress(progress: dict) -> None:
+        if current is not None:
+            current.meta["progress"] = progress
+            current.save_meta()
+
+    try:
+        result = run_build_job(spec, maps_dir, on_progress)
+    except VlocError as exc:
+        log.warning("job %s failed: %s", job_id, exc.message)
+        raise
+    chunks = result["chunks"]
+    log.info(
+        "job %s: published %s/%s (%d images; %d of %d extraction chunks reused from an earlier run)",
+        job_id,
+        result["map"],
+        result["version"],
+        result["images"],
+        chunks["reused"],
+        chunks["total"],
+    )
+    if result["published"] and current is not None:
+        publish_map_version(current.connection, result["map"], result["version"])
+    return result

@@ -20,6 +20,13 @@ from services.common.manifest import THUMBNAIL_OFFSETS_FILE, THUMBNAILS_FILE
 THUMBNAIL_SIDE = 320
 
 
+def encode_thumbnail(rgb: np.ndarray) -> bytes:
+    scale = THUMBNAIL_SIDE / max(rgb.shape[:2])
+    if scale < 1:
+        rgb = cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    return encode_jpeg(rgb, quality=80)
+
+
 class ThumbnailWriter:
     def __init__(self, directory: Path, count: int):
         self.directory = Path(directory)
@@ -28,14 +35,12 @@ class ThumbnailWriter:
         self._written = 0
 
     def add(self, index: int, rgb: np.ndarray) -> None:
+        self.add_encoded(index, encode_thumbnail(rgb))
+
+    def add_encoded(self, index: int, data: bytes) -> None:
+        """A thumbnail already encoded by :func:`encode_thumbnail` (a resumed build's saved chunk)."""
         if index != self._written:
             raise ValueError("thumbnails must be added in image order")
-        scale = THUMBNAIL_SIDE / max(rgb.shape[:2])
-        if scale < 1:
-            rgb = cv2.resize(
-                rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA
-            )
-        data = encode_jpeg(rgb, quality=80)
         self._blob.write(data)
         self.offsets[index + 1] = self.offsets[index] + len(data)
         self._written += 1

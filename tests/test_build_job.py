@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -16,10 +15,10 @@ import pytest
 import redis
 
 from index_builder.build import BuildOptions
-from index_builder.build_job import SCHEMA_VERSION, BuildJob, InvalidBuildJob, parse_build_job, run_build_job
+from index_builder.build_job import SCHEMA_VERSION, BuildJob, InvalidBuildJob, parse_build_job
 from index_builder.cli import build_parser, main
 from index_builder.cli.build import build_options
-from services.common.jobs import JobQueue, run_worker
+from services.common.jobs import JobQueue
 from services.descriptor.preprocessing import Preprocess
 from services.index.dnc import DnCConfig
 from services.rerank.config import get_preset
@@ -188,24 +187,20 @@ def test_enqueue_stores_a_build_job(queue, redis_url, tmp_path, capsys):
     assert parse_build_job(job["spec"]) == BuildJob.create(tmp_path, "town", BuildOptions(dnc=DnCConfig()))
 
 
-def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_path):
+def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_path, monkeypatch):
+    from rq import Worker
+
+    import index_builder.build_job as build_job
+
     legacy = queue.enqueue(LEGACY_SPEC)
     future = queue.enqueue({**BuildJob(source="/d", name="m", options=BuildOptions()).to_spec(), "schema_version": 9})
-    stop, published = threading.Event(), []
-    worker = threading.Thread(
-        target=run_worker,
-        args=(queue, lambda spec: run_build_job(spec, tmp_path), lambda *v: published.append(v), stop, 0.2),
+    monkeypatch.setattr(build_job, "WORKER_MAPS_DIR", tmp_path)
+    # the RQ worker `vloc worker` runs, in burst mode: every queued job, then return
+    Worker([queue.queue], connection=queue.client, serializer=queue.serializer).work(burst=True)
+    jobs = {job_id: queue.get(job_id) for job_id in (legacy, future)}
+    assert all(j["status"] == "failed" and j["retries_left"] == 0 for j in jobs.values()), (
+        "a failed build is not retried"
     )
-    worker.start()
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and any(queue.get(j)["status"] != "failed" for j in (legacy, future)):
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        worker.join(timeout=10)
-    assert not worker.is_alive()
-    assert queue.get(legacy)["status"] == "failed"
-    assert "queued by an older vloc" in queue.get(legacy)["error"]
-    assert "schema_version 9" in queue.get(future)["error"]
-    assert not published and not any(tmp_path.iterdir()), "nothing was built"
+    assert "queued by an older vloc" in jobs[legacy]["error"]
+    assert "schema_version 9" in jobs[future]["error"]
+    assert not any(tmp_path.iterdir()), "nothing was built"

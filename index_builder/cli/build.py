@@ -28,6 +28,7 @@ def build_options(args):
         factory=args.index,
         rescore=args.rescore,
         batch_size=args.batch_size,
+        chunk_size=args.chunk_size,
         version=args.version,
         dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None,
         dnc_top_n=args.top_cells,
@@ -173,6 +174,12 @@ def add_parsers(sub) -> None:
         "--scene-geo", metavar="LAT,LON,HEIGHT", help="WGS84 origin of the scene frame (x east, y north, z up)"
     )
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=256,
+        help="images per saved extraction chunk of a queued build (a re-run after a crash resumes from them)",
+    )
     p.add_argument("--version", help="version name (default: a UTC timestamp)")
     p.add_argument("--no-publish", action="store_true", help="write the version but leave CURRENT as it is")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -37,25 +37,35 @@ def enqueue_build(job: BuildJob, redis_url: str) -> int:
 
 
 def cmd_worker(args, settings: Settings) -> int:
-    import signal
-    import threading
+    """An RQ worker on the build queue: one build at a time (a build uses every core), each in a
+    forked work horse that dies with the worker. Before taking jobs it re-queues or fails the
+    jobs of workers that died (:meth:`services.common.jobs.JobQueue.reap_abandoned`); while idle
+    it cleans RQ's registries every MAINTENANCE_S."""
+    import socket
+    import uuid
 
-    from index_builder.build_job import run_build_job
-    from services.common.jobs import JobQueue, publish_map_version, run_worker
+    from rq import Worker
+
+    import index_builder.build_job as build_job
+    from services.common import jobs
 
     if args.maps_dir:
         settings = settings.model_copy(update={"maps_dir": args.maps_dir})
-    queue = JobQueue.from_url(require_redis(args, settings))
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):  # finish the build in progress, take no new one
-        signal.signal(sig, lambda *_: stop.set())
-    log.info("worker: building queued maps into %s", settings.maps_dir)
-    run_worker(
-        queue,
-        lambda spec: run_build_job(spec, settings.maps_dir),
-        lambda name, version: publish_map_version(queue.client, name, version),
-        stop,
+    build_job.WORKER_MAPS_DIR = Path(settings.maps_dir)  # inherited by the forked work horses
+    queue = jobs.JobQueue.from_url(require_redis(args, settings))
+    for job_id in queue.reap_abandoned():
+        log.warning("worker: job %s was left by a dead worker: %s", job_id, queue.get(job_id, reap=False)["status"])
+    worker = Worker(
+        [queue.queue],
+        connection=queue.client,
+        serializer=queue.serializer,
+        name=f"vloc-{socket.gethostname()}-{uuid.uuid4().hex[:6]}",
+        job_monitoring_interval=jobs.HEARTBEAT_S,
+        maintenance_interval=jobs.MAINTENANCE_S,
     )
+    log.info("worker %s: building queued maps into %s (queue %s)", worker.name, settings.maps_dir, jobs.QUEUE_NAME)
+    # SIGTERM/SIGINT: RQ's warm shutdown (finish the build in progress, take no new one)
+    worker.work(logging_level=(args.log_level or settings.log_level or "INFO").upper(), with_scheduler=False)
     return 0
 
 
@@ -68,6 +78,8 @@ def cmd_jobs(args, settings: Settings) -> int:
         return 0
     for job in queue.recent(args.limit):
         outcome = job.get("error") or (f"{job['result']['map']}/{job['result']['version']}" if "result" in job else "")
+        if job.get("interruptions"):
+            outcome += f" (interrupted {len(job['interruptions'])}x, {job.get('retries_left', 0)} retries left)"
         spec = job["spec"] if isinstance(job["spec"], dict) else {}
         print(
             f"{job['id']}  {job['status']:<8} {spec.get('name', '?'):<16} {str(spec.get('source', '?'))[-50:]:<50}  "

@@ -1,9 +1,28 @@
-"""Redis-backed map-build jobs and map-version notifications (the distributed deployment).
+"""Map-build jobs on RQ (a maintained Redis-backed job library) and map-version notifications
+(the distributed deployment).
 
-Jobs: ``vloc build --enqueue ...`` stores the build's options as a job and pushes its id on a
-list; ``vloc worker`` pops ids (BLPOP: each job goes to exactly one worker), runs the build and
-records the outcome. A job is a Redis hash ``vloc:job:<id>`` (status queued -> running -> done
-| failed, timestamps, the published version or the error), kept for a week.
+Jobs: ``vloc build --enqueue ...`` queues the build's spec (a JSON ``BuildJob``) as an RQ job
+calling :data:`BUILD_FUNCTION` on the queue :data:`QUEUE_NAME` (JSON serializer: nothing is
+pickled); ``vloc worker`` runs an RQ worker (one build at a time, each in a forked work horse)
+and ``vloc jobs`` / ``GET /jobs/{id}`` read the job through RQ's Job API (:meth:`JobQueue.get`).
+Jobs and their outcomes are kept for a week.
+
+A worker that dies mid-build (SIGKILL, OOM, a lost machine) leaves its job in RQ's
+StartedJobRegistry. Two things take it out, both through RQ's own
+``StartedJobRegistry.cleanup``, which re-queues a job that has retries left
+(``Retry(max=DEFAULT_RETRIES)``) and fails the others (``AbandonedJobError``):
+
+* :meth:`JobQueue.reap_abandoned`, run when a worker starts and on every ``get``/``recent``,
+  expires at once the executions whose worker is gone: its RQ worker key has expired, or it
+  ran on this host and its process no longer exists;
+* the heartbeat: a live worker renews its job's entry every ``HEARTBEAT_S``; an entry not
+  renewed for ``HEARTBEAT_S + 60`` s expires, and every idle worker cleans the registries every
+  ``MAINTENANCE_S`` (a dead worker on another host).
+
+The failure callback (:func:`on_build_failure`) records why: a build that raised fails with its
+message and is not retried (it would fail the same way); an abandoned one is counted in
+``interruptions``. Builds resume from their finished chunks (``index_builder/build.py``), so a
+re-queued build does not start over.
 
 Notifications: after publishing a version the worker announces ``{"map", "version"}`` on the
 ``vloc:maps`` channel; every service pre-loads that version, so the first requests that resolve
@@ -13,8 +32,10 @@ re-reads ``CURRENT`` per request); a lost message only costs the first request t
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -26,10 +47,28 @@ from services.common.registry import MapRegistry
 
 log = logging.getLogger("vloc.jobs")
 
-QUEUE_KEY = "vloc:jobs:queue"
-RECENT_KEY = "vloc:jobs:recent"  # sorted set of job ids by enqueue time
+QUEUE_NAME = "vloc-builds"
+BUILD_FUNCTION = "index_builder.build_job.run_queued_build"  # called by name: enqueueing imports no torch
+RECENT_KEY = "vloc:jobs:recent"  # sorted set of job ids by enqueue time (`vloc jobs`)
 MAPS_CHANNEL = "vloc:maps"
 JOB_TTL_S = 7 * 24 * 3600
+BUILD_TIMEOUT_S = 24 * 3600  # RQ's default (180 s) would kill any real build
+DEFAULT_RETRIES = 2  # re-queues of a build whose worker died; a build that raised is not retried
+HEARTBEAT_S = 10  # worker -> job heartbeat; RQ expires an execution HEARTBEAT_S + 60 s after the last
+MAINTENANCE_S = 60  # an idle worker cleans RQ's registries (abandoned jobs) this often
+WORKER_DIED = "the worker running this build died (killed or lost) before it finished"
+
+# RQ's statuses in vloc's words (kept from the hand-written queue); `rq_status` has RQ's own
+STATUS = {
+    "queued": "queued",
+    "scheduled": "queued",
+    "deferred": "queued",
+    "started": "running",
+    "finished": "done",
+    "failed": "failed",
+    "stopped": "failed",
+    "canceled": "failed",
+}
 
 
 class JobNotFound(NotFound):
@@ -42,87 +81,154 @@ def redis_client(url: str):
     return redis.Redis.from_url(url, decode_responses=True, socket_connect_timeout=2.0)
 
 
+def rq_connection(url: str):
+    """RQ needs a connection that returns bytes (no ``decode_responses``)."""
+    import redis
+
+    return redis.Redis.from_url(url, socket_connect_timeout=2.0)
+
+
+def _timestamp(value: dt.datetime | None) -> float | None:
+    if value is None:
+        return None
+    return (value if value.tzinfo else value.replace(tzinfo=dt.UTC)).timestamp()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def on_build_failure(job, connection, exc_type, exc_value, traceback) -> None:
+    """RQ's failure callback of a build job, in the work horse (the build raised) or in whoever
+    cleans the registry (the worker died). Records the reason in ``job.meta``; a build that
+    raised is not retried (``retries_left = 0`` on the job RQ is about to re-queue or fail)."""
+    from rq.exceptions import AbandonedJobError
+
+    if exc_type is not None and issubclass(exc_type, AbandonedJobError):
+        job.meta.setdefault("interruptions", []).append(
+            {"at": time.time(), "worker": job.worker_name or "", "reason": WORKER_DIED}
+        )
+        job.meta["error"] = WORKER_DIED
+    else:
+        job.meta["error"] = getattr(exc_value, "message", None) or f"{exc_type.__name__}: {exc_value}"
+        job.retries_left = 0
+    job.save_meta()
+
+
 class JobQueue:
+    """The build queue: RQ's queue :data:`QUEUE_NAME` on ``client`` (a bytes connection,
+    :func:`rq_connection`)."""
+
     def __init__(self, client):
+        from rq import Queue
+        from rq.serializers import JSONSerializer
+
         self.client = client
+        self.serializer = JSONSerializer
+        self.queue = Queue(QUEUE_NAME, connection=client, serializer=JSONSerializer)
 
     @classmethod
     def from_url(cls, url: str) -> JobQueue:
-        return cls(redis_client(url))
+        return cls(rq_connection(url))
 
-    def enqueue(self, spec: dict, kind: str = "build") -> str:
+    def enqueue(self, spec: dict, kind: str = "build", retries: int = DEFAULT_RETRIES) -> str:
+        from rq import Callback, Retry
+
         job_id = uuid.uuid4().hex[:12]
-        key = f"vloc:job:{job_id}"
-        now = time.time()
-        with self.client.pipeline() as pipe:
-            pipe.hset(
-                key,
-                mapping={"id": job_id, "kind": kind, "spec": json.dumps(spec), "status": "queued", "enqueued_at": now},
-            )
-            pipe.expire(key, JOB_TTL_S)
-            pipe.zadd(RECENT_KEY, {job_id: now})
-            pipe.rpush(QUEUE_KEY, job_id)
-            pipe.execute()
+        self.queue.enqueue(
+            BUILD_FUNCTION,
+            spec,
+            job_id=job_id,
+            description=f"{kind} {spec.get('name', '?') if isinstance(spec, dict) else '?'}",
+            job_timeout=BUILD_TIMEOUT_S,
+            result_ttl=JOB_TTL_S,
+            failure_ttl=JOB_TTL_S,
+            retry=Retry(max=retries) if retries > 0 else None,
+            on_failure=Callback(on_build_failure),
+            meta={"kind": kind, "retries": retries},
+        )
+        self.client.zadd(RECENT_KEY, {job_id: time.time()})
         return job_id
 
-    def get(self, job_id: str) -> dict:
-        job = self.client.hgetall(f"vloc:job:{job_id}")
-        if not job:
-            raise JobNotFound(f"no job '{job_id}' (jobs are kept for 7 days); `vloc jobs` lists recent ones")
-        for field in ("spec", "result"):
-            if field in job:
-                job[field] = json.loads(job[field])
-        for field in ("enqueued_at", "started_at", "finished_at"):
-            if field in job:
-                job[field] = float(job[field])
-        return job
+    def reap_abandoned(self) -> list[str]:
+        """Jobs whose worker is gone (its RQ key expired, or it ran on this host and its process
+        is dead): expire their executions now and let RQ's cleanup re-queue (retries left) or fail
+        them; then RQ's usual cleanup of expired heartbeats. The ids of the jobs reaped."""
+        from rq import Worker
+        from rq.executions import Execution
+        from rq.utils import parse_composite_key
+
+        registry = self.queue.started_job_registry
+        host, reaped = socket.gethostname(), []
+        for entry in self.client.zrange(registry.key, 0, -1):
+            composite = entry.decode()
+            job_id, execution_id = parse_composite_key(composite)
+            try:
+                worker_name = Execution.fetch(execution_id, job_id, self.client).worker_name
+            except Exception:  # the execution expired with its worker: RQ's cleanup handles it
+                continue
+            worker = Worker.find_by_key(
+                Worker.redis_worker_namespace_prefix + worker_name, connection=self.client, serializer=self.serializer
+            )
+            dead = worker is None or (
+                worker.hostname == host and worker.pid and (worker.pid == os.getpid() or not _pid_alive(worker.pid))
+            )
+            if dead:
+                log.warning("job %s: its worker %s is gone; re-queueing or failing it", job_id, worker_name)
+                self.client.zadd(registry.key, {composite: 0}, xx=True)
+                reaped.append(job_id)
+        registry.cleanup()
+        return reaped
+
+    def get(self, job_id: str, reap: bool = True) -> dict:
+        from rq.exceptions import NoSuchJobError
+        from rq.job import Job
+
+        if reap:
+            self.reap_abandoned()
+        try:
+            job = Job.fetch(job_id, connection=self.client, serializer=self.serializer)
+        except NoSuchJobError:
+            raise JobNotFound(f"no job '{job_id}' (jobs are kept for 7 days); `vloc jobs` lists recent ones") from None
+        rq_status = job.get_status().value
+        out = {
+            "id": job.id,
+            "kind": job.meta.get("kind", "build"),
+            "spec": job.args[0] if job.args else None,
+            "status": STATUS.get(rq_status, rq_status),
+            "rq_status": rq_status,
+            "enqueued_at": _timestamp(job.enqueued_at),
+            "started_at": _timestamp(job.started_at),
+            "finished_at": _timestamp(job.ended_at),
+            "worker": job.worker_name or None,
+            "retries_left": job.retries_left or 0,
+            "interruptions": job.meta.get("interruptions", []),
+        }
+        if "progress" in job.meta:
+            out["progress"] = job.meta["progress"]
+        if rq_status == "finished":
+            out["result"] = job.return_value()
+        elif out["status"] == "failed":
+            result = job.latest_result()
+            last_line = (result.exc_string or "").strip().splitlines()[-1:] if result else []
+            out["error"] = job.meta.get("error") or (last_line[0] if last_line else rq_status)
+        return {k: v for k, v in out.items() if v is not None}
 
     def recent(self, limit: int = 20) -> list[dict]:
+        self.reap_abandoned()
         jobs = []
         for job_id in self.client.zrevrange(RECENT_KEY, 0, limit - 1):
             try:
-                jobs.append(self.get(job_id))
+                jobs.append(self.get(job_id.decode(), reap=False))
             except JobNotFound:  # expired
                 self.client.zrem(RECENT_KEY, job_id)
         return jobs
-
-    def next_job(self, timeout_s: float) -> str | None:
-        popped = self.client.blpop([QUEUE_KEY], timeout=timeout_s)
-        return popped[1] if popped else None
-
-    def update(self, job_id: str, **fields) -> None:
-        encoded = {k: json.dumps(v) if isinstance(v, (dict, list)) else v for k, v in fields.items()}
-        self.client.hset(f"vloc:job:{job_id}", mapping=encoded)
-
-
-def run_worker(
-    queue: JobQueue,
-    execute: Callable[[dict], dict],
-    notify: Callable[[str, str], None],
-    stop: threading.Event,
-    poll_s: float = 2.0,
-) -> None:
-    """Run jobs until ``stop`` is set. ``execute(spec)`` builds and returns ``{"map", "version",
-    ...}``; ``notify(map, version)`` announces the published version. A failed build marks its
-    job failed with the reason and the worker goes on."""
-    worker = f"{socket.gethostname()}:{threading.get_native_id()}"
-    while not stop.is_set():
-        job_id = queue.next_job(poll_s)
-        if job_id is None:
-            continue
-        queue.update(job_id, status="running", started_at=time.time(), worker=worker)
-        log.info("job %s: running", job_id)
-        try:
-            result = execute(queue.get(job_id)["spec"])
-        except Exception as exc:  # any failed build fails its job, never the worker
-            message = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
-            queue.update(job_id, status="failed", finished_at=time.time(), error=message)
-            log.warning("job %s failed: %s", job_id, message)
-            continue
-        queue.update(job_id, status="done", finished_at=time.time(), result=result)
-        log.info("job %s: published %s/%s", job_id, result["map"], result["version"])
-        if result.get("published"):
-            notify(result["map"], result["version"])
 
 
 def publish_map_version(client, name: str, version: str) -> None:

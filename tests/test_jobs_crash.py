@@ -1,0 +1,170 @@
+"""Queued builds survive a killed worker (services/common/jobs.py on RQ, index_builder/chunks.py):
+a real Redis, real `vloc worker` processes, a real 23-image corridor subset in chunks of 3.
+SIGKILL the worker while it extracts: the job is re-queued (or, on its last try, failed with
+the reason), never left "running", and CURRENT stays on the old version; the next worker
+resumes from the saved chunks (reused, not extracted again) and publishes a map that serves."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from index_builder.build import BuildOptions
+from index_builder.build_job import BuildJob
+from services.common.config import Settings
+from services.common.jobs import HEARTBEAT_S, WORKER_DIED, JobQueue
+from services.common.mapstore import current_version, list_versions
+from tests.test_build_job import queue, redis_url  # noqa: F401  (fixtures: a Redis of our own, flushed)
+
+pytestmark = pytest.mark.slow
+
+CHUNK = 3  # 23 images: 8 chunks
+
+
+@pytest.fixture(scope="module")
+def subset(shared_data, tmp_path_factory) -> Path:
+    """Every fifth corridor database image."""
+    folder = tmp_path_factory.mktemp("corridor_subset")
+    for image in sorted((shared_data / "corridor" / "database").glob("*.jpg"))[::5]:
+        shutil.copy(image, folder / image.name)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def old_maps(subset, tmp_path_factory) -> Path:
+    """A maps directory where `corridor` is published, from a different image list (the version a
+    crashed build must leave published)."""
+    from index_builder.build import build_map
+
+    folder, maps = tmp_path_factory.mktemp("old_images"), tmp_path_factory.mktemp("old_maps")
+    for image in sorted(subset.glob("*.jpg"))[::2]:
+        shutil.copy(image, folder / image.name)
+    build_map(folder, maps, "corridor", BuildOptions(progress=False))
+    return maps
+
+
+@pytest.fixture
+def maps(old_maps, tmp_path) -> Path:
+    shutil.copytree(old_maps, tmp_path / "maps")
+    return tmp_path / "maps"
+
+
+def start_worker(maps: Path, redis_url: str, log: Path) -> subprocess.Popen:  # noqa: F811
+    with open(log, "ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "index_builder.cli", "worker", "--maps-dir", str(maps), "--redis-url", redis_url],
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def stop(worker: subprocess.Popen) -> None:
+    """SIGTERM: RQ's warm shutdown (an idle worker exits at once)."""
+    worker.terminate()
+    try:
+        worker.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        worker.kill()
+        worker.wait()
+        pytest.fail("the worker did not stop within 60 s of SIGTERM")
+
+
+def chunk_files(maps: Path) -> list[Path]:
+    return sorted((maps / "corridor").glob(".work-*/chunk-*.npz"))
+
+
+def kill_while_extracting(worker: subprocess.Popen, maps: Path, log: Path) -> int:
+    """SIGKILL the worker once a chunk is saved; the chunks saved when its build died."""
+    deadline = time.monotonic() + 240
+    while not chunk_files(maps):
+        assert worker.poll() is None, log.read_text()[-3000:]
+        assert time.monotonic() < deadline, f"no chunk saved:\n{log.read_text()[-3000:]}"
+        time.sleep(0.05)
+    worker.kill()
+    worker.wait()
+    time.sleep(1.0)  # the work horse dies with its worker (PR_SET_PDEATHSIG)
+    saved = len(chunk_files(maps))
+    time.sleep(1.0)
+    assert len(chunk_files(maps)) == saved, "the build went on after its worker was killed"
+    assert 1 <= saved < 8, f"killed after {saved} of 8 chunks: not mid-extraction"
+    return saved
+
+
+def wait_for(queue: JobQueue, job_id: str, statuses: tuple[str, ...], timeout_s: float = 300) -> dict:  # noqa: F811
+    deadline = time.monotonic() + timeout_s
+    while (job := queue.get(job_id))["status"] not in statuses:
+        assert time.monotonic() < deadline, job
+        time.sleep(0.3)
+    return job
+
+
+def test_a_killed_build_is_requeued_and_resumes_from_its_finished_chunks(queue, redis_url, maps, subset, tmp_path):  # noqa: F811
+    started = time.monotonic()
+    before = current_version(maps, "corridor")
+    job_id = queue.enqueue(BuildJob.create(subset, "corridor", BuildOptions(chunk_size=CHUNK)).to_spec())
+    first = start_worker(maps, redis_url, tmp_path / "worker1.log")
+    saved = kill_while_extracting(first, maps, tmp_path / "worker1.log")
+
+    # the dead worker's execution is reaped at once (its process is gone from this host) and
+    # RQ's cleanup re-queues the job, counting the try; it is never left "running"
+    job = queue.get(job_id)
+    assert job["status"] == "queued" and job["rq_status"] == "queued", job
+    assert job["retries_left"] == 1 and [i["reason"] for i in job["interruptions"]] == [WORKER_DIED]
+    assert current_version(maps, "corridor") == before and list_versions(maps, "corridor") == [before]
+
+    log = tmp_path / "worker2.log"
+    second = start_worker(maps, redis_url, log)
+    try:
+        job = wait_for(queue, job_id, ("done", "failed"))
+    finally:
+        stop(second)
+    assert job["status"] == "done", job
+    result = job["result"]
+    assert result["images"] == 23 and result["chunks"] == {"total": 8, "reused": saved, "size": CHUNK}
+    assert f"8 chunks of {CHUNK} images, {saved} reused from an earlier run, {8 - saved} extracted" in log.read_text()
+    assert job["progress"] == {"chunks_done": 8, "chunks_total": 8, "chunks_reused": saved}
+    assert current_version(maps, "corridor") == result["version"] != before
+    assert not list((maps / "corridor").glob(".work-*")), "the work directory is removed once published"
+
+    # the published map serves (a database image the old version did not have)
+    app = TestClient(build_embedded_app_for(maps))
+    query = sorted(subset.glob("*.jpg"))[7]
+    with open(query, "rb") as image:
+        r = app.post("/localize", params={"map": "corridor"}, files={"image": ("q.jpg", image)})
+    assert r.status_code == 200, r.text
+    body = r.json()  # a weak margin on 23 images may be low_confidence; the top candidate is the image
+    assert body["map"]["version"] == result["version"] and body["status"] in ("ok", "low_confidence"), body
+    assert query.name in str(body["candidates"][0]), body["candidates"][0]
+    print(f"crash + resume: {time.monotonic() - started:.1f} s")
+
+
+def build_embedded_app_for(maps: Path):
+    from services.embedded import build_embedded_app
+
+    return build_embedded_app(Settings(maps_dir=maps, cache_ttl_s=0))
+
+
+def test_a_killed_build_on_its_last_try_fails_with_the_reason(queue, redis_url, maps, subset, tmp_path):  # noqa: F811
+    started = time.monotonic()
+    before = current_version(maps, "corridor")
+    job_id = queue.enqueue(BuildJob.create(subset, "corridor", BuildOptions(chunk_size=CHUNK)).to_spec(), retries=0)
+    worker = start_worker(maps, redis_url, tmp_path / "worker.log")
+    kill_while_extracting(worker, maps, tmp_path / "worker.log")
+    assert queue.get(job_id, reap=False)["status"] == "running"  # nothing has looked yet
+    # RQ's own path (a worker that died on another host): its heartbeat expires HEARTBEAT_S + 60 s
+    # after the last one, and the next registry cleanup (any idle worker, every MAINTENANCE_S)
+    # fails the job; here the cleanup is asked about a moment past that
+    queue.queue.started_job_registry.cleanup(time.time() + HEARTBEAT_S + 61)
+    job = queue.get(job_id, reap=False)
+    assert job["status"] == "failed" and job["error"] == WORKER_DIED, job
+    assert len(job["interruptions"]) == 1 and job["retries_left"] == 0
+    assert current_version(maps, "corridor") == before and list_versions(maps, "corridor") == [before]
+    print(f"crash, no retry left: {time.monotonic() - started:.1f} s")

@@ -13,6 +13,7 @@ import json
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from services.common.errors import InvalidOption
+from services.common.mapstore import NAME_RE
 from services.contracts.stages import Stage
 
 # COLMAP camera model -> number of parameters (focal length(s), principal point, distortion)
@@ -27,6 +28,10 @@ MAX_IMAGE_SIDE = 100_000
 MAX_FOCAL_PX = 1e6
 MAX_DISTORTION = 10.0
 MAX_TRANSLATION_M = 1e7
+# a quaternion is normalised before use: its components are bounded (their squares stay finite)
+# and at least one must be clear of zero (its norm stays clear of underflow)
+MAX_QUATERNION = 1e6
+MIN_QUATERNION = 1e-6
 MAX_PRIOR_RADIUS_M = 100_000
 MAX_BUDGET_MS = 600_000
 MAX_TOP_K = 100
@@ -35,6 +40,43 @@ DEFAULT_BUDGET_MS = 10_000
 DEFAULT_TOP_K = 10
 
 STRICT_NUMBERS = ConfigDict(allow_inf_nan=False, extra="forbid")
+
+
+def _number(low: float, high: float, exclusive_low: bool = False) -> dict:
+    return {"type": "number", "exclusiveMinimum" if exclusive_low else "minimum": low, "maximum": high}
+
+
+def _intrinsics_schema(schema: dict) -> None:
+    """The JSON schema states what :meth:`Intrinsics.plausible_params` checks: the model names
+    and, per model, how many params and each one's bounds (so a schema-valid camera is accepted)."""
+    schema["properties"]["model"]["enum"] = list(CAMERA_MODELS)
+    variants = []
+    for model, count in CAMERA_MODELS.items():
+        focals = 2 if model in TWO_FOCAL_MODELS else 1
+        items = [_number(0, MAX_FOCAL_PX, exclusive_low=True)] * focals + [_number(-MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)] * 2
+        items += [_number(-MAX_DISTORTION, MAX_DISTORTION)] * (count - len(items))
+        variants.append(
+            {
+                "properties": {
+                    "model": {"const": model},
+                    "params": {"prefixItems": items, "minItems": count, "maxItems": count},
+                }
+            }
+        )
+    schema["oneOf"] = variants
+
+
+def _options_schema(schema: dict) -> None:
+    """``init_pose``'s per-position bounds and its non-zero quaternion, as the validator checks
+    them; ``map``'s form (a name the registry can hold, or empty: the default map)."""
+    name = next(s for s in schema["properties"]["map"]["anyOf"] if s.get("type") == "string")
+    name["pattern"] = f"^({NAME_RE.pattern.strip('^$')})?$"
+    array = next(s for s in schema["properties"]["init_pose"]["anyOf"] if s.get("type") == "array")
+    near_zero = {"exclusiveMinimum": -MIN_QUATERNION, "exclusiveMaximum": MIN_QUATERNION}
+    array["prefixItems"] = [_number(-MAX_QUATERNION, MAX_QUATERNION)] * 4 + [
+        _number(-MAX_TRANSLATION_M, MAX_TRANSLATION_M)
+    ] * 3
+    array["not"] = {"prefixItems": [near_zero] * 4}
 
 
 class Prior(BaseModel):
@@ -48,7 +90,7 @@ class Prior(BaseModel):
 
 
 class Intrinsics(BaseModel):
-    model_config = STRICT_NUMBERS
+    model_config = ConfigDict(**STRICT_NUMBERS, json_schema_extra=_intrinsics_schema)
 
     model: str = Field(description="COLMAP camera model: " + ", ".join(CAMERA_MODELS))
     width: int = Field(gt=0, le=MAX_IMAGE_SIDE)
@@ -84,7 +126,7 @@ class LocalizeOptions(BaseModel):
     """Options of a localization request. Omitted fields take the defaults shown; ``map``
     omitted means the server's default map (the transport resolves it before the cascade)."""
 
-    model_config = STRICT_NUMBERS
+    model_config = ConfigDict(**STRICT_NUMBERS, json_schema_extra=_options_schema)
 
     map: str | None = Field(None, description="map name; the server's default map when omitted")
     until: Stage = Field(Stage.REFINE, description="deepest stage to run; the answer is the finest stage reached")
@@ -113,8 +155,12 @@ class LocalizeOptions(BaseModel):
     def plausible_pose(cls, v: list[float] | None) -> list[float] | None:
         if v is None:
             return v
-        if sum(q * q for q in v[:4]) < 1e-12:
-            raise ValueError("the quaternion qw qx qy qz is zero; it must have a length")
+        if all(abs(q) < MIN_QUATERNION for q in v[:4]):
+            raise ValueError(
+                f"the quaternion qw qx qy qz is zero (every component within +-{MIN_QUATERNION:g}); it must have a length"
+            )
+        if any(abs(q) > MAX_QUATERNION for q in v[:4]):
+            raise ValueError(f"a quaternion component is beyond +-{MAX_QUATERNION:g}; send a unit quaternion")
         if any(abs(t) > MAX_TRANSLATION_M for t in v[4:]):
             raise ValueError(f"the translation is beyond +-{MAX_TRANSLATION_M:g} m")
         return v

@@ -32,7 +32,7 @@ from services.contracts.results import LocalizeResult
 from services.contracts.stages import Stage, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
-from services.gateway.schemas import ErrorOut, LocalizeOut
+from services.gateway.schemas import ErrorOut, LocalizeOut, describe_localize_inputs, finite_or_null
 
 log = logging.getLogger("vloc.gateway")
 STATIC = Path(__file__).parent / "static"
@@ -62,6 +62,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     # at most max_in_flight localizations at once, REST and the public gRPC API together
     app.state.admission = admission = Admission("gateway", settings.max_in_flight, settings.max_queued)
     app.state.readiness = None  # a MapReadiness once `vloc serve` starts the warm-up (gateway/warmup.py)
+    generated_openapi = app.openapi  # the document states the inputs /localize really accepts
+    app.openapi = lambda: app.openapi_schema or describe_localize_inputs(generated_openapi())
     registry = cascade.registry
     # API keys (VLOC_AUTH): registered before the request-id middleware below, so it runs inside it
     auth = Auth.from_settings(settings)
@@ -178,12 +180,15 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             413: {"model": ErrorOut},
             422: {"model": ErrorOut},
             429: {"model": ErrorOut, "description": "overloaded: more localizations in flight than the server admits"},
+            503: {"model": LocalizeOut, "description": "no answer: a stage the cascade needed is down"},
         },
     )
     def localize(
         request: Request,
         image: UploadFile = File(..., description="JPEG, PNG or WebP photo"),
-        options: str | None = Form(None, description="JSON object with the options below (overrides query parameters)"),
+        options: str | None = Form(
+            None, description="JSON object with the options below; its fields override the query parameters"
+        ),
         map: str | None = Query(None, description=_doc("map")),
         until: Stage | None = Query(None, description=_doc("until")),
         budget_ms: int | None = Query(None, description=_doc("budget_ms") + " (default: the server's)"),
@@ -239,7 +244,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         body = validated(to_response(result))
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:
-            cache.set(answer_key(data, result.map, opts.model_dump(mode="json")), json.dumps(body).encode())
+            cache.set(
+                answer_key(data, result.map, opts.model_dump(mode="json")), json.dumps(body, allow_nan=False).encode()
+            )
         # no answer because a stage is down: 503 (retry later); every other answer is a 200
         stage_down = any(r.status == StageStatus.FAILED for r in result.stages)
         status = 503 if result.location is None and stage_down else 200
@@ -269,28 +276,29 @@ def _doc(field: str) -> str:
 
 
 def parse_options(options_json: str | None, query: dict, prior: tuple, default_budget_ms: int) -> LocalizeOptions:
-    """The request's options from its JSON part (which, when present, replaces the query
-    parameters) or its query parameters; unset fields take the model's defaults, the budget the
-    server's."""
-    if options_json:
-        opts = LocalizeOptions.from_json(options_json)
-        return (
-            opts if "budget_ms" in opts.model_fields_set else opts.model_copy(update={"budget_ms": default_budget_ms})
-        )
+    """The request's options: its query parameters, then its JSON part's fields over them (each
+    set is validated on its own, so a bad query parameter is refused even beside a JSON part);
+    unset fields take the model's defaults, the budget the server's."""
     if any(v is not None for v in prior) and not all(v is not None for v in prior):
         raise InvalidOption("a prior needs all of prior_lat, prior_lon and prior_radius_m")
     fields = {k: v for k, v in query.items() if v is not None}
     fields.setdefault("budget_ms", default_budget_ms)
     if prior[0] is not None:
         fields["prior"] = dict(zip(("lat", "lon", "radius_m"), prior))
-    return LocalizeOptions.validate_fields(fields)
+    opts = LocalizeOptions.validate_fields(fields)
+    if options_json:
+        part = LocalizeOptions.from_json(options_json)
+        opts = opts.model_copy(update={name: getattr(part, name) for name in part.model_fields_set})
+    return opts
 
 
 def validated(body: dict) -> dict:
     """The response body checked against the declared schema (``LocalizeOut``) before it is sent:
     the handler returns a ``JSONResponse`` (for its 503 and cache headers), which FastAPI would
-    not validate. A mismatch is a server bug and fails loudly here, never reaching a client."""
-    return LocalizeOut.model_validate(body).model_dump(mode="json", exclude_unset=True)
+    not validate. A mismatch is a server bug and fails loudly here, never reaching a client.
+    A NaN or infinity becomes null (logged as an error); one in a field that must be a number
+    fails validation."""
+    return LocalizeOut.model_validate(finite_or_null(body)).model_dump(mode="json", exclude_unset=True)
 
 
 def to_response(result: LocalizeResult) -> dict:

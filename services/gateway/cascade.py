@@ -15,6 +15,7 @@ working state is a :class:`Request`; each stage is one ``_<stage>`` step over it
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 from collections.abc import Callable
@@ -342,13 +343,24 @@ class Cascade:
             )
         except InvalidOption as exc:
             return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
+        detail = dict(out.detail)
+        if not math.isfinite(out.score):
+            # nothing was scored (the scene is not in view from the initial pose, or the budget ran
+            # out before the first step): there is no refined pose to report, only why
+            return StageReport(
+                Stage.REFINE,
+                StageStatus.TIMEOUT if out.status == "timeout" else StageStatus.NO_MATCH,
+                0.0,
+                _ms(t),
+                reason=str(out.detail.get("message") or "no pose was scored"),
+                detail=detail,
+            )
         scene = request.manifest.scene
         pose = geo_pose(scene.geo, out.qvec, out.tvec)
         pose.update(score=out.score, steps=out.steps, status=out.status)
         if out.render_png:
             result.images["render"] = out.render_png
         result.timings_ms["refine"] = _ms(t)
-        detail = dict(out.detail)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             stated = scene.refine
             accuracy = DEFAULT_REFINE_ACCURACY_M if stated.accuracy_m is None else stated.accuracy_m

@@ -100,7 +100,7 @@ def response_to_proto(body: dict) -> pb.LocalizeResponse:
             confidence=s["confidence"],
             ms=s["ms"],
             reason=s["reason"],
-            detail_json=json.dumps(s["detail"]) if s["detail"] else "",
+            detail_json=json.dumps(s["detail"], allow_nan=False) if s["detail"] else "",
         )
     if body.get("pose"):
         p = body["pose"]

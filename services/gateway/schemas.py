@@ -3,19 +3,31 @@ request's options are a contract of their own: :class:`services.contracts.option
 
 from __future__ import annotations
 
-from pydantic import BaseModel, Field
+import logging
+import math
+
+from pydantic import BaseModel, ConfigDict, Field
 
 from services.contracts.stages import AnswerStatus, Stage, StageStatus
 
+log = logging.getLogger("vloc.gateway")
 
-class UTMOut(BaseModel):
+
+class Out(BaseModel):
+    """A response body part. JSON has no NaN or infinity: a non-finite number in a typed field
+    fails validation, loudly, rather than reaching a client as invalid JSON."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+
+class UTMOut(Out):
     east: float
     north: float
     zone: int
     letter: str
 
 
-class LocationOut(BaseModel):
+class LocationOut(Out):
     lat: float
     lon: float
     height: float | None = None
@@ -25,7 +37,7 @@ class LocationOut(BaseModel):
     stage: Stage = Field(description="the stage that produced this location")
 
 
-class PoseOut(BaseModel):
+class PoseOut(Out):
     frame: str = Field(description="coordinate frame of position/quaternion (the map's scene frame)")
     position: list[float] = Field(description="camera centre in the scene frame (metres)")
     quaternion_wxyz: list[float] = Field(description="camera-to-world rotation, w x y z")
@@ -40,7 +52,7 @@ class PoseOut(BaseModel):
     orientation_accuracy_deg: float | None = None
 
 
-class CandidateOut(BaseModel):
+class CandidateOut(Out):
     image_id: int
     path: str
     lat: float
@@ -51,7 +63,7 @@ class CandidateOut(BaseModel):
     thumbnail: str = Field(description="URL of the database image's thumbnail")
 
 
-class StageOut(BaseModel):
+class StageOut(Out):
     stage: Stage
     status: StageStatus
     confidence: float
@@ -60,12 +72,12 @@ class StageOut(BaseModel):
     detail: dict = Field(default_factory=dict)
 
 
-class MapOut(BaseModel):
+class MapOut(Out):
     name: str
     version: str
 
 
-class GeoPoseOut(BaseModel):
+class GeoPoseOut(Out):
     """The OSCP GeoPose response shape, which AR clients speak."""
 
     id: str
@@ -75,7 +87,7 @@ class GeoPoseOut(BaseModel):
     geopose: dict
 
 
-class LocalizeOut(BaseModel):
+class LocalizeOut(Out):
     request_id: str
     status: AnswerStatus
     location: LocationOut | None
@@ -88,5 +100,70 @@ class LocalizeOut(BaseModel):
     images: dict[str, str] = Field(default_factory=dict, description="base64 PNGs asked for (matches, render)")
 
 
-class ErrorOut(BaseModel):
+class ErrorOut(Out):
     error: dict = Field(description="code (stable, machine-readable), message (what to do), detail")
+
+
+# the query parameters of /localize that are LocalizeOptions fields under another name
+PRIOR_PARAMETERS = {"prior_lat": "lat", "prior_lon": "lon", "prior_radius_m": "radius_m"}
+ACCEPTED_IMAGE_TYPES = "image/jpeg, image/png, image/webp"
+
+
+def describe_localize_inputs(openapi: dict, path: str = "/localize") -> dict:
+    """The OpenAPI document with ``POST /localize``'s inputs as the server accepts them.
+
+    The handler reads the multipart ``options`` part as text (to answer a malformed one with its
+    own message) and its query parameters as plain optionals; both are validated by
+    :class:`LocalizeOptions`. Here the document says so: the ``options`` part is a JSON object
+    with the LocalizeOptions schema (``encoding: application/json``), and each query parameter
+    carries its LocalizeOptions field's type, bounds and enum."""
+    from services.contracts.options import LocalizeOptions, Prior
+
+    ref = "#/components/schemas/{model}"
+    components = openapi.setdefault("components", {}).setdefault("schemas", {})
+    options_schema = LocalizeOptions.model_json_schema(ref_template=ref)
+    components.update(options_schema.pop("$defs", {}))
+    components["LocalizeOptions"] = options_schema
+    prior_schema = Prior.model_json_schema(ref_template=ref)
+
+    operation = openapi["paths"][path]["post"]
+    for parameter in operation.get("parameters", []):
+        name = parameter["name"]
+        if name in PRIOR_PARAMETERS:
+            field = dict(prior_schema["properties"][PRIOR_PARAMETERS[name]])
+        elif name in options_schema["properties"]:
+            field = dict(options_schema["properties"][name])
+        else:
+            continue
+        # a query parameter is absent or a value: never null; the budget's default is the server's
+        field = next((s for s in field.pop("anyOf", []) if s.get("type") != "null"), None) or field
+        if name == "budget_ms":
+            field.pop("default", None)
+        field.pop("title", None)
+        parameter["schema"] = {**field, "description": parameter.get("description", "")}
+
+    media = operation["requestBody"]["content"]["multipart/form-data"]
+    body_name = media["schema"]["$ref"].rsplit("/", 1)[-1]
+    body = components[body_name]
+    description = body["properties"]["options"].get("description", "")
+    body["properties"]["options"] = {"$ref": "#/components/schemas/LocalizeOptions", "description": description}
+    media["encoding"] = {"options": {"contentType": "application/json"}, "image": {"contentType": ACCEPTED_IMAGE_TYPES}}
+    return openapi
+
+
+def finite_or_null(value, path: str = "body", bad: list[str] | None = None):
+    """``value`` (a response body) with every NaN or infinity replaced by ``None``; each one is
+    logged as an error naming where it was (a stage produced it: a bug to find, not an answer to
+    send). JSON has no NaN: ``json.dumps`` would write ``NaN``, which strict parsers refuse."""
+    top = bad is None
+    bad = [] if top else bad
+    if isinstance(value, float) and not math.isfinite(value):
+        bad.append(f"{path}={value}")
+        value = None
+    elif isinstance(value, dict):
+        value = {k: finite_or_null(v, f"{path}.{k}", bad) for k, v in value.items()}
+    elif isinstance(value, list | tuple):
+        value = [finite_or_null(v, f"{path}[{i}]", bad) for i, v in enumerate(value)]
+    if top and bad:
+        log.error("non-finite numbers in a response, sent as null: %s", ", ".join(bad))
+    return value

@@ -50,7 +50,8 @@ class LoadedIndex:
             cell_ids=cells.tolist(),
             probabilities=p.probabilities[0][found].tolist(),
             centres_latlon=list(zip(lat[cells].tolist(), lon[cells].tolist())),
-            confidence=float(p.confidence[0]),
+            # a map without a fitted confidence (NaN) claims none, rather than a NaN in the answer
+            confidence=float(np.nan_to_num(p.confidence[0], nan=0.0)),
             detail={"agreement": int(p.agreement[0]), "groups": self.dnc.cells.n_groups, "margin": float(p.margin[0])},
         )
 

@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from services.common.config import Settings
+from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc")
 
@@ -56,19 +57,23 @@ def cmd_serve(args, settings: Settings) -> int:
     # /readyz 503 and the public gRPC health NOT_SERVING until a localization per map has run
     start_gateway_readiness(app, settings, public_grpc)
     log.info(
-        "serving maps from %s on http://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
+        "serving maps from %s on %s://%s:%d (%s; web page at /, API docs at /docs, metrics at /metrics)",
         settings.maps_dir,
+        "https" if settings.tls_cert else "http",
         settings.host,
         settings.port,
         "stages over gRPC" if distributed else "every stage in this process",
     )
     # uvicorn stops on SIGTERM after the requests in flight finish (up to grace_s)
+    tls = TlsFiles.from_settings(settings)  # REST over TLS with the same certificate as the public gRPC API
     uvicorn.run(
         app,
         host=settings.host,
         port=settings.port,
         log_level="warning",
         timeout_graceful_shutdown=int(settings.grace_s),
+        ssl_certfile=str(tls.cert) if tls else None,
+        ssl_keyfile=str(tls.key) if tls else None,
     )
     if public_grpc:
         public_grpc.stop(settings.grace_s)

@@ -32,6 +32,14 @@ class Settings(BaseSettings):
     metrics_port: int | None = Field(None, description="stage service: Prometheus metrics port")
     grpc_workers: int = Field(8, ge=1, description="threads answering gRPC calls per server")
     grace_s: float = Field(10.0, ge=0, description="on SIGTERM, how long calls in flight may take to finish")
+    # TLS (services/common/tls.py; `vloc certs DIR` makes a CA and per-service certificates)
+    tls_cert: Path | None = Field(None, description="PEM certificate served on REST and gRPC (TLS on when set)")
+    tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
+    tls_ca: Path | None = Field(
+        None,
+        description="PEM CA: stage services require client certificates signed by it "
+        "(mutual TLS) and the gateway verifies the stages against it",
+    )
     descriptor_addr: str | None = Field(None, description="host:port of the descriptor service (distributed gateway)")
     index_addr: str | None = Field(None, description="host:port of the index service")
     rerank_addr: str | None = Field(None, description="host:port of the re-rank service (optional)")

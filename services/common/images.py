@@ -68,6 +68,15 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
             height=height,
             max_aspect_ratio=MAX_ASPECT_RATIO,
         )
+    if img.format == "PNG":
+        # load() checks no IDAT checksum: a PNG whose pixel data is damaged would decode, silently,
+        # with rows of garbage or black; verify() checks every chunk's CRC (no decompression)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                Image.open(io.BytesIO(data)).verify()
+        except Exception as exc:  # noqa: BLE001 - whatever the checker raises, the bytes are bad
+            raise InvalidImage(f"the PNG data is corrupt ({exc}); re-export the photo") from None
     try:
         previous = Image.MAX_IMAGE_PIXELS
         Image.MAX_IMAGE_PIXELS = None  # our own limit was checked above

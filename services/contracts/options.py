@@ -26,6 +26,7 @@ MAX_OPTIONS_BYTES = 16 * 1024
 MAX_OPTIONS_DEPTH = 8
 MAX_IMAGE_SIDE = 100_000
 MAX_FOCAL_PX = 1e6
+MIN_FOCAL_PX = 1.0  # below a pixel the field of view is ~180 degrees: no pinhole camera
 MAX_DISTORTION = 10.0
 MAX_TRANSLATION_M = 1e7
 # a quaternion is normalised before use: its components are bounded (their squares stay finite)
@@ -53,7 +54,7 @@ def _intrinsics_schema(schema: dict) -> None:
     variants = []
     for model, count in CAMERA_MODELS.items():
         focals = 2 if model in TWO_FOCAL_MODELS else 1
-        items = [_number(0, MAX_FOCAL_PX, exclusive_low=True)] * focals + [_number(-MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)] * 2
+        items = [_number(MIN_FOCAL_PX, MAX_FOCAL_PX)] * focals + [_number(-MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)] * 2
         items += [_number(-MAX_DISTORTION, MAX_DISTORTION)] * (count - len(items))
         variants.append(
             {
@@ -111,8 +112,8 @@ class Intrinsics(BaseModel):
             raise ValueError(f"{self.model} takes {expected} params, got {len(self.params)}")
         focals = 2 if self.model in TWO_FOCAL_MODELS else 1
         for f in self.params[:focals]:
-            if not 0 < f <= MAX_FOCAL_PX:
-                raise ValueError(f"focal length {f} px is outside (0, {MAX_FOCAL_PX:g}]")
+            if not MIN_FOCAL_PX <= f <= MAX_FOCAL_PX:
+                raise ValueError(f"focal length {f} px is outside [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}]")
         cx, cy = self.params[focals : focals + 2]
         if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
             raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")

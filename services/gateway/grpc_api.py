@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import grpc
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from services.common import metrics
 from services.common.admission import Admission, server_threads
@@ -209,6 +210,8 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
     def Localize(self, request, context):
         request_id = (
+        if isinstance(request, Unparsable):
+            self._abort(context, InvalidOption(request.reason))
             request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
         )
         try:
@@ -227,6 +230,8 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             self._abort(context, exc)
         for frame in request_iterator:
             if options is None and frame.HasField("options"):
+            if isinstance(frame, Unparsable):
+                self._abort(context, InvalidOption(frame.reason))
                 options = frame.options
             try:
                 body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key)
@@ -263,7 +268,42 @@ def public_grpc_server(
         server_threads(settings.grpc_workers, admission),  # threads beyond the limit answer health checks
         message_bytes=(upload, max(upload, image_message_bytes(settings.max_image_pixels) // 3)),
     )
-    localization_pb2_grpc.add_LocalizationServicer_to_server(
-        LocalizationServicer(cascade, settings, default_map, auth, admission), server.server
-    )
+    add_servicer(LocalizationServicer(cascade, settings, default_map, auth, admission), server.server)
     return server
+
+
+@dataclass
+class Unparsable:
+    """A request whose bytes are not the message the method takes (its handler answers
+    INVALID_ARGUMENT; gRPC's own deserialisation failure would be INTERNAL)."""
+
+    reason: str
+
+
+def _parse(message_type):
+    def parse(data: bytes):
+        try:
+            return message_type.FromString(data)
+        except DecodeError as exc:
+            return Unparsable(f"the request is not a valid {message_type.DESCRIPTOR.full_name} message ({exc})")
+
+    return parse
+
+
+def add_servicer(servicer: LocalizationServicer, server) -> None:
+    """``localization_pb2_grpc.add_LocalizationServicer_to_server``, with request parsing that
+    reports malformed bytes to the handler instead of failing the call as INTERNAL."""
+    handlers = {
+        "Localize": grpc.unary_unary_rpc_method_handler(
+            servicer.Localize,
+            request_deserializer=_parse(pb.LocalizeRequest),
+            response_serializer=pb.LocalizeResponse.SerializeToString,
+        ),
+        "LocalizeSequence": grpc.stream_stream_rpc_method_handler(
+            servicer.LocalizeSequence,
+            request_deserializer=_parse(pb.Frame),
+            response_serializer=pb.LocationUpdate.SerializeToString,
+        ),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)

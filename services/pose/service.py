@@ -22,6 +22,8 @@ from services.contracts.stages import MapRef, PoseOutput
 from services.pose.mcloc import refine
 from services.pose.render import Scene, load_scene
 
+RENDER_PNG_SIDE = 1024
+
 
 def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
     """The query's intrinsics: the request's, or else the database camera's scaled to the
@@ -79,7 +81,10 @@ class MapScene:
             rgb, camera, start, self.scene, preset=settings.preset, seed=0, budget_s=budget_s, scale=settings.scale
         )
         pose = result.pose
-        png = encode_png(self.scene.render(camera, [pose]).color[0]) if want_png else None
+        # the picture of the pose, at most RENDER_PNG_SIDE pixels long: the query's own size (up to
+        # the upload limit's 40 MP) would make the renderer allocate, and the answer carry, that much
+        preview = camera.scaled_to(min(RENDER_PNG_SIDE, max(camera.width, camera.height)))
+        png = encode_png(self.scene.render(preview, [pose]).color[0]) if want_png else None
         improvement = 1.0 - result.score / result.initial_score if result.initial_score > 0 else 0.0
         geo = self.geo.pose_to_geo(pose)
         return PoseOutput(

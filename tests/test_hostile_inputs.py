@@ -1,0 +1,393 @@
+"""A corpus of hostile uploads and options, by category, against the real server (`vloc serve`
+with its REST port and its public gRPC API): every one is answered with an answer or a 4xx /
+INVALID_ARGUMENT that says why, never a 5xx, UNKNOWN or INTERNAL, and the server still answers
+a normal query afterwards.
+
+Extends tests/test_gateway_e2e.py (bombs, the 100,000:1 strip, the options-part size and depth)
+and tests/test_common_images.py (the decoder on its own).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import struct
+import zlib
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from PIL import Image, features
+
+from services.proto_gen.vloc.v1 import localization_pb2 as pb
+from services.proto_gen.vloc.v1 import localization_pb2_grpc
+from tests.servers import free_port, running
+
+ACCEPTED = "JPEG, PNG or WebP"
+FAST = {"map": "landmarks", "until": "retrieve"}  # the cascade's cheap part: inputs are what is tested
+
+
+@pytest.fixture(scope="module")
+def photo(shared_data) -> Image.Image:
+    with Image.open(shared_data / "pairs" / "sacre_coeur1.jpg") as img:
+        return img.convert("RGB").resize((320, 240))
+
+
+@pytest.fixture(scope="module")
+def server(corridor_map, landmarks_map, maps_dir, tmp_path_factory):
+    port, grpc_port = free_port(), free_port()
+    log = tmp_path_factory.mktemp("logs") / "hostile.log"
+    with running(
+        ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir)],
+        ready_url=f"http://127.0.0.1:{port}/readyz",
+        log_path=log,
+    ):
+        with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+            grpc.channel_ready_future(channel).result(timeout=60)
+            yield f"http://127.0.0.1:{port}", channel, log
+    assert "Traceback" not in log.read_text(), log.read_text()[-4000:]
+
+
+def encode(img: Image.Image, fmt: str, **save) -> bytes:
+    buffer = io.BytesIO()
+    img.save(buffer, format=fmt, **save)
+    return buffer.getvalue()
+
+
+def post(url: str, data: bytes, params: dict | None = None, options: str | None = None) -> httpx.Response:
+    return httpx.post(
+        f"{url}/localize",
+        params=FAST if params is None else params,
+        files={"image": ("upload", data)},
+        data={"options": options} if options is not None else None,
+        timeout=120,
+    )
+
+
+def rpc(channel, image: bytes, **options):
+    stub = localization_pb2_grpc.LocalizationStub(channel)
+    opts = pb.LocalizeOptions(**{"map": "landmarks", "until": "retrieve", **options})
+    try:
+        return grpc.StatusCode.OK, stub.Localize(pb.LocalizeRequest(image=image, options=opts), timeout=120)
+    except grpc.RpcError as exc:
+        return exc.code(), exc.details()
+
+
+def assert_answered_or_refused(r: httpx.Response, message: str | None = None):
+    """A 200 with a location, or a 400 naming what is accepted."""
+    assert r.status_code in (200, 400), r.text
+    if r.status_code == 200:
+        assert r.json()["location"] is not None
+    else:
+        assert r.json()["error"]["code"] == "invalid_image"
+        if message:
+            assert message in r.json()["error"]["message"], r.text
+
+
+def assert_grpc_like_rest(code, detail, rest_status: int):
+    assert code in (grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT), (code, detail)
+    assert (code == grpc.StatusCode.OK) == (rest_status == 200), (code, detail, rest_status)
+    if code != grpc.StatusCode.OK:
+        assert detail
+
+
+# ---------------------------------------------------------------------------------------- formats
+
+
+def writable_formats() -> list[str]:
+    Image.init()
+    return sorted(Image.SAVE)
+
+
+def every_format(photo: Image.Image) -> dict[str, bytes]:
+    """The photo in every format this Pillow writes (those it cannot write here are left out:
+    EPS without Ghostscript, ...), and the animated kinds."""
+    out = {}
+    for fmt in writable_formats():
+        for img in (photo, photo.convert("L"), photo.convert("1")):  # XBM and friends take 1-bit only
+            try:
+                out[fmt] = encode(img, fmt)
+                break
+            except Exception:  # noqa: BLE001 - a writer that refuses this mode or needs a missing library
+                continue
+    frames = [photo, photo.rotate(10), photo.rotate(20)]
+    out["animated GIF"] = encode(frames[0], "GIF", save_all=True, append_images=frames[1:], duration=100)
+    if features.check("webp"):
+        out["animated WEBP"] = encode(frames[0], "WEBP", save_all=True, append_images=frames[1:], duration=100)
+    out["APNG"] = encode(frames[0], "PNG", save_all=True, append_images=frames[1:], duration=100)
+    return out
+
+
+def test_every_pillow_format_is_answered_or_refused_by_name(server, photo):
+    url, channel, _ = server
+    corpus = every_format(photo)
+    assert {"BMP", "TIFF", "GIF", "ICO", "PPM", "TGA", "PNG", "JPEG", "WEBP"} <= set(corpus)
+    if features.check("jpg_2000"):
+        assert "JPEG2000" in corpus
+    outcome = {}
+    for name, data in corpus.items():
+        r = post(url, data)
+        assert_answered_or_refused(r, ACCEPTED)
+        assert_grpc_like_rest(*rpc(channel, data), r.status_code)
+        outcome[name] = r.status_code
+    # the accepted formats are localized, whatever their container's extras (animation: frame 1)
+    assert all(outcome[f] == 200 for f in ("JPEG", "PNG", "WEBP", "APNG", "animated WEBP") if f in outcome), outcome
+    assert outcome["BMP"] == outcome["GIF"] == outcome["TIFF"] == 400
+
+
+# ------------------------------------------------------------------------------------------ modes
+
+
+@pytest.mark.parametrize(
+    "mode,fmt",
+    [("CMYK", "JPEG"), ("L", "JPEG"), ("I;16", "PNG"), ("P", "PNG"), ("LA", "PNG"), ("RGBA", "PNG"), ("1", "PNG")]
+    + [("RGBA", "WEBP"), ("L", "PNG")],
+)
+def test_every_pixel_mode_is_localized(server, photo, mode, fmt):
+    url, channel, _ = server
+    if mode == "I;16":
+        img = Image.fromarray(np.asarray(photo.convert("L"), dtype=np.uint16) * 257)
+        assert img.mode == "I;16"
+    elif mode == "P":
+        img = photo.convert("P", palette=Image.Palette.ADAPTIVE, colors=64)
+    else:
+        img = photo.convert(mode)
+    data = encode(img, fmt)
+    r = post(url, data)
+    assert r.status_code == 200 and r.json()["location"] is not None, r.text
+    code, _ = rpc(channel, data)
+    assert code == grpc.StatusCode.OK
+
+
+# ----------------------------------------------------------------------------------- broken bytes
+
+
+def png_chunks(data: bytes) -> list[tuple[int, bytes]]:
+    """(offset, type) of each chunk of a PNG."""
+    out, at = [], 8
+    while at < len(data):
+        (length,) = struct.unpack(">I", data[at : at + 4])
+        out.append((at, data[at + 4 : at + 8]))
+        at += 12 + length
+    return out
+
+
+def broken_corpus(photo: Image.Image) -> dict[str, bytes]:
+    png, jpeg, webp = encode(photo, "PNG"), encode(photo, "JPEG"), encode(photo, "WEBP")
+    chunks = dict((kind, at) for at, kind in png_chunks(png))
+    idat = chunks[b"IDAT"]
+    (idat_len,) = struct.unpack(">I", png[idat : idat + 4])
+    bad_crc = bytearray(png)
+    bad_crc[idat + 8 + idat_len] ^= 0xFF  # the IDAT chunk's CRC
+    bad_ihdr_crc = bytearray(png)
+    bad_ihdr_crc[8 + 8 + 13] ^= 0xFF
+    zeroed = bytearray(png)
+    zeroed[idat + 8 : idat + 8 + idat_len] = bytes(idat_len)
+    zeroed[idat + 8 + idat_len : idat + 12 + idat_len] = struct.pack(
+        ">I", zlib.crc32(b"IDAT" + bytes(idat_len)) & 0xFFFFFFFF
+    )
+    corpus = {
+        "zero bytes": b"",
+        "one byte": b"\xff",
+        "JPEG SOI only": b"\xff\xd8",
+        "PNG bad IDAT CRC": bytes(bad_crc),
+        "PNG bad IHDR CRC": bytes(bad_ihdr_crc),
+        "PNG zeroed IDAT": bytes(zeroed),
+        "PNG without IEND": png[: chunks[b"IEND"]],
+    }
+    for name, data in (("PNG", png), ("JPEG", jpeg), ("WEBP", webp)):
+        for cut in (4, 16, 64, len(data) // 4, len(data) // 2, len(data) - 16, len(data) - 2):
+            corpus[f"{name} cut at {cut} of {len(data)}"] = data[:cut]
+    # EXIF: a 60 KB segment of well-formed tags, and one of garbage behind the Exif header
+    exif = Image.Exif()
+    exif[0x010E] = "x" * 60_000  # ImageDescription
+    exif[0x0112] = 6
+    corpus["JPEG with a 60 KB EXIF"] = encode(photo, "JPEG", exif=exif)
+    garbage = b"Exif\x00\x00MM\x00\x2a\x00\x00\x00\x08" + b"\xff" * 65_000
+    corpus["JPEG with a garbage EXIF"] = (
+        jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(garbage) + 2) + garbage + jpeg[2:]
+    )
+    corpus["JPEG with 200 APP segments"] = jpeg[:2] + (b"\xff\xe2\xff\xf0" + b"\x00" * 65_518) * 200 + jpeg[2:]
+    return corpus
+
+
+def test_broken_and_truncated_uploads_are_refused_or_answered(server, photo):
+    url, channel, _ = server
+    corpus = broken_corpus(photo)
+    outcome = {}
+    for name, data in corpus.items():
+        r = post(url, data)
+        assert_answered_or_refused(r)
+        assert_grpc_like_rest(*rpc(channel, data), r.status_code)
+        outcome[name] = r.status_code
+    # the decoder checks every PNG chunk's CRC (Pillow's load() alone skips IDAT's, and decoded a
+    # damaged last IDAT with rows of black); a zeroed IDAT with a recomputed CRC is still not caught
+    for name in ("zero bytes", "one byte", "JPEG SOI only", "PNG bad IHDR CRC", "PNG bad IDAT CRC", "PNG without IEND"):
+        assert outcome[name] == 400, (name, outcome)
+    assert all(code == 400 for name, code in outcome.items() if "cut at 16 " in name or "cut at 4 " in name)
+    assert outcome["JPEG with a 60 KB EXIF"] == 200  # a big but well-formed EXIF is no reason to refuse
+
+
+# ------------------------------------------------------------------------------------------ shapes
+
+
+@pytest.mark.parametrize(
+    "size,status",
+    [((16, 16), 200), ((15, 300), 400), ((320, 16), 200), ((336, 16), 400), ((16, 320), 200), ((4000, 3), 400)],
+)
+def test_extreme_shapes(server, size, status):
+    url, channel, _ = server
+    pixels = np.random.default_rng(0).integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+    data = encode(Image.fromarray(pixels), "PNG")
+    r = post(url, data)
+    assert r.status_code == status, r.text
+    assert_grpc_like_rest(*rpc(channel, data), r.status_code)
+
+
+# ----------------------------------------------------------------------------------------- numbers
+
+NON_FINITE = ["nan", "NaN", "inf", "-inf", "Infinity", "1e400", "-1e400"]
+ABSURD = ["1e308", "-1e308", str(2**64), str(-(2**63)), "0", "-1", "1e-320"]
+QUERY_NUMBERS = ["budget_ms", "top_k", "top_cells", "rerank_k", "prior_lat", "prior_lon", "prior_radius_m"]
+
+
+def test_non_finite_and_absurd_query_numbers_get_a_422(server, photo):
+    url, _, _ = server
+    data = encode(photo, "JPEG")
+    prior = {"prior_lat": "48.8867", "prior_lon": "2.3431", "prior_radius_m": "50"}
+    for name in QUERY_NUMBERS:
+        for value in NON_FINITE + ABSURD:
+            params = {**FAST, **(prior if name.startswith("prior") else {}), name: value}
+            r = post(url, data, params)
+            if name.startswith("prior") and value in ("0", "-1", "1e-320") and (name, value) not in REFUSED_PRIORS:
+                assert r.status_code == 200, (name, value, r.text)  # a real place, a tiny radius
+                continue
+            assert r.status_code == 422, (name, value, r.text)
+            message = r.json()["error"]["message"]
+            assert name in message or name.replace("_", ".", 1) in message, (name, value, r.text)
+
+
+REFUSED_PRIORS = {("prior_radius_m", "0"), ("prior_radius_m", "-1")}
+# a sub-normal 1e-320 is in bounds where 0 is: a coordinate, a radius, a translation, a principal point
+REFUSED_TINY = {"budget_ms", "top_k", "top_cells", "rerank_k", "intrinsics.width", "intrinsics.height"}
+REFUSED_TINY |= {"init_pose.0", "intrinsics.params.0", "intrinsics.params.1"}
+
+
+def json_options() -> list[tuple[str, str]]:
+    """(field, options JSON) with a non-finite or absurd number in each numeric field."""
+    valid = {
+        "map": "landmarks",
+        "until": "retrieve",
+        "budget_ms": 5000,
+        "top_k": 5,
+        "top_cells": 10,
+        "rerank_k": 5,
+        "prior": {"lat": 48.8867, "lon": 2.3431, "radius_m": 50},
+        "init_pose": [1, 0, 0, 0, 0, 0, 0],
+        "intrinsics": {"model": "PINHOLE", "width": 320, "height": 240, "params": [300, 300, 160, 120]},
+    }
+    values = ["NaN", "Infinity", "-Infinity", "1e400", "-1e400", "1e308", "-1e308", str(10**30), "1e-320"]
+    out = []
+
+    def put(path: list, value: str):
+        doc = json.loads(json.dumps(valid))
+        node = doc
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = "@@"
+        return json.dumps(doc).replace('"@@"', value)
+
+    paths = [["budget_ms"], ["top_k"], ["top_cells"], ["rerank_k"]]
+    paths += [["prior", k] for k in ("lat", "lon", "radius_m")]
+    paths += [["init_pose", i] for i in range(7)]
+    paths += [["intrinsics", "width"], ["intrinsics", "height"]] + [["intrinsics", "params", i] for i in range(4)]
+    for path in paths:
+        for value in values:
+            out.append((".".join(map(str, path)), value, put(path, value)))
+    return out
+
+
+def test_non_finite_and_absurd_json_numbers_get_a_422(server, photo):
+    url, _, _ = server
+    data = encode(photo, "JPEG")
+    for field, value, options in json_options():
+        r = post(url, data, {}, options)
+        if value == "1e-320" and field not in REFUSED_TINY:
+            assert r.status_code == 200, (field, value, r.text)
+            continue
+        assert r.status_code == 422, (field, value, r.text)
+        assert field.split(".")[0] in r.json()["error"]["message"], (field, value, r.text)
+
+
+def test_non_finite_and_absurd_grpc_numbers_get_invalid_argument(server, photo):
+    _, channel, _ = server
+    data = encode(photo, "JPEG")
+    bad = [math.nan, math.inf, -math.inf, 1e308, -1e308]
+    cases = [dict(prior=pb.Prior(lat=v, lon=2.3, radius_m=50)) for v in bad]
+    cases += [dict(prior=pb.Prior(lat=48.8, lon=v, radius_m=50)) for v in bad]
+    cases += [dict(prior=pb.Prior(lat=48.8, lon=2.3, radius_m=v)) for v in bad]
+    cases += [
+        dict(init_pose=[1, 0, 0, 0, 0, 0, 0][:i] + [v] + [1, 0, 0, 0, 0, 0, 0][i + 1 :]) for i in range(7) for v in bad
+    ]
+    cases += [dict(init_pose=[1, 0, 0]), dict(init_pose=[0] * 7), dict(init_pose=[1.0] * 700)]
+    cases += [
+        dict(intrinsics=pb.Intrinsics(model="PINHOLE", width=320, height=240, params=[v, 300, 160, 120])) for v in bad
+    ]
+    cases += [dict(intrinsics=pb.Intrinsics(model="PINHOLE", width=2**32 - 1, height=240, params=[300, 300, 160, 120]))]
+    cases += [dict(intrinsics=pb.Intrinsics(model="FISHEYE", width=320, height=240, params=[300]))]
+    cases += [dict(budget_ms=2**32 - 1), dict(top_k=2**32 - 1), dict(top_cells=2**32 - 1), dict(rerank_k=2**32 - 1)]
+    cases += [dict(until="teleport"), dict(map="../../etc/passwd"), dict(map="x" * 10_000)]
+    for options in cases:
+        code, detail = rpc(channel, data, **options)
+        assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND), (options, code, detail)
+        assert detail, options
+
+
+# ---------------------------------------------------------------------------------- malformed gRPC
+
+
+def test_malformed_grpc_messages_get_invalid_argument(server, photo):
+    _, channel, _ = server
+    localize = channel.unary_unary(
+        "/vloc.v1.Localization/Localize", request_serializer=None, response_deserializer=None
+    )
+    valid = pb.LocalizeRequest(
+        image=encode(photo, "JPEG"), options=pb.LocalizeOptions(map="landmarks")
+    ).SerializeToString()
+    corpus = [
+        b"\xff" * 64,  # field 31, wire type 7: no such wire type
+        b"\x0a\xff\xff\xff\xff\x0f",  # image: a length far beyond the message
+        b"\x12\x05\x0a\x03ab",  # options: a length longer than what follows
+        valid[: len(valid) // 2],  # truncated inside the image bytes
+        b"\x0a",  # a tag without its field
+        b"\x08" + b"\xff" * 11,  # a varint longer than 10 bytes
+        b"\x1a\x02\xc3\x28",  # request_id: invalid UTF-8 in a string field
+    ]
+    for raw in corpus:
+        with pytest.raises(grpc.RpcError) as info:
+            localize(raw, timeout=60)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (
+            raw[:16],
+            info.value.code(),
+            info.value.details(),
+        )
+        assert info.value.details(), raw[:16]
+    # an empty message parses (every field default): no map, no image, refused as such
+    with pytest.raises(grpc.RpcError) as info:
+        localize(b"", timeout=60)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT and info.value.details()
+
+
+# -------------------------------------------------------------------------------- still answering
+
+
+def test_the_server_still_answers_after_the_corpus(server, shared_data):
+    """Runs last in this module (pytest keeps the file's order): after every case above."""
+    url, channel, _ = server
+    photo_bytes = (shared_data / "pairs" / "sacre_coeur1.jpg").read_bytes()
+    r = post(url, photo_bytes, {"map": "landmarks"})
+    assert r.status_code == 200 and r.json()["status"] in ("ok", "low_confidence"), r.text
+    code, answer = rpc(channel, photo_bytes, until="rerank")
+    assert code == grpc.StatusCode.OK and answer.location.lat

@@ -9,6 +9,7 @@ and tests/test_common_images.py (the decoder on its own).
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import math
@@ -391,3 +392,63 @@ def test_the_server_still_answers_after_the_corpus(server, shared_data):
     assert r.status_code == 200 and r.json()["status"] in ("ok", "low_confidence"), r.text
     code, answer = rpc(channel, photo_bytes, until="rerank")
     assert code == grpc.StatusCode.OK and answer.location.lat
+
+
+# ------------------------------------------------------------------ input-driven allocations (town)
+
+
+@pytest.fixture(scope="module")
+def town_server(town, tmp_path_factory):
+    """`vloc serve` on the demo town: every stage, refinement included (renders sized from the
+    request's image and intrinsics)."""
+    artifact, queries = town
+    port = free_port()
+    log = tmp_path_factory.mktemp("logs") / "town.log"
+    with running(
+        ["serve", "--port", str(port), "--maps-dir", str(artifact.dir.parent.parent)],
+        ready_url=f"http://127.0.0.1:{port}/readyz",
+        log_path=log,
+    ):
+        yield f"http://127.0.0.1:{port}", artifact, sorted(queries.glob("*.png")) + sorted(queries.glob("*.jpg"))
+    assert "Traceback" not in log.read_text(), log.read_text()[-4000:]
+
+
+def test_inputs_that_size_allocations_are_bounded_and_the_server_keeps_answering(town_server):
+    """Each input here sizes an allocation: a 36 MP image (descriptor preprocessing, re-ranking's
+    downscale, the refine cameras, the match and render PNGs), intrinsics at their bounds (the
+    camera is resized to the query image, never allocated at the request's width x height), a
+    pose looking away from the scene and a budget too small to score a pose (both once answered
+    500: a NaN pose score reached the response)."""
+    url, artifact, queries = town_server
+    name = artifact.name
+    pose = [float(v) for v in (*artifact.images.qvec[0], *artifact.images.tvec[0])]
+    ramp = np.tile(np.linspace(0, 255, 6000, dtype=np.uint8), (6000, 1))
+    huge = encode(Image.fromarray(np.stack([ramp, ramp.T, ramp], -1)), "PNG", compress_level=1)
+    assert len(huge) < 20 * 1024 * 1024
+    far = [1, 0, 0, 0, 1e7, 1e7, 1e7]  # in bounds, nowhere near the scene
+    intrinsics = {"model": "PINHOLE", "width": 100_000, "height": 100_000, "params": [1e6, 1e6, 1e5, -1e5]}
+    cases = [
+        (huge, {"map": name, "matches_png": True}),
+        (huge, {"map": name, "init_pose": pose, "intrinsics": intrinsics, "matches_png": True}),
+        (queries[0].read_bytes(), {"map": name, "init_pose": far}),
+        (queries[0].read_bytes(), {"map": name, "init_pose": pose, "budget_ms": 1}),
+        (
+            queries[0].read_bytes(),
+            {"map": name, "init_pose": pose, "intrinsics": {**intrinsics, "width": 1, "height": 1}},
+        ),
+    ]
+    for data, options in cases:
+        r = post(url, data, {}, json.dumps(options))
+        assert r.status_code == 200, (options, r.text[:2000])
+        body = r.json()
+        refine = next(s for s in body["stages"] if s["stage"] == "refine")
+        assert refine["status"] in ("ok", "low_confidence", "no_match", "timeout", "skipped"), refine
+        if "pose" in body:
+            assert math.isfinite(body["pose"]["score"])
+        if options.get("init_pose") == far:  # nothing to score: no pose, and why
+            assert refine["status"] == "no_match" and "not visible" in refine["reason"] and "pose" not in body
+        for png in body.get("images", {}).values():
+            with Image.open(io.BytesIO(base64.b64decode(png))) as img:
+                assert max(img.size) <= 10_000, img.size  # drawn at a bounded size, not the upload's
+    r = post(url, queries[0].read_bytes(), {"map": name})
+    assert r.status_code == 200 and r.json()["location"] is not None, r.text

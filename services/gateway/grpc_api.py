@@ -34,6 +34,7 @@ from services.common.grpc_service import (
 )
 from services.common.images import decode_image
 from services.common.manifest import DEFAULT_RADIUS_M
+from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.gateway.app import to_response, validated
 from services.gateway.auth import Auth
@@ -209,9 +210,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         context.abort(grpc.StatusCode[exc.grpc_status], exc.message)
 
     def Localize(self, request, context):
-        request_id = (
         if isinstance(request, Unparsable):
             self._abort(context, InvalidOption(request.reason))
+        request_id = (
             request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
         )
         try:
@@ -229,9 +230,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         except VlocError as exc:
             self._abort(context, exc)
         for frame in request_iterator:
-            if options is None and frame.HasField("options"):
             if isinstance(frame, Unparsable):
                 self._abort(context, InvalidOption(frame.reason))
+            if options is None and frame.HasField("options"):
                 options = frame.options
             try:
                 body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key)
@@ -259,6 +260,7 @@ def public_grpc_server(
 ) -> GrpcServer:
     """``auth``: the REST app's (``app.state.auth``), so both APIs share one key store and buckets;
     ``admission``: the REST app's (``app.state.admission``), so both share one in-flight limit."""
+    tls = TlsFiles.from_settings(settings)  # TLS without client certificates: clients present API keys
     admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
     upload = settings.max_upload_bytes + MESSAGE_OVERHEAD_BYTES  # an encoded photo in, JSON and PNGs out
     server = GrpcServer(
@@ -266,6 +268,7 @@ def public_grpc_server(
         [SERVICE_NAME],
         settings.grpc_host,
         server_threads(settings.grpc_workers, admission),  # threads beyond the limit answer health checks
+        tls.server_credentials(client_auth=False) if tls else None,
         message_bytes=(upload, max(upload, image_message_bytes(settings.max_image_pixels) // 3)),
     )
     add_servicer(LocalizationServicer(cascade, settings, default_map, auth, admission), server.server)

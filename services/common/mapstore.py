@@ -46,7 +46,7 @@ NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
 def check_map_name(name: str) -> str:
-    if not NAME_RE.match(name or ""):
+    if not NAME_RE.fullmatch(name or ""):  # match() with $ would let a trailing newline through
         raise ValueError(f"map name {name!r} must be 1-64 characters of letters, digits, '.', '_' or '-'")
     return name
 

@@ -114,7 +114,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="readiness: the maps are loaded and warm; at least one can be served")
+    @app.get(
+        "/readyz",
+        summary="readiness: the maps are loaded and warm; at least one can be served",
+        responses={503: {"description": "not ready yet: the reason is in the body"}},
+    )
     def readyz():
         if app.state.readiness is not None:
             ready, body = app.state.readiness.report()
@@ -197,7 +201,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         rerank_k: int | None = Query(None, description=_doc("rerank_k")),
         prior_lat: float | None = Query(None, description="GPS prior: latitude (with prior_lon and prior_radius_m)"),
         prior_lon: float | None = Query(None, description="GPS prior: longitude"),
-        prior_radius_m: float | None = Query(None, description="GPS prior: " + _doc("prior")),
+        prior_radius_m: float | None = Query(None, description="GPS prior: radius in metres; " + _doc("prior")),
         matches_png: bool | None = Query(None, description=_doc("matches_png")),
     ):
         request_id = request.state.request_id

@@ -7,7 +7,9 @@ concurrent users, embedded and distributed, bounded in time.
 Starts the servers itself (an embedded gateway; descriptor + index services with a distributed
 gateway), answer and descriptor caches off so every request does the work, `until=retrieve`.
 Each level runs locust's library runner (no web UI) for ``--seconds`` with every user posting
-real query photos back to back (no think time: the point is overload). Reported per level:
+real query photos back to back (no think time: the point is overload); after a 429 a user waits
+the ``Retry-After`` it was given, as a well-behaved client does (``--ignore-retry-after``: it
+posts again at once, as an abusive one would). Reported per level:
 requests, p50 / p95 / p99 of all answers and of the accepted (2xx) ones, the error rate by
 status, and how fast the refusals (429) came back. Results are in docs/reliability.md.
 """
@@ -21,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-import gevent  # noqa: F401  (locust's runtime: imported first so its monkey-patching comes first)
+import gevent  # (locust's runtime: imported first so its monkey-patching comes first)
 import httpx
 from locust import HttpUser, constant, events, task
 from locust.env import Environment
@@ -42,7 +44,7 @@ def percentile(values: list[float], q: float) -> float | None:
     return round(ordered[min(len(ordered) - 1, int(q / 100 * len(ordered)))], 1)
 
 
-def run_level(url: str, images: list[bytes], map_name: str, users: int, seconds: float) -> dict:
+def run_level(url: str, images: list[bytes], map_name: str, users: int, seconds: float, back_off: bool) -> dict:
     samples: list[tuple[int, float]] = []  # (status, ms)
 
     class Client(HttpUser):
@@ -62,6 +64,8 @@ def run_level(url: str, images: list[bytes], map_name: str, users: int, seconds:
                 timeout=60,
             ) as response:
                 response.success()  # statuses are counted below, not by locust's failure logic
+                if back_off and response.status_code == 429:  # a well-behaved client waits as told
+                    gevent.sleep(float(response.headers.get("retry-after", "1")))
 
     def on_request(response_time, response, exception, **kwargs):
         samples.append((0 if exception is not None or response is None else response.status_code, response_time))
@@ -81,6 +85,7 @@ def run_level(url: str, images: list[bytes], map_name: str, users: int, seconds:
     return {
         "users": users,
         "seconds": seconds,
+        "clients_honour_retry_after": back_off,
         "requests": len(samples),
         "throughput_rps": round(len(accepted) / seconds, 2),
         "statuses": statuses,
@@ -106,6 +111,11 @@ def main() -> None:
     parser.add_argument("--queries", type=Path, required=True)
     parser.add_argument("--seconds", type=float, default=20)
     parser.add_argument("--users", type=int, nargs="+", default=list(LEVELS))
+    parser.add_argument(
+        "--ignore-retry-after",
+        action="store_true",
+        help="clients post again at once after a 429 (an abusive client) instead of waiting as told",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_load.json"))
     args = parser.parse_args()
     images = [p.read_bytes() for p in sorted(args.queries.glob("*.jpg"))]
@@ -141,7 +151,7 @@ def main() -> None:
         for name, url in deployments.items():
             result["levels"][name] = []
             for users in args.users:
-                level = run_level(url, images, args.map, users, args.seconds)
+                level = run_level(url, images, args.map, users, args.seconds, not args.ignore_retry_after)
                 result["levels"][name].append(level)
                 print(
                     f"{name} {users:>3} users: {level['requests']} requests, {level['throughput_rps']} ok/s, "

@@ -205,7 +205,7 @@ def main() -> None:
             free = shutil.disk_usage(disk).free
             with open(filler, "wb") as handle:
                 handle.truncate(0)
-                handle.write(b"\0" * max(0, free - 2 * 1024 * 1024))
+                handle.write(b"\0" * max(0, free - 16 * 1024))  # 16 KiB left: less than any map file
             database = args.queries.parent / "database"  # the fixture's database beside its queries
             build = subprocess.run(
                 [

@@ -68,3 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: nothing was published", file=sys.stderr)
         return 130
+    except OSError as exc:  # a full disk, a folder without permission: the system's reason, not a traceback
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"error: {exc.strerror or exc}{where}; a build that stops here publishes nothing", file=sys.stderr)
+        return 1

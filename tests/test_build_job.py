@@ -5,8 +5,6 @@ older versions queued, or an unknown schema_version - with the reason, and goes 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -22,7 +20,7 @@ from services.common.jobs import JobQueue
 from services.descriptor.preprocessing import Preprocess
 from services.index.dnc import DnCConfig
 from services.rerank.config import get_preset
-from tests.servers import free_port
+from tests.test_distributed_topology import start_redis
 
 # what `vloc build --enqueue` queued before jobs were typed: the parsed command line
 LEGACY_SPEC = {
@@ -135,30 +133,12 @@ def test_specs_a_worker_cannot_read_say_why():
 def redis_url(tmp_path_factory):
     """A Redis of our own on a spare port, or a spare database of the one scripts/test.sh starts
     (so this module's worker never takes the distributed tests' jobs)."""
-    if os.environ.get("VLOC_TEST_REDIS_URL"):
-        yield os.environ["VLOC_TEST_REDIS_URL"].rsplit("/", 1)[0] + "/7"
+    url, pidfile = start_redis(tmp_path_factory.mktemp("redis"))
+    if pidfile is None:  # the one scripts/test.sh started: a database of it that no other test uses
+        yield url.rsplit("/", 1)[0] + "/7"
         return
-    if not shutil.which("redis-server"):
-        pytest.fail("redis-server not found: apt-get install -y redis-server (scripts/setup.sh installs it)")
-    port, pidfile = free_port(), tmp_path_factory.mktemp("redis") / "redis.pid"
-    subprocess.run(
-        [
-            "redis-server",
-            "--daemonize",
-            "yes",
-            "--port",
-            str(port),
-            "--bind",
-            "127.0.0.1",
-            "--save",
-            "",
-            "--pidfile",
-            str(pidfile),
-        ],
-        check=True,
-    )
     try:
-        yield f"redis://127.0.0.1:{port}/0"
+        yield url
     finally:
         deadline = time.monotonic() + 10
         while not pidfile.exists() and time.monotonic() < deadline:

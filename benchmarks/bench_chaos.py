@@ -50,8 +50,8 @@ SETTLE_S = 6.0
 class Load:
     """Client threads posting photos until stopped; every answer classified with the event in force."""
 
-    def __init__(self, url: str, images: list[bytes], map_name: str, clients: int):
-        self.url, self.images, self.map_name = url, images, map_name
+    def __init__(self, url: str, images: list[bytes], map_name: str, clients: int, until: str):
+        self.url, self.images, self.map_name, self.until = url, images, map_name, until
         self.event = "steady"
         self.outcomes: list[dict] = []
         self._stop = threading.Event()
@@ -81,7 +81,7 @@ class Load:
                 try:
                     r = client.post(
                         f"{self.url}/localize",
-                        params={"map": self.map_name, "until": "retrieve"},
+                        params={"map": self.map_name, "until": self.until},
                         files={"image": ("q.jpg", bytes(photo))},
                     )
                     body = r.json()
@@ -113,6 +113,15 @@ def main() -> None:
     parser.add_argument("--map", default="corridor")
     parser.add_argument("--queries", type=Path, required=True)
     parser.add_argument("--clients", type=int, default=2)
+    parser.add_argument(
+        "--stages",
+        default="index,descriptor",
+        help="stage services to run and kill, in this order (add rerank,pose with a map that has them)",
+    )
+    parser.add_argument("--until", default="retrieve", help="the deepest stage the load asks for")
+    parser.add_argument(
+        "--database", type=Path, help="dataset the disk-full build reads (default: QUERIES/../database)"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_chaos.json"))
     args = parser.parse_args()
     images = [p.read_bytes() for p in sorted(args.queries.glob("*.jpg"))]
@@ -128,30 +137,18 @@ def main() -> None:
     try:
         maps = disk / "maps"
         shutil.copytree(args.maps_dir / args.map, maps / args.map)
-        ports = {"descriptor": free_port(), "index": free_port()}
+        ports = {role: free_port() for role in args.stages.split(",")}
         rest = free_port()
         env = {"VLOC_MAPS_DIR": str(maps), "VLOC_REDIS_URL": f"redis://127.0.0.1:{redis_port}/0"}
         for role, port in ports.items():
             procs[role] = Process(role, ["serve", role, "--port", str(port)], env, work).start()
-        procs["gateway"] = Process(
-            "gateway",
-            [
-                "serve",
-                "--port",
-                str(rest),
-                "--descriptor",
-                f"127.0.0.1:{ports['descriptor']}",
-                "--index",
-                f"127.0.0.1:{ports['index']}",
-            ],
-            env,
-            work,
-        ).start()
+        stage_addresses = [arg for role, port in ports.items() for arg in (f"--{role}", f"127.0.0.1:{port}")]
+        procs["gateway"] = Process("gateway", ["serve", "--port", str(rest), *stage_addresses], env, work).start()
         for role, port in ports.items():
             procs[role].wait_ready(lambda port=port: check_health(f"127.0.0.1:{port}") == "SERVING")
         url = f"http://127.0.0.1:{rest}"
         procs["gateway"].wait_ready(http_ready(f"{url}/readyz"))
-        load = Load(url, images, args.map, args.clients).start()
+        load = Load(url, images, args.map, args.clients, args.until).start()
         time.sleep(SETTLE_S)
         timeline = []
 
@@ -206,7 +203,7 @@ def main() -> None:
             with open(filler, "wb") as handle:
                 handle.truncate(0)
                 handle.write(b"\0" * max(0, free - 16 * 1024))  # 16 KiB left: less than any map file
-            database = args.queries.parent / "database"  # the fixture's database beside its queries
+            database = args.database or args.queries.parent / "database"  # a fixture's database beside its queries
             build = subprocess.run(
                 [
                     sys.executable,
@@ -231,8 +228,8 @@ def main() -> None:
                 "current_unchanged": current_version(maps, args.map) == before,
             }
 
-        event("index killed", kill_and_restart("index"))
-        event("descriptor killed", kill_and_restart("descriptor"))
+        for role in ports:
+            event(f"{role} killed", kill_and_restart(role))
         event("redis killed", redis_down_and_up)
         event("corrupt publish", corrupt_publish)
         event("disk full during a build", disk_full_build)

@@ -11,6 +11,7 @@ writes JSON next to ``--out``. Results are in docs/distributed.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -125,6 +126,34 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
     return out
 
 
+@contextlib.contextmanager
+def both_deployments(maps_dir: Path):
+    """An embedded gateway, and the descriptor and index services behind a distributed gateway,
+    as processes on loopback with the caches off (every request does the work). Yields
+    ``({"embedded": url, "distributed": url}, stage ports)`` once all are ready; stops them after."""
+    env = {"VLOC_MAPS_DIR": str(maps_dir), "VLOC_CACHE_TTL_S": "0"}
+    ports = {"descriptor": free_port(), "index": free_port()}
+    rest_embedded, rest_distributed = free_port(), free_port()
+    stages = ["--descriptor", f"127.0.0.1:{ports['descriptor']}", "--index", f"127.0.0.1:{ports['index']}"]
+    procs = [
+        start(["serve", "--port", str(rest_embedded)], env),
+        *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
+        start(["serve", "--port", str(rest_distributed), *stages], env),
+    ]
+    try:
+        urls = {"embedded": f"http://127.0.0.1:{rest_embedded}", "distributed": f"http://127.0.0.1:{rest_distributed}"}
+        for port in ports.values():
+            wait(lambda port=port: check_health(f"127.0.0.1:{port}") == "SERVING")
+        for url in urls.values():
+            wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200)
+        yield urls, ports
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--maps-dir", type=Path, required=True)
@@ -135,31 +164,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench_distributed.json"))
     args = parser.parse_args()
     images = sorted(args.queries.glob("*.jpg"))
-    env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0"}
-    ports = {"descriptor": free_port(), "index": free_port()}
-    rest_embedded, rest_distributed = free_port(), free_port()
-    procs = [
-        start(["serve", "--port", str(rest_embedded)], env),
-        *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
-        start(
-            [
-                "serve",
-                "--port",
-                str(rest_distributed),
-                "--descriptor",
-                f"127.0.0.1:{ports['descriptor']}",
-                "--index",
-                f"127.0.0.1:{ports['index']}",
-            ],
-            env,
-        ),
-    ]
-    try:
-        embedded, distributed = f"http://127.0.0.1:{rest_embedded}", f"http://127.0.0.1:{rest_distributed}"
-        for port in ports.values():
-            wait(lambda port=port: check_health(f"127.0.0.1:{port}") == "SERVING")
-        for url in (embedded, distributed):
-            wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200)
+    with both_deployments(args.maps_dir) as (urls, ports):
+        embedded, distributed = urls["embedded"], urls["distributed"]
         image = images[len(images) // 2]
         result = {"machine": f"{os.cpu_count()} cores", "map": args.map, "image": image.name}
         result["latency_ms"] = {
@@ -172,11 +178,6 @@ def main() -> None:
             mode: {c: round(throughput(url, images, args.map, c, args.seconds), 2) for c in (1, 4, 16)}
             for mode, url in (("embedded", embedded), ("distributed", distributed))
         }
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
     args.out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
 

@@ -24,15 +24,12 @@ import time
 from pathlib import Path
 
 import gevent  # (locust's runtime: imported first so its monkey-patching comes first)
-import httpx
 from locust import HttpUser, constant, events, task
 from locust.env import Environment
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_distributed import start, wait  # noqa: E402
-from services.common.grpc_service import check_health  # noqa: E402
-from tests.servers import free_port  # noqa: E402
+from benchmarks.bench_distributed import both_deployments  # noqa: E402
 
 LEVELS = (1, 8, 32, 128)
 
@@ -119,34 +116,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench_load.json"))
     args = parser.parse_args()
     images = [p.read_bytes() for p in sorted(args.queries.glob("*.jpg"))]
-    env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0"}
-    ports = {"descriptor": free_port(), "index": free_port()}
-    rest_embedded, rest_distributed = free_port(), free_port()
-    procs = [
-        start(["serve", "--port", str(rest_embedded)], env),
-        *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
-        start(
-            [
-                "serve",
-                "--port",
-                str(rest_distributed),
-                "--descriptor",
-                f"127.0.0.1:{ports['descriptor']}",
-                "--index",
-                f"127.0.0.1:{ports['index']}",
-            ],
-            env,
-        ),
-    ]
-    try:
-        deployments = {
-            "embedded": f"http://127.0.0.1:{rest_embedded}",
-            "distributed": f"http://127.0.0.1:{rest_distributed}",
-        }
-        for port in ports.values():
-            wait(lambda port=port: check_health(f"127.0.0.1:{port}") == "SERVING")
-        for url in deployments.values():
-            wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200)
+    with both_deployments(args.maps_dir) as (deployments, _):
         result = {"machine": f"{os.cpu_count()} cores", "map": args.map, "levels": {}}
         for name, url in deployments.items():
             result["levels"][name] = []
@@ -160,11 +130,6 @@ def main() -> None:
                     flush=True,
                 )
                 time.sleep(2)  # let the queue drain between levels
-    finally:
-        for proc in procs:
-            proc.terminate()
-        for proc in procs:
-            proc.wait(timeout=30)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
 

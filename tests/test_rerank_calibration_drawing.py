@@ -39,13 +39,14 @@ def test_separable_data_gives_a_finite_curve():
 
 
 def test_decreasing_evidence_never_makes_confidence_drop():
-    # a (nonsensical) set where more inliers came with more errors: the slope is held at 0
+    # a (nonsensical) set where more inliers came with more errors: the slope is held at 0, and
+    # the constant is the success rate shrunk by the prior's pseudo-observations: (2 + 1) / (6 + 2)
     calibration = fit_inlier_calibration([100, 200, 300, 1, 2, 3], [0, 0, 0, 1, 1, 0])
     assert calibration.weights == (0.0,)
     assert (
         calibration.probability(inliers=0)
         == pytest.approx(calibration.probability(inliers=1000))
-        == pytest.approx(1 / 3)
+        == pytest.approx(3 / 8)
     )
 
 

@@ -6,6 +6,15 @@ A logistic regression on named features, each optionally transformed (``log1p`` 
 long tail: 800 inliers are not much surer than 200) and standardised, fit by Newton's method
 with a small L2 penalty on the weights (so a perfectly separable held-out set still gives
 finite weights). Every weight is kept non-negative: more evidence never lowers the confidence.
+The fit is shrunk toward a prior rate by a few pseudo-observations at the features' mean, so a
+held-out split of one outcome (every answer right, or every one wrong) gives a confidence near,
+not at, 1 or 0: (n·rate + strength·prior) / (n + strength) at the mean evidence.
+
+Beside the probability, the accuracy radius: :class:`AccuracyRadius` is a split-conformal
+radius, the distance that held-out errors stay within for a stated share of them, optionally per
+bin of a score (Mondrian conformal), so a stage states a wider radius where its evidence is weak.
+:func:`reliability` is the report: reliability-diagram bins, the expected calibration error and
+the gap between mean confidence and the fraction right.
 """
 
 from __future__ import annotations
@@ -17,6 +26,12 @@ import numpy as np
 from services.common.errors import InvalidInput
 
 KIND = "logistic"
+RADIUS_KIND = "split-conformal"
+DEFAULT_COVERAGE = 0.9  # the share of answers a stated radius must hold for
+# pseudo-observations at the mean evidence pulling the fit toward ``prior`` (2: one right and one
+# wrong answer at the default prior 0.5, Laplace's rule of succession)
+DEFAULT_PRIOR_STRENGTH = 2.0
+DEFAULT_PRIOR = 0.5
 TRANSFORMS = {"identity": lambda x: x, "log1p": lambda x: np.log1p(np.maximum(x, 0.0))}
 
 
@@ -33,6 +48,8 @@ class Calibration:
     transforms: tuple[str, ...]
     n: int = 0
     positives: int = 0
+    prior: float | None = None  # the rate it was shrunk toward, and by how many pseudo-observations
+    prior_strength: float = 0.0
 
     def probability(self, **features):
         """The probability for the named features (scalars or equal-length arrays); a float for
@@ -57,10 +74,16 @@ class Calibration:
         transforms: dict[str, str] | None = None,
         l2: float = 1e-2,
         iterations: int = 50,
+        prior: float = DEFAULT_PRIOR,
+        prior_strength: float = DEFAULT_PRIOR_STRENGTH,
     ) -> Calibration:
-        """Maximum likelihood with an L2 penalty on the (standardised) weights, the bias free.
-        A feature whose unconstrained weight would be negative (it predicts failure) is held at
-        0 and the rest refit, so the fit is the monotone optimum, not a clipped one."""
+        """Maximum likelihood with an L2 penalty on the (standardised) weights, the bias free,
+        plus ``prior_strength`` pseudo-observations at the features' mean whose outcome is
+        ``prior`` (0 turns the shrinkage off). A feature whose unconstrained weight would be
+        negative (it predicts failure) is held at 0 and the rest refit, so the fit is the
+        monotone optimum, not a clipped one."""
+        if not 0.0 < prior < 1.0 or prior_strength < 0:
+            raise InvalidInput(f"the prior must be in (0, 1) and its strength >= 0, got {prior}, {prior_strength}")
         names = tuple(features)
         transforms = transforms or {}
         chosen = tuple(transforms.get(name, "identity") for name in names)
@@ -74,9 +97,14 @@ class Calibration:
             raise InvalidInput(f"{len(x)} feature rows but {len(y)} outcomes")
         mean, std = x.mean(axis=0), x.std(axis=0) + 1e-9
         z = (x - mean) / std
+        # the pseudo-observations: one row at the mean evidence (z = 0) of each outcome,
+        # weighted so they count prior_strength in all and prior of it positive
+        z_fit = np.vstack([z, np.zeros((2, len(names)))])
+        y_fit = np.r_[y, 1.0, 0.0]
+        sample_weight = np.r_[np.ones(len(y)), prior_strength * prior, prior_strength * (1 - prior)]
         free = np.ones(len(names), dtype=bool)
         while True:
-            weights, bias = _newton(z[:, free], y, l2, iterations)
+            weights, bias = _newton(z_fit[:, free], y_fit, l2, iterations, sample_weight)
             if (weights >= 0).all():
                 break
             free[np.flatnonzero(free)[np.argmin(weights)]] = False
@@ -91,7 +119,14 @@ class Calibration:
             chosen,
             n=int(len(y)),
             positives=int(y.sum()),
+            prior=float(prior) if prior_strength > 0 else None,
+            prior_strength=float(prior_strength),
         )
+
+    def report(self, correct, bins: int = 10, **features) -> dict:
+        """:func:`reliability` of this calibration's probabilities for ``features`` against the
+        outcomes ``correct`` (queries it was not fit on, to mean anything)."""
+        return reliability(np.atleast_1d(self.probability(**features)), correct, bins)
 
     def to_dict(self) -> dict:
         return {
@@ -104,6 +139,8 @@ class Calibration:
             "bias": self.bias,
             "n": self.n,
             "positives": self.positives,
+            "prior": self.prior,
+            "prior_strength": self.prior_strength,
         }
 
     @classmethod
@@ -123,6 +160,8 @@ class Calibration:
                 tuple(data.get("transforms") or ("identity",) * len(names)),
                 int(data.get("n", 0)),
                 int(data.get("positives", 0)),
+                data.get("prior"),
+                float(data.get("prior_strength", 0.0)),
             )
         if kind == "logistic-log1p-inliers":
             return cls(
@@ -158,16 +197,18 @@ def is_calibration(data: dict | None) -> bool:
     return bool(data) and data.get("kind") not in (None, "none")
 
 
-def _newton(z: np.ndarray, y: np.ndarray, l2: float, iterations: int) -> tuple[np.ndarray, float]:
+def _newton(
+    z: np.ndarray, y: np.ndarray, l2: float, iterations: int, sample_weight: np.ndarray
+) -> tuple[np.ndarray, float]:
     design = np.hstack([z, np.ones((len(z), 1))])
     w = np.zeros(design.shape[1])
     for _ in range(iterations):
         p = 1.0 / (1.0 + np.exp(-design @ w))
         # the bias is not penalised (the fit's mean probability matches the base rate); the
-        # Hessian's ridge on it only damps the steps, so a split of one outcome stops at a large
-        # finite bias after ``iterations`` instead of diverging
-        gradient = design.T @ (p - y) + l2 * np.r_[w[:-1], 0.0]
-        hessian = (design * (p * (1 - p))[:, None]).T @ design + l2 * np.eye(len(w))
+        # Hessian's ridge on it only damps the steps, so a split of one outcome without a prior
+        # stops at a large finite bias after ``iterations`` instead of diverging
+        gradient = design.T @ (sample_weight * (p - y)) + l2 * np.r_[w[:-1], 0.0]
+        hessian = (design * (sample_weight * p * (1 - p))[:, None]).T @ design + l2 * np.eye(len(w))
         w -= np.linalg.solve(hessian, gradient)
     return w[:-1], float(w[-1])
 
@@ -194,3 +235,174 @@ def retrieval_margin(table, ids: np.ndarray, similarities: np.ndarray, radius_m:
     )
     far = similarities[d > radius_m]
     return float(similarities[0] - far[0]) if len(far) else float(similarities[0] - similarities[-1])
+
+
+def conformal_quantile(errors, coverage: float) -> float:
+    """The split-conformal radius of held-out ``errors``: the ceil((n + 1) * coverage)-th
+    smallest, which a new error from the same distribution stays within with probability at
+    least ``coverage`` (inf when n is too small for that: below coverage / (1 - coverage))."""
+    e = np.sort(np.asarray(errors, dtype=np.float64).reshape(-1))
+    if np.isnan(e).any():
+        raise InvalidInput("accuracy errors must be numbers (inf for an answer with no location)")
+    k = int(np.ceil((len(e) + 1) * coverage))
+    return float(e[k - 1]) if k <= len(e) else float("inf")
+
+
+def min_conformal_samples(coverage: float) -> int:
+    """The fewest held-out errors whose conformal radius at ``coverage`` is finite."""
+    return int(np.ceil(coverage / (1.0 - coverage) - 1e-9))
+
+
+@dataclass(frozen=True)
+class AccuracyRadius:
+    """A split-conformal accuracy radius: ``radius(score)`` is the distance (metres) that the
+    true position lies within for at least ``coverage`` of answers like the held-out ones it was
+    fit on. With a score (``feature``: a similarity margin, inliers, the pose's render score),
+    the held-out errors are split into bins of the score (``edges``: the inner bin edges,
+    ascending) and each bin gets its own radius (Mondrian conformal: the coverage holds within
+    each bin), made non-increasing toward better scores so more evidence never widens it.
+    ``higher_is_better`` says which way the score points (False for a residual)."""
+
+    coverage: float
+    radii_m: tuple[float, ...]
+    edges: tuple[float, ...] = ()
+    counts: tuple[int, ...] = ()
+    feature: str | None = None
+    higher_is_better: bool = True
+
+    @classmethod
+    def fit(
+        cls,
+        errors_m,
+        coverage: float = DEFAULT_COVERAGE,
+        scores=None,
+        feature: str | None = None,
+        bins: int = 3,
+        higher_is_better: bool = True,
+    ) -> AccuracyRadius:
+        """The radius from held-out ``errors_m`` (metres from each answer to its truth; inf for
+        an answer that had no location), per score bin when ``scores`` are given: at most
+        ``bins`` bins of equal counts, fewer when there are too few errors for a finite radius
+        in each (:func:`min_conformal_samples`). Raises ``InvalidInput`` when even one bin
+        cannot have a finite radius."""
+        if not 0.0 < coverage < 1.0:
+            raise InvalidInput(f"coverage must be in (0, 1), got {coverage}")
+        errors = np.asarray(errors_m, dtype=np.float64).reshape(-1)
+        need = min_conformal_samples(coverage)
+        if len(errors) < need:
+            raise InvalidInput(
+                f"a {100 * coverage:g}% conformal radius needs at least {need} held-out errors, got {len(errors)}"
+            )
+        if scores is None:
+            return cls(float(coverage), (conformal_quantile(errors, coverage),), (), (len(errors),), None)
+        if feature is None:
+            raise InvalidInput("a radius per score bin needs the score's name (feature)")
+        s = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if len(s) != len(errors) or not np.isfinite(s).all():
+            raise InvalidInput(f"{len(s)} scores for {len(errors)} errors, or a score that is not finite")
+        oriented = s if higher_is_better else -s
+        order = np.argsort(oriented, kind="stable")
+        n_bins = int(max(1, min(bins, len(errors) // need)))
+        groups = np.array_split(order, n_bins)
+        # inner edges halfway between neighbouring bins' scores (in the score's own direction)
+        edges = [float((oriented[a[-1]] + oriented[b[0]]) / 2) for a, b in zip(groups[:-1], groups[1:])]
+        radii = np.array([conformal_quantile(errors[g], coverage) for g in groups])
+        # a better-score bin never states more than a worse one: a larger radius for the worse
+        # bins only raises their coverage
+        radii = np.maximum.accumulate(radii[::-1])[::-1]
+        if not np.isfinite(radii).all():
+            raise InvalidInput("held-out answers without a location leave no finite radius at this coverage")
+        return cls(
+            float(coverage),
+            tuple(float(r) for r in radii),
+            tuple(edges),
+            tuple(len(g) for g in groups),
+            feature,
+            higher_is_better,
+        )
+
+    def radius(self, score=None):
+        """The radius (metres) for an answer with this ``score`` (a scalar or an array); the
+        score is required when the radius was fit per score bin."""
+        radii = np.asarray(self.radii_m)
+        if self.feature is None:
+            return float(radii[0]) if score is None or np.ndim(score) == 0 else np.full(np.shape(score), radii[0])
+        if score is None:
+            raise InvalidInput(f"this accuracy radius needs the score {self.feature!r}")
+        s = np.asarray(score, dtype=np.float64)
+        oriented = s if self.higher_is_better else -s
+        # a score that is not a number (NaN) says nothing: the widest radius
+        b = np.where(np.isnan(oriented), 0, np.searchsorted(np.asarray(self.edges), oriented, side="right"))
+        r = radii[b]
+        return float(r) if np.ndim(r) == 0 else r
+
+    def to_dict(self) -> dict:
+        return {
+            "kind": RADIUS_KIND,
+            "coverage": self.coverage,
+            "radii_m": list(self.radii_m),
+            "edges": list(self.edges),
+            "counts": list(self.counts),
+            "feature": self.feature,
+            "higher_is_better": self.higher_is_better,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> AccuracyRadius:
+        if data.get("kind") != RADIUS_KIND:
+            raise InvalidInput(f"unknown accuracy radius kind {data.get('kind')!r}; this vloc reads {RADIUS_KIND!r}")
+        return cls(
+            float(data["coverage"]),
+            tuple(float(r) for r in data["radii_m"]),
+            tuple(float(e) for e in data.get("edges", ())),
+            tuple(int(c) for c in data.get("counts", ())),
+            data.get("feature"),
+            bool(data.get("higher_is_better", True)),
+        )
+
+
+def reliability(confidence, correct, bins: int = 10) -> dict:
+    """How honest confidences are on answers whose outcome is known: the reliability diagram
+    (per equal-width confidence bin: count, mean confidence, fraction right), the expected
+    calibration error (the count-weighted mean |confidence - fraction right| over bins) and the
+    overall gap |mean confidence - fraction right|."""
+    c = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    y = np.asarray(correct, dtype=np.float64).reshape(-1)
+    if len(c) != len(y):
+        raise InvalidInput(f"{len(c)} confidences but {len(y)} outcomes")
+    if len(c) == 0:
+        return {"n": 0, "mean_confidence": None, "fraction_right": None, "gap": None, "ece": None, "bins": []}
+    index = np.minimum((c * bins).astype(int), bins - 1)
+    table, ece = [], 0.0
+    for b in range(bins):
+        inside = index == b
+        if inside.any():
+            mean_c, right = float(c[inside].mean()), float(y[inside].mean())
+            ece += inside.sum() / len(c) * abs(mean_c - right)
+            table.append(
+                {"lo": b / bins, "hi": (b + 1) / bins, "n": int(inside.sum()), "confidence": mean_c, "right": right}
+            )
+    return {
+        "n": int(len(c)),
+        "mean_confidence": float(c.mean()),
+        "fraction_right": float(y.mean()),
+        "gap": float(abs(c.mean() - y.mean())),
+        "ece": float(ece),
+        "bins": table,
+    }
+
+
+def radius_coverage(errors_m, radii_m) -> dict:
+    """How often the stated radii held: the share of answers whose error is within the radius
+    each stated (errors inf for an answer with no location)."""
+    e = np.asarray(errors_m, dtype=np.float64).reshape(-1)
+    r = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    if len(e) != len(r):
+        raise InvalidInput(f"{len(e)} errors but {len(r)} radii")
+    held = e <= r
+    return {
+        "n": int(len(e)),
+        "held": int(held.sum()),
+        "coverage": float(held.mean()) if len(e) else None,
+        "median_radius_m": float(np.median(r)) if len(r) else None,
+    }

@@ -35,6 +35,7 @@ sys.path.insert(0, str(REPO))
 from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
 from services.pose.colmap import read_colmap_cameras, read_colmap_images, read_colmap_points  # noqa: E402
+from services.pose.features import DenseFeatures  # noqa: E402
 from services.pose.mcloc import get_preset, refine  # noqa: E402
 from services.pose.render import PointCloudScene, load_scene  # noqa: E402
 from services.pose.town import STREET_CAMERA, generate_town, street_pose  # noqa: E402
@@ -96,6 +97,20 @@ def mesh_matrix(args, timings):
     }
 
 
+def town_case(town, scene, rng, trial, metres, degrees):
+    """A street-level query (appearance changed), its true pose and an init ``metres`` off
+    horizontally and turned by ``degrees``."""
+    start, end = town.streets[trial % len(town.streets)]
+    x, y = start + (end - start) * rng.uniform(0.1, 0.9)
+    along = 0.0 if np.allclose(start[0], end[0]) else 90.0
+    heading = along + rng.choice([0.0, 180.0]) + rng.uniform(-30, 30)
+    truth = street_pose(x, y, heading, 1.6 + rng.uniform(-0.1, 0.2), rng.uniform(-3, 3))
+    query = change_appearance(scene.render(STREET_CAMERA, truth).color[0], rng)
+    angle = rng.uniform(0, 2 * np.pi)
+    init = truth.moved(np.array([np.cos(angle), np.sin(angle), 0.0]) * metres, turned(rng, degrees))
+    return query, truth, init
+
+
 def town_matrix(args, timings):
     town = generate_town(seed=0)
     scene = town.scene()
@@ -105,20 +120,61 @@ def town_matrix(args, timings):
         for degrees in (5.0, 10.0, 20.0):
             rows = []
             for trial in range(args.trials):
-                start, end = town.streets[trial % len(town.streets)]
-                x, y = start + (end - start) * rng.uniform(0.1, 0.9)
-                along = 0.0 if np.allclose(start[0], end[0]) else 90.0
-                heading = along + rng.choice([0.0, 180.0]) + rng.uniform(-30, 30)
-                truth = street_pose(x, y, heading, 1.6 + rng.uniform(-0.1, 0.2), rng.uniform(-3, 3))
-                query = change_appearance(scene.render(STREET_CAMERA, truth).color[0], rng)
-                angle = rng.uniform(0, 2 * np.pi)
-                init = truth.moved(np.array([np.cos(angle), np.sin(angle), 0.0]) * metres, turned(rng, degrees))
+                query, truth, init = town_case(town, scene, rng, trial, metres, degrees)
                 t, r, result = run_case(query, STREET_CAMERA, truth, init, scene, args.preset, trial)
                 rows.append((t, r))
                 timings.append(result)
             cells[f"{metres:g}m/{int(degrees)}deg"] = summarise_cell(rows, 1.0, 0.25, 2.0)
             print(f"town {metres:g} m {degrees:.0f} deg: {cells[list(cells)[-1]]}", flush=True)
     return {"scene": "procedural town seed 0", "units": "metres", "success": "< 0.25 m and < 2 deg", "cells": cells}
+
+
+def speed_comparison(args):
+    """The town protocol (by default 1-2 m, 5-10 deg) with every configuration on every case, interleaved
+    (case by case), so load changes hit them alike: errors, wall and CPU time, the step split."""
+    extractors = {runtime: DenseFeatures("efficientnet_lite0", runtime=runtime) for runtime in ("torch", "openvino")}
+    configs = {}
+    for spec in args.speed_configs:
+        preset_name, runtime = spec.split(":")
+        configs[spec] = (get_preset(preset_name), runtime)
+    town = generate_town(seed=0)
+    scene = town.scene()
+    rng = np.random.default_rng(3)
+    inits = [tuple(map(float, init.split(":"))) for init in args.speed_inits]
+    cases = [
+        (trial, metres, degrees, *town_case(town, scene, rng, trial, metres, degrees))
+        for metres, degrees in inits
+        for trial in range(args.trials)
+    ]
+    for preset, runtime in configs.values():  # warm-up: OpenVINO converts one graph per stage size
+        refine(cases[0][3], STREET_CAMERA, cases[0][5], scene, preset=preset, extractor=extractors[runtime])
+    rows = {spec: [] for spec in configs}
+    for trial, metres, degrees, query, truth, init in cases:
+        for spec, (preset, runtime) in configs.items():
+            cpu_started = time.process_time()
+            result = refine(query, STREET_CAMERA, init, scene, preset=preset, seed=trial, extractor=extractors[runtime])
+            cpu_s = time.process_time() - cpu_started
+            t, r = pose_errors(result.pose, truth)
+            rows[spec].append({"t": t, "r": r, "cpu_s": cpu_s, "result": result})
+            print(
+                f"speed {spec} {metres:g} m {degrees:g} deg: {t:.3f} m {r:.2f} deg {result.elapsed_s:.2f} s", flush=True
+            )
+    protocol = "town seed 0, inits (m:deg) " + " ".join(args.speed_inits)
+    out = {"cases": len(cases), "protocol": protocol, "configs": {}}
+    for spec, runs in rows.items():
+        t = np.array([run["t"] for run in runs])
+        r = np.array([run["r"] for run in runs])
+        out["configs"][spec] = {
+            "preset": configs[spec][0].name,
+            "runtime": configs[spec][1],
+            "max_renders": configs[spec][0].max_renders,
+            "median_t_m": float(np.median(t)),
+            "median_r_deg": float(np.median(r)),
+            "converged": int(((t < 0.25) & (r < 2.0)).sum()),
+            "cpu_s": {"median": float(np.median([run["cpu_s"] for run in runs]))},
+            **step_timings([run["result"] for run in runs]),
+        }
+    return out
 
 
 def render_throughput(args):
@@ -236,6 +292,23 @@ def markdown(report) -> str:
         ]
         lines += [f"| {k} | {v['ms_per_view']:.1f} | {v['views_per_s']:.0f} |" for k, v in report["renders"].items()]
         lines.append("")
+    if "speed" in report:
+        block = report["speed"]
+        lines += [
+            f"### Speed: {block['protocol']}, {block['cases']} cases, every configuration on each (interleaved)",
+            "",
+            "| configuration | max renders | median t | median rot | converged | render ms/step | features ms/step "
+            "| scoring ms/step | refine p50 | refine p90 | CPU s p50 |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for spec, v in block["configs"].items():
+            ms = v["ms_per_step"]
+            lines.append(
+                f"| {spec} | {v['max_renders']} | {v['median_t_m']:.3f} m | {v['median_r_deg']:.2f} deg | "
+                f"{v['converged']}/{block['cases']} | {ms['render']:.0f} | {ms['features']:.0f} | {ms['scoring']:.1f} | "
+                f"{v['refine_s']['median']:.2f} s | {v['refine_s']['p90']:.2f} s | {v['cpu_s']['median']:.2f} s |"
+            )
+        lines.append("")
     if "maupertuis" in report:
         lines += [
             "### maupertuis (real photos vs 1039 splats), init 10 % of extent + 5 deg",
@@ -263,7 +336,19 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--parts",
         default="renders,mesh,town,maupertuis",
-        help="comma-separated subset of: renders, mesh, town, maupertuis",
+        help="comma-separated subset of: renders, mesh, town, maupertuis, speed",
+    )
+    parser.add_argument(
+        "--speed-configs",
+        nargs="+",
+        default=["cpu:torch", "cpu:openvino"],
+        help="speed part: PRESET:RUNTIME pairs (runtime: torch = the reference and the runtime before issue 14)",
+    )
+    parser.add_argument(
+        "--speed-inits",
+        nargs="+",
+        default=["1:5", "1:10", "2:5", "2:10"],
+        help="speed part: initial errors METRES:DEGREES (default: the town protocol), --trials cases each",
     )
     parser.add_argument("--maupertuis-images", type=int, default=4, help="how many of the 4 photos to refine")
     parser.add_argument("--out", type=Path, default=Path("pose_bench.json"), help="JSON report path")
@@ -292,6 +377,8 @@ def main(argv=None) -> int:
         report["town"] = town_matrix(args, timings)
     if timings:
         report["timing"] = step_timings(timings)
+    if "speed" in parts:
+        report["speed"] = speed_comparison(args)
     if "maupertuis" in parts:
         report["maupertuis"] = maupertuis(args)
     report["machine"]["load_average_at_end"] = os.getloadavg()

@@ -1,9 +1,14 @@
 """Re-ranking cost and discrimination on the shared real images.
 
 1. Per-query re-rank time for K candidates, database features read from the memory-mapped store
-   (query extracted once) versus re-extracted for every pair (the published protocol: both images
-   of each pair extracted, then matched and verified), split into query extraction, feature
-   loading, matching and verification, with the store's bytes per database image.
+   versus extracted from the database images at query time, the query extracted once in both
+   (the fair baseline: the published protocol's re-extraction of the query for every pair is
+   not what anyone would deploy), split into query extraction, database extraction or feature
+   loading, matching and verification, with the store's bytes per database image. Costs are
+   measured per candidate on one candidate pool (the first K of it for every K), for several
+   queries: matching and verification are the same computation in both protocols (cached
+   features equal fresh ones bit for bit) and are timed once per pair; a candidate's extraction
+   does not depend on the query and is timed once per candidate.
 2. Fundamental matrix (USAC MAGSAC, 2 px) versus homography (USAC MAGSAC, 24 px as the published
    scorer and 2 px) at separating matching from non-matching pairs: the landmark queries against
    every landmark database photo, plus the two image pairs.
@@ -30,6 +35,7 @@ sys.path.insert(0, str(REPO_ROOT))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from bench_dnc_scale import wilson_interval  # noqa: E402
 
 from services.common.images import read_image_file  # noqa: E402
 from services.rerank import FeatureCacheReader, FeatureCacheWriter, Reranker, get_preset  # noqa: E402
@@ -69,30 +75,49 @@ def candidates_for(database, k: int) -> list[tuple[str, np.ndarray]]:
     ]
 
 
-def time_cached(reranker: Reranker, query_rgb, candidate_ids) -> dict:
-    result = reranker.rerank(query_rgb, candidate_ids)
-    return dict(result.timings_ms)
-
-
-def time_re_extracting(reranker: Reranker, query_rgb, candidates) -> dict:
-    timings = {"query_extraction": 0.0, "database_extraction": 0.0, "matching": 0.0, "verification": 0.0}
-    for _, rgb in candidates:
+def per_candidate_costs(reranker: Reranker, cached: Reranker, reader, query_rgb, pool, extraction_ms) -> dict:
+    """One query against the pool: its extraction, and per candidate the loading, matching and
+    verification times (ms); ``extraction_ms`` holds each candidate's extraction time."""
+    started = time.perf_counter()
+    query = reranker.extract(query_rgb)
+    costs = {
+        "query_extraction": (time.perf_counter() - started) * 1e3,
+        "loading": [],
+        "matching": [],
+        "verification": [],
+    }
+    for image_id, _ in pool:
         started = time.perf_counter()
-        query = reranker.extract(query_rgb)
-        extracted_query = time.perf_counter()
-        database = reranker.extract(rgb)
-        extracted_database = time.perf_counter()
-        _, matching_ms, verification_ms = reranker.verify_pair(query, database)
-        timings["query_extraction"] += (extracted_query - started) * 1e3
-        timings["database_extraction"] += (extracted_database - extracted_query) * 1e3
-        timings["matching"] += matching_ms
-        timings["verification"] += verification_ms
-    timings["total"] = sum(timings.values())
-    return timings
+        database = reader.get(image_id)
+        costs["loading"].append((time.perf_counter() - started) * 1e3)
+        _, matching_ms, verification_ms = cached.verify_pair(query, database)
+        costs["matching"].append(matching_ms)
+        costs["verification"].append(verification_ms)
+    costs["database_extraction"] = list(extraction_ms)
+    return costs
 
 
-def mean_timings(runs: list[dict]) -> dict:
-    return {key: statistics.fmean(run[key] for run in runs) for key in runs[0]}
+def totals_for_k(costs: dict, k: int) -> dict:
+    """Both protocols' per-query totals for the first ``k`` candidates of the pool."""
+    shared = {part: sum(costs[part][:k]) for part in ("matching", "verification")}
+    cached = {"query_extraction": costs["query_extraction"], "loading": sum(costs["loading"][:k]), **shared}
+    fresh = {
+        "query_extraction": costs["query_extraction"],
+        "database_extraction": sum(costs["database_extraction"][:k]),
+        **shared,
+    }
+    cached["total"], fresh["total"] = sum(cached.values()), sum(fresh.values())
+    return {"cached_ms": cached, "re_extracting_ms": fresh, "speedup": fresh["total"] / cached["total"]}
+
+
+def mean_ci(values: list[float]) -> dict:
+    """Mean and a 95% t interval over queries (normal quantile beyond 30 queries)."""
+    t95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23}
+    mean = statistics.fmean(values)
+    if len(values) < 2:
+        return {"mean": mean, "ci95": None, "n": len(values)}
+    half = t95.get(len(values) - 1, 1.96 if len(values) > 30 else 2.1) * statistics.stdev(values) / len(values) ** 0.5
+    return {"mean": mean, "ci95": [mean - half, mean + half], "n": len(values)}
 
 
 def separation(preset: str, data: Path) -> dict:
@@ -121,6 +146,7 @@ def separation(preset: str, data: Path) -> dict:
         # AUC: chance that a matching pair outscores a non-matching one (ties count half)
         auc = float(((positives[:, None] > negatives[None]) + 0.5 * (positives[:, None] == negatives[None])).mean())
         threshold = reranker.config.min_inliers
+        true_positives, false_positives = int((positives >= threshold).sum()), int((negatives >= threshold).sum())
         out[label] = {
             "matching_pairs": len(positives),
             "non_matching_pairs": len(negatives),
@@ -131,7 +157,11 @@ def separation(preset: str, data: Path) -> dict:
             "auc": auc,
             "min_inliers": threshold,
             "recall_at_threshold": float((positives >= threshold).mean()),
+            "recall_hits": true_positives,
+            "recall_ci95": wilson_interval(true_positives, len(positives)),
             "false_positive_rate_at_threshold": float((negatives >= threshold).mean()),
+            "false_positives": false_positives,
+            "false_positive_ci95": wilson_interval(false_positives, len(negatives)),
         }
     return out
 
@@ -145,7 +175,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--presets", nargs="+", default=["sift", "xfeat-mnn", "xfeat-lighterglue"])
     parser.add_argument("--ks", nargs="+", type=int, default=[10, 25, 100], help="candidates per query")
-    parser.add_argument("--queries", type=int, default=2, help="landmark queries timed per K (averaged)")
+    parser.add_argument("--queries", type=int, default=5, help="landmark queries timed (mean and 95%% CI)")
     parser.add_argument("--json", type=Path, default=Path("rerank_bench.json"), help="where to write the figures")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args(argv)
@@ -171,27 +201,45 @@ def main(argv=None) -> int:
         reranker = Reranker(preset)
         reranker.extract(queries[0])  # first call loads weights and warms up allocators
         with tempfile.TemporaryDirectory() as directory:
-            expanded = candidates_for(database, max(args.ks))
+            pool = candidates_for(database, max(args.ks))
             # the store holds each distinct image once per id, like a map's store
-            store_input = list({image_id: rgb for image_id, rgb in expanded}.items())
+            store_input = list({image_id: rgb for image_id, rgb in pool}.items())
             reader, build_s_per_image = build_store(reranker, store_input, Path(directory) / "store")
             cached_reranker = Reranker(preset, reader)
+            extraction_ms = []
+            for _, rgb in pool:
+                started = time.perf_counter()
+                reranker.extract(rgb)
+                extraction_ms.append((time.perf_counter() - started) * 1e3)
+            per_query = [
+                per_candidate_costs(reranker, cached_reranker, reader, q, pool, extraction_ms) for q in queries
+            ]
             entry = {
                 "bytes_per_image": reader.bytes_per_image,
                 "build_seconds_per_image": build_s_per_image,
                 "keypoints_per_image": reader.header["num_keypoints"] / len(reader),
+                "pool": len(pool),
+                "per_candidate_ms": per_query,
                 "by_k": {},
             }
             for k in args.ks:
-                candidates = expanded[:k]
-                ids = [image_id for image_id, _ in candidates]
-                cached = mean_timings([time_cached(cached_reranker, q, ids) for q in queries])
-                fresh = mean_timings([time_re_extracting(reranker, q, candidates) for q in queries])
-                ratio = fresh["total"] / cached["total"]
-                entry["by_k"][k] = {"cached_ms": cached, "re_extracting_ms": fresh, "speedup": ratio}
-                rows.append((preset, k, cached, fresh, ratio, reader.bytes_per_image))
+                by_query = [totals_for_k(costs, k) for costs in per_query]
+                cached = {part: mean_ci([q["cached_ms"][part] for q in by_query]) for part in by_query[0]["cached_ms"]}
+                fresh = {
+                    part: mean_ci([q["re_extracting_ms"][part] for q in by_query])
+                    for part in by_query[0]["re_extracting_ms"]
+                }
+                ratios = [q["speedup"] for q in by_query]
+                entry["by_k"][k] = {
+                    "cached_ms": cached,
+                    "re_extracting_ms": fresh,
+                    "speedup_of_means": fresh["total"]["mean"] / cached["total"]["mean"],
+                    "speedup_per_query": ratios,
+                }
+                rows.append((preset, k, cached, fresh, ratios, reader.bytes_per_image))
                 print(
-                    f"{preset} K={k}: cached {cached['total']:.0f} ms, re-extracting {fresh['total']:.0f} ms, x{ratio:.1f}",
+                    f"{preset} K={k}: cached {cached['total']['mean']:.0f} ms, re-extracting "
+                    f"{fresh['total']['mean']:.0f} ms, x{entry['by_k'][k]['speedup_of_means']:.2f}",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -199,22 +247,28 @@ def main(argv=None) -> int:
         report["separation"][preset] = separation(preset, args.data)
         args.json.write_text(json.dumps(report, indent=2))  # after each preset: a long run keeps what it measured
 
+    def ci(stat: dict) -> str:
+        return f"{stat['mean']:.0f}" + (
+            "" if stat["ci95"] is None else f" [{stat['ci95'][0]:.0f}, {stat['ci95'][1]:.0f}]"
+        )
+
     print(
-        "| preset | K | cached total ms | query extr. | loading | matching | verification | re-extracting total ms | "
-        "(query + db extr. / matching / verification) | speedup | store KB/image |"
+        f"| preset | K | cached total ms, mean [95% CI] over {len(queries)} queries | query extr. | loading | matching "
+        "| verification | re-extracting total ms | db extr. | speedup (of means; per query min-max) | store KB/image |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for preset, k, cached, fresh, ratio, bytes_per_image in rows:
+    for preset, k, cached, fresh, ratios, bytes_per_image in rows:
         print(
-            f"| {preset} | {k} | {cached['total']:.0f} | {cached['query_extraction']:.0f} | {cached['loading']:.1f} | "
-            f"{cached['matching']:.0f} | {cached['verification']:.0f} | {fresh['total']:.0f} | "
-            f"{fresh['query_extraction'] + fresh['database_extraction']:.0f} / {fresh['matching']:.0f} / "
-            f"{fresh['verification']:.0f} | {ratio:.1f}x | {bytes_per_image / 1024:.1f} |"
+            f"| {preset} | {k} | {ci(cached['total'])} | {cached['query_extraction']['mean']:.0f} | "
+            f"{cached['loading']['mean']:.1f} | {cached['matching']['mean']:.0f} | "
+            f"{cached['verification']['mean']:.0f} | {ci(fresh['total'])} | {fresh['database_extraction']['mean']:.0f} | "
+            f"{fresh['total']['mean'] / cached['total']['mean']:.2f}x ({min(ratios):.2f}-{max(ratios):.2f}) | "
+            f"{bytes_per_image / 1024:.1f} |"
         )
     print()
     print(
         "| preset | model | matching pairs: median / min inliers | non-matching: median / max | AUC | "
-        "recall / false positives at min_inliers |"
+        "recall / false positives at min_inliers [95% Wilson CI] |"
     )
     print("|---|---|---|---|---|---|")
     for preset, models in report["separation"].items():
@@ -222,8 +276,9 @@ def main(argv=None) -> int:
             print(
                 f"| {preset} | {label} | {s['matching_median']:.0f} / {s['matching_min']:.0f} (n={s['matching_pairs']}) | "
                 f"{s['non_matching_median']:.0f} / {s['non_matching_max']:.0f} (n={s['non_matching_pairs']}) | "
-                f"{s['auc']:.3f} | {s['recall_at_threshold']:.2f} / {s['false_positive_rate_at_threshold']:.2f} "
-                f"(>= {s['min_inliers']}) |"
+                f"{s['auc']:.3f} | {s['recall_hits']}/{s['matching_pairs']} "
+                f"[{s['recall_ci95'][0]:.2f}, {s['recall_ci95'][1]:.2f}] / {s['false_positives']}/{s['non_matching_pairs']} "
+                f"[{s['false_positive_ci95'][0]:.2f}, {s['false_positive_ci95'][1]:.2f}] (>= {s['min_inliers']}) |"
             )
     args.json.write_text(json.dumps(report, indent=2))
     print(f"\nwrote {args.json}", file=sys.stderr)

@@ -466,22 +466,16 @@ def write_dnc(
     restricted = CellRestrictedIndex.build(descriptors, assignment, trained, codec=cell_lists, rescore=rescore)
     with open(directory / DnCSection.CELLS_FILE, "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
-    # what restricted retrieval needs is the true cell among the top_n searched (held-out LR@top_n)
-    # and the image to be in a list the search can reach: images of dropped cells with no trained
-    # neighbour never are, and the held-out split cannot see them (it samples trained cells)
-    basis_n = max((n for n in map(int, report["heldout_lr"]) if n <= top_n), default=1)
-    heldout_lr = report["heldout_lr"][str(basis_n)]
-    reachable = 1.0 - restricted.unreachable_images / len(descriptors)
-    expected = heldout_lr * reachable
-    restrict = bool(expected >= MIN_HELDOUT_LR_TO_RESTRICT)
+    basis = restriction_basis(report["heldout_lr"], restricted.unreachable_images, len(descriptors), top_n)
+    restrict = basis.pop("restrict")
     if not restrict:
         log.warning(
             "D&C is weak on this map (held-out LR@%d %.0f%% x %.0f%% of images reachable = %.0f%% < %.0f%%): "
             "retrieval will stay exhaustive",
-            basis_n,
-            100 * heldout_lr,
-            100 * reachable,
-            100 * expected,
+            basis["n"],
+            100 * basis["heldout_lr"],
+            100 * basis["reachable_fraction"],
+            100 * basis["expected_recall"],
             100 * MIN_HELDOUT_LR_TO_RESTRICT,
         )
     return {
@@ -495,13 +489,27 @@ def write_dnc(
             "rescore": restricted.rescore,
             "ram_bytes_per_image": round(restricted.memory_bytes() / len(descriptors), 1),
         },
-        "restrict_basis": {
-            "n": basis_n,
-            "heldout_lr": heldout_lr,
-            "reachable_fraction": round(reachable, 4),
-            "expected_recall": round(expected, 4),
-            "min": MIN_HELDOUT_LR_TO_RESTRICT,
-        },
+        "restrict_basis": basis,
+    }
+
+
+def restriction_basis(heldout_lr_by_n: dict, unreachable_images: int, images: int, top_n: int) -> dict:
+    """Whether a map restricts its retrieval to the predicted cells, and why (``restrict`` plus
+    the manifest's ``restrict_basis``)."""
+    # what restricted retrieval needs is the true cell among the top_n searched (held-out LR@top_n)
+    # and the image to be in a list the search can reach: images of dropped cells with no trained
+    # neighbour never are, and the held-out split cannot see them (it samples trained cells)
+    basis_n = max((n for n in map(int, heldout_lr_by_n) if n <= top_n), default=1)
+    heldout_lr = heldout_lr_by_n[str(basis_n)]
+    reachable = 1.0 - unreachable_images / images
+    expected = heldout_lr * reachable
+    return {
+        "restrict": bool(expected >= MIN_HELDOUT_LR_TO_RESTRICT),
+        "n": basis_n,
+        "heldout_lr": heldout_lr,
+        "reachable_fraction": round(reachable, 4),
+        "expected_recall": round(expected, 4),
+        "min": MIN_HELDOUT_LR_TO_RESTRICT,
     }
 
 

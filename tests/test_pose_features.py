@@ -39,16 +39,43 @@ def test_score_is_zero_for_identical_images_and_grows_with_difference(lite0):
     assert scores[0] < scores[1] < scores[2] <= 2.0
 
 
-def test_only_the_layers_a_level_needs_run(lite0):
+def test_only_the_layers_a_level_needs_run():
+    # the torch reference runs the module itself, so a hook sees every block it runs; the
+    # OpenVINO graphs are traced from the same forward_levels (and so are as short)
+    reference = DenseFeatures("efficientnet_lite0", runtime="torch")
     called = []
-    hook = lite0.model._blocks[10].register_forward_hook(lambda *args: called.append(True))
+    hook = reference.model._blocks[10].register_forward_hook(lambda *args: called.append(True))
     try:
-        lite0(random_images(1), "s8")
+        reference(random_images(1), "s8")
         assert not called
-        lite0(random_images(1), "s16")
+        reference(random_images(1), "s16")
         assert called
     finally:
         hook.remove()
+
+
+def test_openvino_features_and_scores_agree_with_the_torch_reference(lite0):
+    assert lite0.runtime == "openvino"
+    reference = DenseFeatures("efficientnet_lite0", runtime="torch")
+    images = random_images(5, seed=3)
+    images[1] = np.clip(images[0].astype(int) + 20, 0, 255)
+    for batch in (images, images[:2]):  # one compiled graph serves every batch size
+        fast = lite0(batch, ["s8", "s16"])
+        slow = reference(batch, ["s8", "s16"])
+        for level in ("s8", "s16"):
+            assert fast[level].shape == slow[level].shape
+            # per pixel, the unit feature vectors point the same way
+            cosine = (fast[level] * slow[level]).sum(dim=1)
+            assert cosine.min() > 0.999, (level, float(cosine.min()))
+    fast_scores = feature_distance(fast["s8"][0], fast["s8"]).numpy()
+    slow_scores = feature_distance(slow["s8"][0], slow["s8"]).numpy()
+    assert np.abs(fast_scores - slow_scores).max() < 1e-3
+    assert list(np.argsort(fast_scores)) == list(np.argsort(slow_scores))
+
+
+def test_unknown_runtime_is_rejected():
+    with pytest.raises(InvalidOption, match="openvino"):
+        DenseFeatures("efficientnet_lite0", runtime="tensorrt")
 
 
 def test_unknown_levels_and_backbones_are_rejected(lite0):
@@ -90,7 +117,7 @@ def test_resnet18_loads_torchvision_and_cosplace_layouts(tmp_path, layout):
             state = {"model_state_dict": {f"module.{k}": v for k, v in state.items()}}
     path = tmp_path / "resnet18.pth"
     torch.save(state, path)
-    features = DenseFeatures("resnet18", weights_path=path)
+    features = DenseFeatures("resnet18", weights_path=path, runtime="torch")
     images = random_images(1, 64, 64)
     x = (
         torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0

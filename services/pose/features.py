@@ -25,7 +25,9 @@ import torch.nn.functional as F
 
 from services.common.errors import InvalidOption, ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
+from services.pose.openvino_runtime import OpenVinoLevels
 
+RUNTIMES = ("openvino", "torch")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("efficientnet_lite0", "resnet18")
@@ -82,11 +84,19 @@ def load_resnet18(weights_path: str | Path | None) -> ResNet:
 
 
 class DenseFeatures:
-    """A frozen CNN that turns RGB images into L2-normalised feature maps at named levels."""
+    """A frozen CNN that turns RGB images into L2-normalised feature maps at named levels.
+
+    ``runtime``: ``openvino`` (default: 3-9x faster on the CPU, see ``openvino_runtime.py``) or
+    ``torch`` (eager, the reference the OpenVINO graphs are converted from)."""
 
     def __init__(
-        self, backbone: str = "efficientnet_lite0", weights_path: str | Path | None = None, bf16: bool = False
+        self,
+        backbone: str = "efficientnet_lite0",
+        weights_path: str | Path | None = None,
+        runtime: str = "openvino",
     ):
+        if runtime not in RUNTIMES:
+            raise InvalidOption(f"unknown feature runtime {runtime!r}; choose one of {list(RUNTIMES)}")
         if backbone == "efficientnet_lite0":
             self.model = EfficientNetLite0(weights_path=weights_path)
             self.levels = {
@@ -100,12 +110,11 @@ class DenseFeatures:
         else:
             raise InvalidOption(f"unknown feature backbone {backbone!r}; choose one of {list(BACKBONES)}")
         self.backbone = backbone
-        # bf16 autocast uses the CPU's AMX/AVX-512 units where present (about 2x faster);
-        # feature distances move by ~1e-3, far below the differences between poses
-        self.bf16 = bf16
         self.model.eval().to(memory_format=torch.channels_last)
-        self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0
-        self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0
+        self.runtime = runtime
+        self._openvino = OpenVinoLevels(self.model) if runtime == "openvino" else None
+        self._mean = np.float32(255.0) * np.array(IMAGENET_MEAN, dtype=np.float32)  # per channel, HWC order
+        self._std = np.float32(255.0) * np.array(IMAGENET_STD, dtype=np.float32)
 
     def check_level(self, level: str) -> None:
         if level not in self.levels:
@@ -120,18 +129,23 @@ class DenseFeatures:
         levels = [levels] if isinstance(levels, str) else list(levels)
         for level in levels:
             self.check_level(level)
-        images = torch.from_numpy(np.array(images, dtype=np.uint8)) if isinstance(images, np.ndarray) else images
+        images = images.numpy() if isinstance(images, torch.Tensor) else np.asarray(images, dtype=np.uint8)
         if images.ndim == 3:
             images = images[None]
         out: dict[str, list[torch.Tensor]] = {level: [] for level in levels}
         for start in range(0, len(images), batch_size):
-            x = images[start : start + batch_size].permute(0, 3, 1, 2).float()
-            x = ((x - self._mean) / self._std).contiguous(memory_format=torch.channels_last)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-                maps = self.model.forward_levels(x, levels)
+            # the input normalisation in numpy: small torch ops wait on torch's thread pool,
+            # which costs tens of ms each when other processes share the cores
+            x = (images[start : start + batch_size].astype(np.float32) - self._mean) / self._std
+            x = np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+            if self._openvino is not None:
+                maps = self._openvino(x, levels)
+            else:
+                x = torch.from_numpy(x).contiguous(memory_format=torch.channels_last)
+                maps = {k: F.normalize(v, dim=1) for k, v in self.model.forward_levels(x, levels).items()}
             for level in levels:
-                out[level].append(F.normalize(maps[level].float(), dim=1))
-        return {level: torch.cat(chunks) for level, chunks in out.items()}
+                out[level].append(maps[level])
+        return {level: torch.cat(chunks) if len(chunks) > 1 else chunks[0] for level, chunks in out.items()}
 
 
 def feature_distance(query: torch.Tensor, renders: torch.Tensor) -> torch.Tensor:
@@ -139,8 +153,9 @@ def feature_distance(query: torch.Tensor, renders: torch.Tensor) -> torch.Tensor
 
     ``query`` is (C, h, w) or (1, C, h, w), ``renders`` (N, C, h, w), both unit-normalised over
     C, so the distance is ``sqrt(2 - 2 cos)`` computed from the dot product (no (N, C, h, w)
-    difference tensor)."""
+    difference tensor). Computed in numpy: on these small maps torch's thread pool costs 30-50 ms
+    per call when other processes share the cores, numpy's einsum 0.1 ms."""
     if query.ndim == 4:
         query = query[0]
-    cosine = (renders * query[None]).sum(dim=1)
-    return torch.sqrt(torch.clamp(2.0 - 2.0 * cosine, min=0.0)).mean(dim=(1, 2))
+    cosine = np.einsum("nchw,chw->nhw", renders.numpy(), query.numpy())
+    return torch.from_numpy(np.sqrt(np.clip(2.0 - 2.0 * cosine, 0.0, None)).mean(axis=(1, 2)))

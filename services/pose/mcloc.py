@@ -14,6 +14,7 @@ poses. Everything stays in memory; nothing is written between steps.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Sequence
@@ -164,6 +165,14 @@ PRESETS: dict[str, Preset] = {
         description="a few seconds per query on 2 CPU cores; ~1/10 of the thesis' renders",
     ),
 }
+# An initial pose already within ~0.5 m and ~3 degrees (PnP on verified matches, a previous
+# frame): the `cpu` schedule without its coarse s16 stage, 304 renders instead of 784.
+PRESETS["cpu-near"] = dataclasses.replace(
+    PRESETS["cpu"],
+    name="cpu-near",
+    stages=PRESETS["cpu"].stages[1:],
+    description="the cpu schedule less its coarse stage, for initial poses within ~0.5 m / 3 deg",
+)
 
 
 @dataclass

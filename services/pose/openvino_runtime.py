@@ -1,0 +1,72 @@
+"""OpenVINO execution of the dense-feature networks (the default runtime of :class:`DenseFeatures`).
+
+On this project's 2-core CPU, EfficientNet-Lite0 up to ``s8``/``s16`` on a batch of MCLoc renders
+runs 3-9x faster under OpenVINO than in torch eager, most of all under load (torch's intra-op
+threads degrade badly when the cores are shared; ``docs/pose.md`` has the measurement). The
+torch module stays the reference: the OpenVINO graph is converted from it, feature maps agree
+to a cosine of 0.9999 (``tests/test_pose_features.py``).
+
+A network is converted once per (levels, height, width), because EfficientNet's "same" padding
+is computed from the input size in Python and is baked into the trace; the batch dimension
+stays dynamic so the pool re-scores (1-4 poses) and the steps (12-24 candidates) share one
+compiled graph. A conversion takes a few seconds (the first query of a process pays it for
+every stage of its preset; :meth:`OpenVinoLevels.prepare` does it ahead of time).
+"""
+
+from __future__ import annotations
+
+import threading
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import openvino as ov
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class _NormalisedLevels(nn.Module):
+    """The backbone up to the deepest of ``levels``, its maps L2-normalised over channels, in one graph."""
+
+    def __init__(self, model: nn.Module, levels: Sequence[str]):
+        super().__init__()
+        self.model, self.levels = model, list(levels)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        maps = self.model.forward_levels(x, self.levels)
+        return tuple(F.normalize(maps[level], dim=1) for level in self.levels)
+
+
+class OpenVinoLevels:
+    """Compiled OpenVINO graphs of one torch backbone, one per (levels, height, width)."""
+
+    def __init__(self, model: nn.Module):
+        self.model = model
+        self._core = ov.Core()
+        self._compiled: dict[tuple[tuple[str, ...], int, int], ov.CompiledModel] = {}
+        self._lock = threading.Lock()
+
+    def prepare(self, levels: Sequence[str], height: int, width: int) -> ov.CompiledModel:
+        key = (tuple(levels), int(height), int(width))
+        with self._lock:
+            if key not in self._compiled:
+                example = torch.zeros(1, 3, height, width)
+                with torch.no_grad(), warnings.catch_warnings():
+                    # the tracer warns that the padding arithmetic is constant-folded (it is meant to
+                    # be) and that torch.jit is deprecated (OpenVINO's frontend still reads its graphs)
+                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    traced = torch.jit.trace(_NormalisedLevels(self.model, levels).eval(), example)
+                    graph = ov.convert_model(traced, example_input=example)
+                graph.reshape([-1, 3, height, width])
+                # LATENCY: one stream using every core for the one batch in flight
+                self._compiled[key] = self._core.compile_model(graph, "CPU", {"PERFORMANCE_HINT": "LATENCY"})
+            return self._compiled[key]
+
+    def __call__(self, x: np.ndarray, levels: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Unit-normalised maps ``{level: (N, C, h, w)}`` for a normalised float32 batch (N, 3, H, W)."""
+        compiled = self.prepare(levels, x.shape[2], x.shape[3])
+        request = compiled.create_infer_request()  # one per call: concurrent refinements stay independent
+        request.infer({0: x})
+        return {level: torch.from_numpy(request.get_output_tensor(i).data.copy()) for i, level in enumerate(levels)}

@@ -298,7 +298,14 @@ def run_size(n: int, scenario: str, args) -> list[dict]:
         batched_ids=batched_ids,
     )
 
-    # IVF-PQ with exact re-score of its shortlist from the float vectors
+    if not args.skip_ivfpq:
+        ivfpq_rows(db, q, n, args, add)
+    dnc_rows(db, q, n, args, add, flat, tag)
+    return rows
+
+
+def ivfpq_rows(db: dict, q: dict, n: int, args, add) -> None:
+    """IVF-PQ with exact re-score of its shortlist from the float vectors."""
     nlist = int(4 * math.sqrt(n))
     start = time.perf_counter()
     ivfpq = faiss.index_factory(args.dim, f"IVF{nlist},PQ{args.pq_m}", faiss.METRIC_INNER_PRODUCT)
@@ -331,9 +338,10 @@ def run_size(n: int, scenario: str, args) -> list[dict]:
         batched_ids=batched_ids,
         note="re-score reads float vectors: memory-mapped from disk, not counted",
     )
-    del ivfpq
 
-    # Divide&Classify: AAMC heads + IVF whose lists are the cells
+
+def dnc_rows(db: dict, q: dict, n: int, args, add, flat, tag: str) -> None:
+    """Divide&Classify: AAMC heads + IVF whose lists are the cells, and what the server does."""
     config = DnCConfig(epochs=args.epochs, max_train_images_per_cell=args.train_cap, seed=args.seed)
     zone, letter = np.full(n, ZONE), np.full(n, LETTER)
     start = time.perf_counter()
@@ -437,8 +445,6 @@ def run_size(n: int, scenario: str, args) -> list[dict]:
         f"{tag} server sent {fallback.sum()} of {len(fallback)} queries to exhaustive search; map restricts: {basis['restrict']}",
         flush=True,
     )
-    del restricted, pq_restricted, model, flat
-    return rows
 
 
 def markdown(rows: list[dict]) -> str:
@@ -476,6 +482,7 @@ def main(argv=None) -> int:
     parser.add_argument("--clustered", type=float, default=0.1, help="aliasing: share of places in copied clusters")
     parser.add_argument("--cluster-radius-m", type=float, default=30.0, help="aliasing: cluster radius")
     parser.add_argument("--near-duplicates", type=float, default=0.1, help="aliasing: share of near-duplicate places")
+    parser.add_argument("--skip-ivfpq", action="store_true", help="leave out IVF-PQ (its training is minutes)")
     parser.add_argument("--pq-m", type=int, default=64, help="PQ sub-quantizers (bytes per code)")
     parser.add_argument("--nprobe", type=int, default=16)
     parser.add_argument("--rescore", type=int, default=200, help="IVF-PQ shortlist re-scored exactly")

@@ -120,6 +120,13 @@ class DenseFeatures:
         if level not in self.levels:
             raise InvalidOption(f"feature level {level!r} is not one of {self.backbone}'s {list(self.levels)}")
 
+    def prepare(self, level: str, height: int, width: int) -> None:
+        """Make ready what the runtime needs to run ``level`` at this input size (OpenVINO: its
+        graph, converted once per size), so that the first query at that size does not pay it."""
+        self.check_level(level)
+        if self._openvino is not None:
+            self._openvino.prepare([level], height, width)
+
     @torch.inference_mode()
     def __call__(
         self, images: np.ndarray | torch.Tensor, levels: Sequence[str] | str, batch_size: int = 32

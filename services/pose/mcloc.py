@@ -242,6 +242,17 @@ def feature_extractor(backbone: str, weights_path: str | Path | None = None) -> 
         return _extractors[key]
 
 
+def prepare_features(preset: str | Preset, camera: Camera, weights_path: str | Path | None = None) -> None:
+    """Ready the preset's feature network for queries seen by ``camera`` (or any camera of its
+    aspect ratio): OpenVINO converts one graph per stage size, seconds each, which a map's
+    loader pays here rather than its first query's time budget."""
+    preset = get_preset(preset)
+    extractor = feature_extractor(preset.backbone, weights_path)
+    for stage in preset.stages:
+        small = camera.scaled_to(stage.resolution)
+        extractor.prepare(stage.level, small.height, small.width)
+
+
 def get_preset(preset: str | Preset) -> Preset:
     if isinstance(preset, Preset):
         return preset

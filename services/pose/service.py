@@ -19,7 +19,7 @@ from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef, PoseOutput
-from services.pose.mcloc import refine
+from services.pose.mcloc import prepare_features, refine
 from services.pose.render import Scene, load_scene
 
 RENDER_PNG_SIDE = 1024
@@ -55,6 +55,10 @@ class MapScene:
         self.scene: Scene = load_scene(artifact.path(section.file), up=section.up)
         geo = section.geo
         self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
+        # the feature graphs for the database cameras' shapes now, not in the first query's budget
+        shapes = {(c["model"], c["width"], c["height"], tuple(c["params"])) for c in artifact.images.cameras if c}
+        for model, width, height, params in shapes:
+            prepare_features(section.refine.preset, Camera(model, width, height, list(params)))
 
     def refine(
         self,

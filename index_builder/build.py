@@ -26,6 +26,7 @@ from services.common.calibration import Calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.geo import distances_m
+from services.common.georegistration import GeoRegistration
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
 from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
@@ -71,6 +72,8 @@ class BuildOptions:
     rerank_calibration_queries: int = 60
     scene: Path | None = None  # mesh or point cloud for the refine stage (needs database poses)
     scene_geo: tuple[float, float, float] | None = None  # lat, lon, height of the scene frame's origin
+    sfm: bool = False  # reconstruct the database images for the PnP refine method (index_builder/sfm.py)
+    colmap_model: Path | None = None  # ... or take this COLMAP model's cameras and poses
     version: str | None = None
     make_current: bool = True
     progress: bool = True
@@ -361,7 +364,7 @@ def _build_into(
         Stage.CLASSIFY: {"available": False, "reason": "map built without Divide&Classify heads (vloc build --dnc)"},
         Stage.RETRIEVE: {"available": True},
         Stage.RERANK: {"available": False, "reason": "map built without local features"},
-        Stage.REFINE: {"available": False, "reason": "map has no scene model for pose refinement"},
+        Stage.REFINE: {"available": False, "reason": "map has no scene or SfM model for pose refinement"},
     }
     sections: dict[str, Any] = {}
     if options.dnc is not None:
@@ -389,6 +392,21 @@ def _build_into(
     if options.scene:
         sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
         stages[Stage.REFINE] = {"available": True}
+    if options.sfm or options.colmap_model:
+        from index_builder.sfm import write_sfm  # pycolmap loads only for maps that use it
+
+        t = time.perf_counter()
+        sections["sfm"] = write_sfm(
+            writer.dir,
+            dataset,
+            table,
+            descriptors,
+            options.colmap_model,
+            anchor=GeoRegistration(*options.scene_geo) if options.scene and options.scene_geo else None,
+            progress=options.progress,
+        )
+        stages[Stage.REFINE] = {"available": True}
+        seconds["sfm"] = time.perf_counter() - t
 
     weights_sha = sha256_file(Path(options.model_weights)) if options.model_weights else None
     writer.save_images(table)

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 from pathlib import Path
@@ -27,6 +28,7 @@ SEED = 7
 QUERIES = 6
 # MCLoc's CPU preset needs ~10 s on two cores after the other stages: give the demo room
 DEMO_BUDGET_MS = 30_000
+QUERY_POSES_FILE = "query_poses.json"
 SCENE_GEO = GeoRegistration(45.0628, 7.6624, 240.0)  # the town stands in Turin
 
 
@@ -105,9 +107,15 @@ def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
         heading = float(database.headings[i] + rng.uniform(-12, 12)) % 360
         poses.append(street_pose(float(x + offset[0]), float(y + offset[1]), heading))
     renders = scene.render(cam, poses).color
+    truth = {}
     for i, (pose, image) in enumerate(zip(poses, renders)):
         geo = town.geo.pose_to_geo(pose)
-        (query_dir / vpr_name(geo["lat"], geo["lon"], geo["heading"], f"query{i}")).write_bytes(encode_jpeg(image, 92))
+        name = vpr_name(geo["lat"], geo["lon"], geo["heading"], f"query{i}")
+        (query_dir / name).write_bytes(encode_jpeg(image, 92))
+        camera = {"model": cam.model, "width": cam.width, "height": cam.height, "params": list(cam.params)}
+        truth[name] = {"qvec": list(pose.qvec), "tvec": list(pose.tvec), "camera": camera}
+    # the queries' true poses and camera, beside (not in) the query folder: what pose benchmarks score against
+    (workdir / QUERY_POSES_FILE).write_text(json.dumps(truth, indent=1))
     log.info("demo town: %d database images, %d queries under %s", len(rows), len(poses), workdir)
     return csv_path, scene_path, query_dir
 

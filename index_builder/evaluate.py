@@ -294,6 +294,14 @@ def evaluate(
         extra_tables[f"re-ranked top-{rerank_report['k']} ({rerank_report['preset']})"] = answer["recall"]
     else:
         retrieve_recall = answer["recall"]
+    pose = None
+    if artifact.manifest.stages[Stage.REFINE].available and any(q.qvec is not None for q in queries.records):
+        from index_builder.eval_pose import pose_report  # query poses given: score the refined poses
+
+        options = answer_options(artifact, Stage.REFINE, max(ns))
+        results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
+        answer = answer_summary(answers, options, threshold_m, ns)
+        pose = pose_report(artifact, queries, results)
 
     # diagnostics: single stages on the vectors the cascade extracted
     descriptors = np.stack([recorded.vectors[row] for row in range(len(queries))])
@@ -324,6 +332,7 @@ def evaluate(
         "diagnostics": diagnostics,
         "classification": classification,
         "rerank": rerank_report,
+        "pose": pose,
         "per_query": answers,
     }
     if out_dir:
@@ -472,4 +481,11 @@ def format_table(report: dict) -> str:
         if r
         else ""
     )
-    return head + "\n" + "\n".join(lines) + summary + calib + timing
+    p = report.get("pose")
+    pose = (
+        f"\npose ({p['refined']} of {p['queries']} posed queries refined; errors in {p['frame']}): recall "
+        + ", ".join(f"{k} {100 * v:.0f}%" for k, v in p["recall"].items())
+        if p
+        else ""
+    )
+    return head + "\n" + "\n".join(lines) + summary + calib + timing + pose

@@ -37,6 +37,8 @@ def build_options(args):
         rerank_k=args.rerank_k,
         scene=args.scene,
         scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
+        sfm=args.sfm,
+        colmap_model=args.colmap_model,
         make_current=not args.no_publish,
         progress=not args.quiet,
     )
@@ -172,6 +174,19 @@ def add_parsers(sub) -> None:
     )
     p.add_argument(
         "--scene-geo", metavar="LAT,LON,HEIGHT", help="WGS84 origin of the scene frame (x east, y north, z up)"
+    )
+    p.add_argument(
+        "--sfm",
+        action="store_true",
+        help="structure from motion of the database images (pycolmap: SIFT, matching, incremental mapping, "
+        "bundle adjustment) for the refine stage's PnP method; geo-registered from the images' GPS when it can be",
+    )
+    p.add_argument(
+        "--colmap-model",
+        type=Path,
+        metavar="DIR",
+        help="an existing COLMAP model (cameras/images/points3D, .txt or .bin) of the database images for PnP: "
+        "its poses are kept and the map's SIFT triangulated from them",
     )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument(

@@ -84,3 +84,160 @@ def geo_pose(geo_section: dict, qvec, tvec) -> dict:
         "height": geo["height"],
         "heading_deg": round(geo["heading"], 2),
     }
+
+
+# --------------------------------------------------------------------------- similarity fits
+# A structure-from-motion model lives in its own frame (arbitrary origin, rotation and scale).
+# Its camera centres against the images' GPS positions fix a similarity to the map's ENU frame,
+# if those positions spread in more than one direction and agree with the model.
+
+MIN_GEO_IMAGES = 3
+DISTINCT_POSITION_M = 1.0  # GPS positions closer than this count as one place
+# smallest/largest spread of the positions: below it they lie on a line (or a point) and the
+# rotation about that line is free
+MIN_PLANARITY = 0.05
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x_target = scale * rotation @ x_source + translation``."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def apply(self, points) -> np.ndarray:
+        p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        return self.scale * p @ self.rotation.T + self.translation
+
+    def transform_pose(self, pose: Pose) -> Pose:
+        """A world-to-camera pose of the source frame, in the target frame (the camera frame is
+        rescaled with the world, so it projects the same pixels)."""
+        rotation = pose.R @ self.rotation.T
+        return Pose.from_rt(rotation, self.scale * pose.t - rotation @ self.translation)
+
+    def inverse(self) -> Similarity:
+        rotation = self.rotation.T
+        return Similarity(1.0 / self.scale, rotation, -rotation @ self.translation / self.scale)
+
+    def to_dict(self) -> dict:
+        return {
+            "scale": float(self.scale),
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict) -> Similarity:
+        return cls(
+            float(values["scale"]), np.asarray(values["rotation"], float), np.asarray(values["translation"], float)
+        )
+
+
+def umeyama(source, target) -> Similarity:
+    """Least-squares similarity mapping ``source`` (N, 3) onto ``target`` (N, 3), N >= 3
+    (Umeyama 1991)."""
+    src, dst = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    u, singular, vt = np.linalg.svd(b.T @ a / len(src))
+    sign = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2, 2] = -1.0
+    rotation = u @ sign @ vt
+    variance = (a**2).sum() / len(src)
+    scale = float(np.trace(np.diag(singular) @ sign) / variance) if variance > 0 else 0.0
+    return Similarity(scale, rotation, mu_d - scale * rotation @ mu_s)
+
+
+@dataclass
+class SimilarityFit:
+    """A robust fit, or why there is none (``similarity`` is None and ``reason`` says why)."""
+
+    similarity: Similarity | None
+    reason: str = ""
+    inliers: np.ndarray | None = None  # (N,) bool
+    residuals_m: np.ndarray | None = None  # (N,) distance of each mapped source to its target
+
+    def report(self) -> dict:
+        if self.similarity is None:
+            return {"registered": False, "reason": self.reason}
+        residuals = self.residuals_m[self.inliers]
+        return {
+            "registered": True,
+            "similarity": self.similarity.to_dict(),
+            "inliers": int(self.inliers.sum()),
+            "positions": len(self.inliers),
+            "residual_median_m": float(np.median(residuals)),
+            "residual_max_m": float(residuals.max()),
+            "residuals_m": [round(float(r), 3) for r in self.residuals_m],
+        }
+
+
+def fit_similarity_ransac(source, target, threshold_m: float, iterations: int = 500, seed: int = 0) -> SimilarityFit:
+    """Similarity from ``source`` (model-frame camera centres) to ``target`` (their GPS positions
+    in metres) by RANSAC over 3-point samples, refit on the largest consensus. No fit when the
+    targets cannot fix one: fewer than :data:`MIN_GEO_IMAGES` distinct positions, or positions
+    on a line; nor when fewer than three positions agree within ``threshold_m``."""
+    src, dst = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    if len(src) != len(dst):
+        raise ValueError(f"{len(src)} source points but {len(dst)} targets")
+    distinct = _distinct_count(dst)
+    if distinct < MIN_GEO_IMAGES:
+        return SimilarityFit(
+            None,
+            f"the images' GPS gives {distinct} distinct position(s) (positions closer than "
+            f"{DISTINCT_POSITION_M:g} m count as one); at least {MIN_GEO_IMAGES} are needed",
+        )
+    spread = np.linalg.svd(dst - dst.mean(0), compute_uv=False)
+    if spread[1] < MIN_PLANARITY * spread[0]:
+        return SimilarityFit(None, "the images' GPS positions lie on a line: the rotation about it is not fixed")
+    rng = np.random.default_rng(seed)
+    best_inliers = np.zeros(len(src), dtype=bool)
+    for _ in range(iterations):
+        sample = rng.choice(len(src), 3, replace=False)
+        if np.linalg.matrix_rank(dst[sample] - dst[sample].mean(0), tol=DISTINCT_POSITION_M) < 2:
+            continue
+        candidate = umeyama(src[sample], dst[sample])
+        if candidate.scale <= 0:
+            continue
+        inliers = np.linalg.norm(candidate.apply(src) - dst, axis=1) < threshold_m
+        if inliers.sum() > best_inliers.sum():
+            best_inliers = inliers
+    if best_inliers.sum() < MIN_GEO_IMAGES:
+        return SimilarityFit(
+            None, f"no similarity puts {MIN_GEO_IMAGES} camera centres within {threshold_m:g} m of their GPS"
+        )
+    for _ in range(3):  # refit on the consensus, which may grow
+        similarity = umeyama(src[best_inliers], dst[best_inliers])
+        residuals = np.linalg.norm(similarity.apply(src) - dst, axis=1)
+        inliers = residuals < threshold_m
+        if inliers.sum() < MIN_GEO_IMAGES or (inliers == best_inliers).all():
+            break
+        best_inliers = inliers
+    return SimilarityFit(similarity, inliers=best_inliers, residuals_m=residuals)
+
+
+def _distinct_count(points: np.ndarray) -> int:
+    kept: list[np.ndarray] = []
+    for p in points:
+        if all(np.linalg.norm(p - q) >= DISTINCT_POSITION_M for q in kept):
+            kept.append(p)
+    return len(kept)
+
+
+def model_frame_pose(qvec, tvec) -> dict:
+    """The pose block of a response in an SfM model's own frame (not geo-registered: arbitrary
+    origin, orientation and scale), so no lat/lon."""
+    pose = Pose(tuple(qvec), tuple(tvec))
+    w, x, y, z = pose.inverse().qvec
+    return {
+        "frame": "model (the SfM model's own frame: not geo-registered, arbitrary scale)",
+        "position": [float(v) for v in pose.center],
+        "quaternion_wxyz": [float(w), float(x), float(y), float(z)],
+        "world_to_camera": {"qvec": [float(v) for v in qvec], "tvec": [float(v) for v in tvec]},
+        "lat": None,
+        "lon": None,
+        "height": None,
+        "heading_deg": None,
+    }

@@ -105,6 +105,31 @@ class SceneSection(Section):
     refine: RefineSettings = Field(default_factory=RefineSettings)
 
 
+class SfmSection(Section):
+    """A structure-from-motion model of the database images for the refine stage's PnP
+    localizer: the COLMAP model itself (``sfm/model``, binary) and, per registered database
+    image, the keypoints that observe a 3D point with their descriptors and point ids
+    (``sfm/features.npz``). ``georegistration`` says whether the model frame was mapped to the
+    map's ENU frame (``geo``) and how well; when not, poses come back in the model frame only."""
+
+    MODEL_DIR: ClassVar[str] = "sfm/model"
+    FEATURES_FILE: ClassVar[str] = "sfm/features.npz"
+
+    features: str = "sift"
+    source: str
+    images: int
+    registered_images: int
+    models: int = 1
+    points3d: int
+    georegistration: dict[str, Any]
+    geo: dict[str, Any] | None = None
+    localization: dict[str, Any] = Field(default_factory=dict, description="PnP settings and accuracy calibration")
+
+    @property
+    def registered(self) -> bool:
+        return bool(self.georegistration.get("registered"))
+
+
 class Manifest(BaseModel):
     """Everything a server needs to know to load and trust a map. Stage sections (``dnc``,
     ``rerank``, ``scene``) are present when the map was built with that stage."""
@@ -130,6 +155,7 @@ class Manifest(BaseModel):
     dnc: DnCSection | None = None
     rerank: RerankSection | None = None
     scene: SceneSection | None = None
+    sfm: SfmSection | None = None
 
     @property
     def retrieval_radius_m(self) -> float:

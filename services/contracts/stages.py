@@ -56,6 +56,22 @@ class AnswerStatus(StrEnum):
     DEGRADED = "degraded"
 
 
+class RefineMethod(StrEnum):
+    """How the refine stage produced a pose: render-and-compare over a dense model, PnP over an
+    SfM model, or MCLoc started from the PnP pose."""
+
+    MCLOC = "mcloc"
+    PNP = "pnp"
+    PNP_MCLOC = "pnp+mcloc"
+
+
+class PoseFrame(StrEnum):
+    """The frame of a refined pose: the map's east-north-up frame, or an SfM model's own."""
+
+    ENU = "enu"
+    MODEL = "model"
+
+
 @dataclass(frozen=True)
 class MapRef:
     name: str
@@ -147,6 +163,7 @@ class PoseStage(Protocol):
         budget_s: float,
         want_png: bool = False,
         timeout_s: float | None = None,
+        candidate_ids: list[int] | None = None,  # best first: what a map's PnP method matches against
     ) -> PoseOutput: ...
 
 

@@ -322,7 +322,8 @@ def to_response(result: LocalizeResult) -> dict:
     }
     if result.pose:
         body["pose"] = result.pose
-        body["geopose"] = geopose(result)
+        if result.pose.get("lat") is not None:  # a pose in an SfM model's own frame has no geopose
+            body["geopose"] = geopose(result)
     return body
 
 

@@ -26,12 +26,21 @@ import numpy as np
 from services.common.calibration import Calibration, is_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
-from services.common.georegistration import geo_pose
+from services.common.georegistration import geo_pose, model_frame_pose
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.contracts.results import Candidate, LocalizeResult, Location, StageReport
-from services.contracts.stages import STAGE_ORDER, AnswerStatus, MapRef, Stage, Stages, StageStatus
+from services.contracts.stages import (
+    STAGE_ORDER,
+    AnswerStatus,
+    MapRef,
+    PoseFrame,
+    RefineMethod,
+    Stage,
+    Stages,
+    StageStatus,
+)
 
 log = logging.getLogger("vloc.cascade")
 
@@ -336,6 +345,7 @@ class Cascade:
                 budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0),
                 want_png=options.matches_png,
                 timeout_s=budget.left_s(),
+                candidate_ids=[c.image_id for c in result.candidates],
             )
         except StageUnavailable as exc:
             return StageReport(
@@ -344,6 +354,11 @@ class Cascade:
         except InvalidOption as exc:
             return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
         detail = dict(out.detail)
+        method = RefineMethod(detail.get("method", RefineMethod.MCLOC))
+        if method is not RefineMethod.MCLOC:
+            pnp = self._pnp_answer(request, out, method, detail, t)
+            if pnp is not None:
+                return pnp
         if not math.isfinite(out.score):
             # nothing was scored (the scene is not in view from the initial pose, or the budget ran
             # out before the first step): there is no refined pose to report, only why
@@ -357,7 +372,7 @@ class Cascade:
             )
         scene = request.manifest.scene
         pose = geo_pose(scene.geo, out.qvec, out.tvec)
-        pose.update(score=out.score, steps=out.steps, status=out.status)
+        pose.update(score=out.score, steps=out.steps, status=out.status, method=method.value)
         if out.render_png:
             result.images["render"] = out.render_png
         result.timings_ms["refine"] = _ms(t)
@@ -400,6 +415,52 @@ class Cascade:
             reason=reason,
             detail=detail,
         )
+
+    def _pnp_answer(self, request: Request, out, method: RefineMethod, detail: dict, t: float) -> StageReport | None:
+        """The answer of a PnP pose (None when MCLoc refined it further: the MCLoc path reports
+        that). A pose PnP cannot trust is no answer: the previous stage's location stands."""
+        result, previous = request.result, request.result.location
+        if out.status != "ok":
+            stands = f"; the {previous.stage} answer stands" if previous else ""
+            return StageReport(
+                Stage.REFINE,
+                StageStatus.LOW_CONFIDENCE,
+                0.0,
+                _ms(t),
+                reason=f"PnP: {detail.get('message', 'no pose')}{stands}",
+                detail=detail,
+            )
+        if method is RefineMethod.PNP_MCLOC:
+            return None
+        result.timings_ms["refine"] = _ms(t)
+        confidence = previous.confidence if previous else 0.0
+        status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
+        fields = dict(
+            score=out.score,
+            steps=out.steps,
+            status=out.status,
+            method=method.value,
+            orientation_accuracy_deg=detail.get("orientation_accuracy_deg"),
+        )
+        if out.render_png:
+            result.images["render"] = out.render_png
+        if detail.get("frame") == PoseFrame.MODEL:
+            # no geo-registration: the pose is given in the model's frame, the location stays
+            result.pose = {**model_frame_pose(out.qvec, out.tvec), **fields}
+            return StageReport(
+                Stage.REFINE, status, confidence, _ms(t), reason=detail.get("frame_note", ""), detail=detail
+            )
+        pose = {**geo_pose(request.manifest.sfm.geo, out.qvec, out.tvec), **fields}
+        result.pose = pose
+        accuracy = detail.get("accuracy_m")
+        if accuracy is None:
+            reason = "the map's PnP accuracy is not calibrated (no held-out image was localized): the location stays"
+            return StageReport(Stage.REFINE, status, confidence, _ms(t), reason=reason, detail=detail)
+        coord = latlon_to_utm(pose["lat"], pose["lon"])
+        result.location = Location(
+            pose["lat"], pose["lon"], coord.to_dict(), accuracy, confidence, Stage.REFINE, height=pose["height"]
+        )
+        return StageReport(Stage.REFINE, status, confidence, _ms(t), detail=detail)
 
     @staticmethod
     def _retrieval_confidence(artifact: MapArtifact, ids, sims, radius_m: float) -> tuple[float, float]:

@@ -119,6 +119,7 @@ def response_to_proto(body: dict) -> pb.LocalizeResponse:
                 heading_deg=p.get("heading_deg"),
                 score=p["score"],
                 steps=p["steps"],
+                method=p["method"],
             )
         )
     return out

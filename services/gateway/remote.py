@@ -312,6 +312,7 @@ class RemotePose:
         budget_s: float,
         want_png: bool = False,
         timeout_s: float | None = None,
+        candidate_ids: list[int] | None = None,
     ) -> PoseOutput:
         request = stages_pb2.PoseRequest(
             map=map_ref_to_proto(map_ref),
@@ -321,6 +322,7 @@ class RemotePose:
             intrinsics_json=json.dumps(intrinsics) if intrinsics else "",
             budget_s=budget_s,
             want_png=want_png,
+            candidate_ids=list(candidate_ids or ()),
         )
         reply = self.client.call("Refine", self.stub.Refine, request, timeout_s)
         return PoseOutput(

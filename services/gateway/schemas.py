@@ -38,8 +38,11 @@ class LocationOut(Out):
 
 
 class PoseOut(Out):
-    frame: str = Field(description="coordinate frame of position/quaternion (the map's scene frame)")
-    position: list[float] = Field(description="camera centre in the scene frame (metres)")
+    frame: str = Field(
+        description="coordinate frame of position/quaternion: the map's scene frame (ENU metres), or an SfM "
+        "model's own frame when it is not geo-registered (then no lat/lon)"
+    )
+    position: list[float] = Field(description="camera centre in that frame")
     quaternion_wxyz: list[float] = Field(description="camera-to-world rotation, w x y z")
     world_to_camera: dict = Field(description="COLMAP convention: qvec (wxyz) and tvec")
     lat: float | None = None
@@ -50,6 +53,7 @@ class PoseOut(Out):
     steps: int
     status: str = Field(description="ok (converged), timeout (budget spent first), low_confidence")
     orientation_accuracy_deg: float | None = None
+    method: str = Field(description="the refine method that produced the pose: mcloc, pnp or pnp+mcloc")
 
 
 class CandidateOut(Out):

@@ -36,6 +36,7 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
             request.budget_s,
             request.want_png,
             context.time_remaining(),
+            list(request.candidate_ids) or None,
         )
         metrics.mark_map_version(ref.name, ref.version)
         return stages_pb2.PoseResponse(

@@ -8,6 +8,7 @@ whichever request thread asks.
 from __future__ import annotations
 
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -18,9 +19,10 @@ from services.common.georegistration import GeoRegistration
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import MapRef, PoseOutput
+from services.contracts.stages import MapRef, PoseFrame, PoseOutput, RefineMethod
 from services.pose.mcloc import prepare_features, refine
 from services.pose.render import Scene, load_scene
+from services.pose.sfm_map import SfmLocalizer
 
 RENDER_PNG_SIDE = 1024
 
@@ -99,6 +101,7 @@ class MapScene:
             status=result.status,
             confidence=float(np.clip(improvement, 0.0, 1.0)),
             detail={
+                "method": RefineMethod.MCLOC.value,
                 "init": origin,
                 "intrinsics": intrinsics_source,
                 "renders": result.renders,
@@ -113,6 +116,43 @@ class MapScene:
         )
 
 
+class MapPose:
+    """What one map version refines with: MCLoc over its dense scene model, PnP over its SfM
+    model, or both (PnP first, MCLoc from the PnP pose, the better-scoring pose answers)."""
+
+    def __init__(self, artifact: MapArtifact):
+        manifest = artifact.manifest
+        self.scene = MapScene(artifact) if manifest.scene else None
+        self.sfm = SfmLocalizer(artifact) if manifest.sfm else None
+
+    def refine(self, rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids) -> PoseOutput:
+        if self.sfm is None or init_pose is not None or not candidate_ids:
+            if self.scene is None:
+                raise InvalidOption("this map's SfM model localizes from retrieved candidates: the request gave none")
+            return self.scene.refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
+        started = time.perf_counter()
+        pnp, pose = self.sfm.localize(rgb, candidate_ids, intrinsics)
+        if pose is None or self.scene is None or pnp.detail["frame"] != PoseFrame.ENU:
+            return pnp  # (an unregistered SfM model's frame is not the scene's)
+        camera = pnp.detail["camera"]
+        mcloc = self.scene.refine(
+            rgb,
+            init_image_id,
+            tuple(pose.qvec) + tuple(pose.tvec),
+            {"model": camera["model"], "width": rgb.shape[1], "height": rgb.shape[0], "params": camera["params"]},
+            max(budget_s - (time.perf_counter() - started), 0.0),
+            want_png,
+        )
+        # MCLoc scored the PnP pose as its starting point: keep whichever pose scores better
+        chosen = mcloc if math.isfinite(mcloc.score) and mcloc.score <= mcloc.detail["initial_score"] else None
+        if chosen is None:
+            pnp.detail.update(mcloc={"score": mcloc.score, "initial_score": mcloc.detail["initial_score"]})
+            pnp.render_png = mcloc.render_png
+            return pnp
+        chosen.detail.update(method=RefineMethod.PNP_MCLOC.value, pnp=pnp.detail, frame=PoseFrame.ENU.value)
+        return chosen
+
+
 class PoseService:
     """The refine stage in-process (:class:`services.contracts.stages.PoseStage`); the
     refinement itself keeps to ``budget_s``."""
@@ -120,7 +160,7 @@ class PoseService:
     def __init__(self, registry: MapRegistry):
         self.registry = registry
         self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vloc-render")
-        self._scenes = VersionCache(lambda name, version: MapScene(registry.get(name, version)), keep=2)
+        self._scenes = VersionCache(lambda name, version: MapPose(registry.get(name, version)), keep=2)
 
     def refine(
         self,
@@ -132,13 +172,14 @@ class PoseService:
         budget_s: float,
         want_png: bool = False,
         timeout_s: float | None = None,
+        candidate_ids: list[int] | None = None,
     ) -> PoseOutput:
         if not math.isfinite(budget_s) or budget_s <= 0:
             raise InvalidOption("no time left in the budget for refinement")
 
         def run() -> PoseOutput:
             return self._scenes.get(map_ref.name, map_ref.version).refine(
-                rgb, init_image_id, init_pose, intrinsics, budget_s, want_png
+                rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids
             )
 
         return self._render_thread.submit(run).result()

@@ -93,7 +93,7 @@ class Location(_message.Message):
     def __init__(self, lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., utm: _Optional[_Union[UTM, _Mapping]] = ..., accuracy_m: _Optional[float] = ..., confidence: _Optional[float] = ..., stage: _Optional[str] = ...) -> None: ...
 
 class CameraPose(_message.Message):
-    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps")
+    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps", "method")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     QUATERNION_WXYZ_FIELD_NUMBER: _ClassVar[int]
@@ -105,6 +105,7 @@ class CameraPose(_message.Message):
     HEADING_DEG_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
     frame: str
     position: _containers.RepeatedScalarFieldContainer[float]
     quaternion_wxyz: _containers.RepeatedScalarFieldContainer[float]
@@ -116,7 +117,8 @@ class CameraPose(_message.Message):
     heading_deg: float
     score: float
     steps: int
-    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ...) -> None: ...
+    method: str
+    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ..., method: _Optional[str] = ...) -> None: ...
 
 class Candidate(_message.Message):
     __slots__ = ("image_id", "path", "lat", "lon", "score", "inliers", "distance_to_prior_m", "thumbnail")

@@ -147,7 +147,7 @@ class VerifyResponse(_message.Message):
     def __init__(self, candidates: _Optional[_Iterable[_Union[Verified, _Mapping]]] = ..., confidence: _Optional[float] = ..., detail_json: _Optional[str] = ..., matches_png: _Optional[bytes] = ...) -> None: ...
 
 class PoseRequest(_message.Message):
-    __slots__ = ("map", "image", "init_image_id", "init_pose", "intrinsics_json", "budget_s", "want_png")
+    __slots__ = ("map", "image", "init_image_id", "init_pose", "intrinsics_json", "budget_s", "want_png", "candidate_ids")
     MAP_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     INIT_IMAGE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -155,6 +155,7 @@ class PoseRequest(_message.Message):
     INTRINSICS_JSON_FIELD_NUMBER: _ClassVar[int]
     BUDGET_S_FIELD_NUMBER: _ClassVar[int]
     WANT_PNG_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATE_IDS_FIELD_NUMBER: _ClassVar[int]
     map: MapRef
     image: Image
     init_image_id: int
@@ -162,7 +163,8 @@ class PoseRequest(_message.Message):
     intrinsics_json: str
     budget_s: float
     want_png: bool
-    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., init_image_id: _Optional[int] = ..., init_pose: _Optional[_Iterable[float]] = ..., intrinsics_json: _Optional[str] = ..., budget_s: _Optional[float] = ..., want_png: _Optional[bool] = ...) -> None: ...
+    candidate_ids: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., init_image_id: _Optional[int] = ..., init_pose: _Optional[_Iterable[float]] = ..., intrinsics_json: _Optional[str] = ..., budget_s: _Optional[float] = ..., want_png: _Optional[bool] = ..., candidate_ids: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class PoseResponse(_message.Message):
     __slots__ = ("qvec", "tvec", "score", "steps", "status", "confidence", "detail_json", "render_png")

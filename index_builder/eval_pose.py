@@ -1,0 +1,142 @@
+"""Pose evaluation of the PnP localizer: leave-one-out on a set of photos (each localized
+against a model built from the others, compared with its pose in the model of all, the two
+models aligned by their shared cameras), and pose recall at the field's thresholds."""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from index_builder.sfm import incremental_model, localize_held_out, scene_distance
+from services.common.geometry import Pose, pose_errors
+from services.common.images import read_image_file
+from services.pose.pnp import sift_extractor
+
+log = logging.getLogger("vloc.eval_pose")
+
+# (metres, degrees): the thresholds of the visual localization benchmarks (Aachen, Cambridge)
+POSE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+def pose_recall(errors: list[tuple[float, float]], thresholds=POSE_THRESHOLDS) -> dict[str, float]:
+    """Share of (position m, angle deg) errors within each threshold pair; a failed query
+    (``nan``) counts as outside every one."""
+    values = np.array(errors, dtype=np.float64).reshape(-1, 2)
+    out = {}
+    for metres, degrees in thresholds:
+        inside = (values[:, 0] <= metres) & (values[:, 1] <= degrees)
+        out[f"{metres:g}m_{degrees:g}deg"] = float(inside.mean()) if len(values) else 0.0
+    return out
+
+
+@dataclass
+class LeaveOneOut:
+    name: str
+    inliers: int
+    correspondences: int
+    position_error: float  # in units of the median camera-to-scene distance of the full model
+    angle_deg: float
+    focal_error: float  # relative to the full model's focal length
+    predicted_sigma: float  # the pose's own position std, same units
+    reason: str = ""
+    timings: dict[str, float] = field(default_factory=dict)  # sift, matching, lifting, ransac, fold (s)
+
+
+def leave_one_out(root: Path, names: list[str], folds: list[str] | None = None, progress: bool = True):
+    """The model of all ``names`` (paths under ``root``), then for each of ``folds`` (default:
+    all) the model of the others (same features and matches, mapping restricted to them) and
+    the held-out photo localized in it by PnP, unknown intrinsics, every other image a
+    candidate; errors against its pose in the model of all, the two aligned by their shared
+    cameras. Returns (results, scene distance in model units, seconds to build the model of all)."""
+    with tempfile.TemporaryDirectory(prefix="vloc-loo-") as work:
+        t = time.perf_counter()
+        model = incremental_model(root, names, Path(work), progress=progress)
+        build_s = time.perf_counter() - t
+        scale = scene_distance(model)
+        extractor = sift_extractor()
+        results = []
+        for name in tqdm(folds or names, desc="leave-one-out", unit="fold", disable=not progress):
+            row = names.index(name)
+            t = time.perf_counter()
+            if row not in model.poses:
+                results.append(
+                    LeaveOneOut(name, 0, 0, math.nan, math.nan, math.nan, math.nan, "not in the model of all")
+                )
+                continue
+            others = [i for i in range(len(names)) if i != row]
+            held = localize_held_out(model, row, read_image_file(root / name), others, len(others), extractor)
+            result = held.result
+            timings = {**(result.seconds if result else {}), "fold": time.perf_counter() - t}
+            if held.reason:
+                results.append(
+                    LeaveOneOut(
+                        name,
+                        result.inliers if result else 0,
+                        result.correspondences if result else 0,
+                        math.nan,
+                        math.nan,
+                        math.nan,
+                        math.nan,
+                        held.reason,
+                        timings,
+                    )
+                )
+                continue
+            true_focal = model.cameras[row].fx
+            results.append(
+                LeaveOneOut(
+                    name,
+                    result.inliers,
+                    result.correspondences,
+                    held.position_error / scale,
+                    held.angle_deg,
+                    abs(result.camera.fx - true_focal) / true_focal,
+                    result.position_sigma * held.units / scale,
+                    "",
+                    timings,
+                )
+            )
+        return results, scale, build_s
+
+
+def pose_report(artifact, queries, results) -> dict | None:
+    """Pose errors of the cascade's refined answers against the queries' poses (COLMAP
+    world-to-camera columns of the query CSV, in the map's frame): recall at
+    :data:`POSE_THRESHOLDS` in a metric (geo-registered) frame; in an SfM model's own frame,
+    errors relative to the model's median camera-to-scene distance. None without query poses."""
+    posed = [(q, r) for q, r in zip(queries.records, results) if q.qvec is not None and q.tvec is not None]
+    if not posed:
+        return None
+    sfm = artifact.manifest.sfm
+    metric = sfm is None or sfm.registered
+    unit = 1.0 if metric else float(sfm.localization["scene_distance"])
+    errors, per_query = [], []
+    for q, result in posed:
+        if result.pose is None:
+            errors.append((math.nan, math.nan))
+            per_query.append({"query": q.path, "method": None})
+            continue
+        w2c = result.pose["world_to_camera"]
+        position, angle = pose_errors(Pose(tuple(w2c["qvec"]), tuple(w2c["tvec"])), Pose(q.qvec, q.tvec))
+        errors.append((position / unit, angle))
+        per_query.append(
+            {"query": q.path, "method": result.pose.get("method"), "error": position / unit, "angle_deg": angle}
+        )
+    report = {
+        "queries": len(posed),
+        "refined": sum(e[0] == e[0] for e in errors),
+        "frame": "metres" if metric else "relative to the median camera-to-scene distance",
+        "per_query": per_query,
+    }
+    if metric:
+        report["recall"] = pose_recall(errors)
+    else:
+        report["recall"] = pose_recall(errors, thresholds=((0.05, 2.0), (0.1, 5.0)))
+    return report

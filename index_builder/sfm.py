@@ -1,0 +1,545 @@
+"""Build step for the refine stage's PnP localizer: a structure-from-motion model of the
+database images (``vloc build --sfm``) or an existing COLMAP model (``--colmap-model``), its
+geo-registration from the images' GPS, and an accuracy calibration on held-out database images.
+
+``--sfm`` runs COLMAP through pycolmap: SIFT, matching (every pair of a small map; the top
+retrieved images by global descriptor above :data:`EXHAUSTIVE_MAX_IMAGES`) with geometric
+verification, incremental mapping and bundle adjustment; the largest model is kept and the
+rest reported. ``--colmap-model`` keeps the model's poses and cameras and triangulates the
+map's own SIFT matches from them (what hloc does with its features on a reference model), so
+every 3D point is observed by keypoints whose descriptors the localizer can match.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from services.common.errors import DatasetError
+from services.common.geometry import Camera, Pose, rotation_angle_deg
+from services.common.georegistration import (
+    GeoRegistration,
+    Similarity,
+    SimilarityFit,
+    fit_similarity_ransac,
+    umeyama,
+)
+from services.common.images import read_image_file
+from services.common.manifest import SfmSection
+from services.common.mapstore import ImageTable
+from services.pose.pnp import (
+    ACCURACY_LEVEL,
+    DEFAULT_TOP_K,
+    MIN_INLIERS,
+    SIFT_MAX_SIDE,
+    PnPResult,
+    SfmFeatures,
+    conformal_quantile,
+    extract_sift,
+    from_pycolmap,
+    localize,
+    match_descriptors,
+    sift_extractor,
+)
+
+log = logging.getLogger("vloc.sfm")
+
+# every pair is matched up to this many images (45 pairs at 10 images took 9.7 s on the 2-core
+# VM, docs/sfm.md); above it, each image is matched to its top retrieved images
+EXHAUSTIVE_MAX_IMAGES = 30
+RETRIEVAL_PAIRS = 20
+GEO_THRESHOLD_M = 10.0  # a camera centre within this of its GPS position agrees with it
+POSED_DATABASE = "database poses"  # the source of a model triangulated from the CSV's poses
+CALIBRATION_IMAGES = 10  # held-out database images the accuracy is calibrated on (one re-mapping each)
+TRIANGULATION_MAX_ERROR_PX = 4.0
+MIN_TRIANGULATION_ANGLE_DEG = 1.5
+
+
+@dataclass
+class SfmModel:
+    """A model of (some of) the database images: cameras and poses by image-table row, and the
+    localizer's features."""
+
+    cameras: dict[int, Camera]
+    poses: dict[int, Pose]
+    features: SfmFeatures
+    reconstruction: pycolmap.Reconstruction
+    models: int
+    source: str
+    # the model rebuilt without one image, in its own frame: (features, poses)
+    without: Callable[[int], tuple[SfmFeatures, dict[int, Pose]]]
+
+
+def reconstruct(
+    root: Path, names: list[str], workdir: Path, descriptors: np.ndarray | None = None, progress: bool = True
+) -> tuple[pycolmap.Reconstruction, int, Path]:
+    """Incremental SfM of ``names`` (paths under ``root``): the largest model, how many models
+    there were, and the COLMAP database (keypoints and descriptors of every image)."""
+    database = workdir / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = SIFT_MAX_SIDE
+    extraction.num_threads = 1
+    with tqdm(total=3, desc="sfm", unit="step", disable=not progress, dynamic_ncols=True) as bar:
+        bar.set_postfix_str(f"SIFT on {len(names)} images")
+        pycolmap.extract_features(
+            database,
+            root,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.PER_IMAGE,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+        bar.update()
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1
+        if len(names) <= EXHAUSTIVE_MAX_IMAGES or descriptors is None:
+            bar.set_postfix_str(f"matching all {len(names) * (len(names) - 1) // 2} pairs")
+            pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+        else:
+            pairs = retrieval_pairs(descriptors, RETRIEVAL_PAIRS)
+            listing = workdir / "pairs.txt"
+            listing.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
+            bar.set_postfix_str(f"matching {len(pairs)} retrieved pairs")
+            pycolmap.match_image_pairs(
+                database,
+                matching_options=matching,
+                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=listing),
+                device=pycolmap.Device.cpu,
+            )
+        bar.update()
+        bar.set_postfix_str("incremental mapping + bundle adjustment")
+        mapping = pycolmap.IncrementalPipelineOptions()
+        mapping.num_threads = 1
+        mapping.random_seed = 0
+        output = workdir / "sparse"
+        output.mkdir()
+        models = pycolmap.incremental_mapping(database, root, output, mapping)
+        bar.update()
+    if not models:
+        raise DatasetError(f"structure from motion registered no images of {len(names)} (too little overlap?)")
+    largest = max(models.values(), key=lambda r: r.num_reg_images())
+    return largest, len(models), database
+
+
+def retrieval_pairs(descriptors: np.ndarray, k: int) -> list[tuple[int, int]]:
+    """Each image with its ``k`` most similar others by global descriptor, each pair once."""
+    similarity = descriptors @ descriptors.T
+    np.fill_diagonal(similarity, -np.inf)
+    top = np.argsort(-similarity, axis=1)[:, :k]
+    return sorted({(min(a, b), max(a, b)) for a, row in enumerate(top) for b in row.tolist()})
+
+
+def incremental_model(
+    root: Path, names: list[str], workdir: Path, descriptors: np.ndarray | None = None, progress: bool = True
+) -> SfmModel:
+    """:func:`reconstruct`, read into an :class:`SfmModel` (rows: positions in ``names``) whose
+    ``without`` re-maps the same features and matches without one image (in ``workdir``, which
+    must outlive the model's use)."""
+    reconstruction, count, database = reconstruct(root, names, workdir, descriptors, progress)
+    row_of_name = {name: i for i, name in enumerate(names)}
+    cameras, poses, features = read_model(reconstruction, database, row_of_name)
+
+    def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads, options.random_seed = 1, 0
+        options.image_names = [name for i, name in enumerate(names) if i != row]
+        output = workdir / f"without-{row}"
+        output.mkdir()
+        models = pycolmap.incremental_mapping(database, root, output, options)
+        if not models:
+            return _pack([], np.zeros(0, dtype=np.int64), np.zeros((0, 3))), {}
+        _, fold_poses, fold_features = read_model(
+            max(models.values(), key=lambda r: r.num_reg_images()), database, row_of_name
+        )
+        return fold_features, fold_poses
+
+    return SfmModel(cameras, poses, features, reconstruction, count, "pycolmap incremental SfM", without)
+
+
+def read_model(
+    reconstruction: pycolmap.Reconstruction, database: Path, row_of_name: dict[str, int]
+) -> tuple[dict[int, Camera], dict[int, Pose], SfmFeatures]:
+    """Cameras, poses and, per registered image, the triangulated keypoints with their
+    descriptors read back from the COLMAP database."""
+    db = pycolmap.Database.open(database)
+    cameras, poses, per_image = {}, {}, []
+    try:
+        for image in sorted(reconstruction.images.values(), key=lambda im: row_of_name[im.name]):
+            if not image.has_pose:
+                continue
+            row = row_of_name[image.name]
+            rigid = image.cam_from_world()
+            poses[row] = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
+            cameras[row] = from_pycolmap(reconstruction.cameras[image.camera_id])
+            observed = [(k, p.point3D_id) for k, p in enumerate(image.points2D) if p.has_point3D()]
+            indices = np.array([k for k, _ in observed], dtype=np.int64)
+            descriptors = np.asarray(db.read_descriptors(db.read_image_with_name(image.name).image_id).data)
+            xy = np.array([image.points2D[k].xy for k in indices.tolist()], dtype=np.float32).reshape(-1, 2)
+            per_image.append((row, xy, descriptors[indices], np.array([p for _, p in observed], dtype=np.int64)))
+    finally:
+        db.close()
+    point_ids = np.array(sorted(reconstruction.points3D), dtype=np.int64)
+    xyz = np.array([reconstruction.points3D[int(i)].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)
+    return cameras, poses, _pack(per_image, point_ids, xyz)
+
+
+def _pack(per_image, point_ids: np.ndarray, xyz: np.ndarray) -> SfmFeatures:
+    sizes = [len(ids) for *_, ids in per_image]
+    return SfmFeatures(
+        image_ids=np.array([row for row, *_ in per_image], dtype=np.int64),
+        offsets=np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        keypoints=np.concatenate([xy for _, xy, _, _ in per_image] or [np.zeros((0, 2))]).astype(np.float32),
+        descriptors=np.concatenate([d for _, _, d, _ in per_image] or [np.zeros((0, 128))]).astype(np.uint8),
+        observed_ids=np.concatenate([ids for *_, ids in per_image] or [np.zeros(0)]).astype(np.int64),
+        point_ids=point_ids,
+        xyz=xyz,
+    )
+
+
+# --------------------------------------------------------------------------- known poses
+
+
+class KnownPoseTriangulation:
+    """Points from SIFT matches between every pair of posed images: mutual ratio-test matches,
+    chained into tracks, each track triangulated from all its views (linear, then kept when
+    every view reprojects within :data:`TRIANGULATION_MAX_ERROR_PX`, in front of the camera,
+    and seen under :data:`MIN_TRIANGULATION_ANGLE_DEG` or more). The matches are kept, so a
+    model without one image (the held-out calibration) is a re-triangulation, not a re-match."""
+
+    def __init__(
+        self,
+        cameras: dict[int, Camera],
+        poses: dict[int, Pose],
+        images: dict[int, np.ndarray],
+        progress: bool = True,
+        pairs: list[tuple[int, int]] | None = None,
+    ):
+        """``pairs``: the image pairs to match (default: every pair)."""
+        self.cameras, self.poses, self.rows = cameras, poses, sorted(images)
+        extractor = sift_extractor()
+        self.keypoints, self.descriptors = {}, {}
+        for row in tqdm(self.rows, desc="SIFT", unit="img", disable=not progress, dynamic_ncols=True):
+            self.keypoints[row], self.descriptors[row] = extract_sift(images[row], extractor)
+        if pairs is None:
+            pairs = [(a, b) for i, a in enumerate(self.rows) for b in self.rows[i + 1 :]]
+        self.matches = {
+            (a, b): match_descriptors(self.descriptors[a], self.descriptors[b])
+            for a, b in tqdm(pairs, desc="matching", unit="pair", disable=not progress, dynamic_ncols=True)
+        }
+        self._tracks: list[list[tuple[int, int]]] | None = None
+        self._points: list[np.ndarray | None] = []
+
+    def features(self, without: int | None = None) -> SfmFeatures:
+        """The points and their observing keypoints; ``without``: as if that image were not in
+        the map (its observations dropped from every track, a track left with one view gone,
+        the rest re-triangulated from the views left). Tracks are chained once, over all images."""
+        if self._tracks is None:
+            self._tracks = self._chain_tracks()
+            self._points = [self._triangulate_track(track) for track in self._tracks]
+        rows = [row for row in self.rows if row != without]
+        per_image: dict[int, list[tuple[int, int]]] = {row: [] for row in rows}
+        xyz = []
+        for track, point in zip(self._tracks, self._points):
+            if without is not None and any(row == without for row, _ in track):
+                track = [(row, k) for row, k in track if row != without]
+                point = self._triangulate_track(track) if len(track) >= 2 else None
+            if point is None:
+                continue
+            for row, k in track:
+                per_image[row].append((k, len(xyz)))
+            xyz.append(point)
+        packed = []
+        for row in rows:
+            if not per_image[row]:
+                continue
+            index = np.array([k for k, _ in per_image[row]], dtype=np.int64)
+            ids = np.array([p for _, p in per_image[row]], dtype=np.int64)
+            packed.append((row, self.keypoints[row][index], self.descriptors[row][index], ids))
+        return _pack(packed, np.arange(len(xyz), dtype=np.int64), np.array(xyz, dtype=np.float64).reshape(-1, 3))
+
+    def _chain_tracks(self) -> list[list[tuple[int, int]]]:
+        parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+        def find(node):
+            while parent.setdefault(node, node) != node:
+                parent[node] = parent[parent[node]]
+                node = parent[node]
+            return node
+
+        for (a, b), matches in self.matches.items():
+            for i, j in matches.tolist():
+                parent[find((a, i))] = find((b, j))
+        tracks: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for node in list(parent):
+            tracks.setdefault(find(node), []).append(node)
+        # one view, or two keypoints of one image in a track: no consistent point
+        return [t for t in tracks.values() if len(t) >= 2 and len({row for row, _ in t}) == len(t)]
+
+    def _triangulate_track(self, track: list[tuple[int, int]]) -> np.ndarray | None:
+        return _triangulate(
+            [self.cameras[r] for r, _ in track],
+            [self.poses[r] for r, _ in track],
+            [self.keypoints[r][k] for r, k in track],
+        )
+
+
+def _triangulate(cameras: list[Camera], poses: list[Pose], pixels: list[np.ndarray]) -> np.ndarray | None:
+    rows = []
+    for camera, pose, (u, v) in zip(cameras, poses, pixels):
+        projection = camera.K @ pose.matrix[:3]
+        rows += [u * projection[2] - projection[0], v * projection[2] - projection[1]]
+    _, _, vt = np.linalg.svd(np.array(rows))
+    if abs(vt[-1, 3]) < 1e-12:
+        return None
+    point = vt[-1, :3] / vt[-1, 3]
+    rays = []
+    for camera, pose, pixel in zip(cameras, poses, pixels):
+        projected, depth = pose.project(camera, point[None])
+        if depth[0] <= 0 or np.linalg.norm(projected[0] - pixel) > TRIANGULATION_MAX_ERROR_PX:
+            return None
+        rays.append((point - pose.center) / np.linalg.norm(point - pose.center))
+    widest = max(math.degrees(math.acos(np.clip(a @ b, -1, 1))) for i, a in enumerate(rays) for b in rays[i + 1 :])
+    return point if widest >= MIN_TRIANGULATION_ANGLE_DEG else None
+
+
+def posed_database_model(
+    root: Path, names: list[str], table: ImageTable, descriptors: np.ndarray, progress: bool = True
+) -> SfmModel:
+    """A database whose CSV gives every image's pose and camera (a rendered one, or one posed by
+    other means): the map's SIFT triangulated from those poses, in their frame."""
+    rows = list(range(len(names)))
+    cameras = {r: Camera(**table.cameras[r]) for r in rows}
+    poses = {r: Pose(tuple(table.qvec[r]), tuple(table.tvec[r])) for r in rows}
+    pairs = None if len(rows) <= EXHAUSTIVE_MAX_IMAGES else retrieval_pairs(descriptors, RETRIEVAL_PAIRS)
+    images = {r: read_image_file(root / names[r]) for r in rows}
+    triangulation = KnownPoseTriangulation(cameras, poses, images, progress, pairs)
+
+    def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
+        return triangulation.features(without=row), {r: p for r, p in poses.items() if r != row}
+
+    reconstruction = pycolmap.Reconstruction()  # the poses are the CSV's: no COLMAP model to keep
+    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, POSED_DATABASE, without)
+
+
+def colmap_model(path: Path, dataset_root: Path, table: ImageTable, progress: bool = True) -> SfmModel:
+    """An existing COLMAP model (text or binary): its cameras and poses, matched to the map's
+    images by file name, re-triangulated from the map's own SIFT."""
+    if not path.is_dir():
+        raise DatasetError(f"--colmap-model {path} is not a folder with cameras/images/points3D (.txt or .bin)")
+    try:
+        reconstruction = pycolmap.Reconstruction(path)
+    except Exception as exc:  # pycolmap raises its own error types, all with COLMAP's message
+        raise DatasetError(f"--colmap-model {path}: not a COLMAP model ({exc})") from None
+    by_name = {Path(p).name: i for i, p in enumerate(table.path)}
+    cameras, poses, images = {}, {}, {}
+    for image in reconstruction.images.values():
+        row = by_name.get(Path(image.name).name)
+        if row is None or not image.has_pose:
+            continue
+        rigid = image.cam_from_world()
+        poses[row] = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
+        cameras[row] = from_pycolmap(reconstruction.cameras[image.camera_id])
+        images[row] = read_image_file(dataset_root / table.path[row])
+    if len(poses) < 2:
+        raise DatasetError(
+            f"--colmap-model {path}: {len(poses)} of its {reconstruction.num_images()} images are among the map's "
+            "database images (matched by file name); at least 2 are needed"
+        )
+    triangulation = KnownPoseTriangulation(cameras, poses, images, progress)
+
+    def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
+        return triangulation.features(without=row), {r: p for r, p in poses.items() if r != row}
+
+    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, f"colmap model {path}", without)
+
+
+# --------------------------------------------------------------------------- registration
+
+
+def scene_distance(model: SfmModel) -> float:
+    """Median over cameras of the median distance from the camera centre to the points it sees."""
+    distances = []
+    for row, pose in model.poses.items():
+        if model.features.has_image(row):
+            _, _, ids = model.features.of_image(row)
+            distances.append(float(np.median(np.linalg.norm(model.features.points(ids) - pose.center, axis=1))))
+    return float(np.median(distances))
+
+
+def georegister(model: SfmModel, table: ImageTable, anchor: GeoRegistration | None = None) -> tuple[dict, dict | None]:
+    """The similarity from the model frame to an ENU frame (``anchor``, else one at the images'
+    mean GPS position), and that frame (None with the reason when the GPS cannot fix it)."""
+    rows = sorted(model.poses)
+    lat, lon = table.lat[rows].astype(np.float64), table.lon[rows].astype(np.float64)
+    anchor = anchor or GeoRegistration(float(lat.mean()), float(lon.mean()), 0.0)
+    targets = anchor.from_latlon(lat, lon, np.full(len(rows), anchor.height))
+    # GPS has no useful height: the fit is made in 3D with every target at height 0, so the
+    # model's up axis comes out vertical only if the cameras are roughly at one height
+    centres = np.array([model.poses[r].center for r in rows])
+    if model.source == POSED_DATABASE and anchor is not None:
+        # the CSV's poses are the scene's frame already (what a scene model requires): no fit,
+        # only how far the GPS is from them horizontally (GPS carries no useful height)
+        similarity = Similarity(1.0, np.eye(3), np.zeros(3))
+        residuals = np.linalg.norm((centres - targets)[:, :2], axis=1)
+        fit = SimilarityFit(similarity, inliers=residuals < GEO_THRESHOLD_M, residuals_m=residuals)
+        return {**fit.report(), "note": "the database poses are in the scene's ENU frame"}, {
+            "type": "enu",
+            **anchor.to_dict(),
+        }
+    fit = fit_similarity_ransac(centres, targets, GEO_THRESHOLD_M)
+    report = fit.report()
+    if fit.similarity is None:
+        log.warning("SfM model stays in its own frame: %s", fit.reason)
+        return report, None
+    log.info(
+        "SfM model geo-registered: %d of %d camera centres within %.0f m of their GPS (median residual %.2f m)",
+        report["inliers"],
+        len(rows),
+        GEO_THRESHOLD_M,
+        report["residual_median_m"],
+    )
+    return report, {"type": "enu", **anchor.to_dict()}
+
+
+@dataclass
+class HeldOut:
+    """One posed image localized (unknown intrinsics, as a query) against the model rebuilt
+    without it; errors in the full model's frame and units."""
+
+    row: int
+    result: PnPResult
+    position_error: float = math.nan
+    angle_deg: float = math.nan
+    units: float = 1.0  # full-model units per unit of the held-out model (the alignment's scale)
+    reason: str = ""
+
+    def report(self) -> dict:
+        if self.reason:
+            return {"image": self.row, "reason": self.reason}
+        return {
+            "image": self.row,
+            "error": round(self.position_error, 5),
+            "angle_deg": round(self.angle_deg, 3),
+            "sigma": round(self.result.position_sigma * self.units, 5),
+            "inliers": self.result.inliers,
+        }
+
+
+def localize_held_out(
+    model: SfmModel, row: int, rgb: np.ndarray, ranked: list[int], top_k: int, extractor=None
+) -> HeldOut:
+    """``ranked``: the other images, most similar first (what retrieval would give)."""
+    features, poses = model.without(row)
+    shared = [r for r in poses if r in model.poses and r != row]
+    if len(shared) < 3:
+        return HeldOut(
+            row, None, reason=f"the model without it registers {len(shared)} images (3 are needed to align it)"
+        )
+    align = umeyama([poses[r].center for r in shared], [model.poses[r].center for r in shared])
+    t = time.perf_counter()
+    keypoints, descriptors = extract_sift(rgb, extractor)
+    sift_s = time.perf_counter() - t
+    candidates = [r for r in ranked if r in poses][:top_k]
+    result = localize(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]), None, "", candidates, features)
+    result.seconds["sift"] = sift_s
+    if not result.trusted:
+        return HeldOut(row, result, reason=result.reason)
+    estimate, truth = align.transform_pose(result.pose), model.poses[row]
+    return HeldOut(
+        row,
+        result,
+        float(np.linalg.norm(estimate.center - truth.center)),
+        float(rotation_angle_deg(estimate.R, truth.R)),
+        align.scale,
+    )
+
+
+def calibrate_accuracy(
+    model: SfmModel, descriptors: np.ndarray, images: dict[int, np.ndarray], top_k: int, progress: bool = True
+) -> dict:
+    """Up to :data:`CALIBRATION_IMAGES` registered database images, each localized against the
+    model rebuilt without it (retrieval by global descriptor, as at serve time), and the
+    split-conformal factor from the predicted sigma to the error against its pose."""
+    rows = sorted(model.poses)
+    if len(rows) > CALIBRATION_IMAGES:
+        rows = [rows[i] for i in np.linspace(0, len(rows) - 1, CALIBRATION_IMAGES).round().astype(int)]
+    extractor = sift_extractor()
+    held = []
+    for row in tqdm(rows, desc="PnP calibration", unit="img", disable=not progress, dynamic_ncols=True):
+        ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
+        held.append(localize_held_out(model, row, images[row], ranked, top_k, extractor))
+    localized = [h for h in held if not h.reason]
+    return {
+        "position": conformal_quantile([h.position_error / (h.result.position_sigma * h.units) for h in localized]),
+        "orientation": conformal_quantile([h.angle_deg / h.result.orientation_sigma_deg for h in localized]),
+        "level_wanted": ACCURACY_LEVEL,
+        "held_out": [h.report() for h in held],
+    }
+
+
+def write_sfm(
+    directory: Path,
+    dataset,
+    table: ImageTable,
+    descriptors: np.ndarray,
+    colmap_model_path: Path | None,
+    anchor: GeoRegistration | None = None,
+    top_k: int = DEFAULT_TOP_K,
+    progress: bool = True,
+) -> dict:
+    """Build (or import) the model, geo-register and calibrate it, write its files into the
+    map folder and return the manifest section. ``anchor``: the ENU frame to register into (the
+    map's scene frame, so MCLoc can refine a PnP pose), else one at the images' mean GPS. A
+    database with poses in its CSV is triangulated from them; otherwise it is reconstructed."""
+    names = [record.path for record in dataset.records]
+    with tempfile.TemporaryDirectory(prefix="vloc-sfm-") as work:
+        if colmap_model_path is not None:
+            model = colmap_model(Path(colmap_model_path), dataset.root, table, progress)
+        elif np.isfinite(table.qvec).all() and all(table.cameras):
+            model = posed_database_model(dataset.root, names, table, descriptors, progress)
+        else:
+            model = incremental_model(dataset.root, names, Path(work), descriptors, progress)
+        registered = len(model.poses)
+        log.info(
+            "SfM: %d of %d database images registered, %d model(s) (the largest kept), %d 3D points with features",
+            registered,
+            len(names),
+            model.models,
+            len(model.features.point_ids),
+        )
+        if len(model.features.point_ids) == 0:
+            raise DatasetError(
+                "the SfM model has no 3D point observed by the map's features: nothing to localize against"
+            )
+        georegistration, geo = georegister(model, table, anchor)
+        images = {row: read_image_file(dataset.root / names[row]) for row in model.poses}
+        accuracy = calibrate_accuracy(model, descriptors, images, top_k, progress)
+    model_dir = directory / SfmSection.MODEL_DIR
+    model_dir.mkdir(parents=True)
+    model.reconstruction.write_binary(str(model_dir))
+    model.features.save(directory / SfmSection.FEATURES_FILE)
+    return {
+        "features": "sift",
+        "source": model.source,
+        "images": len(names),
+        "registered_images": registered,
+        "models": model.models,
+        "points3d": int(len(model.features.point_ids)),
+        "georegistration": georegistration,
+        "geo": geo,
+        "localization": {
+            "top_k": top_k,
+            "min_inliers": MIN_INLIERS,
+            "accuracy": accuracy,
+            "scene_distance": scene_distance(model),  # model units: the scale of the held-out errors
+        },
+    }

@@ -1,0 +1,286 @@
+"""PnP localization against a structure-from-motion model (the recipe of hloc): the query's SIFT
+keypoints matched to the top retrieved database images, each match lifted to the 3D point that
+database keypoint observes, the 2D-3D correspondences pooled over those images, and the absolute
+pose by LO-RANSAC (P3P, or a focal-length search when the intrinsics are unknown) with
+non-linear refinement (pycolmap).
+
+The pose's uncertainty comes from the refined solution itself: the covariance of the camera
+centre and rotation from the Jacobian of the inliers' reprojections and their residual variance.
+The map's held-out database images calibrate it into an accuracy (a split-conformal quantile of
+error / predicted sigma), so the radius an answer states is not a constant.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from services.common.geometry import Camera, Pose, axis_angle_to_matrix
+
+SIFT_MAX_SIDE = 1600  # the query is downscaled to this long side before SIFT (the build's limit too)
+MATCH_RATIO = 0.8  # Lowe's ratio between the first and second nearest database descriptor
+DEFAULT_TOP_K = 5  # database images whose matches are pooled
+MIN_INLIERS = 15  # fewer RANSAC inliers: the pose is low_confidence and the previous stage stands
+MIN_INLIER_RATIO = 0.1  # ... and so is a pose that explains under this share of the correspondences
+RANSAC_MAX_ERROR_PX = 12.0  # pycolmap's (and hloc's) default at about 1000 px
+ACCURACY_LEVEL = 0.9  # the share of held-out errors an accuracy covers
+FOCAL_PRIOR = 1.2  # COLMAP's default focal length for unknown intrinsics: 1.2 x the long side
+# an estimated focal length outside this many long sides is no camera's (a 5-150 degree field of
+# view): the pose that came with it is a degenerate fit
+PLAUSIBLE_FOCAL = (0.25, 10.0)
+
+
+@dataclass
+class SfmFeatures:
+    """Per registered database image (``image_ids``: rows of the map's image table), the
+    keypoints that observe a 3D point: pixel coordinates, SIFT descriptors (uint8, COLMAP's
+    layout) and the id of the point; the points themselves (``point_ids`` -> ``xyz``)."""
+
+    image_ids: np.ndarray  # (M,) int64
+    offsets: np.ndarray  # (M + 1,) int64: image m owns rows offsets[m]:offsets[m + 1]
+    keypoints: np.ndarray  # (K, 2) float32
+    descriptors: np.ndarray  # (K, 128) uint8
+    observed_ids: np.ndarray  # (K,) int64 3D point id of each keypoint
+    point_ids: np.ndarray  # (P,) int64, sorted
+    xyz: np.ndarray  # (P, 3) float64
+
+    def __post_init__(self):
+        self._row = {int(i): m for m, i in enumerate(self.image_ids)}
+
+    def has_image(self, image_id: int) -> bool:
+        return int(image_id) in self._row
+
+    def of_image(self, image_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self._row[int(image_id)]
+        rows = slice(self.offsets[m], self.offsets[m + 1])
+        return self.keypoints[rows], self.descriptors[rows], self.observed_ids[rows]
+
+    def points(self, ids: np.ndarray) -> np.ndarray:
+        return self.xyz[np.searchsorted(self.point_ids, ids)]
+
+    def save(self, path: Path) -> None:
+        np.savez(
+            path,
+            image_ids=self.image_ids,
+            offsets=self.offsets,
+            keypoints=self.keypoints,
+            descriptors=self.descriptors,
+            observed_ids=self.observed_ids,
+            point_ids=self.point_ids,
+            xyz=self.xyz,
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> SfmFeatures:
+        with np.load(path) as data:
+            return cls(**{name: data[name] for name in data.files})
+
+
+def sift_extractor() -> pycolmap.FeatureExtractor:
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = 1  # one request, one core: the server runs requests in parallel
+    options.max_image_size = SIFT_MAX_SIDE
+    return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+
+
+def extract_sift(rgb: np.ndarray, extractor: pycolmap.FeatureExtractor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT of an RGB image as COLMAP computes it for the map: keypoints (N, 2) in the image's
+    own pixels (COLMAP's convention, pixel centres at +0.5) and descriptors (N, 128) uint8."""
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    scale = 1.0
+    if max(gray.shape) > SIFT_MAX_SIDE:
+        scale = max(gray.shape) / SIFT_MAX_SIDE
+        size = (round(gray.shape[1] / scale), round(gray.shape[0] / scale))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    keypoints, descriptors = (extractor or sift_extractor()).extract_from_uint8_array(np.ascontiguousarray(gray))
+    xy = pycolmap.keypoints_to_matrix(keypoints)[:, :2].astype(np.float64) * scale
+    return xy, np.asarray(descriptors.data, dtype=np.uint8)
+
+
+def match_descriptors(query: np.ndarray, database: np.ndarray, ratio: float = MATCH_RATIO) -> np.ndarray:
+    """Mutual nearest neighbours that pass the ratio test: (M, 2) rows of (query, database)."""
+    if len(query) == 0 or len(database) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    q = query.astype(np.float32)
+    d = database.astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True) + 1e-9
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-9
+    similarity = q @ d.T
+    top2 = np.argpartition(-similarity, 1, axis=1)[:, :2]
+    first = np.take_along_axis(similarity, top2, axis=1)
+    order = np.argsort(-first, axis=1)
+    best = np.take_along_axis(top2, order[:, :1], axis=1)[:, 0]
+    s1, s2 = np.take_along_axis(first, order, axis=1).T
+    # distances of unit vectors: ||a - b||^2 = 2 - 2 a.b
+    d1, d2 = np.sqrt(np.maximum(2 - 2 * s1, 0)), np.sqrt(np.maximum(2 - 2 * s2, 0))
+    passes = d1 < ratio * d2
+    mutual = np.argmax(similarity, axis=0)[best] == np.arange(len(q))
+    keep = np.flatnonzero(passes & mutual)
+    return np.stack([keep, best[keep]], axis=1)
+
+
+def to_pycolmap(camera: Camera) -> pycolmap.Camera:
+    return pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height, params=list(camera.params))
+
+
+def from_pycolmap(camera: pycolmap.Camera) -> Camera:
+    return Camera(camera.model.name, int(camera.width), int(camera.height), [float(v) for v in camera.params])
+
+
+@dataclass
+class PnPResult:
+    pose: Pose | None  # world-to-camera in the model frame; None when no pose was found
+    camera: Camera  # the intrinsics used (refined when they were estimated)
+    intrinsics: str  # where they came from
+    correspondences: int
+    inliers: int
+    reprojection_error_px: float = math.nan
+    position_sigma: float = math.nan  # RMS 3D std of the camera centre, model units
+    orientation_sigma_deg: float = math.nan
+    reason: str = ""  # why the pose is not to be trusted ("" when it is)
+    seconds: dict[str, float] = field(default_factory=dict)  # matching, lifting, ransac
+    per_image: dict[int, int] = field(default_factory=dict)  # database image -> 2D-3D matches
+    points2d: np.ndarray | None = None  # inlier correspondences, for the picture
+    points3d: np.ndarray | None = None
+
+    @property
+    def trusted(self) -> bool:
+        return self.pose is not None and not self.reason
+
+
+def lift_matches(
+    query_keypoints: np.ndarray, query_descriptors: np.ndarray, candidate_ids, features: SfmFeatures
+) -> tuple[np.ndarray, np.ndarray, dict[int, int]]:
+    """2D-3D correspondences pooled over the candidates: (N, 2) query pixels, (N,) point ids,
+    each (query keypoint, 3D point) once; and how many each database image gave."""
+    pairs, per_image = set(), {}
+    for image_id in candidate_ids:
+        if not features.has_image(image_id):
+            continue
+        _, descriptors, observed = features.of_image(image_id)
+        matches = match_descriptors(query_descriptors, descriptors)
+        per_image[int(image_id)] = len(matches)
+        pairs.update(zip(matches[:, 0].tolist(), observed[matches[:, 1]].tolist()))
+    if not pairs:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64), per_image
+    rows = np.array(sorted(pairs), dtype=np.int64)
+    return query_keypoints[rows[:, 0]], rows[:, 1], per_image
+
+
+def localize(
+    query_keypoints: np.ndarray,
+    query_descriptors: np.ndarray,
+    image_size: tuple[int, int],
+    camera: Camera | None,
+    intrinsics_source: str,
+    candidate_ids,
+    features: SfmFeatures,
+    min_inliers: int = MIN_INLIERS,
+    seed: int = 0,
+) -> PnPResult:
+    """The query's pose from its features. ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE
+    whose focal length RANSAC searches and the refinement adjusts."""
+    seconds = {}
+    t = time.perf_counter()
+    points2d, ids, per_image = lift_matches(query_keypoints, query_descriptors, candidate_ids, features)
+    seconds["matching"] = time.perf_counter() - t
+    t = time.perf_counter()
+    points3d = features.points(ids) if len(ids) else np.zeros((0, 3))
+    seconds["lifting"] = time.perf_counter() - t
+    width, height = image_size
+    estimate_focal = camera is None
+    if estimate_focal:
+        camera = Camera("SIMPLE_PINHOLE", width, height, [FOCAL_PRIOR * max(width, height), width / 2, height / 2])
+        intrinsics_source = "estimated: focal length searched by RANSAC, refined with the pose"
+    result = PnPResult(None, camera, intrinsics_source, len(ids), 0, seconds=seconds, per_image=per_image)
+    if len(ids) < 4:
+        result.reason = f"{len(ids)} 2D-3D correspondences from {len(per_image)} database image(s): too few for a pose"
+        return result
+    t = time.perf_counter()
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.estimate_focal_length = estimate_focal
+    estimation.ransac.max_error = RANSAC_MAX_ERROR_PX * max(width, height) / 1000.0
+    estimation.ransac.random_seed = seed
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = estimate_focal
+    colmap_camera = to_pycolmap(camera)
+    answer = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, colmap_camera, estimation, refinement)
+    seconds["ransac"] = time.perf_counter() - t
+    if answer is None:
+        result.reason = f"RANSAC found no pose among {len(ids)} correspondences"
+        return result
+    mask = np.asarray(answer["inlier_mask"], dtype=bool)
+    rigid = answer["cam_from_world"]
+    pose = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
+    refined = from_pycolmap(colmap_camera) if estimate_focal else camera
+    result.pose, result.camera, result.inliers = pose, refined, int(mask.sum())
+    result.points2d, result.points3d = points2d[mask], points3d[mask]
+    errors = np.linalg.norm(_project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
+    result.reprojection_error_px = float(errors.mean())
+    result.position_sigma, result.orientation_sigma_deg = pose_uncertainty(
+        pose, refined, points2d[mask], points3d[mask]
+    )
+    focal_ratio = refined.fx / max(width, height)
+    if result.inliers < min_inliers:
+        result.reason = f"{result.inliers} RANSAC inliers of {len(ids)} correspondences (a pose needs {min_inliers})"
+    elif result.inliers < MIN_INLIER_RATIO * len(ids):
+        result.reason = (
+            f"{result.inliers} inliers are {result.inliers / len(ids):.0%} of {len(ids)} correspondences "
+            f"(under {MIN_INLIER_RATIO:.0%}: most matches disagree with the pose)"
+        )
+    elif estimate_focal and not PLAUSIBLE_FOCAL[0] <= focal_ratio <= PLAUSIBLE_FOCAL[1]:
+        result.reason = f"the estimated focal length is {focal_ratio:.3g} x the image's long side: a degenerate fit"
+    return result
+
+
+def _project(camera: Camera, pose: Pose, points3d: np.ndarray) -> np.ndarray:
+    return to_pycolmap(camera).img_from_cam(pose.transform(points3d), check_cheirality=False)
+
+
+def pose_uncertainty(pose: Pose, camera: Camera, points2d: np.ndarray, points3d: np.ndarray) -> tuple[float, float]:
+    """First-order covariance of the camera centre and rotation: sigma^2 (J^T J)^-1 with J the
+    Jacobian of the inliers' reprojections in (rotation about the centre, centre) and sigma^2
+    their residual variance. Returns the centre's RMS 3D std (model units) and the rotation's
+    std (degrees); infinite when the geometry leaves the pose unconstrained."""
+    n = len(points2d)
+    if n < 4:
+        return math.inf, math.inf
+    colmap_camera = to_pycolmap(camera)
+    center, rotation = pose.center, pose.R
+
+    def reproject(params: np.ndarray) -> np.ndarray:
+        angle = np.linalg.norm(params[:3])
+        delta = axis_angle_to_matrix(params[:3] / angle, angle) if angle > 0 else np.eye(3)
+        cam = (points3d - (center + params[3:])) @ (rotation @ delta).T
+        return colmap_camera.img_from_cam(cam, check_cheirality=False).reshape(-1)
+
+    base = reproject(np.zeros(6))
+    step = np.array([1e-6] * 3 + [1e-6 * max(np.linalg.norm(points3d - center, axis=1).mean(), 1e-9)] * 3)
+    jacobian = np.stack([(reproject(np.eye(6)[k] * step[k]) - base) / step[k] for k in range(6)], axis=1)
+    residual = base - points2d.reshape(-1)
+    variance = float(residual @ residual) / max(2 * n - 6, 1)
+    try:
+        covariance = variance * np.linalg.inv(jacobian.T @ jacobian)
+    except np.linalg.LinAlgError:
+        return math.inf, math.inf
+    position = math.sqrt(max(np.trace(covariance[3:, 3:]), 0.0))
+    orientation = math.degrees(math.sqrt(max(np.trace(covariance[:3, :3]), 0.0)))
+    return position, orientation
+
+
+def conformal_quantile(ratios, level: float = ACCURACY_LEVEL) -> dict:
+    """Split-conformal factor on held-out (error / predicted sigma) ratios: the ceil((n+1) level)-th
+    smallest, which covers a new error with probability >= ``level`` (exchangeable data). With
+    too few examples for that rank the largest is used and the level it gives is stated."""
+    values = np.sort(np.asarray([r for r in ratios if math.isfinite(r)], dtype=np.float64))
+    n = len(values)
+    if n == 0:
+        return {"factor": None, "n": 0, "level": 0.0}
+    rank = math.ceil((n + 1) * level)
+    return {"factor": float(values[min(rank, n) - 1]), "n": n, "level": min(level, n / (n + 1))}

@@ -1,0 +1,104 @@
+"""The PnP refine method over a map's structure-from-motion model: the query localized against
+the top candidates' 3D points, the pose moved into the map's ENU frame when the model is
+geo-registered, and its accuracy from the pose's own uncertainty scaled by the map's held-out
+calibration."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from services.common.geometry import Camera, Pose
+from services.common.georegistration import GeoRegistration, Similarity
+from services.common.manifest import SfmSection
+from services.common.mapstore import MapArtifact
+from services.contracts.stages import PoseFrame, PoseOutput, RefineMethod
+from services.pose.pnp import SfmFeatures, extract_sift, localize, sift_extractor
+
+
+class SfmLocalizer:
+    def __init__(self, artifact: MapArtifact):
+        section: SfmSection = artifact.manifest.sfm
+        self.section = section
+        self.features = SfmFeatures.load(artifact.path(SfmSection.FEATURES_FILE))
+        self.similarity = Similarity.from_dict(section.georegistration["similarity"]) if section.registered else None
+        self.geo = (
+            GeoRegistration(section.geo["lat"], section.geo["lon"], section.geo["height"]) if section.geo else None
+        )
+        self.top_k = int(section.localization.get("top_k", 5))
+        self.min_inliers = int(section.localization.get("min_inliers", 15))
+        accuracy = section.localization.get("accuracy", {})
+        self.position_factor = accuracy.get("position", {}).get("factor")
+        self.orientation_factor = accuracy.get("orientation", {}).get("factor")
+        self._extractor = sift_extractor()
+
+    def localize(
+        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
+    ) -> tuple[PoseOutput, Pose | None]:
+        """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
+        height, width = rgb.shape[:2]
+        camera, source = None, ""
+        if intrinsics:
+            camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
+            if (camera.width, camera.height) != (width, height):
+                camera = camera.resized(width, height)
+            source = "request"
+        t = time.perf_counter()
+        keypoints, descriptors = extract_sift(rgb, self._extractor)
+        sift_s = time.perf_counter() - t
+        candidates = [i for i in candidate_ids if self.features.has_image(i)][: self.top_k]
+        result = localize(
+            keypoints, descriptors, (width, height), camera, source, candidates, self.features, self.min_inliers
+        )
+        detail = {
+            "method": RefineMethod.PNP.value,
+            "frame": (PoseFrame.ENU if self.similarity else PoseFrame.MODEL).value,
+            "intrinsics": result.intrinsics,
+            "camera": {"model": result.camera.model, "params": list(result.camera.params)},
+            "keypoints": len(keypoints),
+            "candidates": candidates,
+            "matches_per_image": {str(k): v for k, v in result.per_image.items()},
+            "correspondences": result.correspondences,
+            "inliers": result.inliers,
+            "reprojection_error_px": _finite(result.reprojection_error_px),
+            "seconds": {k: round(v, 4) for k, v in {"sift": sift_s, **result.seconds}.items()},
+        }
+        if not self.similarity:
+            detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
+        if not result.trusted:
+            detail["message"] = result.reason or "no pose"
+            return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
+        pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
+        units = self.similarity.scale if self.similarity else 1.0
+        accuracy = self.position_factor * result.position_sigma * units if self.position_factor is not None else None
+        orientation = (
+            self.orientation_factor * result.orientation_sigma_deg if self.orientation_factor is not None else None
+        )
+        # metres in a geo-registered model; an unregistered one has only its own units
+        position_key = "accuracy_m" if self.similarity else "accuracy_model_units"
+        detail.update(
+            {
+                "position_sigma": _finite(result.position_sigma * units),
+                "orientation_sigma_deg": _finite(result.orientation_sigma_deg),
+                position_key: _finite(accuracy),
+                "orientation_accuracy_deg": _finite(orientation),
+            }
+        )
+        if self.geo and self.similarity:
+            detail["geo"] = self.geo.pose_to_geo(pose)
+        out = PoseOutput(
+            tuple(float(v) for v in pose.qvec),
+            tuple(float(v) for v in pose.tvec),
+            float(result.reprojection_error_px),
+            1,
+            "ok",
+            result.inliers / result.correspondences,  # the share of correspondences the pose explains
+            detail,
+        )
+        return out, pose
+
+
+def _finite(value):
+    return float(value) if value is not None and math.isfinite(value) else None

@@ -1,0 +1,226 @@
+"""Structure-from-motion maps and the PnP refine method on real photos: the geo-registration's
+similarity fit, the Sacre-Coeur map (built with ``--sfm`` from the nine database photos, its
+held-out calibration a leave-one-out over them, the tenth photo localized through the cascade),
+a query the model cannot see, maupertuis against its given poses, and the DSC_0410/0411 pair
+against a direct two-view estimate by OpenCV."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.common.geometry import Pose, axis_angle_to_matrix, rotation_angle_deg
+from services.common.georegistration import Similarity, fit_similarity_ransac
+
+SACRE_COEUR = "sacre_coeur"
+
+
+# --------------------------------------------------------------------------- geo-registration
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    scale=st.floats(0.05, 50.0),
+    outliers=st.integers(0, 6),
+)
+def test_similarity_fit_recovers_a_known_transform_under_outliers(seed, scale, outliers):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    truth = Similarity(scale, axis_angle_to_matrix(axis, rng.uniform(0, math.pi)), rng.normal(0, 100, 3))
+    # camera centres spread over a 200 m town in ENU, 1 m GPS noise, some GPS positions far off
+    targets = np.column_stack([rng.uniform(-100, 100, (20, 2)), rng.uniform(-2, 2, 20)])
+    source = truth.inverse().apply(targets)
+    noisy = targets + rng.normal(0, 1.0, targets.shape)
+    bad = rng.choice(20, outliers, replace=False)
+    noisy[bad] += rng.uniform(60, 200, (outliers, 3)) * rng.choice([-1, 1], (outliers, 3))
+    fit = fit_similarity_ransac(source, noisy, threshold_m=10.0)
+    assert fit.similarity is not None, fit.reason
+    assert set(np.flatnonzero(~fit.inliers)) == set(bad.tolist())
+    mapped = fit.similarity.apply(source)
+    assert np.abs(mapped - targets).max() < 3.0  # 20 points with 1 m noise
+    assert abs(fit.similarity.scale / scale - 1) < 0.02
+    assert rotation_angle_deg(fit.similarity.rotation, truth.rotation) < 1.0
+    report = fit.report()
+    assert report["registered"] and report["inliers"] == 20 - outliers and len(report["residuals_m"]) == 20
+
+
+def test_similarity_transforms_poses_consistently():
+    rng = np.random.default_rng(1)
+    similarity = Similarity(3.0, axis_angle_to_matrix(np.array([0.2, 1.0, -0.3]), 0.7), np.array([5.0, -2.0, 1.0]))
+    pose = Pose.look_at(eye=[1.0, 2.0, 0.5], target=[0.0, 0.0, 0.0])
+    points = rng.normal(size=(10, 3))
+    moved = similarity.transform_pose(pose)
+    # the same pixels from the moved camera of the moved points, and its centre is the moved centre
+    np.testing.assert_allclose(moved.center, similarity.apply(pose.center[None])[0], atol=1e-9)
+    a, b = pose.transform(points), moved.transform(similarity.apply(points))
+    np.testing.assert_allclose(a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("targets", "reason"),
+    [
+        (np.zeros((9, 3)), "1 distinct position"),
+        (np.column_stack([np.linspace(0, 80, 9), np.linspace(0, 40, 9), np.zeros(9)]), "lie on a line"),
+    ],
+)
+def test_an_unregistrable_model_says_why(targets, reason):
+    source = np.random.default_rng(0).normal(size=(9, 3))
+    fit = fit_similarity_ransac(source, targets, threshold_m=10.0)
+    assert fit.similarity is None and reason in fit.reason
+    assert fit.report() == {"registered": False, "reason": fit.reason}
+
+
+# --------------------------------------------------------------------------- Sacre-Coeur
+
+
+@pytest.fixture(scope="module")
+def sacre_coeur_map(shared_data, tmp_path_factory):
+    """The nine Sacre-Coeur database photos built with ``--sfm`` (no re-ranking: retrieval's
+    candidates go straight to PnP). Every photo carries the landmark's one GPS position."""
+    from index_builder.build import BuildOptions, build_map
+
+    folder = tmp_path_factory.mktemp("sacre_coeur") / "database"
+    folder.mkdir()
+    for photo in sorted((shared_data / "landmarks" / "database").glob(f"*{SACRE_COEUR}*")):
+        (folder / photo.name).symlink_to(photo)
+    maps = tmp_path_factory.mktemp("maps")
+    result = build_map(folder, maps, "sc", BuildOptions(sfm=True, progress=False))
+    return result, maps
+
+
+@pytest.mark.slow
+def test_sacre_coeur_sfm_map_registers_all_and_stays_in_its_frame(sacre_coeur_map):
+    result, _ = sacre_coeur_map
+    section = result.manifest.sfm
+    assert section.registered_images == 9 and section.models == 1 and section.points3d > 500
+    assert not section.registered and "1 distinct position" in section.georegistration["reason"]
+    assert result.manifest.stages["refine"].available
+    assert {"sfm/features.npz", "sfm/model/points3D.bin"} <= set(result.manifest.files)
+
+
+@pytest.mark.slow
+def test_sacre_coeur_held_out_database_photos_localize_within_2deg_and_5pct(sacre_coeur_map):
+    """The map's calibration is a leave-one-out over its nine photos: each localized (unknown
+    intrinsics) against the model re-mapped without it, against its pose in the model of all."""
+    result, _ = sacre_coeur_map
+    localization = result.manifest.sfm.localization
+    held, distance = localization["accuracy"]["held_out"], localization["scene_distance"]
+    good = [h for h in held if "error" in h and h["error"] < 0.05 * distance and h["angle_deg"] < 2.0]
+    assert len(good) >= 8, (held, distance)
+    # the accuracy is the pose's own sigma times a calibrated factor, not a constant
+    accuracy = localization["accuracy"]
+    assert accuracy["position"]["n"] >= 8 and accuracy["position"]["factor"] > 0
+
+
+@pytest.mark.slow
+def test_the_tenth_photo_is_localized_by_pnp_in_the_model_frame(sacre_coeur_map, shared_data):
+    from services.common.images import read_image_file
+    from services.common.registry import MapRegistry
+    from services.contracts.options import LocalizeOptions
+    from services.embedded import in_process_cascade
+
+    _, maps = sacre_coeur_map
+    cascade = in_process_cascade(MapRegistry(maps))
+    query = next((shared_data / "landmarks" / "queries").glob(f"*{SACRE_COEUR}*"))
+    result = cascade.localize(read_image_file(query), LocalizeOptions(map="sc", budget_ms=60_000))
+    refine = result.stages[-1]
+    assert refine.stage == "refine" and refine.status == "ok", refine
+    assert refine.detail["method"] == "pnp" and refine.detail["inliers"] >= 100
+    assert refine.detail["reprojection_error_px"] < 4.0
+    assert "not geo-registered" in refine.reason
+    assert result.pose["method"] == "pnp" and result.pose["lat"] is None and result.pose["frame"].startswith("model")
+    assert result.location.stage == "retrieve"  # the location stays the previous stage's
+
+
+@pytest.mark.slow
+def test_a_photo_the_model_cannot_see_is_low_confidence_with_the_reason(sacre_coeur_map, shared_data):
+    from services.common.images import read_image_file
+    from services.common.mapstore import MapArtifact
+    from services.pose.sfm_map import SfmLocalizer
+
+    _, maps = sacre_coeur_map
+    localizer = SfmLocalizer(MapArtifact.open(maps, "sc"))
+    for name in ("st_pauls_cathedral", "united_states_capitol", "piazza_san_marco"):
+        photo = next((shared_data / "landmarks" / "queries").glob(f"*{name}*"))
+        out, pose = localizer.localize(read_image_file(photo), list(range(9)), None)
+        assert pose is None and out.status == "low_confidence", (name, out.detail)
+        assert out.detail["message"] and "accuracy_m" not in out.detail
+
+
+# --------------------------------------------------------------------------- maupertuis
+
+
+@pytest.mark.slow
+def test_maupertuis_photos_localize_against_the_model_without_their_observations(shared_data):
+    """Each of the four drone photos against points triangulated (from the given poses) by the
+    other three only, with the given intrinsics; errors against the given poses."""
+    from index_builder.sfm import KnownPoseTriangulation
+    from services.common.images import read_image_file
+    from services.pose.colmap import read_colmap_cameras, read_colmap_images
+    from services.pose.pnp import localize
+
+    folder = shared_data / "maupertuis"
+    cameras = read_colmap_cameras(folder / "reconstruction" / "cameras.txt")
+    images = read_colmap_images(folder / "reconstruction" / "images.txt")
+    rows = sorted(images)
+    triangulation = KnownPoseTriangulation(
+        {i: cameras[images[i].camera_id] for i in rows},
+        {i: images[i].pose for i in rows},
+        {i: read_image_file(folder / "images" / images[i].name) for i in rows},
+        progress=False,
+    )
+    baseline = max(np.linalg.norm(images[a].pose.center - images[b].pose.center) for a in rows for b in rows)
+    errors = {}
+    for i in rows:
+        camera = cameras[images[i].camera_id]
+        result = localize(
+            triangulation.keypoints[i],
+            triangulation.descriptors[i],
+            (camera.width, camera.height),
+            camera,
+            "request",
+            [j for j in rows if j != i],
+            triangulation.features(without=i),
+        )
+        assert result.trusted, (images[i].name, result.reason)
+        errors[images[i].name] = (
+            float(np.linalg.norm(result.pose.center - images[i].pose.center)),
+            float(rotation_angle_deg(result.pose.R, images[i].pose.R)),
+        )
+    # measured: 0.07-0.49 units (baseline 14.2) and 0.2-1.8 deg on these 16 kB JPEGs
+    assert all(t < 0.06 * baseline and r < 3.0 for t, r in errors.values()), errors
+
+
+# --------------------------------------------------------------------------- pairs
+
+
+@pytest.mark.slow
+def test_dsc_0410_0411_relative_pose_from_the_map_agrees_with_a_direct_two_view_estimate(shared_data, tmp_path):
+    from index_builder.sfm import incremental_model
+
+    folder = shared_data / "pairs"
+    names = ["DSC_0410.JPG", "DSC_0411.JPG"]
+    model = incremental_model(folder, names, tmp_path, progress=False)
+    assert sorted(model.poses) == [0, 1], "both photos registered"
+    first, second = model.poses[0], model.poses[1]
+    relative = second.compose(first.inverse())  # camera 0 -> camera 1
+    # the oracle: OpenCV SIFT, its own matching, the essential matrix with the model's intrinsics
+    gray = [cv2.imread(str(folder / n), cv2.IMREAD_GRAYSCALE) for n in names]
+    sift = cv2.SIFT_create(4000)
+    (k0, d0), (k1, d1) = (sift.detectAndCompute(g, None) for g in gray)
+    pairs = [m for m, n in cv2.BFMatcher().knnMatch(d0, d1, k=2) if m.distance < 0.8 * n.distance]
+    p0 = np.float64([k0[m.queryIdx].pt for m in pairs]) + 0.5  # OpenCV's pixel centres are at 0, COLMAP's at 0.5
+    p1 = np.float64([k1[m.trainIdx].pt for m in pairs]) + 0.5
+    u0 = cv2.undistortPoints(p0[:, None], model.cameras[0].K, None)[:, 0]
+    u1 = cv2.undistortPoints(p1[:, None], model.cameras[1].K, None)[:, 0]
+    essential, mask = cv2.findEssentialMat(u0, u1, np.eye(3), cv2.RANSAC, 0.999, 1.0 / model.cameras[0].fx)
+    _, rotation, translation, _ = cv2.recoverPose(essential, u0, u1, np.eye(3), mask=mask)
+    assert rotation_angle_deg(relative.R, rotation) < 2.0
+    direction = relative.t / np.linalg.norm(relative.t)
+    assert math.degrees(math.acos(np.clip(direction @ translation[:, 0], -1, 1))) < 5.0

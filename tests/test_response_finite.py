@@ -84,6 +84,7 @@ def test_a_non_finite_pose_block_is_null_and_a_non_finite_pose_score_refused():
         "steps": 3,
         "status": "ok",
         "orientation_accuracy_deg": 2.0,
+        "method": "mcloc",
     }
     body = validated(to_response(result([{}], pose=pose)))
     assert body["pose"]["world_to_camera"]["tvec"][0] is None and body["pose"].get("height") is None

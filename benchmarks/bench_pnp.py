@@ -46,7 +46,7 @@ def sacre_coeur(workdir: Path) -> dict:
             link.symlink_to(photo)
     names = sorted(p.name for p in images.iterdir())
     t = time.perf_counter()
-    results, scale, build_s = leave_one_out(images, names, timed=True)
+    results, scale, build_s = leave_one_out(images, names)
     total = time.perf_counter() - t
     rows = []
     for r in results:

@@ -24,6 +24,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from services.common.calibration import conformal_quantile, min_conformal_samples
 from services.common.errors import DatasetError
 from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import (
@@ -43,7 +44,6 @@ from services.pose.pnp import (
     SIFT_MAX_SIDE,
     PnPResult,
     SfmFeatures,
-    conformal_quantile,
     extract_sift,
     from_pycolmap,
     localize,
@@ -478,11 +478,25 @@ def calibrate_accuracy(
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
         held.append(localize_held_out(model, row, images[row], ranked, top_k, extractor))
     localized = [h for h in held if not h.reason]
+    position = [h.position_error / (h.result.position_sigma * h.units) for h in localized]
+    orientation = [h.angle_deg / h.result.orientation_sigma_deg for h in localized]
     return {
-        "position": conformal_quantile([h.position_error / (h.result.position_sigma * h.units) for h in localized]),
-        "orientation": conformal_quantile([h.angle_deg / h.result.orientation_sigma_deg for h in localized]),
-        "level_wanted": ACCURACY_LEVEL,
+        "position": _factor(position),
+        "orientation": _factor(orientation),
         "held_out": [h.report() for h in held],
+    }
+
+
+def _factor(ratios: list[float]) -> dict:
+    """The split-conformal factor from a pose's predicted sigma to its error at
+    :data:`ACCURACY_LEVEL` coverage (None when there are too few held-out images for one)."""
+    finite = [r for r in ratios if math.isfinite(r)]
+    factor = conformal_quantile(finite, ACCURACY_LEVEL) if finite else math.inf
+    return {
+        "factor": factor if math.isfinite(factor) else None,
+        "n": len(finite),
+        "coverage": ACCURACY_LEVEL,
+        "needs": min_conformal_samples(ACCURACY_LEVEL),
     }
 
 

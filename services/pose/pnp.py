@@ -272,15 +272,3 @@ def pose_uncertainty(pose: Pose, camera: Camera, points2d: np.ndarray, points3d:
     position = math.sqrt(max(np.trace(covariance[3:, 3:]), 0.0))
     orientation = math.degrees(math.sqrt(max(np.trace(covariance[:3, :3]), 0.0)))
     return position, orientation
-
-
-def conformal_quantile(ratios, level: float = ACCURACY_LEVEL) -> dict:
-    """Split-conformal factor on held-out (error / predicted sigma) ratios: the ceil((n+1) level)-th
-    smallest, which covers a new error with probability >= ``level`` (exchangeable data). With
-    too few examples for that rank the largest is used and the level it gives is stated."""
-    values = np.sort(np.asarray([r for r in ratios if math.isfinite(r)], dtype=np.float64))
-    n = len(values)
-    if n == 0:
-        return {"factor": None, "n": 0, "level": 0.0}
-    rank = math.ceil((n + 1) * level)
-    return {"factor": float(values[min(rank, n) - 1]), "n": n, "level": min(level, n / (n + 1))}

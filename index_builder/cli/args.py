@@ -32,12 +32,20 @@ def parse_floats(text: str, count: int, flag: str) -> tuple[float, ...]:
 
 
 def parse_resize(text: str):
+    """``MODE[:SIZE[:MAX_UPSCALE]]`` -> :class:`Preprocess`; ``shorter_side:512:4`` enlarges an
+    image at most 4 times, ``shorter_side:512`` without bound (the rule of maps built before
+    the bound existed)."""
     from services.descriptor.preprocessing import Preprocess
 
-    mode, _, size = text.partition(":")
+    mode, _, rest = text.partition(":")
+    size, _, upscale = rest.partition(":")
     try:
-        return Preprocess(mode=mode, **({"size": int(size)} if size else {}))
+        return Preprocess(
+            mode=mode,
+            **({"size": int(size)} if size else {}),
+            **({"max_upscale": float(upscale)} if upscale else {}),
+        )
     except ValueError as exc:
         raise SystemExit(
-            f"--resize: {exc} (examples: shorter_side:512, hard_resize:480, center_crop:384, none)"
+            f"--resize: {exc} (examples: shorter_side:512:4, shorter_side:512, hard_resize:480, center_crop:384, none)"
         ) from None

@@ -128,8 +128,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--model-weights", help="local .pth for models that need one (CosPlace/EigenPlaces)")
     p.add_argument(
         "--resize",
-        help="test-time preprocessing MODE[:SIZE]: shorter_side, hard_resize, center_crop, none "
-        "(default: the model's own; shorter_side:512 for effnet-lite0-gem)",
+        help="test-time preprocessing MODE[:SIZE[:MAX_UPSCALE]]: shorter_side, hard_resize, center_crop, none; "
+        "shorter_side's third part bounds how much a small image is enlarged "
+        "(default: the model's own; shorter_side:512:4 for effnet-lite0-gem, docs/speed.md)",
     )
     p.add_argument("--pca-dim", type=int, help="reduce descriptors with PCA fit on the database")
     p.add_argument("--pca-whiten", action="store_true", help="PCA-whitening instead of plain PCA")

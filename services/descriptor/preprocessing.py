@@ -3,7 +3,9 @@
 Modes (thesis ch. 3.4.8):
 
 * ``none``: the image as it is (optionally capped at ``max_side``),
-* ``shorter_side``: keep the aspect ratio, shorter side = ``size``,
+* ``shorter_side``: keep the aspect ratio, shorter side = ``size``, but never more than
+  ``max_upscale`` times the input's own (``None``: no bound, what maps built before the bound
+  existed record by leaving it out),
 * ``hard_resize``: exactly ``size`` x ``size`` (or ``height`` x ``width``), aspect ignored,
 * ``center_crop``: shorter side = ``size``, then the central ``size`` x ``size`` square.
 
@@ -37,12 +39,21 @@ class Preprocess:
     size: int = 512
     width: int | None = None  # hard_resize only: a non-square target
     max_side: int = 1024  # cap for mode "none" so a 40 MP upload cannot stall the CPU
+    # shorter_side only: the most an image is enlarged; 1.0 never invents pixels the input does
+    # not have. None (the default of this type, so that old manifests read as they were built)
+    # enlarges a 64x32 frame to 1024x512
+    max_upscale: float | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown preprocessing mode '{self.mode}'; choose from {MODES}")
         if self.size < 32:
             raise ValueError(f"preprocessing size must be at least 32 pixels, got {self.size}")
+        if self.max_upscale is not None:
+            if self.mode != "shorter_side":
+                raise ValueError(f"max_upscale bounds mode 'shorter_side' only, not '{self.mode}'")
+            if not self.max_upscale >= 1.0:
+                raise ValueError(f"max_upscale must be at least 1 (1: never enlarge), got {self.max_upscale}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -54,6 +65,8 @@ class Preprocess:
             return self.size, self.size
         if self.mode == "shorter_side":
             scale = min(self.size / min(height, width), MAX_ASPECT * self.size / max(height, width))
+            if self.max_upscale is not None:
+                scale = min(scale, self.max_upscale)
         else:
             scale = min(1.0, self.max_side / max(height, width))
             if scale == 1.0:

@@ -235,23 +235,20 @@ class KnownPoseTriangulation:
             (a, b): match_descriptors(self.descriptors[a], self.descriptors[b])
             for a, b in tqdm(pairs, desc="matching", unit="pair", disable=not progress, dynamic_ncols=True)
         }
-        self._tracks: list[list[tuple[int, int]]] | None = None
-        self._points: list[np.ndarray | None] = []
+        self._points: dict[tuple, np.ndarray | None] = {}  # track (sorted views) -> its point
 
     def features(self, without: int | None = None) -> SfmFeatures:
         """The points and their observing keypoints; ``without``: as if that image were not in
-        the map (its observations dropped from every track, a track left with one view gone,
-        the rest re-triangulated from the views left). Tracks are chained once, over all images."""
-        if self._tracks is None:
-            self._tracks = self._chain_tracks()
-            self._points = [self._triangulate_track(track) for track in self._tracks]
+        the map (tracks chained again without its matches). A track met before is not
+        triangulated again: a model without one image re-triangulates only the tracks it changed."""
         rows = [row for row in self.rows if row != without]
         per_image: dict[int, list[tuple[int, int]]] = {row: [] for row in rows}
         xyz = []
-        for track, point in zip(self._tracks, self._points):
-            if without is not None and any(row == without for row, _ in track):
-                track = [(row, k) for row, k in track if row != without]
-                point = self._triangulate_track(track) if len(track) >= 2 else None
+        for track in self._chain_tracks(without):
+            key = tuple(sorted(track))
+            if key not in self._points:
+                self._points[key] = self._triangulate_track(track)
+            point = self._points[key]
             if point is None:
                 continue
             for row, k in track:
@@ -266,7 +263,7 @@ class KnownPoseTriangulation:
             packed.append((row, self.keypoints[row][index], self.descriptors[row][index], ids))
         return _pack(packed, np.arange(len(xyz), dtype=np.int64), np.array(xyz, dtype=np.float64).reshape(-1, 3))
 
-    def _chain_tracks(self) -> list[list[tuple[int, int]]]:
+    def _chain_tracks(self, without: int | None) -> list[list[tuple[int, int]]]:
         parent: dict[tuple[int, int], tuple[int, int]] = {}
 
         def find(node):
@@ -276,6 +273,8 @@ class KnownPoseTriangulation:
             return node
 
         for (a, b), matches in self.matches.items():
+            if without in (a, b):
+                continue
             for i, j in matches.tolist():
                 parent[find((a, i))] = find((b, j))
         tracks: dict[tuple[int, int], list[tuple[int, int]]] = {}

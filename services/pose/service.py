@@ -25,6 +25,9 @@ from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer
 
 RENDER_PNG_SIDE = 1024
+# a PnP pose starts MCLoc close (Sacre-Coeur leave-one-out: within 3.7 % of the scene distance
+# and 1.5 deg, docs/sfm.md): the schedule without its coarse stage
+PNP_MCLOC_PRESET = "cpu-near"
 
 
 def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
@@ -70,7 +73,9 @@ class MapScene:
         intrinsics: dict | None,
         budget_s: float,
         want_png: bool,
+        preset: str | None = None,
     ) -> PoseOutput:
+        """``preset``: the MCLoc schedule, default the map's."""
         table = self.artifact.images
         if init_pose is not None:
             start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), "request"
@@ -84,7 +89,14 @@ class MapScene:
         )
         settings = self.section.refine
         result = refine(
-            rgb, camera, start, self.scene, preset=settings.preset, seed=0, budget_s=budget_s, scale=settings.scale
+            rgb,
+            camera,
+            start,
+            self.scene,
+            preset=preset or settings.preset,
+            seed=0,
+            budget_s=budget_s,
+            scale=settings.scale,
         )
         pose = result.pose
         # the picture of the pose, at most RENDER_PNG_SIDE pixels long: the query's own size (up to
@@ -142,6 +154,7 @@ class MapPose:
             {"model": camera["model"], "width": rgb.shape[1], "height": rgb.shape[0], "params": camera["params"]},
             max(budget_s - (time.perf_counter() - started), 0.0),
             want_png,
+            preset=PNP_MCLOC_PRESET,
         )
         # MCLoc scored the PnP pose as its starting point: keep whichever pose scores better
         chosen = mcloc if math.isfinite(mcloc.score) and mcloc.score <= mcloc.detail["initial_score"] else None

@@ -30,6 +30,7 @@ from services.common.georegistration import GeoRegistration
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
 from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
+from services.common.sequences import write_runs
 from services.contracts.stages import Stage
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
@@ -389,6 +390,7 @@ def _build_into(
         }
         stages[Stage.RERANK] = {"available": True}
         seconds["rerank_calibrate"] = time.perf_counter() - t
+    sections["sequences"] = write_runs(writer.dir, dataset.records)
     if options.scene:
         sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
         stages[Stage.REFINE] = {"available": True}

@@ -68,6 +68,8 @@ def cmd_eval(args, settings: Settings) -> int:
     from services.common.mapstore import MapArtifact
 
     artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
+    if args.sequence:
+        return eval_sequence(args, artifact)
     report = evaluate(
         artifact,
         args.queries,
@@ -78,6 +80,18 @@ def cmd_eval(args, settings: Settings) -> int:
         rerank_k=args.rerank_k,
     )
     print(format_table(report))
+    if args.out:
+        print(f"wrote {report['files']['json']} and {report['files']['png']}")
+    return 0
+
+
+def eval_sequence(args, artifact) -> int:
+    from index_builder.eval_sequence import evaluate_sequences, format_sequence_table
+
+    report = evaluate_sequences(
+        artifact, args.queries, args.sequence, args.threshold, args.out, args.database, progress=not args.quiet
+    )
+    print(format_sequence_table(report))
     if args.out:
         print(f"wrote {report['files']['json']} and {report['files']['png']}")
     return 0
@@ -231,6 +245,20 @@ def add_parsers(sub) -> None:
         help="also run the cascade until rerank (the map's local features) and report those answers",
     )
     p.add_argument("--rerank-k", type=int, help="candidates re-ranked per query (default: the map's, as the server)")
+    p.add_argument(
+        "--sequence",
+        type=int,
+        nargs="+",
+        metavar="L",
+        help="evaluate sequence methods over windows of L frames instead (e.g. --sequence 1 3 5 10): late "
+        "fusion, normalised fusion, SeqSLAM, SeqVLAD, each forward, reversed and shuffled; the queries "
+        "are a traversal (file order or timestamps); writes sequence.json and sequence.png to --out",
+    )
+    p.add_argument(
+        "--database",
+        type=Path,
+        help="--sequence: the map's database images (default: the folder it was built from)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 

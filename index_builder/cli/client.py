@@ -47,6 +47,13 @@ def cmd_localize(args, settings: Settings) -> int:
     if args.prior:
         lat, lon, radius = parse_floats(args.prior, 3, "--prior")
         params.update(prior_lat=lat, prior_lon=lon, prior_radius_m=radius)
+    if args.sequence:  # the same options as the JSON part of the request
+        from index_builder.cli.localize_sequence import cmd_localize_sequence
+
+        options = {k: v for k, v in params.items() if not k.startswith("prior_")}
+        if args.prior:
+            options["prior"] = {"lat": lat, "lon": lon, "radius_m": radius}
+        return cmd_localize_sequence(args, options)
     try:
         with open(args.image, "rb") as handle:
             response = httpx.post(
@@ -96,8 +103,14 @@ def add_parsers(sub) -> None:
     p.add_argument("--timeout", type=float, default=2.0)
     p.set_defaults(func=cmd_probe)
 
-    p = sub.add_parser("localize", help="send a photo to a running server and print the answer")
-    p.add_argument("image", help="photo to localize")
+    p = sub.add_parser("localize", help="send a photo (or a folder of frames) to a running server, print the answer")
+    p.add_argument("image", help="photo to localize (with --sequence: a folder of frames)")
+    p.add_argument(
+        "--sequence",
+        action="store_true",
+        help="IMAGE is a folder of frames taken in file-name order: localize them as one sequence "
+        "(POST /localize/sequence) and print each frame's answer beside the track",
+    )
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--map")
     p.add_argument("--until", choices=[stage.value for stage in STAGE_ORDER])

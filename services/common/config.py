@@ -31,6 +31,12 @@ class Settings(BaseSettings):
     grpc_port: int | None = Field(None, description="gateway: public gRPC API port; stage service: its port")
     metrics_port: int | None = Field(None, description="stage service: Prometheus metrics port")
     grpc_workers: int = Field(8, ge=1, description="threads answering gRPC calls per server")
+    sequence_idle_s: float = Field(
+        30.0, gt=0, description="a sequence stream or session that sends no frame this long is closed"
+    )
+    max_sequence_frames: int = Field(
+        100_000, ge=1, le=100_000, description="frames one sequence stream or session may send"
+    )
     grace_s: float = Field(10.0, ge=0, description="on SIGTERM, how long calls in flight may take to finish")
     # TLS (services/common/tls.py; `vloc certs DIR` makes a CA and per-service certificates)
     tls_cert: Path | None = Field(None, description="PEM certificate served on REST and gRPC (TLS on when set)")

@@ -37,6 +37,8 @@ class ImageRecord:
     letter: str
     heading: float | None = None
     note: str = ""
+    timestamp: float | None = None  # seconds; orders a traversal (services.common.sequences)
+    sequence: str = ""  # which traversal the image belongs to, when a dataset has several
     # optional 6-DoF pose, COLMAP convention (world-to-camera quaternion wxyz + translation)
     qvec: tuple[float, float, float, float] | None = None
     tvec: tuple[float, float, float] | None = None
@@ -89,8 +91,9 @@ def parse_vpr_name(relpath: str) -> ImageRecord:
     lat, lon = _opt_float(fields[5]), _opt_float(fields[6])
     heading = _opt_float(fields[9]) if len(fields) > 9 else None
     note = fields[14] if len(fields) > 14 else ""
+    timestamp = _opt_float(fields[13]) if len(fields) > 13 else None
     if lat is not None and lon is not None:
-        record = ImageRecord.from_latlon(relpath, lat, lon, heading=heading, note=note)
+        record = ImageRecord.from_latlon(relpath, lat, lon, heading=heading, note=note, timestamp=timestamp)
         if east is not None and north is not None and zone_text:
             # keep the file's own UTM values: they are what the published ground truth uses
             record.east, record.north, record.zone = east, north, int(zone_text)
@@ -98,7 +101,9 @@ def parse_vpr_name(relpath: str) -> ImageRecord:
         return record
     if east is not None and north is not None and zone_text and letter:
         lat, lon = utm_to_latlon(east, north, int(zone_text), letter)
-        return ImageRecord(relpath, lat, lon, east, north, int(zone_text), letter, heading=heading, note=note)
+        return ImageRecord(
+            relpath, lat, lon, east, north, int(zone_text), letter, heading=heading, note=note, timestamp=timestamp
+        )
     raise ValueError("neither lat/lon (fields 5, 6) nor UTM east/north/zone/letter (fields 1-4) are given")
 
 
@@ -127,7 +132,8 @@ CSV_POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 
 
 def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
-    """CSV with a header containing ``path,lat,lon`` and optionally ``heading``, the pose
+    """CSV with a header containing ``path,lat,lon`` and optionally ``heading``, ``timestamp``
+    (seconds) and ``sequence`` (a traversal's name, see :mod:`services.common.sequences`), the pose
     columns ``qw,qx,qy,qz,tx,ty,tz`` and ``camera_model,width,height,params`` (params
     space-separated)."""
     csv_path = Path(csv_path)
@@ -147,7 +153,11 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
                     raise ValueError("path, lat and lon are required")
                 if not (dataset.root / row["path"]).is_file():
                     raise ValueError(f"image {row['path']} not found under {dataset.root}")
-                extra: dict = {"heading": _opt_float(row.get("heading") or "")}
+                extra: dict = {
+                    "heading": _opt_float(row.get("heading") or ""),
+                    "timestamp": _opt_float(row.get("timestamp") or ""),
+                    "sequence": row.get("sequence") or "",
+                }
                 if all(row.get(c) for c in CSV_POSE_COLUMNS):
                     values = [float(row[c]) for c in CSV_POSE_COLUMNS]
                     extra["qvec"], extra["tvec"] = tuple(values[:4]), tuple(values[4:])

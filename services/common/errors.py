@@ -122,3 +122,24 @@ class RateLimited(VlocError):
 
     def headers(self) -> dict[str, str]:
         return {"Retry-After": str(self.retry_after_s)}
+
+
+class InvalidSequence(InvalidInput):
+    """A frame of a sequence that breaks its rules (out of order, bad odometry)."""
+
+    code = "invalid_sequence"
+    http_status = 422
+
+
+class SequenceTooLong(InvalidInput):
+    code = "sequence_too_long"
+    http_status = 413
+    grpc_status = "OUT_OF_RANGE"
+
+
+class StreamStalled(VlocError):
+    """A stream that sent no frame for too long: it is closed so it holds no server thread."""
+
+    code = "stream_stalled"
+    http_status = 408
+    grpc_status = "DEADLINE_EXCEEDED"

@@ -130,6 +130,19 @@ class SfmSection(Section):
         return bool(self.georegistration.get("registered"))
 
 
+class SequencesSection(Section):
+    """The database's runs of frames in travel order (:mod:`services.common.sequences`): what
+    sequence windows and the stream tracker move along."""
+
+    RUNS_FILE: ClassVar[str] = "sequences.npz"
+
+    source: str  # what ordered the frames: "timestamp" or "file-order"
+    runs: int
+    step_m: float  # median distance between consecutive frames of a run
+    gap_m: float
+    gap_s: float
+
+
 class Manifest(BaseModel):
     """Everything a server needs to know to load and trust a map. Stage sections (``dnc``,
     ``rerank``, ``scene``) are present when the map was built with that stage."""
@@ -156,6 +169,7 @@ class Manifest(BaseModel):
     rerank: RerankSection | None = None
     scene: SceneSection | None = None
     sfm: SfmSection | None = None
+    sequences: SequencesSection | None = None
 
     @property
     def retrieval_radius_m(self) -> float:

@@ -39,6 +39,10 @@ MAX_TOP_K = 100
 MAX_TOP_CELLS = 10_000
 DEFAULT_BUDGET_MS = 10_000
 DEFAULT_TOP_K = 10
+# sequences (services/gateway/sequence.py): images one POST /localize/sequence may carry, the
+# largest odometry step believed between two frames (frames per stream: Settings)
+MAX_SEQUENCE_UPLOAD_FRAMES = 32
+MAX_ODOMETRY_M = 1_000.0
 
 STRICT_NUMBERS = ConfigDict(allow_inf_nan=False, extra="forbid")
 

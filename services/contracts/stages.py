@@ -31,6 +31,12 @@ class Stage(StrEnum):
         return STAGE_ORDER.index(self)
 
 
+# what produced a sequence's location beside a frame's own answer (services/gateway/sequence.py):
+# the tracking filter over the map's database runs, or late fusion of single-frame answers
+TRACK_STAGE = "track"
+FUSED_STAGE = "sequence"
+
+
 STAGE_ORDER: tuple[Stage, ...] = tuple(Stage)
 
 

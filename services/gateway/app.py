@@ -33,6 +33,7 @@ from services.contracts.stages import Stage, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
 from services.gateway.schemas import ErrorOut, LocalizeOut, describe_localize_inputs, finite_or_null
+from services.gateway.sequence_api import install_sequence_routes
 
 log = logging.getLogger("vloc.gateway")
 STATIC = Path(__file__).parent / "static"
@@ -172,6 +173,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         return names[0] if len(names) == 1 else None
 
     app.state.default_map = default_map  # the public gRPC API resolves maps the same way
+    install_sequence_routes(app, settings, cascade, auth, admission, default_map, lambda r: validated(to_response(r)))
 
     @app.post(
         "/localize",

@@ -2,28 +2,29 @@
 
 ``Localize`` answers exactly what ``POST /localize`` answers (the response is built by the REST
 serialiser and copied field by field). ``LocalizeSequence`` localizes each frame of a stream on
-its own and reports the latest frame's answer; when consecutive frames agree it adds a fused
-location (see :class:`SequenceFusion`). It is late fusion of single-frame answers: no sequence
-descriptor (SeqVLAD) is trained or used.
+its own and answers it with that frame's answer, the track of the tracking filter and a late
+fusion of the recent answers (:mod:`services.gateway.sequence`). Frames are read by one thread
+per stream into a queue of ``SEQUENCE_QUEUE`` frames: while the cascade works on a frame, gRPC's
+flow control holds the client back; a stream that sends nothing for ``sequence_idle_s`` is
+closed with DEADLINE_EXCEEDED, so a stalled client holds no worker.
 """
 
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
 import uuid
-from collections import deque
 from dataclasses import dataclass
 
 import grpc
-import numpy as np
 from google.protobuf.message import DecodeError
 
 from services.common import metrics
 from services.common.admission import Admission, server_threads
 from services.common.config import Settings
-from services.common.errors import InvalidOption, VlocError
-from services.common.geo import haversine_m, latlon_to_utm
+from services.common.errors import InvalidImage, InvalidOption, StreamStalled, VlocError
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
@@ -33,16 +34,18 @@ from services.common.grpc_service import (
     request_id_var,
 )
 from services.common.images import decode_image
-from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.gateway.app import to_response, validated
 from services.gateway.auth import Auth
 from services.gateway.cascade import Cascade
+from services.gateway.sequence import SequenceSession, TrackMaps
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
 
 SERVICE_NAME = "vloc.v1.Localization"
+SEQUENCE_QUEUE = 2  # frames read ahead of the one being localized
+_END = object()  # the client closed its side of the stream
 
 
 def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_map) -> LocalizeOptions:
@@ -76,7 +79,7 @@ def location_to_proto(loc: dict) -> pb.Location:
         lat=loc["lat"],
         lon=loc["lon"],
         height=loc.get("height"),
-        utm=pb.UTM(**loc["utm"]),
+        utm=pb.UTM(**{k: loc["utm"][k] for k in ("east", "north", "zone", "letter")}),
         accuracy_m=loc["accuracy_m"],
         confidence=loc["confidence"],
         stage=loc["stage"],
@@ -125,52 +128,6 @@ def response_to_proto(body: dict) -> pb.LocalizeResponse:
     return out
 
 
-@dataclass
-class FusedLocation:
-    lat: float
-    lon: float
-    accuracy_m: float
-    confidence: float
-    frames: int
-
-
-class SequenceFusion:
-    """Late fusion over the most recent frames: when the last ``window`` answers (at least 2)
-    all lie within ``agreement_m`` of the latest one, their confidence-weighted mean position.
-
-    Its accuracy is the worst of the agreeing answers' (the frames see nearly the same place,
-    so their errors are not independent: averaging them does not earn a tighter radius), and
-    its confidence their mean."""
-
-    def __init__(self, window: int = 5, agreement_m: float = DEFAULT_RADIUS_M):
-        self.agreement_m = agreement_m
-        self.history: deque[dict] = deque(maxlen=window)
-
-    def add(self, location: dict | None) -> FusedLocation | None:
-        if location is None:
-            self.history.clear()  # a frame without an answer breaks the run of agreeing frames
-            return None
-        self.history.append(location)
-        latest = self.history[-1]
-        agreeing = []
-        for loc in reversed(self.history):  # the run of consecutive frames that agree with the latest
-            if haversine_m(latest["lat"], latest["lon"], loc["lat"], loc["lon"]) > self.agreement_m:
-                break
-            agreeing.append(loc)
-        if len(agreeing) < 2:
-            return None
-        weights = np.asarray([max(loc["confidence"], 1e-3) for loc in agreeing])
-        lat = float(np.average([loc["lat"] for loc in agreeing], weights=weights))
-        lon = float(np.average([loc["lon"] for loc in agreeing], weights=weights))
-        return FusedLocation(
-            lat,
-            lon,
-            max(loc["accuracy_m"] for loc in agreeing),
-            float(np.mean([loc["confidence"] for loc in agreeing])),
-            len(agreeing),
-        )
-
-
 class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
     def __init__(self, cascade: Cascade, settings: Settings, default_map, auth: Auth | None = None, admission=None):
         self.cascade = cascade
@@ -179,6 +136,7 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         self.auth = auth or Auth.from_settings(settings)
         # the REST app's (app.state.admission): one in-flight limit for both APIs
         self.admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
+        self.track_maps = TrackMaps(cascade.registry)
 
     def _authenticate(self, context):
         return self.auth.authenticate(dict(context.invocation_metadata()).get("authorization"), api="grpc")
@@ -224,36 +182,81 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
     def LocalizeSequence(self, request_iterator, context):
         stream_id = dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:12]
-        fusion = SequenceFusion()
+        session = SequenceSession(self.track_maps, self.settings.max_sequence_frames)
         options = None
         try:
             key = self._authenticate(context)  # before the first frame is read
         except VlocError as exc:
             self._abort(context, exc)
-        for frame in request_iterator:
+        frames = self._read_ahead(request_iterator, context)
+        while True:
+            try:
+                frame = frames.get(timeout=self.settings.sequence_idle_s)
+            except queue.Empty:
+                self._abort(
+                    context,
+                    StreamStalled(
+                        f"no frame for {self.settings.sequence_idle_s:g} s: the stream is closed; "
+                        "send frames more often or start a new stream"
+                    ),
+                )
+            if frame is _END:
+                return
             if isinstance(frame, Unparsable):
                 self._abort(context, InvalidOption(frame.reason))
             if options is None and frame.HasField("options"):
                 options = frame.options
+            timestamp = frame.timestamp_s if frame.HasField("timestamp_s") else None
+            odometry = frame.odometry.distance_m if frame.HasField("odometry") else None
             try:
+                session.check(frame.index, timestamp, odometry)  # before any work on a bad frame
+                if not frame.image:
+                    raise InvalidImage(f"frame {frame.index} has no image bytes")
                 body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key)
+                sequence = session.add(body, frame.index, timestamp, odometry)
             except VlocError as exc:
                 self._abort(context, exc)
-            update = pb.LocationUpdate(index=frame.index, frame=response_to_proto(body))
-            fused = fusion.add(body["location"])
-            if fused:
-                update.fused.CopyFrom(
-                    pb.Location(
-                        lat=fused.lat,
-                        lon=fused.lon,
-                        utm=pb.UTM(**latlon_to_utm(fused.lat, fused.lon).to_dict()),
-                        accuracy_m=fused.accuracy_m,
-                        confidence=fused.confidence,
-                        stage="sequence",
-                    )
-                )
-                update.agreeing_frames = fused.frames
-            yield update
+            yield sequence_update(frame.index, body, sequence)
+
+    @staticmethod
+    def _read_ahead(request_iterator, context) -> queue.Queue:
+        """Frames from the client into a small queue, on a thread of the stream's own: the
+        handler can then wait for the next frame with a timeout. The bounded queue blocks the
+        reader, so gRPC's flow control, not server memory, absorbs a client sending too fast."""
+        frames: queue.Queue = queue.Queue(maxsize=SEQUENCE_QUEUE)
+
+        def offer(item) -> bool:
+            while context.is_active():
+                try:
+                    frames.put(item, timeout=1.0)
+                    return True
+                except queue.Full:
+                    continue
+            return False  # the call ended (aborted, cancelled): stop reading
+
+        def read():
+            try:
+                for frame in request_iterator:
+                    if not offer(frame):
+                        return
+            except grpc.RpcError:
+                return  # the client went away; the handler's wait ends with the call
+            offer(_END)
+
+        threading.Thread(target=read, name="sequence-reader", daemon=True).start()
+        return frames
+
+
+def sequence_update(index: int, body: dict, sequence: dict) -> pb.LocationUpdate:
+    update = pb.LocationUpdate(index=index, frame=response_to_proto(body), track_reason=sequence["track_reason"])
+    if sequence["fused"]:
+        update.fused.CopyFrom(location_to_proto(sequence["fused"]))
+        update.agreeing_frames = sequence["fused"]["frames"]
+    if sequence["track"]:
+        update.track.CopyFrom(location_to_proto(sequence["track"]))
+        update.relocalized = sequence["track"]["relocalized"]
+        update.track_frames = sequence["track"]["frames"]
+    return update
 
 
 def public_grpc_server(

@@ -200,24 +200,42 @@ class LocalizeResponse(_message.Message):
     images: _containers.ScalarMap[str, bytes]
     def __init__(self, request_id: _Optional[str] = ..., status: _Optional[str] = ..., location: _Optional[_Union[Location, _Mapping]] = ..., pose: _Optional[_Union[CameraPose, _Mapping]] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ..., stages: _Optional[_Iterable[_Union[StageReport, _Mapping]]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., map: _Optional[_Union[MapVersion, _Mapping]] = ..., images: _Optional[_Mapping[str, bytes]] = ...) -> None: ...
 
+class Odometry(_message.Message):
+    __slots__ = ("distance_m",)
+    DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
+    distance_m: float
+    def __init__(self, distance_m: _Optional[float] = ...) -> None: ...
+
 class Frame(_message.Message):
-    __slots__ = ("image", "options", "index")
+    __slots__ = ("image", "options", "index", "timestamp_s", "odometry")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_S_FIELD_NUMBER: _ClassVar[int]
+    ODOMETRY_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     options: LocalizeOptions
     index: int
-    def __init__(self, image: _Optional[bytes] = ..., options: _Optional[_Union[LocalizeOptions, _Mapping]] = ..., index: _Optional[int] = ...) -> None: ...
+    timestamp_s: float
+    odometry: Odometry
+    def __init__(self, image: _Optional[bytes] = ..., options: _Optional[_Union[LocalizeOptions, _Mapping]] = ..., index: _Optional[int] = ..., timestamp_s: _Optional[float] = ..., odometry: _Optional[_Union[Odometry, _Mapping]] = ...) -> None: ...
 
 class LocationUpdate(_message.Message):
-    __slots__ = ("index", "frame", "fused", "agreeing_frames")
+    __slots__ = ("index", "frame", "fused", "agreeing_frames", "track", "relocalized", "track_frames", "track_reason")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     FRAME_FIELD_NUMBER: _ClassVar[int]
     FUSED_FIELD_NUMBER: _ClassVar[int]
     AGREEING_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FIELD_NUMBER: _ClassVar[int]
+    RELOCALIZED_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    TRACK_REASON_FIELD_NUMBER: _ClassVar[int]
     index: int
     frame: LocalizeResponse
     fused: Location
     agreeing_frames: int
-    def __init__(self, index: _Optional[int] = ..., frame: _Optional[_Union[LocalizeResponse, _Mapping]] = ..., fused: _Optional[_Union[Location, _Mapping]] = ..., agreeing_frames: _Optional[int] = ...) -> None: ...
+    track: Location
+    relocalized: bool
+    track_frames: int
+    track_reason: str
+    def __init__(self, index: _Optional[int] = ..., frame: _Optional[_Union[LocalizeResponse, _Mapping]] = ..., fused: _Optional[_Union[Location, _Mapping]] = ..., agreeing_frames: _Optional[int] = ..., track: _Optional[_Union[Location, _Mapping]] = ..., relocalized: _Optional[bool] = ..., track_frames: _Optional[int] = ..., track_reason: _Optional[str] = ...) -> None: ...

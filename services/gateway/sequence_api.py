@@ -1,0 +1,157 @@
+"""REST ``POST /localize/sequence``: several frames in order in one multipart request, or one
+frame at a time in a session; each frame is localized by the cascade exactly as
+``POST /localize`` does, and the answer carries, per frame, that answer with the track and the
+fused location of :mod:`services.gateway.sequence`, plus the sequence's latest track.
+
+A request without ``session`` is a sequence of its own. ``session=new`` starts a session the
+server keeps (its id is in the answer); later requests send ``session=<id>`` and continue its
+track. A session that receives nothing for ``sequence_idle_s`` is forgotten (404 after).
+The whole request obeys the upload limit; at most ``MAX_SEQUENCE_UPLOAD_FRAMES`` images each.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+
+from fastapi import FastAPI, File, Form, Request, UploadFile
+
+from services.common.admission import Admission
+from services.common.config import Settings
+from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong
+from services.common.grpc_service import request_id_var
+from services.common.images import decode_image
+from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions
+from services.gateway.auth import Auth, request_key
+from services.gateway.cascade import Cascade
+from services.gateway.schemas import ErrorOut
+from services.gateway.sequence import SequenceSession, TrackMaps
+
+NEW_SESSION = "new"
+
+
+class Sessions:
+    """Sessions by id, each with its own lock (a session's frames are localized one at a time),
+    forgotten after ``idle_s`` without a frame."""
+
+    def __init__(self, maps: TrackMaps, idle_s: float, max_frames: int):
+        self.maps, self.idle_s, self.max_frames = maps, idle_s, max_frames
+        self._lock = threading.Lock()
+        self._sessions: dict[str, tuple[SequenceSession, threading.Lock, list[float]]] = {}
+
+    def open(self, session_id: str | None):
+        """``(id, session, lock)``: a fresh unnamed one, a new kept one, or a kept one by id."""
+        now = time.monotonic()
+        with self._lock:
+            for key in [k for k, (_, _, seen) in self._sessions.items() if now - seen[0] > self.idle_s]:
+                del self._sessions[key]
+            if session_id is None:
+                return None, SequenceSession(self.maps, self.max_frames), threading.Lock()
+            if session_id == NEW_SESSION:
+                session_id = uuid.uuid4().hex
+                self._sessions[session_id] = (SequenceSession(self.maps, self.max_frames), threading.Lock(), [now])
+            if session_id not in self._sessions:
+                raise NotFound(
+                    f"no sequence session '{session_id}' (sessions are forgotten after {self.idle_s:g} s "
+                    f"without a frame); start one with session={NEW_SESSION}"
+                )
+            session, lock, seen = self._sessions[session_id]
+            seen[0] = now
+            return session_id, session, lock
+
+
+def _floats(name: str, text: str | None, count: int) -> list[float | None]:
+    """A JSON array of numbers (or nulls), one per image."""
+    if text is None:
+        return [None] * count
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidSequence(f"{name} must be a JSON array of numbers, one per image ({exc})") from None
+    if not isinstance(values, list) or len(values) != count:
+        raise InvalidSequence(f"{name} must be a JSON array with one number per image ({count})")
+    for v in values:
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
+            raise InvalidSequence(f"{name} holds {v!r}: numbers (or null) only")
+    return [None if v is None else float(v) for v in values]
+
+
+def install_sequence_routes(
+    app: FastAPI, settings: Settings, cascade: Cascade, auth: Auth, admission: Admission, default_map, to_body
+) -> None:
+    """``to_body(result)``: the app's validated JSON body of one cascade answer."""
+    sessions = Sessions(TrackMaps(cascade.registry), settings.sequence_idle_s, settings.max_sequence_frames)
+    app.state.sequence_sessions = sessions
+
+    @app.post(
+        "/localize/sequence",
+        summary="localize several frames in order (or continue a session): an answer per frame and the track",
+        responses={
+            400: {"model": ErrorOut},
+            404: {"model": ErrorOut},
+            413: {"model": ErrorOut},
+            422: {"model": ErrorOut},
+            429: {"model": ErrorOut},
+        },
+    )
+    def localize_sequence(
+        request: Request,
+        images: list[UploadFile] = File(..., description="the frames, in the order they were taken"),
+        options: str | None = Form(None, description="JSON object of /localize options, for every frame"),
+        session: str | None = Form(None, description=f"'{NEW_SESSION}' to start a kept session, or its id"),
+        timestamps_s: str | None = Form(None, description="JSON array: each frame's capture time in seconds"),
+        odometry_m: str | None = Form(
+            None, description="JSON array: distance travelled since the previous frame (metres; null: none)"
+        ),
+        first_index: int = Form(0, ge=0, description="the first frame's index (a session's must keep growing)"),
+    ):
+        if len(images) > MAX_SEQUENCE_UPLOAD_FRAMES:
+            raise SequenceTooLong(
+                f"{len(images)} images in one request; at most {MAX_SEQUENCE_UPLOAD_FRAMES}: send the rest in "
+                f"further requests of a session (session={NEW_SESSION})",
+                limit=MAX_SEQUENCE_UPLOAD_FRAMES,
+            )
+        stamps = _floats("timestamps_s", timestamps_s, len(images))
+        odometry = _floats("odometry_m", odometry_m, len(images))
+        opts = LocalizeOptions.from_json(options) if options else LocalizeOptions()
+        if "budget_ms" not in opts.model_fields_set:
+            opts = opts.model_copy(update={"budget_ms": settings.default_budget_ms})
+        name = opts.map or default_map()
+        if not name:
+            raise MapNotFound(
+                f"name a map in options.map; maps available: {', '.join(cascade.registry.names()) or 'none'}"
+            )
+        key = request_key(request)
+        auth.authorize(key, name)
+        opts = opts.model_copy(update={"map": name})
+        session_id, sequence, lock = sessions.open(session)
+        frames = []
+        with lock:
+            for offset, upload in enumerate(images):
+                index = first_index + offset
+                sequence.check(index, stamps[offset], odometry[offset])  # before any work on a bad frame
+                if offset:
+                    auth.charge(key)  # one token per localization; the middleware charged the first
+                data = upload.file.read(settings.max_upload_bytes + 1)
+                request_id = f"{request.state.request_id}-{index}"
+                admission.acquire(opts.budget_ms / 1000, "rest")
+                token = request_id_var.set(request_id)
+                try:
+                    rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
+                    body = to_body(cascade.localize(rgb, opts, request_id))
+                finally:
+                    request_id_var.reset(token)
+                    admission.release()
+                frames.append(
+                    {"index": index, "answer": body, **sequence.add(body, index, stamps[offset], odometry[offset])}
+                )
+        last = frames[-1]
+        return {
+            "session": session_id,
+            "frames": frames,
+            "track": last["track"],
+            "fused": last["fused"],
+            "track_reason": last["track_reason"],
+        }

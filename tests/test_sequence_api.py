@@ -1,0 +1,205 @@
+"""Sequences through a real ``vloc serve`` (REST + public gRPC) on the real corridor map: a
+stream of the query traversal over gRPC with a jump (the kidnapped robot), the REST multipart and
+session forms, and every bad input getting its status."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import grpc
+import httpx
+import pytest
+
+from services.common.geo import haversine_m
+from services.proto_gen.vloc.v1 import localization_pb2 as pb
+from services.proto_gen.vloc.v1 import localization_pb2_grpc
+from tests.servers import free_port, running
+
+pytestmark = pytest.mark.slow
+IDLE_S = 3
+
+
+@pytest.fixture(scope="module")
+def server(corridor_map, maps_dir, tmp_path_factory):
+    port, grpc_port = free_port(), free_port()
+    log = tmp_path_factory.mktemp("logs") / "gateway.log"
+    with running(
+        ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir)],
+        env={"VLOC_SEQUENCE_IDLE_S": str(IDLE_S), "OMP_NUM_THREADS": "1"},
+        ready_url=f"http://127.0.0.1:{port}/readyz",
+        log_path=log,
+    ):
+        yield {"url": f"http://127.0.0.1:{port}", "grpc": f"127.0.0.1:{grpc_port}"}
+
+
+@pytest.fixture(scope="module")
+def queries(shared_data):
+    return sorted((shared_data / "corridor" / "queries").glob("*.jpg"))
+
+
+def coords(path):
+    f = path.name.split("@")
+    return float(f[5]), float(f[6])
+
+
+def error_m(path, location):
+    return float(haversine_m(*coords(path), location.lat, location.lon))
+
+
+def stub(server):
+    return localization_pb2_grpc.LocalizationStub(grpc.insecure_channel(server["grpc"]))
+
+
+OPTIONS = pb.LocalizeOptions(map="corridor", until="retrieve")
+
+
+def test_a_streamed_traversal_is_tracked_and_relocalized_after_a_jump(server, queries):
+    # frames 0..59, then the robot is carried to frame 90 (30 frames, 300 m on) and goes on;
+    # its odometry keeps saying 10 m per frame, as a kidnapped robot's would
+    order = list(range(60)) + list(range(90, 111))
+    frames = [
+        pb.Frame(
+            image=queries[i].read_bytes(),
+            index=k,
+            timestamp_s=float(k),
+            options=OPTIONS if k == 0 else None,
+            odometry=pb.Odometry(distance_m=10.0) if k else None,
+        )
+        for k, i in enumerate(order)
+    ]
+    updates = list(stub(server).LocalizeSequence(iter(frames), timeout=600))
+    assert [u.index for u in updates] == list(range(len(order)))
+    assert all(u.HasField("track") and u.track.stage == "track" for u in updates)
+    errors = [error_m(queries[i], u.track) for i, u in zip(order, updates)]
+    # after a few frames every answer is within 25 m (measured: from the first frame on)
+    assert max(errors[5:60]) <= 25
+    # after the jump: re-localized within a few frames (measured: the 5th), flagged once, then right
+    back = next(k for k in range(60, len(order)) if errors[k] <= 25)
+    assert back <= 66, errors[60:70]
+    assert any(u.relocalized for u in updates[60 : back + 1])
+    assert not any(u.relocalized for u in updates[6:60])
+    assert max(errors[back:]) <= 25
+    # honest numbers: confidences are probabilities, accuracies cover the right answers
+    assert all(0 <= u.track.confidence <= 1 and u.track.accuracy_m > 0 for u in updates)
+    right = [u.track.confidence for e, u in zip(errors, updates) if e <= 25]
+    wrong = [u.track.confidence for e, u in zip(errors, updates) if e > 25]
+    assert sum(right) / len(right) > sum(wrong) / len(wrong)
+    assert updates[-1].track_frames == len(order) and updates[-1].frame.status in ("ok", "low_confidence")
+
+
+def rpc_error(server, frames) -> grpc.RpcError:
+    with pytest.raises(grpc.RpcError) as err:
+        list(stub(server).LocalizeSequence(iter(frames), timeout=120))
+    return err.value
+
+
+@pytest.mark.parametrize(
+    "frames, code, words",
+    [
+        ([pb.Frame(image=b"GIF89a not really", index=0, options=OPTIONS)], "INVALID_ARGUMENT", "image"),
+        ([pb.Frame(index=0, options=OPTIONS)], "INVALID_ARGUMENT", "no image bytes"),
+        (
+            [pb.Frame(image=b"x", index=0, options=OPTIONS, odometry=pb.Odometry(distance_m=float("nan")))],
+            "INVALID_ARGUMENT",
+            "finite",
+        ),
+        (
+            [pb.Frame(image=b"x", index=0, options=OPTIONS, odometry=pb.Odometry(distance_m=-3))],
+            "INVALID_ARGUMENT",
+            "outside",
+        ),
+        ([pb.Frame(image=b"x", index=0, options=OPTIONS, timestamp_s=float("inf"))], "INVALID_ARGUMENT", "finite"),
+    ],
+)
+def test_bad_frames_get_a_status(server, frames, code, words):
+    err = rpc_error(server, frames)
+    assert err.code() == grpc.StatusCode[code] and words in err.details()
+
+
+def test_frames_out_of_order_are_refused(server, queries):
+    frames = [pb.Frame(image=queries[i].read_bytes(), index=i, options=OPTIONS) for i in (3, 4)]
+    frames.append(pb.Frame(image=queries[2].read_bytes(), index=2))
+    err = rpc_error(server, frames)
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "index 2 came after 4" in err.details()
+    backwards = [
+        pb.Frame(image=queries[0].read_bytes(), index=0, timestamp_s=10.0, options=OPTIONS),
+        pb.Frame(image=queries[1].read_bytes(), index=1, timestamp_s=9.0),
+    ]
+    err = rpc_error(server, backwards)
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "before the previous frame" in err.details()
+
+
+def test_a_stalled_stream_is_closed(server, queries):
+    def stalls():
+        yield pb.Frame(image=queries[0].read_bytes(), index=0, options=OPTIONS)
+        time.sleep(IDLE_S + 5)  # the server gives up after IDLE_S
+        yield pb.Frame(image=queries[1].read_bytes(), index=1)
+
+    start = time.monotonic()
+    err = rpc_error(server, stalls())
+    assert err.code() == grpc.StatusCode.DEADLINE_EXCEEDED and f"no frame for {IDLE_S} s" in err.details()
+    assert time.monotonic() - start < IDLE_S + 5 + 60
+    # the server still answers
+    assert httpx.get(server["url"] + "/readyz", timeout=10).status_code == 200
+
+
+def post_sequence(server, paths, **form):
+    files = [("images", (p.name, p.read_bytes(), "image/jpeg")) for p in paths]
+    data = {"options": json.dumps({"map": "corridor", "until": "retrieve"}), **form}
+    return httpx.post(server["url"] + "/localize/sequence", files=files, data=data, timeout=300)
+
+
+def test_rest_sequence_answers_every_frame_and_the_track(server, queries):
+    frames = queries[20:28]
+    r = post_sequence(server, frames, odometry_m=json.dumps([None] + [10.0] * 7))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["session"] is None and [f["index"] for f in body["frames"]] == list(range(8))
+    assert all(f["answer"]["map"]["name"] == "corridor" for f in body["frames"])
+    assert body["track"] == body["frames"][-1]["track"] and body["track"]["frames"] == 8
+    assert haversine_m(*coords(frames[-1]), body["track"]["lat"], body["track"]["lon"]) <= 25
+
+
+def test_rest_session_continues_the_track(server, queries):
+    first = post_sequence(server, queries[40:43], session="new").json()
+    session = first["session"]
+    assert session and first["track"]["frames"] == 3
+    second = post_sequence(server, queries[43:46], session=session, first_index="3").json()
+    assert second["session"] == session and second["track"]["frames"] == 6
+    assert haversine_m(*coords(queries[45]), second["track"]["lat"], second["track"]["lon"]) <= 25
+    again = post_sequence(server, queries[46:47], session=session, first_index="2")
+    assert again.status_code == 422 and "must be sent in order" in again.json()["message"]
+    unknown = post_sequence(server, queries[:1], session="no-such-session")
+    assert unknown.status_code == 404 and "session=new" in unknown.json()["message"]
+
+
+@pytest.mark.parametrize(
+    "form, status, words",
+    [
+        ({"odometry_m": "[NaN]"}, 422, "finite"),
+        ({"odometry_m": "[1, 2]"}, 422, "one number per image"),
+        ({"timestamps_s": "not json"}, 422, "JSON array"),
+        ({"timestamps_s": '["noon"]'}, 422, "numbers"),
+    ],
+)
+def test_rest_bad_sequence_fields(server, queries, form, status, words):
+    r = post_sequence(server, queries[:1], **form)
+    assert r.status_code == status and words in r.json()["message"], r.text
+
+
+def test_rest_refuses_too_many_frames_and_non_images(server, queries):
+    r = httpx.post(
+        server["url"] + "/localize/sequence",
+        files=[("images", (f"{i}.jpg", b"x", "image/jpeg")) for i in range(33)],
+        data={"options": json.dumps({"map": "corridor"})},
+        timeout=60,
+    )
+    assert r.status_code == 413 and "at most 32" in r.json()["message"]
+    r = httpx.post(
+        server["url"] + "/localize/sequence",
+        files=[("images", ("a.jpg", b"not an image", "image/jpeg"))],
+        data={"options": json.dumps({"map": "corridor"})},
+        timeout=60,
+    )
+    assert r.status_code == 400

@@ -195,6 +195,8 @@ def evaluate_sequences(
             whitened, db_sums, q_sums, n, db_runs
         ),
     }
+    # one VLAD over the set of a window's local features: the frames' order cannot enter
+    order_free = {name for name in methods if name.startswith("seqvlad")}
     tables: dict[str, dict] = {}
     paths: dict[str, np.ndarray] = {}
     for name, method in methods.items():
@@ -204,6 +206,9 @@ def evaluate_sequences(
             positives = window_positives(frame_positive, n)
             row = {}
             for order in ORDERS:
+                if name in order_free and order != "forward":
+                    row[order] = row["forward"]  # the same descriptors (tests/test_sequence_methods.py)
+                    continue
                 scores = method(n, query_order(order, n))
                 row[order], top1 = recalls(scores, positives, evaluated)
                 if order == "forward" and n == 5:

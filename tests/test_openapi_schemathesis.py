@@ -82,6 +82,10 @@ ALL_CHECKS = [
 RUNS = [
     ("POST /localize", GenerationMode.POSITIVE, 25),
     ("POST /localize", GenerationMode.NEGATIVE, 25),
+    # negative only: its form fields timestamps_s / odometry_m are JSON arrays with one number per
+    # image, a rule between fields that OpenAPI cannot state, so a "schema-valid" draw is mostly a
+    # 422 by design (tests/test_sequence_api.py sends the valid ones)
+    ("POST /localize/sequence", GenerationMode.NEGATIVE, 10),
     ("GET /maps/{name}/images/{image_id}/thumbnail", GenerationMode.POSITIVE, 10),
     ("GET /maps/{name}/images/{image_id}/thumbnail", GenerationMode.NEGATIVE, 10),
     ("GET /jobs/{job_id}", GenerationMode.POSITIVE, 5),
@@ -92,7 +96,7 @@ RUNS = [
 
 
 def test_every_operation_is_fuzzed(api_schema):
-    fuzzed = {label for label, _, _ in RUNS}
+    fuzzed = {label for label, _, _ in RUNS}  # in one mode at least
     assert {result.ok().label for result in api_schema.get_all_operations()} == fuzzed
 
 

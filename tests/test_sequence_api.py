@@ -17,7 +17,7 @@ from services.proto_gen.vloc.v1 import localization_pb2_grpc
 from tests.servers import free_port, running
 
 pytestmark = pytest.mark.slow
-IDLE_S = 3
+IDLE_S = 8  # long enough for a loaded CI machine between a session's requests
 
 
 @pytest.fixture(scope="module")
@@ -169,9 +169,9 @@ def test_rest_session_continues_the_track(server, queries):
     assert second["session"] == session and second["track"]["frames"] == 6
     assert haversine_m(*coords(queries[45]), second["track"]["lat"], second["track"]["lon"]) <= 25
     again = post_sequence(server, queries[46:47], session=session, first_index="2")
-    assert again.status_code == 422 and "must be sent in order" in again.json()["message"]
+    assert again.status_code == 422 and "must be sent in order" in again.json()["error"]["message"]
     unknown = post_sequence(server, queries[:1], session="no-such-session")
-    assert unknown.status_code == 404 and "session=new" in unknown.json()["message"]
+    assert unknown.status_code == 404 and "session=new" in unknown.json()["error"]["message"]
 
 
 @pytest.mark.parametrize(
@@ -185,7 +185,7 @@ def test_rest_session_continues_the_track(server, queries):
 )
 def test_rest_bad_sequence_fields(server, queries, form, status, words):
     r = post_sequence(server, queries[:1], **form)
-    assert r.status_code == status and words in r.json()["message"], r.text
+    assert r.status_code == status and words in r.json()["error"]["message"], r.text
 
 
 def test_rest_refuses_too_many_frames_and_non_images(server, queries):
@@ -195,7 +195,7 @@ def test_rest_refuses_too_many_frames_and_non_images(server, queries):
         data={"options": json.dumps({"map": "corridor"})},
         timeout=60,
     )
-    assert r.status_code == 413 and "at most 32" in r.json()["message"]
+    assert r.status_code == 413 and "at most 32" in r.json()["error"]["message"]
     r = httpx.post(
         server["url"] + "/localize/sequence",
         files=[("images", ("a.jpg", b"not an image", "image/jpeg"))],

@@ -42,13 +42,14 @@ class Sessions:
         self._sessions: dict[str, tuple[SequenceSession, threading.Lock, list[float]]] = {}
 
     def open(self, session_id: str | None):
-        """``(id, session, lock)``: a fresh unnamed one, a new kept one, or a kept one by id."""
+        """``(id, session, lock, last_seen)``: a fresh unnamed one, a new kept one, or a kept one
+        by id; ``last_seen[0]`` is the monotonic time of its latest frame."""
         now = time.monotonic()
         with self._lock:
             for key in [k for k, (_, _, seen) in self._sessions.items() if now - seen[0] > self.idle_s]:
                 del self._sessions[key]
             if session_id is None:
-                return None, SequenceSession(self.maps, self.max_frames), threading.Lock()
+                return None, SequenceSession(self.maps, self.max_frames), threading.Lock(), [now]
             if session_id == NEW_SESSION:
                 session_id = uuid.uuid4().hex
                 self._sessions[session_id] = (SequenceSession(self.maps, self.max_frames), threading.Lock(), [now])
@@ -59,7 +60,7 @@ class Sessions:
                 )
             session, lock, seen = self._sessions[session_id]
             seen[0] = now
-            return session_id, session, lock
+            return session_id, session, lock, seen
 
 
 def _floats(name: str, text: str | None, count: int) -> list[float | None]:
@@ -126,10 +127,11 @@ def install_sequence_routes(
         key = request_key(request)
         auth.authorize(key, name)
         opts = opts.model_copy(update={"map": name})
-        session_id, sequence, lock = sessions.open(session)
+        session_id, sequence, lock, last_seen = sessions.open(session)
         frames = []
         with lock:
             for offset, upload in enumerate(images):
+                last_seen[0] = time.monotonic()  # idle means no frame, not a long request
                 index = first_index + offset
                 sequence.check(index, stamps[offset], odometry[offset])  # before any work on a bad frame
                 if offset:

@@ -5,7 +5,7 @@
         --queries ../shared/data/corridor/queries [--rounds 3] [--frames 30] [--out docs/bench/sequence.json]
 
 Starts one embedded ``vloc serve`` (REST + public gRPC, answer cache off so every frame does
-the work), ``until=retrieve``. Latency: ``--rounds`` rounds, each a stream of ``--frames`` query
+the work, a queue for frames beyond its in-flight limit), ``until=retrieve``. Latency: ``--rounds`` rounds, each a stream of ``--frames`` query
 frames sent one at a time (the next frame leaves when the previous answer arrived: the time a
 frame waits for its answer, tracker included) interleaved with the same frames posted one by
 one to ``/localize``; medians per round and overall. Throughput: N streams at once (N = 1, 8),
@@ -97,7 +97,9 @@ def main() -> None:
     args = parser.parse_args()
     frames = [p.read_bytes() for p in sorted(args.queries.glob("*.jpg"))[: args.frames]]
     port, grpc_port = free_port(), free_port()
-    env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0"}
+    # frames beyond the server's in-flight limit wait for a slot (within their budget) instead of
+    # being refused: 8 streams on 2 cores are more than it runs at once
+    env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0", "VLOC_MAX_QUEUED": str(4 * max(args.streams))}
     server = start(["serve", "--port", str(port), "--grpc-port", str(grpc_port)], env)
     url, target = f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}"
     try:

@@ -27,7 +27,7 @@ def describe_frame(path: Path, frame: dict) -> str:
         tracked = f"{track['lat']:.6f},{track['lon']:.6f} within {track['accuracy_m']:.0f} m conf {track['confidence']:.2f}{flag}"
     else:
         tracked = frame["track_reason"]
-    return f"{frame['index']:5d} {path.name[:40]:<40} frame {single:<34} track {tracked}"
+    return f"{frame['index']:5d} {path.name[-40:]:<40} frame {single:<34} track {tracked}"
 
 
 def cmd_localize_sequence(args, options: dict) -> int:

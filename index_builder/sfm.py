@@ -302,8 +302,10 @@ def _triangulate(cameras: list[Camera], poses: list[Pose], pixels: list[np.ndarr
     point = vt[-1, :3] / vt[-1, 3]
     rays = []
     for camera, pose, pixel in zip(cameras, poses, pixels):
-        projected, depth = pose.project(camera, point[None])
-        if depth[0] <= 0 or np.linalg.norm(projected[0] - pixel) > TRIANGULATION_MAX_ERROR_PX:
+        in_camera = pose.transform(point[None])
+        if in_camera[0, 2] <= 0:  # behind (or on) the camera: checked before projecting
+            return None
+        if np.linalg.norm(camera.project(in_camera)[0] - pixel) > TRIANGULATION_MAX_ERROR_PX:
             return None
         rays.append((point - pose.center) / np.linalg.norm(point - pose.center))
     widest = max(math.degrees(math.acos(np.clip(a @ b, -1, 1))) for i, a in enumerate(rays) for b in rays[i + 1 :])

@@ -157,7 +157,7 @@ def evaluate_sequences(
     table = artifact.images
     db_root = Path(database_source or artifact.manifest.source.get("path", ""))
     db_paths = [db_root / table.path[i] for i in db_runs.order]
-    if not all(p.is_file() for p in db_paths[:1]):
+    if not db_paths[0].is_file():  # the build's path was relative to where it ran
         raise InvalidOption(f"the map's database images are not under {db_root}; pass --database DIR")
 
     db = frames_of(db_paths, artifact, database=True, progress=progress, what="database")

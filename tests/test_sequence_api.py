@@ -203,3 +203,54 @@ def test_rest_refuses_too_many_frames_and_non_images(server, queries):
         timeout=60,
     )
     assert r.status_code == 400
+
+
+def test_cli_localizes_a_folder_as_a_sequence(server, queries, tmp_path):
+    import subprocess
+    import sys
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for q in queries[30:36]:
+        (frames / q.name).write_bytes(q.read_bytes())
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "index_builder.cli",
+            "localize",
+            str(frames),
+            "--sequence",
+            "--server",
+            server["url"],
+            "--map",
+            "corridor",
+            "--until",
+            "retrieve",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    body = json.loads(out.stdout)
+    assert [f["index"] for f in body["frames"]] == list(range(6)) and body["session"]
+    last = body["frames"][-1]["track"]
+    assert last["frames"] == 6 and haversine_m(*coords(queries[35]), last["lat"], last["lon"]) <= 25
+    missing = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "index_builder.cli",
+            "localize",
+            str(tmp_path / "nope"),
+            "--sequence",
+            "--server",
+            server["url"],
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert missing.returncode == 2 and "not one" in missing.stderr

@@ -1,7 +1,8 @@
 """``vloc build``: geotagged images in, a published map out.
 
 ingest (dataset readers) -> extract global descriptors (progress bar) -> optional PCA ->
-FAISS index -> confidence calibration on held-out database images -> publish atomically.
+FAISS index -> confidence calibration on pseudo-queries (perturbed held-out database images,
+index_builder/pseudo_queries.py) -> publish atomically.
 """
 
 from __future__ import annotations
@@ -20,12 +21,12 @@ from tqdm import tqdm
 
 from index_builder.chunks import DEFAULT_CHUNK_SIZE, ExtractionChunks
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
+from index_builder.pseudo_queries import calibrate_retrieval, make_pseudo_queries, perturbed_images
+from index_builder.refine_calibration import DEFAULT_REFINE_CALIBRATION_RUNS, calibrate_refine
 from index_builder.scene import write_scene
 from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
-from services.common.calibration import Calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
-from services.common.geo import distances_m
 from services.common.georegistration import GeoRegistration
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
@@ -64,7 +65,7 @@ class BuildOptions:
     rescore: int = 200
     batch_size: int = 8
     chunk_size: int = DEFAULT_CHUNK_SIZE  # images per saved extraction chunk of a resumable build
-    calibration_queries: int = 500
+    calibration_queries: int = 200  # pseudo-queries (perturbed held-out images) calibrating retrieval
     dnc: DnCConfig | None = None  # train Divide&Classify heads (vloc build --dnc)
     dnc_top_n: int = DEFAULT_TOP_CELLS
     cell_lists: str = "Flat"  # codec of the cell-restricted index: Flat (exact) or PQ<m> (+ re-score)
@@ -75,6 +76,7 @@ class BuildOptions:
     scene_geo: tuple[float, float, float] | None = None  # lat, lon, height of the scene frame's origin
     sfm: bool = False  # reconstruct the database images for the PnP refine method (index_builder/sfm.py)
     colmap_model: Path | None = None  # ... or take this COLMAP model's cameras and poses
+    refine_calibration_runs: int = DEFAULT_REFINE_CALIBRATION_RUNS  # MCLoc runs fitting the refine radius
     version: str | None = None
     make_current: bool = True
     progress: bool = True
@@ -207,52 +209,6 @@ def extract_in_chunks(
     return np.concatenate(parts) if parts else np.empty((0, extractor.model.dim), np.float32)
 
 
-def retrieval_margins(
-    descriptors: np.ndarray, table: ImageTable, store: FaissStore, sample: np.ndarray, k: int = 20
-) -> tuple[np.ndarray, np.ndarray]:
-    """Leave-one-out retrieval on database images: for each sampled image, search the map
-    without itself and record (top similarity, margin to the best candidate > 25 m from the
-    top one) and whether the top one is within 25 m. Near-duplicates make this optimistic;
-    it is what a map can tell about itself without separate queries."""
-    features, correct = [], []
-    result = store.search(descriptors[sample], k + 1)
-    for row, i in enumerate(sample):
-        keep = result.ids[row] != i
-        ids, sims = result.ids[row][keep][:k], result.similarities[row][keep][:k]
-        ids, sims = ids[ids >= 0], sims[ids >= 0]
-        if len(ids) == 0:
-            continue
-        top = ids[0]
-        margin = retrieval_margin(table, ids, sims, POSITIVE_RADIUS_M)
-        d_truth = distances_m(
-            table.lat[i],
-            table.lon[i],
-            table.east[i],
-            table.north[i],
-            table.zone[i],
-            table.lat[top : top + 1],
-            table.lon[top : top + 1],
-            table.east[top : top + 1],
-            table.north[top : top + 1],
-            table.zone[top : top + 1],
-        )[0]
-        features.append((float(sims[0]), margin))
-        correct.append(d_truth <= POSITIVE_RADIUS_M)
-    return np.array(features).reshape(-1, 2), np.array(correct, dtype=bool)
-
-
-def calibrate_retrieval(descriptors, table, store, n: int, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    sample = np.sort(rng.choice(len(table), size=min(n, len(table)), replace=False))
-    features, correct = retrieval_margins(descriptors, table, store, sample)
-    if len(correct) == 0:
-        return {"kind": "none", "reason": "a map of one image has nothing to calibrate on"}
-    calibration = Calibration.fit({"margin": features[:, 1]}, correct).to_dict()
-    calibration["method"] = "leave-one-out on database images"
-    calibration["radius_m"] = POSITIVE_RADIUS_M
-    return calibration
-
-
 def build_map(
     source: Path,
     maps_dir: Path,
@@ -358,7 +314,19 @@ def _build_into(
     store = FaissStore.build(descriptors, options.factory, options.rescore)
     seconds["index"] = time.perf_counter() - t
     t = time.perf_counter()
-    calibration = calibrate_retrieval(descriptors, table, store, options.calibration_queries)
+
+    def describe(images: list[np.ndarray]) -> np.ndarray:
+        raw_queries = extractor.extract_many(images)
+        return pca(raw_queries) if pca else raw_queries
+
+    def load(i: int) -> np.ndarray:
+        return read_dataset_image(dataset, i)
+
+    sample = np.sort(
+        np.random.default_rng(0).choice(len(table), size=min(options.calibration_queries, len(table)), replace=False)
+    )
+    pseudo = make_pseudo_queries(sample, load, describe, table, POSITIVE_RADIUS_M, progress=options.progress)
+    calibration = calibrate_retrieval(pseudo, table, store, POSITIVE_RADIUS_M)
     seconds["calibrate"] = time.perf_counter() - t
 
     stages = {
@@ -371,7 +339,14 @@ def _build_into(
     if options.dnc is not None:
         t = time.perf_counter()
         sections["dnc"] = write_dnc(
-            writer.dir, descriptors, table, options.dnc, options.dnc_top_n, options.cell_lists, options.rescore
+            writer.dir,
+            descriptors,
+            table,
+            options.dnc,
+            options.dnc_top_n,
+            options.cell_lists,
+            options.rescore,
+            lambda rows: describe(perturbed_images(rows, load, seed=1)[0]),
         )
         stages[Stage.CLASSIFY] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
@@ -380,7 +355,7 @@ def _build_into(
     if local:
         t = time.perf_counter()
         calibrations["rerank"] = calibrate_rerank(
-            writer.dir, options.rerank, table, descriptors, store, options.rerank_calibration_queries, options.rerank_k
+            writer.dir, options.rerank, table, pseudo, store, options.rerank_calibration_queries, options.rerank_k
         )
         sections["rerank"] = {
             "preset": options.rerank.name,
@@ -393,6 +368,20 @@ def _build_into(
     sections["sequences"] = write_runs(writer.dir, dataset.records)
     if options.scene:
         sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
+        if options.refine_calibration_runs:
+            t = time.perf_counter()
+            scene = sections["scene"]
+            calibrations["refine"] = calibrate_refine(
+                writer.dir / scene["file"],
+                scene["up"],
+                table,
+                load,
+                options.refine_calibration_runs,
+                scene["refine"]["preset"],
+                scene["refine"]["scale"],
+                progress=options.progress,
+            )
+            seconds["refine_calibrate"] = time.perf_counter() - t
         stages[Stage.REFINE] = {"available": True}
     if options.sfm or options.colmap_model:
         from index_builder.sfm import write_sfm  # pycolmap loads only for maps that use it
@@ -461,11 +450,21 @@ def write_dnc(
     top_n: int,
     cell_lists: str = "Flat",
     rescore: int = 200,
+    describe_heldout=None,
 ) -> dict:
     """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
-    the manifest section."""
+    the manifest section. ``describe_heldout(rows)``: descriptors of pseudo-queries of the
+    held-out images ``rows`` that the confidence is fit on (default: the images themselves)."""
     model = train_dnc(
-        descriptors, table.east, table.north, table.zone, np.array(table.letter), table.lat, table.lon, config
+        descriptors,
+        table.east,
+        table.north,
+        table.zone,
+        np.array(table.letter),
+        table.lat,
+        table.lon,
+        config,
+        describe_heldout,
     )
     report = model.report
     log.info(

@@ -29,6 +29,9 @@ QUERIES = 6
 # MCLoc's CPU preset needs ~10 s on two cores after the other stages: give the demo room
 DEMO_BUDGET_MS = 30_000
 QUERY_POSES_FILE = "query_poses.json"
+# MCLoc runs on held-out database views fitting the refine stage's accuracy radius (seconds each;
+# a dozen leave three score bins at 80 % coverage, index_builder/refine_calibration.py)
+DEMO_REFINE_CALIBRATION_RUNS = 12
 SCENE_GEO = GeoRegistration(45.0628, 7.6624, 240.0)  # the town stands in Turin
 
 
@@ -141,6 +144,7 @@ def build_demo_map(workdir: Path, maps_dir: Path):
         rerank=get_preset("xfeat-mnn"),
         scene=scene_path,
         scene_geo=geo,
+        refine_calibration_runs=DEMO_REFINE_CALIBRATION_RUNS,
     )
     build_map(csv_path, maps_dir, MAP_NAME, options)
     return MapArtifact.open(maps_dir, MAP_NAME), queries

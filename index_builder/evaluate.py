@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from index_builder.eval_reliability import format_reliability, plot_reliability, reliability_report
 from services.common.calibration import Calibration, is_calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, InvalidOption, VlocError
@@ -266,6 +267,7 @@ def evaluate(
     examples: int = 4,
     rerank_k: int | None = None,
     rerank: bool = False,
+    refine: bool = False,
 ) -> dict:
     """The server's answers on geotagged queries, and stage diagnostics.
 
@@ -273,8 +275,13 @@ def evaluate(
     ``rerank_k``) the cascade also runs until rerank (``rerank_k`` candidates verified, default
     the map's), reported in ``report["extra_tables"]``. ``report["answer"]`` and
     ``report["per_query"]`` describe the deepest of these runs; ``report["diagnostics"]`` are
-    the single stages' recalls that no answer is made of."""
+    the single stages' recalls that no answer is made of. ``report["reliability"]``: per stage,
+    the answers it made against how often they were right and within their radius
+    (:mod:`index_builder.eval_reliability`; the cascade also runs until classify, and with
+    ``refine`` until refine, for it)."""
     rerank = rerank or rerank_k is not None
+    if refine and not artifact.manifest.stages[Stage.REFINE].available:
+        raise InvalidOption(f"map {artifact.name} has no scene model; build it with --scene")
     if rerank and not artifact.manifest.stages[Stage.RERANK].available:
         raise InvalidOption(f"map {artifact.name} has no local features; build it with --rerank PRESET")
     queries = load_dataset(queries_path)
@@ -284,6 +291,10 @@ def evaluate(
     options = answer_options(artifact, Stage.RETRIEVE, max(ns))
     results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
     answer = answer_summary(answers, options, threshold_m, ns)
+    runs = {Stage.RETRIEVE: answers}
+    if artifact.manifest.stages[Stage.CLASSIFY].available:  # cheap: the descriptors are recorded
+        until_classify = answer_options(artifact, Stage.CLASSIFY, max(ns))
+        runs[Stage.CLASSIFY] = run_cascade(cascade, recorded, queries, until_classify, threshold_m, progress)[1]
     extra_tables, rerank_report = {}, None
     if rerank:
         options = answer_options(artifact, Stage.RERANK, max(ns), rerank_k)
@@ -292,16 +303,20 @@ def evaluate(
         # the k the cascade verifies: the request's, else the map's (Cascade._rerank_k)
         rerank_report = rerank_summary(artifact, results, rerank_k or artifact.manifest.rerank.default_k)
         extra_tables[f"re-ranked top-{rerank_report['k']} ({rerank_report['preset']})"] = answer["recall"]
+        runs[Stage.RERANK] = answers
     else:
         retrieve_recall = answer["recall"]
     pose = None
-    if artifact.manifest.stages[Stage.REFINE].available and any(q.qvec is not None for q in queries.records):
-        from index_builder.eval_pose import pose_report  # query poses given: score the refined poses
-
+    posed_queries = any(q.qvec is not None for q in queries.records)
+    if artifact.manifest.stages[Stage.REFINE].available and (refine or posed_queries):
         options = answer_options(artifact, Stage.REFINE, max(ns))
         results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
         answer = answer_summary(answers, options, threshold_m, ns)
-        pose = pose_report(artifact, queries, results)
+        runs[Stage.REFINE] = answers
+        if posed_queries:  # query poses given: score the refined poses
+            from index_builder.eval_pose import pose_report
+
+            pose = pose_report(artifact, queries, results)
 
     # diagnostics: single stages on the vectors the cascade extracted
     descriptors = np.stack([recorded.vectors[row] for row in range(len(queries))])
@@ -333,6 +348,7 @@ def evaluate(
         "classification": classification,
         "rerank": rerank_report,
         "pose": pose,
+        "reliability": reliability_report(runs, threshold_m),
         "per_query": answers,
     }
     if out_dir:
@@ -342,7 +358,12 @@ def evaluate(
         from index_builder.plots import plot_eval
 
         plot_eval(report, queries, artifact, out_dir / "eval.png", threshold_m, examples)
-        report["files"] = {"json": str(out_dir / "eval.json"), "png": str(out_dir / "eval.png")}
+        plot_reliability(report["reliability"], out_dir / "reliability.png", f"{artifact.name}: {len(queries)} queries")
+        report["files"] = {
+            "json": str(out_dir / "eval.json"),
+            "png": str(out_dir / "eval.png"),
+            "reliability_png": str(out_dir / "reliability.png"),
+        }
     return report
 
 
@@ -488,4 +509,5 @@ def format_table(report: dict) -> str:
         if p
         else ""
     )
-    return head + "\n" + "\n".join(lines) + summary + calib + timing + pose
+    reliability = "\n" + format_reliability(report["reliability"]) if report.get("reliability") else ""
+    return head + "\n" + "\n".join(lines) + summary + calib + timing + pose + reliability

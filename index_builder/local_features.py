@@ -9,12 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.geo import distances_m
+from index_builder.pseudo_queries import METHOD as PSEUDO_METHOD
+from index_builder.pseudo_queries import PseudoQueries, image_distance_m, pseudo_retrieval
+from services.common.calibration import Calibration
 from services.common.manifest import DEFAULT_RADIUS_M, RerankSection
 from services.common.mapstore import ImageTable
 from services.index.store import FaissStore
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
-from services.rerank.calibration import fit_inlier_calibration
+from services.rerank.calibration import INLIER_TRANSFORMS
 from services.rerank.config import FeatureConfig
 from services.rerank.features import LOCAL_FEATURES, make_extractor
 from services.rerank.reranker import Reranker
@@ -42,63 +44,41 @@ def calibrate_rerank(
     directory: Path,
     config: FeatureConfig,
     table: ImageTable,
-    descriptors: np.ndarray,
+    pseudo: PseudoQueries,
     store: FaissStore,
     samples: int,
     k: int,
-    seed: int = 0,
 ) -> dict:
-    """Leave-one-out on database images: each sampled image's cached features are re-ranked
-    against its own top-k retrieval (itself excluded); the best candidate's inliers and whether
-    it is within 25 m give the calibration, and the distances of verified answers give the
-    accuracy radius (68th percentile) that the stage reports."""
+    """On the first ``samples`` pseudo-queries (perturbed held-out database images,
+    :mod:`index_builder.pseudo_queries`): each one's local features re-rank its own top-k
+    retrieval (its original left out where its place has other images); the best candidate's
+    inliers and whether it is within the map's radius give the calibration. The stage states
+    that radius as its accuracy, the confidence being the probability it holds."""
     reranker = Reranker(config, FeatureCacheReader(directory / RerankSection.FEATURES_DIR))
-    rng = np.random.default_rng(seed)
-    sample = np.sort(rng.choice(len(table), size=min(samples, len(table)), replace=False))
-    result = store.search(descriptors[sample], k + 1)
-    inliers, correct, verified_distances = [], [], []
-    for row, i in enumerate(sample):
-        ids = [int(j) for j in result.ids[row] if j >= 0 and j != i][:k]
-        if not ids:
-            continue
-        ranked = reranker.rerank_features(reranker.cache.get(str(i)), [str(j) for j in ids])
+    extract = make_extractor(config)
+    rows, ids_per_row, _, _ = pseudo_retrieval(pseudo, table, store, DEFAULT_RADIUS_M, k)
+    inliers, correct = [], []
+    for row, ids in list(zip(rows, ids_per_row))[:samples]:
+        ranked = reranker.rerank_features(extract(pseudo.images[row]), [str(int(j)) for j in ids[:k]])
         best = ranked.verifications[0]
-        j = int(best.image_id)
-        d = distances_m(
-            table.lat[i],
-            table.lon[i],
-            table.east[i],
-            table.north[i],
-            table.zone[i],
-            table.lat[j : j + 1],
-            table.lon[j : j + 1],
-            table.east[j : j + 1],
-            table.north[j : j + 1],
-            table.zone[j : j + 1],
-        )[0]
         inliers.append(best.inliers)
-        correct.append(d <= DEFAULT_RADIUS_M)
-        if best.verified:
-            verified_distances.append(d)
+        correct.append(image_distance_m(table, int(pseudo.sample[row]), int(best.image_id)) <= DEFAULT_RADIUS_M)
     correct = np.array(correct, dtype=bool)
     out = {
-        "method": "leave-one-out on database images",
+        "method": PSEUDO_METHOD,
         "samples": len(correct),
         "k": k,
         "top1_correct": float(correct.mean()) if len(correct) else None,
-        "verified": len(verified_distances),
-        "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2)
-        if verified_distances
-        else DEFAULT_RADIUS_M,
+        "accuracy_m": DEFAULT_RADIUS_M,
     }
-    if len(correct) >= 2 and correct.min() != correct.max():
-        out.update(fit_inlier_calibration(inliers, correct).to_dict())
+    if len(correct):
+        # shrunk toward the prior, so a split of one outcome still fits (near, not at, 0 or 1)
+        out.update(Calibration.fit({"inliers": np.asarray(inliers, np.float64)}, correct, INLIER_TRANSFORMS).to_dict())
     else:
-        out.update({"kind": "none", "reason": "held-out answers were all right or all wrong: nothing to fit"})
+        out.update({"kind": "none", "reason": "no pseudo-query had candidates to re-rank"})
     log.info(
-        "re-rank calibration: %d samples, %.0f%% top-1 correct, accuracy %.1f m (68th percentile of verified)",
+        "re-rank calibration: %d pseudo-queries, %.0f%% top-1 correct",
         out["samples"],
         100 * (out["top1_correct"] or 0),
-        out["accuracy_m"],
     )
     return out

@@ -39,6 +39,7 @@ def build_options(args):
         scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
         sfm=args.sfm,
         colmap_model=args.colmap_model,
+        refine_calibration_runs=args.refine_calibration_runs,
         make_current=not args.no_publish,
         progress=not args.quiet,
     )
@@ -78,10 +79,12 @@ def cmd_eval(args, settings: Settings) -> int:
         progress=not args.quiet,
         rerank=args.rerank,
         rerank_k=args.rerank_k,
+        refine=args.refine,
     )
     print(format_table(report))
     if args.out:
-        print(f"wrote {report['files']['json']} and {report['files']['png']}")
+        files = report["files"]
+        print(f"wrote {files['json']}, {files['png']} and {files['reliability_png']}")
     return 0
 
 
@@ -203,6 +206,14 @@ def add_parsers(sub) -> None:
         help="an existing COLMAP model (cameras/images/points3D, .txt or .bin) of the database images for PnP: "
         "its poses are kept and the map's SIFT triangulated from them",
     )
+    p.add_argument(
+        "--refine-calibration-runs",
+        type=int,
+        default=0,
+        metavar="N",
+        help="refine N perturbed held-out posed images (a full MCLoc run each) to fit the refine stage's "
+        "accuracy radius on its score; without it a refined pose states the previous stage's radius",
+    )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument(
         "--chunk-size",
@@ -226,7 +237,9 @@ def add_parsers(sub) -> None:
         "(in-process stages, until retrieve; with --rerank also until rerank) and score "
         "the answers' candidates: R@N. Also prints stage diagnostics that no answer is "
         "made of (the exhaustive index alone, the D&C classifier alone, its top cells "
-        "always searched). eval.json keeps every query's answer.",
+        "always searched), and per stage the reliability of its answers: mean confidence "
+        "against the fraction right, the expected calibration error and how often "
+        "accuracy_m held (reliability.png: the diagrams). eval.json keeps every query's answer.",
     )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
     p.add_argument("--map", required=True)
@@ -258,6 +271,11 @@ def add_parsers(sub) -> None:
         "--database",
         type=Path,
         help="--sequence: the map's database images (default: the folder it was built from)",
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="also run the cascade until refine (the map's scene model; seconds per query) and report those answers",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common.calibration import Calibration, is_calibration, retrieval_margin
+from services.common.calibration import AccuracyRadius, Calibration, is_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.georegistration import geo_pose, model_frame_pose
@@ -46,9 +46,8 @@ log = logging.getLogger("vloc.cascade")
 
 LOW_CONFIDENCE = 0.5
 REFINE_RESPONSE_MARGIN_S = 0.05  # keep this much of the budget for the response
-# a converged refinement's accuracy, unless the map states its own: the town benchmark's
-# worst median error from 1-5 m inits is well below these (docs/pose.md)
-DEFAULT_REFINE_ACCURACY_M = 1.0
+# a converged refinement's orientation accuracy, unless the map states its own: the town
+# benchmark's worst median error from 1-5 m inits is well below it (docs/pose.md)
 DEFAULT_REFINE_ORIENTATION_DEG = 2.0
 UNANSWERED = (StageStatus.FAILED, StageStatus.TIMEOUT)
 DESCRIPTOR_STAGES = (Stage.CLASSIFY, Stage.RETRIEVE)  # the stages that search with the global descriptor
@@ -378,13 +377,12 @@ class Cascade:
         result.timings_ms["refine"] = _ms(t)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             stated = scene.refine
-            accuracy = DEFAULT_REFINE_ACCURACY_M if stated.accuracy_m is None else stated.accuracy_m
+            accuracy, confidence = _refine_accuracy(request.manifest, out.score, previous)
             pose["orientation_accuracy_deg"] = (
                 DEFAULT_REFINE_ORIENTATION_DEG
                 if stated.orientation_accuracy_deg is None
                 else stated.orientation_accuracy_deg
             )
-            confidence = previous.confidence if previous else out.confidence
             status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
             coord = latlon_to_utm(pose["lat"], pose["lon"])
             result.location = Location(
@@ -498,6 +496,25 @@ def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: 
         confidence=confidence,
         stage=stage,
     )
+
+
+def _refine_accuracy(manifest, score: float, previous: Location | None) -> tuple[float, float]:
+    """A converged refinement's (accuracy_m, confidence). With the map's refine calibration
+    (``index_builder/refine_calibration.py``): the split-conformal radius for this score, held
+    by ``coverage`` of refinements from a right start, so the confidence is the start's
+    (the previous stage's) times that coverage. Without one, nothing says the refinement got
+    closer than its start: the map's own stated accuracy if it has one, else the previous
+    stage's radius and confidence (a refinement that drifted to a look-alike must not claim
+    metres: a demo query once came back 42.5 m off stating 1.0 m)."""
+    start_confidence = previous.confidence if previous else 0.0
+    calibration = manifest.calibration.get("refine") or {}
+    if "accuracy" in calibration:
+        radius = AccuracyRadius.from_dict(calibration["accuracy"])
+        return float(radius.radius(score)), start_confidence * radius.coverage
+    stated = manifest.scene.refine.accuracy_m
+    if stated is not None:
+        return float(stated), start_confidence
+    return (previous.accuracy_m if previous else manifest.retrieval_radius_m), start_confidence
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

@@ -99,10 +99,21 @@ def _train_group(
 
 
 def train_dnc(
-    descriptors: np.ndarray, east, north, zone, letter, lat, lon, config: DnCConfig | None = None
+    descriptors: np.ndarray,
+    east,
+    north,
+    zone,
+    letter,
+    lat,
+    lon,
+    config: DnCConfig | None = None,
+    describe_heldout=None,
 ) -> DnCModel:
     """Cells, held-out split, one head per group, and the confidence calibration, from the map's
-    database descriptors (row i = image i) and coordinates. Deterministic for a given seed."""
+    database descriptors (row i = image i) and coordinates. Deterministic for a given seed.
+    ``describe_heldout(rows) -> (len(rows), D)``: descriptors of pseudo-queries of the held-out
+    images (``index_builder.pseudo_queries``) to fit the confidence on; without it the held-out
+    images themselves, near-duplicates of their training neighbours (an optimistic fit)."""
     config = config or DnCConfig()
     started = time.perf_counter()
     x_all = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -188,11 +199,30 @@ def train_dnc(
         lon[heldout_rows],
     )
     localized = distances[:, 0] <= config.localized_radius_m
-    model.calibration = fit_confidence(prediction.agreement, prediction.margin, localized, table.n_groups)
+    if describe_heldout is not None:
+        queries = np.ascontiguousarray(describe_heldout(heldout_rows), dtype=np.float32)
+        queries = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), 1e-12)
+        fit_on = model.predict(queries, top_n=1)
+        fit_distances = centre_distances_m(
+            table,
+            fit_on.cells,
+            east[heldout_rows],
+            north[heldout_rows],
+            zone[heldout_rows],
+            letter[heldout_rows],
+            lat[heldout_rows],
+            lon[heldout_rows],
+        )
+        fit_localized = fit_distances[:, 0] <= config.localized_radius_m
+    else:
+        fit_on, fit_localized = prediction, localized
+    model.calibration = fit_confidence(fit_on.agreement, fit_on.margin, fit_localized, table.n_groups)
     model.report = {
         **selection.report(),
         "train_images": int(train_mask.sum()),
         "heldout_images": len(heldout_rows),
+        "confidence_fit_on": "pseudo-queries of the held-out images" if describe_heldout else "the held-out images",
+        "confidence_fit_localized": float(fit_localized.mean()) if len(fit_localized) else None,
         "train_seconds": round(train_s, 3),
         "prototype_index_seconds": round(index_s, 3),
         "loss_per_epoch_per_group": losses,

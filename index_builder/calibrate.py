@@ -14,8 +14,8 @@ as it was, so a bad calibration is undone by pointing ``CURRENT`` back.
 
 Re-fitted: retrieval (margin -> P(top image within 25 m)), D&C (agreement, margin -> P(top cell
 within 25 m)) and, where the map has local features, re-ranking (inliers of the best verified
-candidate -> P(within 25 m), and the accuracy radius: 68th percentile of the distances of
-verified answers). Re-ranking extracts each query's local features: the slow part.
+candidate -> P(within 25 m), the radius the stage then states). Re-ranking extracts each
+query's local features: the slow part.
 """
 
 from __future__ import annotations
@@ -118,16 +118,15 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
     """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
-    answer. Its inliers and whether it is right give the curve; verified answers the radius."""
+    answer. Its inliers and whether it is right give the curve; the stage states the radius the
+    curve is the probability of (the map's 25 m), so its accuracy_m and confidence agree."""
     old = artifact.manifest.calibration.get(Stage.RERANK, {})
-    inliers, right, verified_distances = [], [], []
+    inliers, right = [], []
     for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
         best = result.candidates[0]
         distance = float(run.distances[row, ids.index(best.image_id)])
         inliers.append(best.inliers)
         right.append(distance <= POSITIVE_RADIUS_M)
-        if best.verified:
-            verified_distances.append(distance)
     right = np.asarray(right, dtype=bool)
     before = Calibration.from_dict(old).probability(inliers=inliers) if is_calibration(old) else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
@@ -149,10 +148,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
         "method": f"{len(right)} geotagged queries ({source})",
         "samples": len(right),
         "top1_correct": float(right.mean()),
-        "verified": len(verified_distances),
-        "accuracy_m": round(float(np.percentile(verified_distances, 68)), 2)
-        if verified_distances
-        else old.get("accuracy_m", POSITIVE_RADIUS_M),
+        "accuracy_m": POSITIVE_RADIUS_M,
     }
     after = Calibration.from_dict(new).probability(inliers=inliers)
     return StageCalibration(

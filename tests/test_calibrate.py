@@ -81,8 +81,8 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     assert rerank.queries == 56 and 0 < rerank.right < 1
     assert abs(rerank.mean_after - rerank.right) < 0.05  # a logistic fit matches its base rate
     assert after.manifest.calibration["rerank"]["method"].startswith("56 geotagged queries")
-    # the build's leave-one-out answers were all right: it had no curve at all; now there is one
-    assert before.manifest.calibration["rerank"]["kind"] == "none"
+    # the build fit its curve on pseudo-queries; the geotagged queries' curve replaces it
+    assert before.manifest.calibration["rerank"]["method"].startswith("pseudo-queries")
     assert after.manifest.calibration["rerank"]["kind"] == "logistic"
     assert after.manifest.calibration["rerank"]["transforms"] == ["log1p"]
     assert "reason" not in after.manifest.calibration["rerank"]

@@ -179,7 +179,8 @@ class Cascade:
             lat,
             lon,
             latlon_to_utm(lat, lon).to_dict(),
-            accuracy_m=_cell_accuracy(dnc.cell_size_m, prediction.confidence),
+            # never under the radius the confidence is the probability of (the map's)
+            accuracy_m=max(request.manifest.retrieval_radius_m, _cell_accuracy(dnc.cell_size_m, prediction.confidence)),
             confidence=prediction.confidence,
             stage=Stage.CLASSIFY,
         )
@@ -377,7 +378,9 @@ class Cascade:
         result.timings_ms["refine"] = _ms(t)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             stated = scene.refine
-            accuracy, confidence = _refine_accuracy(request.manifest, out.score, previous)
+            accuracy, confidence = _refine_accuracy(
+                request.manifest, out.score, previous, pose["lat"], pose["lon"], options.init_pose is None
+            )
             pose["orientation_accuracy_deg"] = (
                 DEFAULT_REFINE_ORIENTATION_DEG
                 if stated.orientation_accuracy_deg is None
@@ -498,23 +501,29 @@ def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: 
     )
 
 
-def _refine_accuracy(manifest, score: float, previous: Location | None) -> tuple[float, float]:
-    """A converged refinement's (accuracy_m, confidence). With the map's refine calibration
-    (``index_builder/refine_calibration.py``): the split-conformal radius for this score, held
-    by ``coverage`` of refinements from a right start, so the confidence is the start's
-    (the previous stage's) times that coverage. Without one, nothing says the refinement got
-    closer than its start: the map's own stated accuracy if it has one, else the previous
-    stage's radius and confidence (a refinement that drifted to a look-alike must not claim
-    metres: a demo query once came back 42.5 m off stating 1.0 m)."""
+def _refine_accuracy(
+    manifest, score: float, previous: Location | None, lat: float, lon: float, from_candidate: bool
+) -> tuple[float, float]:
+    """A converged refinement's (accuracy_m, confidence) at (``lat``, ``lon``).
+
+    * Started from the previous stage's candidate and the map has a refine calibration
+      (``index_builder/refine_calibration.py``): the split-conformal radius for this score,
+      which ``coverage`` of refinements from a right start stay within, so the confidence is
+      the start's (the previous stage's) times that coverage.
+    * Otherwise nothing says the refinement got closer than its start, and it may have drifted
+      (a demo query once came back 42.5 m off stating 1.0 m): the truth lies within the
+      previous radius of the previous location with the previous confidence, so within that
+      radius plus the distance the answer moved from it (the triangle inequality).
+    """
     start_confidence = previous.confidence if previous else 0.0
     calibration = manifest.calibration.get("refine") or {}
-    if "accuracy" in calibration:
+    if from_candidate and "accuracy" in calibration:
         radius = AccuracyRadius.from_dict(calibration["accuracy"])
         return float(radius.radius(score)), start_confidence * radius.coverage
-    stated = manifest.scene.refine.accuracy_m
-    if stated is not None:
-        return float(stated), start_confidence
-    return (previous.accuracy_m if previous else manifest.retrieval_radius_m), start_confidence
+    if previous is None:
+        return manifest.retrieval_radius_m, 0.0
+    moved = float(haversine_m(previous.lat, previous.lon, lat, lon))
+    return previous.accuracy_m + moved, start_confidence
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

@@ -1,0 +1,106 @@
+"""The build's calibration on pseudo-queries, judged on queries drawn differently from what it
+was fit on: the corridor's second traversal (real photos, not perturbed database frames), a map
+of one photo per place (toy_sf with coordinates of our own), and refined poses pushed far from
+the truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from index_builder.build import BuildOptions, build_map
+from index_builder.evaluate import evaluate
+from index_builder.pseudo_queries import MAX_STRENGTH, apply_perturbation, draw_perturbation, pseudo_query
+from services.common.geo import haversine_m
+from services.common.images import read_image_file
+from services.common.registry import MapRegistry
+from services.contracts.options import LocalizeOptions
+from services.contracts.stages import Stage
+from services.embedded import in_process_stages
+from services.gateway.cascade import Cascade
+
+
+def test_perturbation_strength_zero_is_the_image_itself(shared_data):
+    rgb = read_image_file(sorted((shared_data / "corridor" / "database").glob("*.jpg"))[0])
+    rng = np.random.default_rng(0)
+    assert np.array_equal(pseudo_query(rgb, rng, 0.0), rgb)
+    changes = []
+    for strength in (0.1, MAX_STRENGTH, 1.0):
+        p = draw_perturbation(rgb.shape, np.random.default_rng(1), strength)
+        out = apply_perturbation(rgb, p, np.random.default_rng(1))
+        assert out.dtype == np.uint8 and out.ndim == 3 and min(out.shape[:2]) >= 16
+        x0, y0, w, h = p.crop
+        assert 0 <= x0 and x0 + w <= rgb.shape[1] and 0 <= y0 and y0 + h <= rgb.shape[0]
+        changes.append(p)
+    # the same draws at a larger strength go further from the identity
+    assert changes[0].crop[2] * changes[0].crop[3] >= changes[2].crop[2] * changes[2].crop[3]
+    assert abs(np.log(changes[0].gamma)) <= abs(np.log(changes[2].gamma))
+
+
+@pytest.mark.slow
+def test_corridor_build_calibration_is_honest_on_the_other_traversal(corridor_map, shared_data):
+    """Fit on perturbed database frames, judged on the second traversal's photos. Measured
+    (docs/calibration.md): retrieval mean confidence within 0.1 of the fraction right, where
+    the leave-one-out fit it replaced said 0.99 for 85 % right."""
+    calibration = corridor_map.manifest.calibration["retrieve"]
+    assert calibration["method"].startswith("pseudo-queries") and 0 < calibration["positives"] < calibration["n"]
+    report = evaluate(corridor_map, shared_data / "corridor" / "queries", progress=False)
+    retrieve = report["reliability"]["stages"]["retrieve"]
+    assert retrieve["n"] == 111
+    assert retrieve["gap"] < 0.1, retrieve
+    # the stated radius held for at least its stated share, up to the sampling error
+    assert retrieve["accuracy"]["holds"], retrieve["accuracy"]
+
+
+@pytest.mark.slow
+def test_one_photo_per_place_gets_neither_constant_0_nor_1(shared_data, tmp_path):
+    """toy_sf: 17 street photos, each its own place (coordinates 200 m apart, ours). Leave-one-out
+    on it saw only wrong neighbours and said 0.00 for every query; the pseudo-queries keep each
+    photo in the map (its place has no other) and the fit is shrunk toward a prior."""
+    root = shared_data / "toy_sf" / "database"
+    names = sorted(root.glob("*.jpg"), key=lambda p: int(p.stem[2:]))
+    csv = tmp_path / "toy_sf.csv"
+    csv.write_text(
+        "path,lat,lon\n" + "".join(f"{p},37.7749,{-122.4194 + k * 0.00227:.6f}\n" for k, p in enumerate(names))
+    )
+    built = build_map(csv, tmp_path / "maps", "toy", BuildOptions(progress=False))
+    calibration = built.manifest.calibration["retrieve"]
+    assert calibration["n"] == 17 and calibration["prior_strength"] > 0
+    registry = MapRegistry(tmp_path / "maps")
+    cascade = Cascade(registry, in_process_stages(registry))
+    confidences = []
+    for query in sorted((shared_data / "toy_sf" / "queries").glob("*.jpg")):
+        result = cascade.localize(read_image_file(query), LocalizeOptions(map="toy", until=Stage.RETRIEVE))
+        confidences.append(result.location.confidence)
+    confidences = np.array(confidences)
+    assert len(confidences) == 5
+    assert (confidences > 0.02).all() and (confidences < 0.98).all(), confidences
+
+
+@pytest.mark.slow
+def test_a_refined_pose_far_from_the_truth_never_states_a_small_radius_confidently(town):
+    """Refinement started from the far end of the town (a request's init pose) drifts wherever
+    the renders look alike; whatever it lands on, an answer off by more than its radius must not
+    be confident, and one off by metres must not state decimetres."""
+    artifact, queries_dir = town
+    registry = MapRegistry(artifact.dir.parent.parent)
+    cascade = Cascade(registry, in_process_stages(registry))
+    table = artifact.images
+    from services.common.datasets import read_vpr_folder
+
+    queries = read_vpr_folder(queries_dir)
+    checked = 0
+    for record in queries.records[:3]:
+        far = int(np.argmax(haversine_m(record.lat, record.lon, table.lat, table.lon)))
+        init = [*table.qvec[far], *table.tvec[far]]
+        result = cascade.localize(
+            read_image_file(queries.root / record.path),
+            LocalizeOptions(map=artifact.name, budget_ms=120_000, init_pose=init),
+        )
+        loc = result.location
+        error = haversine_m(record.lat, record.lon, loc.lat, loc.lon)
+        if loc.stage == "refine":
+            checked += 1
+        assert error <= loc.accuracy_m or loc.confidence < 0.5, (error, loc)
+        assert not (error > 5.0 and loc.accuracy_m < 2.0), (error, loc)
+    assert checked >= 1  # at least one answer was the refined pose itself

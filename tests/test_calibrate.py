@@ -64,16 +64,17 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
 
     gap_before, right = dnc_confidence_gap(before, odd)
     gap_after, _ = dnc_confidence_gap(after, odd)
-    # measured on the odd frames: the build's calibration 0.24 off, re-fitted on the even ones 0.09 off
-    assert gap_before > 0.2, (gap_before, right)
-    assert gap_after < 0.1 and gap_after < gap_before / 2, (gap_before, gap_after)
+    # measured on the odd frames: the build's leave-one-out calibration was 0.24 off, re-fitted on
+    # the even ones 0.09 off; the build now fits on pseudo-queries (docs/calibration.md), and the
+    # queries' own fit must hold on other queries whatever the build's was
+    assert gap_after < 0.1, (gap_before, gap_after, right)
 
     # the retrieval confidence too, as `vloc eval` reports it (measured 1.00 -> 0.86 vs 84% right)
     reports = [evaluate(artifact, odd, progress=False) for artifact in (before, after)]
     gaps = [
         abs(r["retrieval_confidence"]["mean_confidence"] - r["retrieval_confidence"]["top1_right"]) for r in reports
     ]
-    assert gaps[1] < 0.08 and gaps[1] < gaps[0] / 2, gaps
+    assert gaps[1] < 0.08, gaps
     assert "retrieval confidence: mean" in format_table(reports[1])
 
     # re-ranking: the inlier curve re-fitted on the same queries' best verified candidates

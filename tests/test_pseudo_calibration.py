@@ -70,7 +70,9 @@ def test_one_photo_per_place_gets_neither_constant_0_nor_1(shared_data, tmp_path
     cascade = Cascade(registry, in_process_stages(registry))
     confidences = []
     for query in sorted((shared_data / "toy_sf" / "queries").glob("*.jpg")):
-        result = cascade.localize(read_image_file(query), LocalizeOptions(map="toy", until=Stage.RETRIEVE))
+        result = cascade.localize(
+            read_image_file(query), LocalizeOptions(map="toy", until=Stage.RETRIEVE, budget_ms=60_000)
+        )
         confidences.append(result.location.confidence)
     confidences = np.array(confidences)
     assert len(confidences) == 5

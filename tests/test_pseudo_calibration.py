@@ -107,3 +107,34 @@ def test_a_refined_pose_far_from_the_truth_never_states_a_small_radius_confident
         assert error <= loc.accuracy_m or loc.confidence < 0.5, (error, loc)
         assert not (error > 5.0 and loc.accuracy_m < 2.0), (error, loc)
     assert checked >= 1  # at least one answer was the refined pose itself
+
+
+def test_refine_radius_never_claims_more_than_its_evidence():
+    """The rule itself, on numbers worked by hand: a refined pose 42.5 m from a retrieval answer
+    that stated 25 m with 0.9 states at least 67.5 m without a refine calibration; with one, the
+    radius of its score bin with the start's confidence times the coverage."""
+    from types import SimpleNamespace
+
+    from services.common.calibration import AccuracyRadius
+    from services.contracts.results import Location
+    from services.gateway.cascade import _refine_accuracy
+
+    previous = Location(45.0628, 7.6624, {}, accuracy_m=25.0, confidence=0.9, stage=Stage.RETRIEVE)
+    north_42_5_m = 45.0628 + 42.5 / 111_195.0  # metres per degree of latitude on the sphere
+    bare = SimpleNamespace(calibration={}, retrieval_radius_m=25.0)
+    radius, confidence = _refine_accuracy(bare, 0.3, previous, north_42_5_m, 7.6624, from_candidate=True)
+    assert radius == pytest.approx(67.5, abs=0.1) and confidence == 0.9
+    fitted = AccuracyRadius.fit(
+        [0.1, 0.2, 0.2, 0.3, 3.0, 5.0, 8.0, 9.0],
+        0.8,
+        scores=[1, 1, 1, 1, 2, 2, 2, 2],
+        feature="score",
+        higher_is_better=False,
+    )
+    calibrated = SimpleNamespace(calibration={"refine": {"accuracy": fitted.to_dict()}}, retrieval_radius_m=25.0)
+    good = _refine_accuracy(calibrated, 1.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    bad = _refine_accuracy(calibrated, 2.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    assert good == (pytest.approx(0.3), pytest.approx(0.72)) and bad[0] == pytest.approx(9.0)
+    # a request's own initial pose is not where the calibration's runs started: the bound again
+    assert _refine_accuracy(calibrated, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
+    assert _refine_accuracy(bare, 1.0, None, north_42_5_m, 7.6624, from_candidate=False) == (25.0, 0.0)

@@ -36,6 +36,7 @@ from services.contracts.stages import Stage
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
+from services.descriptor.runtime import OpenVINONetwork, make_network
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc
@@ -206,7 +207,7 @@ def extract_in_chunks(
         chunks.reused,
         chunks.count - chunks.reused,
     )
-    return np.concatenate(parts) if parts else np.empty((0, extractor.model.dim), np.float32)
+    return np.concatenate(parts) if parts else np.empty((0, extractor.raw_dim), np.float32)
 
 
 def build_map(
@@ -243,7 +244,10 @@ def build_map(
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
     if options.preprocess is None:
         options = replace(options, preprocess=MODELS[options.model].preprocess)
-    extractor = DescriptorExtractor(model, options.preprocess, batch_size=options.batch_size)
+    network = make_network(
+        model, json.dumps({"name": options.model, "config": model_config, "weights": options.model_weights})
+    )
+    extractor = DescriptorExtractor(network, options.preprocess, batch_size=options.batch_size)
     # everything is written into the writer's staging directory; leaving this block by an
     # exception (or Ctrl-C) deletes it and leaves the published map untouched
     with MapWriter(maps_dir, name, options.version) as writer:
@@ -405,6 +409,8 @@ def _build_into(
     store.save(writer.dir / IndexSection.INDEX_FILE)
     if pca:
         pca.save(writer.dir / DescriptorSection.PCA_FILE)
+    if isinstance(extractor.network, OpenVINONetwork):  # the server reads it instead of converting
+        extractor.network.save(writer.dir / DescriptorSection.OPENVINO_FILE)
     zones = sorted({f"{zone}{letter}" for zone, letter in zip(table.zone.tolist(), table.letter)})
     manifest = writer.publish(
         {

@@ -22,10 +22,11 @@ from services.pose.service import PoseService
 from services.rerank.service import RerankService
 
 
-def in_process_stages(registry: MapRegistry) -> Stages:
-    """Every stage's service in this process, sharing one map registry."""
+def in_process_stages(registry: MapRegistry, settings: Settings | None = None) -> Stages:
+    """Every stage's service in this process, sharing one map registry (``settings``: the
+    descriptor's runtime, device and batching; default: the environment's)."""
     return Stages(
-        descriptor=DescriptorService(registry),
+        descriptor=DescriptorService(registry, settings),
         index=IndexService(registry),
         rerank=RerankService(registry),
         pose=PoseService(registry),
@@ -41,7 +42,7 @@ def build_embedded_app(settings: Settings):
     """The REST app over every stage in this process: the default deployment."""
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     cache = make_cache(settings.cache_ttl_s, redis_url=None)  # in memory: embedded needs no Redis
-    stages = in_process_stages(registry)
+    stages = in_process_stages(registry, settings)
     if cache:
         stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
     return create_app(settings, Cascade(registry, stages), cache)

@@ -22,6 +22,20 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(40_000_000, description="largest decoded image (width x height)")
     default_budget_ms: int = Field(10_000, ge=1, description="time budget of a request that sets none")
     torch_threads: int | None = Field(None, description="threads for PyTorch; None keeps its default")
+    runtime: Literal["openvino", "torch"] = Field(
+        "openvino",
+        description="what runs the global descriptor network: OpenVINO (the fastest on the CPU, "
+        "docs/speed.md) or PyTorch eager (the reference; the one for VLOC_DEVICE=cuda)",
+    )
+    device: str = Field(
+        "cpu",
+        pattern=r"^(cpu|cuda(:[0-9]+)?)$",
+        description="where the PyTorch networks run: cpu, cuda or cuda:N (a CUDA build of torch is needed)",
+    )
+    batch_window_ms: float = Field(
+        2.0, ge=0, le=100, description="the descriptor stage gathers concurrent requests this long into one forward"
+    )
+    max_batch: int = Field(8, ge=1, le=64, description="most images in one gathered descriptor forward")
     verify_checksums: bool = Field(True, description="verify every file checksum when a map is loaded")
     log_level: str = "INFO"
     log_json: bool = Field(False, description="one JSON object per log line (for log shippers)")

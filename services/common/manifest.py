@@ -43,6 +43,10 @@ class ModelSection(Section):
 class DescriptorSection(Section):
     DESCRIPTORS_FILE: ClassVar[str] = "descriptors.npy"
     PCA_FILE: ClassVar[str] = "pca.npz"
+    # the network converted for OpenVINO by the builder (its weights in the .bin beside it);
+    # maps built before, or with VLOC_RUNTIME=torch, have none
+    OPENVINO_FILE: ClassVar[str] = "descriptor.xml"
+    OPENVINO_WEIGHTS_FILE: ClassVar[str] = "descriptor.bin"
 
     dim: int
     raw_dim: int

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from services.common.errors import ModelWeightsError
@@ -52,6 +53,56 @@ def efficientnet_lite0_weights_path() -> Path:
     return path
 
 
+class SamePadConv2d(nn.Conv2d):
+    """TensorFlow "same" padding for any input size, in operations an exporter can trace.
+
+    The package's ``Conv2dDynamicSamePadding`` computes its pads in Python from the input size,
+    so a traced graph (OpenVINO, ONNX) would keep the pads of the example's size, and a stride-2
+    layer pads differently for odd and even sizes. Here the pads are the odd-size ones, ``k // 2``
+    each side, and an even input drops the first padded row (column): the same pixels as
+    ``pad = (k - 2) // 2`` before, ``k // 2`` after, chosen by shape operations the trace keeps.
+    """
+
+    @classmethod
+    def replacing(cls, conv: nn.Conv2d) -> SamePadConv2d:
+        same = cls(
+            conv.in_channels,
+            conv.out_channels,
+            conv.kernel_size,
+            conv.stride,
+            0,
+            conv.dilation,
+            conv.groups,
+            conv.bias is not None,
+        )
+        same.load_state_dict(conv.state_dict())
+        return same
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.dilation != (1, 1) or self.kernel_size[0] % 2 == 0 or self.stride[0] not in (1, 2):
+            raise ValueError(f"SamePadConv2d covers odd kernels, stride 1 or 2, no dilation; got {self}")
+        pad = self.kernel_size[0] // 2
+        x = F.pad(x, [pad, pad, pad, pad])
+        if self.stride[0] == 2:
+            height, width = x.shape[-2] - 2 * pad, x.shape[-1] - 2 * pad
+            if torch.jit.is_tracing():  # the sizes are traced values here: keep them in the graph
+                x = x.index_select(2, torch.arange((height + 1) % 2, height + 2 * pad))
+                x = x.index_select(3, torch.arange((width + 1) % 2, width + 2 * pad))
+            else:
+                x = x[:, :, (height + 1) % 2 :, (width + 1) % 2 :]
+        return F.conv2d(x, self.weight, self.bias, self.stride, 0, 1, self.groups)
+
+
+def _exportable_same_padding(module: nn.Module) -> None:
+    from efficientnet_lite_pytorch.utils import Conv2dDynamicSamePadding
+
+    for name, child in module.named_children():
+        if isinstance(child, Conv2dDynamicSamePadding):
+            setattr(module, name, SamePadConv2d.replacing(child))
+        else:
+            _exportable_same_padding(child)
+
+
 class EfficientNetLite0(nn.Module):
     """EfficientNet-Lite0 trunk (stem + 16 MBConv blocks + 1x1 head), no classifier."""
 
@@ -69,6 +120,7 @@ class EfficientNetLite0(nn.Module):
             path = Path(weights_path) if weights_path else efficientnet_lite0_weights_path()
             state = torch.load(path, map_location="cpu", weights_only=True)
             net.load_state_dict(state, strict=True)
+        _exportable_same_padding(net)
         self._conv_stem, self._bn0 = net._conv_stem, net._bn0
         self._blocks = net._blocks
         self._conv_head, self._bn1 = net._conv_head, net._bn1

@@ -11,7 +11,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from services.descriptor.batching import MicroBatcher
 from services.descriptor.preprocessing import Preprocess
+from services.descriptor.runtime import OpenVINONetwork, TorchNetwork
+
+Network = TorchNetwork | OpenVINONetwork
 
 
 @dataclass
@@ -53,26 +57,37 @@ class PCA:
 
 
 class DescriptorExtractor:
-    """Preprocess, batch images of equal output size, run the model, apply PCA."""
+    """Preprocess, batch images of equal output size, run the network, apply PCA.
 
-    def __init__(self, model: nn.Module, preprocess: Preprocess, pca: PCA | None = None, batch_size: int = 8):
-        self.model = model.eval()
+    ``network`` is a :mod:`services.descriptor.runtime` network (or a bare ``nn.Module``, run
+    as PyTorch eager on the CPU)."""
+
+    def __init__(
+        self, network: Network | nn.Module, preprocess: Preprocess, pca: PCA | None = None, batch_size: int = 8
+    ):
+        self.network = TorchNetwork(network) if isinstance(network, nn.Module) else network
         self.preprocess = preprocess
         self.pca = pca
         self.batch_size = batch_size
-        self.dim = pca.dim if pca else model.dim
+        self.raw_dim = self.network.dim
+        self.dim = pca.dim if pca else self.raw_dim
         self.model_seconds = 0.0  # time inside the forward pass, for the throughput benchmark
 
-    @torch.inference_mode()
     def forward(self, batch: torch.Tensor) -> np.ndarray:
         start = time.perf_counter()
-        out = self.model(batch.contiguous(memory_format=torch.channels_last)).float().numpy()
+        out = self.network(batch)
         self.model_seconds += time.perf_counter() - start
         return out
 
     def extract(self, rgb: np.ndarray) -> np.ndarray:
         """One image -> ``(D,)`` float32 unit vector."""
         return self.extract_many([rgb])[0]
+
+    def extract_batched(self, rgb: np.ndarray, batcher: MicroBatcher) -> np.ndarray:
+        """One image -> ``(D,)``, its forward shared with concurrent callers of ``batcher``
+        (built over this extractor's network)."""
+        raw = batcher(self.preprocess(rgb))[None]
+        return (self.pca(raw) if self.pca else raw)[0]
 
     def extract_many(self, images: Sequence[np.ndarray]) -> np.ndarray:
         return self.extract_stream(len(images), lambda i: images[i])
@@ -83,8 +98,7 @@ class DescriptorExtractor:
         """Extract ``count`` images fetched by ``load(i)``; images are grouped by their
         preprocessed size so that batches never need padding. ``progress`` (a tqdm bar) is
         advanced per image."""
-        raw_dim = self.model.dim
-        out = np.empty((count, raw_dim), dtype=np.float32)
+        out = np.empty((count, self.raw_dim), dtype=np.float32)
         pending: dict[tuple[int, int], list[tuple[int, torch.Tensor]]] = {}
 
         def flush(shape: tuple[int, int]) -> None:

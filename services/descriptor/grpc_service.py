@@ -40,7 +40,7 @@ def serve(settings: Settings, port: int) -> None:
     from services.common.readiness import stage_readiness
 
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    servicer = DescriptorServicer(DescriptorService(registry), settings)
+    servicer = DescriptorServicer(DescriptorService(registry, settings), settings)
     server = stage_server(settings, port, SERVICE_NAME, carries_images=True)
     stages_pb2_grpc.add_DescriptorServicer_to_server(servicer, server.server)
     run_until_terminated(

@@ -47,8 +47,9 @@ class GeM(nn.Module):
         self.eps = eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        pooled = F.avg_pool2d(x.clamp(min=self.eps).pow(self.p), (x.size(-2), x.size(-1)))
-        return pooled.pow(1.0 / self.p)
+        # a mean over the map, not avg_pool2d with the map's size as kernel: an exported graph
+        # keeps it for every input size
+        return x.clamp(min=self.eps).pow(self.p).mean(dim=(-2, -1), keepdim=True).pow(1.0 / self.p)
 
 
 class EffNetGeM(nn.Module):

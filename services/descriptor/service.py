@@ -1,17 +1,22 @@
 """The descriptor stage's algorithm side: one extractor per map version, built from the model
-configuration recorded in its manifest."""
+configuration recorded in its manifest, on the runtime the settings choose
+(:mod:`services.descriptor.runtime`)."""
 
 from __future__ import annotations
 
 import numpy as np
 from torch import nn
 
+from services.common.config import Settings
+from services.common.manifest import DescriptorSection
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef
+from services.descriptor.batching import MicroBatcher
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import build_model
 from services.descriptor.preprocessing import Preprocess
+from services.descriptor.runtime import make_network
 
 
 def model_for(artifact: MapArtifact) -> nn.Module:
@@ -19,28 +24,48 @@ def model_for(artifact: MapArtifact) -> nn.Module:
     return build_model(info.name, weights=info.weights, **info.config)[0]
 
 
-def extractor_for(artifact: MapArtifact, model: nn.Module | None = None) -> DescriptorExtractor:
+def network_for(artifact: MapArtifact, settings: Settings | None = None):
+    """The map's network on the runtime of ``settings``; OpenVINO reads the map's converted
+    network where the builder wrote one."""
+    exported = None
+    if DescriptorSection.OPENVINO_FILE in artifact.manifest.files:
+        exported = (
+            artifact.path(DescriptorSection.OPENVINO_FILE),
+            artifact.path(DescriptorSection.OPENVINO_WEIGHTS_FILE),
+        )
+    return make_network(
+        model_for(artifact), artifact.manifest.model.model_dump_json(), exported=exported, settings=settings
+    )
+
+
+def extractor_for(artifact: MapArtifact, network=None) -> DescriptorExtractor:
     """The exact extractor the map was built with (model, preprocessing, PCA)."""
     desc = artifact.manifest.descriptor
     pca = PCA.load(artifact.path(desc.PCA_FILE)) if desc.pca else None
-    return DescriptorExtractor(model or model_for(artifact), Preprocess(**desc.preprocessing), pca)
+    return DescriptorExtractor(network or network_for(artifact), Preprocess(**desc.preprocessing), pca)
 
 
 class DescriptorService:
     """The descriptor stage in-process (:class:`services.contracts.stages.DescriptorStage`)."""
 
-    def __init__(self, registry: MapRegistry):
+    def __init__(self, registry: MapRegistry, settings: Settings | None = None):
         self.registry = registry
-        self._models: dict[str, nn.Module] = {}  # maps built with one model share its weights
+        self.settings = settings or Settings()
+        # maps built with one model share its network, and so its batches
+        self._networks: dict[str, tuple[object, MicroBatcher]] = {}
         self._extractors = VersionCache(self._load)
 
-    def _load(self, name: str, version: str) -> DescriptorExtractor:
+    def _load(self, name: str, version: str) -> tuple[DescriptorExtractor, MicroBatcher]:
         artifact = self.registry.get(name, version)
         key = artifact.manifest.model.model_dump_json()
-        if key not in self._models:
-            self._models[key] = model_for(artifact)
-        return extractor_for(artifact, self._models[key])
+        if key not in self._networks:
+            network = network_for(artifact, self.settings)
+            window_s = self.settings.batch_window_ms / 1000
+            self._networks[key] = network, MicroBatcher(network, self.settings.max_batch, window_s)
+        network, batcher = self._networks[key]
+        return extractor_for(artifact, network), batcher
 
     def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
         # an in-process call cannot be abandoned half-way: the cascade checks its budget between stages
-        return self._extractors.get(map_ref.name, map_ref.version).extract(rgb)
+        extractor, batcher = self._extractors.get(map_ref.name, map_ref.version)
+        return extractor.extract_batched(rgb, batcher)

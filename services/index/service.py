@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.common.config import Settings
 from services.common.errors import InvalidOption
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
@@ -20,7 +21,12 @@ from services.index.store import FaissStore
 def store_from_artifact(artifact: MapArtifact) -> FaissStore:
     spec = artifact.manifest.index
     return FaissStore.load(
-        artifact.path(spec.INDEX_FILE), spec.factory, artifact.descriptors(), spec.rescore, spec.nprobe
+        artifact.path(spec.INDEX_FILE),
+        spec.factory,
+        artifact.descriptors(),
+        spec.rescore,
+        spec.nprobe,
+        device=Settings().device,
     )
 
 

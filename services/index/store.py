@@ -8,11 +8,14 @@ searched by inner product (= cosine similarity).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
+
+log = logging.getLogger("vloc.index")
 
 DEFAULT_FACTORY = "Flat"
 
@@ -84,8 +87,28 @@ class FaissStore:
         faiss.write_index(self.index, str(path))
 
     @classmethod
-    def load(cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16) -> FaissStore:
-        return cls(faiss.read_index(str(path)), factory, descriptors, rescore, nprobe)
+    def load(
+        cls, path: Path, factory: str, descriptors: np.ndarray, rescore: int, nprobe: int = 16, device: str = "cpu"
+    ) -> FaissStore:
+        return cls(on_device(faiss.read_index(str(path)), device), factory, descriptors, rescore, nprobe)
+
+
+def on_device(index: faiss.Index, device: str) -> faiss.Index:
+    """``index`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``, the setting ``VLOC_DEVICE``): a
+    GPU copy where the installed FAISS is a GPU build; the CPU build (the default install)
+    keeps it on the CPU and says so."""
+    if device == "cpu":
+        return index
+    if not hasattr(faiss, "StandardGpuResources"):
+        log.warning(
+            "VLOC_DEVICE=%s, but this FAISS (%s) is the CPU build: the index stays on the CPU "
+            "(install faiss-gpu for GPU search)",
+            device,
+            faiss.__version__,
+        )
+        return index
+    gpu = int(device.partition(":")[2] or 0)
+    return faiss.index_cpu_to_gpu(faiss.StandardGpuResources(), gpu, index)
 
 
 def exact_rescore(

@@ -1,0 +1,157 @@
+"""What runs a descriptor network: OpenVINO (the default, the fastest measured on the CPU,
+docs/speed.md) or PyTorch eager (the reference, and the path to a CUDA device).
+
+Both take a normalised ``(B, 3, H, W)`` float batch and give ``(B, D)`` float32 descriptors.
+The OpenVINO network is the PyTorch one traced once with dynamic batch, height and width (the
+backbones keep their padding and pooling in shape operations for that), so every input size
+gives the reference's descriptor (cosine >= 0.999, ``tests/test_descriptor_runtime.py``). A map
+carries the converted network (``descriptor.xml`` / ``.bin``), written by the builder; a map
+built before carries none and is converted when it is loaded, once per process and model.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.common.config import Settings
+
+log = logging.getLogger("vloc.descriptor")
+RUNTIMES = ("openvino", "torch")
+# the size traced; any other size runs through the same graph
+_EXAMPLE = (1, 3, 64, 64)
+
+
+class TorchNetwork:
+    """PyTorch eager on ``device``: the reference every other runtime is compared with."""
+
+    runtime = "torch"
+
+    def __init__(self, model: nn.Module, device: str = "cpu"):
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(
+                f"VLOC_DEVICE={device}, but this torch ({torch.__version__}) sees no CUDA device; "
+                "install a CUDA build of torch on a machine with a GPU, or use VLOC_DEVICE=cpu"
+            )
+        self.model = model.eval().to(self.device)
+        self.dim = model.dim
+
+    @torch.inference_mode()
+    def __call__(self, batch: torch.Tensor) -> np.ndarray:
+        batch = batch.to(self.device).contiguous(memory_format=torch.channels_last)
+        return self.model(batch).float().cpu().numpy()
+
+
+class OpenVINONetwork:
+    """The network compiled by OpenVINO for the CPU, shapes dynamic.
+
+    Every image runs as its own inference: OpenVINO 2026.5's CPU plugin gives wrong
+    descriptors for the later images of a dynamic-shape batch run on several threads (images
+    5-8 of 8 corridor frames at 640x480: cosine 0.991 to the reference; one thread, or batch 1,
+    are exact; docs/speed.md). One image uses every core (latency); several run as parallel
+    single-thread streams, which is what batching buys on a CPU.
+    """
+
+    runtime = "openvino"
+
+    def __init__(self, ov_model, dim: int, threads: int | None = None):
+        import os
+
+        import openvino as ov
+
+        cores = threads or os.cpu_count() or 1
+        core = ov.Core()
+        self.ov_model = ov_model
+        self.latency = core.compile_model(
+            ov_model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": cores}
+        )
+        self.streams = core.compile_model(
+            ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
+        )
+        self.cores = cores
+        self.dim = dim
+
+    @staticmethod
+    def convert(model: nn.Module):
+        """Trace ``model`` once into an OpenVINO model with dynamic batch, height and width."""
+        import openvino as ov
+
+        start = time.perf_counter()
+        with torch.no_grad():
+            ov_model = ov.convert_model(
+                model.eval(), example_input=torch.zeros(_EXAMPLE), input=[ov.PartialShape([-1, 3, -1, -1])]
+            )
+        log.info("converted the descriptor network to OpenVINO in %.1f s", time.perf_counter() - start)
+        return ov_model
+
+    @staticmethod
+    def read(xml: Path, weights: Path):
+        import openvino as ov
+
+        return ov.Core().read_model(xml, weights)
+
+    def save(self, xml: Path) -> None:
+        """Write ``xml`` and its weights beside it (same name, ``.bin``), in float32 as traced."""
+        import openvino as ov
+
+        ov.save_model(self.ov_model, xml, compress_to_fp16=False)
+
+    def __call__(self, batch: torch.Tensor) -> np.ndarray:
+        images = batch.numpy()
+        if len(images) == 1:  # one request per call: concurrent callers are safe
+            return np.asarray(self.latency.create_infer_request().infer([images])[0], dtype=np.float32)
+        import openvino as ov
+
+        out = np.empty((len(images), self.dim), np.float32)
+        queue = ov.AsyncInferQueue(self.streams, min(self.cores, len(images)))
+
+        def done(request, i):
+            out[i] = request.get_output_tensor(0).data[0]
+
+        queue.set_callback(done)
+        for i in range(len(images)):
+            queue.start_async([images[i : i + 1]], i)
+        queue.wait_all()
+        return out
+
+
+_converted: dict[str, object] = {}  # model key -> OpenVINO model: one conversion per process
+
+
+def make_network(
+    model: nn.Module,
+    key: str,
+    runtime: str | None = None,
+    exported: tuple[Path, Path] | None = None,
+    settings: Settings | None = None,
+) -> TorchNetwork | OpenVINONetwork:
+    """The network of ``model`` on ``runtime`` (default: the setting ``VLOC_RUNTIME``).
+
+    ``key`` names the model and its configuration (the map manifest's model entry);
+    ``exported`` is a converted network to read instead of converting (a map's ``descriptor.xml``
+    and its weights).
+    """
+    settings = settings or Settings()
+    runtime = runtime or settings.runtime
+    if runtime not in RUNTIMES:
+        raise ValueError(f"unknown descriptor runtime '{runtime}'; choose from {RUNTIMES}")
+    if runtime == "torch":
+        return TorchNetwork(model, settings.device)
+    if settings.device != "cpu":
+        raise ValueError(
+            f"VLOC_RUNTIME=openvino runs on the CPU, but VLOC_DEVICE={settings.device}: "
+            "set VLOC_RUNTIME=torch to run the descriptor on the GPU"
+        )
+    if exported is not None:
+        ov_model = OpenVINONetwork.read(*exported)
+    else:
+        if key not in _converted:
+            _converted[key] = OpenVINONetwork.convert(model)
+        ov_model = _converted[key]
+    return OpenVINONetwork(ov_model, model.dim, settings.torch_threads)

@@ -1,0 +1,148 @@
+"""The descriptor runtimes (OpenVINO, the default, against PyTorch eager, the reference), the
+map's converted network, the device setting, and micro-batching under concurrency."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+from services.common.config import Settings
+from services.common.images import read_image_file
+from services.common.manifest import DescriptorSection
+from services.common.mapstore import MapArtifact
+from services.common.registry import MapRegistry
+from services.contracts.stages import MapRef
+from services.descriptor.batching import MicroBatcher
+from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
+from services.descriptor.preprocessing import Preprocess
+from services.descriptor.runtime import OpenVINONetwork, TorchNetwork, make_network
+from services.descriptor.service import DescriptorService
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(DEFAULT_MODEL)[0]
+
+
+@pytest.mark.slow
+def test_openvino_gives_the_reference_descriptor_at_odd_and_even_sizes(model, shared_data):
+    """One conversion serves every size: the stride-2 "same" padding differs for odd and even
+    sizes, and the graph must keep that (a trace at 64x64 alone would not)."""
+    openvino = make_network(model, "test-openvino", runtime="openvino", settings=Settings(runtime="openvino"))
+    torch_net = TorchNetwork(model)
+    photo = read_image_file(shared_data / "pairs" / "sacre_coeur1.jpg")
+    corridor = read_image_file(sorted((shared_data / "corridor" / "queries").iterdir())[0])
+    for image, preprocess in [
+        (photo, Preprocess("shorter_side", 97)),  # odd sizes at the stem
+        (photo, Preprocess("shorter_side", 224)),
+        (corridor, MODELS[DEFAULT_MODEL].preprocess),  # 480 x 640, the default on a small frame
+        (photo, Preprocess("hard_resize", 131, width=190)),
+    ]:
+        batch = torch.stack([preprocess(image), preprocess(image[:, ::-1].copy())])
+        cosine = (openvino(batch) * torch_net(batch)).sum(axis=1)
+        assert cosine.min() >= 0.999, (preprocess, cosine)
+
+
+def test_the_map_carries_its_converted_network_and_serves_it(corridor_map, shared_data, monkeypatch):
+    """The builder wrote the OpenVINO network into the map (checksummed like every file); the
+    server reads it instead of converting, and both runtimes give the descriptors the map stores."""
+    artifact = MapArtifact.open(corridor_map.path.parent.parent, "corridor", corridor_map.manifest.version)
+    assert DescriptorSection.OPENVINO_FILE in artifact.manifest.files
+    assert DescriptorSection.OPENVINO_WEIGHTS_FILE in artifact.manifest.files
+
+    def no_conversion(model):
+        raise AssertionError("the server converted although the map carries the converted network")
+
+    monkeypatch.setattr(OpenVINONetwork, "convert", staticmethod(no_conversion))
+    registry = MapRegistry(artifact.dir.parent.parent)
+    ref = MapRef("corridor", artifact.version)
+    stored = artifact.descriptors()
+    for runtime in ("openvino", "torch"):
+        service = DescriptorService(registry, Settings(runtime=runtime))
+        for i in (0, 57):
+            image = read_image_file(shared_data / "corridor" / "database" / artifact.images.path[i])
+            assert float(service.extract(ref, image) @ stored[i]) >= 0.999, (runtime, i)
+
+
+def test_device_and_runtime_settings_say_what_is_wrong(model):
+    with pytest.raises(ValueError, match="VLOC_RUNTIME=torch"):
+        make_network(model, "k", settings=Settings(runtime="openvino", device="cuda"))
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            make_network(model, "k", settings=Settings(runtime="torch", device="cuda"))
+    with pytest.raises(ValidationError):
+        Settings(device="gpu")
+    with pytest.raises(ValidationError):
+        Settings(runtime="tensorrt")
+
+
+def _images(shared_data, count):
+    folder = sorted((shared_data / "corridor" / "queries").iterdir())
+    preprocess = Preprocess("shorter_side", 64)
+    return [preprocess(read_image_file(path)) for path in folder[:count]]
+
+
+def test_concurrent_callers_each_get_their_own_descriptor(model, shared_data):
+    network = TorchNetwork(model)
+    tensors = _images(shared_data, 12)
+    alone = [network(t[None])[0] for t in tensors]  # the oracle: one forward per image
+    batcher = MicroBatcher(network, max_batch=4, window_s=0.2)
+    results: dict[int, np.ndarray] = {}
+    start = threading.Barrier(len(tensors))
+
+    def call(i):
+        start.wait()
+        results[i] = batcher(tensors[i])
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(len(tensors))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert sorted(results) == list(range(len(tensors)))
+    for i, row in results.items():
+        assert float(row @ alone[i]) >= 0.9999, i
+    # the requests were gathered: fewer forwards than callers, none above the maximum
+    assert len(batcher.batch_sizes) < len(tensors) and max(batcher.batch_sizes) <= 4
+    assert sum(batcher.batch_sizes) == len(tensors)
+
+
+def test_a_failing_image_fails_only_its_caller(model, shared_data):
+    network = TorchNetwork(model)
+
+    def refuses_nan(batch):
+        if torch.isnan(batch).any():
+            raise ValueError("NaN in the input")
+        return network(batch)
+
+    tensors = _images(shared_data, 4)
+    tensors[2] = torch.full_like(tensors[2], float("nan"))
+    batcher = MicroBatcher(refuses_nan, max_batch=4, window_s=0.5)
+    outcomes: dict[int, object] = {}
+
+    def call(i):
+        try:
+            outcomes[i] = batcher(tensors[i])
+        except ValueError as exc:
+            outcomes[i] = exc
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert batcher.batch_sizes[0] == 4  # they were one batch, then retried one by one
+    assert isinstance(outcomes[2], ValueError)
+    for i in (0, 1, 3):
+        assert float(outcomes[i] @ network(tensors[i][None])[0]) >= 0.9999
+
+
+def test_a_lone_caller_waits_at_most_the_window(model, shared_data):
+    batcher = MicroBatcher(TorchNetwork(model), max_batch=8, window_s=0.01)
+    tensor = _images(shared_data, 1)[0]
+    assert batcher(tensor).shape == (1280,)
+    assert batcher.batch_sizes == [1]

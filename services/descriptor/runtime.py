@@ -12,7 +12,9 @@ built before carries none and is converted when it is loaded, once per process a
 from __future__ import annotations
 
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +63,6 @@ class OpenVINONetwork:
     runtime = "openvino"
 
     def __init__(self, ov_model, dim: int, threads: int | None = None):
-        import os
-
         import openvino as ov
 
         cores = threads or os.cpu_count() or 1
@@ -74,12 +74,14 @@ class OpenVINONetwork:
         self.streams = core.compile_model(
             ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
         )
-        self.cores = cores
+        self._pool = ThreadPoolExecutor(cores, thread_name_prefix="openvino")
         self.dim = dim
 
     @staticmethod
     def convert(model: nn.Module):
         """Trace ``model`` once into an OpenVINO model with dynamic batch, height and width."""
+        # the converter reports usage to Intel unless told not to: vloc makes no calls out
+        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
         import openvino as ov
 
         start = time.perf_counter()
@@ -105,20 +107,16 @@ class OpenVINONetwork:
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
         images = batch.numpy()
         if len(images) == 1:  # one request per call: concurrent callers are safe
-            return np.asarray(self.latency.create_infer_request().infer([images])[0], dtype=np.float32)
-        import openvino as ov
+            return self._infer(self.latency, images)
+        # Python threads around synchronous requests (which release the GIL), not OpenVINO's
+        # AsyncInferQueue: its Python callbacks deadlock the executor's join when a compiled
+        # model is freed
+        rows = self._pool.map(lambda i: self._infer(self.streams, images[i : i + 1])[0], range(len(images)))
+        return np.stack(list(rows))
 
-        out = np.empty((len(images), self.dim), np.float32)
-        queue = ov.AsyncInferQueue(self.streams, min(self.cores, len(images)))
-
-        def done(request, i):
-            out[i] = request.get_output_tensor(0).data[0]
-
-        queue.set_callback(done)
-        for i in range(len(images)):
-            queue.start_async([images[i : i + 1]], i)
-        queue.wait_all()
-        return out
+    @staticmethod
+    def _infer(compiled, images: np.ndarray) -> np.ndarray:
+        return np.asarray(compiled.create_infer_request().infer([images])[0], dtype=np.float32)
 
 
 _converted: dict[str, object] = {}  # model key -> OpenVINO model: one conversion per process

@@ -39,7 +39,7 @@ from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.mapstore import MapArtifact
 from services.common.sequences import DatabaseRuns, database_runs
 from services.descriptor.preprocessing import Preprocess
-from services.descriptor.service import extractor_for
+from services.descriptor.service import extractor_for, model_for
 from services.sequence.methods import (
     INVALID,
     SEQSLAM_VELOCITIES,
@@ -101,7 +101,7 @@ def local_features(model, preprocess, rgb: np.ndarray, level: str = LOCAL_LEVEL)
 
 def frames_of(paths: list[Path], artifact: MapArtifact, database: bool, progress: bool, what: str) -> Frames:
     extractor = extractor_for(artifact)
-    model = extractor.model
+    model = model_for(artifact)  # the PyTorch network itself: its feature maps, whatever runs the descriptor
     cnn, pixels, local = [], [], []
     for path in tqdm(paths, desc=f"{what} frames", disable=not progress, unit="img"):
         rgb = read_image_file(path)

@@ -13,6 +13,7 @@ from index_builder.evaluate import evaluate
 from index_builder.pseudo_queries import MAX_STRENGTH, apply_perturbation, draw_perturbation, pseudo_query
 from services.common.geo import haversine_m
 from services.common.images import read_image_file
+from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.contracts.stages import Stage
@@ -38,14 +39,15 @@ def test_perturbation_strength_zero_is_the_image_itself(shared_data):
 
 
 @pytest.mark.slow
-def test_corridor_build_calibration_is_honest_on_the_other_traversal(corridor_map, shared_data):
+def test_corridor_build_calibration_is_honest_on_the_other_traversal(corridor_map, shared_data, maps_dir):
     """Fit on perturbed database frames, judged on the second traversal's photos. Measured
     (docs/calibration.md): mean confidence 0.70 against 85 % right, where the leave-one-out fit
     it replaced said 0.99: off by 0.15 (not yet the 0.1 aimed at), but on the safe side, so the
     25 m radius held for more than the share it promised."""
-    calibration = corridor_map.manifest.calibration["retrieve"]
+    artifact = MapArtifact.open(maps_dir, "corridor")
+    calibration = artifact.manifest.calibration["retrieve"]
     assert calibration["method"].startswith("pseudo-queries") and 0 < calibration["positives"] < calibration["n"]
-    report = evaluate(corridor_map, shared_data / "corridor" / "queries", progress=False)
+    report = evaluate(artifact, shared_data / "corridor" / "queries", progress=False)
     retrieve = report["reliability"]["stages"]["retrieve"]
     assert retrieve["n"] == 111
     assert retrieve["gap"] < 0.2 and retrieve["mean_confidence"] < 0.95, retrieve

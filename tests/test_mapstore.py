@@ -168,11 +168,7 @@ def test_a_manifest_written_before_the_typed_sections_reads_unchanged():
     }
     manifest = Manifest.model_validate(written)
     assert manifest.dnc.default_top_n == 10 and manifest.dnc.report == {"dropped_cells": 1}
-    assert (
-        manifest.rerank.default_k == 10
-        and manifest.scene.refine.preset == "cpu"
-        and manifest.scene.refine.accuracy_m is None
-    )
+    assert manifest.rerank.default_k == 10 and manifest.scene.refine.preset == "cpu"
     assert manifest.index.nprobe == 16 and manifest.retrieval_radius_m == 25.0  # a default where the file had none
     dumped = manifest.model_dump()
     for section in ("model", "descriptor", "calibration", "dnc", "rerank", "counts"):

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# what runs a network: OpenVINO (fastest on the CPU, docs/speed.md) or PyTorch eager (the reference)
+Runtime = Literal["openvino", "torch"]
+RUNTIMES: tuple[str, ...] = get_args(Runtime)
 
 
 class Settings(BaseSettings):
@@ -22,7 +26,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(40_000_000, description="largest decoded image (width x height)")
     default_budget_ms: int = Field(10_000, ge=1, description="time budget of a request that sets none")
     torch_threads: int | None = Field(None, description="threads for PyTorch; None keeps its default")
-    runtime: Literal["openvino", "torch"] = Field(
+    runtime: Runtime = Field(
         "openvino",
         description="what runs the global descriptor network: OpenVINO (the fastest on the CPU, "
         "docs/speed.md) or PyTorch eager (the reference; the one for VLOC_DEVICE=cuda)",

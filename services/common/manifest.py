@@ -93,7 +93,6 @@ class RerankSection(Section):
 class RefineSettings(Section):
     preset: str = "cpu"
     scale: float = 1.0
-    accuracy_m: float | None = None
     orientation_accuracy_deg: float | None = None
 
 

@@ -21,10 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.common.config import Settings
+from services.common.config import RUNTIMES, Settings
 
 log = logging.getLogger("vloc.descriptor")
-RUNTIMES = ("openvino", "torch")
 # the size traced; any other size runs through the same graph
 _EXAMPLE = (1, 3, 64, 64)
 

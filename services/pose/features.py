@@ -23,11 +23,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from services.common.config import RUNTIMES
 from services.common.errors import InvalidOption, ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
 from services.pose.openvino_runtime import OpenVinoLevels
 
-RUNTIMES = ("openvino", "torch")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("efficientnet_lite0", "resnet18")

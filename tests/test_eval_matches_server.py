@@ -116,6 +116,9 @@ def test_recall_is_the_servers_answers_scored(eval_report, served, shared_data):
     ]
     assert report["answer"]["retrieve_scope"] == {scope: scopes.count(scope) for scope in set(scopes)}
     assert "cells" in scopes
-    # docs/dnc.md: on this map the restricted search answers as the exhaustive one
-    assert report["retrieval"]["R@1"] == pytest.approx(84.7, abs=0.05) and report["retrieval"]["R@5"] == 100
+    # docs/speed.md (bench_preprocess, frames enlarged at most 4x): exhaustive R@1 95 and R@5 109 of 111;
+    # docs/dnc.md: restricted to the classified cells the search loses at most 2 of 111 at R@1, none by R@10
+    exhaustive = report["diagnostics"]["exhaustive retrieval"]
+    assert exhaustive["R@1"] == pytest.approx(100 * 95 / 111) and exhaustive["R@5"] == pytest.approx(100 * 109 / 111)
+    assert report["retrieval"]["R@1"] >= exhaustive["R@1"] - 100 * 2 / 111 - 1e-9 and report["retrieval"]["R@10"] == 100
     assert set(report["diagnostics"]) == {"exhaustive retrieval", "D&C LR", "restricted top-10 cells"}

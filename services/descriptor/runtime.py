@@ -28,6 +28,16 @@ log = logging.getLogger("vloc.descriptor")
 _EXAMPLE = (1, 3, 64, 64)
 
 
+def openvino():
+    """The ``openvino`` module, its telemetry switched off first: its converter reports usage to
+    Intel unless told not to, and vloc makes no calls out. Every OpenVINO user in vloc imports it
+    through here (the descriptor and MCLoc's dense features)."""
+    os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
+    import openvino as ov
+
+    return ov
+
+
 class TorchNetwork:
     """PyTorch eager on ``device``: the reference every other runtime is compared with."""
 
@@ -62,7 +72,7 @@ class OpenVINONetwork:
     runtime = "openvino"
 
     def __init__(self, ov_model, dim: int, threads: int | None = None):
-        import openvino as ov
+        ov = openvino()
 
         cores = threads or os.cpu_count() or 1
         core = ov.Core()
@@ -79,9 +89,7 @@ class OpenVINONetwork:
     @staticmethod
     def convert(model: nn.Module):
         """Trace ``model`` once into an OpenVINO model with dynamic batch, height and width."""
-        # the converter reports usage to Intel unless told not to: vloc makes no calls out
-        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
-        import openvino as ov
+        ov = openvino()
 
         start = time.perf_counter()
         with torch.no_grad():
@@ -93,13 +101,13 @@ class OpenVINONetwork:
 
     @staticmethod
     def read(xml: Path, weights: Path):
-        import openvino as ov
+        ov = openvino()
 
         return ov.Core().read_model(xml, weights)
 
     def save(self, xml: Path) -> None:
         """Write ``xml`` and its weights beside it (same name, ``.bin``), in float32 as traced."""
-        import openvino as ov
+        ov = openvino()
 
         ov.save_model(self.ov_model, xml, compress_to_fp16=False)
 

@@ -20,10 +20,13 @@ import warnings
 from collections.abc import Sequence
 
 import numpy as np
-import openvino as ov
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from services.descriptor.runtime import openvino
+
+ov = openvino()
 
 
 class _NormalisedLevels(nn.Module):

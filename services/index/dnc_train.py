@@ -188,31 +188,19 @@ def train_dnc(
     east, north, lat, lon = (np.asarray(v, dtype=np.float64) for v in (east, north, lat, lon))
     zone, letter = np.asarray(zone), np.asarray(letter)
     prediction = model.predict(x_all[heldout_rows], top_n=20)
-    distances = centre_distances_m(
-        table,
-        prediction.cells,
-        east[heldout_rows],
-        north[heldout_rows],
-        zone[heldout_rows],
-        letter[heldout_rows],
-        lat[heldout_rows],
-        lon[heldout_rows],
-    )
+
+    def heldout_centre_distances(cells: np.ndarray) -> np.ndarray:
+        """Metres from each held-out image to the centres of its predicted ``cells``."""
+        rows = heldout_rows
+        return centre_distances_m(table, cells, east[rows], north[rows], zone[rows], letter[rows], lat[rows], lon[rows])
+
+    distances = heldout_centre_distances(prediction.cells)
     localized = distances[:, 0] <= config.localized_radius_m
     if describe_heldout is not None:
         queries = np.ascontiguousarray(describe_heldout(heldout_rows), dtype=np.float32)
         queries = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), 1e-12)
         fit_on = model.predict(queries, top_n=1)
-        fit_distances = centre_distances_m(
-            table,
-            fit_on.cells,
-            east[heldout_rows],
-            north[heldout_rows],
-            zone[heldout_rows],
-            letter[heldout_rows],
-            lat[heldout_rows],
-            lon[heldout_rows],
-        )
+        fit_distances = heldout_centre_distances(fit_on.cells)
         fit_localized = fit_distances[:, 0] <= config.localized_radius_m
     else:
         fit_on, fit_localized = prediction, localized

@@ -399,6 +399,8 @@ def _build_into(
             options.colmap_model,
             anchor=GeoRegistration(*options.scene_geo) if options.scene and options.scene_geo else None,
             progress=options.progress,
+            # a mesh gives posed database keypoints their depth: lifted, not triangulated
+            scene_mesh=(writer.dir / sections["scene"]["file"], sections["scene"]["up"]) if options.scene else None,
         )
         stages[Stage.REFINE] = {"available": True}
         seconds["sfm"] = time.perf_counter() - t

@@ -59,7 +59,14 @@ EXHAUSTIVE_MAX_IMAGES = 30
 RETRIEVAL_PAIRS = 20
 GEO_THRESHOLD_M = 10.0  # a camera centre within this of its GPS position agrees with it
 POSED_DATABASE = "database poses"  # the source of a model triangulated from the CSV's poses
+SCENE_DEPTH = "database poses + scene depth"  # ... of one lifted by the scene mesh's rendered depth
+# a keypoint is lifted only where the depth around it is smooth: 4x4 depths around it that spread
+# over more than this share of the nearest straddle an occlusion edge (which 3D point is it?)
+DEPTH_EDGE_SPREAD = 0.05
+DEPTH_RENDER_BATCH = 64  # database views rendered per call (one 320x240 batch is ~30 MB)
 CALIBRATION_IMAGES = 10  # held-out database images the accuracy is calibrated on (one re-mapping each)
+# ... of a model lifted by depth, whose folds cost a PnP each, not a re-mapping: a finer quantile
+DEPTH_CALIBRATION_IMAGES = 20
 TRIANGULATION_MAX_ERROR_PX = 4.0
 MIN_TRIANGULATION_ANGLE_DEG = 1.5
 
@@ -331,6 +338,76 @@ def posed_database_model(
     return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, POSED_DATABASE, without)
 
 
+def scene_depth_model(root: Path, names: list[str], table: ImageTable, scene, progress: bool = True) -> SfmModel:
+    """A posed database with a mesh of its scene (the demo town): each database image's SIFT
+    keypoints lifted to 3D by the depth the mesh renders at that image's pose, instead of
+    triangulated from matches between images. Every keypoint on smooth, drawn depth becomes its
+    own point (320x240 renders: ~290 per image, where triangulation kept a few dozen), and a
+    model without one image is the others' points as they are (their depth does not depend on
+    it). ``scene``: the loaded mesh (:class:`services.pose.render.MeshScene`)."""
+    rows = list(range(len(names)))
+    cameras = {r: Camera(**table.cameras[r]) for r in rows}
+    poses = {r: Pose(tuple(table.qvec[r]), tuple(table.tvec[r])) for r in rows}
+    extractor = sift_extractor()
+    lifted = {}
+    bar = tqdm(total=len(rows), desc="SIFT + depth", unit="img", disable=not progress, dynamic_ncols=True)
+    for start in range(0, len(rows), DEPTH_RENDER_BATCH):
+        batch = rows[start : start + DEPTH_RENDER_BATCH]
+        by_camera: dict[Camera, list[int]] = {}
+        for r in batch:
+            by_camera.setdefault(cameras[r], []).append(r)
+        for camera, group in by_camera.items():
+            depths = scene.render(camera, [poses[r] for r in group], depth=True).depth
+            for r, depth in zip(group, depths):
+                keypoints, descriptors = extract_sift(read_image_file(root / names[r]), extractor)
+                xyz, keep = lift_by_depth(keypoints, depth, camera, poses[r])
+                lifted[r] = (keypoints[keep], descriptors[keep], xyz)
+                bar.update()
+    bar.close()
+    offsets = np.cumsum([0] + [len(lifted[r][2]) for r in rows])
+    xyz = np.concatenate([lifted[r][2] for r in rows]).reshape(-1, 3)
+
+    def features(without: int | None = None) -> SfmFeatures:
+        per_image = [
+            (r, lifted[r][0], lifted[r][1], np.arange(offsets[r], offsets[r + 1]))
+            for r in rows
+            if r != without and len(lifted[r][2])
+        ]
+        return _pack(per_image, np.arange(len(xyz), dtype=np.int64), xyz)
+
+    def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
+        return features(without=row), {r: p for r, p in poses.items() if r != row}
+
+    return SfmModel(cameras, poses, features(), pycolmap.Reconstruction(), 1, SCENE_DEPTH, without)
+
+
+def lift_by_depth(
+    keypoints: np.ndarray, depth: np.ndarray, camera: Camera, pose: Pose
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points (K, 3) of the keypoints (COLMAP pixels: centres at +0.5) that sit on smooth,
+    drawn depth (camera z, 0 where nothing was drawn), and the (N,) mask of those keypoints.
+    The depth is interpolated bilinearly between the four pixel centres around the keypoint."""
+    height, width = depth.shape
+    x = np.clip(keypoints[:, 0] - 0.5, 0, width - 1)  # pixel-index coordinates
+    y = np.clip(keypoints[:, 1] - 0.5, 0, height - 1)
+    col, row = np.floor(x).astype(int), np.floor(y).astype(int)
+    padded = np.pad(depth, 2, mode="edge")
+    window = np.stack([padded[row + 2 + dy, col + 2 + dx] for dy in (-1, 0, 1, 2) for dx in (-1, 0, 1, 2)])
+    low, high = window.min(axis=0), window.max(axis=0)
+    keep = (low > 0) & (high - low < DEPTH_EDGE_SPREAD * low)
+    fx, fy = x - col, y - row
+    c0, c1 = np.minimum(col + 1, width - 1), np.minimum(row + 1, height - 1)
+    z = (
+        depth[row, col] * (1 - fx) * (1 - fy)
+        + depth[row, c0] * fx * (1 - fy)
+        + depth[c1, col] * (1 - fx) * fy
+        + depth[c1, c0] * fx * fy
+    )
+    rays = np.c_[keypoints[keep], np.ones(int(keep.sum()))] @ np.linalg.inv(camera.K).T
+    in_camera = rays * z[keep, None]
+    return (in_camera - pose.t) @ pose.R, keep
+
+
 def colmap_model(path: Path, dataset_root: Path, table: ImageTable, progress: bool = True) -> SfmModel:
     """An existing COLMAP model (text or binary): its cameras and poses, matched to the map's
     images by file name, re-triangulated from the map's own SIFT."""
@@ -386,7 +463,7 @@ def georegister(model: SfmModel, table: ImageTable, anchor: GeoRegistration | No
     # GPS has no useful height: the fit is made in 3D with every target at height 0, so the
     # model's up axis comes out vertical only if the cameras are roughly at one height
     centres = np.array([model.poses[r].center for r in rows])
-    if model.source == POSED_DATABASE and anchor is not None:
+    if model.source in (POSED_DATABASE, SCENE_DEPTH) and anchor is not None:
         # the CSV's poses are the scene's frame already (what a scene model requires): no fit,
         # only how far the GPS is from them horizontally (GPS carries no useful height)
         similarity = Similarity(1.0, np.eye(3), np.zeros(3))
@@ -436,10 +513,19 @@ class HeldOut:
 
 
 def localize_held_out(
-    model: SfmModel, row: int, rgb: np.ndarray, ranked: list[int], top_k: int, extractor=None
+    model: SfmModel,
+    row: int,
+    rgb: np.ndarray,
+    ranked: list[int],
+    top_k: int,
+    extractor=None,
+    camera: Camera | None = None,
+    fold: tuple[SfmFeatures, dict[int, Pose]] | None = None,
 ) -> HeldOut:
-    """``ranked``: the other images, most similar first (what retrieval would give)."""
-    features, poses = model.without(row)
+    """``ranked``: the other images, most similar first (what retrieval would give); ``camera``:
+    the image's intrinsics as a request would give them (None: searched, as for a query without
+    any); ``fold``: ``model.without(row)`` when already made."""
+    features, poses = fold or model.without(row)
     shared = [r for r in poses if r in model.poses and r != row]
     if len(shared) < 3:
         return HeldOut(
@@ -450,7 +536,7 @@ def localize_held_out(
     keypoints, descriptors = extract_sift(rgb, extractor)
     sift_s = time.perf_counter() - t
     candidates = [r for r in ranked if r in poses][:top_k]
-    result = localize(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]), None, "", candidates, features)
+    result = localize(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]), camera, "request", candidates, features)
     result.seconds["sift"] = sift_s
     if not result.trusted:
         return HeldOut(row, result, reason=result.reason)
@@ -465,19 +551,38 @@ def localize_held_out(
 
 
 def calibrate_accuracy(
-    model: SfmModel, descriptors: np.ndarray, images: dict[int, np.ndarray], top_k: int, progress: bool = True
+    model: SfmModel,
+    descriptors: np.ndarray,
+    images: dict[int, np.ndarray],
+    top_k: int,
+    progress: bool = True,
+    count: int = CALIBRATION_IMAGES,
+    known_cameras: bool = False,
 ) -> dict:
-    """Up to :data:`CALIBRATION_IMAGES` registered database images, each localized against the
-    model rebuilt without it (retrieval by global descriptor, as at serve time), and the
-    split-conformal factor from the predicted sigma to the error against its pose."""
+    """Up to ``count`` registered database images, each localized against the model rebuilt
+    without it (retrieval by global descriptor, as at serve time), and the split-conformal
+    factor from the predicted sigma to the error against its pose. ``known_cameras`` (a posed
+    database, whose cameras a query from the same rig shares): each is also localized with its
+    own intrinsics, a second factor (``with_intrinsics``) for requests that give theirs."""
     rows = sorted(model.poses)
-    if len(rows) > CALIBRATION_IMAGES:
-        rows = [rows[i] for i in np.linspace(0, len(rows) - 1, CALIBRATION_IMAGES).round().astype(int)]
+    if len(rows) > count:
+        rows = [rows[i] for i in np.linspace(0, len(rows) - 1, count).round().astype(int)]
     extractor = sift_extractor()
-    held = []
+    held, held_known = [], []
     for row in tqdm(rows, desc="PnP calibration", unit="img", disable=not progress, dynamic_ncols=True):
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
-        held.append(localize_held_out(model, row, images[row], ranked, top_k, extractor))
+        fold = model.without(row)
+        held.append(localize_held_out(model, row, images[row], ranked, top_k, extractor, fold=fold))
+        if known_cameras:
+            camera = model.cameras[row]
+            held_known.append(localize_held_out(model, row, images[row], ranked, top_k, extractor, camera, fold))
+    accuracy = _factors(held)
+    if known_cameras:
+        accuracy["with_intrinsics"] = _factors(held_known)
+    return accuracy
+
+
+def _factors(held: list[HeldOut]) -> dict:
     localized = [h for h in held if not h.reason]
     position = [h.position_error / (h.result.position_sigma * h.units) for h in localized]
     orientation = [h.angle_deg / h.result.orientation_sigma_deg for h in localized]
@@ -510,16 +615,28 @@ def write_sfm(
     anchor: GeoRegistration | None = None,
     top_k: int = DEFAULT_TOP_K,
     progress: bool = True,
+    scene_mesh: tuple[Path, list[float]] | None = None,
 ) -> dict:
     """Build (or import) the model, geo-register and calibrate it, write its files into the
     map folder and return the manifest section. ``anchor``: the ENU frame to register into (the
     map's scene frame, so MCLoc can refine a PnP pose), else one at the images' mean GPS. A
-    database with poses in its CSV is triangulated from them; otherwise it is reconstructed."""
+    database with poses in its CSV is lifted by the depth of ``scene_mesh`` (file, up axis) when
+    the map has one, else triangulated from the poses; otherwise it is reconstructed."""
     names = [record.path for record in dataset.records]
+    posed = np.isfinite(table.qvec).all() and all(table.cameras)
+    calibration_images = CALIBRATION_IMAGES
+    scene = None
+    if posed and scene_mesh is not None:
+        from services.pose.render import load_scene  # the GL renderer loads only for maps with a scene
+
+        scene = load_scene(*scene_mesh)
     with tempfile.TemporaryDirectory(prefix="vloc-sfm-") as work:
         if colmap_model_path is not None:
             model = colmap_model(Path(colmap_model_path), dataset.root, table, progress)
-        elif np.isfinite(table.qvec).all() and all(table.cameras):
+        elif scene is not None and scene.kind == "mesh":  # a point cloud's splats give no exact depth
+            model = scene_depth_model(dataset.root, names, table, scene, progress)
+            calibration_images = DEPTH_CALIBRATION_IMAGES
+        elif posed:
             model = posed_database_model(dataset.root, names, table, descriptors, progress)
         else:
             model = incremental_model(dataset.root, names, Path(work), descriptors, progress)
@@ -537,7 +654,9 @@ def write_sfm(
             )
         georegistration, geo = georegister(model, table, anchor)
         images = {row: read_image_file(dataset.root / names[row]) for row in model.poses}
-        accuracy = calibrate_accuracy(model, descriptors, images, top_k, progress)
+        accuracy = calibrate_accuracy(
+            model, descriptors, images, top_k, progress, calibration_images, known_cameras=posed
+        )
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)
     model.reconstruction.write_binary(str(model_dir))

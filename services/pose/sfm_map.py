@@ -30,8 +30,21 @@ class SfmLocalizer:
         self.top_k = int(section.localization.get("top_k", 5))
         self.min_inliers = int(section.localization.get("min_inliers", 15))
         accuracy = section.localization.get("accuracy", {})
-        self.position_factor = accuracy.get("position", {}).get("factor")
-        self.orientation_factor = accuracy.get("orientation", {}).get("factor")
+        # held-out images localized as a query without intrinsics, and (posed databases) with
+        # their own: a pose is scaled by the factor of the way it was made
+        by_intrinsics = {False: accuracy, True: accuracy.get("with_intrinsics", accuracy)}
+        self.factors = {
+            known: (calibration.get("position", {}).get("factor"), calibration.get("orientation", {}).get("factor"))
+            for known, calibration in by_intrinsics.items()
+        }
+        # how often PnP refused a held-out database image: what a refusal says about the candidates
+        self.held_out_refused = {
+            known: {
+                "refused": sum(1 for h in calibration.get("held_out", []) if "reason" in h),
+                "of": len(calibration.get("held_out", [])),
+            }
+            for known, calibration in by_intrinsics.items()
+        }
         self._extractor = sift_extractor()
 
     def localize(
@@ -69,13 +82,13 @@ class SfmLocalizer:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
         if not result.trusted:
             detail["message"] = result.reason or "no pose"
+            detail["held_out_refused"] = self.held_out_refused[camera is not None]
             return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
         pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
         units = self.similarity.scale if self.similarity else 1.0
-        accuracy = self.position_factor * result.position_sigma * units if self.position_factor is not None else None
-        orientation = (
-            self.orientation_factor * result.orientation_sigma_deg if self.orientation_factor is not None else None
-        )
+        position_factor, orientation_factor = self.factors[camera is not None]
+        accuracy = position_factor * result.position_sigma * units if position_factor is not None else None
+        orientation = orientation_factor * result.orientation_sigma_deg if orientation_factor is not None else None
         # metres in a geo-registered model; an unregistered one has only its own units
         position_key = "accuracy_m" if self.similarity else "accuracy_model_units"
         detail.update(

@@ -143,3 +143,15 @@ def test_refine_radius_never_claims_more_than_its_evidence():
     # a request's own initial pose is not where the calibration's runs started: the bound again
     assert _refine_accuracy(calibrated, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
     assert _refine_accuracy(bare, 1.0, None, north_42_5_m, 7.6624, from_candidate=False) == (25.0, 0.0)
+
+
+def test_a_pnp_refusal_lowers_the_answer_it_leaves_standing():
+    """Bayes on numbers worked by hand: a re-ranking answer at 0.76 whose candidates PnP refuses,
+    on a map where PnP refused 0 of 20 held-out database images (a right answer's candidates are
+    refused (0 + 1) / (20 + 2) of the time, wrong ones always): 0.76/22 / (0.76/22 + 0.24) = 0.126.
+    Where PnP refused nearly every held-out image, its refusal says little."""
+    from services.gateway.cascade import _confidence_after_refusal
+
+    assert _confidence_after_refusal(0.76, 0, 20) == pytest.approx(0.1259, abs=1e-4)
+    assert _confidence_after_refusal(0.76, 20, 20) == pytest.approx(0.7514, abs=1e-4)
+    assert _confidence_after_refusal(0.0, 0, 20) == 0.0 and _confidence_after_refusal(1.0, 0, 20) == 1.0

@@ -423,6 +423,14 @@ class Cascade:
         result, previous = request.result, request.result.location
         if out.status != "ok":
             stands = f"; the {previous.stage} answer stands" if previous else ""
+            refused = detail.get("held_out_refused") or {}
+            if previous is not None and refused.get("of"):
+                stated = previous.confidence
+                previous.confidence = _confidence_after_refusal(stated, refused["refused"], refused["of"])
+                stands += (
+                    f" at confidence {previous.confidence:.2f} (was {stated:.2f}: PnP refused "
+                    f"{refused['refused']} of {refused['of']} held-out database images, and refuses wrong candidates)"
+                )
             return StageReport(
                 Stage.REFINE,
                 StageStatus.LOW_CONFIDENCE,
@@ -480,6 +488,8 @@ class Cascade:
             return AnswerStatus.FAILED if unanswered else AnswerStatus.NO_MATCH
         if any(r.status in UNANSWERED for r in result.stages):
             return AnswerStatus.DEGRADED  # a finer stage was wanted but is down or out of budget
+        if result.location.confidence < LOW_CONFIDENCE:  # a later stage may have revised it (PnP refusing)
+            return AnswerStatus.LOW_CONFIDENCE
         produced = next(r for r in result.stages if r.stage == result.location.stage)
         return AnswerStatus(produced.status)
 
@@ -524,6 +534,15 @@ def _refine_accuracy(
         return manifest.retrieval_radius_m, 0.0
     moved = float(haversine_m(previous.lat, previous.lon, lat, lon))
     return previous.accuracy_m + moved, start_confidence
+
+
+def _confidence_after_refusal(confidence: float, refused: int, held_out: int) -> float:
+    """P(the previous answer is right | PnP refused its candidates), by Bayes: a right answer's
+    candidates are refused as often as the map's held-out database images were (Laplace's rule
+    of succession over them); wrong candidates are taken to be always refused, which overstates
+    the evidence against the answer rather than its confidence."""
+    refused_if_right = (refused + 1) / (held_out + 2)
+    return confidence * refused_if_right / (confidence * refused_if_right + (1.0 - confidence))
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

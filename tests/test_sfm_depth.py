@@ -1,0 +1,34 @@
+"""Lifting keypoints by rendered depth (``index_builder/sfm.py`` ``lift_by_depth``), the demo
+town's SfM route: on a depth map worked out by hand (a wall 5 m ahead, a farther one 10 m ahead
+on the right half, sky above), keypoints on either wall land on it and reproject onto themselves
+through ``Pose.project``; those straddling the step or on the sky are not lifted."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from index_builder.sfm import lift_by_depth
+from services.common.geometry import Camera, Pose
+
+CAMERA = Camera.pinhole(320, 240, 240.0)
+
+
+def test_keypoints_on_smooth_depth_lift_onto_their_surface_and_edges_are_dropped():
+    pose = Pose.look_at(eye=(3.0, -2.0, 1.6), target=(3.0, 10.0, 1.6))  # looking north
+    depth = np.zeros((240, 320), dtype=np.float32)
+    depth[80:, :160] = 5.0  # rows 80.. are walls; the rows above are sky (nothing drawn)
+    depth[80:, 160:] = 10.0
+    rng = np.random.default_rng(0)
+    near = np.c_[rng.uniform(2, 157, 200), rng.uniform(83, 238, 200)]  # pixel coordinates, centres at +0.5
+    far = np.c_[rng.uniform(163, 318, 200), rng.uniform(83, 238, 200)]
+    step = np.c_[rng.uniform(159.6, 160.4, 20), rng.uniform(100, 200, 20)]  # on the 5 m / 10 m edge
+    sky = np.c_[rng.uniform(0, 320, 20), rng.uniform(0, 78, 20)]
+    keypoints = np.concatenate([near, far, step, sky])
+
+    xyz, keep = lift_by_depth(keypoints, depth, CAMERA, pose)
+
+    assert keep[:400].all() and not keep[400:].any()
+    # camera z is the wall's depth; the walls face the camera, so world y is 2 m behind it plus that
+    assert np.allclose(xyz[:200, 1], -2.0 + 5.0) and np.allclose(xyz[200:, 1], -2.0 + 10.0)
+    pixels, z = pose.project(CAMERA, xyz)
+    assert np.allclose(pixels, keypoints[:400], atol=1e-6) and (z > 0).all()

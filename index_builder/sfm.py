@@ -68,6 +68,19 @@ CALIBRATION_IMAGES = 10  # held-out database images the accuracy is calibrated o
 # ... of a model lifted by depth, whose folds cost a PnP each, not a re-mapping: a finer quantile
 DEPTH_CALIBRATION_IMAGES = 20
 TRIANGULATION_MAX_ERROR_PX = 4.0
+# COLMAP's defaults refuse to start a model from a pair whose median triangulation angle is
+# under 16 deg (relaxed by COLMAP itself down to 4), whose motion is mostly along the optical
+# axis, or whose tracks are all two-view ones (every track of a two-photo set): the DSC_0410/0411
+# pair (median angle 0.8 deg, |t_z| 0.99) fails all three. When the defaults register nothing,
+# the mapping is run once more with these gates opened; the points are still filtered at
+# COLMAP's 1.5 deg (mapper.filter_min_tri_angle), so every kept point is triangulated at least
+# that wide, and the manifest says which initialization built the model (docs/sfm.md).
+RELAXED_INIT_MIN_TRI_ANGLE_DEG = 0.5
+DEFAULT_INITIALIZATION = "colmap defaults"
+RELAXED_INITIALIZATION = (
+    f"relaxed: initial pair from a median triangulation angle of {RELAXED_INIT_MIN_TRI_ANGLE_DEG} deg, "
+    "any forward motion, two-view tracks kept"
+)
 MIN_TRIANGULATION_ANGLE_DEG = 1.5
 
 
@@ -82,15 +95,48 @@ class SfmModel:
     reconstruction: pycolmap.Reconstruction
     models: int
     source: str
+    initialization: str  # which mapping options built it (DEFAULT_INITIALIZATION or RELAXED_INITIALIZATION)
     # the model rebuilt without one image, in its own frame: (features, poses)
     without: Callable[[int], tuple[SfmFeatures, dict[int, Pose]]]
 
 
+def mapping_options(relaxed: bool, image_names: list[str] | None = None) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapping options (one thread, seeded), with the initialization gates
+    of :data:`RELAXED_INITIALIZATION` opened when ``relaxed``. The model-size floor stays
+    COLMAP's: it discards a second model under min(10, 0.8 x the images), so a small database
+    keeps its small models, and the first model is always kept."""
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads, options.random_seed = 1, 0
+    if image_names is not None:
+        options.image_names = image_names
+    if relaxed:
+        options.mapper.init_min_tri_angle = RELAXED_INIT_MIN_TRI_ANGLE_DEG
+        options.mapper.init_max_forward_motion = 1.0
+        options.triangulation.ignore_two_view_tracks = False
+    return options
+
+
+def incremental_mapping(
+    database: Path, root: Path, output: Path, image_names: list[str] | None = None, relaxed: bool | None = None
+) -> tuple[dict[int, pycolmap.Reconstruction], bool]:
+    """The models COLMAP maps from ``database`` and whether the relaxed initialization made
+    them: the defaults first, the relaxed gates only when the defaults register nothing
+    (``relaxed`` given: those options only, as the model being re-mapped was built)."""
+    for attempt in (False, True) if relaxed is None else (relaxed,):
+        folder = output / ("relaxed" if attempt else "default")
+        folder.mkdir(parents=True)
+        models = pycolmap.incremental_mapping(database, root, folder, mapping_options(attempt, image_names))
+        if models:
+            return models, attempt
+    return {}, attempt
+
+
 def reconstruct(
     root: Path, names: list[str], workdir: Path, descriptors: np.ndarray | None = None, progress: bool = True
-) -> tuple[pycolmap.Reconstruction, int, Path]:
+) -> tuple[pycolmap.Reconstruction, int, Path, bool]:
     """Incremental SfM of ``names`` (paths under ``root``): the largest model, how many models
-    there were, and the COLMAP database (keypoints and descriptors of every image)."""
+    there were, the COLMAP database (keypoints and descriptors of every image) and whether the
+    relaxed initialization built it."""
     database = workdir / "database.db"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = SIFT_MAX_SIDE
@@ -124,17 +170,19 @@ def reconstruct(
             )
         bar.update()
         bar.set_postfix_str("incremental mapping + bundle adjustment")
-        mapping = pycolmap.IncrementalPipelineOptions()
-        mapping.num_threads = 1
-        mapping.random_seed = 0
-        output = workdir / "sparse"
-        output.mkdir()
-        models = pycolmap.incremental_mapping(database, root, output, mapping)
+        models, relaxed = incremental_mapping(database, root, workdir / "sparse")
         bar.update()
     if not models:
-        raise DatasetError(f"structure from motion registered no images of {len(names)} (too little overlap?)")
+        raise DatasetError(
+            f"structure from motion registered no images of {len(names)} (too little overlap?), "
+            "also with the initialization relaxed"
+        )
+    if relaxed:
+        log.warning(
+            "SfM: COLMAP's default initialization registered nothing; the model is from the %s", RELAXED_INITIALIZATION
+        )
     largest = max(models.values(), key=lambda r: r.num_reg_images())
-    return largest, len(models), database
+    return largest, len(models), database, relaxed
 
 
 def retrieval_pairs(descriptors: np.ndarray, k: int) -> list[tuple[int, int]]:
@@ -151,17 +199,13 @@ def incremental_model(
     """:func:`reconstruct`, read into an :class:`SfmModel` (rows: positions in ``names``) whose
     ``without`` re-maps the same features and matches without one image (in ``workdir``, which
     must outlive the model's use)."""
-    reconstruction, count, database = reconstruct(root, names, workdir, descriptors, progress)
+    reconstruction, count, database, relaxed = reconstruct(root, names, workdir, descriptors, progress)
     row_of_name = {name: i for i, name in enumerate(names)}
     cameras, poses, features = read_model(reconstruction, database, row_of_name)
 
     def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads, options.random_seed = 1, 0
-        options.image_names = [name for i, name in enumerate(names) if i != row]
-        output = workdir / f"without-{row}"
-        output.mkdir()
-        models = pycolmap.incremental_mapping(database, root, output, options)
+        others = [name for i, name in enumerate(names) if i != row]
+        models, _ = incremental_mapping(database, root, workdir / f"without-{row}", others, relaxed)
         if not models:
             return _pack([], np.zeros(0, dtype=np.int64), np.zeros((0, 3))), {}
         _, fold_poses, fold_features = read_model(
@@ -169,7 +213,10 @@ def incremental_model(
         )
         return fold_features, fold_poses
 
-    return SfmModel(cameras, poses, features, reconstruction, count, "pycolmap incremental SfM", without)
+    initialization = RELAXED_INITIALIZATION if relaxed else DEFAULT_INITIALIZATION
+    return SfmModel(
+        cameras, poses, features, reconstruction, count, "pycolmap incremental SfM", initialization, without
+    )
 
 
 def read_model(
@@ -335,7 +382,7 @@ def posed_database_model(
         return triangulation.features(without=row), {r: p for r, p in poses.items() if r != row}
 
     reconstruction = pycolmap.Reconstruction()  # the poses are the CSV's: no COLMAP model to keep
-    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, POSED_DATABASE, without)
+    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, POSED_DATABASE, "given poses", without)
 
 
 def scene_depth_model(root: Path, names: list[str], table: ImageTable, scene, progress: bool = True) -> SfmModel:
@@ -378,7 +425,7 @@ def scene_depth_model(root: Path, names: list[str], table: ImageTable, scene, pr
     def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
         return features(without=row), {r: p for r, p in poses.items() if r != row}
 
-    return SfmModel(cameras, poses, features(), pycolmap.Reconstruction(), 1, SCENE_DEPTH, without)
+    return SfmModel(cameras, poses, features(), pycolmap.Reconstruction(), 1, SCENE_DEPTH, "given poses", without)
 
 
 def lift_by_depth(
@@ -437,7 +484,8 @@ def colmap_model(path: Path, dataset_root: Path, table: ImageTable, progress: bo
     def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
         return triangulation.features(without=row), {r: p for r, p in poses.items() if r != row}
 
-    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, f"colmap model {path}", without)
+    source = f"colmap model {path}"
+    return SfmModel(cameras, poses, triangulation.features(), reconstruction, 1, source, "given poses", without)
 
 
 # --------------------------------------------------------------------------- registration
@@ -667,6 +715,7 @@ def write_sfm(
         "images": len(names),
         "registered_images": registered,
         "models": model.models,
+        "initialization": model.initialization,
         "points3d": int(len(model.features.point_ids)),
         "georegistration": georegistration,
         "geo": geo,

@@ -1,8 +1,9 @@
 """Structure-from-motion maps and the PnP refine method on real photos: the geo-registration's
 similarity fit, the Sacre-Coeur map (built with ``--sfm`` from the nine database photos, its
 held-out calibration a leave-one-out over them, the tenth photo localized through the cascade),
-a query the model cannot see, maupertuis against its given poses, and a reconstruction that
-registers nothing (the DSC_0410/0411 pair)."""
+a query the model cannot see, maupertuis against its given poses, the DSC_0410/0411 pair's
+relative pose against a direct two-view estimate, and a reconstruction that registers nothing
+(sacre_coeur1/2, day and night)."""
 
 from __future__ import annotations
 
@@ -199,13 +200,57 @@ def test_maupertuis_photos_localize_against_the_model_without_their_observations
 # --------------------------------------------------------------------------- pairs
 
 
+# relative pose of the DSC_0410/0411 model against the OpenCV five-point estimate with the
+# model's cameras (docs/sfm.md): measured 0.12 deg / 0.56 deg. The pair turns by only 0.48 deg,
+# so the rotation bound stays under that (a model that lost the rotation fails); the direction
+# bound is below the oracle's own spread (200 bootstraps of its matches: median 2.7 deg, 95th
+# percentile 7.4 deg) and far from a reversed baseline (179 deg)
+PAIR_ROTATION_TOLERANCE_DEG = 0.3
+PAIR_DIRECTION_TOLERANCE_DEG = 5.0
+
+
+@pytest.mark.slow
+def test_the_dsc_pair_relative_pose_agrees_with_a_direct_two_view_estimate(shared_data, tmp_path):
+    """A two-photo database (mostly forward motion, median triangulation angle 0.8 deg) that
+    COLMAP's default initialization cannot start from: the relaxed one reconstructs it, and the
+    pose between the two cameras agrees with OpenCV's essential matrix on its own SIFT matches
+    given the model's refined cameras."""
+    import cv2
+
+    from index_builder.sfm import RELAXED_INITIALIZATION, incremental_model
+    from tests.two_view_oracle import pose_errors, relative_pose
+
+    names = ["DSC_0410.JPG", "DSC_0411.JPG"]
+    model = incremental_model(shared_data / "pairs", names, tmp_path, progress=False)
+    assert model.initialization == RELAXED_INITIALIZATION and sorted(model.poses) == [0, 1]
+    first, second = model.poses[0], model.poses[1]
+    rotation = second.R @ first.R.T
+    direction = second.t - rotation @ first.t
+    direction /= np.linalg.norm(direction)
+    # COLMAP's filter keeps only points seen under >= 1.5 deg, the relaxed gate notwithstanding
+    xyz = model.features.xyz
+    assert len(xyz) >= 100
+    rays = [(xyz - pose.center) / np.linalg.norm(xyz - pose.center, axis=1, keepdims=True) for pose in (first, second)]
+    angles = np.degrees(np.arccos(np.clip(np.sum(rays[0] * rays[1], axis=1), -1, 1)))
+    assert angles.min() >= 1.5 - 1e-6, angles.min()
+
+    gray = [cv2.imread(str(shared_data / "pairs" / name), cv2.IMREAD_GRAYSCALE) for name in names]
+    direct = relative_pose(gray[0], gray[1], model.cameras[0], model.cameras[1])
+    assert direct.inliers >= 200
+    rotation_error, direction_error = pose_errors(rotation, direction, direct)
+    assert rotation_error < PAIR_ROTATION_TOLERANCE_DEG and direction_error < PAIR_DIRECTION_TOLERANCE_DEG, (
+        rotation_error,
+        direction_error,
+    )
+
+
 @pytest.mark.slow
 def test_a_reconstruction_that_registers_nothing_is_reported(shared_data, tmp_path):
-    """COLMAP's incremental initializer finds no initial pair in the DSC_0410/0411 pair (756
-    verified matches, uncalibrated: no EXIF focal), so the build stops and says so; the
-    relative-pose comparison of issue 11 is not reached (docs/sfm.md)."""
+    """sacre_coeur1/2 show the same facade by day and by night from far apart: SIFT finds 21
+    tentative matches and geometric verification keeps none, so neither the default nor the
+    relaxed initialization has a pair to start from and the build stops and says so."""
     from index_builder.sfm import incremental_model
     from services.common.errors import DatasetError
 
-    with pytest.raises(DatasetError, match="registered no images of 2"):
-        incremental_model(shared_data / "pairs", ["DSC_0410.JPG", "DSC_0411.JPG"], tmp_path, progress=False)
+    with pytest.raises(DatasetError, match="registered no images of 2 .*also with the initialization relaxed"):
+        incremental_model(shared_data / "pairs", ["sacre_coeur1.jpg", "sacre_coeur2.jpg"], tmp_path, progress=False)

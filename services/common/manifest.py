@@ -123,6 +123,9 @@ class SfmSection(Section):
     images: int
     registered_images: int
     models: int = 1
+    # which mapping options built a reconstructed model ("colmap defaults", or the relaxed
+    # initialization when the defaults registered nothing); "given poses" for a triangulation
+    initialization: str | None = None
     points3d: int
     georegistration: dict[str, Any]
     geo: dict[str, Any] | None = None

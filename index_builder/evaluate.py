@@ -193,7 +193,7 @@ def run_cascade(
     results and their scored per-query answers."""
     from tqdm import tqdm
 
-    from services.common.images import read_image_file
+    from services.common.images import read_photo_file
 
     table = cascade.registry.get(options.map).images
     results, answers = [], []
@@ -202,11 +202,12 @@ def run_cascade(
     ):
         path = queries.root / q.path
         try:
-            rgb = read_image_file(path)
+            photo = read_photo_file(path)
         except (OSError, VlocError) as exc:
             raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
         recorded.key = row
-        result = cascade.localize(rgb, options, request_id=f"eval-{row}")
+        # the EXIF focal length too: the server reads it from the same bytes
+        result = cascade.localize(photo.rgb, options, request_id=f"eval-{row}", exif_focal=photo.exif_focal)
         results.append(result)
         answers.append(score_answer(table, q, result, threshold_m))
     timeouts = sum(r.status == StageStatus.TIMEOUT for result in results for r in result.stages)

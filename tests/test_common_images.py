@@ -1,4 +1,5 @@
 import io
+import math
 import struct
 import zlib
 
@@ -124,3 +125,85 @@ def test_extreme_aspect_ratio_is_refused_from_the_header():
 def test_garbage_behind_a_real_signature_is_refused(data, error):
     with pytest.raises(error):
         decode_image(data, **LIMITS)
+
+
+# --------------------------------------------------------------------------- EXIF focal length
+
+
+def with_exif(path, orientation: int | None = None, **tags) -> bytes:
+    """A real fixture photo re-saved with the given Exif-IFD tags (``ExifTags.Base`` names)."""
+    from PIL import ExifTags
+
+    exif = Image.Exif()
+    if orientation is not None:
+        exif[ExifTags.Base.Orientation] = orientation
+    ifd = exif.get_ifd(ExifTags.IFD.Exif)
+    for name, value in tags.items():
+        ifd[ExifTags.Base[name]] = value
+    buffer = io.BytesIO()
+    Image.open(path).save(buffer, format="JPEG", quality=95, exif=exif)
+    return buffer.getvalue()
+
+
+def test_no_fixture_photo_has_an_exif_focal_length(shared_data):
+    """Why the tests below write their own tags: the fixtures' Flickr and LightGlue JPEGs carry none."""
+    from services.common.images import decode_photo
+
+    photos = sorted((shared_data / "pairs").glob("*")) + sorted((shared_data / "landmarks").glob("*/*.jpg"))
+    assert len(photos) == 27
+    assert all(decode_photo(p.read_bytes(), **LIMITS).exif_focal is None for p in photos)
+
+
+def test_a_35mm_equivalent_focal_length_gives_the_same_diagonal_field_of_view(shared_data):
+    """28 mm on the 36 x 24 mm frame sees 75.4 deg across the diagonal; the decoded focal length in
+    pixels must see the same across the 1024 x 682 photo's diagonal."""
+    from services.common.images import decode_photo
+
+    photo = decode_photo(with_exif(shared_data / "pairs" / "DSC_0410.JPG", FocalLengthIn35mmFilm=28), **LIMITS)
+    assert photo.exif_focal is not None and "FocalLengthIn35mmFilm 28" in photo.exif_focal.basis
+    film_fov = 2 * math.degrees(math.atan(math.hypot(36, 24) / 2 / 28))
+    photo_fov = 2 * math.degrees(math.atan(math.hypot(1024, 682) / 2 / photo.exif_focal.focal_px))
+    assert film_fov == pytest.approx(75.38, abs=0.01) and photo_fov == pytest.approx(film_fov, abs=1e-9)
+
+
+def test_focal_length_and_sensor_resolution_give_pixels_of_a_downscaled_rotated_photo(shared_data):
+    """A 4.3 mm lens on a 6.17 mm wide sensor read out at 4000 px (6483 px/cm), the photo since
+    downscaled to 1024 px and stored turned (Orientation 6): the lens spans 4.3 / 6.17 of the
+    sensor's width, so 4.3 / 6.17 x 1024 = 713.6 px, whichever way up the decoded image is."""
+    from PIL.TiffImagePlugin import IFDRational
+
+    from services.common.images import decode_photo
+
+    data = with_exif(
+        shared_data / "pairs" / "DSC_0410.JPG",
+        orientation=6,
+        FocalLength=IFDRational(43, 10),
+        FocalPlaneXResolution=IFDRational(4000 * 1000, 617),  # px per cm
+        FocalPlaneResolutionUnit=3,
+        ExifImageWidth=4000,
+        FocalLengthIn35mmFilm=24,  # the physical tags take precedence over the rounded equivalent
+    )
+    photo = decode_photo(data, **LIMITS)
+    assert photo.rgb.shape == (1024, 682, 3)
+    assert photo.exif_focal.focal_px == pytest.approx(4.3 / 6.17 * 1024, rel=1e-9)
+    camera = photo.exif_focal.camera(682, 1024)
+    assert camera.model == "SIMPLE_PINHOLE" and camera.params == pytest.approx((713.6467, 341.0, 512.0), rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "tags",
+    [
+        {"FocalLength": (0, 0), "FocalPlaneXResolution": (6483, 1)},  # 0/0: no value
+        {"FocalLengthIn35mmFilm": 0},
+        {"FocalLengthIn35mmFilm": 2},  # 57 px on a 1024 px photo: 169 deg across the diagonal, no lens PnP can use
+        {"FocalLength": (43, 10), "FocalPlaneXResolution": (6483, 1), "FocalPlaneResolutionUnit": 9},  # no unit
+    ],
+)
+def test_unusable_exif_focal_tags_give_no_focal_and_the_photo_still_decodes(shared_data, tags):
+    from PIL.TiffImagePlugin import IFDRational
+
+    from services.common.images import decode_photo
+
+    values = {k: IFDRational(*v) if isinstance(v, tuple) else v for k, v in tags.items()}
+    photo = decode_photo(with_exif(shared_data / "pairs" / "DSC_0410.JPG", **values), **LIMITS)
+    assert photo.exif_focal is None and photo.rgb.shape == (682, 1024, 3)

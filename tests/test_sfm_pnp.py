@@ -139,6 +139,42 @@ def test_the_tenth_photo_is_localized_by_pnp_in_the_model_frame(sacre_coeur_map,
 
 
 @pytest.mark.slow
+def test_an_exif_focal_length_is_the_query_camera_and_the_answer_says_which(sacre_coeur_map, shared_data, tmp_path):
+    """The tenth photo (780 x 1063, no EXIF) uploaded over REST with FocalLengthIn35mmFilm 41 mm
+    written into a copy: PnP keeps that focal length (not refined), and the refine report says
+    ``intrinsics_source: exif`` with the tags. 41 mm on the 36 x 24 mm frame is 55.6 deg across
+    the diagonal, so the photo's 1318.5 px diagonal is seen by a focal length of
+    659.2 / tan(27.8 deg) = 1249 px; the cascade without EXIF estimates 1259 px (docs/sfm.md)."""
+    from fastapi.testclient import TestClient
+    from PIL import ExifTags, Image
+
+    from services.common.config import Settings
+    from services.embedded import build_embedded_app
+
+    _, maps = sacre_coeur_map
+    query = next((shared_data / "landmarks" / "queries").glob(f"*{SACRE_COEUR}*"))
+    exif = Image.Exif()
+    exif.get_ifd(ExifTags.IFD.Exif)[ExifTags.Base.FocalLengthIn35mmFilm] = 41
+    upload = tmp_path / "query.jpg"
+    Image.open(query).save(upload, quality=95, exif=exif)
+    half_fov = math.atan(math.hypot(36, 24) / 2 / 41)
+    expected_px = math.hypot(780, 1063) / 2 / math.tan(half_fov)
+    with TestClient(build_embedded_app(Settings(maps_dir=maps, cache_ttl_s=0))) as client:
+        response = client.post(
+            "/localize", params={"map": "sc", "budget_ms": 60_000}, files={"image": upload.read_bytes()}
+        )
+    assert response.status_code == 200, response.text
+    refine = response.json()["stages"][-1]
+    assert refine["stage"] == "refine" and refine["status"] == "ok", refine
+    detail = refine["detail"]
+    assert detail["method"] == "pnp" and detail["intrinsics_source"] == "exif" and detail["inliers"] >= 100
+    assert detail["exif_focal"]["from"] == "FocalLengthIn35mmFilm 41 mm"
+    assert detail["exif_focal"]["focal_px"] == pytest.approx(expected_px, rel=1e-9)
+    assert detail["camera"]["params"][0] == pytest.approx(expected_px, rel=1e-9)  # given, not re-estimated
+    assert abs(expected_px / 1259 - 1) < 0.02
+
+
+@pytest.mark.slow
 def test_a_photo_the_model_cannot_see_is_low_confidence_with_the_reason(sacre_coeur_map, shared_data):
     from services.common.images import read_image_file
     from services.common.mapstore import MapArtifact

@@ -1,14 +1,18 @@
-"""Decoding untrusted uploads into RGB arrays, with limits checked before any pixel is decoded."""
+"""Decoding untrusted uploads into RGB arrays, with limits checked before any pixel is decoded,
+and the camera's focal length from their EXIF tags."""
 
 from __future__ import annotations
 
 import io
+import math
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import ExifTags, Image, ImageOps, UnidentifiedImageError
 
 from services.common.errors import ImageTooLarge, InvalidImage
+from services.common.geometry import Camera
 
 ACCEPTED_FORMATS = {"JPEG", "PNG", "WEBP"}
 # wider than any camera frame or stitched panorama strip: such an image is a strip of pixels,
@@ -16,9 +20,84 @@ ACCEPTED_FORMATS = {"JPEG", "PNG", "WEBP"}
 # side 512 it would be 1.6 G)
 MAX_ASPECT_RATIO = 20
 
+# the diagonal of the 36 x 24 mm film frame: a 35 mm-equivalent focal length is the focal length
+# that gives the photo's diagonal field of view on that frame (the crop-factor convention)
+FILM_35MM_DIAGONAL_MM = math.hypot(36.0, 24.0)
+# FocalPlaneResolutionUnit: 2 inch, 3 centimetre (EXIF 2.3; 4 and 5 are the later mm and um)
+MM_PER_RESOLUTION_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+# an EXIF focal length outside these long sides is no lens that PnP could use (pose/pnp.py
+# refuses estimated focal lengths outside 0.25-10 long sides for the same reason)
+EXIF_FOCAL_LONG_SIDES = (0.25, 10.0)
+
+
+@dataclass(frozen=True)
+class ExifFocal:
+    """The focal length in pixels of the decoded image, from its EXIF tags; ``basis`` names the
+    tags and values it came from."""
+
+    focal_px: float
+    basis: str
+
+    def camera(self, width: int, height: int) -> Camera:
+        """A SIMPLE_PINHOLE camera for the ``width`` x ``height`` image, principal point at the
+        centre (EXIF has none) and no distortion."""
+        return Camera("SIMPLE_PINHOLE", width, height, (self.focal_px, width / 2, height / 2))
+
+
+@dataclass(frozen=True)
+class DecodedImage:
+    rgb: np.ndarray  # HxWx3 uint8, EXIF orientation applied
+    exif_focal: ExifFocal | None  # None when the EXIF does not give a usable focal length
+
+
+def _positive(value) -> float | None:
+    try:
+        number = float(value)  # Pillow's IFDRational with a zero denominator is nan
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return number if math.isfinite(number) and number > 0 else None
+
+
+def exif_focal_length(img: Image.Image) -> ExifFocal | None:
+    """The focal length in pixels from the EXIF of ``img`` (as stored, before orientation: a
+    focal length in pixels does not change when the image is turned). Preferred: FocalLength
+    (mm) times FocalPlaneXResolution (pixels per unit of the sensor, for the image of
+    PixelXDimension pixels, rescaled to this one); else FocalLengthIn35mmFilm over the 35 mm
+    frame's diagonal times this image's. None when neither is there, or the value is no lens."""
+    try:
+        ifd = img.getexif().get_ifd(ExifTags.IFD.Exif)
+    except Exception:  # noqa: BLE001 - corrupt EXIF is no reason to refuse the photo: it has no focal
+        return None
+    width, height = img.size
+    tags = ExifTags.Base
+    focal_mm = _positive(ifd.get(tags.FocalLength))
+    resolution = _positive(ifd.get(tags.FocalPlaneXResolution))
+    unit_mm = MM_PER_RESOLUTION_UNIT.get(ifd.get(tags.FocalPlaneResolutionUnit, 2))
+    found = None
+    if focal_mm and resolution and unit_mm:
+        reference_width = _positive(ifd.get(tags.ExifImageWidth)) or width  # PixelXDimension
+        focal_px = focal_mm * resolution / unit_mm * width / reference_width
+        found = ExifFocal(
+            focal_px, f"FocalLength {focal_mm:g} mm, FocalPlaneXResolution {resolution / unit_mm:g} px/mm"
+        )
+    equivalent_mm = _positive(ifd.get(tags.FocalLengthIn35mmFilm))
+    if found is None and equivalent_mm:
+        focal_px = equivalent_mm / FILM_35MM_DIAGONAL_MM * math.hypot(width, height)
+        found = ExifFocal(focal_px, f"FocalLengthIn35mmFilm {equivalent_mm:g} mm")
+    low, high = EXIF_FOCAL_LONG_SIDES
+    if found is None or not low <= found.focal_px / max(width, height) <= high:
+        return None
+    return found
+
 
 def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
-    """Decode JPEG/PNG/WebP bytes to an ``HxWx3`` uint8 RGB array, EXIF orientation applied.
+    """:func:`decode_photo`'s pixels."""
+    return decode_photo(data, max_bytes, max_pixels).rgb
+
+
+def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
+    """Decode JPEG/PNG/WebP bytes to an ``HxWx3`` uint8 RGB array, EXIF orientation applied,
+    and the focal length its EXIF gives (:func:`exif_focal_length`).
 
     Raises :class:`InvalidImage` (empty, not an image, unsupported format, truncated) or
     :class:`ImageTooLarge` (too many bytes, or a header announcing more than ``max_pixels``:
@@ -84,18 +163,24 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
             img.load()
         finally:
             Image.MAX_IMAGE_PIXELS = previous
+        focal = exif_focal_length(img)
         img = ImageOps.exif_transpose(img)
         rgb = img.convert("RGB")
     except Exception as exc:  # noqa: BLE001 - decoders raise OSError, SyntaxError, ValueError, struct.error, ...
         raise InvalidImage(f"the {img.format} data is truncated or corrupt ({exc}); re-export the photo") from None
-    return np.asarray(rgb, dtype=np.uint8)
+    return DecodedImage(np.asarray(rgb, dtype=np.uint8), focal)
 
 
 def read_image_file(path, max_pixels: int = 200_000_000) -> np.ndarray:
     """Decode an image file from disk (a dataset image) with the same rules as uploads."""
+    return read_photo_file(path, max_pixels).rgb
+
+
+def read_photo_file(path, max_pixels: int = 200_000_000) -> DecodedImage:
+    """:func:`read_image_file` with the EXIF focal length (a query photo read by ``vloc eval``)."""
     with open(path, "rb") as handle:
         data = handle.read()
-    return decode_image(data, max_bytes=len(data) + 1, max_pixels=max_pixels)
+    return decode_photo(data, max_bytes=len(data) + 1, max_pixels=max_pixels)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:

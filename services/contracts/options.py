@@ -150,7 +150,10 @@ class LocalizeOptions(BaseModel):
         max_length=7,
         description="pose to refine from: qw qx qy qz tx ty tz (world-to-camera, map frame)",
     )
-    intrinsics: Intrinsics | None = Field(None, description="the query camera; default: the database camera, scaled")
+    intrinsics: Intrinsics | None = Field(
+        None,
+        description="the query camera; default: the photo's EXIF focal length, else the database camera scaled (MCLoc) or estimated (PnP)",
+    )
     matches_png: bool = Field(
         False, description="include PNGs (query beside its best match, render at the pose), base64"
     )

@@ -71,6 +71,18 @@ class RefineMethod(StrEnum):
     PNP_MCLOC = "pnp+mcloc"
 
 
+class IntrinsicsSource(StrEnum):
+    """Where the query camera the refine stage used came from: the request's ``intrinsics``,
+    the photo's EXIF focal length (principal point at the centre), the database camera scaled
+    to the query (MCLoc, when neither is given), or estimated with the pose (PnP). The
+    intrinsics dict the cascade passes to :meth:`PoseStage.refine` carries it as ``source``."""
+
+    REQUEST = "request"
+    EXIF = "exif"
+    DATABASE_CAMERA = "database camera"
+    ESTIMATED = "estimated"
+
+
 class PoseFrame(StrEnum):
     """The frame of a refined pose: the map's east-north-up frame, or an SfM model's own."""
 
@@ -165,7 +177,7 @@ class PoseStage(Protocol):
         rgb: np.ndarray,
         init_image_id: int | None,
         init_pose: tuple | None,
-        intrinsics: dict | None,
+        intrinsics: dict | None,  # {model, width, height, params, source: IntrinsicsSource}
         budget_s: float,
         want_png: bool = False,
         timeout_s: float | None = None,

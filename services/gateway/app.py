@@ -25,7 +25,7 @@ from services.common.cache import Cache, answer_key, lookup
 from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
 from services.common.grpc_service import request_id_var
-from services.common.images import decode_image
+from services.common.images import decode_photo
 from services.common.mapstore import read_thumbnail
 from services.contracts.options import LocalizeOptions
 from services.contracts.results import LocalizeResult
@@ -239,10 +239,12 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         admission.acquire(opts.budget_ms / 1000, "rest")  # beyond the limit: 429 at once (cache hits pass)
         token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
         try:
-            rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
+            photo = decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
             decode_ms = (time.perf_counter() - t) * 1000
             t = time.perf_counter()
-            result = cascade.localize(rgb, opts, request_id, decode_ms=round(decode_ms, 2))
+            result = cascade.localize(
+                photo.rgb, opts, request_id, decode_ms=round(decode_ms, 2), exif_focal=photo.exif_focal
+            )
         finally:
             request_id_var.reset(token)
             admission.release()

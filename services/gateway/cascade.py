@@ -27,6 +27,7 @@ from services.common.calibration import AccuracyRadius, Calibration, is_calibrat
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.georegistration import geo_pose, model_frame_pose
+from services.common.images import ExifFocal
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -34,6 +35,7 @@ from services.contracts.results import Candidate, LocalizeResult, Location, Stag
 from services.contracts.stages import (
     STAGE_ORDER,
     AnswerStatus,
+    IntrinsicsSource,
     MapRef,
     PoseFrame,
     RefineMethod,
@@ -76,6 +78,7 @@ class Request:
     cells: list[int] | None = None  # the cells retrieval is restricted to (a confident classification)
     fallback: str = ""  # why retrieval is exhaustive although the map has cells
     reports: dict[Stage, StageReport] = field(default_factory=dict)
+    exif_focal: ExifFocal | None = None  # the upload's EXIF focal length, when it gives one
 
     @property
     def manifest(self):
@@ -108,16 +111,23 @@ class Cascade:
         return MapRef(artifact.name, artifact.version), artifact
 
     def localize(
-        self, rgb: np.ndarray, options: LocalizeOptions, request_id: str | None = None, decode_ms: float = 0.0
+        self,
+        rgb: np.ndarray,
+        options: LocalizeOptions,
+        request_id: str | None = None,
+        decode_ms: float = 0.0,
+        exif_focal: ExifFocal | None = None,
     ) -> LocalizeResult:
-        """``options.map`` must name the map (transports resolve the server's default first)."""
+        """``options.map`` must name the map (transports resolve the server's default first);
+        ``exif_focal``: the photo's EXIF focal length (``decode_photo``), the query camera when
+        the request gives no intrinsics."""
         if not options.map:
             raise InvalidOption("name a map: the request gave none and the server has no default map")
         map_ref, artifact = self.resolve(options.map)
         result = LocalizeResult(
             request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [], {"decode": decode_ms}
         )
-        request = Request(rgb, options, map_ref, artifact, Budget(options.budget_ms), result)
+        request = Request(rgb, options, map_ref, artifact, Budget(options.budget_ms), result, exif_focal=exif_focal)
         for stage in STAGE_ORDER:
             report = self._not_run(stage, request) or self.steps[stage](request)
             request.reports[stage] = report
@@ -341,7 +351,7 @@ class Cascade:
                 request.rgb,
                 start_id,
                 tuple(options.init_pose) if options.init_pose else None,
-                options.intrinsics.model_dump() if options.intrinsics else None,
+                self._query_intrinsics(request),
                 budget_s=max(budget.left_s() - REFINE_RESPONSE_MARGIN_S, 0.0),
                 want_png=options.matches_png,
                 timeout_s=budget.left_s(),
@@ -354,6 +364,8 @@ class Cascade:
         except InvalidOption as exc:
             return StageReport(Stage.REFINE, StageStatus.SKIPPED, ms=_ms(t), reason=exc.message)
         detail = dict(out.detail)
+        if detail.get("intrinsics_source") == IntrinsicsSource.EXIF:
+            detail["exif_focal"] = {"focal_px": request.exif_focal.focal_px, "from": request.exif_focal.basis}
         method = RefineMethod(detail.get("method", RefineMethod.MCLOC))
         if method is not RefineMethod.MCLOC:
             pnp = self._pnp_answer(request, out, method, detail, t)
@@ -416,6 +428,24 @@ class Cascade:
             reason=reason,
             detail=detail,
         )
+
+    @staticmethod
+    def _query_intrinsics(request: Request) -> dict | None:
+        """The query camera for the pose stage, with its source: the request's, else the
+        photo's EXIF focal length, else none (the pose stage assumes or estimates one)."""
+        if request.options.intrinsics is not None:
+            return {**request.options.intrinsics.model_dump(), "source": IntrinsicsSource.REQUEST.value}
+        if request.exif_focal is not None:
+            height, width = request.rgb.shape[:2]
+            camera = request.exif_focal.camera(width, height)
+            return {
+                "model": camera.model,
+                "width": camera.width,
+                "height": camera.height,
+                "params": list(camera.params),
+                "source": IntrinsicsSource.EXIF.value,
+            }
+        return None
 
     def _pnp_answer(self, request: Request, out, method: RefineMethod, detail: dict, t: float) -> StageReport | None:
         """The answer of a PnP pose (None when MCLoc refined it further: the MCLoc path reports

@@ -33,7 +33,7 @@ from services.common.grpc_service import (
     image_message_bytes,
     request_id_var,
 )
-from services.common.images import decode_image
+from services.common.images import decode_photo
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.gateway.app import to_response, validated
@@ -150,12 +150,14 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             return self._run(image, opts, request_id, start)
 
     def _run(self, image: bytes, opts: LocalizeOptions, request_id: str, start: float) -> dict:
-        rgb = decode_image(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
+        photo = decode_photo(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
         decode_ms = round((time.perf_counter() - start) * 1000, 2)
         token = request_id_var.set(request_id)
         try:
             t = time.perf_counter()
-            result = self.cascade.localize(rgb, opts, request_id, decode_ms=decode_ms)
+            result = self.cascade.localize(
+                photo.rgb, opts, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal
+            )
             result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         finally:
             request_id_var.reset(token)

@@ -22,6 +22,7 @@ import numpy as np
 import pycolmap
 
 from services.common.geometry import Camera, Pose, axis_angle_to_matrix
+from services.contracts.stages import IntrinsicsSource
 
 SIFT_MAX_SIDE = 1600  # the query is downscaled to this long side before SIFT (the build's limit too)
 MATCH_RATIO = 0.8  # Lowe's ratio between the first and second nearest database descriptor
@@ -197,7 +198,7 @@ def localize(
     estimate_focal = camera is None
     if estimate_focal:
         camera = Camera("SIMPLE_PINHOLE", width, height, [FOCAL_PRIOR * max(width, height), width / 2, height / 2])
-        intrinsics_source = "estimated: focal length searched by RANSAC, refined with the pose"
+        intrinsics_source = IntrinsicsSource.ESTIMATED.value  # searched by RANSAC, refined with the pose
     result = PnPResult(None, camera, intrinsics_source, len(ids), 0, seconds=seconds, per_image=per_image)
     if len(ids) < 4:
         result.reason = f"{len(ids)} 2D-3D correspondences from {len(per_image)} database image(s): too few for a pose"

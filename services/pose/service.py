@@ -19,7 +19,7 @@ from services.common.georegistration import GeoRegistration
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import MapRef, PoseFrame, PoseOutput, RefineMethod
+from services.contracts.stages import IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
 from services.pose.mcloc import prepare_features, refine
 from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer
@@ -31,12 +31,13 @@ PNP_MCLOC_PRESET = "cpu-near"
 
 
 def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: dict | None) -> tuple[Camera, str]:
-    """The query's intrinsics: the request's, or else the database camera's scaled to the
-    query's size (an assumption the response states)."""
+    """The query's intrinsics: the cascade's (the request's or the photo's EXIF, its
+    ``source`` says which), or else the database camera's scaled to the query's size (an
+    assumption the response states)."""
     height, width = rgb.shape[:2]
     if intrinsics:
         camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
-        source = "request"
+        source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
     elif database_camera:
         camera = Camera(
             database_camera["model"],
@@ -44,7 +45,7 @@ def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: 
             database_camera["height"],
             list(database_camera["params"]),
         )
-        source = "assumed: the database camera, scaled to the query size"
+        source = IntrinsicsSource.DATABASE_CAMERA.value
     else:
         raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
     if (camera.width, camera.height) != (width, height):
@@ -115,7 +116,7 @@ class MapScene:
             detail={
                 "method": RefineMethod.MCLOC.value,
                 "init": origin,
-                "intrinsics": intrinsics_source,
+                "intrinsics_source": intrinsics_source,
                 "renders": result.renders,
                 "initial_score": float(result.initial_score),
                 "converged": result.converged,

@@ -14,8 +14,8 @@ from services.common.geometry import Camera, Pose
 from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
-from services.contracts.stages import PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import SfmFeatures, extract_sift, localize, sift_extractor
+from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
+from services.pose.pnp import PnPResult, SfmFeatures, extract_sift, localize, sift_extractor
 
 
 class SfmLocalizer:
@@ -47,17 +47,17 @@ class SfmLocalizer:
         }
         self._extractor = sift_extractor()
 
-    def localize(
-        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
-    ) -> tuple[PoseOutput, Pose | None]:
-        """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
+    def estimate(self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None) -> tuple[PnPResult, dict]:
+        """The PnP estimate in the model frame (inliers included) against the first
+        :attr:`top_k` candidates the model registered, and what the answer reports of the query
+        side: its keypoint count, the candidates matched, the SIFT time."""
         height, width = rgb.shape[:2]
         camera, source = None, ""
         if intrinsics:
             camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
             if (camera.width, camera.height) != (width, height):
                 camera = camera.resized(width, height)
-            source = "request"
+            source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
         t = time.perf_counter()
         keypoints, descriptors = extract_sift(rgb, self._extractor)
         sift_s = time.perf_counter() - t
@@ -65,13 +65,22 @@ class SfmLocalizer:
         result = localize(
             keypoints, descriptors, (width, height), camera, source, candidates, self.features, self.min_inliers
         )
+        return result, {"keypoints": len(keypoints), "candidates": candidates, "sift_s": sift_s}
+
+    def localize(
+        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
+    ) -> tuple[PoseOutput, Pose | None]:
+        """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
+        result, query = self.estimate(rgb, candidate_ids, intrinsics)
+        sift_s = query["sift_s"]
+        known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,
             "frame": (PoseFrame.ENU if self.similarity else PoseFrame.MODEL).value,
-            "intrinsics": result.intrinsics,
+            "intrinsics_source": result.intrinsics,
             "camera": {"model": result.camera.model, "params": list(result.camera.params)},
-            "keypoints": len(keypoints),
-            "candidates": candidates,
+            "keypoints": query["keypoints"],
+            "candidates": query["candidates"],
             "matches_per_image": {str(k): v for k, v in result.per_image.items()},
             "correspondences": result.correspondences,
             "inliers": result.inliers,
@@ -82,11 +91,11 @@ class SfmLocalizer:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
         if not result.trusted:
             detail["message"] = result.reason or "no pose"
-            detail["held_out_refused"] = self.held_out_refused[camera is not None]
+            detail["held_out_refused"] = self.held_out_refused[known]
             return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
         pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
         units = self.similarity.scale if self.similarity else 1.0
-        position_factor, orientation_factor = self.factors[camera is not None]
+        position_factor, orientation_factor = self.factors[known]
         accuracy = position_factor * result.position_sigma * units if position_factor is not None else None
         orientation = orientation_factor * result.orientation_sigma_deg if orientation_factor is not None else None
         # metres in a geo-registered model; an unregistered one has only its own units

@@ -8,11 +8,12 @@
 2. maupertuis (``--maupertuis``): each of the four drone photos against points triangulated
    from the given poses of the other three, with the given intrinsics; errors against the
    given poses.
-3. The demo town (``--town MAPS_DIR``, a demo map built with its SfM model): every demo query
-   through PnP, PnP + MCLoc and MCLoc alone (from the best candidate's pose), one run each,
+3. The demo town (``--town MAPS_DIR``, the maps folder ``vloc demo`` writes: its SfM model lifts
+   the renders' SIFT by the town's depth): every demo query through PnP, PnP + MCLoc and MCLoc
+   alone (from the best candidate's pose), one run each, with the query's true intrinsics,
    errors against the query's true pose and wall time.
 
-    .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --maupertuis --town /tmp/town/maps
+    .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --maupertuis --town demo/maps
 """
 
 from __future__ import annotations
@@ -158,6 +159,11 @@ def town(maps_dir: Path) -> dict:
             out = run()
             seconds = time.perf_counter() - t
             entry = {"seconds": round(seconds, 3), "method": out.detail.get("method"), "status": out.status}
+            pnp = out.detail.get("pnp", out.detail)  # PnP's own report, also under MCLoc's from its pose
+            if "correspondences" in pnp:
+                entry.update(inliers=pnp["inliers"], correspondences=pnp["correspondences"])
+            if out.status != "ok":
+                entry["reason"] = out.detail.get("message")
             if out.status in ("ok", "timeout") and math.isfinite(out.score):
                 pose = Pose(out.qvec, out.tvec)
                 entry["position_error_m"] = round(float(np.linalg.norm(pose.center - true_pose.center)), 3)

@@ -197,7 +197,8 @@ def add_parsers(sub) -> None:
         "--sfm",
         action="store_true",
         help="structure from motion of the database images (pycolmap: SIFT, matching, incremental mapping, "
-        "bundle adjustment) for the refine stage's PnP method; geo-registered from the images' GPS when it can be",
+        "bundle adjustment) for the refine stage's PnP method; geo-registered from the images' GPS when it can be; "
+        "a CSV with poses is triangulated from them, or lifted by the depth of its --scene mesh",
     )
     p.add_argument(
         "--colmap-model",

@@ -38,18 +38,33 @@ def openvino():
     return ov
 
 
+def torch_device(device: str) -> torch.device:
+    """``device`` (the setting ``VLOC_DEVICE``: ``cpu``, ``cuda``, ``cuda:N``) as a torch device,
+    for every PyTorch network in vloc (the descriptor, XFeat, LighterGlue). A CUDA device this
+    torch cannot see is refused with the reason, never replaced by the CPU: a server asked for
+    the GPU that silently ran on the CPU would be far slower than its operator planned for."""
+    resolved = torch.device(device)
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError(
+                f"VLOC_DEVICE={device}, but this torch ({torch.__version__}) sees no CUDA device; "
+                "install a CUDA build of torch on a machine with a GPU, or use VLOC_DEVICE=cpu"
+            )
+        if (resolved.index or 0) >= torch.cuda.device_count():
+            raise RuntimeError(
+                f"VLOC_DEVICE={device}, but this machine has {torch.cuda.device_count()} CUDA device(s) "
+                f"(cuda:0..cuda:{torch.cuda.device_count() - 1})"
+            )
+    return resolved
+
+
 class TorchNetwork:
     """PyTorch eager on ``device``: the reference every other runtime is compared with."""
 
     runtime = "torch"
 
     def __init__(self, model: nn.Module, device: str = "cpu"):
-        self.device = torch.device(device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError(
-                f"VLOC_DEVICE={device}, but this torch ({torch.__version__}) sees no CUDA device; "
-                "install a CUDA build of torch on a machine with a GPU, or use VLOC_DEVICE=cpu"
-            )
+        self.device = torch_device(device)
         self.model = model.eval().to(self.device)
         self.dim = model.dim
 

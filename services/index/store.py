@@ -95,19 +95,25 @@ class FaissStore:
 
 def on_device(index: faiss.Index, device: str) -> faiss.Index:
     """``index`` on ``device`` (``cpu``, ``cuda``, ``cuda:N``, the setting ``VLOC_DEVICE``): a
-    GPU copy where the installed FAISS is a GPU build; the CPU build (the default install)
-    keeps it on the CPU and says so."""
+    GPU copy where the installed FAISS sees a GPU (``faiss.get_num_gpus()``); otherwise (the
+    CPU build of the default install, or a GPU build on a machine without one) it stays on
+    the CPU and says so: the search is exact either way, only slower. A GPU number the
+    machine does not have is refused."""
     if device == "cpu":
         return index
-    if not hasattr(faiss, "StandardGpuResources"):
+    gpus = faiss.get_num_gpus() if hasattr(faiss, "StandardGpuResources") else 0
+    if gpus == 0:
         log.warning(
-            "VLOC_DEVICE=%s, but this FAISS (%s) is the CPU build: the index stays on the CPU "
-            "(install faiss-gpu for GPU search)",
+            "VLOC_DEVICE=%s, but this FAISS (%s, %s) sees no GPU: the index stays on the CPU "
+            "(install faiss-gpu on a machine with a GPU for GPU search)",
             device,
             faiss.__version__,
+            "a GPU build" if hasattr(faiss, "StandardGpuResources") else "the CPU build",
         )
         return index
     gpu = int(device.partition(":")[2] or 0)
+    if gpu >= gpus:
+        raise ValueError(f"VLOC_DEVICE={device}, but FAISS sees {gpus} GPU(s) (cuda:0..cuda:{gpus - 1})")
     return faiss.index_cpu_to_gpu(faiss.StandardGpuResources(), gpu, index)
 
 

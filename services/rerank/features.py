@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from services.common.config import Settings
 from services.common.errors import InvalidImage
 from services.rerank.config import FeatureConfig
 
@@ -139,16 +140,19 @@ def rootsift(descriptors: np.ndarray) -> np.ndarray:
 
 
 class XFeatExtractor:
-    """XFeat sparse keypoints and 64-d L2-normalised descriptors (weights from the wheel)."""
+    """XFeat sparse keypoints and 64-d L2-normalised descriptors (weights from the wheel), on
+    ``device`` (default: the setting ``VLOC_DEVICE``; a CUDA device torch cannot see is refused)."""
 
     descriptor_dim = 64
     descriptor_dtype = np.float32
 
-    def __init__(self, config: FeatureConfig):
+    def __init__(self, config: FeatureConfig, device: str | None = None):
+        from services.descriptor.runtime import torch_device
         from services.rerank.xfeat import load_xfeat
 
         self.config = config
-        self._model = load_xfeat()
+        self.device = torch_device(device or Settings().device)
+        self._model = load_xfeat(str(self.device))
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:
         import torch
@@ -160,7 +164,7 @@ class XFeatExtractor:
         if min(image_size) < MIN_XFEAT_SIDE:
             return _empty(self.descriptor_dim, self.descriptor_dtype, image_size, original_size)
         # torch.tensor copies: decoded uploads are read-only arrays, which torch.from_numpy warns about
-        tensor = torch.tensor(work).permute(2, 0, 1)[None].float() / 255.0
+        tensor = torch.tensor(work, device=self.device).permute(2, 0, 1)[None].float() / 255.0
         with torch.inference_mode():
             out = self._model.detectAndCompute(tensor, top_k=self.config.max_keypoints)[0]
         return LocalFeatures(

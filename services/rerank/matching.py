@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from services.common.config import Settings
 from services.rerank.config import FeatureConfig
 from services.rerank.features import LOCAL_FEATURES, LocalFeatures
 
@@ -84,20 +85,25 @@ class MutualNearestNeighbourMatcher:
 
 
 class LighterGlueMatcher:
-    """XFeat's LighterGlue (kornia's LightGlue with the wheel's weights), one pair per call."""
+    """XFeat's LighterGlue (kornia's LightGlue with the wheel's weights), one pair per call, on
+    ``device`` (default: the setting ``VLOC_DEVICE``; a CUDA device torch cannot see is refused)."""
 
-    def __init__(self, config: FeatureConfig):
+    def __init__(self, config: FeatureConfig, device: str | None = None):
+        from services.descriptor.runtime import torch_device
         from services.rerank.xfeat import load_lighterglue
 
         self.config = config
-        self._model = load_lighterglue(config.lighterglue_min_confidence)
+        self.device = torch_device(device or Settings().device)
+        self._model = load_lighterglue(config.lighterglue_min_confidence, str(self.device))
 
-    @staticmethod
-    def _side(features: LocalFeatures) -> dict:
+    def _side(self, features: LocalFeatures) -> dict:
+        def tensor(values: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))[None].to(self.device)
+
         return {
-            "keypoints": torch.from_numpy(np.ascontiguousarray(features.keypoints, dtype=np.float32))[None],
-            "descriptors": torch.from_numpy(np.ascontiguousarray(features.descriptors, dtype=np.float32))[None],
-            "image_size": torch.tensor([features.image_size], dtype=torch.float32),
+            "keypoints": tensor(features.keypoints),
+            "descriptors": tensor(features.descriptors),
+            "image_size": torch.tensor([features.image_size], dtype=torch.float32, device=self.device),
         }
 
     def __call__(self, query: LocalFeatures, database: LocalFeatures) -> np.ndarray:

@@ -5,6 +5,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from services.common.errors import ModelWeightsError
+from services.common.images import read_image_file
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import CosPlaceNet, build_model
@@ -137,6 +138,19 @@ def test_pca_whitening_reduces_and_normalises():
 def test_preprocessing_modes(mode, shape):
     tensor = Preprocess(mode, 96)(np.zeros((120, 160, 3), np.uint8))
     assert tuple(tensor.shape) == (3, *shape)
+
+
+def test_normalisation_gives_the_bits_of_the_imagenet_formula(shared_data):
+    """The per-value lookup must equal normalising the resized image with the formula, bit for
+    bit: the maps' stored descriptors were extracted with the formula."""
+    rgb = read_image_file(shared_data / "pairs" / "sacre_coeur1.jpg")
+    preprocess = Preprocess("shorter_side", 97)
+    resized = preprocess.resize(rgb).astype(np.float32) / 255.0
+    mean, std = np.float32([0.485, 0.456, 0.406]), np.float32([0.229, 0.224, 0.225])
+    formula = ((resized - mean) / std).transpose(2, 0, 1)
+    assert np.array_equal(preprocess(rgb).numpy(), formula)
+    with pytest.raises(TypeError, match="uint8"):
+        preprocess(rgb.astype(np.float32))
 
 
 @given(

@@ -28,6 +28,11 @@ import torch
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 MODES = ("none", "shorter_side", "hard_resize", "center_crop")
+# (v / 255 - mean) / std of every uint8 value v, per channel, in the float32 arithmetic that
+# normalising the image takes: looking the pixels up gives the same bits in one pass over the
+# image instead of five (convert, scale, subtract, divide, transpose): 2x faster per request
+# (docs/speed.md)
+NORMALISED = ((np.arange(256, dtype=np.float32)[:, None] / 255.0 - MEAN) / STD).T.copy()
 # shorter_side keeps the aspect ratio up to this; a wider image is shrunk until its longer side
 # fits, so the output never exceeds MAX_ASPECT x size^2 pixels (1 MP at 512)
 MAX_ASPECT = 4
@@ -86,8 +91,13 @@ class Preprocess:
 
     def __call__(self, rgb: np.ndarray) -> torch.Tensor:
         """``HxWx3`` uint8 RGB -> normalised ``3xhxw`` float tensor."""
-        resized = self.resize(rgb).astype(np.float32) / 255.0
-        return torch.from_numpy(((resized - MEAN) / STD).transpose(2, 0, 1).copy())
+        if rgb.dtype != np.uint8:
+            raise TypeError(f"preprocessing takes a uint8 RGB image, not {rgb.dtype}")
+        resized = self.resize(rgb)
+        out = np.empty((3, *resized.shape[:2]), dtype=np.float32)
+        for channel in range(3):
+            np.take(NORMALISED[channel], resized[:, :, channel], out=out[channel])
+        return torch.from_numpy(out)
 
 
 def _resize(rgb: np.ndarray, height: int, width: int) -> np.ndarray:

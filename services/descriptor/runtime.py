@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -98,6 +99,7 @@ class OpenVINONetwork:
         self.streams = core.compile_model(
             ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
         )
+        self._latency_requests, self._stream_requests = _InferRequests(self.latency), _InferRequests(self.streams)
         self._pool = ThreadPoolExecutor(cores, thread_name_prefix="openvino")
         self.dim = dim
 
@@ -128,17 +130,34 @@ class OpenVINONetwork:
 
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
         images = batch.numpy()
-        if len(images) == 1:  # one request per call: concurrent callers are safe
-            return self._infer(self.latency, images)
+        if len(images) == 1:  # one request per caller at a time: concurrent callers are safe
+            return self._latency_requests.infer(images)
         # Python threads around synchronous requests (which release the GIL), not OpenVINO's
         # AsyncInferQueue: its Python callbacks deadlock the executor's join when a compiled
         # model is freed
-        rows = self._pool.map(lambda i: self._infer(self.streams, images[i : i + 1])[0], range(len(images)))
+        rows = self._pool.map(lambda i: self._stream_requests.infer(images[i : i + 1])[0], range(len(images)))
         return np.stack(list(rows))
 
-    @staticmethod
-    def _infer(compiled, images: np.ndarray) -> np.ndarray:
-        return np.asarray(compiled.create_infer_request().infer([images])[0], dtype=np.float32)
+
+class _InferRequests:
+    """The infer requests of one compiled model, kept for reuse: a new request allocates its
+    buffers, on every call before (docs/speed.md). A request serves one thread at a time; there
+    are as many as callers were ever concurrent."""
+
+    def __init__(self, compiled):
+        self.compiled = compiled
+        self._idle: queue.SimpleQueue = queue.SimpleQueue()
+
+    def infer(self, images: np.ndarray) -> np.ndarray:
+        try:
+            request = self._idle.get_nowait()
+        except queue.Empty:
+            request = self.compiled.create_infer_request()
+        try:
+            # a copy: the output tensor is the request's own buffer, overwritten by its next call
+            return np.array(request.infer([images])[0], dtype=np.float32)
+        finally:
+            self._idle.put(request)
 
 
 _converted: dict[str, object] = {}  # model key -> OpenVINO model: one conversion per process

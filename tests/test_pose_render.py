@@ -135,3 +135,22 @@ def test_missing_egl_names_the_debian_packages(monkeypatch):
     monkeypatch.setattr(moderngl, "create_context", no_egl)
     with pytest.raises(RendererUnavailable, match="libegl1 libgl1-mesa-dri libegl-mesa0"):
         render_module.gl_context()
+
+
+def test_a_gpu_asked_for_refuses_the_software_renderer(monkeypatch):
+    """VLOC_DEVICE=cuda must not render on llvmpipe without saying so; this machine has only
+    llvmpipe, so asking for the GPU names it and the way out."""
+    if not render_module.is_software_renderer(render_module.gl_renderer()):
+        pytest.skip("this machine's EGL device is a GPU")
+    monkeypatch.setattr(render_module, "_context", None)
+    monkeypatch.setenv("VLOC_DEVICE", "cuda")
+    with pytest.raises(RendererUnavailable, match="llvmpipe.*GLCONTEXT_DEVICE_INDEX"):
+        render_module.gl_context()
+    monkeypatch.setenv("VLOC_DEVICE", "cpu")  # the CPU asked for: llvmpipe is what it means
+    assert "llvmpipe" in render_module.gl_context().info["GL_RENDERER"]
+
+
+def test_software_renderers_are_told_from_gpus():
+    assert render_module.is_software_renderer("llvmpipe (LLVM 15.0.6, 256 bits)")
+    assert render_module.is_software_renderer("Software Rasterizer")
+    assert not render_module.is_software_renderer("NVIDIA H100 80GB HBM3/PCIe/SSE2")

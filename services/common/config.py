@@ -28,13 +28,14 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(None, description="threads for PyTorch; None keeps its default")
     runtime: Runtime = Field(
         "openvino",
-        description="what runs the global descriptor network: OpenVINO (the fastest on the CPU, "
-        "docs/speed.md) or PyTorch eager (the reference; the one for VLOC_DEVICE=cuda)",
+        description="what runs the global descriptor network and MCLoc's dense features: OpenVINO (the "
+        "fastest on the CPU, docs/speed.md) or PyTorch eager (the reference; the one for VLOC_DEVICE=cuda)",
     )
     device: str = Field(
         "cpu",
         pattern=r"^(cpu|cuda(:[0-9]+)?)$",
-        description="where the PyTorch networks run: cpu, cuda or cuda:N (a CUDA build of torch is needed)",
+        description="where the PyTorch networks run: cpu, cuda or cuda:N (a CUDA build of torch is needed); "
+        "with cuda the pose renderer refuses a software OpenGL (docs/pose.md)",
     )
     batch_window_ms: float = Field(
         2.0, ge=0, le=100, description="the descriptor stage gathers concurrent requests this long into one forward"

@@ -41,7 +41,7 @@ def openvino():
 
 def torch_device(device: str) -> torch.device:
     """``device`` (the setting ``VLOC_DEVICE``: ``cpu``, ``cuda``, ``cuda:N``) as a torch device,
-    for every PyTorch network in vloc (the descriptor, XFeat, LighterGlue). A CUDA device this
+    for every PyTorch network in vloc (the descriptor, XFeat, LighterGlue, MCLoc features). A CUDA device this
     torch cannot see is refused with the reason, never replaced by the CPU: a server asked for
     the GPU that silently ran on the CPU would be far slower than its operator planned for."""
     resolved = torch.device(device)
@@ -57,6 +57,15 @@ def torch_device(device: str) -> torch.device:
                 f"(cuda:0..cuda:{torch.cuda.device_count() - 1})"
             )
     return resolved
+
+
+def check_runtime_device(runtime: str, device: str, network: str) -> None:
+    """OpenVINO runs on the CPU here: asking it for another device is refused with the way out."""
+    if runtime == "openvino" and device != "cpu":
+        raise ValueError(
+            f"VLOC_RUNTIME=openvino runs on the CPU, but VLOC_DEVICE={device}: "
+            f"set VLOC_RUNTIME=torch to run {network} on the GPU"
+        )
 
 
 class TorchNetwork:
@@ -182,11 +191,7 @@ def make_network(
         raise ValueError(f"unknown descriptor runtime '{runtime}'; choose from {RUNTIMES}")
     if runtime == "torch":
         return TorchNetwork(model, settings.device)
-    if settings.device != "cpu":
-        raise ValueError(
-            f"VLOC_RUNTIME=openvino runs on the CPU, but VLOC_DEVICE={settings.device}: "
-            "set VLOC_RUNTIME=torch to run the descriptor on the GPU"
-        )
+    check_runtime_device(runtime, settings.device, "the descriptor")
     if exported is not None:
         ov_model = OpenVINONetwork.read(*exported)
     else:

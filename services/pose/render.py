@@ -22,6 +22,7 @@ lose centimetres at UTM-sized coordinates); poses are re-expressed in that frame
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,12 +31,16 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from services.common.config import Settings
 from services.common.errors import InvalidInput, MapFormatError, VlocError
 from services.common.geometry import Camera, Pose
 from services.pose.colmap import read_colmap_points
 
+log = logging.getLogger("vloc.pose")
 # The EGL/Mesa libraries the renderer needs; named in the error a user sees when they are absent.
 DEBIAN_PACKAGES = "libegl1 libgl1-mesa-dri libegl-mesa0"
+# Mesa's CPU rasterizers, by the GL_RENDERER names they report; VLOC_DEVICE=cuda refuses them
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software rasterizer")
 MAX_FRAMEBUFFER_SIDE = 8192  # well below llvmpipe's 16384 limit; keeps one read-back ~100 MB max
 
 
@@ -76,14 +81,37 @@ def gl_context():
                     "the pose renderer needs the PyPI package 'moderngl' (pip install moderngl)"
                 ) from exc
             try:
-                _context = moderngl.create_context(standalone=True, backend="egl", require=330)
+                # EGL device 0 unless GLCONTEXT_DEVICE_INDEX names another (read by glcontext)
+                context = moderngl.create_context(standalone=True, backend="egl", require=330)
             except Exception as exc:  # moderngl raises plain Exception subclasses from glcontext
                 raise RendererUnavailable(
                     f"cannot create a headless OpenGL context through EGL ({exc}). Install the Mesa "
                     f"EGL libraries: apt-get install -y {DEBIAN_PACKAGES}"
                 ) from exc
-            _context.__exit__(None, None, None)  # not current anywhere until gl_current()
+            renderer = context.info["GL_RENDERER"]
+            device = Settings().device
+            if device != "cpu" and is_software_renderer(renderer):
+                context.release()
+                raise RendererUnavailable(
+                    f"VLOC_DEVICE={device}, but the EGL device OpenGL opened is the software renderer "
+                    f"{renderer!r}: install the GPU driver's EGL library (NVIDIA: libnvidia-egl, listed in "
+                    "/usr/share/glvnd/egl_vendor.d), pick its EGL device with GLCONTEXT_DEVICE_INDEX, or "
+                    "use VLOC_DEVICE=cpu"
+                )
+            log.info("pose renderer: OpenGL on %s", renderer)
+            context.__exit__(None, None, None)  # not current anywhere until gl_current()
+            _context = context
         return _context
+
+
+def is_software_renderer(gl_renderer: str) -> bool:
+    """Whether a GL_RENDERER string is one of Mesa's CPU rasterizers."""
+    return any(name in gl_renderer.lower() for name in SOFTWARE_RENDERERS)
+
+
+def gl_renderer() -> str:
+    """The GL_RENDERER of the process's context (``llvmpipe (LLVM ...)`` on a CPU)."""
+    return gl_context().info["GL_RENDERER"]
 
 
 @contextlib.contextmanager

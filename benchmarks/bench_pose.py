@@ -19,6 +19,8 @@ sparse COLMAP point cloud (1039 splats) from 10 % of the scene extent, at severa
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import os
 import platform
@@ -36,8 +38,8 @@ from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_er
 from services.common.images import read_image_file  # noqa: E402
 from services.pose.colmap import read_colmap_cameras, read_colmap_images, read_colmap_points  # noqa: E402
 from services.pose.features import DenseFeatures  # noqa: E402
-from services.pose.mcloc import get_preset, refine  # noqa: E402
-from services.pose.render import PointCloudScene, load_scene  # noqa: E402
+from services.pose.mcloc import Preset, get_preset, refine  # noqa: E402
+from services.pose.render import PointCloudScene, gl_renderer, load_scene  # noqa: E402
 from services.pose.town import STREET_CAMERA, generate_town, street_pose  # noqa: E402
 
 
@@ -132,11 +134,13 @@ def town_matrix(args, timings):
 def speed_comparison(args):
     """The town protocol (by default 1-2 m, 5-10 deg) with every configuration on every case, interleaved
     (case by case), so load changes hit them alike: errors, wall and CPU time, the step split."""
-    extractors = {runtime: DenseFeatures("efficientnet_lite0", runtime=runtime) for runtime in ("torch", "openvino")}
-    configs = {}
-    for spec in args.speed_configs:
-        preset_name, runtime = spec.split(":")
-        configs[spec] = (get_preset(preset_name), runtime)
+    extractors = {
+        "torch": DenseFeatures("efficientnet_lite0", runtime="torch"),
+        "openvino": DenseFeatures("efficientnet_lite0", runtime="openvino"),
+        # the whole batch as one inference over every core: the OpenVINO configuration before
+        "openvino-1stream": DenseFeatures("efficientnet_lite0", runtime="openvino", streams=1),
+    }
+    configs = {spec: parse_config(spec) for spec in args.speed_configs}
     town = generate_town(seed=0)
     scene = town.scene()
     rng = np.random.default_rng(3)
@@ -157,7 +161,9 @@ def speed_comparison(args):
             t, r = pose_errors(result.pose, truth)
             rows[spec].append({"t": t, "r": r, "cpu_s": cpu_s, "result": result})
             print(
-                f"speed {spec} {metres:g} m {degrees:g} deg: {t:.3f} m {r:.2f} deg {result.elapsed_s:.2f} s", flush=True
+                f"speed {spec} {metres:g} m {degrees:g} deg: {t:.3f} m {r:.2f} deg {result.elapsed_s:.2f} s "
+                f"(CPU {cpu_s:.2f} s, {result.renders} renders, load {os.getloadavg()[0]:.1f})",
+                flush=True,
             )
     protocol = "town seed 0, inits (m:deg) " + " ".join(args.speed_inits)
     out = {"cases": len(cases), "protocol": protocol, "configs": {}}
@@ -173,8 +179,40 @@ def speed_comparison(args):
             "converged": int(((t < 0.25) & (r < 2.0)).sum()),
             "cpu_s": {"median": float(np.median([run["cpu_s"] for run in runs]))},
             **step_timings([run["result"] for run in runs]),
+            "stage_ms_per_step": stage_split([run["result"] for run in runs]),
+            "cases": [
+                {
+                    "t_m": run["t"],
+                    "r_deg": run["r"],
+                    "refine_s": run["result"].elapsed_s,
+                    "cpu_s": run["cpu_s"],
+                    "renders": run["result"].renders,
+                    "steps": [h.steps for h in run["result"].stages],
+                    "ended_by": [h.ended_by for h in run["result"].stages],
+                }
+                for run in runs
+            ],
         }
     return out
+
+
+def parse_config(spec: str) -> tuple[Preset, str]:
+    """``PRESET:RUNTIME[:FIELD=VALUE,...]``: a preset, its runtime, and fields changed for this run
+    (``settle_steps=0``; a stage's as ``stage3.resolution=192``, counted from 1), so a schedule can
+    be measured beside the preset it comes from without becoming a preset."""
+    preset_name, runtime, *changes = spec.split(":", 2)
+    preset = get_preset(preset_name)
+    for change in changes[0].split(",") if changes else []:
+        field, value = change.split("=", 1)
+        value = ast.literal_eval(value)
+        if field.startswith("stage"):
+            number, stage_field = field[len("stage") :].split(".", 1)
+            stages = list(preset.stages)
+            stages[int(number) - 1] = dataclasses.replace(stages[int(number) - 1], **{stage_field: value})
+            preset = dataclasses.replace(preset, stages=tuple(stages))
+        else:
+            preset = dataclasses.replace(preset, **{field: value})
+    return preset, runtime
 
 
 def render_throughput(args):
@@ -218,6 +256,26 @@ def step_timings(results):
         "ms_per_render_incl_features": 1000 * (render + features + scoring) / renders,
         "refine_s": {"median": float(np.median(elapsed)), "p90": float(np.percentile(elapsed, 90))},
     }
+
+
+def stage_split(results):
+    """Per stage of the schedule: steps run and the render / features / scoring ms per step."""
+    out = []
+    for index in range(max(len(r.stages) for r in results)):
+        histories = [r.stages[index] for r in results if len(r.stages) > index]
+        steps = sum(h.steps for h in histories)
+        out.append(
+            {
+                "level": histories[0].level,
+                "resolution": histories[0].resolution,
+                "steps": steps,
+                **{
+                    part: 1000 * sum(getattr(h, f"{part}_s") for h in histories) / max(steps, 1)
+                    for part in ("render", "features", "scoring")
+                },
+            }
+        )
+    return out
 
 
 def maupertuis(args):
@@ -342,7 +400,9 @@ def main(argv=None) -> int:
         "--speed-configs",
         nargs="+",
         default=["cpu:torch", "cpu:openvino"],
-        help="speed part: PRESET:RUNTIME pairs (runtime: torch = the reference and the runtime before issue 14)",
+        help="speed part: PRESET:RUNTIME[:FIELD=VALUE,...] (runtime: openvino, openvino-1stream = the whole "
+        "batch on one stream, as before, torch = the reference; fields: the preset's, or stageN.FIELD, "
+        "e.g. cpu:openvino:settle_steps=0)",
     )
     parser.add_argument(
         "--speed-inits",
@@ -362,6 +422,7 @@ def main(argv=None) -> int:
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
             "load_average_at_start": os.getloadavg(),
+            "renderer": gl_renderer(),
         },
         "preset": args.preset,
         "trials": args.trials,

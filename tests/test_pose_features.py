@@ -8,6 +8,7 @@ import torch
 
 from services.common.errors import InvalidOption, ModelWeightsError
 from services.descriptor.backbones import ResNet
+from services.pose import mcloc
 from services.pose.features import DenseFeatures, feature_distance, load_resnet18
 
 TRUNK_TO_TORCHVISION = {"0": "conv1", "1": "bn1", "4": "layer1", "5": "layer2", "6": "layer3", "7": "layer4"}
@@ -59,7 +60,8 @@ def test_openvino_features_and_scores_agree_with_the_torch_reference(lite0):
     reference = DenseFeatures("efficientnet_lite0", runtime="torch")
     images = random_images(5, seed=3)
     images[1] = np.clip(images[0].astype(int) + 20, 0, 255)
-    for batch in (images, images[:2]):  # one compiled graph serves every batch size
+    # one compiled graph serves every batch size, split over the streams (5 -> 3 + 2 on 2 cores)
+    for batch in (images[:1], images[:2], images):
         fast = lite0(batch, ["s8", "s16"])
         slow = reference(batch, ["s8", "s16"])
         for level in ("s8", "s16"):
@@ -76,6 +78,27 @@ def test_openvino_features_and_scores_agree_with_the_torch_reference(lite0):
 def test_unknown_runtime_is_rejected():
     with pytest.raises(InvalidOption, match="openvino"):
         DenseFeatures("efficientnet_lite0", runtime="tensorrt")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_a_cuda_device_is_refused_not_replaced_by_the_cpu():
+    with pytest.raises(RuntimeError, match="no CUDA device"):
+        DenseFeatures("efficientnet_lite0", runtime="torch", device="cuda")
+    with pytest.raises(ValueError, match="VLOC_RUNTIME=torch"):  # OpenVINO runs on the CPU only
+        DenseFeatures("efficientnet_lite0", runtime="openvino", device="cuda:0")
+
+
+def test_refine_takes_the_runtime_and_device_from_the_settings(monkeypatch):
+    monkeypatch.setattr(mcloc, "_extractors", {})
+    monkeypatch.setenv("VLOC_RUNTIME", "torch")
+    monkeypatch.setenv("VLOC_DEVICE", "cpu")
+    extractor = mcloc.feature_extractor("efficientnet_lite0")
+    assert (extractor.runtime, extractor.device.type) == ("torch", "cpu")
+    assert next(extractor.model.parameters()).device.type == "cpu"
+    monkeypatch.setenv("VLOC_RUNTIME", "openvino")
+    monkeypatch.setenv("VLOC_DEVICE", "cuda")
+    with pytest.raises(ValueError, match="MCLoc's dense features"):
+        mcloc.feature_extractor("efficientnet_lite0")
 
 
 def test_unknown_levels_and_backbones_are_rejected(lite0):

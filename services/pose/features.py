@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from services.common.config import RUNTIMES
 from services.common.errors import InvalidOption, ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
+from services.descriptor.runtime import check_runtime_device, torch_device
 from services.pose.openvino_runtime import OpenVinoLevels
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -87,16 +88,24 @@ class DenseFeatures:
     """A frozen CNN that turns RGB images into L2-normalised feature maps at named levels.
 
     ``runtime``: ``openvino`` (default: 3-9x faster on the CPU, see ``openvino_runtime.py``) or
-    ``torch`` (eager, the reference the OpenVINO graphs are converted from)."""
+    ``torch`` (eager, the reference the OpenVINO graphs are converted from). ``device``
+    (``VLOC_DEVICE``: ``cpu``, ``cuda``, ``cuda:N``) is where torch runs it; OpenVINO is CPU only,
+    and a CUDA device that torch cannot see is refused rather than replaced by the CPU.
+    ``streams``: OpenVINO's parallel chunks of a batch (default one per core; see
+    ``openvino_runtime.py``)."""
 
     def __init__(
         self,
         backbone: str = "efficientnet_lite0",
         weights_path: str | Path | None = None,
         runtime: str = "openvino",
+        device: str = "cpu",
+        streams: int | None = None,
     ):
         if runtime not in RUNTIMES:
             raise InvalidOption(f"unknown feature runtime {runtime!r}; choose one of {list(RUNTIMES)}")
+        check_runtime_device(runtime, device, "MCLoc's dense features")
+        self.device = torch_device(device)
         if backbone == "efficientnet_lite0":
             self.model = EfficientNetLite0(weights_path=weights_path)
             self.levels = {
@@ -110,9 +119,9 @@ class DenseFeatures:
         else:
             raise InvalidOption(f"unknown feature backbone {backbone!r}; choose one of {list(BACKBONES)}")
         self.backbone = backbone
-        self.model.eval().to(memory_format=torch.channels_last)
+        self.model.eval().to(self.device, memory_format=torch.channels_last)
         self.runtime = runtime
-        self._openvino = OpenVinoLevels(self.model) if runtime == "openvino" else None
+        self._openvino = OpenVinoLevels(self.model, streams) if runtime == "openvino" else None
         self._mean = np.float32(255.0) * np.array(IMAGENET_MEAN, dtype=np.float32)  # per channel, HWC order
         self._std = np.float32(255.0) * np.array(IMAGENET_STD, dtype=np.float32)
 
@@ -148,8 +157,9 @@ class DenseFeatures:
             if self._openvino is not None:
                 maps = self._openvino(x, levels)
             else:
-                x = torch.from_numpy(x).contiguous(memory_format=torch.channels_last)
-                maps = {k: F.normalize(v, dim=1) for k, v in self.model.forward_levels(x, levels).items()}
+                x = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
+                # back on the CPU: the score is numpy (see feature_distance)
+                maps = {k: F.normalize(v, dim=1).cpu() for k, v in self.model.forward_levels(x, levels).items()}
             for level in levels:
                 out[level].append(maps[level])
         return {level: torch.cat(chunks) if len(chunks) > 1 else chunks[0] for level, chunks in out.items()}

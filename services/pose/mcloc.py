@@ -24,8 +24,16 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from services.common.config import Settings
 from services.common.errors import InvalidInput, InvalidOption
-from services.common.geometry import Camera, Pose, axis_angle_to_matrix, horizontal_basis, random_unit_vectors
+from services.common.geometry import (
+    Camera,
+    Pose,
+    axis_angle_to_matrix,
+    horizontal_basis,
+    random_unit_vectors,
+    rotation_angle_deg,
+)
 from services.pose.features import DenseFeatures, feature_distance
 from services.pose.render import Scene
 
@@ -49,6 +57,12 @@ class Stage:
     """Largest rotation angle at full strength; each candidate turns by U(0, this) degrees."""
     resolution: int
     """Long side, in pixels, of the renders and of the query as resized for this stage."""
+    settle_steps: int = 0
+    """The stage also ends once its best pose has stopped moving: over the last this many steps
+    it moved less than ``settle_fraction`` of the stage's full-strength noise (horizontal
+    translation std, rotation angle). The score can keep creeping down by more than the
+    preset's ``min_improvement`` while the pose moves by millimetres; 0 turns the test off."""
+    settle_fraction: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -186,7 +200,8 @@ class StageHistory:
     best_scores: list[float] = field(default_factory=list)
     """Best score after each step (the rescored pool first)."""
     ended_by: str = "schedule"
-    """``schedule`` (all steps run), ``converged`` (patience ran out) or ``timeout``."""
+    """``schedule`` (all steps run), ``converged`` (patience ran out), ``settled`` (the best pose
+    stopped moving, ``Stage.settle_steps``) or ``timeout``."""
     seconds: float = 0.0
     render_s: float = 0.0
     features_s: float = 0.0
@@ -230,15 +245,18 @@ class RefineResult:
 
 
 _extractor_lock = threading.Lock()
-_extractors: dict[tuple[str, str | None], DenseFeatures] = {}
+_extractors: dict[tuple[str, str | None, str, str], DenseFeatures] = {}
 
 
 def feature_extractor(backbone: str, weights_path: str | Path | None = None) -> DenseFeatures:
-    """A shared :class:`DenseFeatures` per (backbone, weights) so repeated queries load once."""
-    key = (backbone, None if weights_path is None else str(weights_path))
+    """A shared :class:`DenseFeatures` per (backbone, weights, runtime, device) so repeated
+    queries load once; the runtime and device are the settings' ``VLOC_RUNTIME`` and
+    ``VLOC_DEVICE``, as for the descriptor network."""
+    settings = Settings()
+    key = (backbone, None if weights_path is None else str(weights_path), settings.runtime, settings.device)
     with _extractor_lock:
         if key not in _extractors:
-            _extractors[key] = DenseFeatures(backbone, weights_path)
+            _extractors[key] = DenseFeatures(backbone, weights_path, runtime=settings.runtime, device=settings.device)
         return _extractors[key]
 
 
@@ -337,6 +355,12 @@ def _perturb(
     angles = np.radians(rng.uniform(0.0, rotation_deg, size=count))
     # turn each camera about its own centre: R' = dR R (a random axis, so the frame does not matter)
     return axis_angle_to_matrix(axes, angles) @ base, new_centers
+
+
+def _best_pose(beams: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and centre of the best pose over all beams (each beam is sorted best first)."""
+    winner = min(range(len(beams)), key=lambda b: beams[b][2][0])
+    return beams[winner][0][0], beams[winner][1][0]
 
 
 def _translations(rotations: np.ndarray, centers: np.ndarray) -> np.ndarray:
@@ -442,6 +466,10 @@ def refine(
         history.start_score = best
         history.best_scores.append(best)
         stale = 0
+        # the stage's best pose after each step, for the settle test
+        settle_t = stage.settle_fraction * min(stage.translation_std[:2]) * scale
+        settle_r = stage.settle_fraction * stage.rotation_deg
+        trail = [_best_pose(beams)]
         per_beam = [
             stage.candidates // preset.beams + (b < stage.candidates % preset.beams) for b in range(preset.beams)
         ]
@@ -477,13 +505,19 @@ def refine(
             if stale >= preset.patience:
                 history.ended_by = "converged"
                 break
+            trail.append(_best_pose(beams))
+            if stage.settle_steps and len(trail) > stage.settle_steps:
+                (r_then, c_then), (r_now, c_now) = trail[-1 - stage.settle_steps], trail[-1]
+                if np.linalg.norm(c_now - c_then) < settle_t and rotation_angle_deg(r_now, r_then) < settle_r:
+                    history.ended_by = "settled"
+                    break
         history.end_score = best
         history.seconds = time.perf_counter() - stage_started
         pool_rotations = np.concatenate([r for r, _, _ in beams])
         pool_centers = np.concatenate([c for _, c, _ in beams])
         if status == "timeout":
             break
-        converged = history.ended_by == "converged" and stage_index == len(preset.stages) - 1
+        converged = history.ended_by in ("converged", "settled") and stage_index == len(preset.stages) - 1
 
     if not beams:  # the budget ran out before the first stage scored anything
         return RefineResult(
@@ -498,8 +532,8 @@ def refine(
             elapsed(),
             histories,
         )
-    winner = min(range(len(beams)), key=lambda b: beams[b][2][0])
-    rot, center, best_score = beams[winner][0][0], beams[winner][1][0], float(beams[winner][2][0])
+    rot, center = _best_pose(beams)
+    best_score = min(float(s[0]) for _, _, s in beams)
     renders = 1 + sum(h.renders for h in histories)
     message = {
         "ok": "converged" if converged else "schedule finished",

@@ -11,13 +11,20 @@ is computed from the input size in Python and is baked into the trace; the batch
 stays dynamic so the pool re-scores (1-4 poses) and the steps (12-24 candidates) share one
 compiled graph. A conversion takes a few seconds (the first query of a process pays it for
 every stage of its preset; :meth:`OpenVinoLevels.prepare` does it ahead of time).
+
+A batch runs as one chunk per core, each on its own single-thread stream, in parallel, rather
+than the whole batch on one stream whose every layer is split over the cores: the same maps
+for 20-25 % less CPU time per step (one step's batch, 2 cores: ``docs/pose.md``), the
+threads no longer waiting for each other at every layer.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -42,13 +49,20 @@ class _NormalisedLevels(nn.Module):
 
 
 class OpenVinoLevels:
-    """Compiled OpenVINO graphs of one torch backbone, one per (levels, height, width)."""
+    """Compiled OpenVINO graphs of one torch backbone, one per (levels, height, width).
 
-    def __init__(self, model: nn.Module):
+    ``streams``: chunks of a batch run side by side, one thread each (default: one per core);
+    1 runs the batch as one inference spread over every core (vloc's configuration before)."""
+
+    def __init__(self, model: nn.Module, streams: int | None = None):
         self.model = model
+        self.streams = streams or os.cpu_count() or 1
         self._core = ov.Core()
         self._compiled: dict[tuple[tuple[str, ...], int, int], ov.CompiledModel] = {}
         self._lock = threading.Lock()
+        # Python threads around synchronous requests (which release the GIL), not OpenVINO's
+        # AsyncInferQueue, whose callbacks deadlocked freeing a compiled model (docs/speed.md)
+        self._pool = ThreadPoolExecutor(self.streams, thread_name_prefix="openvino-levels")
 
     def prepare(self, levels: Sequence[str], height: int, width: int) -> ov.CompiledModel:
         key = (tuple(levels), int(height), int(width))
@@ -63,13 +77,23 @@ class OpenVinoLevels:
                     traced = torch.jit.trace(_NormalisedLevels(self.model, levels).eval(), example)
                     graph = ov.convert_model(traced, example_input=example)
                 graph.reshape([-1, 3, height, width])
-                # LATENCY: one stream using every core for the one batch in flight
-                self._compiled[key] = self._core.compile_model(graph, "CPU", {"PERFORMANCE_HINT": "LATENCY"})
+                if self.streams == 1:  # the whole batch as one inference, every layer over every core
+                    config = {"PERFORMANCE_HINT": "LATENCY"}
+                else:  # one single-thread stream per chunk; __call__ runs the chunks side by side
+                    config = {"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": self.streams}
+                    config["INFERENCE_NUM_THREADS"] = self.streams
+                self._compiled[key] = self._core.compile_model(graph, "CPU", config)
             return self._compiled[key]
 
     def __call__(self, x: np.ndarray, levels: Sequence[str]) -> dict[str, torch.Tensor]:
         """Unit-normalised maps ``{level: (N, C, h, w)}`` for a normalised float32 batch (N, 3, H, W)."""
         compiled = self.prepare(levels, x.shape[2], x.shape[3])
-        request = compiled.create_infer_request()  # one per call: concurrent refinements stay independent
-        request.infer({0: x})
-        return {level: torch.from_numpy(request.get_output_tensor(i).data.copy()) for i, level in enumerate(levels)}
+
+        def run(chunk: np.ndarray) -> list[np.ndarray]:
+            request = compiled.create_infer_request()  # one per call: concurrent refinements stay independent
+            request.infer({0: chunk})
+            return [request.get_output_tensor(i).data.copy() for i in range(len(levels))]
+
+        chunks = [chunk for chunk in np.array_split(x, min(self.streams, len(x))) if len(chunk)]
+        outputs = list(self._pool.map(run, chunks)) if len(chunks) > 1 else [run(chunks[0])]
+        return {level: torch.from_numpy(np.concatenate([out[i] for out in outputs])) for i, level in enumerate(levels)}

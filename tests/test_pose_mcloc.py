@@ -110,4 +110,26 @@ def test_cambridge_preset_is_the_published_schedule():
         (30, 40, 2, "layer2", (0.4, 0.4, 0.04), 4.0, 320),
         (60, 32, 1, "layer2", (0.15, 0.15, 0.02), 1.5, 480),
     ]
-    assert [dataclasses.astuple(s) for s in cambridge.stages] == published
+    assert [dataclasses.astuple(s)[:7] for s in cambridge.stages] == published
+    assert all(s.settle_steps == 0 for s in cambridge.stages)  # the thesis stops on patience only
+
+
+def test_a_stage_ends_once_its_best_pose_stops_moving(cow_setup):
+    scene, camera, truth, query, distance = cow_setup
+    init = truth.offset(np.random.default_rng(1), 0.1 * distance, 5.0)
+
+    def ran(settle_fraction):
+        last = Stage(8, 4, 1, "s8", (0.3, 0.3, 0.03), 2.0, 96, settle_steps=2, settle_fraction=settle_fraction)
+        preset = dataclasses.replace(TINY, stages=(TINY.stages[0], last), patience=100)
+        return refine(query, camera, init, scene, preset=preset, seed=0, scale=distance / 10, vertical_ratio=1.0)
+
+    # any move counts as standing still: the stage stops as soon as it has two steps to compare
+    still = ran(settle_fraction=1e9)
+    assert (still.stages[-1].steps, still.stages[-1].ended_by) == (2, "settled")
+    assert still.converged and still.status == "ok"
+    # no move is small enough: the stage runs its schedule
+    moving = ran(settle_fraction=0.0)
+    assert (moving.stages[-1].steps, moving.stages[-1].ended_by) == (8, "schedule")
+    assert not moving.converged
+    # the first stage (no settle test) is the same run in both
+    assert still.stages[0].best_scores == moving.stages[0].best_scores

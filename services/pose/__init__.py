@@ -29,7 +29,9 @@ Public API::
                       steps, renders, scores, render/feature/scoring seconds)
     PRESETS: "cpu" (EfficientNet-Lite0, <= 784 renders) and "cambridge" (the thesis' published
              schedule, ResNet-18 from a local checkpoint); Preset / Stage are frozen dataclasses.
-    DenseFeatures(backbone="efficientnet_lite0" | "resnet18", weights_path=None)(images, levels)
+    DenseFeatures(backbone="efficientnet_lite0" | "resnet18", weights_path=None, runtime="openvino",
+                  device="cpu", streams=None)(images, levels); refine's default extractor takes
+                  runtime and device from VLOC_RUNTIME / VLOC_DEVICE
 
     read_colmap_cameras / read_colmap_images / read_colmap_points: COLMAP text model readers.
     services.pose.town: the procedural demo town (mesh + street-level database + geo-registration).

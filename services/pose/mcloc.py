@@ -170,6 +170,10 @@ PRESETS: dict[str, Preset] = {
                 translation_std=(0.12, 0.12, 0.012),
                 rotation_deg=1.0,
                 resolution=224,
+                # the finest, costliest steps: stop once the pose stays within 3 cm and 0.25 deg
+                # for 4 steps (town protocol: 10 % fewer steps, the same 9 of 12 converged;
+                # earlier stages are left to their schedule, their best pose still jumps late)
+                settle_steps=4,
             ),
         ),
         restart_every=10,

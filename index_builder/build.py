@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.georegistration import GeoRegistration
-from services.common.images import read_image_file
+from services.common.images import image_file_size, read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
 from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
 from services.common.sequences import write_runs
@@ -117,6 +118,20 @@ def read_dataset_image(dataset: Dataset, i: int) -> np.ndarray:
         return read_image_file(path)
     except (OSError, VlocError) as exc:  # a build stops on an unreadable image, naming it
         raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
+
+
+# database images whose header is read for the map's database image size: enough to find the
+# common size of a camera's frames, cheap on a million-image map
+SIZE_SAMPLE = 256
+
+
+def database_image_size(dataset: Dataset) -> list[int]:
+    """[height, width] most common among an evenly spaced sample of the database images (ties:
+    the first seen): what the query pre-processing options sized to the database use."""
+    records = dataset.records
+    step = max(1, len(records) // SIZE_SAMPLE)
+    sizes = Counter(image_file_size(dataset.root / r.path) for r in records[::step])
+    return list(sizes.most_common(1)[0][0])
 
 
 def extract_dataset(
@@ -427,6 +442,7 @@ def _build_into(
                 "raw_dim": int(raw.shape[1]),
                 "pca": {"dim": pca.dim, "whiten": pca.whiten} if pca else None,
                 "preprocessing": options.preprocess.to_dict(),
+                "database_image_size": database_image_size(dataset),
                 "dtype": "float32",
                 "normalised": True,
             },

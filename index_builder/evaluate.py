@@ -17,12 +17,13 @@ from __future__ import annotations
 import json
 import logging
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from index_builder.eval_reliability import format_reliability, plot_reliability, reliability_report
+from index_builder.eval_reliability import format_reliability, plot_reliability, reliability_report, wilson_interval
 from services.common.calibration import Calibration, is_calibration, retrieval_margin
 from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, InvalidOption, VlocError
@@ -31,6 +32,7 @@ from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.mapstore import ImageTable, MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import MAX_BUDGET_MS, LocalizeOptions
+from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing, one_vector
 from services.contracts.results import LocalizeResult
 from services.contracts.stages import DescriptorStage, MapRef, Stage, StageStatus
 from services.gateway.cascade import Cascade
@@ -104,22 +106,35 @@ class _PinnedRegistry(MapRegistry):
 
 
 class _RecordedDescriptor:
-    """The descriptor stage, remembering the vector it gave each query (``key``): the
-    diagnostics search with exactly the cascade's vectors, and a second pass over the same
-    queries (until rerank after until retrieve) extracts nothing again."""
+    """The descriptor stage, remembering the vector it gave each query (``key``) under each
+    query processing: the diagnostics search with exactly the cascade's vectors, and a second
+    pass over the same queries (until rerank after until retrieve) extracts nothing again."""
 
     def __init__(self, stage: DescriptorStage):
         self.stage = stage
-        self.vectors: dict[int, np.ndarray] = {}
+        self.vectors: dict[tuple[int, QueryProcessing], np.ndarray] = {}
         self.key: int | None = None
 
-    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
-        if self.key not in self.vectors:
-            self.vectors[self.key] = self.stage.extract(map_ref, rgb, timeout_s)
-        return self.vectors[self.key]
+    def extract(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
+    ) -> np.ndarray:
+        key = (self.key, processing)
+        if key not in self.vectors:
+            self.vectors[key] = self.stage.extract(map_ref, rgb, timeout_s, processing)
+        return self.vectors[key]
 
 
-def answer_options(artifact: MapArtifact, until: Stage, top_k: int, rerank_k: int | None = None) -> LocalizeOptions:
+def answer_options(
+    artifact: MapArtifact,
+    until: Stage,
+    top_k: int,
+    rerank_k: int | None = None,
+    query_processing: QueryProcessing = DEFAULT_QUERY_PROCESSING,
+) -> LocalizeOptions:
     """What ``vloc eval`` asks the cascade for: the same request a client would POST, with a
     budget no stage runs out of (the answer must not depend on the machine's load)."""
     return LocalizeOptions(
@@ -128,6 +143,7 @@ def answer_options(artifact: MapArtifact, until: Stage, top_k: int, rerank_k: in
         top_k=top_k,
         budget_ms=MAX_BUDGET_MS,
         rerank_k=rerank_k if until == Stage.RERANK else None,
+        query_processing=query_processing,
     )
 
 
@@ -218,15 +234,20 @@ def run_cascade(
     return results, answers
 
 
-def answer_summary(answers: list[dict], options: LocalizeOptions, threshold_m: float, ns) -> dict:
-    """R@N of the answers' candidates, and what the answers were: their status, the stage that
-    produced them, how retrieval searched, and the answer confidence against how often the
-    location is right."""
-    width = max(ns)
+def answer_hits(answers: list[dict], width: int, threshold_m: float) -> np.ndarray:
+    """(queries, width) booleans: the answer's candidate at each rank lies within the threshold."""
     hits = np.zeros((len(answers), width), dtype=bool)
     for row, a in enumerate(answers):
         d = np.asarray(a["distances_m"][:width], dtype=np.float64)
         hits[row, : len(d)] = d <= threshold_m
+    return hits
+
+
+def answer_summary(answers: list[dict], options: LocalizeOptions, threshold_m: float, ns) -> dict:
+    """R@N of the answers' candidates, and what the answers were: their status, the stage that
+    produced them, how retrieval searched, and the answer confidence against how often the
+    location is right."""
+    hits = answer_hits(answers, max(ns), threshold_m)
     located = [a["error_m"] is not None and a["error_m"] <= threshold_m for a in answers]
     confidences = [a["confidence"] for a in answers if a["confidence"] is not None]
     return {
@@ -269,6 +290,7 @@ def evaluate(
     rerank_k: int | None = None,
     rerank: bool = False,
     refine: bool = False,
+    query_processing: Sequence[QueryProcessing] = (DEFAULT_QUERY_PROCESSING,),
 ) -> dict:
     """The server's answers on geotagged queries, and stage diagnostics.
 
@@ -279,7 +301,9 @@ def evaluate(
     the single stages' recalls that no answer is made of. ``report["reliability"]``: per stage,
     the answers it made against how often they were right and within their radius
     (:mod:`index_builder.eval_reliability`; the cascade also runs until classify, and with
-    ``refine`` until refine, for it)."""
+    ``refine`` until refine, for it). Every run uses ``query_processing[0]``;
+    ``report["query_processing"]`` has, for each of ``query_processing``, R@N of the answers
+    until retrieve with it (counts, 95 % Wilson intervals) and its milliseconds per query."""
     rerank = rerank or rerank_k is not None
     if refine and not artifact.manifest.stages[Stage.REFINE].available:
         raise InvalidOption(f"map {artifact.name} has no scene model; build it with --scene")
@@ -289,16 +313,23 @@ def evaluate(
     for problem in queries.problems:
         log.warning("skipped query %s", problem)
     cascade, recorded = eval_cascade(artifact)
-    options = answer_options(artifact, Stage.RETRIEVE, max(ns))
+    main = query_processing[0]
+    options = answer_options(artifact, Stage.RETRIEVE, max(ns), query_processing=main)
     results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
     answer = answer_summary(answers, options, threshold_m, ns)
+    processing = {main: processing_summary(results, answers, threshold_m, ns)}
+    for variant in query_processing[1:]:
+        other = answer_options(artifact, Stage.RETRIEVE, max(ns), query_processing=variant)
+        processing[variant] = processing_summary(
+            *run_cascade(cascade, recorded, queries, other, threshold_m, progress), threshold_m, ns
+        )
     runs = {Stage.RETRIEVE: answers}
     if artifact.manifest.stages[Stage.CLASSIFY].available:  # cheap: the descriptors are recorded
-        until_classify = answer_options(artifact, Stage.CLASSIFY, max(ns))
+        until_classify = answer_options(artifact, Stage.CLASSIFY, max(ns), query_processing=main)
         runs[Stage.CLASSIFY] = run_cascade(cascade, recorded, queries, until_classify, threshold_m, progress)[1]
     extra_tables, rerank_report = {}, None
     if rerank:
-        options = answer_options(artifact, Stage.RERANK, max(ns), rerank_k)
+        options = answer_options(artifact, Stage.RERANK, max(ns), rerank_k, main)
         results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
         retrieve_recall, answer = answer["recall"], answer_summary(answers, options, threshold_m, ns)
         # the k the cascade verifies: the request's, else the map's (Cascade._rerank_k)
@@ -310,7 +341,7 @@ def evaluate(
     pose = None
     posed_queries = any(q.qvec is not None for q in queries.records)
     if artifact.manifest.stages[Stage.REFINE].available and (refine or posed_queries):
-        options = answer_options(artifact, Stage.REFINE, max(ns))
+        options = answer_options(artifact, Stage.REFINE, max(ns), query_processing=main)
         results, answers = run_cascade(cascade, recorded, queries, options, threshold_m, progress)
         answer = answer_summary(answers, options, threshold_m, ns)
         runs[Stage.REFINE] = answers
@@ -319,8 +350,9 @@ def evaluate(
 
             pose = pose_report(artifact, queries, results)
 
-    # diagnostics: single stages on the vectors the cascade extracted
-    descriptors = np.stack([recorded.vectors[row] for row in range(len(queries))])
+    # diagnostics: single stages on the vectors the cascade extracted (a query's crops: their
+    # mean, the vector its classification read)
+    descriptors = np.stack([one_vector(recorded.vectors[(row, main)]) for row in range(len(queries))])
     run = run_retrieval(artifact, queries, descriptors, max(ns), threshold_m)
     exhaustive = recall_at(run.distances <= threshold_m, ns)
     diagnostics = {"exhaustive retrieval": {f"R@{n}": v for n, v in exhaustive.items()}}
@@ -350,6 +382,7 @@ def evaluate(
         "rerank": rerank_report,
         "pose": pose,
         "reliability": reliability_report(runs, threshold_m),
+        "query_processing": {str(name): summary for name, summary in processing.items()},
         "per_query": answers,
     }
     if out_dir:
@@ -366,6 +399,27 @@ def evaluate(
             "reliability_png": str(out_dir / "reliability.png"),
         }
     return report
+
+
+def processing_summary(results: list[LocalizeResult], answers: list[dict], threshold_m: float, ns) -> dict:
+    """R@N of answers until retrieve (hits, percent, 95 % Wilson interval) and the cascade's
+    mean milliseconds per query in extraction and search: what a query processing gives and
+    costs."""
+    hits = answer_hits(answers, max(ns), threshold_m)
+    recall = {}
+    for n in ns:
+        count = int(hits[:, :n].any(axis=1).sum())
+        interval = wilson_interval(count, len(answers))
+        recall[f"R@{n}"] = {
+            "hits": count,
+            "percent": 100.0 * count / max(len(answers), 1),
+            "interval": [100.0 * v for v in interval] if interval else None,
+        }
+    ms = {
+        step: float(np.mean([r.timings_ms.get(step, 0.0) for r in results])) if results else 0.0
+        for step in ("extract", "search")
+    }
+    return {"queries": len(answers), "recall": recall, "ms_per_query": ms}
 
 
 def verify_top_k(artifact: MapArtifact, queries: Dataset, run: RetrievalRun, k: int, progress: bool):
@@ -511,4 +565,31 @@ def format_table(report: dict) -> str:
         else ""
     )
     reliability = "\n" + format_reliability(report["reliability"]) if report.get("reliability") else ""
-    return head + "\n" + "\n".join(lines) + summary + calib + timing + pose + reliability
+    return head + "\n" + "\n".join(lines) + summary + calib + timing + pose + reliability + format_processing(report)
+
+
+def format_processing(report: dict) -> str:
+    """The query processings side by side (when more than the default was asked for): R@N with
+    counts and 95 % intervals, and milliseconds per query beside the first's."""
+    processing = report.get("query_processing") or {}
+    if list(processing) == [DEFAULT_QUERY_PROCESSING]:
+        return ""
+    first = next(iter(processing.values()))
+    base_ms = sum(first["ms_per_query"].values())
+    names = list(first["recall"])[:3]
+    rows = [("query_processing", *names, "extract ms", "search ms", f"ms vs {next(iter(processing))}")]
+    for name, summary in processing.items():
+        cells = []
+        for n in names:
+            r = summary["recall"][n]
+            low, high = r["interval"] or (0.0, 0.0)
+            cells.append(f"{r['hits']} ({r['percent']:.1f}%, {low:.0f}-{high:.0f})")
+        ms = summary["ms_per_query"]
+        rows.append((name, *cells, f"{ms['extract']:.1f}", f"{ms['search']:.2f}", f"{sum(ms.values()) - base_ms:+.1f}"))
+    widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
+    lines = ["| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |" for r in rows]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return (
+        f"\nquery processing (answers until retrieve, {first['queries']} queries; hits (%, 95% Wilson interval)):\n"
+        + "\n".join(lines)
+    )

@@ -9,6 +9,7 @@ from pathlib import Path
 from index_builder.cli.args import parse_floats, parse_kv, parse_resize
 from services.common.config import Settings
 from services.common.manifest import DEFAULT_RADIUS_M
+from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 
 
 def build_options(args):
@@ -80,6 +81,7 @@ def cmd_eval(args, settings: Settings) -> int:
         rerank=args.rerank,
         rerank_k=args.rerank_k,
         refine=args.refine,
+        query_processing=[QueryProcessing(name) for name in dict.fromkeys(args.query_processing)],
     )
     print(format_table(report))
     if args.out:
@@ -277,6 +279,16 @@ def add_parsers(sub) -> None:
         "--refine",
         action="store_true",
         help="also run the cascade until refine (the map's scene model; seconds per query) and report those answers",
+    )
+    p.add_argument(
+        "--query-processing",
+        nargs="+",
+        choices=[p.value for p in QueryProcessing],
+        default=[DEFAULT_QUERY_PROCESSING.value],
+        metavar="NAME",
+        help="retrieval's query pre/post-processing, one or several to compare in one run (the first is used "
+        f"for every other row): {', '.join(QueryProcessing)} (default {DEFAULT_QUERY_PROCESSING}; "
+        "docs/query_processing.md)",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)

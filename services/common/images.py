@@ -171,6 +171,21 @@ def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
     return DecodedImage(np.asarray(rgb, dtype=np.uint8), focal)
 
 
+# EXIF orientations that turn the picture a quarter: its decoded height is the stored width
+QUARTER_TURNS = (5, 6, 7, 8)
+EXIF_ORIENTATION = 0x0112
+
+
+def image_file_size(path) -> tuple[int, int]:
+    """(height, width) of an image file as :func:`read_image_file` decodes it (EXIF orientation
+    applied), read from its header without decoding a pixel."""
+    with Image.open(path) as img:
+        width, height = img.size
+        if img.getexif().get(EXIF_ORIENTATION) in QUARTER_TURNS:
+            width, height = height, width
+    return height, width
+
+
 def read_image_file(path, max_pixels: int = 200_000_000) -> np.ndarray:
     """Decode an image file from disk (a dataset image) with the same rules as uploads."""
     return read_photo_file(path, max_pixels).rgb

@@ -54,6 +54,10 @@ class DescriptorSection(Section):
     preprocessing: dict[str, Any]
     dtype: str = "float32"
     normalised: bool = True
+    # [height, width] of the database images (the most common size, EXIF orientation applied):
+    # what the query pre-processing options that match the database's size resize and crop to
+    # (services/contracts/query_processing.py). Maps built before record none
+    database_image_size: list[int] | None = None
 
 
 class IndexSection(Section):

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from services.common.errors import InvalidOption
 from services.common.mapstore import NAME_RE
+from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 from services.contracts.stages import Stage
 
 # COLMAP camera model -> number of parameters (focal length(s), principal point, distortion)
@@ -156,6 +157,13 @@ class LocalizeOptions(BaseModel):
     )
     matches_png: bool = Field(
         False, description="include PNGs (query beside its best match, render at the pose), base64"
+    )
+    query_processing: QueryProcessing = Field(
+        DEFAULT_QUERY_PROCESSING,
+        description="retrieval's query pre/post-processing (docs/query_processing.md): single (the map's "
+        "preprocessing), hard_resize, central_crop (to the database images' size), five_crops_mean, "
+        "five_crops_nearest, five_crops_voting (five squares of the database's shorter side), multi_scale "
+        "(scales 0.7, 1, 1.4 averaged)",
     )
 
     @field_validator("init_pose")

@@ -17,6 +17,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from services.contracts.query_processing import QueryProcessing
+
 
 class Stage(StrEnum):
     """The cascade's stages, coarse to fine: their order is the order of this enum."""
@@ -141,7 +143,15 @@ class PoseOutput:
 
 
 class DescriptorStage(Protocol):
-    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray: ...
+    def extract(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
+    ) -> np.ndarray:
+        """``(D,)``, or ``(crops, D)`` where ``processing.searched_rows`` is the number of crops."""
+        ...
 
 
 class IndexStage(Protocol):
@@ -152,6 +162,7 @@ class IndexStage(Protocol):
         k: int,
         cells: list[int] | None = None,
         timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
     ) -> SearchHits: ...
 
     def classify(

@@ -8,8 +8,9 @@ import json
 import numpy as np
 
 from services.common.config import Settings
-from services.common.errors import InvalidImage, InvalidInput
+from services.common.errors import InvalidImage, InvalidInput, InvalidOption
 from services.common.images import decode_image
+from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 from services.contracts.stages import MapRef
 from services.proto_gen.vloc.v1 import stages_pb2
 
@@ -39,14 +40,28 @@ def image_from_proto(image: stages_pb2.Image, settings: Settings) -> np.ndarray:
 
 
 def vector_to_proto(vector: np.ndarray) -> stages_pb2.DescriptorVector:
-    vector = np.ascontiguousarray(vector, dtype="<f4").ravel()
-    return stages_pb2.DescriptorVector(float32=vector.tobytes(), dim=len(vector))
+    """A ``(D,)`` vector, or ``(rows, D)`` rows (a query's crops)."""
+    vector = np.ascontiguousarray(vector, dtype="<f4")
+    rows = len(vector) if vector.ndim == 2 else 0
+    return stages_pb2.DescriptorVector(float32=vector.tobytes(), dim=vector.shape[-1], rows=rows)
 
 
 def vector_from_proto(message: stages_pb2.DescriptorVector) -> np.ndarray:
-    if message.dim == 0 or len(message.float32) != 4 * message.dim:
-        raise InvalidInput(f"descriptor of {len(message.float32)} bytes does not hold {message.dim} float32 values")
-    return np.frombuffer(message.float32, "<f4").astype(np.float32)
+    rows = max(message.rows, 1)
+    if message.dim == 0 or len(message.float32) != 4 * message.dim * rows:
+        raise InvalidInput(
+            f"descriptor of {len(message.float32)} bytes does not hold {rows} x {message.dim} float32 values"
+        )
+    vector = np.frombuffer(message.float32, "<f4").astype(np.float32)
+    return vector.reshape(rows, message.dim) if message.rows else vector
+
+
+def processing_from_proto(name: str) -> QueryProcessing:
+    """A stage request's ``query_processing`` (empty: the default), or InvalidOption naming the choices."""
+    try:
+        return QueryProcessing(name or DEFAULT_QUERY_PROCESSING)
+    except ValueError:
+        raise InvalidOption(f"unknown query_processing '{name}'; choose from {', '.join(QueryProcessing)}") from None
 
 
 def detail_to_json(detail: dict) -> str:

@@ -11,8 +11,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from services.contracts.query_processing import QueryProcessing, one_vector
 from services.descriptor.batching import MicroBatcher
-from services.descriptor.preprocessing import Preprocess
+from services.descriptor.preprocessing import Preprocess, normalise, query_views
 from services.descriptor.runtime import OpenVINONetwork, TorchNetwork
 
 Network = TorchNetwork | OpenVINONetwork
@@ -88,6 +89,32 @@ class DescriptorExtractor:
         (built over this extractor's network)."""
         raw = batcher(self.preprocess(rgb))[None]
         return (self.pca(raw) if self.pca else raw)[0]
+
+    def extract_views(
+        self,
+        rgb: np.ndarray,
+        processing: QueryProcessing,
+        database_hw: tuple[int, int] | None = None,
+        batcher: MicroBatcher | None = None,
+    ) -> np.ndarray:
+        """One image -> ``(processing.searched_rows, D)`` unit rows: its views' descriptors,
+        averaged into one where the processing merges by the mean. Views of one size run as
+        one batch (the five crops: one forward of five); a single view goes through
+        ``batcher``, shared with concurrent callers, where one is given."""
+        tensors = [normalise(view) for view in query_views(rgb, self.preprocess, processing.views, database_hw)]
+        if len(tensors) == 1 and batcher is not None:
+            raw = batcher(tensors[0])[None]
+        else:
+            raw = np.empty((len(tensors), self.raw_dim), dtype=np.float32)
+            by_shape: dict[tuple[int, ...], list[int]] = {}
+            for i, tensor in enumerate(tensors):
+                by_shape.setdefault(tuple(tensor.shape), []).append(i)
+            for rows in by_shape.values():
+                raw[rows] = self.forward(torch.stack([tensors[i] for i in rows]))
+        rows = self.pca(raw) if self.pca else raw
+        if processing.merge == "mean":
+            rows = one_vector(rows)[None]
+        return rows.astype(np.float32, copy=False)
 
     def extract_many(self, images: Sequence[np.ndarray]) -> np.ndarray:
         return self.extract_stream(len(images), lambda i: images[i])

@@ -9,7 +9,7 @@ from services.common.config import Settings
 from services.common.grpc_service import rpc, run_until_terminated, stage_server
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
-from services.contracts.wire import image_from_proto, vector_to_proto
+from services.contracts.wire import image_from_proto, processing_from_proto, vector_to_proto
 from services.descriptor.service import DescriptorService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -27,7 +27,8 @@ class DescriptorServicer(stages_pb2_grpc.DescriptorServicer):
     def Extract(self, request, context):
         rgb = image_from_proto(request.image, self.settings)
         version = self.service.registry.resolve(request.map.name, request.map.version or None)
-        vector = self.service.extract(MapRef(request.map.name, version), rgb)
+        processing = processing_from_proto(request.query_processing)
+        vector = self.service.extract(MapRef(request.map.name, version), rgb, processing=processing)
         metrics.mark_map_version(request.map.name, version)
         return stages_pb2.ExtractResponse(descriptor=vector_to_proto(vector))
 

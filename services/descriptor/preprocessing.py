@@ -15,6 +15,10 @@ Every output is bounded before it is allocated: an upload's size is limited, but
 multiply it (a 16 x 100,000 strip at shorter side 512 would be 512 x 3.2M pixels). The longer
 side never exceeds ``MAX_ASPECT x size`` (``max_side`` for ``none``), and ``center_crop`` crops
 before it resizes.
+
+:func:`query_views` makes the views of a query's pre-processing options
+(:mod:`services.contracts.query_processing`) from the map's preprocessing and its database
+images' size; they crop before they resize too, and enlarge no more than ``max_upscale``.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 import torch
+
+from services.contracts.query_processing import MULTI_SCALES
 
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -93,13 +99,71 @@ class Preprocess:
         """``HxWx3`` uint8 RGB -> normalised ``3xhxw`` float tensor."""
         if rgb.dtype != np.uint8:
             raise TypeError(f"preprocessing takes a uint8 RGB image, not {rgb.dtype}")
-        resized = self.resize(rgb)
-        out = np.empty((3, *resized.shape[:2]), dtype=np.float32)
-        for channel in range(3):
-            np.take(NORMALISED[channel], resized[:, :, channel], out=out[channel])
-        return torch.from_numpy(out)
+        return normalise(self.resize(rgb))
+
+
+def normalise(rgb: np.ndarray) -> torch.Tensor:
+    """``HxWx3`` uint8 RGB, already resized -> the network's normalised ``3xHxW`` float input."""
+    out = np.empty((3, *rgb.shape[:2]), dtype=np.float32)
+    for channel in range(3):
+        np.take(NORMALISED[channel], rgb[:, :, channel], out=out[channel])
+    return torch.from_numpy(out)
+
+
+def query_views(
+    rgb: np.ndarray, preprocess: Preprocess, views: str, database_hw: tuple[int, int] | None = None
+) -> list[np.ndarray]:
+    """The resized uint8 views of ``rgb`` for a pre-processing option's ``views`` (``single``,
+    ``hard_resize``, ``central_crop``, ``five_crops``, ``multi_scale``).
+
+    The database images' network input is ``preprocess`` applied to ``database_hw`` (their
+    height, width): hard resize and the crops are sized to it, as the thesis sizes them to the
+    database's dimensions. Each view is a region of the query's own pixels resized to its
+    target, the target shrunk where that would enlarge the region more than ``max_upscale``."""
+    if views == "single":
+        return [preprocess.resize(rgb)]
+    height, width = rgb.shape[:2]
+    if views == "multi_scale":
+        base_h, base_w = preprocess.output_shape(height, width)
+        sizes = dict.fromkeys(
+            _bounded(preprocess, height, width, round(base_h * s), round(base_w * s)) for s in MULTI_SCALES
+        )  # a scale the bound collapses onto another is extracted once
+        return [_resize(rgb, h, w) for h, w in sizes]
+    if database_hw is None:
+        raise ValueError(f"'{views}' is sized to the database images; the map does not record their size")
+    target_h, target_w = preprocess.output_shape(*database_hw)
+    if views == "hard_resize":
+        return [_resize(rgb, *_bounded(preprocess, height, width, target_h, target_w))]
+    if views == "central_crop":
+        # the largest centred region of the target's aspect ratio, then resized to the target
+        scale = max(target_h / height, target_w / width)
+        region_h, region_w = min(height, round(target_h / scale)), min(width, round(target_w / scale))
+        top, left = (height - region_h) // 2, (width - region_w) // 2
+        region = rgb[top : top + region_h, left : left + region_w]
+        return [_resize(region, *_bounded(preprocess, region_h, region_w, target_h, target_w))]
+    if views == "five_crops":
+        # the query at shorter side = the database's shorter side, cut into five squares of that
+        # side: in the query's own pixels, squares of its shorter side
+        side, target = min(height, width), min(target_h, target_w)
+        target = _bounded(preprocess, side, side, target, target)
+        corners = [(0, 0), (0, width - side), (height - side, 0), (height - side, width - side)]
+        corners.append(((height - side) // 2, (width - side) // 2))
+        return [_resize(rgb[top : top + side, left : left + side], *target) for top, left in corners]
+    raise ValueError(f"unknown query views '{views}'")
+
+
+def _bounded(preprocess: Preprocess, height: int, width: int, target_h: int, target_w: int) -> tuple[int, int]:
+    """``target`` shrunk (aspect kept) so that a ``height x width`` region is enlarged at most
+    ``preprocess.max_upscale`` times along either side; never below one pixel."""
+    bound = preprocess.max_upscale
+    enlargement = max(target_h / height, target_w / width)
+    if bound is not None and enlargement > bound:
+        target_h, target_w = target_h * bound / enlargement, target_w * bound / enlargement
+    return max(1, round(target_h)), max(1, round(target_w))
 
 
 def _resize(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
+    if (height, width) == rgb.shape[:2]:
+        return rgb
     shrinking = height * width < rgb.shape[0] * rgb.shape[1]
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)

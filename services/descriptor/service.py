@@ -8,9 +8,11 @@ import numpy as np
 from torch import nn
 
 from services.common.config import Settings
+from services.common.errors import InvalidOption
 from services.common.manifest import DescriptorSection
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
+from services.contracts.query_processing import QueryProcessing
 from services.contracts.stages import MapRef
 from services.descriptor.batching import MicroBatcher
 from services.descriptor.extractor import PCA, DescriptorExtractor
@@ -55,7 +57,7 @@ class DescriptorService:
         self._networks: dict[str, tuple[object, MicroBatcher]] = {}
         self._extractors = VersionCache(self._load)
 
-    def _load(self, name: str, version: str) -> tuple[DescriptorExtractor, MicroBatcher]:
+    def _load(self, name: str, version: str) -> tuple[DescriptorExtractor, MicroBatcher, tuple[int, int] | None]:
         artifact = self.registry.get(name, version)
         key = artifact.manifest.model.model_dump_json()
         if key not in self._networks:
@@ -63,9 +65,25 @@ class DescriptorService:
             window_s = self.settings.batch_window_ms / 1000
             self._networks[key] = network, MicroBatcher(network, self.settings.max_batch, window_s)
         network, batcher = self._networks[key]
-        return extractor_for(artifact, network), batcher
+        size = artifact.manifest.descriptor.database_image_size
+        return extractor_for(artifact, network), batcher, tuple(size) if size else None
 
-    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
+    def extract(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
+    ) -> np.ndarray:
         # an in-process call cannot be abandoned half-way: the cascade checks its budget between stages
-        extractor, batcher = self._extractors.get(map_ref.name, map_ref.version)
-        return extractor.extract_batched(rgb, batcher)
+        extractor, batcher, database_hw = self._extractors.get(map_ref.name, map_ref.version)
+        if processing is QueryProcessing.SINGLE:
+            return extractor.extract_batched(rgb, batcher)
+        if processing.needs_database_size and database_hw is None:
+            raise InvalidOption(
+                f"query_processing '{processing}' is sized to the database images, and map {map_ref.name} "
+                f"({map_ref.version}) was built before vloc recorded their size: rebuild it, or use "
+                f"'{QueryProcessing.SINGLE}' or '{QueryProcessing.MULTI_SCALE}'"
+            )
+        rows = extractor.extract_views(rgb, processing, database_hw, batcher)
+        return rows[0] if processing.searched_rows == 1 else rows

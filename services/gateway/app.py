@@ -28,6 +28,7 @@ from services.common.grpc_service import request_id_var
 from services.common.images import decode_photo
 from services.common.mapstore import read_thumbnail
 from services.contracts.options import LocalizeOptions
+from services.contracts.query_processing import QueryProcessing
 from services.contracts.results import LocalizeResult
 from services.contracts.stages import Stage, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
@@ -205,6 +206,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         prior_lon: float | None = Query(None, description="GPS prior: longitude"),
         prior_radius_m: float | None = Query(None, description="GPS prior: radius in metres; " + _doc("prior")),
         matches_png: bool | None = Query(None, description=_doc("matches_png")),
+        query_processing: QueryProcessing | None = Query(None, description=_doc("query_processing")),
     ):
         request_id = request.state.request_id
         query = {
@@ -215,6 +217,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             "top_cells": top_cells,
             "rerank_k": rerank_k,
             "matches_png": matches_png,
+            "query_processing": query_processing,
         }
         opts = parse_options(options, query, (prior_lat, prior_lon, prior_radius_m), settings.default_budget_ms)
         name = opts.map or default_map()

@@ -31,6 +31,7 @@ from services.common.images import ExifFocal
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
+from services.contracts.query_processing import one_vector
 from services.contracts.results import Candidate, LocalizeResult, Location, StageReport
 from services.contracts.stages import (
     STAGE_ORDER,
@@ -73,7 +74,7 @@ class Request:
     artifact: MapArtifact
     budget: Budget
     result: LocalizeResult
-    descriptor: np.ndarray | None = None
+    descriptor: np.ndarray | None = None  # (D,), or (crops, D) for options.query_processing's per-crop merges
     descriptor_failure: str = ""  # why the descriptor stage gave none
     cells: list[int] | None = None  # the cells retrieval is restricted to (a confident classification)
     fallback: str = ""  # why retrieval is exhaustive although the map has cells
@@ -161,7 +162,7 @@ class Cascade:
             t = time.perf_counter()
             try:
                 request.descriptor = self.stages.descriptor.extract(
-                    request.map_ref, request.rgb, request.budget.left_s()
+                    request.map_ref, request.rgb, request.budget.left_s(), request.options.query_processing
                 )
             except StageUnavailable as exc:
                 request.descriptor_failure = f"descriptor stage unavailable: {exc.message}"
@@ -178,7 +179,9 @@ class Cascade:
         dnc = request.manifest.dnc
         try:
             n = request.options.top_cells or dnc.default_top_n
-            prediction = self.stages.index.classify(request.map_ref, descriptor, n=n, timeout_s=request.budget.left_s())
+            prediction = self.stages.index.classify(
+                request.map_ref, one_vector(descriptor), n=n, timeout_s=request.budget.left_s()
+            )
         except StageUnavailable as exc:
             return StageReport(
                 Stage.CLASSIFY, StageStatus.FAILED, ms=_ms(t), reason=f"index stage unavailable: {exc.message}"
@@ -236,7 +239,12 @@ class Cascade:
         k = min(len(table), wanted * (10 if options.prior else 1))
         try:
             hits = self.stages.index.search(
-                request.map_ref, descriptor, k, request.cells, timeout_s=request.budget.left_s()
+                request.map_ref,
+                descriptor,
+                k,
+                request.cells,
+                timeout_s=request.budget.left_s(),
+                processing=options.query_processing,
             )
         except StageUnavailable as exc:
             return StageReport(

@@ -60,6 +60,7 @@ def options_from_proto(message: pb.LocalizeOptions, settings: Settings, default_
         "rerank_k": message.rerank_k or None,
         "init_pose": list(message.init_pose) or None,
         "matches_png": message.matches_png,
+        "query_processing": message.query_processing or None,
     }
     fields = {k: v for k, v in fields.items() if v is not None}
     if message.HasField("prior"):

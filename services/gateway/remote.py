@@ -35,6 +35,7 @@ from services.common.grpc_service import (
     message_options,
     request_id_var,
 )
+from services.contracts.query_processing import QueryProcessing
 from services.contracts.stages import CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages, Verified
 from services.contracts.wire import (
     detail_from_json,
@@ -226,8 +227,16 @@ class RemoteDescriptor:
         self.client = client
         self.stub = stages_pb2_grpc.DescriptorStub(client.channel)
 
-    def extract(self, map_ref: MapRef, rgb: np.ndarray, timeout_s: float | None = None) -> np.ndarray:
-        request = stages_pb2.ExtractRequest(map=map_ref_to_proto(map_ref), image=image_to_proto(rgb))
+    def extract(
+        self,
+        map_ref: MapRef,
+        rgb: np.ndarray,
+        timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
+    ) -> np.ndarray:
+        request = stages_pb2.ExtractRequest(
+            map=map_ref_to_proto(map_ref), image=image_to_proto(rgb), query_processing=processing.value
+        )
         return vector_from_proto(self.client.call("Extract", self.stub.Extract, request, timeout_s).descriptor)
 
 
@@ -243,6 +252,7 @@ class RemoteIndex:
         k: int,
         cells: list[int] | None = None,
         timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
     ) -> SearchHits:
         request = stages_pb2.SearchRequest(
             map=map_ref_to_proto(map_ref),
@@ -250,6 +260,7 @@ class RemoteIndex:
             k=k,
             cells=cells or [],
             restrict_to_cells=cells is not None,
+            query_processing=processing.value,
         )
         reply = self.client.call("Search", self.stub.Search, request, timeout_s)
         return SearchHits(

@@ -9,7 +9,7 @@ from services.common.config import Settings
 from services.common.grpc_service import rpc, run_until_terminated, stage_server
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
-from services.contracts.wire import detail_to_json, vector_from_proto
+from services.contracts.wire import detail_to_json, processing_from_proto, vector_from_proto
 from services.index.service import IndexService
 from services.proto_gen.vloc.v1 import stages_pb2, stages_pb2_grpc
 
@@ -28,7 +28,13 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
     @rpc("index", "Search")
     def Search(self, request, context):
         cells = list(request.cells) if request.restrict_to_cells else None
-        hits = self.service.search(self._map_ref(request.map), vector_from_proto(request.descriptor), request.k, cells)
+        hits = self.service.search(
+            self._map_ref(request.map),
+            vector_from_proto(request.descriptor),
+            request.k,
+            cells,
+            processing=processing_from_proto(request.query_processing),
+        )
         return stages_pb2.SearchResponse(
             ids=hits.ids.tolist(), similarities=hits.similarities.tolist(), detail_json=detail_to_json(hits.detail)
         )

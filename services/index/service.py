@@ -12,8 +12,10 @@ from services.common.config import Settings
 from services.common.errors import InvalidOption
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
+from services.contracts.query_processing import VOTING_TOP, QueryProcessing
 from services.contracts.stages import CellPrediction, MapRef, SearchHits, Stage
 from services.index.dnc import DnCModel
+from services.index.query_merge import MERGES
 from services.index.restricted import CellRestrictedIndex
 from services.index.store import FaissStore
 
@@ -61,18 +63,41 @@ class LoadedIndex:
             detail={"agreement": int(p.agreement[0]), "groups": self.dnc.cells.n_groups, "margin": float(p.margin[0])},
         )
 
-    def search(self, descriptor: np.ndarray, k: int, cells: list[int] | None) -> SearchHits:
-        if cells is None:
-            result = self.store.search(descriptor[None, :], k)
-            return SearchHits(
-                result.ids[0], result.similarities[0], {"scope": "exhaustive", "searched": self.store.ntotal}
+    def search(
+        self,
+        descriptor: np.ndarray,
+        k: int,
+        cells: list[int] | None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
+    ) -> SearchHits:
+        """Top ``k`` of one ``(D,)`` descriptor, or of ``(crops, D)`` merged as ``processing``
+        says (all crops searched in one batch)."""
+        views = np.atleast_2d(descriptor)
+        if len(views) != processing.searched_rows:
+            raise InvalidOption(
+                f"query_processing '{processing}' searches {processing.searched_rows} descriptor(s) per query, "
+                f"got {len(views)}"
             )
-        if self.restricted is None:
-            raise InvalidOption("this map has no cells to restrict the search to; rebuild it with `vloc build --dnc`")
-        scores, ids = self.restricted.search(descriptor[None, :], np.asarray([cells]), k)
-        lists = self.restricted.lists_for(np.asarray([cells]))[0]
-        searched = int(sum(self.restricted.index.get_list_size(int(c)) for c in lists if c >= 0))
-        return SearchHits(ids[0], scores[0], {"scope": "cells", "cells": len(cells), "searched": searched})
+        # voting needs each crop's top VOTING_TOP whatever k; nearest is exact with each crop's top k
+        per_view = max(k, VOTING_TOP) if processing.merge == "voting" else k
+        if cells is None:
+            result = self.store.search(views, per_view)
+            ids, sims = result.ids, result.similarities
+            detail = {"scope": "exhaustive", "searched": self.store.ntotal}
+        else:
+            if self.restricted is None:
+                raise InvalidOption(
+                    "this map has no cells to restrict the search to; rebuild it with `vloc build --dnc`"
+                )
+            rows = np.repeat(np.asarray([cells]), len(views), axis=0)
+            sims, ids = self.restricted.search(views, rows, per_view)
+            lists = self.restricted.lists_for(rows[:1])[0]
+            searched = int(sum(self.restricted.index.get_list_size(int(c)) for c in lists if c >= 0))
+            detail = {"scope": "cells", "cells": len(cells), "searched": searched}
+        if len(views) == 1:
+            return SearchHits(ids[0][:k], sims[0][:k], detail)
+        merged_ids, merged_sims = MERGES[processing.merge](ids, sims, k)
+        return SearchHits(merged_ids, merged_sims, {**detail, "merged": processing.merge, "views": len(views)})
 
 
 class IndexService:
@@ -90,8 +115,9 @@ class IndexService:
         k: int,
         cells: list[int] | None = None,
         timeout_s: float | None = None,
+        processing: QueryProcessing = QueryProcessing.SINGLE,
     ) -> SearchHits:
-        return self._loaded.get(map_ref.name, map_ref.version).search(descriptor, k, cells)
+        return self._loaded.get(map_ref.name, map_ref.version).search(descriptor, k, cells, processing)
 
     def classify(
         self, map_ref: MapRef, descriptor: np.ndarray, n: int, timeout_s: float | None = None

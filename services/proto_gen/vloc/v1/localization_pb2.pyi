@@ -29,7 +29,7 @@ class Intrinsics(_message.Message):
     def __init__(self, model: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., params: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class LocalizeOptions(_message.Message):
-    __slots__ = ("map", "until", "budget_ms", "top_k", "top_cells", "prior", "intrinsics", "matches_png", "rerank_k", "init_pose")
+    __slots__ = ("map", "until", "budget_ms", "top_k", "top_cells", "prior", "intrinsics", "matches_png", "rerank_k", "init_pose", "query_processing")
     MAP_FIELD_NUMBER: _ClassVar[int]
     UNTIL_FIELD_NUMBER: _ClassVar[int]
     BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
@@ -40,6 +40,7 @@ class LocalizeOptions(_message.Message):
     MATCHES_PNG_FIELD_NUMBER: _ClassVar[int]
     RERANK_K_FIELD_NUMBER: _ClassVar[int]
     INIT_POSE_FIELD_NUMBER: _ClassVar[int]
+    QUERY_PROCESSING_FIELD_NUMBER: _ClassVar[int]
     map: str
     until: str
     budget_ms: int
@@ -50,7 +51,8 @@ class LocalizeOptions(_message.Message):
     matches_png: bool
     rerank_k: int
     init_pose: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, map: _Optional[str] = ..., until: _Optional[str] = ..., budget_ms: _Optional[int] = ..., top_k: _Optional[int] = ..., top_cells: _Optional[int] = ..., prior: _Optional[_Union[Prior, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., matches_png: _Optional[bool] = ..., rerank_k: _Optional[int] = ..., init_pose: _Optional[_Iterable[float]] = ...) -> None: ...
+    query_processing: str
+    def __init__(self, map: _Optional[str] = ..., until: _Optional[str] = ..., budget_ms: _Optional[int] = ..., top_k: _Optional[int] = ..., top_cells: _Optional[int] = ..., prior: _Optional[_Union[Prior, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., matches_png: _Optional[bool] = ..., rerank_k: _Optional[int] = ..., init_pose: _Optional[_Iterable[float]] = ..., query_processing: _Optional[str] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
     __slots__ = ("image", "options", "request_id")

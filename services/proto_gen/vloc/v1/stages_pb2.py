@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14vloc/v1/stages.proto\x12\x07vloc.v1\"\'\n\x06MapRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"D\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12 \n\x03raw\x18\x02 \x01(\x0b\x32\x11.vloc.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"6\n\x08RawImage\x12\x0b\n\x03rgb\x18\x01 \x01(\x0c\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\"0\n\x10\x44\x65scriptorVector\x12\x0f\n\x07\x66loat32\x18\x01 \x01(\x0c\x12\x0b\n\x03\x64im\x18\x02 \x01(\r\"M\n\x0e\x45xtractRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\"@\n\x0f\x45xtractResponse\x12-\n\ndescriptor\x18\x01 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\"\x91\x01\n\rSearchRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12-\n\ndescriptor\x18\x02 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\x12\t\n\x01k\x18\x03 \x01(\r\x12\r\n\x05\x63\x65lls\x18\x04 \x03(\x03\x12\x19\n\x11restrict_to_cells\x18\x05 \x01(\x08\"H\n\x0eSearchResponse\x12\x0b\n\x03ids\x18\x01 \x03(\x03\x12\x14\n\x0csimilarities\x18\x02 \x03(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x03 \x01(\t\"i\n\x0f\x43lassifyRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12-\n\ndescriptor\x18\x02 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\x12\t\n\x01n\x18\x03 \x01(\r\"\"\n\x06LatLon\x12\x0b\n\x03lat\x18\x01 \x01(\x01\x12\x0b\n\x03lon\x18\x02 \x01(\x01\"\x86\x01\n\x10\x43lassifyResponse\x12\x10\n\x08\x63\x65ll_ids\x18\x01 \x03(\x03\x12\x15\n\rprobabilities\x18\x02 \x03(\x02\x12 \n\x07\x63\x65ntres\x18\x03 \x03(\x0b\x32\x0f.vloc.v1.LatLon\x12\x12\n\nconfidence\x18\x04 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x05 \x01(\t\"u\n\rVerifyRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\x12\x15\n\rcandidate_ids\x18\x03 \x03(\x03\x12\x10\n\x08want_png\x18\x04 \x01(\x08\"P\n\x08Verified\x12\x10\n\x08image_id\x18\x01 \x01(\x03\x12\x0f\n\x07matches\x18\x02 \x01(\r\x12\x0f\n\x07inliers\x18\x03 \x01(\r\x12\x10\n\x08verified\x18\x04 \x01(\x08\"u\n\x0eVerifyResponse\x12%\n\ncandidates\x18\x01 \x03(\x0b\x32\x11.vloc.v1.Verified\x12\x12\n\nconfidence\x18\x02 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x03 \x01(\t\x12\x13\n\x0bmatches_png\x18\x04 \x01(\x0c\"\xdf\x01\n\x0bPoseRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\x12\x1a\n\rinit_image_id\x18\x03 \x01(\x03H\x00\x88\x01\x01\x12\x11\n\tinit_pose\x18\x04 \x03(\x01\x12\x17\n\x0fintrinsics_json\x18\x05 \x01(\t\x12\x10\n\x08\x62udget_s\x18\x06 \x01(\x01\x12\x10\n\x08want_png\x18\x07 \x01(\x08\x12\x15\n\rcandidate_ids\x18\x08 \x03(\x03\x42\x10\n\x0e_init_image_id\"\x95\x01\n\x0cPoseResponse\x12\x0c\n\x04qvec\x18\x01 \x03(\x01\x12\x0c\n\x04tvec\x18\x02 \x03(\x01\x12\r\n\x05score\x18\x03 \x01(\x01\x12\r\n\x05steps\x18\x04 \x01(\r\x12\x0e\n\x06status\x18\x05 \x01(\t\x12\x12\n\nconfidence\x18\x06 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x07 \x01(\t\x12\x12\n\nrender_png\x18\x08 \x01(\x0c\x32J\n\nDescriptor\x12<\n\x07\x45xtract\x12\x17.vloc.v1.ExtractRequest\x1a\x18.vloc.v1.ExtractResponse2\x83\x01\n\x05Index\x12\x39\n\x06Search\x12\x16.vloc.v1.SearchRequest\x1a\x17.vloc.v1.SearchResponse\x12?\n\x08\x43lassify\x12\x18.vloc.v1.ClassifyRequest\x1a\x19.vloc.v1.ClassifyResponse2C\n\x06Rerank\x12\x39\n\x06Verify\x12\x16.vloc.v1.VerifyRequest\x1a\x17.vloc.v1.VerifyResponse2=\n\x04Pose\x12\x35\n\x06Refine\x12\x14.vloc.v1.PoseRequest\x1a\x15.vloc.v1.PoseResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14vloc/v1/stages.proto\x12\x07vloc.v1\"\'\n\x06MapRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"D\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12 \n\x03raw\x18\x02 \x01(\x0b\x32\x11.vloc.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"6\n\x08RawImage\x12\x0b\n\x03rgb\x18\x01 \x01(\x0c\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\">\n\x10\x44\x65scriptorVector\x12\x0f\n\x07\x66loat32\x18\x01 \x01(\x0c\x12\x0b\n\x03\x64im\x18\x02 \x01(\r\x12\x0c\n\x04rows\x18\x03 \x01(\r\"g\n\x0e\x45xtractRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\x12\x18\n\x10query_processing\x18\x03 \x01(\t\"@\n\x0f\x45xtractResponse\x12-\n\ndescriptor\x18\x01 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\"\xab\x01\n\rSearchRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12-\n\ndescriptor\x18\x02 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\x12\t\n\x01k\x18\x03 \x01(\r\x12\r\n\x05\x63\x65lls\x18\x04 \x03(\x03\x12\x19\n\x11restrict_to_cells\x18\x05 \x01(\x08\x12\x18\n\x10query_processing\x18\x06 \x01(\t\"H\n\x0eSearchResponse\x12\x0b\n\x03ids\x18\x01 \x03(\x03\x12\x14\n\x0csimilarities\x18\x02 \x03(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x03 \x01(\t\"i\n\x0f\x43lassifyRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12-\n\ndescriptor\x18\x02 \x01(\x0b\x32\x19.vloc.v1.DescriptorVector\x12\t\n\x01n\x18\x03 \x01(\r\"\"\n\x06LatLon\x12\x0b\n\x03lat\x18\x01 \x01(\x01\x12\x0b\n\x03lon\x18\x02 \x01(\x01\"\x86\x01\n\x10\x43lassifyResponse\x12\x10\n\x08\x63\x65ll_ids\x18\x01 \x03(\x03\x12\x15\n\rprobabilities\x18\x02 \x03(\x02\x12 \n\x07\x63\x65ntres\x18\x03 \x03(\x0b\x32\x0f.vloc.v1.LatLon\x12\x12\n\nconfidence\x18\x04 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x05 \x01(\t\"u\n\rVerifyRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\x12\x15\n\rcandidate_ids\x18\x03 \x03(\x03\x12\x10\n\x08want_png\x18\x04 \x01(\x08\"P\n\x08Verified\x12\x10\n\x08image_id\x18\x01 \x01(\x03\x12\x0f\n\x07matches\x18\x02 \x01(\r\x12\x0f\n\x07inliers\x18\x03 \x01(\r\x12\x10\n\x08verified\x18\x04 \x01(\x08\"u\n\x0eVerifyResponse\x12%\n\ncandidates\x18\x01 \x03(\x0b\x32\x11.vloc.v1.Verified\x12\x12\n\nconfidence\x18\x02 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x03 \x01(\t\x12\x13\n\x0bmatches_png\x18\x04 \x01(\x0c\"\xdf\x01\n\x0bPoseRequest\x12\x1c\n\x03map\x18\x01 \x01(\x0b\x32\x0f.vloc.v1.MapRef\x12\x1d\n\x05image\x18\x02 \x01(\x0b\x32\x0e.vloc.v1.Image\x12\x1a\n\rinit_image_id\x18\x03 \x01(\x03H\x00\x88\x01\x01\x12\x11\n\tinit_pose\x18\x04 \x03(\x01\x12\x17\n\x0fintrinsics_json\x18\x05 \x01(\t\x12\x10\n\x08\x62udget_s\x18\x06 \x01(\x01\x12\x10\n\x08want_png\x18\x07 \x01(\x08\x12\x15\n\rcandidate_ids\x18\x08 \x03(\x03\x42\x10\n\x0e_init_image_id\"\x95\x01\n\x0cPoseResponse\x12\x0c\n\x04qvec\x18\x01 \x03(\x01\x12\x0c\n\x04tvec\x18\x02 \x03(\x01\x12\r\n\x05score\x18\x03 \x01(\x01\x12\r\n\x05steps\x18\x04 \x01(\r\x12\x0e\n\x06status\x18\x05 \x01(\t\x12\x12\n\nconfidence\x18\x06 \x01(\x02\x12\x13\n\x0b\x64\x65tail_json\x18\x07 \x01(\t\x12\x12\n\nrender_png\x18\x08 \x01(\x0c\x32J\n\nDescriptor\x12<\n\x07\x45xtract\x12\x17.vloc.v1.ExtractRequest\x1a\x18.vloc.v1.ExtractResponse2\x83\x01\n\x05Index\x12\x39\n\x06Search\x12\x16.vloc.v1.SearchRequest\x1a\x17.vloc.v1.SearchResponse\x12?\n\x08\x43lassify\x12\x18.vloc.v1.ClassifyRequest\x1a\x19.vloc.v1.ClassifyResponse2C\n\x06Rerank\x12\x39\n\x06Verify\x12\x16.vloc.v1.VerifyRequest\x1a\x17.vloc.v1.VerifyResponse2=\n\x04Pose\x12\x35\n\x06Refine\x12\x14.vloc.v1.PoseRequest\x1a\x15.vloc.v1.PoseResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -38,37 +38,37 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_RAWIMAGE']._serialized_start=144
   _globals['_RAWIMAGE']._serialized_end=198
   _globals['_DESCRIPTORVECTOR']._serialized_start=200
-  _globals['_DESCRIPTORVECTOR']._serialized_end=248
-  _globals['_EXTRACTREQUEST']._serialized_start=250
-  _globals['_EXTRACTREQUEST']._serialized_end=327
-  _globals['_EXTRACTRESPONSE']._serialized_start=329
-  _globals['_EXTRACTRESPONSE']._serialized_end=393
-  _globals['_SEARCHREQUEST']._serialized_start=396
-  _globals['_SEARCHREQUEST']._serialized_end=541
-  _globals['_SEARCHRESPONSE']._serialized_start=543
-  _globals['_SEARCHRESPONSE']._serialized_end=615
-  _globals['_CLASSIFYREQUEST']._serialized_start=617
-  _globals['_CLASSIFYREQUEST']._serialized_end=722
-  _globals['_LATLON']._serialized_start=724
-  _globals['_LATLON']._serialized_end=758
-  _globals['_CLASSIFYRESPONSE']._serialized_start=761
-  _globals['_CLASSIFYRESPONSE']._serialized_end=895
-  _globals['_VERIFYREQUEST']._serialized_start=897
-  _globals['_VERIFYREQUEST']._serialized_end=1014
-  _globals['_VERIFIED']._serialized_start=1016
-  _globals['_VERIFIED']._serialized_end=1096
-  _globals['_VERIFYRESPONSE']._serialized_start=1098
-  _globals['_VERIFYRESPONSE']._serialized_end=1215
-  _globals['_POSEREQUEST']._serialized_start=1218
-  _globals['_POSEREQUEST']._serialized_end=1441
-  _globals['_POSERESPONSE']._serialized_start=1444
-  _globals['_POSERESPONSE']._serialized_end=1593
-  _globals['_DESCRIPTOR']._serialized_start=1595
-  _globals['_DESCRIPTOR']._serialized_end=1669
-  _globals['_INDEX']._serialized_start=1672
-  _globals['_INDEX']._serialized_end=1803
-  _globals['_RERANK']._serialized_start=1805
-  _globals['_RERANK']._serialized_end=1872
-  _globals['_POSE']._serialized_start=1874
-  _globals['_POSE']._serialized_end=1935
+  _globals['_DESCRIPTORVECTOR']._serialized_end=262
+  _globals['_EXTRACTREQUEST']._serialized_start=264
+  _globals['_EXTRACTREQUEST']._serialized_end=367
+  _globals['_EXTRACTRESPONSE']._serialized_start=369
+  _globals['_EXTRACTRESPONSE']._serialized_end=433
+  _globals['_SEARCHREQUEST']._serialized_start=436
+  _globals['_SEARCHREQUEST']._serialized_end=607
+  _globals['_SEARCHRESPONSE']._serialized_start=609
+  _globals['_SEARCHRESPONSE']._serialized_end=681
+  _globals['_CLASSIFYREQUEST']._serialized_start=683
+  _globals['_CLASSIFYREQUEST']._serialized_end=788
+  _globals['_LATLON']._serialized_start=790
+  _globals['_LATLON']._serialized_end=824
+  _globals['_CLASSIFYRESPONSE']._serialized_start=827
+  _globals['_CLASSIFYRESPONSE']._serialized_end=961
+  _globals['_VERIFYREQUEST']._serialized_start=963
+  _globals['_VERIFYREQUEST']._serialized_end=1080
+  _globals['_VERIFIED']._serialized_start=1082
+  _globals['_VERIFIED']._serialized_end=1162
+  _globals['_VERIFYRESPONSE']._serialized_start=1164
+  _globals['_VERIFYRESPONSE']._serialized_end=1281
+  _globals['_POSEREQUEST']._serialized_start=1284
+  _globals['_POSEREQUEST']._serialized_end=1507
+  _globals['_POSERESPONSE']._serialized_start=1510
+  _globals['_POSERESPONSE']._serialized_end=1659
+  _globals['_DESCRIPTOR']._serialized_start=1661
+  _globals['_DESCRIPTOR']._serialized_end=1735
+  _globals['_INDEX']._serialized_start=1738
+  _globals['_INDEX']._serialized_end=1869
+  _globals['_RERANK']._serialized_start=1871
+  _globals['_RERANK']._serialized_end=1938
+  _globals['_POSE']._serialized_start=1940
+  _globals['_POSE']._serialized_end=2001
 # @@protoc_insertion_point(module_scope)

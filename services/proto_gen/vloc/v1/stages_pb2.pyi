@@ -33,20 +33,24 @@ class RawImage(_message.Message):
     def __init__(self, rgb: _Optional[bytes] = ..., height: _Optional[int] = ..., width: _Optional[int] = ...) -> None: ...
 
 class DescriptorVector(_message.Message):
-    __slots__ = ("float32", "dim")
+    __slots__ = ("float32", "dim", "rows")
     FLOAT32_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
+    ROWS_FIELD_NUMBER: _ClassVar[int]
     float32: bytes
     dim: int
-    def __init__(self, float32: _Optional[bytes] = ..., dim: _Optional[int] = ...) -> None: ...
+    rows: int
+    def __init__(self, float32: _Optional[bytes] = ..., dim: _Optional[int] = ..., rows: _Optional[int] = ...) -> None: ...
 
 class ExtractRequest(_message.Message):
-    __slots__ = ("map", "image")
+    __slots__ = ("map", "image", "query_processing")
     MAP_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
+    QUERY_PROCESSING_FIELD_NUMBER: _ClassVar[int]
     map: MapRef
     image: Image
-    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., image: _Optional[_Union[Image, _Mapping]] = ...) -> None: ...
+    query_processing: str
+    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., query_processing: _Optional[str] = ...) -> None: ...
 
 class ExtractResponse(_message.Message):
     __slots__ = ("descriptor",)
@@ -55,18 +59,20 @@ class ExtractResponse(_message.Message):
     def __init__(self, descriptor: _Optional[_Union[DescriptorVector, _Mapping]] = ...) -> None: ...
 
 class SearchRequest(_message.Message):
-    __slots__ = ("map", "descriptor", "k", "cells", "restrict_to_cells")
+    __slots__ = ("map", "descriptor", "k", "cells", "restrict_to_cells", "query_processing")
     MAP_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     CELLS_FIELD_NUMBER: _ClassVar[int]
     RESTRICT_TO_CELLS_FIELD_NUMBER: _ClassVar[int]
+    QUERY_PROCESSING_FIELD_NUMBER: _ClassVar[int]
     map: MapRef
     descriptor: DescriptorVector
     k: int
     cells: _containers.RepeatedScalarFieldContainer[int]
     restrict_to_cells: bool
-    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., descriptor: _Optional[_Union[DescriptorVector, _Mapping]] = ..., k: _Optional[int] = ..., cells: _Optional[_Iterable[int]] = ..., restrict_to_cells: _Optional[bool] = ...) -> None: ...
+    query_processing: str
+    def __init__(self, map: _Optional[_Union[MapRef, _Mapping]] = ..., descriptor: _Optional[_Union[DescriptorVector, _Mapping]] = ..., k: _Optional[int] = ..., cells: _Optional[_Iterable[int]] = ..., restrict_to_cells: _Optional[bool] = ..., query_processing: _Optional[str] = ...) -> None: ...
 
 class SearchResponse(_message.Message):
     __slots__ = ("ids", "similarities", "detail_json")

@@ -18,7 +18,7 @@ from services.common.errors import InvalidOption
 from services.common.grpc_service import GrpcServer
 from services.common.images import image_file_size, read_image_file
 from services.common.registry import MapRegistry
-from services.contracts.options import LocalizeOptions
+from services.contracts.options import MAX_BUDGET_MS, LocalizeOptions
 from services.contracts.query_processing import QueryProcessing
 from services.contracts.stages import MapRef
 from services.contracts.wire import image_to_proto, map_ref_to_proto
@@ -131,7 +131,8 @@ def rest(corridor_map, maps_dir):
 def localize(rest, rgb: np.ndarray, **params):
     buffer = io.BytesIO()
     Image.fromarray(rgb).save(buffer, format="PNG")
-    params = {"map": "corridor", "until": "retrieve", "top_k": 5, **params}
+    # a budget no loaded CPU runs out of: the answers, not the machine's load, are under test
+    params = {"map": "corridor", "until": "retrieve", "top_k": 5, "budget_ms": MAX_BUDGET_MS, **params}
     return rest.post("/localize", params=params, files={"image": ("q.png", buffer.getvalue())})
 
 

@@ -70,8 +70,7 @@ class LoadedIndex:
         cells: list[int] | None,
         processing: QueryProcessing = QueryProcessing.SINGLE,
     ) -> SearchHits:
-        """Top ``k`` of one ``(D,)`` descriptor, or of ``(crops, D)`` merged as ``processing``
-        says (all crops searched in one batch)."""
+        """Top ``k`` of one ``(D,)`` descriptor, or of ``(crops, D)`` merged as ``processing`` says."""
         views = np.atleast_2d(descriptor)
         if len(views) != processing.searched_rows:
             raise InvalidOption(
@@ -81,8 +80,11 @@ class LoadedIndex:
         # voting needs each crop's top VOTING_TOP whatever k; nearest is exact with each crop's top k
         per_view = max(k, VOTING_TOP) if processing.merge == "voting" else k
         if cells is None:
-            result = self.store.search(views, per_view)
-            ids, sims = result.ids, result.similarities
+            # one FAISS call per crop: a batched call fans out over OpenMP threads, which on a
+            # loaded CPU took 83 ms for five crops against 13 ms one by one (docs/query_processing.md)
+            results = [self.store.search(view[None], per_view) for view in views]
+            ids = np.concatenate([r.ids for r in results])
+            sims = np.concatenate([r.similarities for r in results])
             detail = {"scope": "exhaustive", "searched": self.store.ntotal}
         else:
             if self.restricted is None:

@@ -196,11 +196,17 @@ def speed_comparison(args):
     return out
 
 
+# what the speed part can run the features on (speed_comparison builds one extractor each)
+SPEED_RUNTIMES = ("torch", "openvino", "openvino-1stream")
+
+
 def parse_config(spec: str) -> tuple[Preset, str]:
     """``PRESET:RUNTIME[:FIELD=VALUE,...]``: a preset, its runtime, and fields changed for this run
     (``settle_steps=0``; a stage's as ``stage3.resolution=192``, counted from 1), so a schedule can
     be measured beside the preset it comes from without becoming a preset."""
     preset_name, runtime, *changes = spec.split(":", 2)
+    if runtime not in SPEED_RUNTIMES:
+        raise SystemExit(f"--speed-configs {spec}: runtime {runtime!r} is not one of {SPEED_RUNTIMES}")
     preset = get_preset(preset_name)
     for change in changes[0].split(",") if changes else []:
         field, value = change.split("=", 1)

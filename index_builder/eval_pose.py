@@ -140,3 +140,67 @@ def pose_report(artifact, queries, results) -> dict | None:
     else:
         report["recall"] = pose_recall(errors, thresholds=((0.05, 2.0), (0.1, 5.0)))
     return report
+
+
+def draw_pose_queries(artifact, queries, results, report: dict, out_dir: Path) -> None:
+    """A PNG per posed query answered by PnP (``out_dir/pose/NNN.png``, ``png`` in the report's
+    per-query entry): the query, the candidate that shares the most PnP inliers, and the inliers
+    reprojected. The PnP estimate is re-run offline on what the answer used (its candidates,
+    its intrinsics; RANSAC is seeded, so it is the answer's PnP pose); for ``pnp+mcloc`` the
+    picture is of the PnP pose MCLoc started from."""
+    from index_builder.plots import plot_pnp_inliers
+    from services.common.images import read_photo_file
+    from services.contracts.stages import IntrinsicsSource, RefineMethod, Stage
+    from services.pose.pnp import project
+    from services.pose.sfm_map import SfmLocalizer
+
+    localizer = SfmLocalizer(artifact)
+    folder = Path(out_dir) / "pose"
+    folder.mkdir(parents=True, exist_ok=True)
+    image_root = Path(artifact.manifest.source.get("path", ""))
+    entries = iter(report["per_query"])  # one per posed query, in the order of the records
+    for row, (q, result) in enumerate(zip(queries.records, results)):
+        if q.qvec is None or q.tvec is None:
+            continue
+        entry = next(entries)
+        refine = next((s for s in result.stages if s.stage == Stage.REFINE), None)
+        method = (refine.detail or {}).get("method") if refine else None
+        if method not in (RefineMethod.PNP, RefineMethod.PNP_MCLOC) or result.pose is None:
+            continue
+        pnp = refine.detail["pnp"] if method == RefineMethod.PNP_MCLOC else refine.detail
+        rgb = read_photo_file(queries.root / q.path).rgb
+        intrinsics = None
+        if pnp["intrinsics_source"] != IntrinsicsSource.ESTIMATED:
+            height, width = rgb.shape[:2]
+            camera = pnp["camera"]
+            intrinsics = {"model": camera["model"], "width": width, "height": height, "params": camera["params"]}
+            intrinsics["source"] = pnp["intrinsics_source"]
+        estimate, _ = localizer.estimate(rgb, pnp["candidates"], intrinsics)
+        if estimate.pose is None:
+            continue
+        shared = {}
+        for candidate in pnp["candidates"]:
+            xy, _, ids = localizer.features.of_image(candidate)
+            first = dict(zip(ids.tolist(), xy))  # a point is observed once per image
+            shared[candidate] = [(k, first[i]) for k, i in enumerate(estimate.point_ids.tolist()) if i in first]
+        best = max(shared, key=lambda c: len(shared[c]))
+        order = [k for k, _ in shared[best]]
+        observed = estimate.points2d[order]
+        reprojected = project(estimate.camera, estimate.pose, estimate.points3d[order])
+        errors = np.linalg.norm(reprojected - observed, axis=1)
+        database_path = image_root / artifact.images.path[best]
+        database = read_image_file(database_path) if database_path.is_file() else None
+        png = folder / f"{row:03d}.png"
+        plot_pnp_inliers(
+            png,
+            rgb,
+            database,
+            observed,
+            reprojected,
+            np.array([xy for _, xy in shared[best]]).reshape(-1, 2),
+            f"{Path(q.path).name[-40:]}\n{method}: {estimate.inliers} PnP inliers, "
+            f"{len(order)} shared with the image beside, reprojected {np.mean(errors):.2f} px mean",
+            f"database image {best}: {Path(artifact.images.path[best]).name[-40:]}",
+        )
+        entry["png"] = str(png)
+        entry["png_inliers"] = {"image": int(best), "shared": len(order), "reprojection_px": float(np.mean(errors))}

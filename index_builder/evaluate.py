@@ -388,6 +388,10 @@ def evaluate(
     if out_dir:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
+        if pose is not None and artifact.manifest.sfm is not None:
+            from index_builder.eval_pose import draw_pose_queries
+
+            draw_pose_queries(artifact, queries, results, pose, out_dir)  # adds each picture's path to pose
         (out_dir / "eval.json").write_text(json.dumps(report, indent=2))
         from index_builder.plots import plot_eval
 

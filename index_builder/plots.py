@@ -76,3 +76,43 @@ def plot_eval(report: dict, queries, artifact, path: Path, threshold_m: float, e
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def plot_pnp_inliers(
+    path: Path,
+    query: np.ndarray,
+    database: np.ndarray | None,
+    observed: np.ndarray,
+    reprojected: np.ndarray,
+    database_xy: np.ndarray,
+    query_title: str,
+    database_title: str,
+    lines: int = 40,
+) -> None:
+    """A posed query beside its matched database image: the PnP inliers' keypoints in the query
+    (green) and the 3D points reprojected by the pose (red crosses, joined to their keypoint),
+    the database keypoints that observe the same points (green), and ``lines`` of the pairs
+    joined across. ``database_xy`` are in the order of the first ``len(database_xy)`` inliers."""
+    from matplotlib.patches import ConnectionPatch
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 5.5))
+    _show(left, query, query_title)
+    left.scatter(observed[:, 0], observed[:, 1], s=10, facecolors="none", edgecolors="lime", linewidths=0.8)
+    left.scatter(reprojected[:, 0], reprojected[:, 1], s=12, marker="+", color="red", linewidths=0.8)
+    for (x0, y0), (x1, y1) in zip(observed, reprojected):
+        left.plot([x0, x1], [y0, y1], color="red", linewidth=0.6)
+    if database is None:
+        right.text(0.5, 0.5, "image not on disk", ha="center", va="center")
+        database = np.zeros((2, 2, 3), np.uint8)
+    _show(right, database, database_title)
+    if len(database_xy):
+        right.scatter(database_xy[:, 0], database_xy[:, 1], s=10, facecolors="none", edgecolors="lime", linewidths=0.8)
+        for k in np.linspace(0, len(database_xy) - 1, min(lines, len(database_xy))).round().astype(int):
+            fig.add_artist(
+                ConnectionPatch(
+                    observed[k], database_xy[k], "data", "data", axesA=left, axesB=right, color="yellow", linewidth=0.5
+                )
+            )
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -7,7 +7,9 @@ relative pose against a direct two-view estimate, and a reconstruction that regi
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -172,6 +174,48 @@ def test_an_exif_focal_length_is_the_query_camera_and_the_answer_says_which(sacr
     assert detail["exif_focal"]["focal_px"] == pytest.approx(expected_px, rel=1e-9)
     assert detail["camera"]["params"][0] == pytest.approx(expected_px, rel=1e-9)  # given, not re-estimated
     assert abs(expected_px / 1259 - 1) < 0.02
+
+
+@pytest.mark.slow
+def test_a_pose_eval_draws_each_pnp_query_with_its_reprojected_inliers(sacre_coeur_map, tmp_path):
+    """``vloc eval`` on a query CSV with poses: a database photo as the query, its pose in the
+    map's own model as the truth (PnP against a model that contains it: near exact), so the pose
+    report scores it and ``pose/000.png`` shows it beside the candidate that shares the most
+    inliers, whose reprojections the PnP pose puts within RANSAC's error."""
+    import csv
+
+    import pycolmap
+    from PIL import Image
+
+    from index_builder.evaluate import evaluate
+    from services.common.manifest import SfmSection
+    from services.common.mapstore import MapArtifact
+
+    _, maps = sacre_coeur_map
+    artifact = MapArtifact.open(maps, "sc")
+    photo = Path(artifact.manifest.source["path"]) / sorted(artifact.images.path)[1]
+    model = pycolmap.Reconstruction(artifact.path(f"{SfmSection.MODEL_DIR}/images.bin").parent)
+    truth = next(im for im in model.images.values() if Path(im.name).name == photo.name).cam_from_world()
+    qvec = Pose.from_rt(truth.rotation.matrix(), truth.translation).qvec
+    folder = tmp_path / "queries"
+    folder.mkdir()
+    (folder / photo.name).symlink_to(photo)
+    with open(folder / "queries.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["path", "lat", "lon", "qw", "qx", "qy", "qz", "tx", "ty", "tz"])
+        writer.writerow([photo.name, 48.88671, 2.34310, *qvec, *truth.translation])
+    report = evaluate(artifact, folder / "queries.csv", out_dir=tmp_path / "eval", progress=False)
+    pose = report["pose"]
+    assert pose["queries"] == 1 and pose["refined"] == 1, pose
+    entry = pose["per_query"][0]
+    assert entry["method"] == "pnp" and entry["error"] < 0.01 and entry["angle_deg"] < 0.5, entry
+    png = tmp_path / "eval" / "pose" / "000.png"
+    assert entry["png"] == str(png) and png.is_file()
+    with Image.open(png) as picture:
+        assert picture.format == "PNG" and picture.size == (960, 440)
+    drawn = entry["png_inliers"]
+    assert drawn["shared"] >= 100 and drawn["reprojection_px"] < 4.0, drawn
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["pose"]["per_query"][0]["png"] == str(png)
 
 
 @pytest.mark.slow

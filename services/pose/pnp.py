@@ -149,6 +149,7 @@ class PnPResult:
     per_image: dict[int, int] = field(default_factory=dict)  # database image -> 2D-3D matches
     points2d: np.ndarray | None = None  # inlier correspondences, for the picture
     points3d: np.ndarray | None = None
+    point_ids: np.ndarray | None = None  # the inliers' 3D point ids (which database keypoints observe them)
 
     @property
     def trusted(self) -> bool:
@@ -221,8 +222,8 @@ def localize(
     pose = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
     refined = from_pycolmap(colmap_camera) if estimate_focal else camera
     result.pose, result.camera, result.inliers = pose, refined, int(mask.sum())
-    result.points2d, result.points3d = points2d[mask], points3d[mask]
-    errors = np.linalg.norm(_project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
+    result.points2d, result.points3d, result.point_ids = points2d[mask], points3d[mask], ids[mask]
+    errors = np.linalg.norm(project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
     result.reprojection_error_px = float(errors.mean())
     result.position_sigma, result.orientation_sigma_deg = pose_uncertainty(
         pose, refined, points2d[mask], points3d[mask]
@@ -240,7 +241,8 @@ def localize(
     return result
 
 
-def _project(camera: Camera, pose: Pose, points3d: np.ndarray) -> np.ndarray:
+def project(camera: Camera, pose: Pose, points3d: np.ndarray) -> np.ndarray:
+    """Pixels of world points seen by ``camera`` at ``pose`` (its distortion applied)."""
     return to_pycolmap(camera).img_from_cam(pose.transform(points3d), check_cheirality=False)
 
 

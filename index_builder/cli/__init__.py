@@ -13,11 +13,32 @@ import logging
 import os
 import sys
 
-# FAISS's bundled OpenBLAS misdetects this class of CPU as an old core; naming the core type
-# before numpy/faiss load makes batched search ~4x faster with identical results (REFERENCE.md).
+# FAISS's bundled OpenBLAS misdetects AVX-512 Xeons as an old core; naming the core type before
+# numpy/faiss load makes batched search ~4x faster there with identical results (REFERENCE.md).
+# Only on a CPU that has the AVX-512 subsets the SkylakeX kernels execute: on an AVX2-only CPU
+# (an AMD EPYC VM) those kernels die with SIGILL, and OpenBLAS's own detection is right there.
 # Only where nothing else set it: a user's or the machine's own setting wins.
-if "OPENBLAS_CORETYPE" not in os.environ:
-    os.environ["OPENBLAS_CORETYPE"] = "SkylakeX"
+SKYLAKEX_FLAGS = {"avx512f", "avx512bw", "avx512dq", "avx512vl"}
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:  # not Linux: leave OpenBLAS to detect the core
+        pass
+    return set()
+
+
+def openblas_core(cpu_flags: set[str]) -> str | None:
+    """The OpenBLAS core type to name for a CPU with these flags, or None to let it detect."""
+    return "SkylakeX" if SKYLAKEX_FLAGS <= cpu_flags else None
+
+
+if "OPENBLAS_CORETYPE" not in os.environ and (core := openblas_core(_cpu_flags())):
+    os.environ["OPENBLAS_CORETYPE"] = core
 
 from index_builder.cli import build, certs, client, demo, jobs, keys, serve  # noqa: E402
 from services.common.config import Settings  # noqa: E402

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from index_builder.chunks import DEFAULT_CHUNK_SIZE, ExtractionChunks
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
-from index_builder.pseudo_queries import calibrate_retrieval, make_pseudo_queries, perturbed_images
+from index_builder.pseudo_queries import calibrate_retrieval, calibration_sample, make_pseudo_queries, perturbed_images
 from index_builder.refine_calibration import DEFAULT_REFINE_CALIBRATION_RUNS, calibrate_refine
 from index_builder.scene import write_scene
 from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
@@ -341,9 +341,7 @@ def _build_into(
     def load(i: int) -> np.ndarray:
         return read_dataset_image(dataset, i)
 
-    sample = np.sort(
-        np.random.default_rng(0).choice(len(table), size=min(options.calibration_queries, len(table)), replace=False)
-    )
+    sample = calibration_sample(len(table), options.calibration_queries)
     pseudo = make_pseudo_queries(sample, load, describe, table, POSITIVE_RADIUS_M, progress=options.progress)
     calibration = calibrate_retrieval(pseudo, table, store, POSITIVE_RADIUS_M)
     seconds["calibrate"] = time.perf_counter() - t

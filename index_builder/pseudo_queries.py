@@ -130,9 +130,29 @@ class PseudoQueries:
     exclude: np.ndarray
     strengths: np.ndarray
 
+    @property
+    def weights(self) -> np.ndarray:
+        """Each pseudo-query's weight in a fit: 1 / the pseudo-queries of its image, so a small
+        map drawn several times per image still counts each image once."""
+        return 1.0 / np.bincount(self.sample)[self.sample]
+
     def exclusion(self, row: int) -> int | None:
         """The database id to leave out of pseudo-query ``row``'s results, if any."""
         return int(self.sample[row]) if self.exclude[row] else None
+
+
+def calibration_sample(images: int, count: int, seed: int = 0) -> np.ndarray:
+    """The database images the build draws ``count`` pseudo-queries of. A map of at least
+    ``count`` images: that many of them, at random, once each. A smaller map: every image, in
+    passes, each pass a fresh perturbation of each (the last pass a random part), because a fit on
+    one draw per image of a 17- or 111-image map swings with the draw (landmarks' 18 images: mean
+    confidence on its real queries 0.40 to 0.78 over five seeds; docs/calibration.md); the fit
+    weighs each image's draws together as one image (:attr:`PseudoQueries.weights`)."""
+    rng = np.random.default_rng(seed)
+    if images >= count:
+        return np.sort(rng.choice(images, size=count, replace=False))
+    passes, rest = divmod(count, images)
+    return np.r_[np.tile(np.arange(images), passes), np.sort(rng.choice(images, size=rest, replace=False))]
 
 
 def has_neighbour(table, i: int, radius_m: float) -> bool:
@@ -233,9 +253,10 @@ def calibrate_retrieval(pseudo: PseudoQueries, table, store, radius_m: float) ->
     rows, _, margins, errors = pseudo_retrieval(pseudo, table, store, radius_m)
     if len(rows) == 0:
         return {"kind": "none", "reason": "a map of one image has nothing to calibrate on"}
-    calibration = Calibration.fit({"margin": margins}, errors <= radius_m).to_dict()
+    calibration = Calibration.fit({"margin": margins}, errors <= radius_m, sample_weight=pseudo.weights[rows]).to_dict()
     calibration["method"] = METHOD
     calibration["radius_m"] = radius_m
+    calibration["images"] = int(len(np.unique(pseudo.sample[rows])))
     return calibration
 
 

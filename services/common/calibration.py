@@ -76,12 +76,15 @@ class Calibration:
         iterations: int = 50,
         prior: float = DEFAULT_PRIOR,
         prior_strength: float = DEFAULT_PRIOR_STRENGTH,
+        sample_weight=None,
     ) -> Calibration:
         """Maximum likelihood with an L2 penalty on the (standardised) weights, the bias free,
         plus ``prior_strength`` pseudo-observations at the features' mean whose outcome is
         ``prior`` (0 turns the shrinkage off). A feature whose unconstrained weight would be
         negative (it predicts failure) is held at 0 and the rest refit, so the fit is the
-        monotone optimum, not a clipped one."""
+        monotone optimum, not a clipped one. ``sample_weight`` (default 1 each) says how much
+        each example counts: several pseudo-queries of one database image are one image's worth
+        of evidence, not several, so the prior keeps its pull against the images, not the draws."""
         if not 0.0 < prior < 1.0 or prior_strength < 0:
             raise InvalidInput(f"the prior must be in (0, 1) and its strength >= 0, got {prior}, {prior_strength}")
         names = tuple(features)
@@ -95,16 +98,20 @@ class Calibration:
         )
         if len(x) != len(y):
             raise InvalidInput(f"{len(x)} feature rows but {len(y)} outcomes")
-        mean, std = x.mean(axis=0), x.std(axis=0) + 1e-9
+        weight = np.ones(len(y)) if sample_weight is None else np.asarray(sample_weight, dtype=np.float64).reshape(-1)
+        if len(weight) != len(y) or not (np.isfinite(weight).all() and (weight > 0).all()):
+            raise InvalidInput(f"{len(weight)} sample weights for {len(y)} outcomes, or a weight that is not positive")
+        mean = np.average(x, axis=0, weights=weight)
+        std = np.sqrt(np.average((x - mean) ** 2, axis=0, weights=weight)) + 1e-9
         z = (x - mean) / std
         # the pseudo-observations: one row at the mean evidence (z = 0) of each outcome,
         # weighted so they count prior_strength in all and prior of it positive
         z_fit = np.vstack([z, np.zeros((2, len(names)))])
         y_fit = np.r_[y, 1.0, 0.0]
-        sample_weight = np.r_[np.ones(len(y)), prior_strength * prior, prior_strength * (1 - prior)]
+        weight_fit = np.r_[weight, prior_strength * prior, prior_strength * (1 - prior)]
         free = np.ones(len(names), dtype=bool)
         while True:
-            weights, bias = _newton(z_fit[:, free], y_fit, l2, iterations, sample_weight)
+            weights, bias = _newton(z_fit[:, free], y_fit, l2, iterations, weight_fit)
             if (weights >= 0).all():
                 break
             free[np.flatnonzero(free)[np.argmin(weights)]] = False

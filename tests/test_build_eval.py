@@ -41,7 +41,7 @@ def test_retrieval_calibration_is_stored_and_sane(corridor_map):
     calibration = corridor_map.manifest.calibration["retrieve"]
     assert calibration["kind"] == "logistic" and calibration["features"] == ["margin"]
     assert calibration["weights"][0] >= 0  # a larger margin never lowers the confidence
-    assert calibration["n"] == 111
+    assert calibration["n"] == 200 and calibration["images"] == 111  # 200 draws of 111 frames
 
 
 def test_cli_build_and_eval(shared_data, tmp_path, capsys):

@@ -100,3 +100,20 @@ def test_reliability_report_by_hand():
         "coverage": pytest.approx(1 / 3),
         "median_radius_m": 4.0,
     }
+
+
+def test_draws_of_one_image_weighed_as_one_count_as_that_image():
+    """Each example drawn twice at weight 1/2 is the same evidence as drawn once: the same fit,
+    and the prior keeps the pull it has against 17 images (18/19 at the mean), not against 34
+    draws (35/36)."""
+    rng = np.random.default_rng(5)
+    margin = rng.uniform(0.0, 0.3, 17)
+    right = rng.uniform(size=17) < 0.3 + 2 * margin
+    once = Calibration.fit({"margin": margin}, right)
+    twice = Calibration.fit({"margin": np.r_[margin, margin]}, np.r_[right, right], sample_weight=np.full(34, 0.5))
+    grid = np.linspace(0.0, 0.3, 7)
+    assert twice.probability(margin=grid) == pytest.approx(once.probability(margin=grid), abs=1e-6)
+    all_right = Calibration.fit({"margin": np.r_[margin, margin]}, np.ones(34, bool), sample_weight=np.full(34, 0.5))
+    assert all_right.probability(margin=margin.mean()) == pytest.approx(18 / 19, abs=0.02)
+    with pytest.raises(InvalidInput):
+        Calibration.fit({"margin": margin}, right, sample_weight=np.zeros(17))

@@ -40,19 +40,37 @@ def test_perturbation_strength_zero_is_the_image_itself(shared_data):
 
 @pytest.mark.slow
 def test_corridor_build_calibration_is_honest_on_the_other_traversal(corridor_map, shared_data, maps_dir):
-    """Fit on perturbed database frames, judged on the second traversal's photos. Measured
-    (docs/calibration.md): mean confidence 0.70 against 85 % right, where the leave-one-out fit
-    it replaced said 0.99: off by 0.15 (not yet the 0.1 aimed at), but on the safe side, so the
-    25 m radius held for more than the share it promised."""
+    """Fit on perturbed database frames (200 draws of its 111 frames), judged on the second
+    traversal's photos, which no fit saw. Measured (docs/calibration.md): MEASURED_CORRIDOR,
+    where the leave-one-out fit it replaced said 0.99; within the 0.1 aimed at, and the 25 m
+    radius held for at least the share it promised."""
     artifact = MapArtifact.open(maps_dir, "corridor")
     calibration = artifact.manifest.calibration["retrieve"]
     assert calibration["method"].startswith("pseudo-queries") and 0 < calibration["positives"] < calibration["n"]
+    assert calibration["n"] == 200 and calibration["images"] == 111
     report = evaluate(artifact, shared_data / "corridor" / "queries", progress=False)
     retrieve = report["reliability"]["stages"]["retrieve"]
     assert retrieve["n"] == 111
-    assert retrieve["gap"] < 0.2 and retrieve["mean_confidence"] < 0.95, retrieve
-    # the stated radius held for at least its stated share
-    assert retrieve["accuracy"]["coverage"] >= retrieve["accuracy"]["promised"], retrieve["accuracy"]
+    assert retrieve["gap"] < 0.1, retrieve
+    # the stated radius held for at least its stated share, up to the sampling error of 111
+    assert retrieve["accuracy"]["holds"], retrieve["accuracy"]
+
+
+@pytest.mark.slow
+def test_landmarks_build_calibration_within_the_interval_of_other_photographers(landmarks_map, shared_data, maps_dir):
+    """Five photos by other photographers than the map's 18, judged against the build's fit on
+    perturbed map photos. Five answers cannot show a gap of 0.1 (2 of 5 right: 95 % interval
+    0.12-0.77), so what is pinned is what they can show: the promise is inside that interval.
+    Measured (docs/calibration.md): MEASURED_LANDMARKS."""
+    artifact = MapArtifact.open(maps_dir, "landmarks")
+    calibration = artifact.manifest.calibration["retrieve"]
+    assert calibration["n"] == 200 and calibration["images"] == 18
+    report = evaluate(artifact, shared_data / "landmarks" / "queries", progress=False)
+    retrieve = report["reliability"]["stages"]["retrieve"]
+    assert retrieve["n"] == 5
+    lo, hi = retrieve["right_interval"]
+    assert lo <= retrieve["mean_confidence"] <= hi, retrieve
+    assert retrieve["accuracy"]["holds"], retrieve["accuracy"]
 
 
 @pytest.mark.slow
@@ -68,7 +86,8 @@ def test_one_photo_per_place_gets_neither_constant_0_nor_1(shared_data, tmp_path
     )
     built = build_map(csv, tmp_path / "maps", "toy", BuildOptions(progress=False))
     calibration = built.manifest.calibration["retrieve"]
-    assert calibration["n"] == 17 and calibration["prior_strength"] > 0
+    # 200 draws of 17 photos, weighed as 17 photos: the prior pulls as against 17
+    assert calibration["n"] == 200 and calibration["images"] == 17 and calibration["prior_strength"] > 0
     registry = MapRegistry(tmp_path / "maps")
     cascade = Cascade(registry, in_process_stages(registry))
     confidences = []
@@ -155,3 +174,18 @@ def test_a_pnp_refusal_lowers_the_answer_it_leaves_standing():
     assert _confidence_after_refusal(0.76, 0, 20) == pytest.approx(0.1259, abs=1e-4)
     assert _confidence_after_refusal(0.76, 20, 20) == pytest.approx(0.7514, abs=1e-4)
     assert _confidence_after_refusal(0.0, 0, 20) == 0.0 and _confidence_after_refusal(1.0, 0, 20) == 1.0
+
+
+def test_a_small_map_is_drawn_in_passes_and_a_large_one_once_per_image():
+    from index_builder.pseudo_queries import calibration_sample
+
+    large = calibration_sample(1800, 200)
+    assert len(large) == len(set(large.tolist())) == 200  # one draw of each of 200 images
+    small = calibration_sample(18, 200)
+    counts = np.bincount(small, minlength=18)
+    assert len(small) == 200 and counts.min() == 11 and counts.max() == 12  # 200 = 11 x 18 + 2
+    assert np.array_equal(small[:18], np.arange(18))  # the first pass is every image once
+    from index_builder.pseudo_queries import PseudoQueries
+
+    weights = PseudoQueries(small, [], np.empty((0, 1)), np.zeros(200, bool), np.zeros(200)).weights
+    assert weights.sum() == pytest.approx(18) and weights[small == 0].sum() == pytest.approx(1)

@@ -41,7 +41,7 @@ def test_perturbation_strength_zero_is_the_image_itself(shared_data):
 @pytest.mark.slow
 def test_corridor_build_calibration_is_honest_on_the_other_traversal(corridor_map, shared_data, maps_dir):
     """Fit on perturbed database frames (200 draws of its 111 frames), judged on the second
-    traversal's photos, which no fit saw. Measured (docs/calibration.md): MEASURED_CORRIDOR,
+    traversal's photos, which no fit saw. Measured (docs/calibration.md): 0.78 against 95 of 111 right (0.86), a gap of 0.07,
     where the leave-one-out fit it replaced said 0.99; within the 0.1 aimed at, and the 25 m
     radius held for at least the share it promised."""
     artifact = MapArtifact.open(maps_dir, "corridor")
@@ -61,7 +61,8 @@ def test_landmarks_build_calibration_within_the_interval_of_other_photographers(
     """Five photos by other photographers than the map's 18, judged against the build's fit on
     perturbed map photos. Five answers cannot show a gap of 0.1 (2 of 5 right: 95 % interval
     0.12-0.77), so what is pinned is what they can show: the promise is inside that interval.
-    Measured (docs/calibration.md): MEASURED_LANDMARKS."""
+    Measured (docs/calibration.md): 0.71 against 2 of 5 (one draw per photo said 0.78,
+    outside the interval)."""
     artifact = MapArtifact.open(maps_dir, "landmarks")
     calibration = artifact.manifest.calibration["retrieve"]
     assert calibration["n"] == 200 and calibration["images"] == 18
@@ -181,6 +182,8 @@ def test_a_small_map_is_drawn_in_passes_and_a_large_one_once_per_image():
 
     large = calibration_sample(1800, 200)
     assert len(large) == len(set(large.tolist())) == 200  # one draw of each of 200 images
+    # ... the very images the build drew before small maps got passes: large maps are unchanged
+    assert np.array_equal(large, np.sort(np.random.default_rng(0).choice(1800, size=200, replace=False)))
     small = calibration_sample(18, 200)
     counts = np.bincount(small, minlength=18)
     assert len(small) == 200 and counts.min() == 11 and counts.max() == 12  # 200 = 11 x 18 + 2

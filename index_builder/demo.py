@@ -14,6 +14,7 @@ import csv
 import json
 import logging
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -145,14 +146,19 @@ def build_demo_map(workdir: Path, maps_dir: Path):
         scene=scene_path,
         scene_geo=geo,
         refine_calibration_runs=DEMO_REFINE_CALIBRATION_RUNS,
+        # the renders' SIFT lifted by the town's depth: PnP poses for MCLoc to start from (docs/sfm.md)
+        sfm=True,
     )
     build_map(csv_path, maps_dir, MAP_NAME, options)
     return MapArtifact.open(maps_dir, MAP_NAME), queries
 
 
 def check_demo(maps_dir: Path, queries: Path) -> Path:
-    """Localize every demo query in-process; returns one that localizes within 25 m."""
+    """Localize every demo query in-process and print, per query, which method produced the
+    answer, its error against the query's true pose, what it states and how long it took;
+    returns one that localizes within 25 m."""
     from services.common.datasets import read_vpr_folder
+    from services.common.geometry import Pose, pose_errors
     from services.common.images import read_image_file
     from services.common.registry import MapRegistry
     from services.contracts.options import LocalizeOptions
@@ -161,22 +167,30 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
 
     registry = MapRegistry(maps_dir)
     cascade = Cascade(registry, in_process_stages(registry))
+    truth = json.loads((queries.parent / QUERY_POSES_FILE).read_text())
+    print(f"\n{'query':<7} {'answer':<15} {'method':<10} {'error':>16} {'states':>14} {'seconds':>8}")
     best, best_rank = None, None
     for record in read_vpr_folder(queries).records:
-        result = cascade.localize(
-            read_image_file(queries / record.path), LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS)
-        )
+        rgb = read_image_file(queries / record.path)
+        started = time.perf_counter()
+        result = cascade.localize(rgb, LocalizeOptions(map=MAP_NAME, budget_ms=DEMO_BUDGET_MS))
+        seconds = time.perf_counter() - started
         loc = result.location
         error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
-        log.info(
-            "demo query %s: %s, %.1f m from where it was taken (stage %s)",
-            record.note,
-            result.status,
-            error,
-            loc.stage if loc else "-",
-        )
+        # the pose's method when the answer is the refined pose; else the stage whose answer stands
+        refined = loc is not None and loc.stage == "refine" and result.pose is not None
+        method = result.pose["method"] if refined else (loc.stage if loc else "-")
+        if refined:
+            true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
+            estimate = result.pose["world_to_camera"]
+            metres, degrees = pose_errors(Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"])), true_pose)
+            shown = f"{metres:.3f} m {degrees:.2f} deg"
+        else:
+            shown = f"{error:.1f} m"
+        states = f"{loc.accuracy_m:.2f} m @ {loc.confidence:.2f}" if loc else "-"
+        print(f"{record.note:<7} {result.status:<15} {method:<10} {shown:>16} {states:>14} {seconds:>8.1f}")
         # the example to show: a query that went through every stage, then the closest
-        rank = (not (result.status == "ok" and loc and loc.stage == "refine"), error)
+        rank = (not (result.status == "ok" and refined), error)
         if error <= 25 and (best_rank is None or rank < best_rank):
             best, best_rank = queries / record.path, rank
     if best is None:

@@ -3,14 +3,18 @@ photos (re-ranking verifies true matches and rejects a photo from elsewhere)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from index_builder.build import BuildOptions, build_map
+from index_builder.demo import QUERY_POSES_FILE
+from index_builder.sfm import SCENE_DEPTH
 from services.common.datasets import read_vpr_folder
 from services.common.geo import haversine_m
+from services.common.geometry import Pose, pose_errors
 from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -37,25 +41,45 @@ def test_town_map_declares_every_stage(town):
     assert m.dnc.report["trained_cells"] > 10 and m.rerank.preset == "xfeat-mnn"
     assert m.scene.geo["lat"] == pytest.approx(45.0628) and m.scene.posed_images == len(artifact.images)
     assert m.calibration["rerank"]["samples"] > 0
+    # the renders' SIFT lifted by the town's depth, in the scene frame, its accuracy calibrated on
+    # held-out renders with and without their intrinsics
+    assert m.sfm.source == SCENE_DEPTH and m.sfm.registered and m.sfm.registered_images == len(artifact.images)
+    accuracy = m.sfm.localization["accuracy"]
+    assert accuracy["position"]["factor"] is not None and accuracy["with_intrinsics"]["position"]["factor"] is not None
 
 
 def test_town_queries_refine_to_decimetres(town_cascade):
+    """Each demo query through the whole cascade as the server answers an upload (no
+    intrinsics): PnP on the depth-lifted renders, then MCLoc from the PnP pose; errors against
+    the poses the queries were rendered at."""
     cascade, artifact, queries = town_cascade
-    errors, headings = [], []
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    by_method, errors, wrong_and_sure = {}, [], []
     for record in queries.records:
         result = cascade.localize(
             read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=120_000)
         )
         loc = result.location
-        errors.append(haversine_m(record.lat, record.lon, loc.lat, loc.lon))
+        error = haversine_m(record.lat, record.lon, loc.lat, loc.lon)
         if loc.stage == "refine":
             assert result.pose["status"] == "ok" and len(result.pose["quaternion_wxyz"]) == 4
             assert loc.height == pytest.approx(241.6, abs=1.0)  # 1.6 m camera above the 240 m origin
-            headings.append(abs((result.pose["heading_deg"] - record.heading + 180) % 360 - 180))
-    errors = np.array(errors)
-    # measured: 5 of 6 queries within 0.2 m, one in the wrong street (docs/pose.md)
-    assert (errors < 0.5).sum() >= 4, errors
-    assert np.median(headings) < 2.0, headings
+            estimate = result.pose["world_to_camera"]
+            true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
+            metres, degrees = pose_errors(Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"])), true_pose)
+            by_method.setdefault(result.pose["method"], []).append((metres, degrees))
+            assert stage(result, "refine").detail["method"] == result.pose["method"]
+        errors.append(error)
+        # whatever answers, one off by more than it states is not confident (the wrong-street
+        # query once came back 42.5 m off stating 8.86 m at 0.61)
+        if error > loc.accuracy_m and loc.confidence >= 0.5:
+            wrong_and_sure.append((record.note, error, loc.accuracy_m, loc.confidence))
+    assert not wrong_and_sure, wrong_and_sure
+    # measured (docs/sfm.md): PNP_MCLOC_TOWN_MEASURED
+    pnp_mcloc = np.array(by_method.get("pnp+mcloc", []))
+    assert len(pnp_mcloc) >= 5, by_method
+    assert (pnp_mcloc[:, 0] < 0.2).all() and (pnp_mcloc[:, 1] < 1.0).all(), pnp_mcloc
+    assert (np.array(errors) < 0.5).sum() >= 5, errors
 
 
 def test_until_classify_answers_at_cell_level(town_cascade):

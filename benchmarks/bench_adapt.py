@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,7 +35,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_preprocess import recall  # noqa: E402
+from bench_preprocess import recall, write_report  # noqa: E402
 
 from index_builder.build import extract_dataset, read_dataset_image  # noqa: E402
 from index_builder.pseudo_queries import perturbed_images  # noqa: E402
@@ -158,16 +156,7 @@ def main() -> None:
                     }
                 )
                 print(json.dumps(results[-1]), flush=True)
-    report = {
-        "command": " ".join(sys.argv),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "load_average_at_end": os.getloadavg(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "results": results,
-    }
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=2))
+    write_report(results, args.out)
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ import utm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from index_builder.build import DEFAULT_TOP_CELLS, restriction_basis  # noqa: E402
+from index_builder.eval_reliability import wilson_interval  # noqa: E402
 from services.gateway.cascade import LOW_CONFIDENCE  # noqa: E402
 from services.index.cells import assign_cells, centre_distances_m, localization_recall  # noqa: E402
 from services.index.dnc import DnCConfig, build_prototype_index  # noqa: E402
@@ -61,16 +62,6 @@ ZONE, LETTER = 10, "S"  # San Francisco's zone, as in SF-XL
 ORIGIN_EAST, ORIGIN_NORTH = 540_000.0, 4_170_000.0
 RADIUS_M = 25.0
 SCENARIOS = ("look-alikes", "none", "aliasing")
-
-
-def wilson_interval(hits: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a proportion (sound near 0 and 1, unlike the normal one)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = hits / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 class StructuredCity:

@@ -51,6 +51,21 @@ def recall(db: Dataset, queries: Dataset, db_desc: np.ndarray, q_desc: np.ndarra
     return {f"R@{n}": {"hits": int(hits[:, :n].any(axis=1).sum()), "of": len(hits)} for n in NS}
 
 
+def write_report(results: list[dict], out: Path | None) -> None:
+    """The rows with the command, the machine, the load at the end and the time, as JSON at ``out``."""
+    if not out:
+        return
+    report = {
+        "command": " ".join(sys.argv),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "load_average_at_end": os.getloadavg(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "results": results,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path("../shared/data"))
@@ -86,16 +101,7 @@ def main() -> None:
             }
             results.append(row)
             print(json.dumps(row), flush=True)
-    report = {
-        "command": " ".join(sys.argv),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "load_average_at_end": os.getloadavg(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "results": results,
-    }
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=2))
+    write_report(results, args.out)
 
 
 def _shape(dataset: Dataset) -> tuple[int, int]:

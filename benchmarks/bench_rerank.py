@@ -35,8 +35,8 @@ sys.path.insert(0, str(REPO_ROOT))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from bench_dnc_scale import wilson_interval  # noqa: E402
 
+from index_builder.eval_reliability import wilson_interval  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
 from services.rerank import FeatureCacheReader, FeatureCacheWriter, Reranker, get_preset  # noqa: E402
 

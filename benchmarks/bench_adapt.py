@@ -92,7 +92,7 @@ def train_head(train: np.ndarray, labels: np.ndarray, dim: int, epochs: int, see
     classes = torch.nn.Parameter(torch.randn(int(labels.max()) + 1, dim) * 0.01)
     optimiser = torch.optim.Adam([weight, classes], lr=1e-3, weight_decay=1e-4)
     x, y = torch.from_numpy(train - mean), torch.from_numpy(labels)
-    loss = float("nan")
+    loss = None  # no epoch, no loss (JSON has no NaN)
     for _ in range(epochs):
         for batch in torch.randperm(len(x)).split(64):
             cosine = F.normalize(x[batch] @ weight.T, dim=1) @ F.normalize(classes, dim=1).T

@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -198,3 +199,27 @@ def test_a_corrupt_publish_is_refused_and_the_version_before_keeps_serving(tmp_p
     (tmp_path / "city" / "v1" / "images.csv").unlink()
     with pytest.raises(MapFormatError):
         MapRegistry(tmp_path).get("city")  # with no version that opens, the error reaches the caller
+
+
+def test_a_killed_builds_staging_is_removed_by_the_next_build_and_a_running_ones_kept(tmp_path, caplog):
+    import subprocess
+    import sys
+
+    # a real process that has ended: its pid names a build that was killed before it could clean up
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(ended.stdout)
+    map_dir = tmp_path / "city"
+    killed = map_dir / f"{MapWriter.STAGING_PREFIX}v1-{dead_pid}"
+    running = map_dir / f"{MapWriter.STAGING_PREFIX}v2-{os.getppid()}"  # the test runner's parent: alive
+    for staging in (killed, running):
+        (staging / "part").mkdir(parents=True)
+        (staging / "part" / "descriptors.npy").write_bytes(b"x" * 1024)
+
+    with caplog.at_level("WARNING", logger="vloc.maps"), MapWriter(tmp_path, "city") as writer:
+        writer.save_images(table())
+        writer.publish(FIELDS)
+
+    assert not killed.exists()
+    assert running.is_dir() and (running / "part" / "descriptors.npy").stat().st_size == 1024
+    assert f"pid {dead_pid}" in caplog.text
+    assert len(MapArtifact.open(tmp_path, "city").images) == 2  # the new version published beside them

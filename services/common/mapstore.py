@@ -19,6 +19,7 @@ import csv
 import datetime as dt
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -41,6 +42,8 @@ from services.common.manifest import (
     DescriptorSection,
     Manifest,
 )
+
+log = logging.getLogger("vloc.maps")
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
@@ -205,18 +208,35 @@ class MapWriter:
     directory and leaves ``CURRENT`` as it was.
     """
 
+    STAGING_PREFIX = ".staging-"
+
     def __init__(self, maps_dir: Path, name: str, version: str | None = None):
         self.map_dir = Path(maps_dir) / check_map_name(name)
         self.name = name
         self.version = version or new_version()
-        self.dir = self.map_dir / f".staging-{self.version}-{os.getpid()}"
+        self.dir = self.map_dir / f"{self.STAGING_PREFIX}{self.version}-{os.getpid()}"
         self.published: Path | None = None
 
     def __enter__(self) -> MapWriter:
         if (self.map_dir / self.version).exists():
             raise FileExistsError(f"map {self.name} already has a version {self.version}")
+        self._remove_abandoned_staging()
         self.dir.mkdir(parents=True)
         return self
+
+    def _remove_abandoned_staging(self) -> None:
+        """A build killed outright (SIGKILL, the OOM killer, a power cut) never reaches
+        ``__exit__``: its staging directory, often gigabytes, would stay forever. The directory
+        name ends with the builder's pid; one whose process is gone on this host is removed. A
+        live pid (another build running now, or a reused pid) keeps its directory."""
+        if not self.map_dir.is_dir():
+            return
+        for staging in self.map_dir.glob(f"{self.STAGING_PREFIX}*"):
+            pid = staging.name.rpartition("-")[2]
+            if not pid.isdigit() or _process_alive(int(pid)):
+                continue
+            log.warning("removing %s, left by a build (pid %s) that ended without cleaning up", staging, pid)
+            shutil.rmtree(staging, ignore_errors=True)
 
     def __exit__(self, *exc) -> None:
         if self.published is None:
@@ -247,6 +267,16 @@ class MapWriter:
         if make_current:
             set_current(self.map_dir.parent, self.name, self.version)
         return manifest
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

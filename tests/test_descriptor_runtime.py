@@ -4,6 +4,7 @@ map's converted network, the device setting, and micro-batching under concurrenc
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from services.contracts.stages import MapRef
 from services.descriptor.batching import MicroBatcher
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
-from services.descriptor.runtime import OpenVINONetwork, TorchNetwork, make_network
+from services.descriptor.runtime import CoreBudget, OpenVINONetwork, TorchNetwork, make_network
 from services.descriptor.service import DescriptorService
 
 
@@ -146,3 +147,71 @@ def test_a_lone_caller_waits_at_most_the_window(model, shared_data):
     tensor = _images(shared_data, 1)[0]
     assert batcher(tensor).shape == (1280,)
     assert batcher.batch_sizes == [1]
+
+
+def test_a_lone_inference_takes_every_core_and_one_behind_it_waits_for_one():
+    budget = CoreBudget(2)
+    entered = threading.Event()
+    took_every_core: list[bool] = []
+
+    def behind():
+        with budget.hold(may_take_every_core=True) as every_core:
+            took_every_core.append(every_core)
+            entered.set()
+
+    with budget.hold(may_take_every_core=True) as every_core:
+        assert every_core  # nothing else running: the latency model
+        thread = threading.Thread(target=behind)
+        thread.start()
+        assert not entered.wait(0.2)  # every core is taken: it waits instead of oversubscribing
+    thread.join(5)
+    assert took_every_core == [False]  # it queued behind another: one core, the throughput model
+    with budget.hold(may_take_every_core=True) as every_core:
+        assert every_core  # idle again
+
+
+def test_inferences_together_never_hold_more_than_the_cores():
+    budget, held, most = CoreBudget(2), [0], [0]
+    count = threading.Lock()
+
+    def caller(i):
+        for j in range(30):
+            with budget.hold(may_take_every_core=(i + j) % 3 != 0) as every_core:
+                with count:
+                    held[0] += 2 if every_core else 1
+                    most[0] = max(most[0], held[0])
+                time.sleep(0.001)
+                with count:
+                    held[0] -= 2 if every_core else 1
+
+    threads = [threading.Thread(target=caller, args=(i,)) for i in range(12)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    assert held[0] == 0 and most[0] == 2
+
+
+@pytest.mark.slow
+def test_openvino_images_that_find_the_network_busy_get_their_lone_descriptor(model, shared_data):
+    """An image that finds another inference running runs on one core (the throughput model)
+    instead of every core (the latency model): the same descriptor either way."""
+    network = make_network(model, "test-openvino", runtime="openvino", settings=Settings(runtime="openvino"))
+    tensors = _images(shared_data, 6)
+    alone = [network(t[None])[0] for t in tensors]
+    ran: list[str] = []
+    for name in ("_latency_requests", "_stream_requests"):
+        requests = getattr(network, name)
+        infer = requests.infer
+        requests.infer = lambda images, infer=infer, name=name: ran.append(name) or infer(images)
+    results: dict[int, np.ndarray] = {}
+    threads = [threading.Thread(target=lambda i=i: results.update({i: network(tensors[i][None])[0]})) for i in range(6)]
+    with network.cores.hold(may_take_every_core=False):  # another inference holds a core
+        for thread in threads:
+            thread.start()
+        time.sleep(0.2)
+    for thread in threads:
+        thread.join(60)
+    assert ran == ["_stream_requests"] * 6
+    for i, row in results.items():
+        assert float(row @ alone[i]) >= 0.9999, i

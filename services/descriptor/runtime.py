@@ -14,8 +14,11 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -90,8 +93,12 @@ class OpenVINONetwork:
     Every image runs as its own inference: OpenVINO 2026.5's CPU plugin gives wrong
     descriptors for the later images of a dynamic-shape batch run on several threads (images
     5-8 of 8 corridor frames at 640x480: cosine 0.991 to the reference; one thread, or batch 1,
-    are exact; docs/speed.md). One image uses every core (latency); several run as parallel
-    single-thread streams, which is what batching buys on a CPU.
+    are exact; docs/speed.md). An image that finds the network idle runs on every core (the
+    latency model); one that finds others running or waiting, and every image of a batch, runs
+    as a single-thread stream on one core (the throughput model). Splitting one forward over
+    the cores costs a quarter more CPU than running it on one (docs/speed.md), so under
+    concurrency one core per image answers more requests; ``CoreBudget`` keeps the threads of
+    all inferences together to the cores.
     """
 
     runtime = "openvino"
@@ -109,6 +116,7 @@ class OpenVINONetwork:
             ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
         )
         self._latency_requests, self._stream_requests = _InferRequests(self.latency), _InferRequests(self.streams)
+        self.cores = CoreBudget(cores)
         self._pool = ThreadPoolExecutor(cores, thread_name_prefix="openvino")
         self.dim = dim
 
@@ -139,13 +147,53 @@ class OpenVINONetwork:
 
     def __call__(self, batch: torch.Tensor) -> np.ndarray:
         images = batch.numpy()
-        if len(images) == 1:  # one request per caller at a time: concurrent callers are safe
-            return self._latency_requests.infer(images)
+        if len(images) == 1:
+            return self._infer(images, may_take_every_core=True)
         # Python threads around synchronous requests (which release the GIL), not OpenVINO's
         # AsyncInferQueue: its Python callbacks deadlock the executor's join when a compiled
         # model is freed
-        rows = self._pool.map(lambda i: self._stream_requests.infer(images[i : i + 1])[0], range(len(images)))
+        rows = self._pool.map(
+            lambda i: self._infer(images[i : i + 1], may_take_every_core=False)[0], range(len(images))
+        )
         return np.stack(list(rows))
+
+    def _infer(self, image: np.ndarray, may_take_every_core: bool) -> np.ndarray:
+        with self.cores.hold(may_take_every_core) as every_core:
+            return (self._latency_requests if every_core else self._stream_requests).infer(image)
+
+
+class CoreBudget:
+    """The cores the network's inferences share: a latency inference holds every core, a
+    stream inference one. A caller may take every core only when all are free and nobody is
+    waiting (a lone request keeps its latency); otherwise it waits for one core, so requests
+    that queue behind others run one per core. OpenVINO bounds the streams of one compiled
+    model to their number, but knows nothing of the other model: without the budget a latency
+    inference would run its threads beside two streams, three or four threads on two cores."""
+
+    def __init__(self, cores: int):
+        self.count = cores
+        self._free = cores
+        self._waiting = 0
+        self._changed = threading.Condition()
+
+    @contextmanager
+    def hold(self, may_take_every_core: bool) -> Iterator[bool]:
+        """Hold every core (yields True) or one (yields False) until the block ends."""
+        with self._changed:
+            every_core = may_take_every_core and self._free == self.count and self._waiting == 0
+            if every_core:
+                self._free = 0
+            else:
+                self._waiting += 1
+                self._changed.wait_for(lambda: self._free > 0)
+                self._waiting -= 1
+                self._free -= 1
+        try:
+            yield every_core
+        finally:
+            with self._changed:
+                self._free += self.count if every_core else 1
+                self._changed.notify_all()
 
 
 class _InferRequests:

@@ -1,11 +1,17 @@
 """Embedded vs distributed: latency of the same request, gRPC overhead per hop, throughput.
 
     .venv/bin/python benchmarks/bench_distributed.py --maps-dir MAPS --map corridor \
-        --queries ../shared/data/corridor/queries [--requests 20] [--seconds 20]
+        --queries ../shared/data/corridor/queries [--requests 20] [--seconds 20] [--baseline DIR]
 
 Starts an embedded gateway, and the descriptor + index services with a distributed gateway,
 as processes on loopback (caches off, so every request does the work); prints a table and
 writes JSON next to ``--out``. Results are in docs/distributed.md.
+
+Each client keeps one connection, as a real client does (a new ``httpx`` client per request
+spends ~30 ms of CPU building its TLS context, on the cores the servers need). Beside each
+throughput the servers' CPU seconds per request (``/proc``), and the client's own, say how
+many cores one request keeps busy. ``--baseline DIR`` also serves both deployments from
+another checkout's code, measured interleaved with this one's at each client count.
 """
 
 from __future__ import annotations
@@ -35,14 +41,35 @@ from services.gateway.remote import RemoteDescriptor, RemoteIndex, StageClient  
 from services.index.service import IndexService  # noqa: E402
 from tests.servers import free_port  # noqa: E402
 
+HERE = Path(__file__).resolve().parents[1]
+CLIENT_COUNTS = (1, 4, 16)
 
-def start(args: list[str], env: dict) -> subprocess.Popen:
+
+def start(args: list[str], env: dict, checkout: Path = HERE) -> subprocess.Popen:
+    """A ``vloc`` process running ``checkout``'s code (its directory first on the path)."""
     return subprocess.Popen(
         [sys.executable, "-m", "index_builder.cli", *args],
-        env={**os.environ, **env},
+        cwd=checkout,
+        env={**os.environ, "PYTHONPATH": str(checkout), **env},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+
+
+def commit(checkout: Path) -> str:
+    """The checkout's commit, ``-dirty`` when its files differ from it."""
+    return subprocess.run(
+        ["git", "-C", str(checkout), "describe", "--always", "--dirty"], capture_output=True, text=True
+    ).stdout.strip()
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU seconds the processes have used (all their threads)."""
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of proc(5))
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def wait(check, timeout_s=180):
@@ -57,38 +84,51 @@ def wait(check, timeout_s=180):
     raise TimeoutError("server not ready")
 
 
-def post(url: str, image: Path, map_name: str) -> float:
+def post(client: httpx.Client, url: str, image: Path, map_name: str) -> float:
+    data = image.read_bytes()
     start = time.perf_counter()
-    with open(image, "rb") as handle:
-        r = httpx.post(
-            f"{url}/localize",
-            params={"map": map_name, "until": "retrieve"},
-            files={"image": (image.name, handle)},
-            timeout=120,
-        )
+    r = client.post(
+        f"{url}/localize", params={"map": map_name, "until": "retrieve"}, files={"image": (image.name, data)}
+    )
     r.raise_for_status()
     return (time.perf_counter() - start) * 1000
 
 
 def latency(url, image, map_name, n) -> float:
-    post(url, image, map_name)  # warm
-    return statistics.median(post(url, image, map_name) for _ in range(n))
+    with httpx.Client(timeout=120) as client:
+        post(client, url, image, map_name)  # warm
+        return statistics.median(post(client, url, image, map_name) for _ in range(n))
 
 
-def throughput(url, images, map_name, clients, seconds) -> float:
+def throughput(url, images, map_name, clients, seconds, server_pids) -> dict:
+    """Requests per second with ``clients`` concurrent clients, each keeping its connection, and
+    the CPU seconds per request of the servers and of the clients."""
+    sessions = [httpx.Client(timeout=120) for _ in range(clients)]
+    for session in sessions:
+        post(session, url, images[0], map_name)  # connect before the clock starts
     stop = time.monotonic() + seconds
 
     def client(i):
         done = 0
         while time.monotonic() < stop:
-            post(url, images[(i * 7 + done) % len(images)], map_name)
+            post(sessions[i], url, images[(i * 7 + done) % len(images)], map_name)
             done += 1
         return done
 
+    server_cpu, client_cpu = cpu_seconds(server_pids), time.process_time()
     start = time.monotonic()
     with ThreadPoolExecutor(clients) as pool:
         total = sum(pool.map(client, range(clients)))
-    return total / (time.monotonic() - start)
+    wall = time.monotonic() - start
+    server_cpu, client_cpu = cpu_seconds(server_pids) - server_cpu, time.process_time() - client_cpu
+    for session in sessions:
+        session.close()
+    return {
+        "rps": round(total / wall, 2),
+        "server_cpu_s_per_request": round(server_cpu / total, 4),
+        "client_cpu_s_per_request": round(client_cpu / total, 4),
+        "cores_busy": round((server_cpu + client_cpu) / wall, 2),
+    }
 
 
 def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
@@ -127,26 +167,26 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
 
 
 @contextlib.contextmanager
-def both_deployments(maps_dir: Path):
+def both_deployments(maps_dir: Path, checkout: Path = HERE):
     """An embedded gateway, and the descriptor and index services behind a distributed gateway,
-    as processes on loopback with the caches off (every request does the work). Yields
-    ``({"embedded": url, "distributed": url}, stage ports)`` once all are ready; stops them after."""
-    env = {"VLOC_MAPS_DIR": str(maps_dir), "VLOC_CACHE_TTL_S": "0"}
+    as processes on loopback with the caches off (every request does the work), running
+    ``checkout``'s code. Yields ``({"embedded": url, "distributed": url}, stage ports,
+    {"embedded": pids, "distributed": pids})`` once all are ready; stops them after."""
+    env = {"VLOC_MAPS_DIR": str(maps_dir.resolve()), "VLOC_CACHE_TTL_S": "0"}
     ports = {"descriptor": free_port(), "index": free_port()}
     rest_embedded, rest_distributed = free_port(), free_port()
     stages = ["--descriptor", f"127.0.0.1:{ports['descriptor']}", "--index", f"127.0.0.1:{ports['index']}"]
-    procs = [
-        start(["serve", "--port", str(rest_embedded)], env),
-        *(start(["serve", role, "--port", str(port)], env) for role, port in ports.items()),
-        start(["serve", "--port", str(rest_distributed), *stages], env),
-    ]
+    embedded = start(["serve", "--port", str(rest_embedded)], env, checkout)
+    services = [start(["serve", role, "--port", str(port)], env, checkout) for role, port in ports.items()]
+    gateway = start(["serve", "--port", str(rest_distributed), *stages], env, checkout)
+    procs = [embedded, *services, gateway]
     try:
         urls = {"embedded": f"http://127.0.0.1:{rest_embedded}", "distributed": f"http://127.0.0.1:{rest_distributed}"}
         for port in ports.values():
             wait(lambda port=port: check_health(f"127.0.0.1:{port}") == "SERVING")
         for url in urls.values():
             wait(lambda url=url: httpx.get(f"{url}/readyz", timeout=2).status_code == 200)
-        yield urls, ports
+        yield urls, ports, {"embedded": [embedded.pid], "distributed": [p.pid for p in (*services, gateway)]}
     finally:
         for p in procs:
             p.terminate()
@@ -161,23 +201,49 @@ def main() -> None:
     parser.add_argument("--queries", type=Path, required=True)
     parser.add_argument("--requests", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=20)
+    parser.add_argument("--baseline", type=Path, help="a checkout whose code also serves both deployments")
     parser.add_argument("--out", type=Path, default=Path("bench_distributed.json"))
     args = parser.parse_args()
     images = sorted(args.queries.glob("*.jpg"))
-    with both_deployments(args.maps_dir) as (urls, ports):
-        embedded, distributed = urls["embedded"], urls["distributed"]
-        image = images[len(images) // 2]
-        result = {"machine": f"{os.cpu_count()} cores", "map": args.map, "image": image.name}
-        result["latency_ms"] = {
-            "embedded": round(latency(embedded, image, args.map, args.requests), 1),
-            "distributed": round(latency(distributed, image, args.map, args.requests), 1),
+    image = images[len(images) // 2]
+    checkouts = {f"@{commit(HERE)}": HERE, **({f"@{commit(args.baseline)}": args.baseline} if args.baseline else {})}
+    if args.baseline and len(checkouts) == 1:
+        parser.error(f"--baseline {args.baseline} is at this checkout's commit, {next(iter(checkouts))}")
+    with contextlib.ExitStack() as stack:
+        servers = {label: stack.enter_context(both_deployments(args.maps_dir, c)) for label, c in checkouts.items()}
+        here = next(iter(checkouts))
+        urls, ports, _ = servers[here]
+        load = [os.getloadavg()[0]]
+        result = {
+            "command": " ".join(sys.argv),
+            "machine": f"{os.cpu_count()} cores",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "map": args.map,
+            "image": image.name,
+            "checkouts": {label: str(c) for label, c in checkouts.items()},
+            "latency_ms": {
+                f"{mode} {label}": round(latency(url, image, args.map, args.requests), 1)
+                for label, (by_mode, _, _) in servers.items()
+                for mode, url in by_mode.items()
+            },
         }
-        result["latency_ratio"] = round(result["latency_ms"]["distributed"] / result["latency_ms"]["embedded"], 3)
+        result["latency_ratio"] = round(
+            result["latency_ms"][f"distributed {here}"] / result["latency_ms"][f"embedded {here}"], 3
+        )
         result["per_hop"] = hop_overhead(args.maps_dir, args.map, image, ports, args.requests)
-        result["throughput_rps"] = {
-            mode: {c: round(throughput(url, images, args.map, c, args.seconds), 2) for c in (1, 4, 16)}
-            for mode, url in (("embedded", embedded), ("distributed", distributed))
+        throughputs: dict[str, dict] = {}
+        for clients in CLIENT_COUNTS:  # every configuration at one count before the next: the load hits all alike
+            for label, (by_mode, _, pids) in servers.items():
+                for mode, url in by_mode.items():
+                    run = throughput(url, images, args.map, clients, args.seconds, pids[mode])
+                    throughputs.setdefault(f"{mode} {label}", {})[clients] = run
+                    load.append(os.getloadavg()[0])
+        result["throughput"] = throughputs
+        result["throughput_16_over_1"] = {
+            name: round(runs[CLIENT_COUNTS[-1]]["rps"] / runs[CLIENT_COUNTS[0]]["rps"], 2)
+            for name, runs in throughputs.items()
         }
+        result["load_average_1min"] = {"min": min(load), "max": max(load)}
     args.out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
 

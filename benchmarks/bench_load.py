@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench_load.json"))
     args = parser.parse_args()
     images = [p.read_bytes() for p in sorted(args.queries.glob("*.jpg"))]
-    with both_deployments(args.maps_dir) as (deployments, _):
+    with both_deployments(args.maps_dir) as (deployments, _, _):
         result = {"machine": f"{os.cpu_count()} cores", "map": args.map, "levels": {}}
         for name, url in deployments.items():
             result["levels"][name] = []

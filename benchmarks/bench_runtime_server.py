@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,27 +26,9 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_distributed import free_port, wait  # noqa: E402
+from benchmarks.bench_distributed import HERE, commit, free_port, start, wait  # noqa: E402
 
 RUNTIMES = ("torch", "openvino")
-HERE = Path(__file__).resolve().parents[1]
-
-
-def serve(checkout: Path, port: int, env: dict) -> subprocess.Popen:
-    """An embedded server running ``checkout``'s code (its directory comes first on the path)."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "index_builder.cli", "serve", "--port", str(port)],
-        cwd=checkout,
-        env={**os.environ, "PYTHONPATH": str(checkout), **env},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-
-
-def commit(checkout: Path) -> str:
-    return subprocess.run(
-        ["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
 
 
 def post_timed(client: httpx.Client, url: str, image: Path, map_name: str) -> dict[str, float]:
@@ -79,7 +60,10 @@ def main() -> None:
     servers = {f"{rt} {label}": (checkout, rt) for label, checkout in checkouts.items() for rt in RUNTIMES}
     ports = {name: free_port() for name in servers}
     env = {"VLOC_MAPS_DIR": str(args.maps_dir.resolve()), "VLOC_CACHE_TTL_S": "0"}
-    procs = [serve(checkout, ports[name], {**env, "VLOC_RUNTIME": rt}) for name, (checkout, rt) in servers.items()]
+    procs = [
+        start(["serve", "--port", str(ports[name])], {**env, "VLOC_RUNTIME": rt}, checkout)
+        for name, (checkout, rt) in servers.items()
+    ]
     try:
         urls = {name: f"http://127.0.0.1:{port}" for name, port in ports.items()}
         for url in urls.values():

@@ -3,6 +3,7 @@ map's converted network, the device setting, and micro-batching under concurrenc
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -87,11 +88,44 @@ def _images(shared_data, count):
     return [preprocess(read_image_file(path)) for path in folder[:count]]
 
 
+HELD = torch.zeros(3, 32, 32)  # a size no test image has
+
+
+def holding(forward):
+    """``forward``, except that a batch of HELD's size waits for ``release`` (the returned event)."""
+    release = threading.Event()
+
+    def forward_or_hold(batch):
+        if batch.shape[-2:] == HELD.shape[-2:]:
+            release.wait(60)
+            return np.zeros((len(batch), 1280), np.float32)
+        return forward(batch)
+
+    return forward_or_hold, release
+
+
+@contextlib.contextmanager
+def another_caller_in_flight(batcher: MicroBatcher, release: threading.Event):
+    """A caller held in the batcher's forward (``holding``), so that the callers under test find
+    another in flight and wait the window for each other, as under load."""
+    thread = threading.Thread(target=batcher, args=(HELD,))
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not batcher.batch_sizes and time.monotonic() < deadline:
+        time.sleep(0.01)
+    try:
+        yield
+    finally:
+        release.set()
+        thread.join(60)
+
+
 def test_concurrent_callers_each_get_their_own_descriptor(model, shared_data):
     network = TorchNetwork(model)
     tensors = _images(shared_data, 12)
     alone = [network(t[None])[0] for t in tensors]  # the oracle: one forward per image
-    batcher = MicroBatcher(network, max_batch=4, window_s=0.2)
+    forward, release = holding(network)
+    batcher = MicroBatcher(forward, max_batch=4, window_s=0.2)
     results: dict[int, np.ndarray] = {}
     start = threading.Barrier(len(tensors))
 
@@ -100,16 +134,18 @@ def test_concurrent_callers_each_get_their_own_descriptor(model, shared_data):
         results[i] = batcher(tensors[i])
 
     threads = [threading.Thread(target=call, args=(i,)) for i in range(len(tensors))]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(60)
+    with another_caller_in_flight(batcher, release):
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
     assert sorted(results) == list(range(len(tensors)))
     for i, row in results.items():
         assert float(row @ alone[i]) >= 0.9999, i
     # the requests were gathered: fewer forwards than callers, none above the maximum
-    assert len(batcher.batch_sizes) < len(tensors) and max(batcher.batch_sizes) <= 4
-    assert sum(batcher.batch_sizes) == len(tensors)
+    sizes = batcher.batch_sizes[1:]  # the held caller's forward first
+    assert len(sizes) < len(tensors) and max(sizes) <= 4
+    assert sum(sizes) == len(tensors)
 
 
 def test_a_failing_image_fails_only_its_caller(model, shared_data):
@@ -122,7 +158,8 @@ def test_a_failing_image_fails_only_its_caller(model, shared_data):
 
     tensors = _images(shared_data, 4)
     tensors[2] = torch.full_like(tensors[2], float("nan"))
-    batcher = MicroBatcher(refuses_nan, max_batch=4, window_s=0.5)
+    forward, release = holding(refuses_nan)
+    batcher = MicroBatcher(forward, max_batch=4, window_s=0.5)
     outcomes: dict[int, object] = {}
 
     def call(i):
@@ -132,20 +169,25 @@ def test_a_failing_image_fails_only_its_caller(model, shared_data):
             outcomes[i] = exc
 
     threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join(60)
-    assert batcher.batch_sizes[0] == 4  # they were one batch, then retried one by one
+    with another_caller_in_flight(batcher, release):
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
+    assert batcher.batch_sizes[1] == 4  # they were one batch (after the held caller's), then retried one by one
     assert isinstance(outcomes[2], ValueError)
     for i in (0, 1, 3):
         assert float(outcomes[i] @ network(tensors[i][None])[0]) >= 0.9999
 
 
-def test_a_lone_caller_waits_at_most_the_window(model, shared_data):
-    batcher = MicroBatcher(TorchNetwork(model), max_batch=8, window_s=0.01)
+def test_a_lone_caller_does_not_wait_the_window(model, shared_data):
+    network = TorchNetwork(model)
     tensor = _images(shared_data, 1)[0]
+    network(tensor[None])  # warm
+    batcher = MicroBatcher(network, max_batch=8, window_s=5.0)
+    start = time.monotonic()
     assert batcher(tensor).shape == (1280,)
+    assert time.monotonic() - start < 2.5  # nobody else in flight: no one to wait for
     assert batcher.batch_sizes == [1]
 
 

@@ -5,6 +5,10 @@ others of the same shape (or until ``max_batch`` have joined); it then runs the 
 all of them and hands each caller its own row. No thread of its own: the opener does the
 work, the others wait for their row. A batch whose forward fails is run again one image at a
 time, so one bad input fails only its own caller.
+
+A caller that finds nobody else in the batcher does not wait: with one client the window
+would only add to every request's latency, and the joiners it waits for come under
+concurrency, when other callers are already in flight.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ class MicroBatcher:
         self.window_s = window_s
         self._lock = threading.Lock()
         self._open: dict[tuple[int, ...], _Batch] = {}  # input shape -> the batch still taking joiners
+        self._callers = 0  # callers inside __call__: waiting to join, running a forward, or for their row
         self.batch_sizes: list[int] = []  # every forward's size, for the benchmarks and tests
 
     def __call__(self, tensor: torch.Tensor) -> np.ndarray:
@@ -40,6 +45,8 @@ class MicroBatcher:
         shape = tuple(tensor.shape)
         future: Future = Future()
         with self._lock:
+            self._callers += 1
+            window_s = self.window_s if self._callers > 1 else 0.0
             batch = self._open.get(shape)
             opener = batch is None
             if opener:
@@ -49,13 +56,17 @@ class MicroBatcher:
             if len(batch.tensors) >= self.max_batch:
                 del self._open[shape]  # the next caller opens a new one
                 batch.full.set()
-        if opener:
-            batch.full.wait(self.window_s)
+        try:
+            if opener:
+                batch.full.wait(window_s)
+                with self._lock:
+                    if self._open.get(shape) is batch:
+                        del self._open[shape]
+                self._run(batch)
+            return future.result()
+        finally:
             with self._lock:
-                if self._open.get(shape) is batch:
-                    del self._open[shape]
-            self._run(batch)
-        return future.result()
+                self._callers -= 1
 
     def _run(self, batch: _Batch) -> None:
         self.batch_sizes.append(len(batch.tensors))

@@ -46,7 +46,8 @@ CLIENT_COUNTS = (1, 4, 16)
 
 
 def start(args: list[str], env: dict, checkout: Path = HERE) -> subprocess.Popen:
-    """A ``vloc`` process running ``checkout``'s code (its directory first on the path)."""
+    """A ``vloc`` process running ``checkout``'s code: run from its directory (where ``python -m`` looks
+    first) with it on the path, so paths handed to it must be absolute."""
     return subprocess.Popen(
         [sys.executable, "-m", "index_builder.cli", *args],
         cwd=checkout,

@@ -99,7 +99,11 @@ def main() -> None:
     port, grpc_port = free_port(), free_port()
     # frames beyond the server's in-flight limit wait for a slot (within their budget) instead of
     # being refused: 8 streams on 2 cores are more than it runs at once
-    env = {"VLOC_MAPS_DIR": str(args.maps_dir), "VLOC_CACHE_TTL_S": "0", "VLOC_MAX_QUEUED": str(4 * max(args.streams))}
+    env = {
+        "VLOC_MAPS_DIR": str(args.maps_dir.resolve()),
+        "VLOC_CACHE_TTL_S": "0",
+        "VLOC_MAX_QUEUED": str(4 * max(args.streams)),
+    }
     server = start(["serve", "--port", str(port), "--grpc-port", str(grpc_port)], env)
     url, target = f"http://127.0.0.1:{port}", f"127.0.0.1:{grpc_port}"
     try:

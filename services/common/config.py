@@ -38,7 +38,11 @@ class Settings(BaseSettings):
         "with cuda the pose renderer refuses a software OpenGL (docs/pose.md)",
     )
     batch_window_ms: float = Field(
-        2.0, ge=0, le=100, description="the descriptor stage gathers concurrent requests this long into one forward"
+        2.0,
+        ge=0,
+        le=100,
+        description="the descriptor stage gathers concurrent requests this long into one forward "
+        "(a request that finds no other in flight does not wait)",
     )
     max_batch: int = Field(8, ge=1, le=64, description="most images in one gathered descriptor forward")
     verify_checksums: bool = Field(True, description="verify every file checksum when a map is loaded")

@@ -234,6 +234,29 @@ def test_inferences_together_never_hold_more_than_the_cores():
     assert held[0] == 0 and most[0] == 2
 
 
+def test_callers_waiting_for_a_core_get_it_in_the_order_they_came():
+    budget, order = CoreBudget(2), []
+    with contextlib.ExitStack() as held:
+        for _ in range(2):
+            held.enter_context(budget.hold(may_take_every_core=False))  # both cores busy
+        threads = []
+        for i in range(5):
+
+            def wait_for_a_core(i=i):
+                with budget.hold(may_take_every_core=True) as every_core:
+                    order.append((i, every_core))
+
+            threads.append(threading.Thread(target=wait_for_a_core))
+            threads[-1].start()
+            deadline = time.monotonic() + 10
+            while budget.waiting < i + 1 and time.monotonic() < deadline:  # queued before the next comes
+                time.sleep(0.001)
+        assert budget.waiting == 5
+    for thread in threads:
+        thread.join(10)
+    assert order == [(i, False) for i in range(5)]
+
+
 @pytest.mark.slow
 def test_openvino_images_that_find_the_network_busy_get_their_lone_descriptor(model, shared_data):
     """An image that finds another inference running runs on one core (the throughput model)

@@ -165,29 +165,38 @@ class OpenVINONetwork:
 class CoreBudget:
     """The cores the network's inferences share: a latency inference holds every core, a
     stream inference one. A caller may take every core only when all are free and nobody is
-    waiting (a lone request keeps its latency); otherwise it waits for one core, so requests
-    that queue behind others run one per core. OpenVINO bounds the streams of one compiled
-    model to their number, but knows nothing of the other model: without the budget a latency
-    inference would run its threads beside two streams, three or four threads on two cores."""
+    waiting (a lone request keeps its latency); otherwise it waits for one core, in the order
+    the callers came (a request in the queue is never overtaken, so none waits past its turn),
+    and requests that queue behind others run one per core. OpenVINO bounds the streams of one
+    compiled model to their number, but knows nothing of the other model: without the budget a
+    latency inference would run its threads beside two streams, three or four threads on two
+    cores."""
 
     def __init__(self, cores: int):
         self.count = cores
         self._free = cores
-        self._waiting = 0
+        self._tickets = 0  # handed to every caller that waits for a core
+        self._served = 0  # the ticket whose turn it is
         self._changed = threading.Condition()
+
+    @property
+    def waiting(self) -> int:
+        return self._tickets - self._served
 
     @contextmanager
     def hold(self, may_take_every_core: bool) -> Iterator[bool]:
         """Hold every core (yields True) or one (yields False) until the block ends."""
         with self._changed:
-            every_core = may_take_every_core and self._free == self.count and self._waiting == 0
+            every_core = may_take_every_core and self._free == self.count and self.waiting == 0
             if every_core:
                 self._free = 0
             else:
-                self._waiting += 1
-                self._changed.wait_for(lambda: self._free > 0)
-                self._waiting -= 1
+                ticket = self._tickets
+                self._tickets += 1
+                self._changed.wait_for(lambda: self._free > 0 and self._served == ticket)
+                self._served += 1
                 self._free -= 1
+                self._changed.notify_all()  # the next ticket may take another free core
         try:
             yield every_core
         finally:

@@ -260,8 +260,10 @@ def test_callers_waiting_for_a_core_get_it_in_the_order_they_came():
 @pytest.mark.slow
 def test_openvino_images_that_find_the_network_busy_get_their_lone_descriptor(model, shared_data):
     """An image that finds another inference running runs on one core (the throughput model)
-    instead of every core (the latency model): the same descriptor either way."""
+    instead of every core (the latency model): the same descriptor either way. The other
+    inference may be another network's (another map's model): they share the process's cores."""
     network = make_network(model, "test-openvino", runtime="openvino", settings=Settings(runtime="openvino"))
+    other_network = make_network(model, "test-openvino", runtime="openvino", settings=Settings(runtime="openvino"))
     tensors = _images(shared_data, 6)
     alone = [network(t[None])[0] for t in tensors]
     ran: list[str] = []
@@ -271,7 +273,7 @@ def test_openvino_images_that_find_the_network_busy_get_their_lone_descriptor(mo
         requests.infer = lambda images, infer=infer, name=name: ran.append(name) or infer(images)
     results: dict[int, np.ndarray] = {}
     threads = [threading.Thread(target=lambda i=i: results.update({i: network(tensors[i][None])[0]})) for i in range(6)]
-    with network.cores.hold(may_take_every_core=False):  # another inference holds a core
+    with other_network.cores.hold(may_take_every_core=False):  # another network's inference holds a core
         for thread in threads:
             thread.start()
         time.sleep(0.2)

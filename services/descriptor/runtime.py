@@ -116,7 +116,7 @@ class OpenVINONetwork:
             ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
         )
         self._latency_requests, self._stream_requests = _InferRequests(self.latency), _InferRequests(self.streams)
-        self.cores = CoreBudget(cores)
+        self.cores = _core_budget(cores)
         self._pool = ThreadPoolExecutor(cores, thread_name_prefix="openvino")
         self.dim = dim
 
@@ -203,6 +203,17 @@ class CoreBudget:
             with self._changed:
                 self._free += self.count if every_core else 1
                 self._changed.notify_all()
+
+
+_budgets: dict[int, CoreBudget] = {}  # core count -> the budget every network of the process shares
+_budgets_lock = threading.Lock()
+
+
+def _core_budget(cores: int) -> CoreBudget:
+    """The process's one budget for ``cores``: the networks of maps built with different models
+    run on the same cores, so they take turns on them together."""
+    with _budgets_lock:
+        return _budgets.setdefault(cores, CoreBudget(cores))
 
 
 class _InferRequests:

@@ -30,7 +30,14 @@ from services.common.datasets import Dataset, load_dataset
 from services.common.errors import DatasetError, VlocError
 from services.common.georegistration import GeoRegistration
 from services.common.images import image_file_size, read_image_file
-from services.common.manifest import DEFAULT_RADIUS_M, DescriptorSection, DnCSection, IndexSection, Manifest
+from services.common.manifest import (
+    DEFAULT_RADIUS_M,
+    DEFAULT_SFM_FEATURES,
+    DescriptorSection,
+    DnCSection,
+    IndexSection,
+    Manifest,
+)
 from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
 from services.common.sequences import write_runs
 from services.contracts.stages import Stage
@@ -78,6 +85,9 @@ class BuildOptions:
     scene_geo: tuple[float, float, float] | None = None  # lat, lon, height of the scene frame's origin
     sfm: bool = False  # reconstruct the database images for the PnP refine method (index_builder/sfm.py)
     colmap_model: Path | None = None  # ... or take this COLMAP model's cameras and poses
+    # the reconstruction's local features, one of services.common.manifest.SFM_FEATURES (XFeat:
+    # extracted and matched with the re-ranking's XFeat configuration, else xfeat-mnn's)
+    sfm_features: str = DEFAULT_SFM_FEATURES
     refine_calibration_runs: int = DEFAULT_REFINE_CALIBRATION_RUNS  # MCLoc runs fitting the refine radius
     version: str | None = None
     make_current: bool = True
@@ -248,6 +258,12 @@ def build_map(
         log.warning("... and %d more skipped files", len(problems) - 20)
     log.info("dataset %s: %d images (%s), %d skipped", source, len(dataset), dataset.source, len(problems))
     table = ImageTable.from_records(dataset.records)
+    if options.sfm_features != DEFAULT_SFM_FEATURES:  # refused before any extraction, not after
+        if not options.sfm:
+            raise DatasetError(f"--sfm-features {options.sfm_features} needs --sfm")
+        from index_builder.sfm import check_sfm_features
+
+        check_sfm_features(options.sfm_features, table, options.colmap_model)
     chunks = None
     if resume:
         key = work_key(Path(source), image_root, name, options, dataset)
@@ -402,8 +418,10 @@ def _build_into(
         stages[Stage.REFINE] = {"available": True}
     if options.sfm or options.colmap_model:
         from index_builder.sfm import write_sfm  # pycolmap loads only for maps that use it
+        from services.pose.sfm_features import build_feature_config, sfm_features
 
         t = time.perf_counter()
+        config = build_feature_config(options.sfm_features, options.rerank)
         sections["sfm"] = write_sfm(
             writer.dir,
             dataset,
@@ -414,6 +432,7 @@ def _build_into(
             progress=options.progress,
             # a mesh gives posed database keypoints their depth: lifted, not triangulated
             scene_mesh=(writer.dir / sections["scene"]["file"], sections["scene"]["up"]) if options.scene else None,
+            kind=sfm_features(options.sfm_features, config),
         )
         stages[Stage.REFINE] = {"available": True}
         seconds["sfm"] = time.perf_counter() - t

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from index_builder.sfm import incremental_model, localize_held_out, scene_distance
 from services.common.geometry import Pose, pose_errors
 from services.common.images import read_image_file
-from services.pose.pnp import sift_extractor
+from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures
 
 log = logging.getLogger("vloc.eval_pose")
 
@@ -46,34 +46,46 @@ class LeaveOneOut:
     focal_error: float  # relative to the full model's focal length
     predicted_sigma: float  # the pose's own position std, same units
     reason: str = ""
-    timings: dict[str, float] = field(default_factory=dict)  # sift, matching, lifting, ransac, fold (s)
+    # extraction (by feature name), matching, lifting, ransac, fold and fold_cpu (s)
+    timings: dict[str, float] = field(default_factory=dict)
 
 
-def leave_one_out(root: Path, names: list[str], folds: list[str] | None = None, progress: bool = True):
-    """The model of all ``names`` (paths under ``root``), then for each of ``folds`` (default:
-    all) the model of the others (same features and matches, mapping restricted to them) and
+def leave_one_out(
+    root: Path,
+    names: list[str],
+    folds: list[str] | None = None,
+    progress: bool = True,
+    kind: SfmFeatureKind | None = None,
+):
+    """The model of all ``names`` (paths under ``root``) from ``kind``'s features (None: SIFT),
+    then for each of ``folds`` (default: all) the model of the others (same features and matches, mapping restricted to them) and
     the held-out photo localized in it by PnP, unknown intrinsics, every other image a
     candidate; errors against its pose in the model of all, the two aligned by their shared
-    cameras. Returns (results, scene distance in model units, seconds to build the model of all)."""
+    cameras. Returns (results, scene distance in model units, the wall and CPU seconds that built
+    the model of all as ``{"wall", "cpu"}``, the images it registered, its 3D points)."""
     with tempfile.TemporaryDirectory(prefix="vloc-loo-") as work:
-        t = time.perf_counter()
-        model = incremental_model(root, names, Path(work), progress=progress)
-        build_s = time.perf_counter() - t
+        t, cpu = time.perf_counter(), time.process_time()
+        kind = kind or SiftSfmFeatures()
+        model = incremental_model(root, names, Path(work), progress=progress, kind=kind)
+        build_s = {"wall": time.perf_counter() - t, "cpu": time.process_time() - cpu}
         scale = scene_distance(model)
-        extractor = sift_extractor()
         results = []
         for name in tqdm(folds or names, desc="leave-one-out", unit="fold", disable=not progress):
             row = names.index(name)
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             if row not in model.poses:
                 results.append(
                     LeaveOneOut(name, 0, 0, math.nan, math.nan, math.nan, math.nan, "not in the model of all")
                 )
                 continue
             others = [i for i in range(len(names)) if i != row]
-            held = localize_held_out(model, row, read_image_file(root / name), others, len(others), extractor)
+            held = localize_held_out(model, row, read_image_file(root / name), others, len(others), kind)
             result = held.result
-            timings = {**(result.seconds if result else {}), "fold": time.perf_counter() - t}
+            timings = {
+                **(result.seconds if result else {}),
+                "fold": time.perf_counter() - t,
+                "fold_cpu": time.process_time() - cpu,
+            }
             if held.reason:
                 results.append(
                     LeaveOneOut(
@@ -103,7 +115,7 @@ def leave_one_out(root: Path, names: list[str], folds: list[str] | None = None, 
                     timings,
                 )
             )
-        return results, scale, build_s
+        return results, scale, build_s, len(model.poses), len(model.features.point_ids)
 
 
 def pose_report(artifact, queries, results) -> dict | None:

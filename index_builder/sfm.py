@@ -5,7 +5,10 @@ geo-registration from the images' GPS, and an accuracy calibration on held-out d
 ``--sfm`` runs COLMAP through pycolmap: SIFT, matching (every pair of a small map; the top
 retrieved images by global descriptor above :data:`EXHAUSTIVE_MAX_IMAGES`) with geometric
 verification, incremental mapping and bundle adjustment; the largest model is kept and the
-rest reported. ``--colmap-model`` keeps the model's poses and cameras and triangulates the
+rest reported. ``--sfm-features xfeat`` reconstructs from the re-ranking's XFeat instead, as
+hloc imports its own features: keypoints and the matcher's raw matches of the same pairs
+written into COLMAP's database (:func:`import_features`), then COLMAP's two-view geometric
+verification and the same mapping. ``--colmap-model`` keeps the model's poses and cameras and triangulates the
 map's own SIFT matches from them (what hloc does with its features on a reference model), so
 every 3D point is observed by keypoints whose descriptors the localizer can match.
 """
@@ -35,13 +38,14 @@ from services.common.georegistration import (
     umeyama,
 )
 from services.common.images import read_image_file
-from services.common.manifest import SfmSection
+from services.common.manifest import DEFAULT_SFM_FEATURES, SfmSection
 from services.common.mapstore import ImageTable
 from services.pose.pnp import (
     ACCURACY_LEVEL,
     DEFAULT_TOP_K,
     MIN_INLIERS,
     SIFT_MAX_SIDE,
+    ImageFeatures,
     PnPResult,
     SfmFeatures,
     extract_sift,
@@ -50,6 +54,7 @@ from services.pose.pnp import (
     match_descriptors,
     sift_extractor,
 )
+from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures
 
 log = logging.getLogger("vloc.sfm")
 
@@ -132,12 +137,26 @@ def incremental_mapping(
 
 
 def reconstruct(
-    root: Path, names: list[str], workdir: Path, descriptors: np.ndarray | None = None, progress: bool = True
-) -> tuple[pycolmap.Reconstruction, int, Path, bool]:
-    """Incremental SfM of ``names`` (paths under ``root``): the largest model, how many models
-    there were, the COLMAP database (keypoints and descriptors of every image) and whether the
-    relaxed initialization built it."""
+    root: Path,
+    names: list[str],
+    workdir: Path,
+    descriptors: np.ndarray | None = None,
+    progress: bool = True,
+    kind: SfmFeatureKind | None = None,
+) -> tuple[pycolmap.Reconstruction, int, Path, bool, Callable[[str], np.ndarray]]:
+    """Incremental SfM of ``names`` (paths under ``root``) from ``kind``'s features (None:
+    SIFT): the largest model, how many models there were, the COLMAP database (keypoints and
+    verified matches of every image), whether the relaxed initialization built it, and the
+    descriptors of an image by name."""
     database = workdir / "database.db"
+    if kind is not None and kind.name != "sift":
+        pairs = image_pairs(names, descriptors)
+        with tqdm(total=3, desc="sfm", unit="step", disable=not progress, dynamic_ncols=True) as bar:
+            features = import_features(database, root, names, pairs, workdir / "pairs.txt", kind, bar)
+            bar.set_postfix_str("incremental mapping + bundle adjustment")
+            models, relaxed = incremental_mapping(database, root, workdir / "sparse")
+            bar.update()
+        return _largest(models, names, relaxed) + (database, relaxed, lambda name: features[name].descriptors)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = SIFT_MAX_SIDE
     extraction.num_threads = 1
@@ -158,9 +177,9 @@ def reconstruct(
             bar.set_postfix_str(f"matching all {len(names) * (len(names) - 1) // 2} pairs")
             pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
         else:
-            pairs = retrieval_pairs(descriptors, RETRIEVAL_PAIRS)
+            pairs = image_pairs(names, descriptors)
             listing = workdir / "pairs.txt"
-            listing.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
+            write_pairs(listing, names, pairs)
             bar.set_postfix_str(f"matching {len(pairs)} retrieved pairs")
             pycolmap.match_image_pairs(
                 database,
@@ -172,6 +191,12 @@ def reconstruct(
         bar.set_postfix_str("incremental mapping + bundle adjustment")
         models, relaxed = incremental_mapping(database, root, workdir / "sparse")
         bar.update()
+    return _largest(models, names, relaxed) + (database, relaxed, colmap_descriptors(database))
+
+
+def _largest(models: dict, names: list[str], relaxed: bool) -> tuple[pycolmap.Reconstruction, int]:
+    """The model that registered most images and how many models there were; a mapping that
+    registered nothing stops the build."""
     if not models:
         raise DatasetError(
             f"structure from motion registered no images of {len(names)} (too little overlap?), "
@@ -181,8 +206,80 @@ def reconstruct(
         log.warning(
             "SfM: COLMAP's default initialization registered nothing; the model is from the %s", RELAXED_INITIALIZATION
         )
-    largest = max(models.values(), key=lambda r: r.num_reg_images())
-    return largest, len(models), database, relaxed
+    return max(models.values(), key=lambda r: r.num_reg_images()), len(models)
+
+
+def colmap_descriptors(database: Path) -> Callable[[str], np.ndarray]:
+    """The SIFT descriptors COLMAP stored for an image, by name."""
+
+    def read(name: str) -> np.ndarray:
+        db = pycolmap.Database.open(database)
+        try:
+            return np.asarray(db.read_descriptors(db.read_image_with_name(name).image_id).data)
+        finally:
+            db.close()
+
+    return read
+
+
+def image_pairs(names: list[str], descriptors: np.ndarray | None) -> list[tuple[int, int]]:
+    """The pairs a reconstruction matches: every pair up to :data:`EXHAUSTIVE_MAX_IMAGES` images
+    (or without global descriptors), else each image with its top retrieved ones."""
+    if len(names) <= EXHAUSTIVE_MAX_IMAGES or descriptors is None:
+        return [(a, b) for a in range(len(names)) for b in range(a + 1, len(names))]
+    return retrieval_pairs(descriptors, RETRIEVAL_PAIRS)
+
+
+def write_pairs(path: Path, names: list[str], pairs: list[tuple[int, int]]) -> None:
+    path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
+
+
+def import_features(
+    database: Path,
+    root: Path,
+    names: list[str],
+    pairs: list[tuple[int, int]],
+    listing: Path,
+    kind: SfmFeatureKind,
+    bar,
+) -> dict[str, ImageFeatures]:
+    """hloc's import into COLMAP: the images with COLMAP's per-image camera priors, each one's
+    ``kind`` keypoints (original pixels), the matcher's raw matches of ``pairs`` (written to
+    ``listing`` too), then COLMAP's two-view geometric verification of them (seeded). Returns
+    every image's features by name (their descriptors are not COLMAP's to keep)."""
+    pycolmap.Database.open(database).close()  # import_images writes into an existing database
+    pycolmap.import_images(database, root, camera_mode=pycolmap.CameraMode.PER_IMAGE, image_names=names)
+    features: dict[str, ImageFeatures] = {}
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {image.name: image.image_id for image in db.read_all_images()}
+        for done, name in enumerate(names):
+            bar.set_postfix_str(f"{kind.name} on {len(names)} images ({done})")
+            rgb = read_image_file(root / name)
+            camera = db.read_camera(db.read_image(ids[name]).camera_id)
+            if (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
+                # COLMAP reads the stored pixels; an EXIF-rotated photo would put the keypoints in another frame
+                raise DatasetError(
+                    f"{name}: COLMAP reads it as {camera.width}x{camera.height}, the decoder as "
+                    f"{rgb.shape[1]}x{rgb.shape[0]} (EXIF orientation?): store it upright for --sfm-features {kind.name}"
+                )
+            features[name] = kind.extract(rgb)
+            db.write_keypoints(ids[name], features[name].keypoints.astype(np.float32))
+        bar.update()
+        for done, (a, b) in enumerate(pairs):
+            if done % 10 == 0:
+                bar.set_postfix_str(f"matching {len(pairs)} pairs ({done})")
+            matches = kind.match(features[names[a]], features[names[b]])
+            db.write_matches(ids[names[a]], ids[names[b]], matches.astype(np.uint32))
+    finally:
+        db.close()
+    write_pairs(listing, names, pairs)
+    bar.set_postfix_str(f"verifying {len(pairs)} pairs")
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    pycolmap.verify_matches(database, listing, verification)
+    bar.update()
+    return features
 
 
 def retrieval_pairs(descriptors: np.ndarray, k: int) -> list[tuple[int, int]]:
@@ -194,22 +291,30 @@ def retrieval_pairs(descriptors: np.ndarray, k: int) -> list[tuple[int, int]]:
 
 
 def incremental_model(
-    root: Path, names: list[str], workdir: Path, descriptors: np.ndarray | None = None, progress: bool = True
+    root: Path,
+    names: list[str],
+    workdir: Path,
+    descriptors: np.ndarray | None = None,
+    progress: bool = True,
+    kind: SfmFeatureKind | None = None,
 ) -> SfmModel:
     """:func:`reconstruct`, read into an :class:`SfmModel` (rows: positions in ``names``) whose
     ``without`` re-maps the same features and matches without one image (in ``workdir``, which
     must outlive the model's use)."""
-    reconstruction, count, database, relaxed = reconstruct(root, names, workdir, descriptors, progress)
+    kind = kind or SiftSfmFeatures
+    reconstruction, count, database, relaxed, descriptors_of = reconstruct(
+        root, names, workdir, descriptors, progress, kind
+    )
     row_of_name = {name: i for i, name in enumerate(names)}
-    cameras, poses, features = read_model(reconstruction, database, row_of_name)
+    cameras, poses, features = read_model(reconstruction, descriptors_of, row_of_name, kind)
 
     def without(row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
         others = [name for i, name in enumerate(names) if i != row]
         models, _ = incremental_mapping(database, root, workdir / f"without-{row}", others, relaxed)
         if not models:
-            return _pack([], np.zeros(0, dtype=np.int64), np.zeros((0, 3))), {}
+            return _pack([], np.zeros(0, dtype=np.int64), np.zeros((0, 3)), kind), {}
         _, fold_poses, fold_features = read_model(
-            max(models.values(), key=lambda r: r.num_reg_images()), database, row_of_name
+            max(models.values(), key=lambda r: r.num_reg_images()), descriptors_of, row_of_name, kind
         )
         return fold_features, fold_poses
 
@@ -220,42 +325,52 @@ def incremental_model(
 
 
 def read_model(
-    reconstruction: pycolmap.Reconstruction, database: Path, row_of_name: dict[str, int]
+    reconstruction: pycolmap.Reconstruction,
+    descriptors_of: Callable[[str], np.ndarray],
+    row_of_name: dict[str, int],
+    kind: SfmFeatureKind = SiftSfmFeatures,
 ) -> tuple[dict[int, Camera], dict[int, Pose], SfmFeatures]:
     """Cameras, poses and, per registered image, the triangulated keypoints with their
-    descriptors read back from the COLMAP database."""
-    db = pycolmap.Database.open(database)
+    descriptors (``descriptors_of`` an image's name: all its keypoints' ``kind`` descriptors)."""
     cameras, poses, per_image = {}, {}, []
-    try:
-        for image in sorted(reconstruction.images.values(), key=lambda im: row_of_name[im.name]):
-            if not image.has_pose:
-                continue
-            row = row_of_name[image.name]
-            rigid = image.cam_from_world()
-            poses[row] = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
-            cameras[row] = from_pycolmap(reconstruction.cameras[image.camera_id])
-            observed = [(k, p.point3D_id) for k, p in enumerate(image.points2D) if p.has_point3D()]
-            indices = np.array([k for k, _ in observed], dtype=np.int64)
-            descriptors = np.asarray(db.read_descriptors(db.read_image_with_name(image.name).image_id).data)
-            xy = np.array([image.points2D[k].xy for k in indices.tolist()], dtype=np.float32).reshape(-1, 2)
-            per_image.append((row, xy, descriptors[indices], np.array([p for _, p in observed], dtype=np.int64)))
-    finally:
-        db.close()
+    for image in sorted(reconstruction.images.values(), key=lambda im: row_of_name[im.name]):
+        if not image.has_pose:
+            continue
+        row = row_of_name[image.name]
+        rigid = image.cam_from_world()
+        poses[row] = Pose.from_rt(rigid.rotation.matrix(), rigid.translation)
+        cameras[row] = from_pycolmap(reconstruction.cameras[image.camera_id])
+        observed = [(k, p.point3D_id) for k, p in enumerate(image.points2D) if p.has_point3D()]
+        indices = np.array([k for k, _ in observed], dtype=np.int64)
+        descriptors = descriptors_of(image.name)
+        xy = np.array([image.points2D[k].xy for k in indices.tolist()], dtype=np.float32).reshape(-1, 2)
+        per_image.append((row, xy, descriptors[indices], np.array([p for _, p in observed], dtype=np.int64)))
     point_ids = np.array(sorted(reconstruction.points3D), dtype=np.int64)
     xyz = np.array([reconstruction.points3D[int(i)].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)
-    return cameras, poses, _pack(per_image, point_ids, xyz)
+    # SIFT maps keep their layout; a learned matcher (LighterGlue) reads keypoints against the image size
+    sizes = None if kind.name == "sift" else {row: (cameras[row].width, cameras[row].height) for row in cameras}
+    return cameras, poses, _pack(per_image, point_ids, xyz, kind, sizes)
 
 
-def _pack(per_image, point_ids: np.ndarray, xyz: np.ndarray) -> SfmFeatures:
-    sizes = [len(ids) for *_, ids in per_image]
+def _pack(
+    per_image,
+    point_ids: np.ndarray,
+    xyz: np.ndarray,
+    kind: SfmFeatureKind = SiftSfmFeatures,
+    sizes: dict[int, tuple[int, int]] | None = None,
+) -> SfmFeatures:
+    counts = [len(ids) for *_, ids in per_image]
+    rows = [row for row, *_ in per_image]
+    empty = np.zeros((0, kind.descriptor_dim))
     return SfmFeatures(
-        image_ids=np.array([row for row, *_ in per_image], dtype=np.int64),
-        offsets=np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        image_ids=np.array(rows, dtype=np.int64),
+        offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
         keypoints=np.concatenate([xy for _, xy, _, _ in per_image] or [np.zeros((0, 2))]).astype(np.float32),
-        descriptors=np.concatenate([d for _, _, d, _ in per_image] or [np.zeros((0, 128))]).astype(np.uint8),
+        descriptors=np.concatenate([d for _, _, d, _ in per_image] or [empty]).astype(kind.storage),
         observed_ids=np.concatenate([ids for *_, ids in per_image] or [np.zeros(0)]).astype(np.int64),
         point_ids=point_ids,
         xyz=xyz,
+        image_sizes=None if sizes is None else np.array([sizes[r] for r in rows], dtype=np.int64).reshape(-1, 2),
     )
 
 
@@ -566,13 +681,14 @@ def localize_held_out(
     rgb: np.ndarray,
     ranked: list[int],
     top_k: int,
-    extractor=None,
+    kind: SfmFeatureKind | None = None,
     camera: Camera | None = None,
     fold: tuple[SfmFeatures, dict[int, Pose]] | None = None,
 ) -> HeldOut:
-    """``ranked``: the other images, most similar first (what retrieval would give); ``camera``:
-    the image's intrinsics as a request would give them (None: searched, as for a query without
-    any); ``fold``: ``model.without(row)`` when already made."""
+    """``ranked``: the other images, most similar first (what retrieval would give); ``kind``:
+    the model's features, extracted from the image and matched as the pose stage does (None:
+    SIFT); ``camera``: the image's intrinsics as a request would give them (None: searched, as
+    for a query without any); ``fold``: ``model.without(row)`` when already made."""
     features, poses = fold or model.without(row)
     shared = [r for r in poses if r in model.poses and r != row]
     if len(shared) < 3:
@@ -580,12 +696,15 @@ def localize_held_out(
             row, None, reason=f"the model without it registers {len(shared)} images (3 are needed to align it)"
         )
     align = umeyama([poses[r].center for r in shared], [model.poses[r].center for r in shared])
+    kind = kind or SiftSfmFeatures()
     t = time.perf_counter()
-    keypoints, descriptors = extract_sift(rgb, extractor)
-    sift_s = time.perf_counter() - t
+    query = kind.extract(rgb)
+    extraction_s = time.perf_counter() - t
     candidates = [r for r in ranked if r in poses][:top_k]
-    result = localize(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]), camera, "request", candidates, features)
-    result.seconds["sift"] = sift_s
+    result = localize(
+        query.keypoints, query.descriptors, query.size, camera, "request", candidates, features, match=kind.match
+    )
+    result.seconds = {kind.name: extraction_s, **result.seconds}
     if not result.trusted:
         return HeldOut(row, result, reason=result.reason)
     estimate, truth = align.transform_pose(result.pose), model.poses[row]
@@ -606,24 +725,26 @@ def calibrate_accuracy(
     progress: bool = True,
     count: int = CALIBRATION_IMAGES,
     known_cameras: bool = False,
+    kind: SfmFeatureKind | None = None,
 ) -> dict:
     """Up to ``count`` registered database images, each localized against the model rebuilt
     without it (retrieval by global descriptor, as at serve time), and the split-conformal
     factor from the predicted sigma to the error against its pose. ``known_cameras`` (a posed
     database, whose cameras a query from the same rig shares): each is also localized with its
-    own intrinsics, a second factor (``with_intrinsics``) for requests that give theirs."""
+    own intrinsics, a second factor (``with_intrinsics``) for requests that give theirs.
+    ``kind``: the model's features (None: SIFT), what the held-out images are localized with."""
     rows = sorted(model.poses)
     if len(rows) > count:
         rows = [rows[i] for i in np.linspace(0, len(rows) - 1, count).round().astype(int)]
-    extractor = sift_extractor()
+    kind = kind or SiftSfmFeatures()
     held, held_known = [], []
     for row in tqdm(rows, desc="PnP calibration", unit="img", disable=not progress, dynamic_ncols=True):
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
         fold = model.without(row)
-        held.append(localize_held_out(model, row, images[row], ranked, top_k, extractor, fold=fold))
+        held.append(localize_held_out(model, row, images[row], ranked, top_k, kind, fold=fold))
         if known_cameras:
             camera = model.cameras[row]
-            held_known.append(localize_held_out(model, row, images[row], ranked, top_k, extractor, camera, fold))
+            held_known.append(localize_held_out(model, row, images[row], ranked, top_k, kind, camera, fold))
     accuracy = _factors(held)
     if known_cameras:
         accuracy["with_intrinsics"] = _factors(held_known)
@@ -654,6 +775,25 @@ def _factor(ratios: list[float]) -> dict:
     }
 
 
+def is_posed(table: ImageTable) -> bool:
+    """Whether the CSV gave every database image its pose and camera (then nothing is reconstructed)."""
+    return bool(np.isfinite(table.qvec).all() and all(table.cameras))
+
+
+def check_sfm_features(name: str, table: ImageTable, colmap_model_path: Path | None) -> None:
+    """Refuse, before the build's work, features other than SIFT where the model is not
+    reconstructed: a posed database and a ``--colmap-model`` are triangulated (or lifted by
+    depth) from SIFT only."""
+    if name == DEFAULT_SFM_FEATURES:
+        return
+    if colmap_model_path is not None or is_posed(table):
+        given = "--colmap-model" if colmap_model_path is not None else "a CSV with every pose"
+        raise DatasetError(
+            f"--sfm-features {name} applies to a reconstruction (--sfm on photos without poses); {given} is "
+            f"triangulated from {DEFAULT_SFM_FEATURES} features only"
+        )
+
+
 def write_sfm(
     directory: Path,
     dataset,
@@ -664,14 +804,17 @@ def write_sfm(
     top_k: int = DEFAULT_TOP_K,
     progress: bool = True,
     scene_mesh: tuple[Path, list[float]] | None = None,
+    kind: SfmFeatureKind | None = None,
 ) -> dict:
     """Build (or import) the model, geo-register and calibrate it, write its files into the
     map folder and return the manifest section. ``anchor``: the ENU frame to register into (the
     map's scene frame, so MCLoc can refine a PnP pose), else one at the images' mean GPS. A
     database with poses in its CSV is lifted by the depth of ``scene_mesh`` (file, up axis) when
-    the map has one, else triangulated from the poses; otherwise it is reconstructed."""
+    the map has one, else triangulated from the poses; otherwise it is reconstructed, from
+    ``kind``'s features (None: SIFT; another is refused by :func:`check_sfm_features` first)."""
+    kind = kind or SiftSfmFeatures()
     names = [record.path for record in dataset.records]
-    posed = np.isfinite(table.qvec).all() and all(table.cameras)
+    posed = is_posed(table)
     calibration_images = CALIBRATION_IMAGES
     scene = None
     if posed and scene_mesh is not None:
@@ -687,7 +830,7 @@ def write_sfm(
         elif posed:
             model = posed_database_model(dataset.root, names, table, descriptors, progress)
         else:
-            model = incremental_model(dataset.root, names, Path(work), descriptors, progress)
+            model = incremental_model(dataset.root, names, Path(work), descriptors, progress, kind)
         registered = len(model.poses)
         log.info(
             "SfM: %d of %d database images registered, %d model(s) (the largest kept), %d 3D points with features",
@@ -703,14 +846,15 @@ def write_sfm(
         georegistration, geo = georegister(model, table, anchor)
         images = {row: read_image_file(dataset.root / names[row]) for row in model.poses}
         accuracy = calibrate_accuracy(
-            model, descriptors, images, top_k, progress, calibration_images, known_cameras=posed
+            model, descriptors, images, top_k, progress, calibration_images, known_cameras=posed, kind=kind
         )
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)
     model.reconstruction.write_binary(str(model_dir))
     model.features.save(directory / SfmSection.FEATURES_FILE)
     return {
-        "features": "sift",
+        "features": kind.name,
+        "feature_config": kind.config(),
         "source": model.source,
         "images": len(names),
         "registered_images": registered,

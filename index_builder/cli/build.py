@@ -8,7 +8,7 @@ from pathlib import Path
 
 from index_builder.cli.args import parse_floats, parse_kv, parse_resize
 from services.common.config import Settings
-from services.common.manifest import DEFAULT_RADIUS_M
+from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 
 
@@ -40,6 +40,7 @@ def build_options(args):
         scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,
         sfm=args.sfm,
         colmap_model=args.colmap_model,
+        sfm_features=args.sfm_features,
         refine_calibration_runs=args.refine_calibration_runs,
         make_current=not args.no_publish,
         progress=not args.quiet,
@@ -201,6 +202,14 @@ def add_parsers(sub) -> None:
         help="structure from motion of the database images (pycolmap: SIFT, matching, incremental mapping, "
         "bundle adjustment) for the refine stage's PnP method; geo-registered from the images' GPS when it can be; "
         "a CSV with poses is triangulated from them, or lifted by the depth of its --scene mesh",
+    )
+    p.add_argument(
+        "--sfm-features",
+        choices=SFM_FEATURES,
+        default=DEFAULT_SFM_FEATURES,
+        help=f"--sfm's local features (default {DEFAULT_SFM_FEATURES}): xfeat reconstructs from XFeat keypoints and "
+        "matches (the --rerank XFeat preset's extractor and matcher, else xfeat-mnn's) verified by COLMAP, and PnP "
+        "matches the query's XFeat the same way",
     )
     p.add_argument(
         "--colmap-model",

@@ -20,6 +20,10 @@ MANIFEST_FILE = "manifest.json"
 THUMBNAILS_FILE = "thumbnails.bin"
 THUMBNAIL_OFFSETS_FILE = "thumbnails.idx.npy"
 DEFAULT_RADIUS_M = 25.0  # the place-recognition convention: a prediction within 25 m is right
+# the local features an SfM model can be built from (SfmSection.features, `vloc build --sfm-features`);
+# services/pose/sfm_features.py extracts and matches each
+SFM_FEATURES = ("sift", "xfeat")
+DEFAULT_SFM_FEATURES = "sift"
 
 
 class Section(BaseModel):
@@ -115,14 +119,18 @@ class SceneSection(Section):
 class SfmSection(Section):
     """A structure-from-motion model of the database images for the refine stage's PnP
     localizer: the COLMAP model itself (``sfm/model``, binary) and, per registered database
-    image, the keypoints that observe a 3D point with their descriptors and point ids
+    image, the keypoints that observe a 3D point with their descriptors (of ``features``) and point ids
     (``sfm/features.npz``). ``georegistration`` says whether the model frame was mapped to the
     map's ENU frame (``geo``) and how well; when not, poses come back in the model frame only."""
 
     MODEL_DIR: ClassVar[str] = "sfm/model"
     FEATURES_FILE: ClassVar[str] = "sfm/features.npz"
 
-    features: str = "sift"
+    # the local features the model is built from and PnP matches with: one of SFM_FEATURES (a
+    # str, so a map with another still opens and its pose stage says why it cannot use it), and
+    # for XFeat the re-ranking FeatureConfig (to_dict) they were extracted and matched with
+    features: str = DEFAULT_SFM_FEATURES
+    feature_config: dict[str, Any] | None = None
     source: str
     images: int
     registered_images: int

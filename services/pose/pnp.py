@@ -1,5 +1,6 @@
-"""PnP localization against a structure-from-motion model (the recipe of hloc): the query's SIFT
-keypoints matched to the top retrieved database images, each match lifted to the 3D point that
+"""PnP localization against a structure-from-motion model (the recipe of hloc): the query's local
+features (the map's: SIFT, or XFeat, :mod:`services.pose.sfm_features`) matched to the top
+retrieved database images, each match lifted to the 3D point that
 database keypoint observes, the 2D-3D correspondences pooled over those images, and the absolute
 pose by LO-RANSAC (P3P, or a focal-length search when the intrinsics are unknown) with
 non-linear refinement (pycolmap).
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,21 +40,40 @@ PLAUSIBLE_FOCAL = (0.25, 10.0)
 
 
 @dataclass
+class ImageFeatures:
+    """One image's keypoints (N, 2) in its own pixels (COLMAP's convention, pixel centres at
+    +0.5), their descriptors and the image's (width, height)."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    size: tuple[int, int] | None
+
+
+@dataclass
 class SfmFeatures:
     """Per registered database image (``image_ids``: rows of the map's image table), the
-    keypoints that observe a 3D point: pixel coordinates, SIFT descriptors (uint8, COLMAP's
-    layout) and the id of the point; the points themselves (``point_ids`` -> ``xyz``)."""
+    keypoints that observe a 3D point: pixel coordinates, descriptors of the map's SfM features
+    (SIFT: (K, 128) uint8, COLMAP's layout; XFeat: (K, 64) float16) and the id of the point; the
+    points themselves (``point_ids`` -> ``xyz``); the images' (width, height) where a matcher
+    needs them (LighterGlue; absent from SIFT maps)."""
 
     image_ids: np.ndarray  # (M,) int64
     offsets: np.ndarray  # (M + 1,) int64: image m owns rows offsets[m]:offsets[m + 1]
     keypoints: np.ndarray  # (K, 2) float32
-    descriptors: np.ndarray  # (K, 128) uint8
+    descriptors: np.ndarray  # (K, D)
     observed_ids: np.ndarray  # (K,) int64 3D point id of each keypoint
     point_ids: np.ndarray  # (P,) int64, sorted
     xyz: np.ndarray  # (P, 3) float64
+    image_sizes: np.ndarray | None = None  # (M, 2) int64 width, height
 
     def __post_init__(self):
         self._row = {int(i): m for m, i in enumerate(self.image_ids)}
+
+    def image_features(self, image_id: int) -> tuple[ImageFeatures, np.ndarray]:
+        """The image's observing keypoints as a matcher takes them, and their 3D point ids."""
+        keypoints, descriptors, observed = self.of_image(image_id)
+        size = None if self.image_sizes is None else tuple(int(v) for v in self.image_sizes[self._row[int(image_id)]])
+        return ImageFeatures(keypoints, descriptors, size), observed
 
     def has_image(self, image_id: int) -> bool:
         return int(image_id) in self._row
@@ -66,6 +87,7 @@ class SfmFeatures:
         return self.xyz[np.searchsorted(self.point_ids, ids)]
 
     def save(self, path: Path) -> None:
+        sizes = {} if self.image_sizes is None else {"image_sizes": self.image_sizes}
         np.savez(
             path,
             image_ids=self.image_ids,
@@ -75,6 +97,7 @@ class SfmFeatures:
             observed_ids=self.observed_ids,
             point_ids=self.point_ids,
             xyz=self.xyz,
+            **sizes,
         )
 
     @classmethod
@@ -126,6 +149,14 @@ def match_descriptors(query: np.ndarray, database: np.ndarray, ratio: float = MA
     return np.stack([keep, best[keep]], axis=1)
 
 
+def match_sift(query: ImageFeatures, database: ImageFeatures) -> np.ndarray:
+    """SIFT's matcher: :func:`match_descriptors` (the descriptors alone decide)."""
+    return match_descriptors(query.descriptors, database.descriptors)
+
+
+Matcher = Callable[[ImageFeatures, ImageFeatures], np.ndarray]  # (M, 2) rows of (query, database)
+
+
 def to_pycolmap(camera: Camera) -> pycolmap.Camera:
     return pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height, params=list(camera.params))
 
@@ -145,7 +176,9 @@ class PnPResult:
     position_sigma: float = math.nan  # RMS 3D std of the camera centre, model units
     orientation_sigma_deg: float = math.nan
     reason: str = ""  # why the pose is not to be trusted ("" when it is)
-    seconds: dict[str, float] = field(default_factory=dict)  # matching, lifting, ransac
+    seconds: dict[str, float] = field(
+        default_factory=dict
+    )  # the extraction (by feature name), matching, lifting, ransac
     per_image: dict[int, int] = field(default_factory=dict)  # database image -> 2D-3D matches
     points2d: np.ndarray | None = None  # inlier correspondences, for the picture
     points3d: np.ndarray | None = None
@@ -157,7 +190,7 @@ class PnPResult:
 
 
 def lift_matches(
-    query_keypoints: np.ndarray, query_descriptors: np.ndarray, candidate_ids, features: SfmFeatures
+    query: ImageFeatures, candidate_ids, features: SfmFeatures, match: Matcher = match_sift
 ) -> tuple[np.ndarray, np.ndarray, dict[int, int]]:
     """2D-3D correspondences pooled over the candidates: (N, 2) query pixels, (N,) point ids,
     each (query keypoint, 3D point) once; and how many each database image gave."""
@@ -165,14 +198,14 @@ def lift_matches(
     for image_id in candidate_ids:
         if not features.has_image(image_id):
             continue
-        _, descriptors, observed = features.of_image(image_id)
-        matches = match_descriptors(query_descriptors, descriptors)
+        database, observed = features.image_features(image_id)
+        matches = match(query, database)
         per_image[int(image_id)] = len(matches)
         pairs.update(zip(matches[:, 0].tolist(), observed[matches[:, 1]].tolist()))
     if not pairs:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64), per_image
     rows = np.array(sorted(pairs), dtype=np.int64)
-    return query_keypoints[rows[:, 0]], rows[:, 1], per_image
+    return query.keypoints[rows[:, 0]], rows[:, 1], per_image
 
 
 def localize(
@@ -185,12 +218,15 @@ def localize(
     features: SfmFeatures,
     min_inliers: int = MIN_INLIERS,
     seed: int = 0,
+    match: Matcher = match_sift,
 ) -> PnPResult:
-    """The query's pose from its features. ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE
-    whose focal length RANSAC searches and the refinement adjusts."""
+    """The query's pose from its features (``match``: the matcher of the map's SfM features).
+    ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE whose focal length RANSAC searches and
+    the refinement adjusts."""
     seconds = {}
     t = time.perf_counter()
-    points2d, ids, per_image = lift_matches(query_keypoints, query_descriptors, candidate_ids, features)
+    query = ImageFeatures(query_keypoints, query_descriptors, image_size)
+    points2d, ids, per_image = lift_matches(query, candidate_ids, features, match)
     seconds["matching"] = time.perf_counter() - t
     t = time.perf_counter()
     points3d = features.points(ids) if len(ids) else np.zeros((0, 3))

@@ -10,19 +10,27 @@ import time
 
 import numpy as np
 
+from services.common.errors import MapFormatError
 from services.common.geometry import Camera, Pose
 from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
 from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import PnPResult, SfmFeatures, extract_sift, localize, sift_extractor
+from services.pose.pnp import PnPResult, SfmFeatures, localize
+from services.pose.sfm_features import map_sfm_features
 
 
 class SfmLocalizer:
     def __init__(self, artifact: MapArtifact):
         section: SfmSection = artifact.manifest.sfm
         self.section = section
+        # the query is extracted and matched as the map's SfM features were (SIFT or XFeat)
+        self.kind = map_sfm_features(section.features, section.feature_config)
         self.features = SfmFeatures.load(artifact.path(SfmSection.FEATURES_FILE))
+        if self.features.image_sizes is None and self.kind.name != "sift":
+            raise MapFormatError(
+                f"the map's {SfmSection.FEATURES_FILE} has no image sizes, which {self.kind.name} needs"
+            )
         self.similarity = Similarity.from_dict(section.georegistration["similarity"]) if section.registered else None
         self.geo = (
             GeoRegistration(section.geo["lat"], section.geo["lon"], section.geo["height"]) if section.geo else None
@@ -45,12 +53,11 @@ class SfmLocalizer:
             }
             for known, calibration in by_intrinsics.items()
         }
-        self._extractor = sift_extractor()
 
     def estimate(self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None) -> tuple[PnPResult, dict]:
         """The PnP estimate in the model frame (inliers included) against the first
         :attr:`top_k` candidates the model registered, and what the answer reports of the query
-        side: its keypoint count, the candidates matched, the SIFT time."""
+        side: its keypoint count, the candidates matched, the extraction's time."""
         height, width = rgb.shape[:2]
         camera, source = None, ""
         if intrinsics:
@@ -59,20 +66,28 @@ class SfmLocalizer:
                 camera = camera.resized(width, height)
             source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
         t = time.perf_counter()
-        keypoints, descriptors = extract_sift(rgb, self._extractor)
-        sift_s = time.perf_counter() - t
+        query = self.kind.extract(rgb)
+        extraction_s = time.perf_counter() - t
         candidates = [i for i in candidate_ids if self.features.has_image(i)][: self.top_k]
         result = localize(
-            keypoints, descriptors, (width, height), camera, source, candidates, self.features, self.min_inliers
+            query.keypoints,
+            query.descriptors,
+            (width, height),
+            camera,
+            source,
+            candidates,
+            self.features,
+            self.min_inliers,
+            match=self.kind.match,
         )
-        return result, {"keypoints": len(keypoints), "candidates": candidates, "sift_s": sift_s}
+        result.seconds = {self.kind.name: extraction_s, **result.seconds}  # named by the features extracted
+        return result, {"keypoints": len(query.keypoints), "candidates": candidates}
 
     def localize(
         self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
     ) -> tuple[PoseOutput, Pose | None]:
         """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
         result, query = self.estimate(rgb, candidate_ids, intrinsics)
-        sift_s = query["sift_s"]
         known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,
@@ -85,7 +100,7 @@ class SfmLocalizer:
             "correspondences": result.correspondences,
             "inliers": result.inliers,
             "reprojection_error_px": _finite(result.reprojection_error_px),
-            "seconds": {k: round(v, 4) for k, v in {"sift": sift_s, **result.seconds}.items()},
+            "seconds": {k: round(v, 4) for k, v in result.seconds.items()},
         }
         if not self.similarity:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"

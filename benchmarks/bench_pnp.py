@@ -4,7 +4,8 @@
    (nine database + the query) reconstructed by pycolmap; each photo localized, with unknown
    intrinsics, against the model re-mapped without it, its error against its pose in the model
    of all ten (aligned by the nine shared cameras), in units of the median camera-to-scene
-   distance. Also the SfM build time per image and the per-query PnP time split.
+   distance. Also the SfM build time per image and the per-query PnP time split. With
+   ``--sfm-features sift xfeat`` once per feature type, side by side in one run.
 2. maupertuis (``--maupertuis``): each of the four drone photos against points triangulated
    from the given poses of the other three, with the given intrinsics; errors against the
    given poses.
@@ -14,6 +15,7 @@
    errors against the query's true pose and wall time.
 
     .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --maupertuis --town demo/maps
+    .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --sfm-features sift xfeat
 """
 
 from __future__ import annotations
@@ -34,11 +36,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from index_builder.eval_pose import leave_one_out  # noqa: E402
 from services.common.geometry import rotation_angle_deg  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
+from services.common.manifest import DEFAULT_SFM_FEATURES, SFM_FEATURES  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-def sacre_coeur(workdir: Path) -> dict:
+def sacre_coeur(workdir: Path, features: str = DEFAULT_SFM_FEATURES, rerank: str | None = None) -> dict:
+    """``rerank``: the map's re-ranking preset, whose XFeat configuration XFeat features take."""
+    from services.pose.sfm_features import build_feature_config, sfm_features
+    from services.rerank.config import get_preset
+
     images = workdir / "sacre_coeur"
     images.mkdir(parents=True, exist_ok=True)
     for photo in sorted((SHARED / "landmarks").glob("*/*sacre_coeur*")):
@@ -47,7 +54,8 @@ def sacre_coeur(workdir: Path) -> dict:
             link.symlink_to(photo)
     names = sorted(p.name for p in images.iterdir())
     t = time.perf_counter()
-    results, scale, build_s = leave_one_out(images, names)
+    kind = sfm_features(features, build_feature_config(features, get_preset(rerank) if rerank else None))
+    results, scale, build_s, registered, points = leave_one_out(images, names, kind=kind)
     total = time.perf_counter() - t
     rows = []
     for r in results:
@@ -67,11 +75,17 @@ def sacre_coeur(workdir: Path) -> dict:
     within = sum(1 for r in results if r.position_error < 0.05 and r.angle_deg < 2.0)
     split = {k: statistics.median(r.timings[k] for r in results if k in r.timings) for k in results[0].timings}
     return {
+        "features": kind.name,
+        "feature_config": kind.config(),
         "photos": len(names),
+        "registered": registered,
+        "points3d": points,
         "scene_distance_model_units": scale,
         "within_5pct_and_2deg": within,
-        "sfm_build_s": round(build_s, 1),
-        "sfm_build_s_per_image": round(build_s / len(names), 2),
+        "sfm_build_s": round(build_s["wall"], 1),
+        "sfm_build_cpu_s": round(build_s["cpu"], 1),
+        "sfm_build_s_per_image": round(build_s["wall"] / len(names), 2),
+        "sfm_build_cpu_s_per_image": round(build_s["cpu"] / len(names), 2),
         "pnp_median_seconds": {k: round(v, 4) for k, v in split.items()},
         "total_s": round(total, 1),
         "folds": rows,
@@ -176,6 +190,16 @@ def town(maps_dir: Path) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sacre-coeur", action="store_true")
+    parser.add_argument(
+        "--sfm-features",
+        nargs="+",
+        choices=SFM_FEATURES,
+        default=[DEFAULT_SFM_FEATURES],
+        help="--sacre-coeur: reconstruct and localize with these features, one after the other",
+    )
+    parser.add_argument(
+        "--rerank", metavar="PRESET", help="--sacre-coeur: the map's re-ranking preset (XFeat takes its configuration)"
+    )
     parser.add_argument("--maupertuis", action="store_true")
     parser.add_argument("--town", type=Path, metavar="MAPS_DIR", help="maps folder of a demo town built with --sfm")
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/vloc-bench-pnp"))
@@ -184,7 +208,8 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     figures = {}
     if args.sacre_coeur:
-        figures["sacre_coeur"] = sacre_coeur(args.workdir)
+        runs = {name: sacre_coeur(args.workdir, name, args.rerank) for name in args.sfm_features}
+        figures["sacre_coeur"] = runs if len(runs) > 1 else runs[args.sfm_features[0]]
     if args.maupertuis:
         figures["maupertuis"] = maupertuis()
     if args.town:

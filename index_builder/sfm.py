@@ -28,7 +28,7 @@ import pycolmap
 from tqdm import tqdm
 
 from services.common.calibration import conformal_quantile, min_conformal_samples
-from services.common.errors import DatasetError
+from services.common.errors import DatasetError, InvalidOption
 from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import (
     GeoRegistration,
@@ -38,7 +38,7 @@ from services.common.georegistration import (
     umeyama,
 )
 from services.common.images import read_image_file
-from services.common.manifest import DEFAULT_SFM_FEATURES, SfmSection
+from services.common.manifest import DEFAULT_SFM_FEATURES, SFM_FEATURES, SfmSection
 from services.common.mapstore import ImageTable
 from services.pose.pnp import (
     ACCURACY_LEVEL,
@@ -783,7 +783,9 @@ def is_posed(table: ImageTable) -> bool:
 def check_sfm_features(name: str, table: ImageTable, colmap_model_path: Path | None) -> None:
     """Refuse, before the build's work, features other than SIFT where the model is not
     reconstructed: a posed database and a ``--colmap-model`` are triangulated (or lifted by
-    depth) from SIFT only."""
+    depth) from SIFT only. An unknown name (a queued job's options are not the CLI's) too."""
+    if name not in SFM_FEATURES:
+        raise InvalidOption(f"unknown SfM features {name!r}; use {', '.join(SFM_FEATURES)}")
     if name == DEFAULT_SFM_FEATURES:
         return
     if colmap_model_path is not None or is_posed(table):

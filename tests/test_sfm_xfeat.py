@@ -10,7 +10,7 @@ import re
 import numpy as np
 import pytest
 
-from services.common.errors import DatasetError, MapFormatError
+from services.common.errors import DatasetError, InvalidOption, MapFormatError
 
 SACRE_COEUR = "sacre_coeur"
 
@@ -176,6 +176,8 @@ def test_xfeat_is_refused_before_the_build_where_the_model_is_triangulated(tmp_p
     with pytest.raises(DatasetError, match="--colmap-model is triangulated"):
         check_sfm_features("xfeat", posed, tmp_path)
     check_sfm_features("sift", posed, tmp_path)  # SIFT is what they are triangulated from
+    with pytest.raises(InvalidOption, match="unknown SfM features 'superpoint'; use sift, xfeat"):
+        check_sfm_features("superpoint", posed, None)
 
 
 def test_the_cli_offers_the_map_formats_sfm_features(capsys):

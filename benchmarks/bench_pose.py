@@ -143,7 +143,7 @@ def speed_comparison(args):
     configs = {spec: parse_config(spec) for spec in args.speed_configs}
     town = generate_town(seed=0)
     scene = town.scene()
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(args.case_seed)
     inits = [tuple(map(float, init.split(":"))) for init in args.speed_inits]
     cases = [
         (trial, metres, degrees, *town_case(town, scene, rng, trial, metres, degrees))
@@ -165,7 +165,7 @@ def speed_comparison(args):
                 f"(CPU {cpu_s:.2f} s, {result.renders} renders, load {os.getloadavg()[0]:.1f})",
                 flush=True,
             )
-    protocol = "town seed 0, inits (m:deg) " + " ".join(args.speed_inits)
+    protocol = f"town seed 0, case seed {args.case_seed}, inits (m:deg) " + " ".join(args.speed_inits)
     out = {"cases": len(cases), "protocol": protocol, "configs": {}}
     for spec, runs in rows.items():
         t = np.array([run["t"] for run in runs])
@@ -415,6 +415,13 @@ def main(argv=None) -> int:
         nargs="+",
         default=["1:5", "1:10", "2:5", "2:10"],
         help="speed part: initial errors METRES:DEGREES (default: the town protocol), --trials cases each",
+    )
+    parser.add_argument(
+        "--case-seed",
+        type=int,
+        default=3,
+        help="speed part: seed of the cases' random places, headings and init offsets (default 3, the set "
+        "the presets were chosen on; another seed gives a disjoint set to confirm a choice on)",
     )
     parser.add_argument("--maupertuis-images", type=int, default=4, help="how many of the 4 photos to refine")
     parser.add_argument("--out", type=Path, default=Path("pose_bench.json"), help="JSON report path")

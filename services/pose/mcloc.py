@@ -136,7 +136,7 @@ PRESETS: dict[str, Preset] = {
         min_improvement=1e-4,
         description="thesis schedule for Cambridge Landmarks; needs ResNet-18 weights from a local path",
     ),
-    # Two CPU cores: at most 784 renders (most at 128 px), EfficientNet-Lite0 (shipped weights).
+    # Two CPU cores: at most 784 renders (most at 96 px), EfficientNet-Lite0 (shipped weights).
     # Translation noise is in metres for street-level scenes seen from ~10 m; for other scenes
     # pass scale = (typical camera-to-scene distance) / 10 m.
     "cpu": Preset(
@@ -151,7 +151,10 @@ PRESETS: dict[str, Preset] = {
                 level="s16",
                 translation_std=(1.5, 1.5, 0.15),
                 rotation_deg=8.0,
-                resolution=128,
+                # 96x72 px, a 6x5 map: the coarse stage only has to find the right facade, and
+                # each of its steps costs half of what 128 px did (town protocol: the same
+                # accuracy, docs/pose.md "Speed, third pass")
+                resolution=96,
             ),
             Stage(
                 steps=10,
@@ -160,7 +163,7 @@ PRESETS: dict[str, Preset] = {
                 level="s8",
                 translation_std=(0.4, 0.4, 0.04),
                 rotation_deg=3.0,
-                resolution=160,
+                resolution=128,
             ),
             Stage(
                 steps=12,
@@ -169,7 +172,7 @@ PRESETS: dict[str, Preset] = {
                 level="s8",
                 translation_std=(0.12, 0.12, 0.012),
                 rotation_deg=1.0,
-                resolution=224,
+                resolution=192,
                 # the finest, costliest steps: stop once the pose stays within 3 cm and 0.25 deg
                 # for 4 steps (town protocol: 10 % fewer steps, the same 9 of 12 converged;
                 # earlier stages are left to their schedule, their best pose still jumps late)

@@ -45,11 +45,14 @@ def vpr_name(lat: float, lon: float, heading: float, note: str) -> str:
     )
 
 
-def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
-    """Write the town, its street-level database (CSV + PNGs) and query photos; returns
-    (csv path, scene OBJ path, queries folder)."""
+def generate_dataset(workdir: Path, queries: int = QUERIES) -> tuple[Path, Path, Path]:
+    """Write the town, its street-level database (CSV + PNGs) and ``queries`` query photos (at
+    most one per database view); returns (csv path, scene OBJ path, queries folder). The town and
+    its database do not depend on ``queries``."""
     from services.pose.town import generate_town, render_street_database, street_pose, write_town
 
+    if queries < 1:  # said before the town and its database are rendered
+        raise ValueError(f"the demo renders at least one query, not {queries}")
     town = generate_town(seed=SEED, geo=SCENE_GEO)
     scene_path = write_town(town, workdir / "town")
     scene = town.scene()
@@ -101,11 +104,13 @@ def generate_dataset(workdir: Path) -> tuple[Path, Path, Path]:
 
     # queries: photos taken near database views, as a visitor would: up to 2 m away, turned
     # by up to 12 degrees, not exactly where any database camera stood
+    if queries > len(database.poses):
+        raise ValueError(f"the demo town renders at most {len(database.poses)} queries (one per database view)")
     query_dir = workdir / "queries"
     query_dir.mkdir(exist_ok=True)
     rng = np.random.default_rng(SEED)
     poses = []
-    for i in rng.choice(len(database.poses), size=QUERIES, replace=False):
+    for i in rng.choice(len(database.poses), size=queries, replace=False):
         x, y, _ = database.poses[i].center
         offset = rng.uniform(0.5, 2.0) * np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), math.sin(a)])
         heading = float(database.headings[i] + rng.uniform(-12, 12)) % 360

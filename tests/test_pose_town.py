@@ -100,3 +100,26 @@ def test_street_level_refinement_from_1_2_m_and_5_10_degrees(town, town_scene):
     median_translation, median_rotation = np.median(errors, axis=0)
     assert median_translation < 0.25, errors
     assert median_rotation < 2.0, errors
+
+
+def test_the_demo_renders_as_many_queries_as_asked_each_near_a_database_view(tmp_path):
+    """``vloc demo``'s generator: the count is a parameter (the demo keeps its six), each query's
+    true pose (beside the folder) within 2 m of a database camera but at none; none is refused
+    before any rendering."""
+    import json
+
+    from index_builder.demo import QUERIES, QUERY_POSES_FILE, generate_dataset
+    from services.common.datasets import load_dataset
+    from services.common.geometry import Pose
+
+    assert QUERIES == 6
+    csv_path, _, queries = generate_dataset(tmp_path, queries=9)
+    truth = json.loads((tmp_path / QUERY_POSES_FILE).read_text())
+    assert len(list(queries.glob("*.jpg"))) == len(truth) == 9
+    database = load_dataset(csv_path).records
+    centres = np.array([Pose(tuple(r.qvec), tuple(r.tvec)).center for r in database])
+    for pose in truth.values():
+        distance = np.linalg.norm(centres - Pose(tuple(pose["qvec"]), tuple(pose["tvec"])).center, axis=1)
+        assert 0.0 < distance.min() <= 2.0 + 1e-6, distance.min()
+    with pytest.raises(ValueError, match="at least one query, not 0"):
+        generate_dataset(tmp_path / "none", queries=0)

@@ -175,6 +175,8 @@ def score_answer(table: ImageTable, q, result: LocalizeResult, threshold_m: floa
         "confidence": loc.confidence if loc else None,
         "accuracy_m": loc.accuracy_m if loc else None,
         "error_m": float(haversine_m(q.lat, q.lon, loc.lat, loc.lon)) if loc else None,
+        # which refine method made the pose when the refined pose is the answer (pnp, pnp+mcloc, mcloc)
+        "refine_method": result.pose["method"] if loc and loc.stage == Stage.REFINE and result.pose else None,
         "image_ids": ids,
         "paths": [c.path for c in result.candidates],
         "scores": [c.score for c in result.candidates],

@@ -54,7 +54,7 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     the poses the queries were rendered at."""
     cascade, artifact, queries = town_cascade
     truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
-    by_method, errors, wrong_and_sure = {}, [], []
+    by_method, errors, wrong_and_sure, pnp_radii = {}, [], [], []
     for record in queries.records:
         result = cascade.localize(
             read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=120_000)
@@ -68,13 +68,24 @@ def test_town_queries_refine_to_decimetres(town_cascade):
             true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
             metres, degrees = pose_errors(Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"])), true_pose)
             by_method.setdefault(result.pose["method"], []).append((metres, degrees))
-            assert stage(result, "refine").detail["method"] == result.pose["method"]
+            refine = stage(result, "refine").detail
+            assert refine["method"] == result.pose["method"]
+            if result.pose["method"] != "mcloc":
+                # a PnP pose states PnP's own calibrated radius, plus what MCLoc moved it, at the
+                # start's confidence times that radius's coverage (Cascade's _refine_accuracy)
+                pnp = refine.get("pnp", refine)
+                assert loc.accuracy_m == pytest.approx(pnp["accuracy_m"] + refine.get("moved_m", 0.0))
+                assert loc.confidence == pytest.approx(stage(result, "rerank").confidence * pnp["accuracy_coverage"])
+                pnp_radii.append(loc.accuracy_m)
         errors.append(error)
         # whatever answers, one off by more than it states is not confident (the wrong-street
         # query once came back 42.5 m off stating 8.86 m at 0.61)
         if error > loc.accuracy_m and loc.confidence >= 0.5:
             wrong_and_sure.append((record.note, error, loc.accuracy_m, loc.confidence))
     assert not wrong_and_sure, wrong_and_sure
+    # PnP's radii are centimetres where MCLoc's calibration (runs from a neighbouring view) says metres
+    mcloc_radii = artifact.manifest.calibration["refine"]["accuracy"]["radii_m"]
+    assert len(pnp_radii) >= 5 and max(pnp_radii) < 0.2 < min(mcloc_radii), (pnp_radii, mcloc_radii)
     # measured (docs/sfm.md): PNP_MCLOC_TOWN_MEASURED
     pnp_mcloc = np.array(by_method.get("pnp+mcloc", []))
     assert len(pnp_mcloc) >= 5, by_method

@@ -137,17 +137,20 @@ def test_a_refined_pose_far_from_the_truth_never_states_a_small_radius_confident
 def test_refine_radius_never_claims_more_than_its_evidence():
     """The rule itself, on numbers worked by hand: a refined pose 42.5 m from a retrieval answer
     that stated 25 m with 0.9 states at least 67.5 m without a refine calibration; with one, the
-    radius of its score bin with the start's confidence times the coverage."""
+    radius of its score bin with the start's confidence times the coverage; a PnP pose, PnP's own
+    radius (plus what MCLoc moved it) at the start's confidence times PnP's coverage."""
     from types import SimpleNamespace
 
     from services.common.calibration import AccuracyRadius
     from services.contracts.results import Location
+    from services.contracts.stages import RefineMethod
     from services.gateway.cascade import _refine_accuracy
 
+    mcloc = RefineMethod.MCLOC
     previous = Location(45.0628, 7.6624, {}, accuracy_m=25.0, confidence=0.9, stage=Stage.RETRIEVE)
     north_42_5_m = 45.0628 + 42.5 / 111_195.0  # metres per degree of latitude on the sphere
     bare = SimpleNamespace(calibration={}, retrieval_radius_m=25.0)
-    radius, confidence = _refine_accuracy(bare, 0.3, previous, north_42_5_m, 7.6624, from_candidate=True)
+    radius, confidence = _refine_accuracy(bare, mcloc, {}, 0.3, previous, north_42_5_m, 7.6624, from_candidate=True)
     assert radius == pytest.approx(67.5, abs=0.1) and confidence == 0.9
     fitted = AccuracyRadius.fit(
         [0.1, 0.2, 0.2, 0.3, 3.0, 5.0, 8.0, 9.0],
@@ -157,12 +160,25 @@ def test_refine_radius_never_claims_more_than_its_evidence():
         higher_is_better=False,
     )
     calibrated = SimpleNamespace(calibration={"refine": {"accuracy": fitted.to_dict()}}, retrieval_radius_m=25.0)
-    good = _refine_accuracy(calibrated, 1.0, previous, north_42_5_m, 7.6624, from_candidate=True)
-    bad = _refine_accuracy(calibrated, 2.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    good = _refine_accuracy(calibrated, mcloc, {}, 1.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    bad = _refine_accuracy(calibrated, mcloc, {}, 2.0, previous, north_42_5_m, 7.6624, from_candidate=True)
     assert good == (pytest.approx(0.3), pytest.approx(0.72)) and bad[0] == pytest.approx(9.0)
     # a request's own initial pose is not where the calibration's runs started: the bound again
-    assert _refine_accuracy(calibrated, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
-    assert _refine_accuracy(bare, 1.0, None, north_42_5_m, 7.6624, from_candidate=False) == (25.0, 0.0)
+    assert _refine_accuracy(calibrated, mcloc, {}, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
+    assert _refine_accuracy(bare, mcloc, {}, 1.0, None, north_42_5_m, 7.6624, from_candidate=False) == (25.0, 0.0)
+    # PnP's pose: its calibrated 0.05 m at 0.9 coverage, whatever MCLoc's calibration says of the score
+    pnp = {"accuracy_m": 0.05, "accuracy_coverage": 0.9}
+    alone = _refine_accuracy(calibrated, RefineMethod.PNP, pnp, 2.0, previous, north_42_5_m, 7.6624, True)
+    assert alone == (pytest.approx(0.05), pytest.approx(0.81))
+    # MCLoc then moved it 0.3 m: the truth is within 0.05 m of PnP's pose, so within 0.35 m of this one
+    moved = {"pnp": pnp, "moved_m": 0.3}
+    after = _refine_accuracy(calibrated, RefineMethod.PNP_MCLOC, moved, 2.0, previous, north_42_5_m, 7.6624, True)
+    assert after == (pytest.approx(0.35), pytest.approx(0.81))
+    # PnP's accuracy not calibrated on this map: MCLoc's calibration for the score, as from a candidate
+    uncalibrated = {"pnp": {"accuracy_m": None}, "moved_m": 0.3}
+    assert _refine_accuracy(
+        calibrated, RefineMethod.PNP_MCLOC, uncalibrated, 2.0, previous, north_42_5_m, 7.6624, True
+    ) == (pytest.approx(9.0), pytest.approx(0.72))
 
 
 def test_a_pnp_refusal_lowers_the_answer_it_leaves_standing():

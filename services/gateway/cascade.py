@@ -399,7 +399,14 @@ class Cascade:
         if out.status == "ok":  # the schedule ran to its end (or converged early)
             stated = scene.refine
             accuracy, confidence = _refine_accuracy(
-                request.manifest, out.score, previous, pose["lat"], pose["lon"], options.init_pose is None
+                request.manifest,
+                method,
+                detail,
+                out.score,
+                previous,
+                pose["lat"],
+                pose["lon"],
+                options.init_pose is None,
             )
             pose["orientation_accuracy_deg"] = (
                 DEFAULT_REFINE_ORIENTATION_DEG
@@ -480,6 +487,7 @@ class Cascade:
         if method is RefineMethod.PNP_MCLOC:
             return None
         result.timings_ms["refine"] = _ms(t)
+        # until the pose becomes the location, the previous answer's confidence is the report's
         confidence = previous.confidence if previous else 0.0
         status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
         fields = dict(
@@ -499,10 +507,13 @@ class Cascade:
             )
         pose = {**geo_pose(request.manifest.sfm.geo, out.qvec, out.tvec), **fields}
         result.pose = pose
-        accuracy = detail.get("accuracy_m")
-        if accuracy is None:
+        if detail.get("accuracy_m") is None:
             reason = "the map's PnP accuracy is not calibrated (no held-out image was localized): the location stays"
             return StageReport(Stage.REFINE, status, confidence, _ms(t), reason=reason, detail=detail)
+        accuracy, confidence = _refine_accuracy(
+            request.manifest, method, detail, out.score, previous, pose["lat"], pose["lon"], from_candidate=True
+        )
+        status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
         coord = latlon_to_utm(pose["lat"], pose["lon"])
         result.location = Location(
             pose["lat"], pose["lon"], coord.to_dict(), accuracy, confidence, Stage.REFINE, height=pose["height"]
@@ -550,20 +561,39 @@ def _image_location(table, i: int, accuracy_m: float, confidence: float, stage: 
 
 
 def _refine_accuracy(
-    manifest, score: float, previous: Location | None, lat: float, lon: float, from_candidate: bool
+    manifest,
+    method: RefineMethod,
+    detail: dict,
+    score: float,
+    previous: Location | None,
+    lat: float,
+    lon: float,
+    from_candidate: bool,
 ) -> tuple[float, float]:
-    """A converged refinement's (accuracy_m, confidence) at (``lat``, ``lon``).
+    """A refined pose's (accuracy_m, confidence) at (``lat``, ``lon``): the one rule for every
+    refine answer, by what made the pose. The confidence is always the start's (the previous
+    stage's: a wrong start makes a wrong pose) times the share of right starts the radius holds for.
 
-    * Started from the previous stage's candidate and the map has a refine calibration
-      (``index_builder/refine_calibration.py``): the split-conformal radius for this score,
-      which ``coverage`` of refinements from a right start stay within, so the confidence is
-      the start's (the previous stage's) times that coverage.
+    * PnP made it (``pnp``; ``pnp+mcloc``: MCLoc from PnP's pose) and the map calibrated PnP's
+      accuracy: PnP's radius (its own pose covariance scaled by the factor its held-out database
+      images needed, ``services/pose/sfm_map.py``) plus the distance MCLoc then moved the pose
+      (the triangle inequality), at the coverage of that factor. PnP answers only poses its trust
+      checks passed; a refused one leaves the previous answer standing (:meth:`Cascade._pnp_answer`).
+    * MCLoc from the previous stage's candidate (or from a PnP pose whose accuracy the map could
+      not calibrate) and the map has a refine calibration (``index_builder/refine_calibration.py``):
+      the split-conformal radius for this score, which ``coverage`` of refinements from a right
+      start stay within.
     * Otherwise nothing says the refinement got closer than its start, and it may have drifted
       (a demo query once came back 42.5 m off stating 1.0 m): the truth lies within the
       previous radius of the previous location with the previous confidence, so within that
       radius plus the distance the answer moved from it (the triangle inequality).
     """
     start_confidence = previous.confidence if previous else 0.0
+    pnp = {RefineMethod.PNP: detail, RefineMethod.PNP_MCLOC: detail.get("pnp", {})}.get(method, {})
+    if from_candidate and pnp.get("accuracy_m") is not None:
+        # MCLoc's detail says how far it moved from its start, here PnP's pose
+        moved = float(detail.get("moved_m", 0.0)) if method is RefineMethod.PNP_MCLOC else 0.0
+        return float(pnp["accuracy_m"]) + moved, start_confidence * float(pnp["accuracy_coverage"])
     calibration = manifest.calibration.get("refine") or {}
     if from_candidate and "accuracy" in calibration:
         radius = AccuracyRadius.from_dict(calibration["accuracy"])

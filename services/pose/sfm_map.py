@@ -16,7 +16,7 @@ from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
 from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import PnPResult, SfmFeatures, localize
+from services.pose.pnp import ACCURACY_LEVEL, PnPResult, SfmFeatures, localize
 from services.pose.sfm_features import map_sfm_features
 
 
@@ -43,6 +43,12 @@ class SfmLocalizer:
         by_intrinsics = {False: accuracy, True: accuracy.get("with_intrinsics", accuracy)}
         self.factors = {
             known: (calibration.get("position", {}).get("factor"), calibration.get("orientation", {}).get("factor"))
+            for known, calibration in by_intrinsics.items()
+        }
+        # the share of held-out errors the position factor covers: the probability its accuracy
+        # holds for a pose from right candidates (maps built before it was written: the level used)
+        self.coverage = {
+            known: float(calibration.get("position", {}).get("coverage", ACCURACY_LEVEL))
             for known, calibration in by_intrinsics.items()
         }
         # how often PnP refused a held-out database image: what a refusal says about the candidates
@@ -120,6 +126,7 @@ class SfmLocalizer:
                 "position_sigma": _finite(result.position_sigma * units),
                 "orientation_sigma_deg": _finite(result.orientation_sigma_deg),
                 position_key: _finite(accuracy),
+                "accuracy_coverage": self.coverage[known],
                 "orientation_accuracy_deg": _finite(orientation),
             }
         )

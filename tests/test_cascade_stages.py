@@ -93,6 +93,32 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     assert (np.array(errors) < 0.5).sum() >= 5, errors
 
 
+def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_cascade):
+    """PnP's accuracy factor was fit on held-out renders whose predicted sigma reached some
+    maximum; a pose less certain than all of them (on the town, PnP on another street's
+    candidates) is not covered by it: refused with both sigmas named. Real PnP on a demo query,
+    first against the map's calibration, then against one whose held-out poses were all surer."""
+    from services.pose.sfm_map import SfmLocalizer
+
+    cascade, artifact, queries = town_cascade
+    localizer = SfmLocalizer(artifact)
+    for record in queries.records:
+        rgb = read_image_file(queries.root / record.path)
+        until_rerank = cascade.localize(rgb, LocalizeOptions(map=artifact.name, until="rerank", budget_ms=60_000))
+        candidates = [c.image_id for c in until_rerank.candidates]
+        out, pose = localizer.localize(rgb, candidates, None)
+        if pose is not None:
+            break
+    assert pose is not None, "no demo query localized by PnP"
+    sigma = out.detail["position_sigma"] / localizer.similarity.scale  # model units, as the held-out sigmas
+    assert 0 < sigma <= localizer.sigma_support[False]
+    localizer.sigma_support[False] = sigma / 2
+    out, pose = localizer.localize(rgb, candidates, None)
+    assert pose is None and out.status == "low_confidence", out.detail
+    assert "above every held-out database image's" in out.detail["message"]
+    assert out.detail["held_out_refused"]["of"] == len(artifact.manifest.sfm.localization["accuracy"]["held_out"])
+
+
 def test_until_classify_answers_at_cell_level(town_cascade):
     cascade, artifact, queries = town_cascade
     record = queries.records[0]

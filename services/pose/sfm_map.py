@@ -51,6 +51,13 @@ class SfmLocalizer:
             known: float(calibration.get("position", {}).get("coverage", ACCURACY_LEVEL))
             for known, calibration in by_intrinsics.items()
         }
+        # the largest predicted sigma (model units) among the held-out images a factor was fit on:
+        # a pose less certain than all of them is outside what the factor was shown to cover (on
+        # the demo town, a pose from another street's candidates: 0.76 m against at most 0.10 m)
+        self.sigma_support = {
+            known: max((h["sigma"] for h in calibration.get("held_out", []) if "sigma" in h), default=None)
+            for known, calibration in by_intrinsics.items()
+        }
         # how often PnP refused a held-out database image: what a refusal says about the candidates
         self.held_out_refused = {
             known: {
@@ -95,6 +102,12 @@ class SfmLocalizer:
         """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
         result, query = self.estimate(rgb, candidate_ids, intrinsics)
         known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
+        support, calibrated = self.sigma_support[known], self.factors[known][0] is not None
+        if result.trusted and calibrated and support is not None and not result.position_sigma <= support:
+            result.reason = (
+                f"the pose's predicted position sigma {result.position_sigma:.3g} is above every held-out "
+                f"database image's (at most {support:.3g}, model units): outside what its accuracy was calibrated on"
+            )
         detail = {
             "method": RefineMethod.PNP.value,
             "frame": (PoseFrame.ENU if self.similarity else PoseFrame.MODEL).value,

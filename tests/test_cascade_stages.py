@@ -20,6 +20,7 @@ from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.embedded import in_process_stages
 from services.gateway.cascade import Cascade
+from services.pose.pnp import ACCURACY_LEVEL
 from services.rerank.config import get_preset
 
 
@@ -54,7 +55,7 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     the poses the queries were rendered at."""
     cascade, artifact, queries = town_cascade
     truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
-    by_method, errors, wrong_and_sure, pnp_radii = {}, [], [], []
+    by_method, errors, wrong_and_sure, missed, pnp_radii = {}, [], [], [], []
     for record in queries.records:
         result = cascade.localize(
             read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=120_000)
@@ -66,8 +67,12 @@ def test_town_queries_refine_to_decimetres(town_cascade):
             assert loc.height == pytest.approx(241.6, abs=1.0)  # 1.6 m camera above the 240 m origin
             estimate = result.pose["world_to_camera"]
             true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
-            metres, degrees = pose_errors(Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"])), true_pose)
+            estimated_pose = Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"]))
+            metres, degrees = pose_errors(estimated_pose, true_pose)
             by_method.setdefault(result.pose["method"], []).append((metres, degrees))
+            # against a centimetre radius the file name's coordinates (7 decimals of a degree, up to
+            # ~7 mm off) are no truth: the horizontal error in the scene's east-north frame
+            error = float(np.hypot(*(estimated_pose.center - true_pose.center)[:2]))
             refine = stage(result, "refine").detail
             assert refine["method"] == result.pose["method"]
             if result.pose["method"] != "mcloc":
@@ -78,11 +83,14 @@ def test_town_queries_refine_to_decimetres(town_cascade):
                 assert loc.confidence == pytest.approx(stage(result, "rerank").confidence * pnp["accuracy_coverage"])
                 pnp_radii.append(loc.accuracy_m)
         errors.append(error)
-        # whatever answers, one off by more than it states is not confident (the wrong-street
-        # query once came back 42.5 m off stating 8.86 m at 0.61)
         if error > loc.accuracy_m and loc.confidence >= 0.5:
-            wrong_and_sure.append((record.note, error, loc.accuracy_m, loc.confidence))
+            answer = (record.note, error, loc.accuracy_m, loc.confidence)
+            # a wrong answer (beyond the map's radius) that says it is likely within less than its
+            # error is what must never happen (the wrong-street query once came back 42.5 m off
+            # stating 8.86 m at 0.61); a right one may miss PnP's 90 %-coverage radius, as 1 in 10 do
+            (wrong_and_sure if error > artifact.manifest.retrieval_radius_m else missed).append(answer)
     assert not wrong_and_sure, wrong_and_sure
+    assert len(missed) <= math.ceil((1 - ACCURACY_LEVEL) * len(errors)), missed
     # PnP's radii are centimetres where MCLoc's calibration (runs from a neighbouring view) says metres
     mcloc_radii = artifact.manifest.calibration["refine"]["accuracy"]["radii_m"]
     assert len(pnp_radii) >= 5 and max(pnp_radii) < 0.2 < min(mcloc_radii), (pnp_radii, mcloc_radii)

@@ -48,7 +48,7 @@ def calibrate_refine(
 ) -> dict:
     """``runs`` refinements of held-out posed images (``load(i)`` decodes image ``i``); the
     manifest's ``calibration["refine"]``: the radius, its coverage and what it was fit on."""
-    from services.pose.mcloc import refine
+    from services.pose.mcloc import get_preset, refine
     from services.pose.render import load_scene
 
     posed = np.flatnonzero([table.has_pose(i) for i in range(len(table))])
@@ -99,6 +99,9 @@ def calibrate_refine(
         "kind": "none",
         "reason": "the refine stage's confidence is the previous stage's times the radius's coverage",
         "method": "refinements of perturbed held-out posed database images from their nearest neighbour's pose",
+        "preset": preset,
+        # the scores are this schedule's: the cascade uses the radii only for refinements by it
+        "schedule": get_preset(preset).schedule_key,
         "runs": len(errors),
         "errors_m": [round(e, 3) for e in errors],
         "scores": scores,

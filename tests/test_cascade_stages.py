@@ -20,6 +20,7 @@ from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.embedded import in_process_stages
 from services.gateway.cascade import Cascade
+from services.pose.mcloc import PRESETS
 from services.pose.pnp import ACCURACY_LEVEL
 from services.rerank.config import get_preset
 
@@ -92,7 +93,10 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     assert not wrong_and_sure, wrong_and_sure
     assert len(missed) <= math.ceil((1 - ACCURACY_LEVEL) * len(errors)), missed
     # PnP's radii are centimetres where MCLoc's calibration (runs from a neighbouring view) says metres
-    mcloc_radii = artifact.manifest.calibration["refine"]["accuracy"]["radii_m"]
+    refine_calibration = artifact.manifest.calibration["refine"]
+    mcloc_radii = refine_calibration["accuracy"]["radii_m"]
+    # ... fit on the map's own MCLoc schedule, which the cascade checks before using its radii
+    assert refine_calibration["schedule"] == PRESETS[artifact.manifest.scene.refine.preset].schedule_key
     assert len(pnp_radii) >= 5 and max(pnp_radii) < 0.2 < min(mcloc_radii), (pnp_radii, mcloc_radii)
     # measured (docs/sfm.md): PNP_MCLOC_TOWN_MEASURED
     pnp_mcloc = np.array(by_method.get("pnp+mcloc", []))

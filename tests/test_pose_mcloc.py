@@ -133,3 +133,13 @@ def test_a_stage_ends_once_its_best_pose_stops_moving(cow_setup):
     assert not moving.converged
     # the first stage (no settle test) is the same run in both
     assert still.stages[0].best_scores == moving.stages[0].best_scores
+
+
+def test_a_schedule_key_names_what_shapes_the_scores_and_nothing_else():
+    """A map's refine calibration is kept with the key of the schedule it was fit on: the same
+    schedule under another name or description keeps it, one stage's resolution changes it."""
+    cpu = PRESETS["cpu"]
+    renamed = dataclasses.replace(cpu, name="mine", description="the same schedule")
+    smaller = dataclasses.replace(cpu, stages=(*cpu.stages[:-1], dataclasses.replace(cpu.stages[-1], resolution=160)))
+    assert renamed.schedule_key == cpu.schedule_key
+    assert len({cpu.schedule_key, smaller.schedule_key, PRESETS["cpu-near"].schedule_key}) == 3

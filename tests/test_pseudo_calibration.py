@@ -138,13 +138,15 @@ def test_refine_radius_never_claims_more_than_its_evidence():
     """The rule itself, on numbers worked by hand: a refined pose 42.5 m from a retrieval answer
     that stated 25 m with 0.9 states at least 67.5 m without a refine calibration; with one, the
     radius of its score bin with the start's confidence times the coverage; a PnP pose, PnP's own
-    radius (plus what MCLoc moved it) at the start's confidence times PnP's coverage."""
+    radius (plus what MCLoc moved it) at the start's confidence times PnP's coverage; a score
+    calibration only for refinements by the schedule it was fit on."""
     from types import SimpleNamespace
 
     from services.common.calibration import AccuracyRadius
     from services.contracts.results import Location
     from services.contracts.stages import RefineMethod
     from services.gateway.cascade import _refine_accuracy
+    from services.pose.mcloc import PRESETS
 
     mcloc = RefineMethod.MCLOC
     previous = Location(45.0628, 7.6624, {}, accuracy_m=25.0, confidence=0.9, stage=Stage.RETRIEVE)
@@ -159,12 +161,24 @@ def test_refine_radius_never_claims_more_than_its_evidence():
         feature="score",
         higher_is_better=False,
     )
-    calibrated = SimpleNamespace(calibration={"refine": {"accuracy": fitted.to_dict()}}, retrieval_radius_m=25.0)
-    good = _refine_accuracy(calibrated, mcloc, {}, 1.0, previous, north_42_5_m, 7.6624, from_candidate=True)
-    bad = _refine_accuracy(calibrated, mcloc, {}, 2.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    cpu, near = PRESETS["cpu"].schedule_key, PRESETS["cpu-near"].schedule_key
+    calibrated = SimpleNamespace(
+        calibration={"refine": {"accuracy": fitted.to_dict(), "schedule": cpu}}, retrieval_radius_m=25.0
+    )
+    by_cpu = {"schedule": cpu}
+    good = _refine_accuracy(calibrated, mcloc, by_cpu, 1.0, previous, north_42_5_m, 7.6624, from_candidate=True)
+    bad = _refine_accuracy(calibrated, mcloc, by_cpu, 2.0, previous, north_42_5_m, 7.6624, from_candidate=True)
     assert good == (pytest.approx(0.3), pytest.approx(0.72)) and bad[0] == pytest.approx(9.0)
     # a request's own initial pose is not where the calibration's runs started: the bound again
-    assert _refine_accuracy(calibrated, mcloc, {}, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
+    assert (
+        _refine_accuracy(calibrated, mcloc, by_cpu, 1.0, previous, north_42_5_m, 7.6624, from_candidate=False)[0] > 67
+    )
+    # scores of another schedule (cpu-near; a map fit by an older vloc's cpu, whose calibration
+    # names no schedule) mean other radii: the bound again
+    by_near = {"schedule": near}
+    assert _refine_accuracy(calibrated, mcloc, by_near, 1.0, previous, north_42_5_m, 7.6624, True)[0] > 67
+    old_map = SimpleNamespace(calibration={"refine": {"accuracy": fitted.to_dict()}}, retrieval_radius_m=25.0)
+    assert _refine_accuracy(old_map, mcloc, by_cpu, 1.0, previous, north_42_5_m, 7.6624, True)[0] > 67
     assert _refine_accuracy(bare, mcloc, {}, 1.0, None, north_42_5_m, 7.6624, from_candidate=False) == (25.0, 0.0)
     # PnP's pose: its calibrated 0.05 m at 0.9 coverage, whatever MCLoc's calibration says of the score
     pnp = {"accuracy_m": 0.05, "accuracy_coverage": 0.9}
@@ -174,11 +188,12 @@ def test_refine_radius_never_claims_more_than_its_evidence():
     moved = {"pnp": pnp, "moved_m": 0.3}
     after = _refine_accuracy(calibrated, RefineMethod.PNP_MCLOC, moved, 2.0, previous, north_42_5_m, 7.6624, True)
     assert after == (pytest.approx(0.35), pytest.approx(0.81))
-    # PnP's accuracy not calibrated on this map: MCLoc's calibration for the score, as from a candidate
-    uncalibrated = {"pnp": {"accuracy_m": None}, "moved_m": 0.3}
+    # PnP's accuracy not calibrated on this map: MCLoc ran cpu-near from PnP's pose, whose scores
+    # the cpu calibration does not cover: the previous radius plus the 42.5 m moved
+    uncalibrated = {"pnp": {"accuracy_m": None}, "moved_m": 0.3, "schedule": near}
     assert _refine_accuracy(
         calibrated, RefineMethod.PNP_MCLOC, uncalibrated, 2.0, previous, north_42_5_m, 7.6624, True
-    ) == (pytest.approx(9.0), pytest.approx(0.72))
+    ) == (pytest.approx(67.5, abs=0.1), pytest.approx(0.9))
 
 
 def test_a_pnp_refusal_lowers_the_answer_it_leaves_standing():

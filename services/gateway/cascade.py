@@ -579,10 +579,11 @@ def _refine_accuracy(
       images needed, ``services/pose/sfm_map.py``) plus the distance MCLoc then moved the pose
       (the triangle inequality), at the coverage of that factor. PnP answers only poses its trust
       checks passed; a refused one leaves the previous answer standing (:meth:`Cascade._pnp_answer`).
-    * MCLoc from the previous stage's candidate (or from a PnP pose whose accuracy the map could
-      not calibrate) and the map has a refine calibration (``index_builder/refine_calibration.py``):
-      the split-conformal radius for this score, which ``coverage`` of refinements from a right
-      start stay within.
+    * MCLoc from the previous stage's candidate and the map has a refine calibration (``index_builder/refine_calibration.py``)
+      fit on the schedule this refinement ran (``detail["schedule"]``): the split-conformal radius
+      for this score, which ``coverage`` of refinements from a right start stay within. (MCLoc
+      from a PnP pose whose accuracy the map could not calibrate runs ``cpu-near``, not the
+      calibrated schedule, and so takes the next rule.)
     * Otherwise nothing says the refinement got closer than its start, and it may have drifted
       (a demo query once came back 42.5 m off stating 1.0 m): the truth lies within the
       previous radius of the previous location with the previous confidence, so within that
@@ -595,7 +596,9 @@ def _refine_accuracy(
         moved = float(detail.get("moved_m", 0.0)) if method is RefineMethod.PNP_MCLOC else 0.0
         return float(pnp["accuracy_m"]) + moved, start_confidence * float(pnp["accuracy_coverage"])
     calibration = manifest.calibration.get("refine") or {}
-    if from_candidate and "accuracy" in calibration:
+    # the calibration maps one MCLoc schedule's scores to radii (a map built by an older vloc
+    # may hold another's): only a refinement by that schedule may use it
+    if from_candidate and "accuracy" in calibration and calibration.get("schedule") == detail.get("schedule"):
         radius = AccuracyRadius.from_dict(calibration["accuracy"])
         return float(radius.radius(score)), start_confidence * radius.coverage
     if previous is None:

@@ -15,6 +15,8 @@ poses. Everything stays in memory; nothing is written between steps.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import threading
 import time
 from collections.abc import Sequence
@@ -93,6 +95,15 @@ class Preset:
     @property
     def max_renders(self) -> int:
         return sum(s.steps * s.candidates for s in self.stages)
+
+    @property
+    def schedule_key(self) -> str:
+        """A digest of every field that shapes the refinement and its score (all but the
+        name and the description): a map's refine calibration maps this schedule's scores to
+        radii, and means nothing for another (a new resolution changes every score)."""
+        fields = dataclasses.asdict(self)
+        del fields["name"], fields["description"]
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 PRESETS: dict[str, Preset] = {

@@ -7,6 +7,7 @@ whichever request thread asks.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -20,9 +21,11 @@ from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
-from services.pose.mcloc import prepare_features, refine
+from services.pose.mcloc import get_preset, prepare_features, refine
 from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer
+
+log = logging.getLogger("vloc.pose")
 
 RENDER_PNG_SIDE = 1024
 # a PnP pose starts MCLoc close (Sacre-Coeur leave-one-out: within 3.7 % of the scene distance
@@ -65,6 +68,15 @@ class MapScene:
         shapes = {(c["model"], c["width"], c["height"], tuple(c["params"])) for c in artifact.images.cameras if c}
         for model, width, height, params in shapes:
             prepare_features(section.refine.preset, Camera(model, width, height, list(params)))
+        calibration = artifact.manifest.calibration.get("refine") or {}
+        if "accuracy" in calibration and calibration.get("schedule") != get_preset(section.refine.preset).schedule_key:
+            log.warning(
+                "map %s: its refine calibration was fit on another MCLoc schedule than this vloc's %r "
+                "(built by an older version?): MCLoc answers will state the previous stage's radius "
+                "plus the distance moved instead; rebuild the map to calibrate them",
+                artifact.manifest.name,
+                section.refine.preset,
+            )
 
     def refine(
         self,
@@ -89,12 +101,13 @@ class MapScene:
             rgb, intrinsics, table.cameras[init_image_id] if init_image_id is not None else None
         )
         settings = self.section.refine
+        schedule = get_preset(preset or settings.preset)
         result = refine(
             rgb,
             camera,
             start,
             self.scene,
-            preset=preset or settings.preset,
+            preset=schedule,
             seed=0,
             budget_s=budget_s,
             scale=settings.scale,
@@ -115,6 +128,8 @@ class MapScene:
             confidence=float(np.clip(improvement, 0.0, 1.0)),
             detail={
                 "method": RefineMethod.MCLOC.value,
+                "preset": schedule.name,
+                "schedule": schedule.schedule_key,
                 "init": origin,
                 "intrinsics_source": intrinsics_source,
                 "renders": result.renders,

@@ -95,7 +95,7 @@ def sacre_coeur(workdir: Path, features: str = DEFAULT_SFM_FEATURES, rerank: str
 def maupertuis() -> dict:
     from index_builder.sfm import KnownPoseTriangulation
     from services.pose.colmap import read_colmap_cameras, read_colmap_images
-    from services.pose.pnp import localize
+    from services.pose.pnp import ImageFeatures, localize
 
     folder = SHARED / "maupertuis"
     cameras = read_colmap_cameras(folder / "reconstruction" / "cameras.txt")
@@ -114,10 +114,11 @@ def maupertuis() -> dict:
     for i in rows:
         camera = cameras[images[i].camera_id]
         for known in (True, False):
+            query = ImageFeatures(
+                triangulation.keypoints[i], triangulation.descriptors[i], (camera.width, camera.height)
+            )
             result = localize(
-                triangulation.keypoints[i],
-                triangulation.descriptors[i],
-                (camera.width, camera.height),
+                query,
                 camera if known else None,
                 "request",
                 [j for j in rows if j != i],

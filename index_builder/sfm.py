@@ -18,7 +18,6 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,11 +49,10 @@ from services.pose.pnp import (
     SfmFeatures,
     extract_sift,
     from_pycolmap,
-    localize,
     match_descriptors,
     sift_extractor,
 )
-from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures
+from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures, localize_photo
 
 log = logging.getLogger("vloc.sfm")
 
@@ -696,15 +694,8 @@ def localize_held_out(
             row, None, reason=f"the model without it registers {len(shared)} images (3 are needed to align it)"
         )
     align = umeyama([poses[r].center for r in shared], [model.poses[r].center for r in shared])
-    kind = kind or SiftSfmFeatures()
-    t = time.perf_counter()
-    query = kind.extract(rgb)
-    extraction_s = time.perf_counter() - t
     candidates = [r for r in ranked if r in poses][:top_k]
-    result = localize(
-        query.keypoints, query.descriptors, query.size, camera, "request", candidates, features, match=kind.match
-    )
-    result.seconds = {kind.name: extraction_s, **result.seconds}
+    result, _ = localize_photo(kind or SiftSfmFeatures(), rgb, camera, "request", candidates, features)
     if not result.trusted:
         return HeldOut(row, result, reason=result.reason)
     estimate, truth = align.transform_pose(result.pose), model.poses[row]

@@ -243,7 +243,7 @@ def test_maupertuis_photos_localize_against_the_model_without_their_observations
     from index_builder.sfm import KnownPoseTriangulation
     from services.common.images import read_image_file
     from services.pose.colmap import read_colmap_cameras, read_colmap_images
-    from services.pose.pnp import localize
+    from services.pose.pnp import ImageFeatures, localize
 
     folder = shared_data / "maupertuis"
     cameras = read_colmap_cameras(folder / "reconstruction" / "cameras.txt")
@@ -259,10 +259,9 @@ def test_maupertuis_photos_localize_against_the_model_without_their_observations
     errors = {}
     for i in rows:
         camera = cameras[images[i].camera_id]
+        query = ImageFeatures(triangulation.keypoints[i], triangulation.descriptors[i], (camera.width, camera.height))
         result = localize(
-            triangulation.keypoints[i],
-            triangulation.descriptors[i],
-            (camera.width, camera.height),
+            query,
             camera,
             "request",
             [j for j in rows if j != i],

@@ -209,9 +209,7 @@ def lift_matches(
 
 
 def localize(
-    query_keypoints: np.ndarray,
-    query_descriptors: np.ndarray,
-    image_size: tuple[int, int],
+    query: ImageFeatures,
     camera: Camera | None,
     intrinsics_source: str,
     candidate_ids,
@@ -220,18 +218,17 @@ def localize(
     seed: int = 0,
     match: Matcher = match_sift,
 ) -> PnPResult:
-    """The query's pose from its features (``match``: the matcher of the map's SfM features).
-    ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE whose focal length RANSAC searches and
-    the refinement adjusts."""
+    """The query's pose from its features (``match``: the matcher of the map's SfM features;
+    ``query.size`` is needed). ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE whose focal
+    length RANSAC searches and the refinement adjusts."""
     seconds = {}
     t = time.perf_counter()
-    query = ImageFeatures(query_keypoints, query_descriptors, image_size)
     points2d, ids, per_image = lift_matches(query, candidate_ids, features, match)
     seconds["matching"] = time.perf_counter() - t
     t = time.perf_counter()
     points3d = features.points(ids) if len(ids) else np.zeros((0, 3))
     seconds["lifting"] = time.perf_counter() - t
-    width, height = image_size
+    width, height = query.size
     estimate_focal = camera is None
     if estimate_focal:
         camera = Camera("SIMPLE_PINHOLE", width, height, [FOCAL_PRIOR * max(width, height), width / 2, height / 2])

@@ -12,11 +12,23 @@ cameras; descriptors come in the dtype the map stores (:attr:`storage`).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from services.common.errors import InvalidOption, MapFormatError
+from services.common.geometry import Camera
 from services.common.manifest import SFM_FEATURES
-from services.pose.pnp import ImageFeatures, extract_sift, match_sift, sift_extractor
+from services.pose.pnp import (
+    MIN_INLIERS,
+    ImageFeatures,
+    PnPResult,
+    SfmFeatures,
+    extract_sift,
+    localize,
+    match_sift,
+    sift_extractor,
+)
 from services.rerank.config import FeatureConfig, get_preset
 from services.rerank.features import LocalFeatures, make_extractor
 from services.rerank.matching import make_matcher
@@ -89,6 +101,26 @@ def _as_local(features: ImageFeatures) -> LocalFeatures:
 
 
 SfmFeatureKind = SiftSfmFeatures | XFeatSfmFeatures
+
+
+def localize_photo(
+    kind: SfmFeatureKind,
+    rgb: np.ndarray,
+    camera: Camera | None,
+    intrinsics_source: str,
+    candidate_ids,
+    features: SfmFeatures,
+    min_inliers: int = MIN_INLIERS,
+) -> tuple[PnPResult, ImageFeatures]:
+    """A photo's PnP pose against ``features`` (:func:`services.pose.pnp.localize`), from its
+    ``kind`` features extracted and matched as the map's were; the result's ``seconds`` name the
+    extraction by the features' name. Returns the query's features too."""
+    t = time.perf_counter()
+    query = kind.extract(rgb)
+    extraction_s = time.perf_counter() - t
+    result = localize(query, camera, intrinsics_source, candidate_ids, features, min_inliers, match=kind.match)
+    result.seconds = {kind.name: extraction_s, **result.seconds}
+    return result, query
 
 
 def build_feature_config(name: str, rerank: FeatureConfig | None) -> FeatureConfig | None:

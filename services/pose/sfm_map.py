@@ -6,7 +6,6 @@ calibration."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -16,8 +15,8 @@ from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
 from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import ACCURACY_LEVEL, PnPResult, SfmFeatures, localize
-from services.pose.sfm_features import map_sfm_features
+from services.pose.pnp import ACCURACY_LEVEL, PnPResult, SfmFeatures
+from services.pose.sfm_features import localize_photo, map_sfm_features
 
 
 class SfmLocalizer:
@@ -70,7 +69,8 @@ class SfmLocalizer:
     def estimate(self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None) -> tuple[PnPResult, dict]:
         """The PnP estimate in the model frame (inliers included) against the first
         :attr:`top_k` candidates the model registered, and what the answer reports of the query
-        side: its keypoint count, the candidates matched, the extraction's time."""
+        side: its keypoint count and the candidates matched (the extraction's time is in the
+        result's ``seconds``)."""
         height, width = rgb.shape[:2]
         camera, source = None, ""
         if intrinsics:
@@ -78,22 +78,8 @@ class SfmLocalizer:
             if (camera.width, camera.height) != (width, height):
                 camera = camera.resized(width, height)
             source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
-        t = time.perf_counter()
-        query = self.kind.extract(rgb)
-        extraction_s = time.perf_counter() - t
         candidates = [i for i in candidate_ids if self.features.has_image(i)][: self.top_k]
-        result = localize(
-            query.keypoints,
-            query.descriptors,
-            (width, height),
-            camera,
-            source,
-            candidates,
-            self.features,
-            self.min_inliers,
-            match=self.kind.match,
-        )
-        result.seconds = {self.kind.name: extraction_s, **result.seconds}  # named by the features extracted
+        result, query = localize_photo(self.kind, rgb, camera, source, candidates, self.features, self.min_inliers)
         return result, {"keypoints": len(query.keypoints), "candidates": candidates}
 
     def localize(

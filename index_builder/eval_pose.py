@@ -164,7 +164,7 @@ def draw_pose_queries(artifact, queries, results, report: dict, out_dir: Path) -
     from services.common.images import read_photo_file
     from services.contracts.stages import IntrinsicsSource, RefineMethod, Stage
     from services.pose.pnp import project
-    from services.pose.sfm_map import SfmLocalizer
+    from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics
 
     localizer = SfmLocalizer(artifact)
     folder = Path(out_dir) / "pose"
@@ -181,12 +181,9 @@ def draw_pose_queries(artifact, queries, results, report: dict, out_dir: Path) -
             continue
         pnp = refine.detail["pnp"] if method == RefineMethod.PNP_MCLOC else refine.detail
         rgb = read_photo_file(queries.root / q.path).rgb
-        intrinsics = None
-        if pnp["intrinsics_source"] != IntrinsicsSource.ESTIMATED:
-            height, width = rgb.shape[:2]
-            camera = pnp["camera"]
-            intrinsics = {"model": camera["model"], "width": width, "height": height, "params": camera["params"]}
-            intrinsics["source"] = pnp["intrinsics_source"]
+        # the answer's own intrinsics again; estimated ones are searched again, as the answer's were
+        estimated = pnp["intrinsics_source"] == IntrinsicsSource.ESTIMATED
+        intrinsics = None if estimated else pnp_intrinsics(pnp, rgb.shape[1], rgb.shape[0])
         estimate, _ = localizer.estimate(rgb, pnp["candidates"], intrinsics)
         if estimate.pose is None:
             continue

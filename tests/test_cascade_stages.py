@@ -83,6 +83,9 @@ def test_town_queries_refine_to_decimetres(town_cascade):
                 assert loc.accuracy_m == pytest.approx(pnp["accuracy_m"] + refine.get("moved_m", 0.0))
                 assert loc.confidence == pytest.approx(stage(result, "rerank").confidence * pnp["accuracy_coverage"])
                 pnp_radii.append(loc.accuracy_m)
+                # the demo's queries carry no intrinsics: PnP estimated them, and MCLoc from its pose
+                # says so too (it ran on PnP's camera), not that a request gave them
+                assert pnp["intrinsics_source"] == refine["intrinsics_source"] == "estimated", refine
         errors.append(error)
         if error > loc.accuracy_m and loc.confidence >= 0.5:
             answer = (record.note, error, loc.accuracy_m, loc.confidence)

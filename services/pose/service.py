@@ -23,7 +23,7 @@ from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
 from services.pose.mcloc import get_preset, prepare_features, refine
 from services.pose.render import Scene, load_scene
-from services.pose.sfm_map import SfmLocalizer
+from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics, query_camera
 
 log = logging.getLogger("vloc.pose")
 
@@ -39,21 +39,10 @@ def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: 
     assumption the response states)."""
     height, width = rgb.shape[:2]
     if intrinsics:
-        camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
-        source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
-    elif database_camera:
-        camera = Camera(
-            database_camera["model"],
-            database_camera["width"],
-            database_camera["height"],
-            list(database_camera["params"]),
-        )
-        source = IntrinsicsSource.DATABASE_CAMERA.value
-    else:
-        raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
-    if (camera.width, camera.height) != (width, height):
-        camera = camera.resized(width, height)
-    return camera, source
+        return query_camera(intrinsics, width, height)
+    if database_camera:
+        return query_camera(database_camera, width, height)[0], IntrinsicsSource.DATABASE_CAMERA.value
+    raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
 
 
 class MapScene:
@@ -162,12 +151,12 @@ class MapPose:
         pnp, pose = self.sfm.localize(rgb, candidate_ids, intrinsics)
         if pose is None or self.scene is None or pnp.detail["frame"] != PoseFrame.ENU:
             return pnp  # (an unregistered SfM model's frame is not the scene's)
-        camera = pnp.detail["camera"]
         mcloc = self.scene.refine(
             rgb,
             init_image_id,
             tuple(pose.qvec) + tuple(pose.tvec),
-            {"model": camera["model"], "width": rgb.shape[1], "height": rgb.shape[0], "params": camera["params"]},
+            # PnP's camera, and so its source: MCLoc's answer says where its intrinsics came from
+            pnp_intrinsics(pnp.detail, rgb.shape[1], rgb.shape[0]),
             max(budget_s - (time.perf_counter() - started), 0.0),
             want_png,
             preset=PNP_MCLOC_PRESET,

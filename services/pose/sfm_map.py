@@ -19,6 +19,29 @@ from services.pose.pnp import ACCURACY_LEVEL, PnPResult, SfmFeatures
 from services.pose.sfm_features import localize_photo, map_sfm_features
 
 
+def query_camera(intrinsics: dict, width: int, height: int) -> tuple[Camera, str]:
+    """A refine request's ``intrinsics`` (COLMAP ``model``, ``width``, ``height``, ``params``;
+    ``source``, default the request) as the camera of a ``width x height`` query, and its source."""
+    camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
+    return camera, intrinsics.get("source", IntrinsicsSource.REQUEST.value)
+
+
+def pnp_intrinsics(detail: dict, width: int, height: int) -> dict:
+    """The camera a PnP answer used (its ``detail``'s: the request's, the photo's EXIF or the one
+    RANSAC estimated, at the query's size) as the intrinsics of a refine request for that
+    ``width x height`` query, saying where they came from."""
+    camera = detail["camera"]
+    return {
+        "model": camera["model"],
+        "width": width,
+        "height": height,
+        "params": camera["params"],
+        "source": detail["intrinsics_source"],
+    }
+
+
 class SfmLocalizer:
     def __init__(self, artifact: MapArtifact):
         section: SfmSection = artifact.manifest.sfm
@@ -72,12 +95,7 @@ class SfmLocalizer:
         side: its keypoint count and the candidates matched (the extraction's time is in the
         result's ``seconds``)."""
         height, width = rgb.shape[:2]
-        camera, source = None, ""
-        if intrinsics:
-            camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
-            if (camera.width, camera.height) != (width, height):
-                camera = camera.resized(width, height)
-            source = intrinsics.get("source", IntrinsicsSource.REQUEST.value)
+        camera, source = query_camera(intrinsics, width, height) if intrinsics else (None, "")
         candidates = [i for i in candidate_ids if self.features.has_image(i)][: self.top_k]
         result, query = localize_photo(self.kind, rgb, camera, source, candidates, self.features, self.min_inliers)
         return result, {"keypoints": len(query.keypoints), "candidates": candidates}

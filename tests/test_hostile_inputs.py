@@ -339,11 +339,16 @@ def test_non_finite_and_absurd_grpc_numbers_get_invalid_argument(server, photo):
     cases += [dict(intrinsics=pb.Intrinsics(model="PINHOLE", width=2**32 - 1, height=240, params=[300, 300, 160, 120]))]
     cases += [dict(intrinsics=pb.Intrinsics(model="FISHEYE", width=320, height=240, params=[300]))]
     cases += [dict(budget_ms=2**32 - 1), dict(top_k=2**32 - 1), dict(top_cells=2**32 - 1), dict(rerank_k=2**32 - 1)]
-    cases += [dict(until="teleport"), dict(map="../../etc/passwd"), dict(map="x" * 10_000)]
+    cases += [dict(until="teleport"), dict(map="../../etc/passwd")]
+    # echoed strings past gRPC's 16 KB metadata hard limit: without a bound on the message the
+    # call is refused with RESOURCE_EXHAUSTED (between 8 and 16 KB only sometimes)
+    cases += [dict(map="x" * 100_000), dict(until="u" * 100_000)]
+    cases += [dict(intrinsics=pb.Intrinsics(model="F" * 100_000, width=320, height=240, params=[300]))]
     for options in cases:
         code, detail = rpc(channel, data, **options)
         assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND), (options, code, detail)
         assert detail, options
+        assert len(detail) < 2_000, (options, len(detail))
 
 
 # ---------------------------------------------------------------------------------- malformed gRPC

@@ -4,6 +4,25 @@ can act on. Transports (REST, gRPC, CLI) translate them; algorithm code only rai
 from __future__ import annotations
 
 import math
+import reprlib
+
+# A message travels in a gRPC header (grpc-message): past gRPC's 8 KB metadata soft limit a call
+# may be refused with RESOURCE_EXHAUSTED instead of answered, and no person reads 10 KB of it.
+MAX_MESSAGE_CHARS = 1000
+_quote = reprlib.Repr()
+_quote.maxstring = 80
+
+
+def quoted(value: object) -> str:
+    """``repr`` of a caller's value with its middle elided past 80 characters, for messages."""
+    return _quote.repr(value)
+
+
+def bounded(message: str) -> str:
+    """``message`` cut to MAX_MESSAGE_CHARS, saying how much was left out."""
+    if len(message) <= MAX_MESSAGE_CHARS:
+        return message
+    return message[:MAX_MESSAGE_CHARS] + f" ... ({len(message) - MAX_MESSAGE_CHARS} more characters)"
 
 
 class VlocError(Exception):
@@ -14,6 +33,7 @@ class VlocError(Exception):
     grpc_status = "INTERNAL"
 
     def __init__(self, message: str, **detail):
+        message = bounded(message)
         super().__init__(message)
         self.message = message
         self.detail = detail

@@ -25,7 +25,7 @@ from grpc_reflection.v1alpha import reflection
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.errors import VlocError
+from services.common.errors import VlocError, bounded
 from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc.grpc")
@@ -104,7 +104,7 @@ def rpc(service: str, method: str):
                     raise  # the handler called context.abort(): it already chose the status
                 code = "INTERNAL"
                 log.exception("%s.%s failed", service, method, extra=extra)
-                context.abort(grpc.StatusCode.INTERNAL, f"{service} stage error: {type(exc).__name__}: {exc}")
+                context.abort(grpc.StatusCode.INTERNAL, bounded(f"{service} stage error: {type(exc).__name__}: {exc}"))
             finally:
                 seconds = time.perf_counter() - start
                 metrics.RPC_SECONDS.labels(service, method, code).observe(seconds)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from services.common.datasets import ImageRecord
-from services.common.errors import MapFormatError, MapNotFound
+from services.common.errors import MapFormatError, MapNotFound, quoted
 from services.common.manifest import (
     FORMAT,
     FORMAT_VERSION,
@@ -50,7 +50,7 @@ NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 def check_map_name(name: str) -> str:
     if not NAME_RE.fullmatch(name or ""):  # match() with $ would let a trailing newline through
-        raise ValueError(f"map name {name!r} must be 1-64 characters of letters, digits, '.', '_' or '-'")
+        raise ValueError(f"map name {quoted(name)} must be 1-64 characters of letters, digits, '.', '_' or '-'")
     return name
 
 

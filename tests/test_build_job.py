@@ -167,16 +167,37 @@ def test_enqueue_stores_a_build_job(queue, redis_url, tmp_path, capsys):
     assert parse_build_job(job["spec"]) == BuildJob.create(tmp_path, "town", BuildOptions(dnc=DnCConfig()))
 
 
-def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_path, monkeypatch):
-    from rq import Worker
+def test_a_worker_unsubscribes_in_seconds_even_when_its_thread_took_the_reply_first(queue):
+    """The warm-shutdown path of `vloc worker` (RQ's teardown: unsubscribe, stop the command
+    thread). On a loaded machine the thread can read the unsubscribe reply and go back to a
+    blocking read before the stop; the stop then waits for that read. The sleep here forces
+    that order: RQ's own 60 s read made it take a minute (the CI flake in test_jobs_crash)."""
+    from services.common.jobs import PUBSUB_POLL_S, build_worker
 
+    worker = build_worker(queue)
+    worker.subscribe()
+    send_unsubscribe = worker.pubsub.unsubscribe
+
+    def unsubscribe_then_stall(*args):
+        send_unsubscribe(*args)
+        time.sleep(0.5)  # the thread takes the reply and blocks on its next read
+
+    worker.pubsub.unsubscribe = unsubscribe_then_stall
+    started = time.monotonic()
+    worker.unsubscribe()
+    assert time.monotonic() - started < 0.5 + PUBSUB_POLL_S + 1.0
+    assert not worker.pubsub_thread.is_alive()
+
+
+def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_path, monkeypatch):
     import index_builder.build_job as build_job
+    from services.common.jobs import build_worker
 
     legacy = queue.enqueue(LEGACY_SPEC)
     future = queue.enqueue({**BuildJob(source="/d", name="m", options=BuildOptions()).to_spec(), "schema_version": 9})
     monkeypatch.setattr(build_job, "WORKER_MAPS_DIR", tmp_path)
     # the RQ worker `vloc worker` runs, in burst mode: every queued job, then return
-    Worker([queue.queue], connection=queue.client, serializer=queue.serializer).work(burst=True)
+    build_worker(queue).work(burst=True)
     jobs = {job_id: queue.get(job_id) for job_id in (legacy, future)}
     assert all(j["status"] == "failed" and j["retries_left"] == 0 for j in jobs.values()), (
         "a failed build is not retried"

@@ -44,8 +44,6 @@ def cmd_worker(args, settings: Settings) -> int:
     import socket
     import uuid
 
-    from rq import Worker
-
     import index_builder.build_job as build_job
     from services.common import jobs
 
@@ -55,14 +53,7 @@ def cmd_worker(args, settings: Settings) -> int:
     queue = jobs.JobQueue.from_url(require_redis(args, settings))
     for job_id in queue.reap_abandoned():
         log.warning("worker: job %s was left by a dead worker: %s", job_id, queue.get(job_id, reap=False)["status"])
-    worker = Worker(
-        [queue.queue],
-        connection=queue.client,
-        serializer=queue.serializer,
-        name=f"vloc-{socket.gethostname()}-{uuid.uuid4().hex[:6]}",
-        job_monitoring_interval=jobs.HEARTBEAT_S,
-        maintenance_interval=jobs.MAINTENANCE_S,
-    )
+    worker = jobs.build_worker(queue, name=f"vloc-{socket.gethostname()}-{uuid.uuid4().hex[:6]}")
     log.info("worker %s: building queued maps into %s (queue %s)", worker.name, settings.maps_dir, jobs.QUEUE_NAME)
     # SIGTERM/SIGINT: RQ's warm shutdown (finish the build in progress, take no new one)
     worker.work(logging_level=(args.log_level or settings.log_level or "INFO").upper(), with_scheduler=False)

@@ -231,6 +231,38 @@ class JobQueue:
         return jobs
 
 
+PUBSUB_POLL_S = 1.0
+"""How long the worker's RQ command thread blocks per read. RQ 3.1 reads for 60 s and, on a warm
+shutdown, stops that thread after unsubscribing; since redis 8.2 the stop waits for the read, so
+a worker whose thread had already taken the unsubscribe reply (a loaded machine) took up to a
+minute to exit after SIGTERM, past a container's stop grace period."""
+
+
+def build_worker(queue: JobQueue, name: str | None = None):
+    """The RQ worker ``vloc worker`` runs on the build queue: one build at a time in a forked
+    work horse, heartbeats every HEARTBEAT_S, registry cleaning every MAINTENANCE_S, and a
+    warm shutdown within about PUBSUB_POLL_S of SIGTERM once no build runs."""
+    from rq import Worker
+
+    class BuildWorker(Worker):
+        def subscribe(self):  # RQ's own, but for the read's length
+            self.log.info("Worker %s: subscribing to channel %s", self.name, self.pubsub_channel_name)
+            self.pubsub = self.connection.pubsub()
+            self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+            self.pubsub_thread = self.pubsub.run_in_thread(
+                sleep_time=PUBSUB_POLL_S, daemon=True, exception_handler=self._pubsub_exception_handler
+            )
+
+    return BuildWorker(
+        [queue.queue],
+        connection=queue.client,
+        serializer=queue.serializer,
+        name=name,
+        job_monitoring_interval=HEARTBEAT_S,
+        maintenance_interval=MAINTENANCE_S,
+    )
+
+
 def publish_map_version(client, name: str, version: str) -> None:
     client.publish(MAPS_CHANNEL, json.dumps({"map": name, "version": version}))
 

@@ -163,3 +163,46 @@ def test_resnet18_checkpoint_problems_are_named(tmp_path):
     torch.save(state, tmp_path / "broken.pth")
     with pytest.raises(ModelWeightsError, match="5.0.conv1.weight"):
         load_resnet18(tmp_path / "broken.pth")
+
+
+# ------------------------------------------------------------------------------ int8 features
+
+
+def landmark_photos(shared_data, count=8) -> list[np.ndarray]:
+    from services.common.images import read_image_file
+
+    paths = sorted((shared_data / "landmarks" / "database").glob("*.jpg"))[:count]
+    return [read_image_file(path) for path in paths]
+
+
+def test_int8_features_agree_with_f32_on_real_photos_they_were_not_calibrated_on(lite0, shared_data):
+    """int8 graphs are calibrated on renders of a generated town (services/pose/int8.py); on
+    real photos their unit feature vectors still point within a few degrees of f32's
+    (measured 0.974 mean cosine at 96x72), and MCLoc scores rank photos nearly as f32 does
+    (Spearman 0.88-1.0 measured)."""
+    import cv2
+
+    photos = np.stack([cv2.resize(p, (96, 72), interpolation=cv2.INTER_AREA) for p in landmark_photos(shared_data)])
+    f32 = lite0(photos, "s16")["s16"]
+    int8 = lite0(photos, "s16", precision="int8")["s16"]
+    cosine = (f32 * int8).sum(dim=1)
+    assert float(cosine.mean()) > 0.95 and float(cosine.median()) > 0.96, float(cosine.mean())
+    for query in range(len(photos)):
+        f32_order = np.argsort(feature_distance(f32[query], f32).numpy())
+        int8_order = np.argsort(feature_distance(int8[query], int8).numpy())
+        assert f32_order[0] == int8_order[0] == query
+        # the other photos in nearly the same order (Spearman's rho from ranks: no ties here)
+        f32_rank, int8_rank = np.argsort(f32_order), np.argsort(int8_order)
+        rho = 1 - 6 * ((f32_rank - int8_rank) ** 2).sum() / (len(photos) * (len(photos) ** 2 - 1))
+        assert rho > 0.8, (query, rho)
+
+
+def test_feature_precision_is_checked_and_the_torch_reference_stays_f32(lite0, caplog):
+    with pytest.raises(InvalidOption, match="int8"):
+        lite0(random_images(1), "s16", precision="int4")
+    reference = DenseFeatures("efficientnet_lite0", runtime="torch")
+    images = random_images(2)
+    with caplog.at_level("WARNING", logger="vloc.pose"):
+        int8 = reference(images, "s16", precision="int8")["s16"]
+    assert "torch runtime computes them in f32" in caplog.text
+    assert torch.equal(int8, reference(images, "s16")["s16"])

@@ -16,9 +16,11 @@ its unit feature vectors and the query's (0 = identical, 2 = opposite; lower is 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -27,7 +29,10 @@ from services.common.config import RUNTIMES
 from services.common.errors import InvalidOption, ModelWeightsError
 from services.descriptor.backbones import EfficientNetLite0, ResNet, torchvision_to_trunk_keys
 from services.descriptor.runtime import check_runtime_device, torch_device
+from services.pose.int8 import calibration_views, check_precision
 from services.pose.openvino_runtime import OpenVinoLevels
+
+log = logging.getLogger("vloc.pose")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -124,24 +129,54 @@ class DenseFeatures:
         self._openvino = OpenVinoLevels(self.model, streams) if runtime == "openvino" else None
         self._mean = np.float32(255.0) * np.array(IMAGENET_MEAN, dtype=np.float32)  # per channel, HWC order
         self._std = np.float32(255.0) * np.array(IMAGENET_STD, dtype=np.float32)
+        self._warned_torch_f32 = False
 
     def check_level(self, level: str) -> None:
         if level not in self.levels:
             raise InvalidOption(f"feature level {level!r} is not one of {self.backbone}'s {list(self.levels)}")
 
-    def prepare(self, level: str, height: int, width: int) -> None:
+    def prepare(self, level: str, height: int, width: int, precision: str = "f32") -> None:
         """Make ready what the runtime needs to run ``level`` at this input size (OpenVINO: its
-        graph, converted once per size), so that the first query at that size does not pay it."""
+        graph, converted once per size, and quantised for int8), so that the first query at that
+        size does not pay it."""
         self.check_level(level)
         if self._openvino is not None:
-            self._openvino.prepare([level], height, width)
+            self._openvino.prepare([level], height, width, self._calibration(precision, height, width))
+
+    def _normalise(self, images: np.ndarray) -> np.ndarray:
+        """uint8 (N, H, W, 3) -> the network's float32 (N, 3, H, W)."""
+        # in numpy: small torch ops wait on torch's thread pool, which costs tens of ms each
+        # when other processes share the cores
+        x = (images.astype(np.float32) - self._mean) / self._std
+        return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+
+    def _calibration(self, precision: str, height: int, width: int) -> Callable[[], list[np.ndarray]] | None:
+        """For int8, the inputs its graph at this size is calibrated on (see int8.py); else None."""
+        if check_precision(precision) == "f32":
+            return None
+        if self._openvino is None:
+            if not self._warned_torch_f32:
+                log.warning("int8 features run on OpenVINO only: the torch runtime computes them in f32")
+                self._warned_torch_f32 = True
+            return None
+
+        def inputs() -> list[np.ndarray]:
+            views = [cv2.resize(view, (width, height), interpolation=cv2.INTER_AREA) for view in calibration_views()]
+            return [self._normalise(view[None]) for view in views]
+
+        return inputs
 
     @torch.inference_mode()
     def __call__(
-        self, images: np.ndarray | torch.Tensor, levels: Sequence[str] | str, batch_size: int = 32
+        self,
+        images: np.ndarray | torch.Tensor,
+        levels: Sequence[str] | str,
+        batch_size: int = 32,
+        precision: str = "f32",
     ) -> dict[str, torch.Tensor]:
         """Feature maps ``{level: (N, C, h, w) float32}``, unit length over C, for uint8 RGB
-        images (N, H, W, 3) or one image (H, W, 3)."""
+        images (N, H, W, 3) or one image (H, W, 3); ``precision`` ``int8`` runs the quantised
+        OpenVINO graphs."""
         levels = [levels] if isinstance(levels, str) else list(levels)
         for level in levels:
             self.check_level(level)
@@ -149,13 +184,11 @@ class DenseFeatures:
         if images.ndim == 3:
             images = images[None]
         out: dict[str, list[torch.Tensor]] = {level: [] for level in levels}
+        calibration = self._calibration(precision, images.shape[1], images.shape[2])
         for start in range(0, len(images), batch_size):
-            # the input normalisation in numpy: small torch ops wait on torch's thread pool,
-            # which costs tens of ms each when other processes share the cores
-            x = (images[start : start + batch_size].astype(np.float32) - self._mean) / self._std
-            x = np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+            x = self._normalise(images[start : start + batch_size])
             if self._openvino is not None:
-                maps = self._openvino(x, levels)
+                maps = self._openvino(x, levels, calibration)
             else:
                 x = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
                 # back on the CPU: the score is numpy (see feature_distance)

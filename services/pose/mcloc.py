@@ -65,6 +65,9 @@ class Stage:
     translation std, rotation angle). The score can keep creeping down by more than the
     preset's ``min_improvement`` while the pose moves by millimetres; 0 turns the test off."""
     settle_fraction: float = 0.25
+    feature_precision: str = "f32"
+    """``f32`` or ``int8``: this stage's features from the network quantised by NNCF on OpenVINO
+    (``services/pose/int8.py``); part of the schedule key, since int8 scores differ from f32's."""
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,9 @@ PRESETS: dict[str, Preset] = {
                 # each of its steps costs half of what 128 px did (town protocol: the same
                 # accuracy, docs/pose.md "Speed, third pass")
                 resolution=96,
+                # int8 here only: 1.2x faster refines, the same 29 of 36 town cases converged;
+                # int8 in the finer stages too lost cases (docs/pose.md "Int8 features")
+                feature_precision="int8",
             ),
             Stage(
                 steps=10,
@@ -286,7 +292,7 @@ def prepare_features(preset: str | Preset, camera: Camera, weights_path: str | P
     extractor = feature_extractor(preset.backbone, weights_path)
     for stage in preset.stages:
         small = camera.scaled_to(stage.resolution)
-        extractor.prepare(stage.level, small.height, small.width)
+        extractor.prepare(stage.level, small.height, small.width, stage.feature_precision)
 
 
 def get_preset(preset: str | Preset) -> Preset:
@@ -317,15 +323,16 @@ class _Scorer:
         history: StageHistory,
     ):
         self.scene, self.extractor, self.level, self.history = scene, extractor, stage.level, history
+        self.precision = stage.feature_precision
         self.camera = camera.scaled_to(stage.resolution)
         query_small = _resize(query, self.camera.width, self.camera.height)
-        self.query_features = extractor(query_small, self.level)[self.level]
+        self.query_features = extractor(query_small, self.level, precision=self.precision)[self.level]
 
     def __call__(self, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         renders = self.scene.render(self.camera, (rotations, translations)).color
         t1 = time.perf_counter()
-        features = self.extractor(renders, self.level)[self.level]
+        features = self.extractor(renders, self.level, precision=self.precision)[self.level]
         t2 = time.perf_counter()
         scores = feature_distance(self.query_features, features).numpy().astype(np.float64)
         t3 = time.perf_counter()

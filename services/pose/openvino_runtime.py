@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.descriptor.runtime import openvino
+from services.pose.int8 import quantize
 
 ov = openvino()
 
@@ -64,8 +65,16 @@ class OpenVinoLevels:
         # AsyncInferQueue, whose callbacks deadlocked freeing a compiled model (docs/speed.md)
         self._pool = ThreadPoolExecutor(self.streams, thread_name_prefix="openvino-levels")
 
-    def prepare(self, levels: Sequence[str], height: int, width: int) -> ov.CompiledModel:
-        key = (tuple(levels), int(height), int(width))
+    def prepare(
+        self,
+        levels: Sequence[str],
+        height: int,
+        width: int,
+        calibration: Callable[[], list[np.ndarray]] | None = None,
+    ) -> ov.CompiledModel:
+        """The compiled graph for this input size; ``calibration`` (the inputs NNCF calibrates
+        on, asked for only when the graph is not compiled yet) makes it the int8 one."""
+        key = (tuple(levels), int(height), int(width), calibration is not None)
         with self._lock:
             if key not in self._compiled:
                 example = torch.zeros(1, 3, height, width)
@@ -77,6 +86,8 @@ class OpenVinoLevels:
                     traced = torch.jit.trace(_NormalisedLevels(self.model, levels).eval(), example)
                     graph = ov.convert_model(traced, example_input=example)
                 graph.reshape([-1, 3, height, width])
+                if calibration is not None:
+                    graph = quantize(graph, calibration())
                 if self.streams == 1:  # the whole batch as one inference, every layer over every core
                     config = {"PERFORMANCE_HINT": "LATENCY"}
                 else:  # one single-thread stream per chunk; __call__ runs the chunks side by side
@@ -85,9 +96,11 @@ class OpenVinoLevels:
                 self._compiled[key] = self._core.compile_model(graph, "CPU", config)
             return self._compiled[key]
 
-    def __call__(self, x: np.ndarray, levels: Sequence[str]) -> dict[str, torch.Tensor]:
+    def __call__(
+        self, x: np.ndarray, levels: Sequence[str], calibration: Callable[[], list[np.ndarray]] | None = None
+    ) -> dict[str, torch.Tensor]:
         """Unit-normalised maps ``{level: (N, C, h, w)}`` for a normalised float32 batch (N, 3, H, W)."""
-        compiled = self.prepare(levels, x.shape[2], x.shape[3])
+        compiled = self.prepare(levels, x.shape[2], x.shape[3], calibration)
 
         def run(chunk: np.ndarray) -> list[np.ndarray]:
             request = compiled.create_infer_request()  # one per call: concurrent refinements stay independent

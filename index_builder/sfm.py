@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from services.common.calibration import conformal_quantile, min_conformal_samples
 from services.common.errors import DatasetError, InvalidOption
+from services.common.geo import haversine_m
 from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import (
     GeoRegistration,
@@ -37,7 +38,7 @@ from services.common.georegistration import (
     umeyama,
 )
 from services.common.images import read_image_file
-from services.common.manifest import DEFAULT_SFM_FEATURES, SFM_FEATURES, SfmSection
+from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES, SfmSection
 from services.common.mapstore import ImageTable
 from services.pose.pnp import (
     ACCURACY_LEVEL,
@@ -717,39 +718,70 @@ def calibrate_accuracy(
     count: int = CALIBRATION_IMAGES,
     known_cameras: bool = False,
     kind: SfmFeatureKind | None = None,
+    table: ImageTable | None = None,
 ) -> dict:
     """Up to ``count`` registered database images, each localized against the model rebuilt
     without it (retrieval by global descriptor, as at serve time), and the split-conformal
     factor from the predicted sigma to the error against its pose. ``known_cameras`` (a posed
     database, whose cameras a query from the same rig shares): each is also localized with its
     own intrinsics, a second factor (``with_intrinsics``) for requests that give theirs.
-    ``kind``: the model's features (None: SIFT), what the held-out images are localized with."""
+    ``kind``: the model's features (None: SIFT), what the held-out images are localized with.
+
+    ``table`` (the images' GPS): each held-out image is also localized against the images it
+    is most like among those farther than the retrieval radius, the candidates a wrong
+    retrieval would hand PnP, and how many of those poses PnP would have accepted is recorded
+    (``wrong_candidates``): with the held-out images' own acceptance, what PnP accepting or
+    refusing a pose says about its candidates (the gateway's Bayes, ``_confidence_after_pnp``)."""
     rows = sorted(model.poses)
     if len(rows) > count:
         rows = [rows[i] for i in np.linspace(0, len(rows) - 1, count).round().astype(int)]
     kind = kind or SiftSfmFeatures()
-    held, held_known = [], []
+    held, held_known, wrong, wrong_known = [], [], [], []
     for row in tqdm(rows, desc="PnP calibration", unit="img", disable=not progress, dynamic_ncols=True):
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
+        far = _farther_than_radius(table, row, ranked) if table is not None else []
         fold = model.without(row)
-        held.append(localize_held_out(model, row, images[row], ranked, top_k, kind, fold=fold))
-        if known_cameras:
-            camera = model.cameras[row]
-            held_known.append(localize_held_out(model, row, images[row], ranked, top_k, kind, camera, fold))
-    accuracy = _factors(held)
+        camera = model.cameras[row]
+        for out, cameras_known, candidates in (
+            (held, False, ranked),
+            (held_known, True, ranked),
+            (wrong, False, far),
+            (wrong_known, True, far),
+        ):
+            if (cameras_known and not known_cameras) or not candidates:
+                continue
+            given = camera if cameras_known else None
+            out.append(localize_held_out(model, row, images[row], candidates, top_k, kind, given, fold))
+    accuracy = _factors(held, wrong)
     if known_cameras:
-        accuracy["with_intrinsics"] = _factors(held_known)
+        accuracy["with_intrinsics"] = _factors(held_known, wrong_known)
     return accuracy
 
 
-def _factors(held: list[HeldOut]) -> dict:
+def _farther_than_radius(table: ImageTable, row: int, ranked: list[int]) -> list[int]:
+    """``ranked`` less the images within the retrieval radius of ``row``: the places a wrong
+    retrieval answer would be."""
+    distance = haversine_m(table.lat[row], table.lon[row], table.lat[ranked], table.lon[ranked])
+    return [r for r, d in zip(ranked, distance) if d > DEFAULT_RADIUS_M]
+
+
+def _factors(held: list[HeldOut], wrong: list[HeldOut]) -> dict:
     localized = [h for h in held if not h.reason]
     position = [h.position_error / (h.result.position_sigma * h.units) for h in localized]
     orientation = [h.angle_deg / h.result.orientation_sigma_deg for h in localized]
+    # the serving check (SfmLocalizer): a pose less certain than every held-out one is refused
+    support = max((h.result.position_sigma * h.units for h in localized), default=math.inf)
+    accepted = [not h.reason and h.result.position_sigma * h.units <= support for h in wrong]
     return {
         "position": _factor(position),
         "orientation": _factor(orientation),
         "held_out": [h.report() for h in held],
+        "wrong_candidates": {
+            "radius_m": DEFAULT_RADIUS_M,
+            "accepted": sum(accepted),
+            "of": len(wrong),
+            "images": [{**h.report(), "accepted": a} for h, a in zip(wrong, accepted)],
+        },
     }
 
 
@@ -839,7 +871,7 @@ def write_sfm(
         georegistration, geo = georegister(model, table, anchor)
         images = {row: read_image_file(dataset.root / names[row]) for row in model.poses}
         accuracy = calibrate_accuracy(
-            model, descriptors, images, top_k, progress, calibration_images, known_cameras=posed, kind=kind
+            model, descriptors, images, top_k, progress, calibration_images, posed, kind, table
         )
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)

@@ -19,7 +19,7 @@ from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.embedded import in_process_stages
-from services.gateway.cascade import Cascade
+from services.gateway.cascade import Cascade, _confidence_after_pnp
 from services.pose.mcloc import PRESETS
 from services.pose.pnp import ACCURACY_LEVEL
 from services.rerank.config import get_preset
@@ -48,6 +48,14 @@ def test_town_map_declares_every_stage(town):
     assert m.sfm.source == SCENE_DEPTH and m.sfm.registered and m.sfm.registered_images == len(artifact.images)
     accuracy = m.sfm.localization["accuracy"]
     assert accuracy["position"]["factor"] is not None and accuracy["with_intrinsics"]["position"]["factor"] is not None
+    # ... and each held-out render localized against the renders most like it beyond 25 m too (a
+    # wrong retrieval's candidates: on the town another street): PnP takes few such poses
+    # (measured 1 and 0 of 20, docs/calibration.md), far fewer than from the right ones
+    for calibration in (accuracy, accuracy["with_intrinsics"]):
+        wrong, held_out = calibration["wrong_candidates"], calibration["held_out"]
+        right_accepted = sum("reason" not in h for h in held_out)
+        assert wrong["of"] == len(held_out) and wrong["radius_m"] == m.retrieval_radius_m
+        assert wrong["accepted"] <= 3 < right_accepted - 10, (wrong["accepted"], right_accepted)
 
 
 def test_town_queries_refine_to_decimetres(town_cascade):
@@ -78,10 +86,15 @@ def test_town_queries_refine_to_decimetres(town_cascade):
             assert refine["method"] == result.pose["method"]
             if result.pose["method"] != "mcloc":
                 # a PnP pose states PnP's own calibrated radius, plus what MCLoc moved it, at the
-                # start's confidence times that radius's coverage (Cascade's _refine_accuracy)
+                # start's confidence raised by PnP accepting it, times that radius's coverage
+                # (Cascade's _refine_accuracy): the town's PnP accepts wrong candidates rarely
                 pnp = refine.get("pnp", refine)
                 assert loc.accuracy_m == pytest.approx(pnp["accuracy_m"] + refine.get("moved_m", 0.0))
-                assert loc.confidence == pytest.approx(stage(result, "rerank").confidence * pnp["accuracy_coverage"])
+                start = stage(result, "rerank").confidence
+                assert loc.confidence == pytest.approx(
+                    _confidence_after_pnp(start, True, pnp["acceptance"]) * pnp["accuracy_coverage"]
+                )
+                assert loc.confidence > start * pnp["accuracy_coverage"] or start > 0.99, (start, pnp["acceptance"])
                 pnp_radii.append(loc.accuracy_m)
                 # the demo's queries carry no intrinsics: PnP estimated them, and MCLoc from its pose
                 # says so too (it ran on PnP's camera), not that a request gave them
@@ -131,7 +144,7 @@ def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_casca
     out, pose = localizer.localize(rgb, candidates, None)
     assert pose is None and out.status == "low_confidence", out.detail
     assert "above every held-out database image's" in out.detail["message"]
-    assert out.detail["held_out_refused"]["of"] == len(artifact.manifest.sfm.localization["accuracy"]["held_out"])
+    assert out.detail["acceptance"]["right"]["of"] == len(artifact.manifest.sfm.localization["accuracy"]["held_out"])
 
 
 def test_until_classify_answers_at_cell_level(town_cascade):

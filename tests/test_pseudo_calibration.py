@@ -197,15 +197,40 @@ def test_refine_radius_never_claims_more_than_its_evidence():
 
 
 def test_a_pnp_refusal_lowers_the_answer_it_leaves_standing():
-    """Bayes on numbers worked by hand: a re-ranking answer at 0.76 whose candidates PnP refuses,
-    on a map where PnP refused 0 of 20 held-out database images (a right answer's candidates are
-    refused (0 + 1) / (20 + 2) of the time, wrong ones always): 0.76/22 / (0.76/22 + 0.24) = 0.126.
-    Where PnP refused nearly every held-out image, its refusal says little."""
-    from services.gateway.cascade import _confidence_after_refusal
+    """Bayes on numbers worked by hand, on a map built before the wrong candidates' acceptance
+    was measured: a re-ranking answer at 0.76 whose candidates PnP refuses, on a map where PnP
+    refused 0 of 20 held-out database images (a right answer's candidates are refused
+    (0 + 1) / (20 + 2) of the time, wrong ones taken as always): 0.76/22 / (0.76/22 + 0.24) =
+    0.126. Where PnP refused nearly every held-out image, its refusal says little. Such a map's
+    acceptance says nothing."""
+    from services.gateway.cascade import _confidence_after_pnp
 
-    assert _confidence_after_refusal(0.76, 0, 20) == pytest.approx(0.1259, abs=1e-4)
-    assert _confidence_after_refusal(0.76, 20, 20) == pytest.approx(0.7514, abs=1e-4)
-    assert _confidence_after_refusal(0.0, 0, 20) == 0.0 and _confidence_after_refusal(1.0, 0, 20) == 1.0
+    def old_map(refused):
+        return {"right": {"accepted": 20 - refused, "of": 20}, "wrong": None}
+
+    assert _confidence_after_pnp(0.76, False, old_map(0)) == pytest.approx(0.1259, abs=1e-4)
+    assert _confidence_after_pnp(0.76, False, old_map(20)) == pytest.approx(0.7514, abs=1e-4)
+    assert _confidence_after_pnp(0.0, False, old_map(0)) == 0.0 and _confidence_after_pnp(1.0, False, old_map(0)) == 1
+    assert _confidence_after_pnp(0.76, True, old_map(0)) == 0.76
+
+
+def test_pnp_accepting_a_pose_raises_its_start_by_the_measured_rates():
+    """Bayes on numbers worked by hand, on a map that measured both rates: PnP accepted 19 of 20
+    held-out images' poses from their own candidates (P(accept | right) = 20/22) and 1 of 20 from
+    the images most like them beyond 25 m (P(accept | wrong) = 2/22). A start at 0.76:
+    accepted, 0.76 * 20 / (0.76 * 20 + 0.24 * 2) = 0.9694; refused, 0.76 * 2 / (0.76 * 2 +
+    0.24 * 20) = 0.2405. A map where PnP accepts wrong candidates as often as right ones learns
+    nothing from it either way."""
+    from services.gateway.cascade import _confidence_after_pnp
+
+    measured = {"right": {"accepted": 19, "of": 20}, "wrong": {"accepted": 1, "of": 20}}
+    assert _confidence_after_pnp(0.76, True, measured) == pytest.approx(0.9694, abs=1e-4)
+    assert _confidence_after_pnp(0.76, False, measured) == pytest.approx(0.2405, abs=1e-4)
+    blind = {"right": {"accepted": 12, "of": 20}, "wrong": {"accepted": 12, "of": 20}}
+    assert _confidence_after_pnp(0.76, True, blind) == pytest.approx(0.76)
+    assert _confidence_after_pnp(0.76, False, blind) == pytest.approx(0.76)
+    # no held-out image at all: no evidence
+    assert _confidence_after_pnp(0.76, True, {"right": {"accepted": 0, "of": 0}, "wrong": None}) == 0.76
 
 
 def test_a_small_map_is_drawn_in_passes_and_a_large_one_once_per_image():

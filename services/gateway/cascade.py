@@ -468,13 +468,19 @@ class Cascade:
         result, previous = request.result, request.result.location
         if out.status != "ok":
             stands = f"; the {previous.stage} answer stands" if previous else ""
-            refused = detail.get("held_out_refused") or {}
-            if previous is not None and refused.get("of"):
+            acceptance = detail.get("acceptance")
+            if previous is not None and acceptance and acceptance["right"]["of"]:
                 stated = previous.confidence
-                previous.confidence = _confidence_after_refusal(stated, refused["refused"], refused["of"])
+                previous.confidence = _confidence_after_pnp(stated, False, acceptance)
+                right, wrong = acceptance["right"], acceptance["wrong"]
+                of_wrong = (
+                    f"{wrong['of'] - wrong['accepted']} of {wrong['of']} wrong candidates"
+                    if wrong
+                    else "wrong candidates (taken to be always)"
+                )
                 stands += (
                     f" at confidence {previous.confidence:.2f} (was {stated:.2f}: PnP refused "
-                    f"{refused['refused']} of {refused['of']} held-out database images, and refuses wrong candidates)"
+                    f"{right['of'] - right['accepted']} of {right['of']} held-out database images and {of_wrong})"
                 )
             return StageReport(
                 Stage.REFINE,
@@ -594,6 +600,7 @@ def _refine_accuracy(
     if from_candidate and pnp.get("accuracy_m") is not None:
         # MCLoc's detail says how far it moved from its start, here PnP's pose
         moved = float(detail.get("moved_m", 0.0)) if method is RefineMethod.PNP_MCLOC else 0.0
+        start_confidence = _confidence_after_pnp(start_confidence, True, pnp.get("acceptance"))
         return float(pnp["accuracy_m"]) + moved, start_confidence * float(pnp["accuracy_coverage"])
     calibration = manifest.calibration.get("refine") or {}
     # the calibration maps one MCLoc schedule's scores to radii (a map built by an older vloc
@@ -607,13 +614,28 @@ def _refine_accuracy(
     return previous.accuracy_m + moved, start_confidence
 
 
-def _confidence_after_refusal(confidence: float, refused: int, held_out: int) -> float:
-    """P(the previous answer is right | PnP refused its candidates), by Bayes: a right answer's
-    candidates are refused as often as the map's held-out database images were (Laplace's rule
-    of succession over them); wrong candidates are taken to be always refused, which overstates
-    the evidence against the answer rather than its confidence."""
-    refused_if_right = (refused + 1) / (held_out + 2)
-    return confidence * refused_if_right / (confidence * refused_if_right + (1.0 - confidence))
+def _confidence_after_pnp(confidence: float, accepted: bool, acceptance: dict | None) -> float:
+    """P(the previous answer is right | PnP accepted, or refused, a pose from its candidates), by
+    Bayes on the rates the map measured, each by Laplace's rule of succession over its counts
+    (``SfmLocalizer``'s ``acceptance``): right candidates are accepted as often as the held-out
+    database images' own were, wrong ones as often as the images most like them beyond the
+    retrieval radius were. A map built before the wrong rate was measured: a refusal takes wrong
+    candidates to be always refused (overstating the evidence against the answer rather than its
+    confidence) and an acceptance leaves the confidence as it was."""
+    if not acceptance or not acceptance["right"]["of"]:
+        return confidence
+    wrong = acceptance["wrong"]
+    if wrong is None and accepted:
+        return confidence
+
+    def accepted_share(counts: dict) -> float:
+        return (counts["accepted"] + 1) / (counts["of"] + 2)
+
+    if_right = accepted_share(acceptance["right"])
+    if_wrong = accepted_share(wrong) if wrong else 0.0
+    if not accepted:
+        if_right, if_wrong = 1.0 - if_right, 1.0 - if_wrong
+    return confidence * if_right / (confidence * if_right + (1.0 - confidence) * if_wrong)
 
 
 def _cell_accuracy(cell_m: float, confidence: float) -> float:

@@ -80,14 +80,10 @@ class SfmLocalizer:
             known: max((h["sigma"] for h in calibration.get("held_out", []) if "sigma" in h), default=None)
             for known, calibration in by_intrinsics.items()
         }
-        # how often PnP refused a held-out database image: what a refusal says about the candidates
-        self.held_out_refused = {
-            known: {
-                "refused": sum(1 for h in calibration.get("held_out", []) if "reason" in h),
-                "of": len(calibration.get("held_out", [])),
-            }
-            for known, calibration in by_intrinsics.items()
-        }
+        # how often PnP accepted held-out database images' poses from their right candidates and
+        # (maps built since it was measured) from wrong ones, farther than the retrieval radius:
+        # what PnP accepting or refusing a pose says about its candidates
+        self.acceptance = {known: _acceptance(calibration) for known, calibration in by_intrinsics.items()}
 
     def estimate(self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None) -> tuple[PnPResult, dict]:
         """The PnP estimate in the model frame (inliers included) against the first
@@ -127,9 +123,9 @@ class SfmLocalizer:
         }
         if not self.similarity:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
+        detail["acceptance"] = self.acceptance[known]
         if not result.trusted:
             detail["message"] = result.reason or "no pose"
-            detail["held_out_refused"] = self.held_out_refused[known]
             return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
         pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
         units = self.similarity.scale if self.similarity else 1.0
@@ -159,6 +155,16 @@ class SfmLocalizer:
             detail,
         )
         return out, pose
+
+
+def _acceptance(calibration: dict) -> dict:
+    """How many poses PnP accepted ``of`` those it tried, from right candidates (the held-out
+    images with a pose) and from wrong ones (None where the map did not measure it)."""
+    held_out, wrong = calibration.get("held_out", []), calibration.get("wrong_candidates")
+    return {
+        "right": {"accepted": sum(1 for h in held_out if "reason" not in h), "of": len(held_out)},
+        "wrong": {"accepted": wrong["accepted"], "of": wrong["of"]} if wrong and wrong["of"] else None,
+    }
 
 
 def _finite(value):

@@ -121,8 +121,7 @@ def generate_dataset(workdir: Path, queries: int = QUERIES) -> tuple[Path, Path,
         geo = town.geo.pose_to_geo(pose)
         name = vpr_name(geo["lat"], geo["lon"], geo["heading"], f"query{i}")
         (query_dir / name).write_bytes(encode_jpeg(image, 92))
-        camera = {"model": cam.model, "width": cam.width, "height": cam.height, "params": list(cam.params)}
-        truth[name] = {"qvec": list(pose.qvec), "tvec": list(pose.tvec), "camera": camera}
+        truth[name] = {"qvec": list(pose.qvec), "tvec": list(pose.tvec), "camera": cam.to_dict()}
     # the queries' true poses and camera, beside (not in) the query folder: what pose benchmarks score against
     (workdir / QUERY_POSES_FILE).write_text(json.dumps(truth, indent=1))
     log.info("demo town: %d database images, %d queries under %s", len(rows), len(poses), workdir)

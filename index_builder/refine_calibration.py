@@ -69,8 +69,7 @@ def calibrate_refine(
         # the framing and resolution stay: the database camera's intrinsics must still hold
         p = replace(p, crop=(0, 0, rgb.shape[1], rgb.shape[0]), scale=1.0)
         query = apply_perturbation(rgb, p, rng)
-        cam = table.cameras[i]
-        camera = Camera(cam["model"], cam["width"], cam["height"], list(cam["params"]))
+        camera = Camera.from_dict(table.cameras[i])
         if (camera.width, camera.height) != (query.shape[1], query.shape[0]):
             camera = camera.resized(query.shape[1], query.shape[0])
         start = Pose(tuple(table.qvec[j]), tuple(table.tvec[j]))

@@ -486,7 +486,7 @@ def posed_database_model(
     """A database whose CSV gives every image's pose and camera (a rendered one, or one posed by
     other means): the map's SIFT triangulated from those poses, in their frame."""
     rows = list(range(len(names)))
-    cameras = {r: Camera(**table.cameras[r]) for r in rows}
+    cameras = {r: Camera.from_dict(table.cameras[r]) for r in rows}
     poses = {r: Pose(tuple(table.qvec[r]), tuple(table.tvec[r])) for r in rows}
     pairs = None if len(rows) <= EXHAUSTIVE_MAX_IMAGES else retrieval_pairs(descriptors, RETRIEVAL_PAIRS)
     images = {r: read_image_file(root / names[r]) for r in rows}
@@ -507,7 +507,7 @@ def scene_depth_model(root: Path, names: list[str], table: ImageTable, scene, pr
     model without one image is the others' points as they are (their depth does not depend on
     it). ``scene``: the loaded mesh (:class:`services.pose.render.MeshScene`)."""
     rows = list(range(len(names)))
-    cameras = {r: Camera(**table.cameras[r]) for r in rows}
+    cameras = {r: Camera.from_dict(table.cameras[r]) for r in rows}
     poses = {r: Pose(tuple(table.qvec[r]), tuple(table.tvec[r])) for r in rows}
     extractor = sift_extractor()
     lifted = {}

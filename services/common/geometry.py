@@ -140,6 +140,18 @@ class Camera:
             raise InvalidInput(f"focal length must be positive, got fx={self.fx}, fy={self.fy}")
 
     @classmethod
+    def from_dict(cls, intrinsics: dict) -> Camera:
+        """From the intrinsics a request, a CSV or a report spells out (``model``, ``width``,
+        ``height``, ``params``; other keys, such as where they came from, are not the camera's)."""
+        return cls(
+            intrinsics["model"], int(intrinsics["width"]), int(intrinsics["height"]), tuple(intrinsics["params"])
+        )
+
+    def to_dict(self) -> dict:
+        """The intrinsics as a request gives them (what :meth:`from_dict` reads)."""
+        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params)}
+
+    @classmethod
     def from_colmap_line(cls, line: str) -> Camera:
         """Parse a ``cameras.txt`` line ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`` (id dropped)."""
         fields = line.split()

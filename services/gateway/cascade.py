@@ -452,14 +452,7 @@ class Cascade:
             return {**request.options.intrinsics.model_dump(), "source": IntrinsicsSource.REQUEST.value}
         if request.exif_focal is not None:
             height, width = request.rgb.shape[:2]
-            camera = request.exif_focal.camera(width, height)
-            return {
-                "model": camera.model,
-                "width": camera.width,
-                "height": camera.height,
-                "params": list(camera.params),
-                "source": IntrinsicsSource.EXIF.value,
-            }
+            return {**request.exif_focal.camera(width, height).to_dict(), "source": IntrinsicsSource.EXIF.value}
         return None
 
     def _pnp_answer(self, request: Request, out, method: RefineMethod, detail: dict, t: float) -> StageReport | None:

@@ -22,7 +22,7 @@ from services.pose.sfm_features import localize_photo, map_sfm_features
 def query_camera(intrinsics: dict, width: int, height: int) -> tuple[Camera, str]:
     """A refine request's ``intrinsics`` (COLMAP ``model``, ``width``, ``height``, ``params``;
     ``source``, default the request) as the camera of a ``width x height`` query, and its source."""
-    camera = Camera(intrinsics["model"], intrinsics["width"], intrinsics["height"], list(intrinsics["params"]))
+    camera = Camera.from_dict(intrinsics)
     if (camera.width, camera.height) != (width, height):
         camera = camera.resized(width, height)
     return camera, intrinsics.get("source", IntrinsicsSource.REQUEST.value)

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.datasets import ImageRecord, write_csv
 from services.common.geo import haversine_m
 from services.common.georegistration import GeoRegistration
 from services.common.images import encode_jpeg
@@ -60,47 +60,23 @@ def generate_dataset(workdir: Path, queries: int = QUERIES) -> tuple[Path, Path,
     image_dir = workdir / "database"
     image_dir.mkdir(parents=True, exist_ok=True)
     cam = database.camera
-    rows = []
+    records = []
     for name, image, geo in zip(database.names, database.images, database.geo_records()):
         path = image_dir / name.replace(".png", ".jpg")
         path.write_bytes(encode_jpeg(image, quality=92))
-        rows.append(
-            [
+        records.append(
+            ImageRecord.from_latlon(
                 f"database/{path.name}",
                 geo["lat"],
                 geo["lon"],
-                geo["heading"],
-                *geo["qvec"],
-                *geo["tvec"],
-                cam.model,
-                cam.width,
-                cam.height,
-                " ".join(str(p) for p in cam.params),
-            ]
+                heading=geo["heading"],
+                qvec=tuple(geo["qvec"]),
+                tvec=tuple(geo["tvec"]),
+                camera=cam.to_dict(),
+            )
         )
     csv_path = workdir / "database.csv"
-    with open(csv_path, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(
-            [
-                "path",
-                "lat",
-                "lon",
-                "heading",
-                "qw",
-                "qx",
-                "qy",
-                "qz",
-                "tx",
-                "ty",
-                "tz",
-                "camera_model",
-                "width",
-                "height",
-                "params",
-            ]
-        )
-        writer.writerows(rows)
+    write_csv(csv_path, records)
 
     # queries: photos taken near database views, as a visitor would: up to 2 m away, turned
     # by up to 12 degrees, not exactly where any database camera stood
@@ -124,7 +100,7 @@ def generate_dataset(workdir: Path, queries: int = QUERIES) -> tuple[Path, Path,
         truth[name] = {"qvec": list(pose.qvec), "tvec": list(pose.tvec), "camera": cam.to_dict()}
     # the queries' true poses and camera, beside (not in) the query folder: what pose benchmarks score against
     (workdir / QUERY_POSES_FILE).write_text(json.dumps(truth, indent=1))
-    log.info("demo town: %d database images, %d queries under %s", len(rows), len(poses), workdir)
+    log.info("demo town: %d database images, %d queries under %s", len(records), len(poses), workdir)
     return csv_path, scene_path, query_dir
 
 

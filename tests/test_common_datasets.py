@@ -84,3 +84,24 @@ def test_exif_gps(tmp_path):
 def test_a_folder_without_geotags_is_a_clear_error(shared_data):
     with pytest.raises(DatasetError, match="no geotagged images"):
         load_dataset(shared_data / "toy_sf" / "database")
+
+
+def test_a_written_csv_reads_back_the_same_records(tmp_path):
+    """write_csv and read_csv share one spelling of the pose and camera columns: a posed image
+    with its camera, and one with neither, come back exactly (floats to the last bit)."""
+    from services.common.datasets import ImageRecord, write_csv
+
+    for name in ("a.jpg", "b.jpg"):
+        Image.new("RGB", (8, 8)).save(tmp_path / name)
+    camera = {"model": "SIMPLE_RADIAL", "width": 640, "height": 480, "params": [512.25, 320.0, 240.0, -0.01]}
+    posed = ImageRecord.from_latlon(
+        "a.jpg", 45.06234109042449, 7.6621333694, heading=91.5, qvec=(0.5, 0.5, -0.5, 0.5), tvec=(1 / 3, 1.6, 51.0)
+    )
+    posed.camera = camera
+    bare = ImageRecord.from_latlon("b.jpg", -33.8688, 151.2093)
+    write_csv(tmp_path / "db.csv", [posed, bare])
+    back = read_csv(tmp_path / "db.csv").records
+    assert [(r.path, r.lat, r.lon, r.heading, r.qvec, r.tvec, r.camera) for r in back] == [
+        ("a.jpg", posed.lat, posed.lon, 91.5, posed.qvec, posed.tvec, camera),
+        ("b.jpg", -33.8688, 151.2093, None, None, None, None),
+    ]

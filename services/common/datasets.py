@@ -129,6 +129,52 @@ def read_vpr_folder(folder: Path) -> Dataset:
 
 
 CSV_POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+CSV_CAMERA_COLUMNS = ("camera_model", "width", "height", "params")  # params space-separated
+# what a database CSV holds (read_csv also reads timestamp and sequence; write_csv writes these)
+CSV_COLUMNS = ("path", "lat", "lon", "heading", *CSV_POSE_COLUMNS, *CSV_CAMERA_COLUMNS)
+
+
+def pose_from_csv(row: dict) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """A CSV row's (qvec, tvec), None unless every pose column is filled."""
+    if not all(row.get(c) for c in CSV_POSE_COLUMNS):
+        return None
+    values = [float(row[c]) for c in CSV_POSE_COLUMNS]
+    return tuple(values[:4]), tuple(values[4:])
+
+
+def camera_from_csv(row: dict) -> dict | None:
+    """A CSV row's camera (``ImageRecord.camera``'s form), None when it names no model."""
+    if not row.get("camera_model"):
+        return None
+    return {
+        "model": row["camera_model"],
+        "width": int(row["width"]),
+        "height": int(row["height"]),
+        "params": [float(v) for v in row["params"].split()],
+    }
+
+
+def pose_and_camera_to_csv(qvec, tvec, camera: dict | None) -> list[str]:
+    """The pose and camera columns of one image, blank where it has none (a pose with a missing
+    or non-finite value is none); :func:`pose_from_csv` and :func:`camera_from_csv` read them
+    back exactly (floats by ``repr``)."""
+    values = [float(v) for v in (*(qvec if qvec is not None else ()), *(tvec if tvec is not None else ()))]
+    has_pose = len(values) == len(CSV_POSE_COLUMNS) and all(math.isfinite(v) for v in values)
+    pose = [repr(v) for v in values] if has_pose else [""] * len(CSV_POSE_COLUMNS)
+    cam = camera or {}
+    size = [str(cam[k]) if k in cam else "" for k in ("width", "height")]
+    return [*pose, cam.get("model", ""), *size, " ".join(repr(float(v)) for v in cam.get("params", []))]
+
+
+def write_csv(csv_path: Path, records: list[ImageRecord]) -> None:
+    """A database CSV of ``records`` (:data:`CSV_COLUMNS`) that :func:`read_csv` reads back."""
+    with open(csv_path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(CSV_COLUMNS)
+        for r in records:
+            heading = "" if r.heading is None else repr(float(r.heading))
+            columns = pose_and_camera_to_csv(r.qvec, r.tvec, r.camera)
+            writer.writerow([r.path, repr(float(r.lat)), repr(float(r.lon)), heading, *columns])
 
 
 def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
@@ -158,16 +204,9 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
                     "timestamp": _opt_float(row.get("timestamp") or ""),
                     "sequence": row.get("sequence") or "",
                 }
-                if all(row.get(c) for c in CSV_POSE_COLUMNS):
-                    values = [float(row[c]) for c in CSV_POSE_COLUMNS]
-                    extra["qvec"], extra["tvec"] = tuple(values[:4]), tuple(values[4:])
-                if row.get("camera_model"):
-                    extra["camera"] = {
-                        "model": row["camera_model"],
-                        "width": int(row["width"]),
-                        "height": int(row["height"]),
-                        "params": [float(v) for v in row["params"].split()],
-                    }
+                if pose := pose_from_csv(row):
+                    extra["qvec"], extra["tvec"] = pose
+                extra["camera"] = camera_from_csv(row)
                 dataset.records.append(ImageRecord.from_latlon(row["path"], lat, lon, **extra))
             except (ValueError, KeyError, TypeError) as exc:
                 dataset.problems.append(Problem(where, str(exc)))

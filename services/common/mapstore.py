@@ -30,7 +30,14 @@ from typing import Any
 
 import numpy as np
 
-from services.common.datasets import ImageRecord
+from services.common.datasets import (
+    CSV_CAMERA_COLUMNS,
+    CSV_POSE_COLUMNS,
+    ImageRecord,
+    camera_from_csv,
+    pose_and_camera_to_csv,
+    pose_from_csv,
+)
 from services.common.errors import MapFormatError, MapNotFound, quoted
 from services.common.manifest import (
     FORMAT,
@@ -68,28 +75,8 @@ def new_version() -> str:
 
 # --------------------------------------------------------------------------- image table
 
-IMAGE_COLUMNS = [
-    "id",
-    "path",
-    "lat",
-    "lon",
-    "east",
-    "north",
-    "zone",
-    "letter",
-    "heading",
-    "qw",
-    "qx",
-    "qy",
-    "qz",
-    "tx",
-    "ty",
-    "tz",
-    "camera_model",
-    "width",
-    "height",
-    "params",
-]
+IMAGE_COLUMNS = ["id", "path", "lat", "lon", "east", "north", "zone", "letter", "heading", *CSV_POSE_COLUMNS]
+IMAGE_COLUMNS += CSV_CAMERA_COLUMNS
 
 
 @dataclass
@@ -136,8 +123,6 @@ class ImageTable:
             writer = csv.writer(handle)
             writer.writerow(IMAGE_COLUMNS)
             for i in range(len(self)):
-                cam = self.cameras[i] or {}
-                pose = [repr(float(v)) if np.isfinite(v) else "" for v in (*self.qvec[i], *self.tvec[i])]
                 writer.writerow(
                     [
                         i,
@@ -149,11 +134,7 @@ class ImageTable:
                         int(self.zone[i]),
                         self.letter[i],
                         "" if np.isnan(self.heading[i]) else repr(float(self.heading[i])),
-                        *pose,
-                        cam.get("model", ""),
-                        cam.get("width", ""),
-                        cam.get("height", ""),
-                        " ".join(repr(float(v)) for v in cam.get("params", [])),
+                        *pose_and_camera_to_csv(self.qvec[i], self.tvec[i], self.cameras[i]),
                     ]
                 )
 
@@ -166,16 +147,7 @@ class ImageTable:
                     raise MapFormatError(
                         f"{path}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})"
                     )
-                pose = [row[c] for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]
-                has_pose = all(pose)
-                camera = None
-                if row["camera_model"]:
-                    camera = {
-                        "model": row["camera_model"],
-                        "width": int(row["width"]),
-                        "height": int(row["height"]),
-                        "params": [float(v) for v in row["params"].split()],
-                    }
+                pose = pose_from_csv(row)
                 records.append(
                     ImageRecord(
                         path=row["path"],
@@ -186,9 +158,9 @@ class ImageTable:
                         zone=int(row["zone"]),
                         letter=row["letter"],
                         heading=float(row["heading"]) if row["heading"] else None,
-                        qvec=tuple(float(v) for v in pose[:4]) if has_pose else None,
-                        tvec=tuple(float(v) for v in pose[4:]) if has_pose else None,
-                        camera=camera,
+                        qvec=pose[0] if pose else None,
+                        tvec=pose[1] if pose else None,
+                        camera=camera_from_csv(row),
                     )
                 )
         return cls.from_records(records)

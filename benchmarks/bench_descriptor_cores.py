@@ -30,7 +30,7 @@ from services.common.config import Settings  # noqa: E402
 from services.common.images import decode_photo  # noqa: E402
 from services.common.registry import MapRegistry  # noqa: E402
 from services.contracts.stages import MapRef  # noqa: E402
-from services.descriptor.runtime import OpenVINONetwork, openvino  # noqa: E402
+from services.descriptor.runtime import OPENVINO_F32, OpenVINONetwork, openvino  # noqa: E402
 from services.descriptor.service import DescriptorService  # noqa: E402
 from services.index.service import IndexService  # noqa: E402
 
@@ -65,7 +65,9 @@ def main() -> None:
     one_thread = (
         openvino()
         .Core()
-        .compile_model(network.ov_model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": 1})
+        .compile_model(
+            network.ov_model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": 1, **OPENVINO_F32}
+        )
     )
     latency = [network.latency.create_infer_request() for _ in range(2)]
     streams = [network.streams.create_infer_request() for _ in range(2)]

@@ -49,6 +49,22 @@ def test_openvino_gives_the_reference_descriptor_at_odd_and_even_sizes(model, sh
         assert cosine.min() >= 0.999, (preprocess, cosine)
 
 
+def test_every_openvino_graph_computes_in_f32_whatever_the_cpu_offers(model):
+    """OpenVINO's own default on a CPU with AVX512_BF16 or AMX is bf16; on such a CPU (a Zen 4
+    VM) the descriptors fell below the reference agreement above and MCLoc's scores moved. The
+    compiled graphs, the descriptor's two and MCLoc's dense features (f32 and int8), say f32."""
+    from services.pose.features import DenseFeatures
+
+    network = make_network(model, "test-openvino-f32", runtime="openvino", settings=Settings(runtime="openvino"))
+    features = DenseFeatures("efficientnet_lite0", runtime="openvino")
+    compiled = [network.latency, network.streams]
+    for precision in ("f32", "int8"):
+        features.prepare("s16", 72, 96, precision)
+    compiled += list(features._openvino._compiled.values())
+    hints = {str(graph.get_property("INFERENCE_PRECISION_HINT")) for graph in compiled}
+    assert len(compiled) == 4 and hints == {"<Type: 'float32'>"}, hints
+
+
 def test_the_map_carries_its_converted_network_and_serves_it(corridor_map, shared_data, monkeypatch):
     """The builder wrote the OpenVINO network into the map (checksummed like every file); the
     server reads it instead of converting, and both runtimes give the descriptors the map stores."""

@@ -42,6 +42,14 @@ def openvino():
     return ov
 
 
+# Every OpenVINO graph vloc compiles computes in f32: on a CPU with AVX512_BF16 or AMX (AMD Zen 4,
+# Intel Sapphire Rapids) OpenVINO's default is bf16, which on such a machine broke the agreement
+# with the torch reference (descriptor cosine >= 0.999, MCLoc's scores) and would make a map
+# describe its images differently on the machine that built it and the one that serves it.
+# (MCLoc's int8 stages keep their int8 layers; the rest of their graph is f32 too.)
+OPENVINO_F32 = {"INFERENCE_PRECISION_HINT": "f32"}
+
+
 def torch_device(device: str) -> torch.device:
     """``device`` (the setting ``VLOC_DEVICE``: ``cpu``, ``cuda``, ``cuda:N``) as a torch device,
     for every PyTorch network in vloc (the descriptor, XFeat, LighterGlue, MCLoc features). A CUDA device this
@@ -110,11 +118,10 @@ class OpenVINONetwork:
         core = ov.Core()
         self.ov_model = ov_model
         self.latency = core.compile_model(
-            ov_model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": cores}
+            ov_model, "CPU", {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": cores, **OPENVINO_F32}
         )
-        self.streams = core.compile_model(
-            ov_model, "CPU", {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
-        )
+        throughput = {"NUM_STREAMS": cores, "INFERENCE_NUM_THREADS": cores, "PERFORMANCE_HINT": "THROUGHPUT"}
+        self.streams = core.compile_model(ov_model, "CPU", {**throughput, **OPENVINO_F32})
         self._latency_requests, self._stream_requests = _InferRequests(self.latency), _InferRequests(self.streams)
         self.cores = _core_budget(cores)
         self._pool = ThreadPoolExecutor(cores, thread_name_prefix="openvino")

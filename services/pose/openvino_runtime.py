@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.descriptor.runtime import openvino
+from services.descriptor.runtime import OPENVINO_F32, openvino
 from services.pose.int8 import quantize
 
 ov = openvino()
@@ -93,7 +93,7 @@ class OpenVinoLevels:
                 else:  # one single-thread stream per chunk; __call__ runs the chunks side by side
                     config = {"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": self.streams}
                     config["INFERENCE_NUM_THREADS"] = self.streams
-                self._compiled[key] = self._core.compile_model(graph, "CPU", config)
+                self._compiled[key] = self._core.compile_model(graph, "CPU", {**config, **OPENVINO_F32})
             return self._compiled[key]
 
     def __call__(

@@ -51,8 +51,13 @@ def test_cow_refines_from_10_and_25_percent_and_5_and_10_degrees(cow_setup):
         # an object seen from all sides has no preferred vertical: isotropic translation noise
         result = refine(query, camera, init, scene, preset="cpu", seed=index, scale=distance / 10, vertical_ratio=1.0)
         assert result.status == "ok"
-        assert result.score < result.initial_score
+        # every case ends nearer the truth than it started, in both translation and rotation (not
+        # ``score < initial_score``: those are at the last and the first stage's level and
+        # resolution, and on a Zen 4 CPU a case that went from 10 % / 5 deg to 1.7 % / 1.2 deg
+        # ended 0.5921 at 192 px against 0.5908 at 96 px)
         translation, rotation = pose_errors(result.pose, truth)
+        start_translation, start_rotation = pose_errors(init, truth)
+        assert translation < start_translation and rotation < start_rotation, (index, translation, rotation)
         errors.append((translation / distance, rotation))
     median_translation, median_rotation = np.median(errors, axis=0)
     assert median_translation < 0.02, errors

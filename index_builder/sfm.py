@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from services.common.calibration import conformal_quantile, min_conformal_samples
 from services.common.errors import DatasetError, InvalidOption
-from services.common.geo import haversine_m
+from services.common.geo import distances_m
 from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import (
     GeoRegistration,
@@ -741,17 +741,12 @@ def calibrate_accuracy(
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
         far = _farther_than_radius(table, row, ranked) if table is not None else []
         fold = model.without(row)
-        camera = model.cameras[row]
-        for out, cameras_known, candidates in (
-            (held, False, ranked),
-            (held_known, True, ranked),
-            (wrong, False, far),
-            (wrong_known, True, far),
-        ):
-            if (cameras_known and not known_cameras) or not candidates:
-                continue
-            given = camera if cameras_known else None
-            out.append(localize_held_out(model, row, images[row], candidates, top_k, kind, given, fold))
+        # as a query without intrinsics, and (a posed database) with the image's own
+        settings = [(held, wrong, None)] + ([(held_known, wrong_known, model.cameras[row])] if known_cameras else [])
+        for right_out, wrong_out, camera in settings:
+            right_out.append(localize_held_out(model, row, images[row], ranked, top_k, kind, camera, fold))
+            if far:
+                wrong_out.append(localize_held_out(model, row, images[row], far, top_k, kind, camera, fold))
     accuracy = _factors(held, wrong)
     if known_cameras:
         accuracy["with_intrinsics"] = _factors(held_known, wrong_known)
@@ -760,9 +755,20 @@ def calibrate_accuracy(
 
 def _farther_than_radius(table: ImageTable, row: int, ranked: list[int]) -> list[int]:
     """``ranked`` less the images within the retrieval radius of ``row``: the places a wrong
-    retrieval answer would be."""
-    distance = haversine_m(table.lat[row], table.lon[row], table.lat[ranked], table.lon[ranked])
-    return [r for r, d in zip(ranked, distance) if d > DEFAULT_RADIUS_M]
+    retrieval answer would be (metres as the retrieval calibration measures them)."""
+    d = distances_m(
+        table.lat[row],
+        table.lon[row],
+        table.east[row],
+        table.north[row],
+        table.zone[row],
+        table.lat[ranked],
+        table.lon[ranked],
+        table.east[ranked],
+        table.north[ranked],
+        table.zone[ranked],
+    )
+    return [r for r, distance in zip(ranked, d) if distance > DEFAULT_RADIUS_M]
 
 
 def _factors(held: list[HeldOut], wrong: list[HeldOut]) -> dict:

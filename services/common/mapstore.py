@@ -75,8 +75,11 @@ def new_version() -> str:
 
 # --------------------------------------------------------------------------- image table
 
-IMAGE_COLUMNS = ["id", "path", "lat", "lon", "east", "north", "zone", "letter", "heading", *CSV_POSE_COLUMNS]
-IMAGE_COLUMNS += CSV_CAMERA_COLUMNS
+IMAGE_COLUMNS = [
+    *("id", "path", "lat", "lon", "east", "north", "zone", "letter", "heading"),
+    *CSV_POSE_COLUMNS,
+    *CSV_CAMERA_COLUMNS,
+]
 
 
 @dataclass

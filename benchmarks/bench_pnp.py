@@ -10,9 +10,10 @@
    from the given poses of the other three, with the given intrinsics; errors against the
    given poses.
 3. The demo town (``--town MAPS_DIR``, the maps folder ``vloc demo`` writes: its SfM model lifts
-   the renders' SIFT by the town's depth): every demo query through PnP, PnP + MCLoc and MCLoc
-   alone (from the best candidate's pose), one run each, with the query's true intrinsics,
-   errors against the query's true pose and wall time.
+   the renders' SIFT by the town's depth): every demo query through PnP, PnP + MCLoc (the map's
+   rule: MCLoc not run where PnP's calibrated radius is finer than it resolves), PnP + MCLoc
+   always, and MCLoc alone (from the best candidate's pose), one run each, with the query's true
+   intrinsics, errors against the query's true pose and wall time.
 
     .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --maupertuis --town demo/maps
     .venv/bin/python benchmarks/bench_pnp.py --sacre-coeur --sfm-features sift xfeat
@@ -140,7 +141,8 @@ def maupertuis() -> dict:
 
 
 def town(maps_dir: Path) -> dict:
-    """Each demo query: PnP alone, PnP then MCLoc, MCLoc alone from the best candidate."""
+    """Each demo query: PnP alone, PnP then MCLoc (by the map's rule, and always), MCLoc alone
+    from the best candidate."""
     from index_builder.demo import MAP_NAME, QUERY_POSES_FILE
     from services.common.datasets import read_vpr_folder
     from services.common.geometry import Pose
@@ -157,6 +159,13 @@ def town(maps_dir: Path) -> dict:
     truth = json.loads((maps_dir.parent / QUERY_POSES_FILE).read_text())
     cascade = Cascade(registry, in_process_stages(registry))
     pose_map = MapPose(artifact)
+    resolves_m = pose_map.mcloc_resolves_m
+
+    def pnp_then_mcloc(rgb, candidates, intrinsics, skip_when_finer: bool):
+        # the map's rule (MCLoc not run where PnP's radius is finer than it resolves), or MCLoc always
+        pose_map.mcloc_resolves_m = resolves_m if skip_when_finer else 0.0
+        return pose_map.refine(rgb, candidates[0], None, intrinsics, 30.0, False, candidates)
+
     rows = []
     for record in read_vpr_folder(queries).records:
         rgb = read_image_file(queries / record.path)
@@ -167,7 +176,8 @@ def town(maps_dir: Path) -> dict:
         row = {"query": record.path}
         for label, run in (
             ("pnp", lambda: pose_map.sfm.localize(rgb, candidates, intrinsics)[0]),
-            ("pnp+mcloc", lambda: pose_map.refine(rgb, candidates[0], None, intrinsics, 30.0, False, candidates)),
+            ("pnp+mcloc", lambda: pnp_then_mcloc(rgb, candidates, intrinsics, skip_when_finer=True)),
+            ("pnp+mcloc always", lambda: pnp_then_mcloc(rgb, candidates, intrinsics, skip_when_finer=False)),
             ("mcloc", lambda: pose_map.scene.refine(rgb, candidates[0], None, intrinsics, 30.0, False)),
         ):
             t = time.perf_counter()
@@ -177,6 +187,8 @@ def town(maps_dir: Path) -> dict:
             pnp = out.detail.get("pnp", out.detail)  # PnP's own report, also under MCLoc's from its pose
             if "correspondences" in pnp:
                 entry.update(inliers=pnp["inliers"], correspondences=pnp["correspondences"])
+            if "mcloc" in out.detail:  # PnP's pose answered: MCLoc's scores, or why it did not run
+                entry["mcloc"] = out.detail["mcloc"]
             if out.status != "ok":
                 entry["reason"] = out.detail.get("message")
             if out.status in ("ok", "timeout") and math.isfinite(out.score):

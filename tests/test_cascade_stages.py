@@ -3,6 +3,7 @@ photos (re-ranking verifies true matches and rejects a photo from elsewhere)."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 
@@ -14,7 +15,7 @@ from index_builder.demo import QUERY_POSES_FILE
 from index_builder.sfm import SCENE_DEPTH
 from services.common.datasets import read_vpr_folder
 from services.common.geo import haversine_m
-from services.common.geometry import Pose, pose_errors
+from services.common.geometry import Camera, Pose, pose_errors
 from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -23,6 +24,9 @@ from services.gateway.cascade import Cascade, _confidence_after_pnp
 from services.pose.mcloc import PRESETS
 from services.pose.pnp import ACCURACY_LEVEL
 from services.rerank.config import get_preset
+
+# what MCLoc from a PnP pose resolves on the town (scale 1): a quarter of cpu-near's last 12 cm noise
+MCLOC_RESOLVES_M = 0.03
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +68,7 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     the poses the queries were rendered at."""
     cascade, artifact, queries = town_cascade
     truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
-    by_method, errors, wrong_and_sure, missed, pnp_radii = {}, [], [], [], []
+    by_method, errors, wrong_and_sure, missed, pnp_radii, skipped = {}, [], [], [], [], 0
     for record in queries.records:
         result = cascade.localize(
             read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, budget_ms=120_000)
@@ -84,6 +88,16 @@ def test_town_queries_refine_to_decimetres(town_cascade):
             error = float(np.hypot(*(estimated_pose.center - true_pose.center)[:2]))
             refine = stage(result, "refine").detail
             assert refine["method"] == result.pose["method"]
+            # MCLoc runs from PnP's pose only where PnP's radius is coarser than MCLoc resolves, and
+            # answers only where it scored better than that pose, both scored at its last stage
+            if refine["method"] == "pnp+mcloc":
+                assert refine["pnp"]["accuracy_m"] >= MCLOC_RESOLVES_M
+                assert result.pose["score"] < refine["initial_score"], refine
+            elif refine["method"] == "pnp" and refine["accuracy_m"] < MCLOC_RESOLVES_M:
+                assert "finer than MCLoc resolves" in refine["mcloc"]["skipped"], refine
+                skipped += 1
+            elif refine["method"] == "pnp":
+                assert refine["mcloc"]["score"] >= refine["mcloc"]["initial_score"], refine
             if result.pose["method"] != "mcloc":
                 # a PnP pose states PnP's own calibrated radius, plus what MCLoc moved it, at the
                 # start's confidence raised by PnP accepting it, times that radius's coverage
@@ -114,11 +128,36 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     # ... fit on the map's own MCLoc schedule, which the cascade checks before using its radii
     assert refine_calibration["schedule"] == PRESETS[artifact.manifest.scene.refine.preset].schedule_key
     assert len(pnp_radii) >= 5 and max(pnp_radii) < 0.2 < min(mcloc_radii), (pnp_radii, mcloc_radii)
-    # measured (docs/sfm.md): PNP_MCLOC_TOWN_MEASURED
-    pnp_mcloc = np.array(by_method.get("pnp+mcloc", []))
-    assert len(pnp_mcloc) >= 5, by_method
-    assert (pnp_mcloc[:, 0] < 0.2).all() and (pnp_mcloc[:, 1] < 1.0).all(), pnp_mcloc
+    # measured (docs/sfm.md): 5 of 6 by PnP (3 of them improved by MCLoc), each within 1.6 cm / 0.06 deg
+    by_pnp = np.array(by_method.get("pnp", []) + by_method.get("pnp+mcloc", []))
+    assert len(by_pnp) >= 5 and skipped >= 1, (by_method, skipped)
+    assert (by_pnp[:, 0] < 0.2).all() and (by_pnp[:, 1] < 1.0).all(), by_pnp
     assert (np.array(errors) < 0.5).sum() >= 5, errors
+
+
+def test_the_answer_comes_with_the_picture_of_its_own_pose(town_cascade):
+    """A PnP answer that MCLoc did not run on (its radius finer than MCLoc resolves) still shows
+    the scene from its pose: a picture that matches a render at the answer's pose, not one from
+    a pose a metre off."""
+    from PIL import Image
+
+    from services.pose.render import load_scene
+
+    cascade, artifact, queries = town_cascade
+    record = next(r for r in queries.records if r.note == "query0")  # a right re-ranking
+    rgb = read_image_file(queries.root / record.path)
+    result = cascade.localize(rgb, LocalizeOptions(map=artifact.name, budget_ms=120_000, matches_png=True))
+    refine = stage(result, "refine").detail
+    assert result.pose["method"] == "pnp" and "skipped" in refine["mcloc"], refine
+    picture = np.asarray(Image.open(io.BytesIO(result.images["render"])).convert("RGB")).astype(float)
+    scene = load_scene(artifact.path(artifact.manifest.scene.file), up=artifact.manifest.scene.up)
+    # PnP's camera (its estimated intrinsics, at the query's size), at the picture's size
+    query_camera = Camera.from_dict({**refine["camera"], "width": rgb.shape[1], "height": rgb.shape[0]})
+    camera = query_camera.resized(picture.shape[1], picture.shape[0])
+    answer = Pose(tuple(result.pose["world_to_camera"]["qvec"]), tuple(result.pose["world_to_camera"]["tvec"]))
+    a_metre_off = Pose.from_center(answer.R, answer.center + np.array([1.0, 0.0, 0.0]))
+    at_answer, off = (scene.render(camera, [pose]).color[0].astype(float) for pose in (answer, a_metre_off))
+    assert np.abs(picture - at_answer).mean() < 1.0 < np.abs(picture - off).mean() / 5
 
 
 def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_cascade):

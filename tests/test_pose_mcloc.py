@@ -51,13 +51,12 @@ def test_cow_refines_from_10_and_25_percent_and_5_and_10_degrees(cow_setup):
         # an object seen from all sides has no preferred vertical: isotropic translation noise
         result = refine(query, camera, init, scene, preset="cpu", seed=index, scale=distance / 10, vertical_ratio=1.0)
         assert result.status == "ok"
-        # every case ends nearer the truth than it started, in both translation and rotation (not
-        # ``score < initial_score``: those are at the last and the first stage's level and
-        # resolution, and on a Zen 4 CPU a case that went from 10 % / 5 deg to 1.7 % / 1.2 deg
-        # ended 0.5921 at 192 px against 0.5908 at 96 px)
+        # every case ends nearer the truth than it started, in both translation and rotation, and
+        # scores better than its start where both are scored (the last stage)
         translation, rotation = pose_errors(result.pose, truth)
         start_translation, start_rotation = pose_errors(init, truth)
         assert translation < start_translation and rotation < start_rotation, (index, translation, rotation)
+        assert result.score < result.initial_score, (index, result.score, result.initial_score)
         errors.append((translation / distance, rotation))
     median_translation, median_rotation = np.median(errors, axis=0)
     assert median_translation < 0.02, errors
@@ -78,6 +77,22 @@ def test_same_seed_same_pose_and_other_seed_other_pose(cow_setup):
     # elitism: within a stage the best score never gets worse
     for history in first.stages:
         assert all(b <= a for a, b in zip(history.best_scores, history.best_scores[1:]))
+
+
+def test_the_start_is_scored_where_the_answer_is(cow_setup):
+    """``score <= initial_score`` must mean the refinement improved on its start, so both are the
+    last stage's; the first stage scores the start at another level, on another scale."""
+    scene, camera, truth, query, distance = cow_setup
+    init = truth.offset(np.random.default_rng(1), 0.1 * distance, 5.0)
+
+    def start_scored_by(stage: Stage) -> float:  # a stage of no steps only scores its pool, the start
+        alone = dataclasses.replace(TINY, stages=(dataclasses.replace(stage, steps=0),))
+        return refine(query, camera, init, scene, preset=alone, scale=distance / 10).score
+
+    result = refine(query, camera, init, scene, preset=TINY, seed=0, scale=distance / 10, vertical_ratio=1.0)
+    assert result.initial_score == pytest.approx(start_scored_by(TINY.stages[-1]), rel=1e-6)
+    assert result.stages[0].start_score == pytest.approx(start_scored_by(TINY.stages[0]), rel=1e-6)
+    assert abs(result.initial_score - result.stages[0].start_score) > 0.01
 
 
 def test_a_spent_budget_returns_the_best_pose_so_far_with_status_timeout(cow_setup):

@@ -69,6 +69,12 @@ class Stage:
     """``f32`` or ``int8``: this stage's features from the network quantised by NNCF on OpenVINO
     (``services/pose/int8.py``); part of the schedule key, since int8 scores differ from f32's."""
 
+    def still_within_m(self, scale: float = 1.0) -> float:
+        """The move this stage counts as standing still (``settle_fraction`` of its horizontal
+        noise): what it resolves. A start already that close to the truth is one it cannot
+        improve on."""
+        return self.settle_fraction * min(self.translation_std[:2]) * scale
+
 
 @dataclass(frozen=True)
 class Preset:
@@ -242,7 +248,9 @@ class RefineResult:
     score: float
     """Its feature distance at the last stage's level (lower is better)."""
     initial_score: float
-    """The initial pose's feature distance at the first stage's level."""
+    """The initial pose's feature distance at the same level and resolution as ``score`` (the
+    last stage that scored), so ``score <= initial_score`` says the refinement improved on its
+    start."""
     status: str
     """``ok`` (schedule finished or converged), ``timeout`` (budget spent first: the pose is
     the best so far), ``failed`` (the scene is not visible from the initial pose)."""
@@ -467,6 +475,7 @@ def refine(
     beams: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     histories: list[StageHistory] = []
     initial_score = float("nan")
+    scored_stage = -1  # the last stage whose scorer ranked the beams
     status, converged, total_steps = "ok", False, 0
 
     for stage_index, stage in enumerate(preset.stages):
@@ -478,8 +487,9 @@ def refine(
             break
         score = _Scorer(scene, extractor, query_rgb, camera, stage, history)
         pool_scores = score(pool_rotations, _translations(pool_rotations, pool_centers))
+        scored_stage = stage_index
         order = np.argsort(pool_scores, kind="stable")
-        if stage_index == 0:
+        if stage_index == 0:  # the first pool is the initial pose alone
             initial_score = float(pool_scores[0])
         # deal the pool out best first: beam b gets ranks b, b + B, ... (all share a lone pose)
         beams = []
@@ -492,7 +502,7 @@ def refine(
         history.best_scores.append(best)
         stale = 0
         # the stage's best pose after each step, for the settle test
-        settle_t = stage.settle_fraction * min(stage.translation_std[:2]) * scale
+        settle_t = stage.still_within_m(scale)
         settle_r = stage.settle_fraction * stage.rotation_deg
         trail = [_best_pose(beams)]
         per_beam = [
@@ -559,6 +569,13 @@ def refine(
         )
     rot, center = _best_pose(beams)
     best_score = min(float(s[0]) for _, _, s in beams)
+    if scored_stage > 0:
+        # stages differ in level and resolution, so their scores are not commensurable: the start
+        # is scored by the stage that scored the answer. When the answer is the start itself,
+        # that score is the answer's (a new render could differ in the last bits: OpenVINO
+        # splits a batch of one otherwise than the pool's, and a tie would look like a win)
+        is_start = np.array_equal(rot, init_pose.R) and np.array_equal(center, init_pose.center)
+        initial_score = best_score if is_start else float(score(init_pose.R[None], init_pose.t[None])[0])
     renders = 1 + sum(h.renders for h in histories)
     message = {
         "ok": "converged" if converged else "schedule finished",

@@ -67,6 +67,13 @@ class MapScene:
                 section.refine.preset,
             )
 
+    def picture(self, camera: Camera, pose: Pose) -> bytes:
+        """The scene seen from ``pose`` as a PNG, at most RENDER_PNG_SIDE pixels long: the query's
+        own size (up to the upload limit's 40 MP) would make the renderer allocate, and the
+        answer carry, that much."""
+        preview = camera.scaled_to(min(RENDER_PNG_SIDE, max(camera.width, camera.height)))
+        return encode_png(self.scene.render(preview, [pose]).color[0])
+
     def refine(
         self,
         rgb: np.ndarray,
@@ -102,10 +109,7 @@ class MapScene:
             scale=settings.scale,
         )
         pose = result.pose
-        # the picture of the pose, at most RENDER_PNG_SIDE pixels long: the query's own size (up to
-        # the upload limit's 40 MP) would make the renderer allocate, and the answer carry, that much
-        preview = camera.scaled_to(min(RENDER_PNG_SIDE, max(camera.width, camera.height)))
-        png = encode_png(self.scene.render(preview, [pose]).color[0]) if want_png else None
+        png = self.picture(camera, pose) if want_png else None
         improvement = 1.0 - result.score / result.initial_score if result.initial_score > 0 else 0.0
         geo = self.geo.pose_to_geo(pose)
         return PoseOutput(
@@ -135,12 +139,16 @@ class MapScene:
 
 class MapPose:
     """What one map version refines with: MCLoc over its dense scene model, PnP over its SfM
-    model, or both (PnP first, MCLoc from the PnP pose, the better-scoring pose answers)."""
+    model, or both (PnP first, MCLoc from the PnP pose, the better-scoring pose answers; MCLoc
+    is not run where PnP's calibrated radius is already finer than MCLoc resolves)."""
 
     def __init__(self, artifact: MapArtifact):
         manifest = artifact.manifest
         self.scene = MapScene(artifact) if manifest.scene else None
         self.sfm = SfmLocalizer(artifact) if manifest.sfm else None
+        # what MCLoc from a PnP pose can still improve on, at this map's scale
+        scale = manifest.scene.refine.scale if manifest.scene else 1.0
+        self.mcloc_resolves_m = get_preset(PNP_MCLOC_PRESET).stages[-1].still_within_m(scale)
 
     def refine(self, rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids) -> PoseOutput:
         if self.sfm is None or init_pose is not None or not candidate_ids:
@@ -151,21 +159,38 @@ class MapPose:
         pnp, pose = self.sfm.localize(rgb, candidate_ids, intrinsics)
         if pose is None or self.scene is None or pnp.detail["frame"] != PoseFrame.ENU:
             return pnp  # (an unregistered SfM model's frame is not the scene's)
+        # PnP's camera, and so its source: MCLoc's answer says where its intrinsics came from
+        pnp_camera = pnp_intrinsics(pnp.detail, rgb.shape[1], rgb.shape[0])
+        radius = pnp.detail.get("accuracy_m")
+        if radius is not None and radius < self.mcloc_resolves_m:
+            # MCLoc's last stage counts moves this small as standing still: on the demo town it
+            # never bettered such a pose (docs/sfm.md), and it would cost about a second
+            pnp.detail.update(
+                mcloc={
+                    "skipped": f"PnP's calibrated radius ({radius:.3f} m) is finer than MCLoc "
+                    f"resolves ({self.mcloc_resolves_m:.3f} m)"
+                }
+            )
+            if want_png:
+                pnp.render_png = self.scene.picture(camera_for_query(rgb, pnp_camera, None)[0], pose)
+            return pnp
         mcloc = self.scene.refine(
             rgb,
             init_image_id,
             tuple(pose.qvec) + tuple(pose.tvec),
-            # PnP's camera, and so its source: MCLoc's answer says where its intrinsics came from
-            pnp_intrinsics(pnp.detail, rgb.shape[1], rgb.shape[0]),
+            pnp_camera,
             max(budget_s - (time.perf_counter() - started), 0.0),
             want_png,
             preset=PNP_MCLOC_PRESET,
         )
-        # MCLoc scored the PnP pose as its starting point: keep whichever pose scores better
-        chosen = mcloc if math.isfinite(mcloc.score) and mcloc.score <= mcloc.detail["initial_score"] else None
+        # MCLoc scored the PnP pose as its start, at the level and resolution of its answer: keep
+        # MCLoc's pose only where it scores better (a search that found nothing better ends on
+        # PnP's pose, and the answer is PnP's)
+        chosen = mcloc if math.isfinite(mcloc.score) and mcloc.score < mcloc.detail["initial_score"] else None
         if chosen is None:
             pnp.detail.update(mcloc={"score": mcloc.score, "initial_score": mcloc.detail["initial_score"]})
-            pnp.render_png = mcloc.render_png
+            if want_png:  # the answer's pose, PnP's, not the one MCLoc ended on
+                pnp.render_png = self.scene.picture(camera_for_query(rgb, pnp_camera, None)[0], pose)
             return pnp
         chosen.detail.update(method=RefineMethod.PNP_MCLOC.value, pnp=pnp.detail, frame=PoseFrame.ENU.value)
         return chosen

@@ -206,3 +206,48 @@ def test_feature_precision_is_checked_and_the_torch_reference_stays_f32(lite0, c
         int8 = reference(images, "s16", precision="int8")["s16"]
     assert "torch runtime computes them in f32" in caplog.text
     assert torch.equal(int8, reference(images, "s16")["s16"])
+
+
+# ------------------------------------------------------------------------------ bf16 features
+
+
+def _cpu_computes_bf16() -> bool:
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+@pytest.mark.skipif(not _cpu_computes_bf16(), reason="this CPU has no native bf16 (AVX512_BF16 or AMX)")
+def test_bf16_features_are_compiled_in_bf16_and_agree_with_f32_on_real_photos(lite0, shared_data):
+    """bf16 is asked for by name (every other graph is pinned to f32): its graph says bf16, and
+    on real photos its unit vectors point where f32's do (bf16 keeps 8 bits of mantissa)."""
+    import cv2
+
+    photos = np.stack([cv2.resize(p, (128, 96), interpolation=cv2.INTER_AREA) for p in landmark_photos(shared_data)])
+    f32 = lite0(photos, "s8")["s8"]
+    bf16 = lite0(photos, "s8", precision="bf16")["s8"]
+    compiled = {key[3]: graph for key, graph in lite0._openvino._compiled.items() if key[1:3] == (96, 128)}
+    assert str(compiled["bf16"].get_property("INFERENCE_PRECISION_HINT")) == "<Type: 'bfloat16'>"
+    assert str(compiled["f32"].get_property("INFERENCE_PRECISION_HINT")) == "<Type: 'float32'>"
+    cosine = (f32 * bf16).sum(dim=1)
+    assert float(cosine.mean()) > 0.99, float(cosine.mean())
+    assert not torch.equal(f32, bf16)  # another computation, not f32 under another name
+    for query in range(len(photos)):  # each photo still scores itself best
+        assert int(np.argmin(feature_distance(bf16[query], f32).numpy())) == query
+
+
+def test_bf16_features_are_refused_on_a_cpu_without_native_bf16(monkeypatch):
+    """Elsewhere OpenVINO would run f32 under the bf16 name: the schedule is refused, saying why."""
+    import openvino as ov
+
+    features = DenseFeatures("efficientnet_lite0", runtime="openvino")
+    real = ov.Core.get_property
+
+    def without_bf16(core, device, name, *args):
+        value = real(core, device, name, *args)
+        return [c for c in value if c != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else value
+
+    monkeypatch.setattr(ov.Core, "get_property", without_bf16)
+    with pytest.raises(InvalidOption, match="bf16 features need a CPU that computes bf16 natively"):
+        features(random_images(1), "s8", precision="bf16")
+    assert features(random_images(1), "s8")["s8"].shape == (1, 40, 12, 16)  # f32 is unaffected

@@ -141,7 +141,7 @@ class DenseFeatures:
         size does not pay it."""
         self.check_level(level)
         if self._openvino is not None:
-            self._openvino.prepare([level], height, width, self._calibration(precision, height, width))
+            self._openvino.prepare([level], height, width, precision, self._calibration(precision, height, width))
 
     def _normalise(self, images: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> the network's float32 (N, 3, H, W)."""
@@ -156,8 +156,10 @@ class DenseFeatures:
             return None
         if self._openvino is None:
             if not self._warned_torch_f32:
-                log.warning("int8 features run on OpenVINO only: the torch runtime computes them in f32")
+                log.warning("%s features run on OpenVINO only: the torch runtime computes them in f32", precision)
                 self._warned_torch_f32 = True
+            return None
+        if precision != "int8":
             return None
 
         def inputs() -> list[np.ndarray]:
@@ -176,7 +178,7 @@ class DenseFeatures:
     ) -> dict[str, torch.Tensor]:
         """Feature maps ``{level: (N, C, h, w) float32}``, unit length over C, for uint8 RGB
         images (N, H, W, 3) or one image (H, W, 3); ``precision`` ``int8`` runs the quantised
-        OpenVINO graphs."""
+        OpenVINO graphs, ``bf16`` OpenVINO's bf16 kernels (CPUs with AVX512_BF16 or AMX only)."""
         levels = [levels] if isinstance(levels, str) else list(levels)
         for level in levels:
             self.check_level(level)
@@ -188,7 +190,7 @@ class DenseFeatures:
         for start in range(0, len(images), batch_size):
             x = self._normalise(images[start : start + batch_size])
             if self._openvino is not None:
-                maps = self._openvino(x, levels, calibration)
+                maps = self._openvino(x, levels, precision, calibration)
             else:
                 x = torch.from_numpy(x).to(self.device).contiguous(memory_format=torch.channels_last)
                 # back on the CPU: the score is numpy (see feature_distance)

@@ -27,7 +27,7 @@ from services.common.errors import InvalidOption
 
 log = logging.getLogger("vloc.pose")
 
-PRECISIONS = ("f32", "int8")
+PRECISIONS = ("f32", "int8", "bf16")  # a stage's feature precision (bf16: services/pose/openvino_runtime.py)
 CALIBRATION_TOWN_SEED = 101
 CALIBRATION_SPACING_M = 24.0  # views every 24 m along the streets, six headings: 120 views
 

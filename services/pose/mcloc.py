@@ -66,8 +66,9 @@ class Stage:
     preset's ``min_improvement`` while the pose moves by millimetres; 0 turns the test off."""
     settle_fraction: float = 0.25
     feature_precision: str = "f32"
-    """``f32`` or ``int8``: this stage's features from the network quantised by NNCF on OpenVINO
-    (``services/pose/int8.py``); part of the schedule key, since int8 scores differ from f32's."""
+    """``f32``, ``int8`` (the network quantised by NNCF on OpenVINO, ``services/pose/int8.py``)
+    or ``bf16`` (OpenVINO's bf16 kernels, on CPUs with AVX512_BF16 or AMX only); part of the
+    schedule key, since their scores differ from f32's."""
 
     def still_within_m(self, scale: float = 1.0) -> float:
         """The move this stage counts as standing still (``settle_fraction`` of its horizontal

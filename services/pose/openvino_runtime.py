@@ -31,10 +31,27 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.common.errors import InvalidOption
 from services.descriptor.runtime import OPENVINO_F32, openvino
 from services.pose.int8 import quantize
 
 ov = openvino()
+
+
+def _precision_config(core: ov.Core, precision: str) -> dict:
+    """The compile option for a stage's feature precision. ``bf16`` is asked for by name and only
+    where the CPU computes it natively (AVX512_BF16, AMX): elsewhere OpenVINO would run f32 under
+    the bf16 name, and the schedule would claim speed and scores it does not have. int8 graphs
+    keep their quantised layers; the rest of them is f32."""
+    if precision != "bf16":
+        return OPENVINO_F32
+    capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    if "BF16" not in capabilities:
+        raise InvalidOption(
+            "bf16 features need a CPU that computes bf16 natively (AVX512_BF16 or AMX); this one offers "
+            f"{list(capabilities)}: use a schedule whose stages are f32 or int8 (the cpu preset)"
+        )
+    return {"INFERENCE_PRECISION_HINT": "bf16"}
 
 
 class _NormalisedLevels(nn.Module):
@@ -70,11 +87,13 @@ class OpenVinoLevels:
         levels: Sequence[str],
         height: int,
         width: int,
+        precision: str = "f32",
         calibration: Callable[[], list[np.ndarray]] | None = None,
     ) -> ov.CompiledModel:
-        """The compiled graph for this input size; ``calibration`` (the inputs NNCF calibrates
-        on, asked for only when the graph is not compiled yet) makes it the int8 one."""
-        key = (tuple(levels), int(height), int(width), calibration is not None)
+        """The compiled graph for this input size and feature precision (``f32``, ``bf16``,
+        ``int8``); for int8, ``calibration`` gives the inputs NNCF calibrates on (asked for only
+        when the graph is not compiled yet)."""
+        key = (tuple(levels), int(height), int(width), precision)
         with self._lock:
             if key not in self._compiled:
                 example = torch.zeros(1, 3, height, width)
@@ -86,21 +105,27 @@ class OpenVinoLevels:
                     traced = torch.jit.trace(_NormalisedLevels(self.model, levels).eval(), example)
                     graph = ov.convert_model(traced, example_input=example)
                 graph.reshape([-1, 3, height, width])
-                if calibration is not None:
+                if precision == "int8":
                     graph = quantize(graph, calibration())
                 if self.streams == 1:  # the whole batch as one inference, every layer over every core
                     config = {"PERFORMANCE_HINT": "LATENCY"}
                 else:  # one single-thread stream per chunk; __call__ runs the chunks side by side
                     config = {"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": self.streams}
                     config["INFERENCE_NUM_THREADS"] = self.streams
-                self._compiled[key] = self._core.compile_model(graph, "CPU", {**config, **OPENVINO_F32})
+                self._compiled[key] = self._core.compile_model(
+                    graph, "CPU", {**config, **_precision_config(self._core, precision)}
+                )
             return self._compiled[key]
 
     def __call__(
-        self, x: np.ndarray, levels: Sequence[str], calibration: Callable[[], list[np.ndarray]] | None = None
+        self,
+        x: np.ndarray,
+        levels: Sequence[str],
+        precision: str = "f32",
+        calibration: Callable[[], list[np.ndarray]] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Unit-normalised maps ``{level: (N, C, h, w)}`` for a normalised float32 batch (N, 3, H, W)."""
-        compiled = self.prepare(levels, x.shape[2], x.shape[3], calibration)
+        compiled = self.prepare(levels, x.shape[2], x.shape[3], precision, calibration)
 
         def run(chunk: np.ndarray) -> list[np.ndarray]:
             request = compiled.create_infer_request()  # one per call: concurrent refinements stay independent

@@ -157,20 +157,7 @@ def calibration_sample(images: int, count: int, seed: int = 0) -> np.ndarray:
 
 def has_neighbour(table, i: int, radius_m: float) -> bool:
     """Whether database image ``i`` has another image within ``radius_m``."""
-    from services.common.geo import distances_m
-
-    d = distances_m(
-        table.lat[i],
-        table.lon[i],
-        table.east[i],
-        table.north[i],
-        table.zone[i],
-        table.lat,
-        table.lon,
-        table.east,
-        table.north,
-        table.zone,
-    )
+    d = table.distances_m(i)
     d[i] = np.inf
     return bool((d <= radius_m).any())
 
@@ -204,22 +191,7 @@ def make_pseudo_queries(
 
 def image_distance_m(table, i: int, j: int) -> float:
     """Metres between database images ``i`` and ``j``."""
-    from services.common.geo import distances_m
-
-    return float(
-        distances_m(
-            table.lat[i],
-            table.lon[i],
-            table.east[i],
-            table.north[i],
-            table.zone[i],
-            table.lat[j : j + 1],
-            table.lon[j : j + 1],
-            table.east[j : j + 1],
-            table.north[j : j + 1],
-            table.zone[j : j + 1],
-        )[0]
-    )
+    return float(table.distances_m(i, [j])[0])
 
 
 def pseudo_retrieval(pseudo: PseudoQueries, table, store, radius_m: float, k: int = 20):

@@ -28,7 +28,6 @@ from tqdm import tqdm
 
 from services.common.calibration import conformal_quantile, min_conformal_samples
 from services.common.errors import DatasetError, InvalidOption
-from services.common.geo import distances_m
 from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import (
     GeoRegistration,
@@ -756,18 +755,7 @@ def calibrate_accuracy(
 def _farther_than_radius(table: ImageTable, row: int, ranked: list[int]) -> list[int]:
     """``ranked`` less the images within the retrieval radius of ``row``: the places a wrong
     retrieval answer would be (metres as the retrieval calibration measures them)."""
-    d = distances_m(
-        table.lat[row],
-        table.lon[row],
-        table.east[row],
-        table.north[row],
-        table.zone[row],
-        table.lat[ranked],
-        table.lon[ranked],
-        table.east[ranked],
-        table.north[ranked],
-        table.zone[ranked],
-    )
+    d = table.distances_m(row, ranked)
     return [r for r, distance in zip(ranked, d) if distance > DEFAULT_RADIUS_M]
 
 

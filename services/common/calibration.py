@@ -225,21 +225,7 @@ def retrieval_margin(table, ids: np.ndarray, similarities: np.ndarray, radius_m:
     candidate more than ``radius_m`` from it (a rival place), or minus the last one when every
     candidate is near the top. The builder fits the calibration on it and the cascade applies
     it, so both must compute it here."""
-    from services.common.geo import distances_m
-
-    top = ids[0]
-    d = distances_m(
-        table.lat[top],
-        table.lon[top],
-        table.east[top],
-        table.north[top],
-        table.zone[top],
-        table.lat[ids],
-        table.lon[ids],
-        table.east[ids],
-        table.north[ids],
-        table.zone[ids],
-    )
+    d = table.distances_m(ids[0], ids)
     far = similarities[d > radius_m]
     return float(similarities[0] - far[0]) if len(far) else float(similarities[0] - similarities[-1])
 

@@ -104,6 +104,25 @@ class ImageTable:
     def has_pose(self, i: int) -> bool:
         return bool(np.isfinite(self.qvec[i]).all())
 
+    def distances_m(self, i: int, ids=None) -> np.ndarray:
+        """Metres from image ``i`` to the images ``ids`` (default: every image), as every 25 m
+        judgement between database images measures them (:func:`services.common.geo.distances_m`)."""
+        from services.common.geo import distances_m
+
+        ids = slice(None) if ids is None else np.asarray(ids, dtype=np.int64)
+        return distances_m(
+            self.lat[i],
+            self.lon[i],
+            self.east[i],
+            self.north[i],
+            self.zone[i],
+            self.lat[ids],
+            self.lon[ids],
+            self.east[ids],
+            self.north[ids],
+            self.zone[ids],
+        )
+
     @classmethod
     def from_records(cls, records: list[ImageRecord]) -> ImageTable:
         nan4, nan3 = (np.nan,) * 4, (np.nan,) * 3

@@ -39,7 +39,7 @@ from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
 from services.index.dnc import DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence
-from services.rerank.calibration import fit_inlier_calibration
+from services.rerank.calibration import fit_rerank_calibration
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -118,17 +118,19 @@ def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> 
 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
     """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
-    answer. Its inliers and whether it is right give the curve; the stage states the radius the
+    answer. The list's evidence (the best's inliers, its margin over the best rival place) and
+    whether the best is right give the curve; the stage states the radius the
     curve is the probability of (the map's 25 m), so its accuracy_m and confidence agree."""
     old = artifact.manifest.calibration.get(Stage.RERANK, {})
-    inliers, right = [], []
+    evidence, right = [], []
     for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
         best = result.candidates[0]
         distance = float(run.distances[row, ids.index(best.image_id)])
-        inliers.append(best.inliers)
+        evidence.append(result.detail["evidence"])
         right.append(distance <= POSITIVE_RADIUS_M)
     right = np.asarray(right, dtype=bool)
-    before = Calibration.from_dict(old).probability(inliers=inliers) if is_calibration(old) else np.nan
+    features = {name: np.array([e[name] for e in evidence]) for name in evidence[0]}
+    before = Calibration.from_dict(old).probability(**features) if is_calibration(old) else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
         log.warning(
             "rerank: all %d answers were %s; its calibration stays as built",
@@ -144,13 +146,13 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     }
     new = {
         **kept,
-        **fit_inlier_calibration(inliers, right).to_dict(),
+        **fit_rerank_calibration(features, right).to_dict(),
         "method": f"{len(right)} geotagged queries ({source})",
         "samples": len(right),
         "top1_correct": float(right.mean()),
         "accuracy_m": POSITIVE_RADIUS_M,
     }
-    after = Calibration.from_dict(new).probability(inliers=inliers)
+    after = Calibration.from_dict(new).probability(**features)
     return StageCalibration(
         Stage.RERANK, len(right), float(right.mean()), float(np.mean(before)), float(np.mean(after)), new
     )

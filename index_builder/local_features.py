@@ -16,7 +16,7 @@ from services.common.manifest import DEFAULT_RADIUS_M, RerankSection
 from services.common.mapstore import ImageTable
 from services.index.store import FaissStore
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
-from services.rerank.calibration import INLIER_TRANSFORMS
+from services.rerank.calibration import RERANK_TRANSFORMS, rerank_evidence
 from services.rerank.config import FeatureConfig
 from services.rerank.features import LOCAL_FEATURES, make_extractor
 from services.rerank.reranker import Reranker
@@ -51,17 +51,25 @@ def calibrate_rerank(
 ) -> dict:
     """On the first ``samples`` pseudo-queries (perturbed held-out database images,
     :mod:`index_builder.pseudo_queries`): each one's local features re-rank its own top-k
-    retrieval (its original left out where its place has other images); the best candidate's
-    inliers and whether it is within the map's radius give the calibration. The stage states
+    retrieval (its original left out where its place has other images); the re-ranked list's
+    evidence (the best's inliers, its margin over the best rival place) and whether the best is
+    within the map's radius give the calibration. The stage states
     that radius as its accuracy, the confidence being the probability it holds."""
     reranker = Reranker(config, FeatureCacheReader(directory / RerankSection.FEATURES_DIR))
     extract = make_extractor(config)
     rows, ids_per_row, _, _ = pseudo_retrieval(pseudo, table, store, DEFAULT_RADIUS_M, k)
-    inliers, correct = [], []
+    evidence, correct = [], []
     for row, ids in list(zip(rows, ids_per_row))[:samples]:
         ranked = reranker.rerank_features(extract(pseudo.images[row]), [str(int(j)) for j in ids[:k]])
         best = ranked.verifications[0]
-        inliers.append(best.inliers)
+        evidence.append(
+            rerank_evidence(
+                table,
+                [int(v.image_id) for v in ranked.verifications],
+                [v.inliers for v in ranked.verifications],
+                DEFAULT_RADIUS_M,
+            )
+        )
         correct.append(image_distance_m(table, int(pseudo.sample[row]), int(best.image_id)) <= DEFAULT_RADIUS_M)
     correct = np.array(correct, dtype=bool)
     out = {
@@ -73,7 +81,8 @@ def calibrate_rerank(
     }
     if len(correct):
         # shrunk toward the prior, so a split of one outcome still fits (near, not at, 0 or 1)
-        out.update(Calibration.fit({"inliers": np.asarray(inliers, np.float64)}, correct, INLIER_TRANSFORMS).to_dict())
+        features = {name: np.array([e[name] for e in evidence]) for name in evidence[0]}
+        out.update(Calibration.fit(features, correct, RERANK_TRANSFORMS).to_dict())
     else:
         out.update({"kind": "none", "reason": "no pseudo-query had candidates to re-rank"})
     log.info(

@@ -77,7 +77,7 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     assert gaps[1] < 0.08, gaps
     assert "retrieval confidence: mean" in format_table(reports[1])
 
-    # re-ranking: the inlier curve re-fitted on the same queries' best verified candidates
+    # re-ranking: the curve (inliers, place margin) re-fitted on the same queries' best verified candidates
     rerank = result.stages[2]
     assert rerank.queries == 56 and 0 < rerank.right < 1
     assert abs(rerank.mean_after - rerank.right) < 0.05  # a logistic fit matches its base rate
@@ -85,7 +85,8 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     # the build fit its curve on pseudo-queries; the geotagged queries' curve replaces it
     assert before.manifest.calibration["rerank"]["method"].startswith("pseudo-queries")
     assert after.manifest.calibration["rerank"]["kind"] == "logistic"
-    assert after.manifest.calibration["rerank"]["transforms"] == ["log1p"]
+    assert after.manifest.calibration["rerank"]["features"] == ["inliers", "place_margin"]
+    assert after.manifest.calibration["rerank"]["transforms"] == ["log1p", "identity"]
     assert "reason" not in after.manifest.calibration["rerank"]
 
     calibration = after.manifest.calibration["retrieve"]

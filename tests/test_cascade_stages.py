@@ -13,6 +13,7 @@ import pytest
 from index_builder.build import BuildOptions, build_map
 from index_builder.demo import QUERY_POSES_FILE
 from index_builder.sfm import SCENE_DEPTH
+from services.common.calibration import Calibration
 from services.common.datasets import read_vpr_folder
 from services.common.geo import haversine_m
 from services.common.geometry import Camera, Pose, pose_errors
@@ -184,6 +185,38 @@ def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_casca
     assert pose is None and out.status == "low_confidence", out.detail
     assert "above every held-out database image's" in out.detail["message"]
     assert out.detail["acceptance"]["right"]["of"] == len(artifact.manifest.sfm.localization["accuracy"]["held_out"])
+
+
+def test_the_rerank_confidence_reads_the_place_margin_and_an_older_map_the_inliers_alone(town_cascade):
+    """The build fit the re-ranking on its best candidate's inliers and its margin over the best
+    rival place; the stage reports that evidence, and its confidence is the map's curve at it,
+    worked here from the evidence by hand. A map fit before the margin (its curve names the
+    inliers only) is served by that curve."""
+    from services.rerank.service import MapReranker
+
+    cascade, artifact, queries = town_cascade
+    stored = artifact.manifest.calibration["rerank"]
+    assert stored["features"] == ["inliers", "place_margin"] and stored["transforms"] == ["log1p", "identity"]
+    record = next(r for r in queries.records if r.note == "query0")
+    rgb = read_image_file(queries.root / record.path)
+    result = cascade.localize(rgb, LocalizeOptions(map=artifact.name, until="rerank", budget_ms=60_000))
+    rerank = stage(result, "rerank")
+    evidence = rerank.detail["evidence"]
+    assert evidence["inliers"] == result.candidates[0].inliers
+    z = stored["bias"] + sum(
+        w * (x - m) / sd
+        for w, x, m, sd in zip(
+            stored["weights"],
+            (np.log1p(evidence["inliers"]), evidence["place_margin"]),
+            stored["mean"],
+            stored["std"],
+        )
+    )
+    assert rerank.confidence == pytest.approx(1 / (1 + np.exp(-z)))
+    older = MapReranker(artifact)
+    older.calibration = Calibration.from_dict({"kind": "logistic-log1p-inliers", "intercept": -4.0, "slope": 1.5})
+    out = older.verify(rgb, [c.image_id for c in result.candidates[:10]])
+    assert out.confidence == pytest.approx(1 / (1 + np.exp(4.0 - 1.5 * np.log1p(evidence["inliers"]))))
 
 
 def test_until_classify_answers_at_cell_level(town_cascade):

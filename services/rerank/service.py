@@ -1,5 +1,6 @@
 """The re-rank stage's algorithm side, per map version: the map's cached local features, a
-:class:`Reranker` with the map's preset and inlier calibration, and the drawing of a match."""
+:class:`Reranker` with the map's preset, the confidence from the map's calibration of the
+re-ranked list's evidence (:mod:`services.rerank.calibration`), and the drawing of a match."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from services.common.mapstore import MapArtifact, read_thumbnail
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import MapRef, RerankOutput, Verified
 from services.rerank.cache import FeatureCacheReader
+from services.rerank.calibration import rerank_evidence
 from services.rerank.config import FeatureConfig
 from services.rerank.drawing import draw_verification_png
 from services.rerank.reranker import Reranker
@@ -25,21 +27,28 @@ class MapReranker:
 
     def __init__(self, artifact: MapArtifact):
         section = artifact.manifest.rerank
-        calibration = artifact.manifest.calibration.get("rerank")
+        calibration = artifact.manifest.calibration.get("rerank") or {}
         self.artifact = artifact
         self.config = FeatureConfig.from_dict(section.config)
-        self.reranker = Reranker(
-            self.config,
-            FeatureCacheReader(artifact.dir / section.FEATURES_DIR),
-            Calibration.from_dict(calibration) if is_calibration(calibration) else None,
-        )
+        self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR))
+        self.calibration = Calibration.from_dict(calibration) if is_calibration(calibration) else None
+        # the radius the stage states and its place margin's rivals lie beyond (the cascade's too)
+        self.radius_m = float(calibration.get("accuracy_m", artifact.manifest.retrieval_radius_m))
         self._lock = threading.Lock()
 
     def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:
         with self._lock:
             result = self.reranker.rerank(rgb, [str(i) for i in candidate_ids])
         best = result.best
-        confidence = float(best.confidence) if best is not None and best.confidence is not None else 0.0
+        evidence = None
+        if result.verifications:
+            evidence = rerank_evidence(
+                self.artifact.images,
+                [int(v.image_id) for v in result.verifications],
+                [v.inliers for v in result.verifications],
+                self.radius_m,
+            )
+        confidence = float(self.calibration.probability(**evidence)) if self.calibration and evidence else 0.0
         png = None
         if want_png and best is not None:
             png = self._draw(rgb, best)
@@ -50,6 +59,7 @@ class MapReranker:
                 "preset": self.config.name,
                 "min_inliers": self.config.min_inliers,
                 "query_keypoints": result.query_keypoints,
+                "evidence": evidence,
                 "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()},
             },
             matches_png=png,

@@ -53,6 +53,7 @@ from services.pose.pnp import (
     sift_extractor,
 )
 from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures, localize_photo
+from services.pose.sfm_map import sigma_support
 
 log = logging.getLogger("vloc.sfm")
 
@@ -763,13 +764,16 @@ def _factors(held: list[HeldOut], wrong: list[HeldOut]) -> dict:
     localized = [h for h in held if not h.reason]
     position = [h.position_error / (h.result.position_sigma * h.units) for h in localized]
     orientation = [h.angle_deg / h.result.orientation_sigma_deg for h in localized]
-    # the serving check (SfmLocalizer): a pose less certain than every held-out one is refused
-    support = max((h.result.position_sigma * h.units for h in localized), default=math.inf)
+    # the serving check (SfmLocalizer), on the support as the map stores it: a pose less
+    # certain than every held-out one is refused
+    reports = [h.report() for h in held]
+    support = sigma_support(reports)
+    support = math.inf if support is None else support
     accepted = [not h.reason and h.result.position_sigma * h.units <= support for h in wrong]
     return {
         "position": _factor(position),
         "orientation": _factor(orientation),
-        "held_out": [h.report() for h in held],
+        "held_out": reports,
         "wrong_candidates": {
             "radius_m": DEFAULT_RADIUS_M,
             "accepted": sum(accepted),

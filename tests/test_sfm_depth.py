@@ -32,3 +32,28 @@ def test_keypoints_on_smooth_depth_lift_onto_their_surface_and_edges_are_dropped
     assert np.allclose(xyz[:200, 1], -2.0 + 5.0) and np.allclose(xyz[200:, 1], -2.0 + 10.0)
     pixels, z = pose.project(CAMERA, xyz)
     assert np.allclose(pixels, keypoints[:400], atol=1e-6) and (z > 0).all()
+
+
+def test_the_build_judges_wrong_candidates_by_the_support_the_server_reads():
+    """The server refuses a pose whose sigma is above every held-out one as the map stores them
+    (rounded to 5 decimals); the build's count of wrong candidates PnP would accept must use that
+    same number, not the unrounded one: a sigma between the two is accepted by both."""
+    from index_builder.sfm import HeldOut, _factors
+    from services.pose.pnp import PnPResult
+    from services.pose.sfm_map import sigma_support
+
+    camera = Camera.pinhole(320, 240, 300.0)
+
+    def held_out(row: int, sigma: float, error: float = 0.01) -> HeldOut:
+        result = PnPResult(Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), camera, "request", 100, 80)
+        result.position_sigma, result.orientation_sigma_deg = sigma, 0.1
+        return HeldOut(row, result, position_error=error, angle_deg=0.05)
+
+    held = [held_out(0, 0.0123456789), held_out(1, 0.01)]
+    between = held_out(2, 0.012348)  # above the unrounded 0.0123457, under the stored 0.01235
+    beyond = held_out(3, 0.0124)
+    factors = _factors(held, [between, beyond])
+    stored = sigma_support(factors["held_out"])
+    assert stored == 0.01235
+    accepted = [image["accepted"] for image in factors["wrong_candidates"]["images"]]
+    assert accepted == [0.012348 <= stored, 0.0124 <= stored] == [True, False]

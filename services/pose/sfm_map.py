@@ -42,6 +42,14 @@ def pnp_intrinsics(detail: dict, width: int, height: int) -> dict:
     }
 
 
+def sigma_support(held_out: list[dict]) -> float | None:
+    """The largest predicted position sigma (model units) among the held-out images a factor was
+    fit on, as the map stores them (``sfm.localization.accuracy.held_out``): a pose less certain
+    than all of them is outside what the factor was shown to cover. The build judges its wrong
+    candidates by this value too, so both apply one rule to one number."""
+    return max((h["sigma"] for h in held_out if "sigma" in h), default=None)
+
+
 class SfmLocalizer:
     def __init__(self, artifact: MapArtifact):
         section: SfmSection = artifact.manifest.sfm
@@ -77,8 +85,7 @@ class SfmLocalizer:
         # a pose less certain than all of them is outside what the factor was shown to cover (on
         # the demo town, a pose from another street's candidates: 0.76 m against at most 0.10 m)
         self.sigma_support = {
-            known: max((h["sigma"] for h in calibration.get("held_out", []) if "sigma" in h), default=None)
-            for known, calibration in by_intrinsics.items()
+            known: sigma_support(calibration.get("held_out", [])) for known, calibration in by_intrinsics.items()
         }
         # how often PnP accepted held-out database images' poses from their right candidates and
         # (maps built since it was measured) from wrong ones, farther than the retrieval radius:

@@ -105,12 +105,7 @@ class DescriptorExtractor:
         if len(tensors) == 1 and batcher is not None:
             raw = batcher(tensors[0])[None]
         else:
-            raw = np.empty((len(tensors), self.raw_dim), dtype=np.float32)
-            by_shape: dict[tuple[int, ...], list[int]] = {}
-            for i, tensor in enumerate(tensors):
-                by_shape.setdefault(tuple(tensor.shape), []).append(i)
-            for rows in by_shape.values():
-                raw[rows] = self.forward(torch.stack([tensors[i] for i in rows]))
+            raw = self._forward_by_shape(len(tensors), tensors.__getitem__)
         rows = self.pca(raw) if self.pca else raw
         if processing.merge == "mean":
             rows = one_vector(rows)[None]
@@ -125,6 +120,14 @@ class DescriptorExtractor:
         """Extract ``count`` images fetched by ``load(i)``; images are grouped by their
         preprocessed size so that batches never need padding. ``progress`` (a tqdm bar) is
         advanced per image."""
+        out = self._forward_by_shape(count, lambda i: self.preprocess(load(i)), progress)
+        return self.pca(out) if self.pca else out
+
+    def _forward_by_shape(
+        self, count: int, tensor: Callable[[int], torch.Tensor], progress: Iterable | None = None
+    ) -> np.ndarray:
+        """The network's raw ``(count, raw_dim)`` rows for the network inputs ``tensor(i)``, run in
+        batches of one input size (up to ``batch_size``), never holding many inputs at once."""
         out = np.empty((count, self.raw_dim), dtype=np.float32)
         pending: dict[tuple[int, int], list[tuple[int, torch.Tensor]]] = {}
 
@@ -134,9 +137,9 @@ class DescriptorExtractor:
             out[[i for i, _ in items]] = self.forward(batch)
 
         for i in range(count):
-            tensor = self.preprocess(load(i))
-            shape = tuple(tensor.shape[1:])
-            pending.setdefault(shape, []).append((i, tensor))
+            x = tensor(i)
+            shape = tuple(x.shape[1:])
+            pending.setdefault(shape, []).append((i, x))
             if len(pending[shape]) >= self.batch_size:
                 flush(shape)
             elif sum(map(len, pending.values())) >= 4 * self.batch_size:
@@ -147,4 +150,4 @@ class DescriptorExtractor:
                 progress.update(1)
         for shape in list(pending):
             flush(shape)
-        return self.pca(out) if self.pca else out
+        return out

@@ -89,6 +89,7 @@ class BuildOptions:
     # extracted and matched with the re-ranking's XFeat configuration, else xfeat-mnn's)
     sfm_features: str = DEFAULT_SFM_FEATURES
     refine_calibration_runs: int = DEFAULT_REFINE_CALIBRATION_RUNS  # MCLoc runs fitting the refine radius
+    refine_preset: str = "cpu"  # the scene's MCLoc schedule (services.pose.mcloc.PRESETS)
     version: str | None = None
     make_current: bool = True
     progress: bool = True
@@ -264,6 +265,12 @@ def build_map(
         from index_builder.sfm import check_sfm_features
 
         check_sfm_features(options.sfm_features, table, options.colmap_model)
+    if options.refine_preset != BuildOptions.refine_preset and not options.scene:
+        raise DatasetError(f"--refine-preset {options.refine_preset} needs --scene (MCLoc refines over a scene model)")
+    if options.scene:  # refused before any extraction: a schedule this machine cannot run or calibrate
+        from services.pose.mcloc import check_preset_runs_here
+
+        check_preset_runs_here(options.refine_preset)
     chunks = None
     if resume:
         key = work_key(Path(source), image_root, name, options, dataset)
@@ -400,7 +407,9 @@ def _build_into(
         seconds["rerank_calibrate"] = time.perf_counter() - t
     sections["sequences"] = write_runs(writer.dir, dataset.records)
     if options.scene:
-        sections["scene"] = write_scene(writer.dir, Path(options.scene), options.scene_geo, table)
+        sections["scene"] = write_scene(
+            writer.dir, Path(options.scene), options.scene_geo, table, options.refine_preset
+        )
         if options.refine_calibration_runs:
             t = time.perf_counter()
             scene = sections["scene"]

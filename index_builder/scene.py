@@ -16,7 +16,9 @@ from services.common.mapstore import ImageTable
 COMPANION_SUFFIXES = {".mtl", ".png", ".jpg", ".jpeg"}
 
 
-def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | None, table: ImageTable) -> dict:
+def write_scene(
+    directory: Path, scene: Path, geo: tuple[float, float, float] | None, table: ImageTable, preset: str = "cpu"
+) -> dict:
     if not scene.is_file():
         raise DatasetError(f"scene model {scene} does not exist")
     posed = int(np.isfinite(table.qvec).all(axis=1).sum())
@@ -43,5 +45,5 @@ def write_scene(directory: Path, scene: Path, geo: tuple[float, float, float] | 
         "up": [0.0, 0.0, 1.0],
         "posed_images": posed,
         "geo": {"type": "enu", "lat": lat, "lon": lon, "height": height, "axes": "x east, y north, z up (metres)"},
-        "refine": {"preset": "cpu", "scale": 1.0},
+        "refine": {"preset": preset, "scale": 1.0},
     }

@@ -58,3 +58,17 @@ def town(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("town")
     artifact, queries = build_demo_map(workdir, workdir / "maps")
     return artifact, queries
+
+
+@pytest.fixture
+def cpu_without_bf16(monkeypatch):
+    """OpenVINO reports this CPU without native bf16 (AVX512_BF16, AMX), whatever it has."""
+    import openvino as ov
+
+    real = ov.Core.get_property
+
+    def without_bf16(core, device, name, *args):
+        value = real(core, device, name, *args)
+        return [c for c in value if c != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else value
+
+    monkeypatch.setattr(ov.Core, "get_property", without_bf16)

@@ -141,3 +141,20 @@ def test_compressed_index_with_rescore_matches_exact_top1(corridor_map, maps_dir
     compressed = FaissStore.build(x, "PQ16x4", rescore=50).search(x[:50], 5)
     assert np.array_equal(exact.ids[:, 0], compressed.ids[:, 0])
     assert np.allclose(exact.similarities, compressed.similarities, atol=1e-5)
+
+
+def test_a_refine_schedule_the_machine_cannot_run_is_refused_before_the_build(
+    shared_data, tmp_path, capsys, cpu_without_bf16
+):
+    """Refused in one line before any extraction: a bf16 schedule on a CPU without native bf16,
+    an unknown schedule, and a schedule with no scene to refine over."""
+    corridor = str(shared_data / "corridor" / "database")
+    common = ["--name", "x", "--maps-dir", str(tmp_path), "--quiet"]
+    scene = ["--scene", str(shared_data / "meshes" / "cow" / "cow.obj"), "--scene-geo", "45,7,0"]
+    assert main(["build", corridor, *common, *scene, "--refine-preset", "cpu-bf16"]) == 2
+    assert "bf16 features need a CPU that computes bf16 natively" in capsys.readouterr().err
+    assert main(["build", corridor, *common, *scene, "--refine-preset", "fastest"]) == 2
+    assert "unknown refinement preset 'fastest'" in capsys.readouterr().err
+    assert main(["build", corridor, *common, "--refine-preset", "cpu-bf16"]) == 2
+    assert "--refine-preset cpu-bf16 needs --scene" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

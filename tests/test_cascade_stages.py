@@ -15,6 +15,7 @@ from index_builder.demo import QUERY_POSES_FILE
 from index_builder.sfm import SCENE_DEPTH
 from services.common.calibration import Calibration
 from services.common.datasets import read_vpr_folder
+from services.common.errors import InvalidOption
 from services.common.geo import haversine_m
 from services.common.geometry import Camera, Pose, pose_errors
 from services.common.images import read_image_file
@@ -159,6 +160,34 @@ def test_the_answer_comes_with_the_picture_of_its_own_pose(town_cascade):
     a_metre_off = Pose.from_center(answer.R, answer.center + np.array([1.0, 0.0, 0.0]))
     at_answer, off = (scene.render(camera, [pose]).color[0].astype(float) for pose in (answer, a_metre_off))
     assert np.abs(picture - at_answer).mean() < 1.0 < np.abs(picture - off).mean() / 5
+
+
+def test_a_map_whose_schedule_cannot_run_here_still_serves_pnp_and_says_why_mcloc_cannot(
+    town_cascade, cpu_without_bf16
+):
+    """A map built with the bf16 schedule, served on a CPU without bf16: it loads, PnP answers
+    (its MCLoc runs cpu-near, all f32), and MCLoc with the map's schedule is refused with the
+    reason (an InvalidOption: the cascade reports the refine stage skipped, saying it)."""
+    from services.common.mapstore import MapArtifact
+    from services.pose.service import MapPose
+
+    _, artifact, queries = town_cascade
+    served = MapArtifact.open(artifact.dir.parent.parent, artifact.name, artifact.version)
+    served.manifest.scene.refine.preset = "cpu-bf16"
+    pose_map = MapPose(served)
+    assert "refine schedule 'cpu-bf16' cannot run here" in pose_map.scene.preset_unavailable
+    record = next(r for r in queries.records if r.note == "query0")
+    rgb = read_image_file(queries.root / record.path)
+    candidates = [
+        c.image_id
+        for c in town_cascade[0]
+        .localize(rgb, LocalizeOptions(map=artifact.name, until="rerank", budget_ms=60_000))
+        .candidates
+    ]
+    out = pose_map.refine(rgb, candidates[0], None, None, 30.0, False, candidates)
+    assert out.status == "ok" and out.detail["method"] == "pnp", out.detail
+    with pytest.raises(InvalidOption, match="cannot run here: bf16 features need a CPU"):
+        pose_map.refine(rgb, candidates[0], None, None, 30.0, False, [])  # MCLoc from a candidate's pose
 
 
 def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_cascade):

@@ -236,18 +236,9 @@ def test_bf16_features_are_compiled_in_bf16_and_agree_with_f32_on_real_photos(li
         assert int(np.argmin(feature_distance(bf16[query], f32).numpy())) == query
 
 
-def test_bf16_features_are_refused_on_a_cpu_without_native_bf16(monkeypatch):
+def test_bf16_features_are_refused_on_a_cpu_without_native_bf16(cpu_without_bf16):
     """Elsewhere OpenVINO would run f32 under the bf16 name: the schedule is refused, saying why."""
-    import openvino as ov
-
     features = DenseFeatures("efficientnet_lite0", runtime="openvino")
-    real = ov.Core.get_property
-
-    def without_bf16(core, device, name, *args):
-        value = real(core, device, name, *args)
-        return [c for c in value if c != "BF16"] if name == "OPTIMIZATION_CAPABILITIES" else value
-
-    monkeypatch.setattr(ov.Core, "get_property", without_bf16)
     with pytest.raises(InvalidOption, match="bf16 features need a CPU that computes bf16 natively"):
         features(random_images(1), "s8", precision="bf16")
     assert features(random_images(1), "s8")["s8"].shape == (1, 40, 12, 16)  # f32 is unaffected

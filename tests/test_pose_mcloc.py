@@ -163,3 +163,15 @@ def test_a_schedule_key_names_what_shapes_the_scores_and_nothing_else():
     smaller = dataclasses.replace(cpu, stages=(*cpu.stages[:-1], dataclasses.replace(cpu.stages[-1], resolution=160)))
     assert renamed.schedule_key == cpu.schedule_key
     assert len({cpu.schedule_key, smaller.schedule_key, PRESETS["cpu-near"].schedule_key}) == 3
+
+
+def test_the_bf16_preset_is_the_cpu_schedule_with_bf16_finer_stages_and_says_where_it_cannot_run(cpu_without_bf16):
+    from services.pose.mcloc import check_preset_runs_here
+
+    cpu, bf16 = PRESETS["cpu"], PRESETS["cpu-bf16"]
+    assert [s.feature_precision for s in bf16.stages] == ["int8", "bf16", "bf16"]
+    as_f32 = [dataclasses.replace(s, feature_precision=c.feature_precision) for s, c in zip(bf16.stages, cpu.stages)]
+    assert tuple(as_f32) == cpu.stages and bf16.schedule_key != cpu.schedule_key  # its scores differ
+    assert check_preset_runs_here("cpu") is cpu
+    with pytest.raises(InvalidOption, match="bf16 features need a CPU that computes bf16 natively"):
+        check_preset_runs_here("cpu-bf16")

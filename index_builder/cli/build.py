@@ -42,6 +42,7 @@ def build_options(args):
         colmap_model=args.colmap_model,
         sfm_features=args.sfm_features,
         refine_calibration_runs=args.refine_calibration_runs,
+        refine_preset=args.refine_preset,
         make_current=not args.no_publish,
         progress=not args.quiet,
     )
@@ -225,6 +226,14 @@ def add_parsers(sub) -> None:
         metavar="N",
         help="refine N perturbed held-out posed images (a full MCLoc run each) to fit the refine stage's "
         "accuracy radius on its score; without it a refined pose states the previous stage's radius",
+    )
+    p.add_argument(
+        "--refine-preset",
+        default="cpu",
+        metavar="PRESET",
+        help="the --scene's MCLoc schedule (services/pose/mcloc.py PRESETS; default cpu; cpu-bf16: its finer "
+        "stages in bf16, ~1.2x faster on CPUs with native bf16, refused elsewhere; cambridge: the thesis' "
+        "schedule, needs ResNet-18 weights)",
     )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument(

@@ -37,6 +37,7 @@ from services.common.geometry import (
     rotation_angle_deg,
 )
 from services.pose.features import DenseFeatures, feature_distance
+from services.pose.openvino_runtime import check_precision_runs_here
 from services.pose.render import Scene
 
 
@@ -210,6 +211,18 @@ PRESETS: dict[str, Preset] = {
         description="a few seconds per query on 2 CPU cores; ~1/10 of the thesis' renders",
     ),
 }
+# The `cpu` schedule with its finer stages' features in bf16, for CPUs that compute bf16
+# natively (AVX512_BF16, AMX; refused elsewhere): on the town protocol 1.16-1.26x faster refines
+# on a Zen 4 VM, 26 against 27 of 36 cases converged (docs/pose.md "bf16").
+PRESETS["cpu-bf16"] = dataclasses.replace(
+    PRESETS["cpu"],
+    name="cpu-bf16",
+    stages=(
+        PRESETS["cpu"].stages[0],
+        *(dataclasses.replace(stage, feature_precision="bf16") for stage in PRESETS["cpu"].stages[1:]),
+    ),
+    description="the cpu schedule, its finer stages' features in bf16 (CPUs with native bf16 only)",
+)
 # An initial pose already within ~0.5 m and ~3 degrees (PnP on verified matches, a previous
 # frame): the `cpu` schedule without its coarse s16 stage, 304 renders instead of 784.
 PRESETS["cpu-near"] = dataclasses.replace(
@@ -302,6 +315,16 @@ def prepare_features(preset: str | Preset, camera: Camera, weights_path: str | P
     for stage in preset.stages:
         small = camera.scaled_to(stage.resolution)
         extractor.prepare(stage.level, small.height, small.width, stage.feature_precision)
+
+
+def check_preset_runs_here(preset: str | Preset) -> Preset:
+    """The preset, if this machine can run every stage of it (bf16 stages need a CPU with native
+    bf16 on the OpenVINO runtime); else InvalidOption saying why."""
+    preset = get_preset(preset)
+    if Settings().runtime == "openvino":
+        for stage in preset.stages:
+            check_precision_runs_here(stage.feature_precision)
+    return preset
 
 
 def get_preset(preset: str | Preset) -> Preset:

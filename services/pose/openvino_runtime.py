@@ -38,20 +38,25 @@ from services.pose.int8 import quantize
 ov = openvino()
 
 
-def _precision_config(core: ov.Core, precision: str) -> dict:
-    """The compile option for a stage's feature precision. ``bf16`` is asked for by name and only
-    where the CPU computes it natively (AVX512_BF16, AMX): elsewhere OpenVINO would run f32 under
-    the bf16 name, and the schedule would claim speed and scores it does not have. int8 graphs
-    keep their quantised layers; the rest of them is f32."""
+def check_precision_runs_here(precision: str, core: ov.Core | None = None) -> None:
+    """``bf16`` is asked for by name and only where the CPU computes it natively (AVX512_BF16,
+    AMX): elsewhere OpenVINO would run f32 under the bf16 name, and the schedule would claim speed
+    and scores it does not have. Refused then, saying why; f32 and int8 run everywhere."""
     if precision != "bf16":
-        return OPENVINO_F32
-    capabilities = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        return
+    capabilities = (core or ov.Core()).get_property("CPU", "OPTIMIZATION_CAPABILITIES")
     if "BF16" not in capabilities:
         raise InvalidOption(
             "bf16 features need a CPU that computes bf16 natively (AVX512_BF16 or AMX); this one offers "
             f"{list(capabilities)}: use a schedule whose stages are f32 or int8 (the cpu preset)"
         )
-    return {"INFERENCE_PRECISION_HINT": "bf16"}
+
+
+def _precision_config(core: ov.Core, precision: str) -> dict:
+    """The compile option for a stage's feature precision (int8 graphs keep their quantised
+    layers; the rest of them is f32)."""
+    check_precision_runs_here(precision, core)
+    return {"INFERENCE_PRECISION_HINT": "bf16"} if precision == "bf16" else OPENVINO_F32
 
 
 class _NormalisedLevels(nn.Module):

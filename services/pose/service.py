@@ -21,7 +21,7 @@ from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
 from services.contracts.stages import IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
-from services.pose.mcloc import get_preset, prepare_features, refine
+from services.pose.mcloc import check_preset_runs_here, get_preset, prepare_features, refine
 from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics, query_camera
 
@@ -53,12 +53,22 @@ class MapScene:
         self.scene: Scene = load_scene(artifact.path(section.file), up=section.up)
         geo = section.geo
         self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
+        # a map whose schedule this machine cannot run (bf16 stages on a CPU without bf16) still
+        # loads: PnP and its MCLoc (cpu-near) serve it, and MCLoc with the map's schedule says why not
+        self.preset_unavailable = ""
+        try:
+            check_preset_runs_here(section.refine.preset)
+        except InvalidOption as exc:
+            self.preset_unavailable = f"this map's refine schedule {section.refine.preset!r} cannot run here: "
+            self.preset_unavailable += exc.message
+            log.warning("map %s: %s", artifact.manifest.name, self.preset_unavailable)
         # the feature graphs for the database cameras' shapes now, not in the first query's budget
         shapes = {(c["model"], c["width"], c["height"], tuple(c["params"])) for c in artifact.images.cameras if c}
-        for model, width, height, params in shapes:
+        for model, width, height, params in shapes if not self.preset_unavailable else ():
             prepare_features(section.refine.preset, Camera(model, width, height, list(params)))
         calibration = artifact.manifest.calibration.get("refine") or {}
-        if "accuracy" in calibration and calibration.get("schedule") != get_preset(section.refine.preset).schedule_key:
+        schedule = "" if self.preset_unavailable else get_preset(section.refine.preset).schedule_key
+        if "accuracy" in calibration and not self.preset_unavailable and calibration.get("schedule") != schedule:
             log.warning(
                 "map %s: its refine calibration was fit on another MCLoc schedule than this vloc's %r "
                 "(built by an older version?): MCLoc answers will state the previous stage's radius "
@@ -85,6 +95,8 @@ class MapScene:
         preset: str | None = None,
     ) -> PoseOutput:
         """``preset``: the MCLoc schedule, default the map's."""
+        if preset is None and self.preset_unavailable:
+            raise InvalidOption(self.preset_unavailable)
         table = self.artifact.images
         if init_pose is not None:
             start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), "request"

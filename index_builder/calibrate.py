@@ -39,7 +39,7 @@ from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
 from services.index.dnc import DnCModel, agreement_fraction
 from services.index.dnc_train import fit_confidence
-from services.rerank.calibration import fit_rerank_calibration
+from services.rerank.calibration import evidence_columns, fit_rerank_calibration
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -129,7 +129,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
         evidence.append(result.detail["evidence"])
         right.append(distance <= POSITIVE_RADIUS_M)
     right = np.asarray(right, dtype=bool)
-    features = {name: np.array([e[name] for e in evidence]) for name in evidence[0]}
+    features = evidence_columns(evidence)
     before = Calibration.from_dict(old).probability(**features) if is_calibration(old) else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
         log.warning(

@@ -16,7 +16,7 @@ from services.common.manifest import DEFAULT_RADIUS_M, RerankSection
 from services.common.mapstore import ImageTable
 from services.index.store import FaissStore
 from services.rerank.cache import FeatureCacheReader, FeatureCacheWriter
-from services.rerank.calibration import RERANK_TRANSFORMS, rerank_evidence
+from services.rerank.calibration import RERANK_TRANSFORMS, evidence_columns, rerank_evidence
 from services.rerank.config import FeatureConfig
 from services.rerank.features import LOCAL_FEATURES, make_extractor
 from services.rerank.reranker import Reranker
@@ -81,8 +81,7 @@ def calibrate_rerank(
     }
     if len(correct):
         # shrunk toward the prior, so a split of one outcome still fits (near, not at, 0 or 1)
-        features = {name: np.array([e[name] for e in evidence]) for name in evidence[0]}
-        out.update(Calibration.fit(features, correct, RERANK_TRANSFORMS).to_dict())
+        out.update(Calibration.fit(evidence_columns(evidence), correct, RERANK_TRANSFORMS).to_dict())
     else:
         out.update({"kind": "none", "reason": "no pseudo-query had candidates to re-rank"})
     log.info(

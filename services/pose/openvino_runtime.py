@@ -52,10 +52,9 @@ def check_precision_runs_here(precision: str, core: ov.Core | None = None) -> No
         )
 
 
-def _precision_config(core: ov.Core, precision: str) -> dict:
+def _precision_config(precision: str) -> dict:
     """The compile option for a stage's feature precision (int8 graphs keep their quantised
     layers; the rest of them is f32)."""
-    check_precision_runs_here(precision, core)
     return {"INFERENCE_PRECISION_HINT": "bf16"} if precision == "bf16" else OPENVINO_F32
 
 
@@ -101,6 +100,7 @@ class OpenVinoLevels:
         key = (tuple(levels), int(height), int(width), precision)
         with self._lock:
             if key not in self._compiled:
+                check_precision_runs_here(precision, self._core)  # before the trace and conversion
                 example = torch.zeros(1, 3, height, width)
                 with torch.no_grad(), warnings.catch_warnings():
                     # the tracer warns that the padding arithmetic is constant-folded (it is meant to
@@ -117,9 +117,7 @@ class OpenVinoLevels:
                 else:  # one single-thread stream per chunk; __call__ runs the chunks side by side
                     config = {"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": self.streams}
                     config["INFERENCE_NUM_THREADS"] = self.streams
-                self._compiled[key] = self._core.compile_model(
-                    graph, "CPU", {**config, **_precision_config(self._core, precision)}
-                )
+                self._compiled[key] = self._core.compile_model(graph, "CPU", {**config, **_precision_config(precision)})
             return self._compiled[key]
 
     def __call__(

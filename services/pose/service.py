@@ -57,18 +57,19 @@ class MapScene:
         # loads: PnP and its MCLoc (cpu-near) serve it, and MCLoc with the map's schedule says why not
         self.preset_unavailable = ""
         try:
-            check_preset_runs_here(section.refine.preset)
+            preset = check_preset_runs_here(section.refine.preset)
         except InvalidOption as exc:
-            self.preset_unavailable = f"this map's refine schedule {section.refine.preset!r} cannot run here: "
-            self.preset_unavailable += exc.message
+            self.preset_unavailable = (
+                f"this map's refine schedule {section.refine.preset!r} cannot run here: {exc.message}"
+            )
             log.warning("map %s: %s", artifact.manifest.name, self.preset_unavailable)
+            return
         # the feature graphs for the database cameras' shapes now, not in the first query's budget
         shapes = {(c["model"], c["width"], c["height"], tuple(c["params"])) for c in artifact.images.cameras if c}
-        for model, width, height, params in shapes if not self.preset_unavailable else ():
-            prepare_features(section.refine.preset, Camera(model, width, height, list(params)))
+        for model, width, height, params in shapes:
+            prepare_features(preset, Camera(model, width, height, list(params)))
         calibration = artifact.manifest.calibration.get("refine") or {}
-        schedule = "" if self.preset_unavailable else get_preset(section.refine.preset).schedule_key
-        if "accuracy" in calibration and not self.preset_unavailable and calibration.get("schedule") != schedule:
+        if "accuracy" in calibration and calibration.get("schedule") != preset.schedule_key:
             log.warning(
                 "map %s: its refine calibration was fit on another MCLoc schedule than this vloc's %r "
                 "(built by an older version?): MCLoc answers will state the previous stage's radius "
@@ -173,19 +174,25 @@ class MapPose:
             return pnp  # (an unregistered SfM model's frame is not the scene's)
         # PnP's camera, and so its source: MCLoc's answer says where its intrinsics came from
         pnp_camera = pnp_intrinsics(pnp.detail, rgb.shape[1], rgb.shape[0])
+
+        def pnp_answers(mcloc: dict) -> PoseOutput:
+            """PnP's pose answers, with what MCLoc did (its scores, or why it did not run) and the
+            picture of PnP's pose, not of one MCLoc ended on."""
+            pnp.detail.update(mcloc=mcloc)
+            if want_png:
+                pnp.render_png = self.scene.picture(camera_for_query(rgb, pnp_camera, None)[0], pose)
+            return pnp
+
         radius = pnp.detail.get("accuracy_m")
         if radius is not None and radius < self.mcloc_resolves_m:
             # MCLoc's last stage counts moves this small as standing still: on the demo town it
             # never bettered such a pose (docs/sfm.md), and it would cost about a second
-            pnp.detail.update(
-                mcloc={
+            return pnp_answers(
+                {
                     "skipped": f"PnP's calibrated radius ({radius:.3f} m) is finer than MCLoc "
                     f"resolves ({self.mcloc_resolves_m:.3f} m)"
                 }
             )
-            if want_png:
-                pnp.render_png = self.scene.picture(camera_for_query(rgb, pnp_camera, None)[0], pose)
-            return pnp
         mcloc = self.scene.refine(
             rgb,
             init_image_id,
@@ -198,14 +205,10 @@ class MapPose:
         # MCLoc scored the PnP pose as its start, at the level and resolution of its answer: keep
         # MCLoc's pose only where it scores better (a search that found nothing better ends on
         # PnP's pose, and the answer is PnP's)
-        chosen = mcloc if math.isfinite(mcloc.score) and mcloc.score < mcloc.detail["initial_score"] else None
-        if chosen is None:
-            pnp.detail.update(mcloc={"score": mcloc.score, "initial_score": mcloc.detail["initial_score"]})
-            if want_png:  # the answer's pose, PnP's, not the one MCLoc ended on
-                pnp.render_png = self.scene.picture(camera_for_query(rgb, pnp_camera, None)[0], pose)
-            return pnp
-        chosen.detail.update(method=RefineMethod.PNP_MCLOC.value, pnp=pnp.detail, frame=PoseFrame.ENU.value)
-        return chosen
+        if not (math.isfinite(mcloc.score) and mcloc.score < mcloc.detail["initial_score"]):
+            return pnp_answers({"score": mcloc.score, "initial_score": mcloc.detail["initial_score"]})
+        mcloc.detail.update(method=RefineMethod.PNP_MCLOC.value, pnp=pnp.detail, frame=PoseFrame.ENU.value)
+        return mcloc
 
 
 class PoseService:

@@ -34,6 +34,11 @@ def rerank_evidence(table, ranked_ids, inliers, radius_m: float) -> dict[str, fl
     return {"inliers": float(inliers[0]), "place_margin": float(np.log1p(inliers[0]) - np.log1p(rival))}
 
 
+def evidence_columns(evidence: list[dict[str, float]]) -> dict[str, np.ndarray]:
+    """Many lists' :func:`rerank_evidence` (at least one) as one array per feature, what a fit takes."""
+    return {name: np.array([e[name] for e in evidence]) for name in evidence[0]}
+
+
 def fit_rerank_calibration(evidence: dict[str, np.ndarray], correct, sample_weight=None) -> Calibration:
     """The curve on :func:`rerank_evidence`'s features (or any subset of them, ``inliers`` alone
     as before the margin); needs both outcomes: a curve fit on one class says nothing about the

@@ -270,6 +270,31 @@ def test_non_finite_and_absurd_query_numbers_get_a_422(server, photo):
             assert name in message or name.replace("_", ".", 1) in message, (name, value, r.text)
 
 
+def test_undeclared_query_parameters_and_form_fields_get_a_422_naming_them(server, photo):
+    """A misspelt option is refused, not ignored: answered with the defaults, the user would
+    believe it had been read. /localize/sequence reads no query parameter at all."""
+    url, _, _ = server
+    data = encode(photo, "JPEG")
+    r = post(url, data, {**FAST, "topk": "5", "stages": "all"})
+    assert r.status_code == 422, r.text
+    message = r.json()["error"]["message"]
+    assert "'stages', 'topk'" in message and "top_k" in message and "budget_ms" in message, message
+    r = httpx.post(
+        f"{url}/localize/sequence",
+        params={"map": "landmarks"},
+        files=[("images", ("a.jpg", data)), ("images", ("b.jpg", data))],
+        timeout=120,
+    )
+    assert r.status_code == 422, r.text
+    assert "'map'" in r.json()["error"]["message"] and "'options' part" in r.json()["error"]["message"], r.text
+    r = httpx.post(
+        f"{url}/localize", params=FAST, files={"image": ("q.jpg", data)}, data={"option": '{"top_k": 5}'}, timeout=120
+    )
+    assert r.status_code == 422, r.text
+    assert "'option'" in r.json()["error"]["message"] and "image, options" in r.json()["error"]["message"], r.text
+    assert post(url, data, {**FAST, "top_k": "5"}, options='{"top_k": 4}').status_code == 200  # declared ones pass
+
+
 REFUSED_PRIORS = {("prior_radius_m", "0"), ("prior_radius_m", "-1")}
 # a sub-normal 1e-320 is in bounds where 0 is: a coordinate, a radius, a translation, a principal point
 REFUSED_TINY = {"budget_ms", "top_k", "top_cells", "rerank_k", "intrinsics.width", "intrinsics.height"}

@@ -14,7 +14,7 @@ import uuid
 from dataclasses import asdict
 from pathlib import Path
 
-from fastapi import FastAPI, File, Form, Query, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -33,7 +33,13 @@ from services.contracts.results import LocalizeResult
 from services.contracts.stages import Stage, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
-from services.gateway.schemas import ErrorOut, LocalizeOut, describe_localize_inputs, finite_or_null
+from services.gateway.schemas import (
+    ErrorOut,
+    LocalizeOut,
+    describe_localize_inputs,
+    finite_or_null,
+    refuse_undeclared_inputs,
+)
 from services.gateway.sequence_api import install_sequence_routes
 
 log = logging.getLogger("vloc.gateway")
@@ -181,6 +187,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         response_model=LocalizeOut,
         response_model_exclude_none=True,
         summary="localize a photo",
+        dependencies=[Depends(refuse_undeclared_inputs)],
         responses={
             400: {"model": ErrorOut},
             404: {"model": ErrorOut},

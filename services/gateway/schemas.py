@@ -6,8 +6,10 @@ from __future__ import annotations
 import logging
 import math
 
+from fastapi import Request
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.common.errors import InvalidOption
 from services.contracts.stages import AnswerStatus, Stage, StageStatus
 
 log = logging.getLogger("vloc.gateway")
@@ -153,6 +155,29 @@ def describe_localize_inputs(openapi: dict, path: str = "/localize") -> dict:
     body["properties"]["options"] = {"$ref": "#/components/schemas/LocalizeOptions", "description": description}
     media["encoding"] = {"options": {"contentType": "application/json"}, "image": {"contentType": ACCEPTED_IMAGE_TYPES}}
     return openapi
+
+
+async def refuse_undeclared_inputs(request: Request) -> None:
+    """A dependency of the endpoints that take options: a query parameter or a form field that
+    the route does not declare is refused (422), not ignored. FastAPI drops both silently, so
+    ``?topk=5``, a form part named ``option`` or ``/localize/sequence?map=town`` would be
+    answered with the defaults and the user would never learn that the option was not read. The
+    route's own declaration is the list of what it takes. (The form is the one FastAPI has
+    already parsed for the endpoint, read again from Starlette's cache.)"""
+    dependant = request.scope["route"].dependant
+    path = request.url.path
+    query = {p.alias for p in dependant.query_params}
+    unknown = sorted(set(request.query_params) - query)
+    if unknown:
+        said = f"unknown query parameter{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
+        if query:
+            raise InvalidOption(f"{said}; {path} takes {', '.join(sorted(query))}")
+        raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
+    fields = {p.alias for p in dependant.body_params}
+    unknown = sorted(set((await request.form()).keys()) - fields) if fields else []
+    if unknown:
+        said = f"unknown form field{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
+        raise InvalidOption(f"{said}; {path} takes the form fields {', '.join(sorted(fields))}")
 
 
 def finite_or_null(value, path: str = "body", bad: list[str] | None = None):

@@ -16,7 +16,7 @@ import threading
 import time
 import uuid
 
-from fastapi import FastAPI, File, Form, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 
 from services.common.admission import Admission
 from services.common.config import Settings
@@ -26,7 +26,7 @@ from services.common.images import decode_image
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions
 from services.gateway.auth import Auth, request_key
 from services.gateway.cascade import Cascade
-from services.gateway.schemas import ErrorOut
+from services.gateway.schemas import ErrorOut, refuse_undeclared_inputs
 from services.gateway.sequence import SequenceSession, TrackMaps
 
 NEW_SESSION = "new"
@@ -89,6 +89,7 @@ def install_sequence_routes(
     @app.post(
         "/localize/sequence",
         summary="localize several frames in order (or continue a session): an answer per frame and the track",
+        dependencies=[Depends(refuse_undeclared_inputs)],
         responses={
             400: {"model": ErrorOut},
             404: {"model": ErrorOut},

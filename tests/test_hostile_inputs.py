@@ -295,6 +295,25 @@ def test_undeclared_query_parameters_and_form_fields_get_a_422_naming_them(serve
     assert post(url, data, {**FAST, "top_k": "5"}, options='{"top_k": 4}').status_code == 200  # declared ones pass
 
 
+def test_what_starlette_refuses_comes_in_the_error_shape_too(server):
+    """A body the multipart parser cannot read, a path that does not exist, a method a path does
+    not take: refused before any handler runs, and still {"error": {"code", "message"}}, not
+    Starlette's bare {"detail"} (schemathesis found the first)."""
+    url, _, _ = server
+    broken = b'--abc\r\nContent-Disposition: form-data; name="image"; filename="a"\r\nBad\rHeader: x\r\n\r\nxx\r\n--abc--\r\n'
+    r = httpx.post(
+        f"{url}/localize", content=broken, headers={"content-type": "multipart/form-data; boundary=abc"}, timeout=60
+    )
+    assert r.status_code == 400 and r.json()["error"]["code"] == "invalid_request", r.text
+    assert "multipart/form-data part named 'image'" in r.json()["error"]["message"], r.text
+    r = httpx.post(f"{url}/localise", timeout=60)
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", r.text
+    assert "POST /localise" in r.json()["error"]["message"] and "/docs" in r.json()["error"]["message"], r.text
+    r = httpx.get(f"{url}/localize", timeout=60)
+    assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed", r.text
+    assert r.headers["allow"] == "POST", r.headers
+
+
 REFUSED_PRIORS = {("prior_radius_m", "0"), ("prior_radius_m", "-1")}
 # a sub-normal 1e-320 is in bounds where 0 is: a coordinate, a radius, a translation, a principal point
 REFUSED_TINY = {"budget_ms", "top_k", "top_cells", "rerank_k", "intrinsics.width", "intrinsics.height"}

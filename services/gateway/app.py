@@ -18,6 +18,7 @@ from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.common import metrics
 from services.common.admission import Admission
@@ -53,6 +54,17 @@ def error_response(exc: VlocError, request_id: str | None = None) -> JSONRespons
     return JSONResponse(body, status_code=exc.http_status, headers=exc.headers())
 
 
+# Starlette's own refusals, said as vloc says its errors (a code to switch on, a message to act on)
+HTTP_ERRORS = {
+    400: (
+        "invalid_request",
+        "the request body could not be parsed ({detail}); send the photo as a multipart/form-data part named 'image'",
+    ),
+    404: ("not_found", "no endpoint {method} {path}; the API is listed at /docs"),
+    405: ("method_not_allowed", "{path} does not take {method} (see the Allow header, and /docs)"),
+}
+
+
 # answers worth remembering: a degraded or failed one must not outlive the outage that caused it
 CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")  # AnswerStatus values
 
@@ -80,6 +92,17 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     @app.exception_handler(VlocError)
     async def vloc_error(request: Request, exc: VlocError):
         return error_response(exc, getattr(request.state, "request_id", None))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        # what Starlette answers before a handler runs (no such path, a method the path does not
+        # take, a multipart body it cannot parse) in the same {"error": ...} shape as the rest
+        code, template = HTTP_ERRORS.get(exc.status_code, (f"http_{exc.status_code}", "{detail}"))
+        message = template.format(method=request.method, path=request.url.path, detail=exc.detail)
+        body = {"error": {"code": code, "message": message}}
+        if rid := getattr(request.state, "request_id", None):
+            body["request_id"] = rid
+        return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):

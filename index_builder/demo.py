@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.datasets import ImageRecord, write_csv
-from services.common.geo import haversine_m
+from services.common.geo import format_metres, haversine_m
 from services.common.georegistration import GeoRegistration
 from services.common.images import encode_jpeg
 
@@ -164,10 +164,10 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
             true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
             estimate = result.pose["world_to_camera"]
             metres, degrees = pose_errors(Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"])), true_pose)
-            shown = f"{metres:.3f} m {degrees:.2f} deg"
+            shown = f"{format_metres(metres)} {degrees:.2f} deg"
         else:
-            shown = f"{error:.1f} m"
-        states = f"{loc.accuracy_m:.2f} m @ {loc.confidence:.2f}" if loc else "-"
+            shown = format_metres(error)
+        states = f"{format_metres(loc.accuracy_m)} @ {loc.confidence:.2f}" if loc else "-"
         print(f"{record.note:<7} {result.status:<15} {method:<10} {shown:>16} {states:>14} {seconds:>8.1f}")
         # the example to show: a query that went through every stage, then the closest
         rank = (not (result.status == "ok" and refined), error)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.calibration import radius_coverage, reliability
+from services.common.geo import format_metres
 from services.contracts.stages import Stage
 
 BINS = 10
@@ -97,7 +98,7 @@ def format_reliability(report: dict) -> str:
                 f"{r['ece']:.2f}",
                 f"{a['held']}/{a['n']} = {a['coverage']:.2f} ({alo:.2f}-{ahi:.2f}) / {a['promised']:.2f}"
                 + ("" if a["holds"] else " NOT HELD"),
-                f"{a['median_radius_m']:.1f} m",
+                format_metres(a["median_radius_m"]),
             )
         )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]

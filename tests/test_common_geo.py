@@ -5,7 +5,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from services.common.geo import distances_m, haversine_m, latlon_to_utm, utm_to_latlon
+from services.common.geo import distances_m, format_metres, haversine_m, latlon_to_utm, utm_to_latlon
 
 lats = st.floats(min_value=-79.9, max_value=83.9, allow_nan=False)
 lons = st.floats(min_value=-179.99, max_value=179.99, allow_nan=False)
@@ -63,3 +63,14 @@ def test_london_bridge_and_st_pauls_are_about_a_kilometre_apart():
 def test_out_of_range_latitude_is_refused():
     with pytest.raises(ValueError, match="outside the UTM range"):
         latlon_to_utm(85.0, 0.0)
+
+
+def test_distances_are_printed_at_the_precision_they_have():
+    # a refined pose states centimetres: "0.0 m" would say nothing
+    assert [format_metres(v) for v in (0.0153, 0.994, 3.254, 42.44, float("inf"))] == [
+        "1.5 cm",
+        "99.4 cm",
+        "3.25 m",
+        "42.4 m",
+        "unbounded",
+    ]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from index_builder.cli.args import parse_floats
 from services.common.config import Settings
+from services.common.geo import format_metres
 from services.contracts.stages import STAGE_ORDER
 
 
@@ -83,12 +84,13 @@ def describe_answer(body: dict) -> str:
     loc = body.get("location")
     if loc:
         lines.append(
-            f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {loc['accuracy_m']:.1f} m "
+            f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {format_metres(loc['accuracy_m'])} "
             f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')"
         )
     if body.get("pose"):
         p = body["pose"]
-        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m, heading {p.get('heading_deg')}")
+        heading = f", heading {p['heading_deg']:.1f} deg" if p.get("heading_deg") is not None else ""
+        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m{heading}")
     for s in body["stages"]:
         lines.append(f"  {s['stage']:<9} {s['status']:<15} conf {s['confidence']:.2f} {s['ms']:8.1f} ms  {s['reason']}")
     for i, c in enumerate(body["candidates"][:5], 1):

@@ -43,6 +43,16 @@ def utm_to_latlon(east: float, north: float, zone: int, letter: str) -> tuple[fl
     return float(lat), float(lon)
 
 
+def format_metres(value: float) -> str:
+    """A distance for people to read, at the precision it has: a refined pose's centimetres
+    printed as "0.0 m" says nothing (1.5 cm, 3.25 m, 42.4 m)."""
+    if not np.isfinite(value):
+        return "unbounded"
+    if abs(value) < 0.995:
+        return f"{100 * value:.1f} cm"
+    return f"{value:.2f} m" if abs(value) < 10 else f"{value:.1f} m"
+
+
 def haversine_m(lat1, lon1, lat2, lon2) -> np.ndarray:
     """Great-circle distance in metres; broadcasts over numpy arrays."""
     lat1, lon1, lat2, lon2 = (np.radians(np.asarray(v, dtype=np.float64)) for v in (lat1, lon1, lat2, lon2))

@@ -165,6 +165,34 @@ def test_cli_client_prints_the_answer(server, shared_data):
     assert "location: 48.88671" in out.stdout and "from stage 'retrieve'" in out.stdout
 
 
+def test_cli_client_says_what_went_wrong(server, shared_data, tmp_path):
+    """No traceback and no build's wording: a photo that is not there, an HTTP server that is
+    not vloc, a vloc error of a sequence (its message, not the body's repr)."""
+    import http.server
+    import subprocess
+    import sys
+    import threading
+
+    def vloc(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "index_builder.cli", "localize", *args], capture_output=True, text=True, timeout=120
+        )
+
+    out = vloc(str(tmp_path / "missing.jpg"), "--server", server)
+    assert out.returncode == 2 and out.stderr.strip() == f"error: no photo at {tmp_path / 'missing.jpg'}", out.stderr
+    other = http.server.HTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)  # POST: a 501 page
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    try:
+        q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+        out = vloc(str(q), "--server", f"http://127.0.0.1:{other.server_port}")
+        assert out.returncode == 2 and "answered HTTP 501 (text/html" in out.stderr, out.stderr
+        assert "not vloc's JSON" in out.stderr and "Traceback" not in out.stderr, out.stderr
+    finally:
+        other.shutdown()
+    out = vloc(str(shared_data / "landmarks" / "queries"), "--sequence", "--map", "nope", "--server", server)
+    assert out.returncode == 1 and "error 404: unknown map 'nope'" in out.stderr, out.stderr
+
+
 def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answering(server, shared_data):
     """The upload that once took the server down: 1.6 MP, 6250:1, which a shorter-side-512
     resize would have turned into 1.6 G pixels."""

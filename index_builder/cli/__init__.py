@@ -78,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
+    # a command that publishes a map says, when it stops on an error, that it published nothing
+    publishes = getattr(args, "publishes", False)
     try:
         return args.func(args, settings)
     except VlocError as exc:
@@ -87,9 +89,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: nothing was published", file=sys.stderr)
+        print("interrupted: nothing was published" if publishes else "interrupted", file=sys.stderr)
         return 130
     except OSError as exc:  # a full disk, a folder without permission: the system's reason, not a traceback
         where = f" ({exc.filename})" if exc.filename else ""
-        print(f"error: {exc.strerror or exc}{where}; a build that stops here publishes nothing", file=sys.stderr)
+        then = "; a build that stops here publishes nothing" if publishes else ""
+        print(f"error: {exc.strerror or exc}{where}{then}", file=sys.stderr)
         return 1

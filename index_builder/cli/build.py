@@ -249,7 +249,7 @@ def add_parsers(sub) -> None:
         "--enqueue", action="store_true", help="queue the build for a `vloc worker` instead of running it here"
     )
     p.add_argument("--redis-url", help="Redis holding the job queue (default $VLOC_REDIS_URL)")
-    p.set_defaults(func=cmd_build)
+    p.set_defaults(func=cmd_build, publishes=True)
 
     p = sub.add_parser(
         "eval",
@@ -326,4 +326,4 @@ def add_parsers(sub) -> None:
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--no-publish", action="store_true", help="write the new version without switching CURRENT to it")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_calibrate)
+    p.set_defaults(func=cmd_calibrate, publishes=True)

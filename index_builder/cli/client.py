@@ -55,6 +55,8 @@ def cmd_localize(args, settings: Settings) -> int:
         if args.prior:
             options["prior"] = {"lat": lat, "lon": lon, "radius_m": radius}
         return cmd_localize_sequence(args, options)
+    if not Path(args.image).is_file():
+        raise ValueError(f"no photo at {args.image}")
     try:
         with open(args.image, "rb") as handle:
             response = httpx.post(
@@ -66,15 +68,32 @@ def cmd_localize(args, settings: Settings) -> int:
     except httpx.HTTPError as exc:
         print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
         return 2
-    body = response.json()
+    body = server_json(response, args.server)
     if args.json:
         body.pop("images", None)
         print(json.dumps(body, indent=2))
     elif "error" in body:
-        print(f"error {response.status_code}: {body['error']['message']}", file=sys.stderr)
+        print(f"error {response.status_code}: {error_message(body)}", file=sys.stderr)
     else:
         print(describe_answer(body))
     return 0 if response.status_code == 200 else 1
+
+
+def server_json(response, server: str) -> dict:
+    """The body of a vloc server's answer; a reason instead of a JSON traceback when whatever
+    answered at ``server`` is not one (another service on the port, a proxy's error page)."""
+    try:
+        return response.json()
+    except ValueError:
+        kind = response.headers.get("content-type", "no content type")
+        raise ValueError(
+            f"{server} answered HTTP {response.status_code} ({kind}), not vloc's JSON: is `vloc serve` what runs there?"
+        ) from None
+
+
+def error_message(body: dict) -> str:
+    """What a vloc error body says, or the body itself when it has no vloc error in it."""
+    return body["error"]["message"] if isinstance(body.get("error"), dict) else str(body)
 
 
 def describe_answer(body: dict) -> str:

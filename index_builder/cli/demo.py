@@ -19,4 +19,4 @@ def add_parsers(sub) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--no-serve", action="store_true", help="build and check the demo map, then exit")
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=cmd_demo, publishes=True)

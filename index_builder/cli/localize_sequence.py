@@ -10,6 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from index_builder.cli.client import error_message, server_json
 from services.common.datasets import IMAGE_SUFFIXES
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES
 
@@ -56,9 +57,9 @@ def cmd_localize_sequence(args, options: dict) -> int:
             except httpx.HTTPError as exc:
                 print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
                 return 2
-            body = response.json()
+            body = server_json(response, args.server)
             if response.status_code != 200:
-                print(f"error {response.status_code}: {body.get('message', body)}", file=sys.stderr)
+                print(f"error {response.status_code}: {error_message(body)}", file=sys.stderr)
                 return 1
             session = body["session"]
             for path, frame in zip(chunk, body["frames"]):

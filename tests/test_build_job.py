@@ -205,3 +205,42 @@ def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_pat
     assert "queued by an older vloc" in jobs[legacy]["error"]
     assert "schema_version 9" in jobs[future]["error"]
     assert not any(tmp_path.iterdir()), "nothing was built"
+
+
+@pytest.mark.parametrize(
+    "flags, says",
+    [
+        (["--dnc", "--dnc-config", "min_imgs=3"], "--dnc-config: no option 'min_imgs'; the options are cell_size_m,"),
+        (["--dnc", "--dnc-config", "min_images=abc"], '--dnc-config: min_images takes int, not "abc"'),
+        (["--dnc", "--dnc-config", "epochs=true"], "--dnc-config: epochs takes int, not true"),
+        (["--dnc-config", "min_images=3"], "--dnc-config is read only with --dnc, which this build was not given"),
+        (["--rerank", "sift", "--rerank-config", "max_keypoint=9"], "--rerank-config: no option 'max_keypoint';"),
+        (["--rerank", "sift", "--rerank-config", "ratio_test=high"], "--rerank-config: ratio_test takes float or null"),
+        (["--rerank-config", "max_keypoints=10"], "--rerank-config is read only with --rerank"),
+    ],
+)
+def test_build_options_of_the_wrong_name_type_or_part_are_refused_by_name(flags, says):
+    """Each was a TypeError traceback, or silently dropped (a config without its part)."""
+    args = build_parser().parse_args(["build", "/data/town", "--name", "town", *flags])
+    with pytest.raises(SystemExit) as refused:
+        build_options(args)
+    assert str(refused.value).startswith(says), refused.value
+
+
+def test_build_options_of_the_right_types_pass():
+    args = build_parser().parse_args(
+        [
+            "build",
+            "/data/town",
+            "--name",
+            "town",
+            "--dnc",
+            "--dnc-config",
+            "cell_size_m=25",
+            "max_train_images_per_cell=null",
+        ]
+        + ["--rerank", "sift", "--rerank-config", "ratio_test=null", "max_keypoints=512"]
+    )
+    options = build_options(args)
+    assert options.dnc.cell_size_m == 25 and options.dnc.max_train_images_per_cell is None
+    assert options.rerank.ratio_test is None and options.rerank.max_keypoints == 512

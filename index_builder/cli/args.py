@@ -3,7 +3,10 @@ saying what was expected (``SystemExit``), as argparse does for its own checks."
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import types
+import typing
 
 
 def parse_kv(items: list[str] | None) -> dict:
@@ -19,6 +22,47 @@ def parse_kv(items: list[str] | None) -> dict:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def checked_options(cls, items: list[str] | None, flag: str) -> dict:
+    """``flag``'s ``key=value`` pairs (:func:`parse_kv`) as changes to the dataclass ``cls``: a key
+    it has no field for, or a value of another type than its field's, is refused naming the flag,
+    the key and what it takes (a typo in ``--dnc-config`` was a TypeError traceback). Bounds stay
+    the dataclass's own checks."""
+    values = parse_kv(items)
+    hints = typing.get_type_hints(cls)
+    fields = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise SystemExit(f"{flag}: no option {', '.join(map(repr, unknown))}; the options are {', '.join(fields)}")
+    for key, value in values.items():
+        if not _accepts(hints[key], value):
+            raise SystemExit(f"{flag}: {key} takes {_describe(hints[key])}, not {json.dumps(value)}")
+    return values
+
+
+def _accepts(hint, value) -> bool:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_accepts(arg, value) for arg in typing.get_args(hint))
+    if origin is typing.Literal:
+        return value in typing.get_args(hint)
+    if hint is type(None):
+        return value is None
+    if hint in (int, float):  # an int is a float's value too; a bool is neither
+        return isinstance(value, (int, float) if hint is float else int) and not isinstance(value, bool)
+    if hint in (bool, str):
+        return isinstance(value, hint)
+    return True  # another type: the dataclass's own checks decide
+
+
+def _describe(hint) -> str:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(arg) for arg in typing.get_args(hint))
+    if origin is typing.Literal:
+        return " or ".join(json.dumps(arg) for arg in typing.get_args(hint))
+    return "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
 
 
 def parse_floats(text: str, count: int, flag: str) -> tuple[float, ...]:

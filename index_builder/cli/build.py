@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from index_builder.cli.args import parse_floats, parse_kv, parse_resize
+from index_builder.cli.args import checked_options, parse_floats, parse_kv, parse_resize
 from services.common.config import Settings
 from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
@@ -17,8 +17,12 @@ def build_options(args):
     build job carries too)."""
     from index_builder.build import BuildOptions
     from services.index.dnc import DnCConfig
-    from services.rerank.config import get_preset
+    from services.rerank.config import FeatureConfig, get_preset
 
+    # options of a part the build was not asked for would be read by nothing
+    for config, wanted, needs in ((args.dnc_config, args.dnc, "--dnc"), (args.rerank_config, args.rerank, "--rerank")):
+        if config and not wanted:
+            raise SystemExit(f"{needs}-config is read only with {needs}, which this build was not given")
     return BuildOptions(
         model=args.model,
         model_config=parse_kv(args.model_config),
@@ -31,10 +35,12 @@ def build_options(args):
         batch_size=args.batch_size,
         chunk_size=args.chunk_size,
         version=args.version,
-        dnc=DnCConfig(**parse_kv(args.dnc_config)) if args.dnc else None,
+        dnc=DnCConfig(**checked_options(DnCConfig, args.dnc_config, "--dnc-config")) if args.dnc else None,
         dnc_top_n=args.top_cells,
         cell_lists=args.cell_lists,
-        rerank=get_preset(args.rerank, **parse_kv(args.rerank_config)) if args.rerank else None,
+        rerank=get_preset(args.rerank, **checked_options(FeatureConfig, args.rerank_config, "--rerank-config"))
+        if args.rerank
+        else None,
         rerank_k=args.rerank_k,
         scene=args.scene,
         scene_geo=parse_floats(args.scene_geo, 3, "--scene-geo") if args.scene_geo else None,

@@ -110,7 +110,7 @@ def test_cli_errors_are_one_clear_line(shared_data, tmp_path, capsys):
     assert main(["build", str(tmp_path / "nowhere"), "--name", "x", "--maps-dir", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["build", str(shared_data / "toy_sf" / "database"), "--name", "x", "--maps-dir", str(tmp_path)]) == 2
-    assert "no geotagged images" in capsys.readouterr().err
+    assert "none of its 17 images is geotagged" in capsys.readouterr().err
     assert (
         main(
             [

@@ -81,9 +81,17 @@ def test_exif_gps(tmp_path):
     assert ds.problems[0].file == "nogps.jpg"
 
 
-def test_a_folder_without_geotags_is_a_clear_error(shared_data):
-    with pytest.raises(DatasetError, match="no geotagged images"):
+def test_a_folder_without_geotags_is_a_clear_error(shared_data, tmp_path):
+    """It says how many images there are, the three ways vloc reads coordinates, and why the
+    first image has none; a folder with no images says that instead."""
+    with pytest.raises(DatasetError) as refused:
         load_dataset(shared_data / "toy_sf" / "database")
+    message = str(refused.value)
+    assert "none of its 17 images is geotagged" in message and "EXIF GPS" in message, message
+    assert "CSV with columns path,lat,lon" in message and "The first, db1.jpg: expected '@'" in message, message
+    (tmp_path / "notes.txt").write_text("not a photo")
+    with pytest.raises(DatasetError, match=r"no images \(\.jpeg, \.jpg, \.png, \.webp\) in it or its subfolders"):
+        load_dataset(tmp_path)
 
 
 def test_a_written_csv_reads_back_the_same_records(tmp_path):

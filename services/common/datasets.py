@@ -258,6 +258,13 @@ def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
         if exif.records:
             return exif
     if not dataset.records:
-        reasons = "; ".join(str(p) for p in dataset.problems[:3]) or "no images found"
-        raise DatasetError(f"{source}: no geotagged images ({reasons})")
+        if not dataset.problems:
+            raise DatasetError(f"{source}: no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in it or its subfolders")
+        first = dataset.problems[0]
+        raise DatasetError(
+            f"{source}: none of its {len(dataset.problems)} images is geotagged. vloc reads coordinates from the "
+            "file names (@east@north@zone@letter@lat@lon@...@.jpg, the VPR datasets' convention), from EXIF GPS, "
+            f"or from a CSV with columns {','.join(CSV_COLUMNS[:3])} given instead of the folder. "
+            f"The first, {first.file}: {first.reason}; and no EXIF GPS"
+        )
     return dataset

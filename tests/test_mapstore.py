@@ -101,6 +101,10 @@ def test_unknown_map_names_the_available_ones(tmp_path):
         MapArtifact.open(tmp_path, "town")
     with pytest.raises(MapNotFound):
         MapArtifact.open(tmp_path, "../etc")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(MapNotFound, match=f"no map is published under {empty} yet .`vloc build FOLDER --name NAME"):
+        MapArtifact.open(empty, "town")
 
 
 def test_a_manifest_written_before_the_typed_sections_reads_unchanged():

@@ -302,6 +302,14 @@ def set_current(maps_dir: Path, name: str, version: str) -> None:
 # --------------------------------------------------------------------------- reading
 
 
+def maps_available(maps_dir: Path) -> str:
+    """What a request that named no map, or an unknown one, is told about the maps it could name."""
+    names = list_map_names(maps_dir)
+    if names:
+        return f"maps available: {', '.join(names)}"
+    return f"no map is published under {maps_dir} yet (`vloc build FOLDER --name NAME --maps-dir {maps_dir}`)"
+
+
 def current_version(maps_dir: Path, name: str) -> str:
     try:
         check_map_name(name)
@@ -309,8 +317,7 @@ def current_version(maps_dir: Path, name: str) -> str:
         raise MapNotFound(str(exc)) from None
     pointer = Path(maps_dir) / name / "CURRENT"
     if not pointer.is_file():
-        known = ", ".join(list_map_names(maps_dir)) or "none"
-        raise MapNotFound(f"unknown map '{name}'; maps available: {known}", map=name)
+        raise MapNotFound(f"unknown map '{name}'; {maps_available(maps_dir)}", map=name)
     return pointer.read_text().strip()
 
 

@@ -19,7 +19,7 @@ from typing import Generic, TypeVar
 
 from services.common import metrics
 from services.common.errors import MapFormatError
-from services.common.mapstore import MapArtifact, current_version, list_map_names, list_versions
+from services.common.mapstore import MapArtifact, current_version, list_map_names, list_versions, maps_available
 
 log = logging.getLogger("vloc.maps")
 T = TypeVar("T")
@@ -123,3 +123,7 @@ class MapRegistry:
 
     def names(self) -> list[str]:
         return list_map_names(self.maps_dir)
+
+    def available(self) -> str:
+        """The maps a request can name, said for a person (:func:`maps_available`)."""
+        return maps_available(self.maps_dir)

@@ -122,9 +122,7 @@ def install_sequence_routes(
             opts = opts.model_copy(update={"budget_ms": settings.default_budget_ms})
         name = opts.map or default_map()
         if not name:
-            raise MapNotFound(
-                f"name a map in options.map; maps available: {', '.join(cascade.registry.names()) or 'none'}"
-            )
+            raise MapNotFound(f"name a map in options.map; {cascade.registry.available()}")
         key = request_key(request)
         auth.authorize(key, name)
         opts = opts.model_copy(update={"map": name})

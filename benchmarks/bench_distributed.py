@@ -1,7 +1,8 @@
 """Embedded vs distributed: latency of the same request, gRPC overhead per hop, throughput.
 
     .venv/bin/python benchmarks/bench_distributed.py --maps-dir MAPS --map corridor \
-        --queries ../shared/data/corridor/queries [--requests 20] [--seconds 20] [--baseline DIR]
+        --queries ../shared/data/corridor/queries [--requests 20] [--seconds 20] [--baseline DIR] \
+        [--until retrieve|rerank|refine]
 
 Starts an embedded gateway, and the descriptor + index services with a distributed gateway,
 as processes on loopback (caches off, so every request does the work); prints a table and
@@ -43,6 +44,12 @@ from tests.servers import free_port  # noqa: E402
 
 HERE = Path(__file__).resolve().parents[1]
 CLIENT_COUNTS = (1, 4, 16)
+# the stage services a request until each stage calls (the pose service refines)
+STAGE_SERVICES = {
+    "retrieve": ("descriptor", "index"),
+    "rerank": ("descriptor", "index", "rerank"),
+    "refine": ("descriptor", "index", "rerank", "pose"),
+}
 
 
 def start(args: list[str], env: dict, checkout: Path = HERE) -> subprocess.Popen:
@@ -85,34 +92,32 @@ def wait(check, timeout_s=180):
     raise TimeoutError("server not ready")
 
 
-def post(client: httpx.Client, url: str, image: Path, map_name: str) -> float:
+def post(client: httpx.Client, url: str, image: Path, map_name: str, until: str = "retrieve") -> float:
     data = image.read_bytes()
     start = time.perf_counter()
-    r = client.post(
-        f"{url}/localize", params={"map": map_name, "until": "retrieve"}, files={"image": (image.name, data)}
-    )
+    r = client.post(f"{url}/localize", params={"map": map_name, "until": until}, files={"image": (image.name, data)})
     r.raise_for_status()
     return (time.perf_counter() - start) * 1000
 
 
-def latency(url, image, map_name, n) -> float:
+def latency(url, image, map_name, n, until="retrieve") -> float:
     with httpx.Client(timeout=120) as client:
-        post(client, url, image, map_name)  # warm
-        return statistics.median(post(client, url, image, map_name) for _ in range(n))
+        post(client, url, image, map_name, until)  # warm
+        return statistics.median(post(client, url, image, map_name, until) for _ in range(n))
 
 
-def throughput(url, images, map_name, clients, seconds, server_pids) -> dict:
+def throughput(url, images, map_name, clients, seconds, server_pids, until="retrieve") -> dict:
     """Requests per second with ``clients`` concurrent clients, each keeping its connection, and
     the CPU seconds per request of the servers and of the clients."""
     sessions = [httpx.Client(timeout=120) for _ in range(clients)]
     for session in sessions:
-        post(session, url, images[0], map_name)  # connect before the clock starts
+        post(session, url, images[0], map_name, until)  # connect before the clock starts
     stop = time.monotonic() + seconds
 
     def client(i):
         done = 0
         while time.monotonic() < stop:
-            post(sessions[i], url, images[(i * 7 + done) % len(images)], map_name)
+            post(sessions[i], url, images[(i * 7 + done) % len(images)], map_name, until)
             done += 1
         return done
 
@@ -168,15 +173,15 @@ def hop_overhead(maps_dir, map_name, image, ports, n) -> dict:
 
 
 @contextlib.contextmanager
-def both_deployments(maps_dir: Path, checkout: Path = HERE):
-    """An embedded gateway, and the descriptor and index services behind a distributed gateway,
-    as processes on loopback with the caches off (every request does the work), running
-    ``checkout``'s code. Yields ``({"embedded": url, "distributed": url}, stage ports,
-    {"embedded": pids, "distributed": pids})`` once all are ready; stops them after."""
+def both_deployments(maps_dir: Path, checkout: Path = HERE, roles: tuple[str, ...] = ("descriptor", "index")):
+    """An embedded gateway, and the ``roles`` stage services behind a distributed gateway (which
+    runs the other stages itself), as processes on loopback with the caches off (every request
+    does the work), running ``checkout``'s code. Yields ``({"embedded": url, "distributed": url},
+    stage ports, {"embedded": pids, "distributed": pids})`` once all are ready; stops them after."""
     env = {"VLOC_MAPS_DIR": str(maps_dir.resolve()), "VLOC_CACHE_TTL_S": "0"}
-    ports = {"descriptor": free_port(), "index": free_port()}
+    ports = {role: free_port() for role in roles}
     rest_embedded, rest_distributed = free_port(), free_port()
-    stages = ["--descriptor", f"127.0.0.1:{ports['descriptor']}", "--index", f"127.0.0.1:{ports['index']}"]
+    stages = [arg for role, port in ports.items() for arg in (f"--{role}", f"127.0.0.1:{port}")]
     embedded = start(["serve", "--port", str(rest_embedded)], env, checkout)
     services = [start(["serve", role, "--port", str(port)], env, checkout) for role, port in ports.items()]
     gateway = start(["serve", "--port", str(rest_distributed), *stages], env, checkout)
@@ -203,15 +208,24 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=20)
     parser.add_argument("--baseline", type=Path, help="a checkout whose code also serves both deployments")
+    parser.add_argument(
+        "--until",
+        choices=STAGE_SERVICES,
+        default="retrieve",
+        help="the stage every request runs until; the distributed gateway calls each stage it needs over gRPC",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_distributed.json"))
     args = parser.parse_args()
+    roles = STAGE_SERVICES[args.until]
     images = sorted(args.queries.glob("*.jpg"))
     image = images[len(images) // 2]
     checkouts = {f"@{commit(HERE)}": HERE, **({f"@{commit(args.baseline)}": args.baseline} if args.baseline else {})}
     if args.baseline and len(checkouts) == 1:
         parser.error(f"--baseline {args.baseline} is at this checkout's commit, {next(iter(checkouts))}")
     with contextlib.ExitStack() as stack:
-        servers = {label: stack.enter_context(both_deployments(args.maps_dir, c)) for label, c in checkouts.items()}
+        servers = {
+            label: stack.enter_context(both_deployments(args.maps_dir, c, roles)) for label, c in checkouts.items()
+        }
         here = next(iter(checkouts))
         urls, ports, _ = servers[here]
         load = [os.getloadavg()[0]]
@@ -220,10 +234,11 @@ def main() -> None:
             "machine": f"{os.cpu_count()} cores",
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "map": args.map,
+            "until": args.until,
             "image": image.name,
             "checkouts": {label: str(c) for label, c in checkouts.items()},
             "latency_ms": {
-                f"{mode} {label}": round(latency(url, image, args.map, args.requests), 1)
+                f"{mode} {label}": round(latency(url, image, args.map, args.requests, args.until), 1)
                 for label, (by_mode, _, _) in servers.items()
                 for mode, url in by_mode.items()
             },
@@ -236,7 +251,7 @@ def main() -> None:
         for clients in CLIENT_COUNTS:  # every configuration at one count before the next: the load hits all alike
             for label, (by_mode, _, pids) in servers.items():
                 for mode, url in by_mode.items():
-                    run = throughput(url, images, args.map, clients, args.seconds, pids[mode])
+                    run = throughput(url, images, args.map, clients, args.seconds, pids[mode], args.until)
                     throughputs.setdefault(f"{mode} {label}", {})[clients] = run
                     load.append(os.getloadavg()[0])
         result["throughput"] = throughputs

@@ -137,6 +137,33 @@ def test_town_queries_refine_to_decimetres(town_cascade):
     assert (np.array(errors) < 0.5).sum() >= 5, errors
 
 
+def test_concurrent_queries_get_the_answers_they_get_alone(town_cascade):
+    """Re-ranking and refinement of concurrent queries run side by side (each thread its own
+    detectors, the GL context current per call): the six demo queries at once answer as each
+    does alone, pose for pose."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cascade, artifact, queries = town_cascade
+    photos = [read_image_file(queries.root / record.path) for record in queries.records]
+
+    def answer(rgb):
+        result = cascade.localize(rgb, LocalizeOptions(map=artifact.name, budget_ms=120_000))
+        pose = result.pose or {}
+        return (
+            result.status,
+            result.location.stage,
+            pose.get("method"),
+            np.round(pose["position"], 4).tolist() if pose else None,
+            [c.image_id for c in result.candidates],
+        )
+
+    alone = [answer(rgb) for rgb in photos]
+    with ThreadPoolExecutor(len(photos)) as pool:
+        together = list(pool.map(answer, photos))
+    assert together == alone
+    assert sum(a[1] == "refine" for a in alone) >= 5, alone
+
+
 def test_the_answer_comes_with_the_picture_of_its_own_pose(town_cascade):
     """A PnP answer that MCLoc did not run on (its radius finer than MCLoc resolves) still shows
     the scene from its pose: a picture that matches a render at the answer's pose, not one from

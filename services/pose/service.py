@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -217,7 +216,11 @@ class PoseService:
 
     def __init__(self, registry: MapRegistry):
         self.registry = registry
-        self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vloc-render")
+        # refinements run on their callers' threads, side by side: every GL call makes the
+        # context current for its own thread (services/pose/render.py gl_current) and every
+        # feature batch has its own inference request, so nothing here needs one thread. (A
+        # single refine thread had kept PnP and MCLoc of concurrent queries in one queue: 16
+        # clients of the demo town's whole cascade got 0.93x the throughput of one.)
         self._scenes = VersionCache(lambda name, version: MapPose(registry.get(name, version)), keep=2)
 
     def refine(
@@ -235,9 +238,6 @@ class PoseService:
         if not math.isfinite(budget_s) or budget_s <= 0:
             raise InvalidOption("no time left in the budget for refinement")
 
-        def run() -> PoseOutput:
-            return self._scenes.get(map_ref.name, map_ref.version).refine(
-                rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids
-            )
-
-        return self._render_thread.submit(run).result()
+        return self._scenes.get(map_ref.name, map_ref.version).refine(
+            rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids
+        )

@@ -19,6 +19,7 @@ import numpy as np
 from services.common.errors import InvalidOption, MapFormatError
 from services.common.geometry import Camera
 from services.common.manifest import SFM_FEATURES
+from services.common.threads import PerThread
 from services.pose.pnp import (
     MIN_INLIERS,
     ImageFeatures,
@@ -39,21 +40,21 @@ DEFAULT_XFEAT_PRESET = "xfeat-mnn"
 
 class SiftSfmFeatures:
     """pycolmap's SIFT (long side <= ``services.pose.pnp.SIFT_MAX_SIDE``), matched by mutual nearest
-    neighbours with Lowe's ratio. One instance per thread of extraction (the extractor is not
-    shared across threads)."""
+    neighbours with Lowe's ratio. COLMAP's extractor is not safe to share between threads: each
+    thread that extracts gets its own."""
 
     name = "sift"
     storage = np.uint8
     descriptor_dim = 128
 
     def __init__(self):
-        self._extractor = sift_extractor()
+        self._extractors = PerThread(sift_extractor)
 
     def config(self) -> dict | None:
         return None  # nothing to record: SIFT's settings are the code's
 
     def extract(self, rgb: np.ndarray) -> ImageFeatures:
-        keypoints, descriptors = extract_sift(rgb, self._extractor)
+        keypoints, descriptors = extract_sift(rgb, self._extractors.get())
         return ImageFeatures(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]))
 
     def match(self, query: ImageFeatures, database: ImageFeatures) -> np.ndarray:

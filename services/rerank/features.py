@@ -23,6 +23,7 @@ import numpy as np
 
 from services.common.config import Settings
 from services.common.errors import InvalidImage
+from services.common.threads import PerThread
 from services.rerank.config import FeatureConfig
 
 # below this XFeat's 8x8 cells and 32-pixel alignment leave no feature map
@@ -91,7 +92,8 @@ def _empty(descriptor_dim: int, descriptor_dtype, image_size, original_size) -> 
 
 class OpenCVExtractor:
     """SIFT, RootSIFT or ORB. OpenCV detectors are not safe to share across threads, so each
-    extractor owns its detector; make one extractor per worker thread."""
+    thread that calls the extractor gets a detector of its own: concurrent queries of one map
+    extract side by side."""
 
     def __init__(self, config: FeatureConfig):
         self.config = config
@@ -100,9 +102,9 @@ class OpenCVExtractor:
         self.descriptor_dtype = np.uint8 if spec.binary else np.float32
         if config.extractor == "orb":
             # a lower FAST threshold than the default 20 keeps enough corners on small or dark images
-            self._detector = cv2.ORB_create(nfeatures=config.max_keypoints, fastThreshold=10)
+            self._detectors = PerThread(lambda: cv2.ORB_create(nfeatures=config.max_keypoints, fastThreshold=10))
         else:
-            self._detector = cv2.SIFT_create(nfeatures=config.max_keypoints)
+            self._detectors = PerThread(lambda: cv2.SIFT_create(nfeatures=config.max_keypoints))
 
     def __call__(self, rgb: np.ndarray) -> LocalFeatures:
         _check_rgb(rgb)
@@ -110,7 +112,7 @@ class OpenCVExtractor:
         work = downscale(rgb, self.config.max_image_size)
         image_size = (work.shape[1], work.shape[0])
         gray = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
-        keypoints, descriptors = self._detector.detectAndCompute(gray, None)
+        keypoints, descriptors = self._detectors.get().detectAndCompute(gray, None)
         if descriptors is None or len(keypoints) == 0:
             return _empty(self.descriptor_dim, self.descriptor_dtype, image_size, original_size)
         scores = np.array([kp.response for kp in keypoints], dtype=np.float32)

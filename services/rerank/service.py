@@ -5,7 +5,6 @@ re-ranked list's evidence (:mod:`services.rerank.calibration`), and the drawing 
 from __future__ import annotations
 
 import io
-import threading
 
 import numpy as np
 from PIL import Image
@@ -22,8 +21,8 @@ from services.rerank.reranker import Reranker
 
 
 class MapReranker:
-    """One map version's re-ranker. OpenCV detectors hold state, so calls are serialised;
-    on two cores a second concurrent re-rank would only compete for the same CPU anyway."""
+    """One map version's re-ranker; concurrent queries verify side by side (each thread has its
+    own OpenCV detector, :class:`services.rerank.features.OpenCVExtractor`)."""
 
     def __init__(self, artifact: MapArtifact):
         section = artifact.manifest.rerank
@@ -34,11 +33,9 @@ class MapReranker:
         self.calibration = Calibration.from_dict(calibration) if is_calibration(calibration) else None
         # the radius the stage states and its place margin's rivals lie beyond (the cascade's too)
         self.radius_m = float(calibration.get("accuracy_m", artifact.manifest.retrieval_radius_m))
-        self._lock = threading.Lock()
 
     def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:
-        with self._lock:
-            result = self.reranker.rerank(rgb, [str(i) for i in candidate_ids])
+        result = self.reranker.rerank(rgb, [str(i) for i in candidate_ids])
         best = result.best
         evidence = None
         if result.verifications:

@@ -218,9 +218,8 @@ class PoseService:
         self.registry = registry
         # refinements run on their callers' threads, side by side: every GL call makes the
         # context current for its own thread (services/pose/render.py gl_current) and every
-        # feature batch has its own inference request, so nothing here needs one thread. (A
-        # single refine thread had kept PnP and MCLoc of concurrent queries in one queue: 16
-        # clients of the demo town's whole cascade got 0.93x the throughput of one.)
+        # feature batch has its own inference request, so nothing here needs one thread (a
+        # single refine thread had queued the PnP and MCLoc of concurrent queries; docs/speed.md)
         self._scenes = VersionCache(lambda name, version: MapPose(registry.get(name, version)), keep=2)
 
     def refine(

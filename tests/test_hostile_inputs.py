@@ -293,6 +293,10 @@ def test_undeclared_query_parameters_and_form_fields_get_a_422_naming_them(serve
     assert r.status_code == 422, r.text
     assert "'option'" in r.json()["error"]["message"] and "image, options" in r.json()["error"]["message"], r.text
     assert post(url, data, {**FAST, "top_k": "5"}, options='{"top_k": 4}').status_code == 200  # declared ones pass
+    # ... and the OpenAPI document says so, so a schema-valid request never carries another field
+    bodies = httpx.get(f"{url}/openapi.json", timeout=60).json()["components"]["schemas"]
+    forms = {name: b for name, b in bodies.items() if name.startswith("Body_localize")}
+    assert len(forms) == 2 and all(b["additionalProperties"] is False for b in forms.values()), forms
 
 
 def test_what_starlette_refuses_comes_in_the_error_shape_too(server):

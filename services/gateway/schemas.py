@@ -154,6 +154,11 @@ def describe_localize_inputs(openapi: dict, path: str = "/localize") -> dict:
     description = body["properties"]["options"].get("description", "")
     body["properties"]["options"] = {"$ref": "#/components/schemas/LocalizeOptions", "description": description}
     media["encoding"] = {"options": {"contentType": "application/json"}, "image": {"contentType": ACCEPTED_IMAGE_TYPES}}
+    # the form fields each endpoint declares are all it takes (refuse_undeclared_inputs)
+    for methods in openapi["paths"].values():
+        for form in (m.get("requestBody", {}).get("content", {}).get("multipart/form-data") for m in methods.values()):
+            if form and "$ref" in form.get("schema", {}):
+                components[form["schema"]["$ref"].rsplit("/", 1)[-1]]["additionalProperties"] = False
     return openapi
 
 

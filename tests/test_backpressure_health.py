@@ -285,17 +285,30 @@ def test_an_expired_deadline_is_refused_without_work(stages_topology):
     refused = lambda: metric(  # noqa: E731
         topo["metrics"]["descriptor"], "vloc_rejected_total", where="descriptor", reason="deadline_exceeded"
     )
-    before_handled, before_refused = handled(), refused()
-    with grpc.insecure_channel(topo["addr"]["descriptor"]) as channel:
-        stub = stages_pb2_grpc.DescriptorStub(channel)
-        slow = stub.Extract.future(extract_request(3000, 4000), timeout=60)  # holds the only slot
-        poll(lambda: metric(topo["metrics"]["descriptor"], "vloc_in_flight", where="descriptor") >= 1, 20, 0.005)
-        with pytest.raises(grpc.RpcError) as err:
-            stub.Extract(extract_request(), timeout=0.05)  # queued behind it until its deadline passes
-        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-        slow.result()
-    assert poll(lambda: refused() == before_refused + 1, 5)
-    assert handled() == before_handled + 1, "only the slow call ran the extractor"
+    # Each attempt: the queued call's deadline passes and it costs no work. Whether the server
+    # counts the refusal depends on a handler thread taking the call within its 50 ms: under a
+    # loaded CI machine gRPC can cancel it before any handler runs (no work either, nothing to
+    # count). So every attempt must do no work, and one of three must be counted.
+    counted = []
+    for _ in range(3):
+        before_handled, before_refused = handled(), refused()
+        with grpc.insecure_channel(topo["addr"]["descriptor"]) as channel:
+            stub = stages_pb2_grpc.DescriptorStub(channel)
+            slow = stub.Extract.future(extract_request(3000, 4000), timeout=60)  # holds the only slot
+            poll(lambda: metric(topo["metrics"]["descriptor"], "vloc_in_flight", where="descriptor") >= 1, 20, 0.005)
+            with pytest.raises(grpc.RpcError) as err:
+                stub.Extract(extract_request(), timeout=0.05)  # queued behind it until its deadline passes
+            assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+            slow.result()
+        try:
+            counted.append(poll(lambda before=before_refused: refused() == before + 1, 5))
+        except TimeoutError:
+            counted.append(False)
+        assert handled() == before_handled + 1, "only the slow call ran the extractor"
+        assert refused() <= before_refused + 1
+        if counted[-1]:
+            break
+    assert any(counted), counted
 
 
 def test_oversized_messages_are_refused_and_the_server_goes_on(stages_topology, shared_data):

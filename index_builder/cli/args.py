@@ -49,8 +49,10 @@ def _accepts(hint, value) -> bool:
         return value in typing.get_args(hint)
     if hint is type(None):
         return value is None
-    if hint in (int, float):  # an int is a float's value too; a bool is neither
-        return isinstance(value, (int, float) if hint is float else int) and not isinstance(value, bool)
+    if hint is float:  # an int is a float's value too; a bool is neither
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
     if hint in (bool, str):
         return isinstance(value, hint)
     return True  # another type: the dataclass's own checks decide

@@ -174,15 +174,20 @@ async def refuse_undeclared_inputs(request: Request) -> None:
     query = {p.alias for p in dependant.query_params}
     unknown = sorted(set(request.query_params) - query)
     if unknown:
-        said = f"unknown query parameter{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
+        said = _unknown("query parameter", unknown)
         if query:
             raise InvalidOption(f"{said}; {path} takes {', '.join(sorted(query))}")
         raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
     fields = {p.alias for p in dependant.body_params}
     unknown = sorted(set((await request.form()).keys()) - fields) if fields else []
     if unknown:
-        said = f"unknown form field{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
-        raise InvalidOption(f"{said}; {path} takes the form fields {', '.join(sorted(fields))}")
+        raise InvalidOption(
+            f"{_unknown('form field', unknown)}; {path} takes the form fields {', '.join(sorted(fields))}"
+        )
+
+
+def _unknown(kind: str, names: list[str]) -> str:
+    return f"unknown {kind}{'s' if len(names) > 1 else ''} {', '.join(map(repr, names))}"
 
 
 def finite_or_null(value, path: str = "body", bad: list[str] | None = None):

@@ -75,8 +75,9 @@ class Reranker:
     ``Reranker("sift", FeatureCacheReader(map_dir / "local_features"))``. The configuration must
     extract features the way the store's were extracted (checked here); its matching and
     verification fields may differ from the store's (e.g. ``xfeat-mnn`` on an ``xfeat-lighterglue``
-    store). Not thread-safe (OpenCV detectors hold state): use one per worker thread; the cache
-    reader and the XFeat/LighterGlue weights are shared.
+    store). Safe to call from several threads at once: OpenCV detectors, which hold state, are
+    one per calling thread (:class:`services.rerank.features.OpenCVExtractor`); the cache reader
+    and the XFeat/LighterGlue weights are shared.
     """
 
     def __init__(

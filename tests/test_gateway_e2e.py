@@ -193,6 +193,21 @@ def test_cli_client_says_what_went_wrong(server, shared_data, tmp_path):
     assert out.returncode == 1 and "error 404: unknown map 'nope'" in out.stderr, out.stderr
 
 
+def test_cli_client_ends_quietly_when_its_reader_goes_away(server, shared_data):
+    """`vloc localize ... | head -0`: the pipe's reader is gone before the answer is printed.
+    A shell tool ends quietly with 128 + SIGPIPE; vloc said "error: Broken pipe"."""
+    import signal
+    import subprocess
+    import sys
+
+    q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
+    args = [sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server, "--map", "landmarks"]
+    cli = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    cli.stdout.close()  # before the interpreter has even started: the answer comes seconds later
+    _, stderr = cli.communicate(timeout=120)
+    assert cli.returncode == 128 + signal.SIGPIPE and stderr == b"", stderr
+
+
 def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answering(server, shared_data):
     """The upload that once took the server down: 1.6 MP, 6250:1, which a shorter-side-512
     resize would have turned into 1.6 G pixels."""

@@ -305,11 +305,16 @@ def test_what_starlette_refuses_comes_in_the_error_shape_too(server):
     Starlette's bare {"detail"} (schemathesis found the first)."""
     url, _, _ = server
     broken = b'--abc\r\nContent-Disposition: form-data; name="image"; filename="a"\r\nBad\rHeader: x\r\n\r\nxx\r\n--abc--\r\n'
-    r = httpx.post(
-        f"{url}/localize", content=broken, headers={"content-type": "multipart/form-data; boundary=abc"}, timeout=60
-    )
-    assert r.status_code == 400 and r.json()["error"]["code"] == "invalid_request", r.text
-    assert "multipart/form-data part named 'image'" in r.json()["error"]["message"], r.text
+    # each endpoint names its own parts: /localize/sequence takes 'images', not 'image'
+    for path, parts in (
+        ("/localize", "'image', 'options'"),
+        ("/localize/sequence", "'first_index', 'images', 'odometry_m', 'options', 'session', 'timestamps_s'"),
+    ):
+        r = httpx.post(
+            f"{url}{path}", content=broken, headers={"content-type": "multipart/form-data; boundary=abc"}, timeout=60
+        )
+        assert r.status_code == 400 and r.json()["error"]["code"] == "invalid_request", r.text
+        assert r.json()["error"]["message"].endswith(f"send multipart/form-data with the parts {parts}"), r.text
     r = httpx.post(f"{url}/localise", timeout=60)
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", r.text
     assert "POST /localise" in r.json()["error"]["message"] and "/docs" in r.json()["error"]["message"], r.text

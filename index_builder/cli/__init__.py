@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 
 # FAISS's bundled OpenBLAS misdetects AVX-512 Xeons as an old core; naming the core type before
@@ -81,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     # a command that publishes a map says, when it stops on an error, that it published nothing
     publishes = getattr(args, "publishes", False)
     try:
-        return args.func(args, settings)
+        status = args.func(args, settings)
+        sys.stdout.flush()  # here, so that a reader gone away is handled below, not at exit
+        return status
     except VlocError as exc:
         print(f"error: {exc.message}", file=sys.stderr)
         return 2
@@ -91,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: nothing was published" if publishes else "interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader stopped early (`vloc localize ... | head`): end quietly, as `yes | head` does,
+        # with the rest of the output sent nowhere so that Python's flush at exit cannot fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except OSError as exc:  # a full disk, a folder without permission: the system's reason, not a traceback
         where = f" ({exc.filename})" if exc.filename else ""
         then = "; a build that stops here publishes nothing" if publishes else ""

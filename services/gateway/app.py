@@ -37,6 +37,7 @@ from services.gateway.cascade import Cascade
 from services.gateway.schemas import (
     ErrorOut,
     LocalizeOut,
+    declared_form_fields,
     describe_localize_inputs,
     finite_or_null,
     refuse_undeclared_inputs,
@@ -58,7 +59,7 @@ def error_response(exc: VlocError, request_id: str | None = None) -> JSONRespons
 HTTP_ERRORS = {
     400: (
         "invalid_request",
-        "the request body could not be parsed ({detail}); send the photo as a multipart/form-data part named 'image'",
+        "the request body could not be parsed ({detail}); send multipart/form-data with the parts {fields}",
     ),
     404: ("not_found", "no endpoint {method} {path}; the API is listed at /docs"),
     405: ("method_not_allowed", "{path} does not take {method} (see the Allow header, and /docs)"),
@@ -83,7 +84,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     app.state.admission = admission = Admission("gateway", settings.max_in_flight, settings.max_queued)
     app.state.readiness = None  # a MapReadiness once `vloc serve` starts the warm-up (gateway/warmup.py)
     generated_openapi = app.openapi  # the document states the inputs /localize really accepts
-    app.openapi = lambda: app.openapi_schema or describe_localize_inputs(generated_openapi())
+    app.openapi = lambda: app.openapi_schema or describe_localize_inputs(generated_openapi(), app.routes)
     registry = cascade.registry
     # API keys (VLOC_AUTH): registered before the request-id middleware below, so it runs inside it
     auth = Auth.from_settings(settings)
@@ -98,7 +99,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         # what Starlette answers before a handler runs (no such path, a method the path does not
         # take, a multipart body it cannot parse) in the same {"error": ...} shape as the rest
         code, template = HTTP_ERRORS.get(exc.status_code, (f"http_{exc.status_code}", "{detail}"))
-        message = template.format(method=request.method, path=request.url.path, detail=exc.detail)
+        fields = ", ".join(map(repr, declared_form_fields(request))) or "the endpoint declares (/docs)"
+        message = template.format(method=request.method, path=request.url.path, detail=exc.detail, fields=fields)
         body = {"error": {"code": code, "message": message}}
         if rid := getattr(request.state, "request_id", None):
             body["request_id"] = rid

@@ -115,14 +115,15 @@ PRIOR_PARAMETERS = {"prior_lat": "lat", "prior_lon": "lon", "prior_radius_m": "r
 ACCEPTED_IMAGE_TYPES = "image/jpeg, image/png, image/webp"
 
 
-def describe_localize_inputs(openapi: dict, path: str = "/localize") -> dict:
+def describe_localize_inputs(openapi: dict, routes, path: str = "/localize") -> dict:
     """The OpenAPI document with ``POST /localize``'s inputs as the server accepts them.
 
     The handler reads the multipart ``options`` part as text (to answer a malformed one with its
     own message) and its query parameters as plain optionals; both are validated by
     :class:`LocalizeOptions`. Here the document says so: the ``options`` part is a JSON object
     with the LocalizeOptions schema (``encoding: application/json``), and each query parameter
-    carries its LocalizeOptions field's type, bounds and enum."""
+    carries its LocalizeOptions field's type, bounds and enum. ``routes``: the app's, for the
+    endpoints whose multipart bodies take no field they do not declare."""
     from services.contracts.options import LocalizeOptions, Prior
 
     ref = "#/components/schemas/{model}"
@@ -154,12 +155,30 @@ def describe_localize_inputs(openapi: dict, path: str = "/localize") -> dict:
     description = body["properties"]["options"].get("description", "")
     body["properties"]["options"] = {"$ref": "#/components/schemas/LocalizeOptions", "description": description}
     media["encoding"] = {"options": {"contentType": "application/json"}, "image": {"contentType": ACCEPTED_IMAGE_TYPES}}
-    # the form fields each endpoint declares are all it takes (refuse_undeclared_inputs)
-    for methods in openapi["paths"].values():
-        for form in (m.get("requestBody", {}).get("content", {}).get("multipart/form-data") for m in methods.values()):
-            if form and "$ref" in form.get("schema", {}):
+    # the form fields of an endpoint that refuses undeclared inputs are all it takes
+    for route in routes:
+        if not refuses_undeclared_inputs(route):
+            continue
+        for method in route.methods:
+            body = openapi["paths"].get(route.path_format, {}).get(method.lower(), {}).get("requestBody", {})
+            form = body.get("content", {}).get("multipart/form-data", {})
+            if "$ref" in form.get("schema", {}):
                 components[form["schema"]["$ref"].rsplit("/", 1)[-1]]["additionalProperties"] = False
     return openapi
+
+
+def refuses_undeclared_inputs(route) -> bool:
+    """Whether ``route`` (any Starlette route) has the :func:`refuse_undeclared_inputs`
+    dependency: the one owner of which endpoints refuse, read by the OpenAPI document too."""
+    dependant = getattr(route, "dependant", None)
+    return dependant is not None and any(d.call is refuse_undeclared_inputs for d in dependant.dependencies)
+
+
+def declared_form_fields(request: Request) -> list[str]:
+    """The form fields the matched route declares (none for a route without a form body)."""
+    route = request.scope.get("route")
+    dependant = getattr(route, "dependant", None)
+    return sorted(p.alias for p in dependant.body_params) if dependant is not None else []
 
 
 async def refuse_undeclared_inputs(request: Request) -> None:
@@ -178,12 +197,10 @@ async def refuse_undeclared_inputs(request: Request) -> None:
         if query:
             raise InvalidOption(f"{said}; {path} takes {', '.join(sorted(query))}")
         raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
-    fields = {p.alias for p in dependant.body_params}
-    unknown = sorted(set((await request.form()).keys()) - fields) if fields else []
+    fields = declared_form_fields(request)
+    unknown = sorted(set((await request.form()).keys()) - set(fields)) if fields else []
     if unknown:
-        raise InvalidOption(
-            f"{_unknown('form field', unknown)}; {path} takes the form fields {', '.join(sorted(fields))}"
-        )
+        raise InvalidOption(f"{_unknown('form field', unknown)}; {path} takes the form fields {', '.join(fields)}")
 
 
 def _unknown(kind: str, names: list[str]) -> str:

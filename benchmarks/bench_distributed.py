@@ -71,12 +71,33 @@ def commit(checkout: Path) -> str:
     ).stdout.strip()
 
 
+def _stat_fields(pid: int) -> list[str] | None:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:  # it has exited
+        return None
+
+
+def with_descendants(pids: list[int]) -> list[int]:
+    """The processes and every live process below them (a server's SIFT workers)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (fields := _stat_fields(int(entry.name))):
+            children.setdefault(int(fields[1]), []).append(int(entry.name))  # ppid, field 4 of proc(5)
+    found, todo = [], list(pids)
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo.extend(children.get(pid, []))
+    return found
+
+
 def cpu_seconds(pids: list[int]) -> float:
-    """User + system CPU seconds the processes have used (all their threads)."""
+    """User + system CPU seconds the processes and their live descendants have used (all threads)."""
     total = 0
-    for pid in pids:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of proc(5))
+    for pid in with_descendants(pids):
+        if fields := _stat_fields(pid):
+            total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of proc(5))
     return total / os.sysconf("SC_CLK_TCK")
 
 

@@ -113,18 +113,32 @@ def sift_extractor() -> pycolmap.FeatureExtractor:
     return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
 
-def extract_sift(rgb: np.ndarray, extractor: pycolmap.FeatureExtractor | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT of an RGB image as COLMAP computes it for the map: keypoints (N, 2) in the image's
-    own pixels (COLMAP's convention, pixel centres at +0.5) and descriptors (N, 128) uint8."""
+def sift_input(rgb: np.ndarray) -> tuple[np.ndarray, float]:
+    """The grayscale image COLMAP's SIFT runs on (long side at most :data:`SIFT_MAX_SIDE`) and
+    the factor that takes its pixels back to ``rgb``'s."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     scale = 1.0
     if max(gray.shape) > SIFT_MAX_SIDE:
         scale = max(gray.shape) / SIFT_MAX_SIDE
         size = (round(gray.shape[1] / scale), round(gray.shape[0] / scale))
         gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    keypoints, descriptors = (extractor or sift_extractor()).extract_from_uint8_array(np.ascontiguousarray(gray))
-    xy = pycolmap.keypoints_to_matrix(keypoints)[:, :2].astype(np.float64) * scale
-    return xy, np.asarray(descriptors.data, dtype=np.uint8)
+    return np.ascontiguousarray(gray), scale
+
+
+def sift_of_gray(gray: np.ndarray, extractor: pycolmap.FeatureExtractor) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 2) in ``gray``'s pixels and descriptors (N, 128) uint8."""
+    keypoints, descriptors = extractor.extract_from_uint8_array(gray)
+    return pycolmap.keypoints_to_matrix(keypoints)[:, :2].astype(np.float64), np.asarray(descriptors.data, np.uint8)
+
+
+def extract_sift(rgb: np.ndarray, extractor: pycolmap.FeatureExtractor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT of an RGB image as COLMAP computes it for the map: keypoints (N, 2) in the image's
+    own pixels (COLMAP's convention, pixel centres at +0.5) and descriptors (N, 128) uint8.
+    In this thread, which it holds the GIL for throughout (a server extracts in
+    :mod:`services.pose.sift_workers`)."""
+    gray, scale = sift_input(rgb)
+    xy, descriptors = sift_of_gray(gray, extractor or sift_extractor())
+    return xy * scale, descriptors
 
 
 def match_descriptors(query: np.ndarray, database: np.ndarray, ratio: float = MATCH_RATIO) -> np.ndarray:

@@ -30,6 +30,7 @@ from services.pose.pnp import (
     match_sift,
     sift_extractor,
 )
+from services.pose.sift_workers import shared_workers
 from services.rerank.config import FeatureConfig, get_preset
 from services.rerank.features import LocalFeatures, make_extractor
 from services.rerank.matching import make_matcher
@@ -41,20 +42,26 @@ DEFAULT_XFEAT_PRESET = "xfeat-mnn"
 class SiftSfmFeatures:
     """pycolmap's SIFT (long side <= ``services.pose.pnp.SIFT_MAX_SIDE``), matched by mutual nearest
     neighbours with Lowe's ratio. COLMAP's extractor is not safe to share between threads: each
-    thread that extracts gets its own."""
+    thread that extracts gets its own. ``in_workers``: extract in worker processes instead
+    (:mod:`services.pose.sift_workers`: a server's, whose other threads must not wait on the GIL
+    COLMAP holds while it extracts)."""
 
     name = "sift"
     storage = np.uint8
     descriptor_dim = 128
 
-    def __init__(self):
+    def __init__(self, in_workers: bool = False):
+        self._workers = shared_workers() if in_workers else None
         self._extractors = PerThread(sift_extractor)
 
     def config(self) -> dict | None:
         return None  # nothing to record: SIFT's settings are the code's
 
     def extract(self, rgb: np.ndarray) -> ImageFeatures:
-        keypoints, descriptors = extract_sift(rgb, self._extractors.get())
+        if self._workers is not None:
+            keypoints, descriptors = self._workers.extract(rgb)
+        else:
+            keypoints, descriptors = extract_sift(rgb, self._extractors.get())
         return ImageFeatures(keypoints, descriptors, (rgb.shape[1], rgb.shape[0]))
 
     def match(self, query: ImageFeatures, database: ImageFeatures) -> np.ndarray:
@@ -135,10 +142,11 @@ def build_feature_config(name: str, rerank: FeatureConfig | None) -> FeatureConf
     return rerank if rerank is not None and rerank.extractor == "xfeat" else get_preset(DEFAULT_XFEAT_PRESET)
 
 
-def sfm_features(name: str, config: dict | FeatureConfig | None = None) -> SfmFeatureKind:
-    """The features ``name`` (with the XFeat ``config`` the map recorded)."""
+def sfm_features(name: str, config: dict | FeatureConfig | None = None, serving: bool = False) -> SfmFeatureKind:
+    """The features ``name`` (with the XFeat ``config`` the map recorded); ``serving``: for a
+    server's queries (SIFT in worker processes)."""
     if name == "sift":
-        return SiftSfmFeatures()
+        return SiftSfmFeatures(in_workers=serving)
     if name == "xfeat":
         if config is None:
             raise InvalidOption("XFeat SfM features need their configuration")
@@ -147,14 +155,15 @@ def sfm_features(name: str, config: dict | FeatureConfig | None = None) -> SfmFe
 
 
 def map_sfm_features(name: str, config: dict | None) -> SfmFeatureKind:
-    """The features a map's SfM model was built from, or a :class:`MapFormatError` that says why
-    this code cannot match them (a map from a newer vloc, or a damaged manifest)."""
+    """The features a map's SfM model was built from, as a server extracts them, or a
+    :class:`MapFormatError` that says why this code cannot match them (a map from a newer vloc,
+    or a damaged manifest)."""
     if name not in SFM_FEATURES:
         raise MapFormatError(
             f"the map's SfM model is built from {name!r} features, which this vloc cannot match "
             f"(it knows {', '.join(SFM_FEATURES)}); rebuild the map with --sfm-features one of those"
         )
     try:
-        return sfm_features(name, config)
+        return sfm_features(name, config, serving=True)
     except InvalidOption as exc:
         raise MapFormatError(f"the map's SfM feature configuration is not valid: {exc.message}") from None

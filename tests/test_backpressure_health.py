@@ -374,3 +374,16 @@ def test_a_stage_whose_map_goes_away_is_not_serving_until_it_is_back(stages_topo
         victim.write_bytes(original)
     poll(lambda: check_health(index) == "SERVING", 30)
     poll(lambda: httpx.get(f"{url}/readyz").status_code == 200, 30)
+
+
+def test_a_second_grpc_server_on_a_taken_port_fails_to_start():
+    """grpcio binds with SO_REUSEPORT unless told not to: a second gateway on the same
+    --grpc-port started and took half the clients. It must fail, as a taken REST port does."""
+    from services.common.grpc_service import GrpcServer
+
+    first = GrpcServer(0, ["vloc.v1.Test"], host="127.0.0.1").start()
+    try:
+        with pytest.raises(OSError, match=rf"gRPC cannot listen on 127.0.0.1:{first.port}: the port is in use"):
+            GrpcServer(first.port, ["vloc.v1.Test"], host="127.0.0.1")
+    finally:
+        first.stop(0)

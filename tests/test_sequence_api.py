@@ -18,6 +18,7 @@ from tests.servers import free_port, running
 
 pytestmark = pytest.mark.slow
 IDLE_S = 8  # long enough for a loaded CI machine between a session's requests
+MAX_STREAMS = 2  # VLOC_MAX_SEQUENCE_STREAMS of this server
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,11 @@ def server(corridor_map, maps_dir, tmp_path_factory):
     log = tmp_path_factory.mktemp("logs") / "gateway.log"
     with running(
         ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir)],
-        env={"VLOC_SEQUENCE_IDLE_S": str(IDLE_S), "OMP_NUM_THREADS": "1"},
+        env={
+            "VLOC_SEQUENCE_IDLE_S": str(IDLE_S),
+            "VLOC_MAX_SEQUENCE_STREAMS": str(MAX_STREAMS),
+            "OMP_NUM_THREADS": "1",
+        },
         ready_url=f"http://127.0.0.1:{port}/readyz",
         log_path=log,
     ):
@@ -130,6 +135,47 @@ def test_frames_out_of_order_are_refused(server, queries):
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "before the previous frame" in err.details()
 
 
+def test_open_streams_are_bounded_and_the_server_keeps_answering(server, queries):
+    """Each open stream holds a server thread until it ends, however seldom it sends: eight
+    streams that sent one frame each once took every thread, and health checks and Localize
+    calls then timed out. Beyond VLOC_MAX_SEQUENCE_STREAMS a stream is refused at once; health
+    checks and unary calls keep answering; a stream that ends makes room for another."""
+    import threading
+
+    from services.common.grpc_service import check_health
+
+    image = queries[10].read_bytes()
+    releases = [threading.Event() for _ in range(MAX_STREAMS)]
+
+    def held_open(release):
+        yield pb.Frame(image=image, index=0, options=OPTIONS)
+        release.wait(120)
+
+    streams = [stub(server).LocalizeSequence(held_open(r), timeout=300) for r in releases]
+    try:
+        assert [next(s).index for s in streams] == [0] * MAX_STREAMS  # open, each answered once
+        err = rpc_error(server, [pb.Frame(image=image, index=0, options=OPTIONS)])
+        assert err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, err
+        assert f"{MAX_STREAMS} sequence streams are open" in err.details()
+        assert check_health(server["grpc"], 10) == "SERVING"
+        answer = stub(server).Localize(pb.LocalizeRequest(image=image, options=OPTIONS), timeout=60)
+        assert answer.status in ("ok", "low_confidence")
+        releases[0].set()
+        assert list(streams[0]) == []  # it ended without another update
+        deadline = time.monotonic() + 10  # the server frees the slot as the call ends
+        while True:
+            try:
+                updates = list(stub(server).LocalizeSequence(iter([pb.Frame(image=image, index=0, options=OPTIONS)])))
+                break
+            except grpc.RpcError as exc:
+                assert exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and time.monotonic() < deadline, exc
+                time.sleep(0.2)
+        assert [u.index for u in updates] == [0]
+    finally:
+        for release in releases:
+            release.set()
+
+
 def test_a_stalled_stream_is_closed(server, queries):
     def stalls():
         yield pb.Frame(image=queries[0].read_bytes(), index=0, options=OPTIONS)
@@ -181,6 +227,9 @@ def test_rest_session_continues_the_track(server, queries):
         ({"odometry_m": "[1, 2]"}, 422, "one number per image"),
         ({"timestamps_s": "not json"}, 422, "JSON array"),
         ({"timestamps_s": '["noon"]'}, 422, "numbers"),
+        # nesting the JSON parser would recurse into until it fails (a 500 before)
+        ({"odometry_m": "[" * 3000 + "]" * 3000}, 422, "needs at most 128"),
+        ({"timestamps_s": "[[[[1]]]]"}, 422, "flat JSON array"),
     ],
 )
 def test_rest_bad_sequence_fields(server, queries, form, status, words):

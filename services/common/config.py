@@ -7,12 +7,16 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal, get_args
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # what runs a network: OpenVINO (fastest on the CPU, docs/speed.md) or PyTorch eager (the reference)
 Runtime = Literal["openvino", "torch"]
 RUNTIMES: tuple[str, ...] = get_args(Runtime)
+
+
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+LOG_LEVELS: tuple[str, ...] = get_args(LogLevel)
 
 
 class Settings(BaseSettings):
@@ -22,8 +26,8 @@ class Settings(BaseSettings):
     default_map: str | None = Field(None, description="map used when a request names none")
     host: str = "127.0.0.1"
     port: int = 8000
-    max_upload_bytes: int = Field(20 * 1024 * 1024, description="largest accepted upload")
-    max_image_pixels: int = Field(40_000_000, description="largest decoded image (width x height)")
+    max_upload_bytes: int = Field(20 * 1024 * 1024, ge=1, description="largest accepted upload")
+    max_image_pixels: int = Field(40_000_000, ge=1, description="largest decoded image (width x height)")
     default_budget_ms: int = Field(10_000, ge=1, description="time budget of a request that sets none")
     torch_threads: int | None = Field(None, description="threads for PyTorch; None keeps its default")
     runtime: Runtime = Field(
@@ -46,8 +50,13 @@ class Settings(BaseSettings):
     )
     max_batch: int = Field(8, ge=1, le=64, description="most images in one gathered descriptor forward")
     verify_checksums: bool = Field(True, description="verify every file checksum when a map is loaded")
-    log_level: str = "INFO"
+    log_level: LogLevel = Field("INFO", description="the least severe log lines written")
     log_json: bool = Field(False, description="one JSON object per log line (for log shippers)")
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _level_in_capitals(cls, value):
+        return value.upper() if isinstance(value, str) else value
 
     # distributed deployment (docs/distributed.md); none of these is needed embedded
     grpc_host: str = Field("127.0.0.1", description="interface gRPC servers listen on (0.0.0.0 in containers)")
@@ -59,6 +68,13 @@ class Settings(BaseSettings):
     )
     max_sequence_frames: int = Field(
         100_000, ge=1, le=100_000, description="frames one sequence stream or session may send"
+    )
+    max_sequence_streams: int = Field(
+        32,
+        ge=1,
+        le=10_000,
+        description="public gRPC sequence streams open at once (each holds a server thread while it is open); "
+        "beyond it RESOURCE_EXHAUSTED",
     )
     grace_s: float = Field(10.0, ge=0, description="on SIGTERM, how long calls in flight may take to finish")
     # TLS (services/common/tls.py; `vloc certs DIR` makes a CA and per-service certificates)

@@ -10,6 +10,7 @@ else is INTERNAL (the client degrades on it).
 
 from __future__ import annotations
 
+import errno
 import functools
 import logging
 import signal
@@ -145,7 +146,12 @@ class GrpcServer:
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=server_threads(workers, admission)),
             interceptors=[AdmissionInterceptor(admission)] if admission else None,
-            options=message_options(*message_bytes) if message_bytes else MESSAGE_OPTIONS,
+            # grpcio turns SO_REUSEPORT on: a second server on a taken port would start and share
+            # the clients with the first; off, binding a taken port fails as REST's does
+            options=[
+                *(message_options(*message_bytes) if message_bytes else MESSAGE_OPTIONS),
+                ("grpc.so_reuseport", 0),
+            ],
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -154,11 +160,18 @@ class GrpcServer:
             [*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME], self.server
         )
         address = f"{host}:{port}"
-        self.port = (
-            self.server.add_secure_port(address, credentials)
-            if credentials is not None
-            else self.server.add_insecure_port(address)
-        )
+        try:
+            self.port = (
+                self.server.add_secure_port(address, credentials)
+                if credentials is not None
+                else self.server.add_insecure_port(address)
+            )
+        except RuntimeError:  # grpcio's "Failed to bind": the CLI says it as the OS error it is
+            raise OSError(
+                errno.EADDRINUSE,
+                f"gRPC cannot listen on {address}: the port is in use (another server?) "
+                "or the host is not an address of this machine",
+            ) from None
         self._set_status(health_pb2.HealthCheckResponse.NOT_SERVING)
 
     def _set_status(self, status) -> None:

@@ -22,7 +22,7 @@ import grpc
 from google.protobuf.message import DecodeError
 
 from services.common import metrics
-from services.common.admission import Admission, server_threads
+from services.common.admission import Admission, Overloaded, server_threads
 from services.common.config import Settings
 from services.common.errors import InvalidImage, InvalidOption, StreamStalled, VlocError
 from services.common.grpc_service import (
@@ -138,6 +138,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         # the REST app's (app.state.admission): one in-flight limit for both APIs
         self.admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
         self.track_maps = TrackMaps(cascade.registry)
+        # a stream holds a server thread from its first frame to its last, however slowly it
+        # sends: without a bound, a few idle streams would take every thread, health checks' too
+        self._streams = threading.BoundedSemaphore(settings.max_sequence_streams)
 
     def _authenticate(self, context):
         return self.auth.authenticate(dict(context.invocation_metadata()).get("authorization"), api="grpc")
@@ -184,6 +187,16 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             self._abort(context, exc)
 
     def LocalizeSequence(self, request_iterator, context):
+        if not self._streams.acquire(blocking=False):
+            limit = self.settings.max_sequence_streams
+            self._abort(
+                context,
+                Overloaded(
+                    f"{limit} sequence streams are open, this server's limit (VLOC_MAX_SEQUENCE_STREAMS); "
+                    "retry when one has ended, or localize frames one by one with Localize"
+                ),
+            )
+        context.add_callback(self._streams.release)  # however the stream ends: done, aborted, cancelled
         stream_id = dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:12]
         session = SequenceSession(self.track_maps, self.settings.max_sequence_frames)
         options = None
@@ -274,7 +287,8 @@ def public_grpc_server(
         port,
         [SERVICE_NAME],
         settings.grpc_host,
-        server_threads(settings.grpc_workers, admission),  # threads beyond the limit answer health checks
+        # threads beyond the admission limit and the open streams answer health checks and refusals
+        server_threads(settings.grpc_workers, admission) + settings.max_sequence_streams,
         tls.server_credentials(client_auth=False) if tls else None,
         message_bytes=(upload, max(upload, image_message_bytes(settings.max_image_pixels) // 3)),
     )

@@ -23,7 +23,7 @@ from services.common.config import Settings
 from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_image
-from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions
+from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions, json_depth
 from services.gateway.auth import Auth, request_key
 from services.gateway.cascade import Cascade
 from services.gateway.schemas import ErrorOut, refuse_undeclared_inputs
@@ -67,6 +67,11 @@ def _floats(name: str, text: str | None, count: int) -> list[float | None]:
     """A JSON array of numbers (or nulls), one per image."""
     if text is None:
         return [None] * count
+    limit = 64 * (count + 1)  # a number is a few dozen characters at most
+    if len(text) > limit:
+        raise InvalidSequence(f"{name} is {len(text)} characters; one number per image ({count}) needs at most {limit}")
+    if json_depth(text) > 1:  # a flat array; json.loads would recurse once per level of [[[...]]]
+        raise InvalidSequence(f"{name} must be a flat JSON array of numbers, one per image ({count})")
     try:
         values = json.loads(text)
     except json.JSONDecodeError as exc:

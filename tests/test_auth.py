@@ -26,13 +26,13 @@ from tests.servers import free_port, running
 ORIGIN = "https://app.example"
 
 
-def vloc(*args: str, keys_file: Path) -> subprocess.CompletedProcess:
+def vloc(*args: str, keys_file: Path, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "index_builder.cli", "keys", *args],
         env={**os.environ, "VLOC_KEYS_FILE": str(keys_file)},
         capture_output=True,
         text=True,
-        check=True,
+        check=check,
     )
 
 
@@ -62,6 +62,32 @@ def test_key_store_keeps_only_hashes_and_sees_revocation(tmp_path):
     store.revoke(key.id)
     assert reader.lookup(token) is None  # re-read because the file changed
     assert [k.id for k in reader.keys()] == [key.id] and reader.keys()[0].revoked_at is not None
+
+
+@pytest.mark.parametrize("damage", ["[]", '{"keys": [1, 2]}', '{"keys": [{"id": "k"}]}', "not json", "folder"])
+def test_a_damaged_key_file_keeps_a_server_on_its_last_keys_and_the_cli_says_why(tmp_path, damage):
+    """A hand edit gone wrong (valid JSON but no key list, a folder in the file's place) was a
+    500 on every request and a traceback at start; the server now keeps the keys it read
+    before, and reading the file directly (vloc keys list, the server's start) says what is wrong."""
+    from services.common.keys import KeyFileError
+
+    path = tmp_path / "keys.json"
+    key, token = KeyStore(path).create("app", ["*"], rate=5, burst=5)
+    server = KeyStore(path)
+    assert server.lookup(token).id == key.id
+    path.unlink()
+    if damage == "folder":
+        path.mkdir()
+    else:
+        path.write_text(damage)
+    assert server.lookup(token).id == key.id  # the last good keys
+    with pytest.raises(KeyFileError, match=f"the key file {path}"):
+        KeyStore(path).keys()
+    assert KeyStore(path).lookup(token) is None  # a server that never read good keys has none
+    out = vloc("list", keys_file=path, check=False)
+    assert (
+        out.returncode == 2 and out.stderr.startswith(f"error: the key file {path}") and "Traceback" not in out.stderr
+    )
 
 
 def test_memory_bucket_rate_burst_and_quota():

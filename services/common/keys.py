@@ -64,6 +64,10 @@ class ApiKey:
         return "*" in self.maps or (map_name is not None and map_name in self.maps)
 
 
+class KeyFileError(ValueError):
+    """The key file is there but is not a key file vloc can read."""
+
+
 class KeyStore:
     """The key file, read on demand: :meth:`lookup` re-reads it when its mtime, size or inode
     changed since the last read (a cheap ``stat`` per request)."""
@@ -84,11 +88,24 @@ class KeyStore:
         return (st.st_mtime_ns, st.st_size, st.st_ino)
 
     def _read(self) -> list[ApiKey]:
+        """The file's keys (none when there is no file yet), or :class:`KeyFileError` naming what
+        is wrong with it: not JSON, not vloc's layout, a folder, unreadable."""
         try:
             data = json.loads(self.path.read_text())
         except FileNotFoundError:
             return []
-        return [ApiKey(**k) for k in data.get("keys", [])]
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise KeyFileError(f"the key file {self.path} cannot be read: {exc}") from None
+        entries = data.get("keys") if isinstance(data, dict) else None
+        if not isinstance(entries, list) or not all(isinstance(k, dict) for k in entries):
+            raise KeyFileError(
+                f"the key file {self.path} is not vloc's: it must be a JSON object whose 'keys' is a list of "
+                "objects (vloc keys create writes one)"
+            )
+        try:
+            return [ApiKey(**k) for k in entries]
+        except TypeError as exc:
+            raise KeyFileError(f"the key file {self.path} has a key vloc cannot read: {exc}") from None
 
     def _refresh(self) -> None:
         stamp = self._stat()
@@ -100,7 +117,7 @@ class KeyStore:
                 return
             try:
                 keys = self._read()
-            except (ValueError, TypeError) as exc:  # a hand edit gone wrong: keep the last good keys
+            except KeyFileError as exc:  # a hand edit gone wrong: keep the last good keys
                 log.error(
                     "key file %s is unreadable (%s); keeping the %d keys read before", self.path, exc, len(self._keys)
                 )
@@ -118,8 +135,9 @@ class KeyStore:
         return self._by_hash.get(hash_token(token))
 
     def keys(self) -> list[ApiKey]:
-        self._refresh()
-        return list(self._keys)
+        """Every key in the file as it is now; a file that cannot be read is an error here
+        (``vloc keys list``), where a server keeps the keys it read before."""
+        return self._read()
 
     # writing -------------------------------------------------------------------------------
     @contextlib.contextmanager

@@ -27,7 +27,7 @@ from index_builder.refine_calibration import DEFAULT_REFINE_CALIBRATION_RUNS, ca
 from index_builder.scene import write_scene
 from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
 from services.common.datasets import Dataset, load_dataset
-from services.common.errors import DatasetError, VlocError
+from services.common.errors import DatasetError, InvalidOption, VlocError
 from services.common.georegistration import GeoRegistration
 from services.common.images import image_file_size, read_image_file
 from services.common.manifest import (
@@ -49,7 +49,7 @@ from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc
 from services.index.restricted import CellRestrictedIndex
-from services.index.store import DEFAULT_FACTORY, FaissStore, is_exact
+from services.index.store import DEFAULT_FACTORY, FaissStore, index_from_factory, is_exact
 from services.rerank.config import FeatureConfig
 
 log = logging.getLogger("vloc.build")
@@ -93,6 +93,16 @@ class BuildOptions:
     version: str | None = None
     make_current: bool = True
     progress: bool = True
+
+    def __post_init__(self):
+        # checked here, so that a build (or a queued one) refuses it before any extraction
+        if self.pca_dim is not None and self.pca_dim < 1:
+            raise InvalidOption(
+                f"--pca-dim {self.pca_dim}: the number of dimensions PCA keeps must be at least 1 "
+                "(leave it out to keep the descriptor's own)"
+            )
+        if self.scene_geo is not None and self.scene is None:
+            raise InvalidOption("--scene-geo places a scene model on the globe: it needs --scene")
 
     def to_dict(self) -> dict:
         """JSON-ready: nested configurations as dicts, paths as strings, tuples as lists (what a
@@ -251,6 +261,13 @@ def build_map(
     once the map is published. ``on_progress(dict)`` sees each finished chunk."""
     seconds: dict[str, float] = {}
     start = time.perf_counter()
+    # what can be checked without the images is, before the minutes of extraction they cost
+    check_map_name(name)
+    if Path(maps_dir).exists() and not Path(maps_dir).is_dir():
+        raise DatasetError(f"the maps directory {maps_dir} is a file, not a folder")
+    for flag, path in (("--scene", options.scene), ("--colmap-model", options.colmap_model)):
+        if path is not None and not Path(path).exists():
+            raise DatasetError(f"{flag} {path}: no such file or folder")
     dataset = load_dataset(Path(source), image_root)
     problems = [str(p) for p in dataset.problems]
     for problem in problems[:20]:
@@ -280,6 +297,7 @@ def build_map(
     seconds["ingest"] = time.perf_counter() - start
 
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
+    index_from_factory(options.pca_dim or model.dim, options.factory)  # a factory FAISS refuses fails now
     if options.preprocess is None:
         options = replace(options, preprocess=MODELS[options.model].preprocess)
     network = make_network(
@@ -342,7 +360,7 @@ def _build_into(
     seconds["extract_model"] = extractor.model_seconds
 
     pca = None
-    if options.pca_dim:
+    if options.pca_dim is not None:
         if options.pca_dim > min(raw.shape):
             raise DatasetError(
                 f"--pca-dim {options.pca_dim} needs at least that many images and descriptor dims; have {raw.shape}"

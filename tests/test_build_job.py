@@ -167,6 +167,34 @@ def test_enqueue_stores_a_build_job(queue, redis_url, tmp_path, capsys):
     assert parse_build_job(job["spec"]) == BuildJob.create(tmp_path, "town", BuildOptions(dnc=DnCConfig()))
 
 
+@pytest.mark.parametrize("command", [["jobs"], ["jobs", "abc"], ["worker"], ["build", ".", "--name", "x", "--enqueue"]])
+def test_an_unreachable_redis_is_one_line_not_a_traceback(command, capsys):
+    from tests.servers import free_port
+
+    url = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
+    assert main([*command, "--redis-url", url]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot reach the job queue's Redis at {url} (") and err.count("\n") == 1, err
+    assert "is redis-server running there?" in err
+
+
+@pytest.mark.parametrize(
+    "name, value, says",
+    [
+        ("VLOC_PORT", "abc", "VLOC_PORT='abc': Input should be a valid integer"),
+        ("VLOC_DEFAULT_BUDGET_MS", "0", "VLOC_DEFAULT_BUDGET_MS='0': Input should be greater than or equal to 1"),
+        ("VLOC_MAX_UPLOAD_BYTES", "-1", "VLOC_MAX_UPLOAD_BYTES='-1': Input should be greater than or equal to 1"),
+        ("VLOC_LOG_LEVEL", "loud", "VLOC_LOG_LEVEL='LOUD': Input should be 'DEBUG', 'INFO', 'WARNING' or 'ERROR'"),
+    ],
+)
+def test_a_bad_environment_variable_is_one_line_naming_it(name, value, says, monkeypatch, capsys):
+    """Every command read the settings before it could say anything: a pydantic traceback."""
+    monkeypatch.setenv(name, value)
+    assert main(["jobs"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {says}") and err.count("\n") == 1, err
+
+
 def test_a_worker_unsubscribes_in_seconds_even_when_its_thread_took_the_reply_first(queue):
     """The warm-shutdown path of `vloc worker` (RQ's teardown: unsubscribe, stop the command
     thread). On a loaded machine the thread can read the unsubscribe reply and go back to a
@@ -227,6 +255,15 @@ def test_build_options_of_the_wrong_name_type_or_part_are_refused_by_name(flags,
     assert str(refused.value).startswith(says), refused.value
 
 
+@pytest.mark.parametrize("value", ["-3", "0"])
+def test_a_pca_dimension_under_one_is_refused_before_the_build(value, tmp_path, capsys):
+    """-3 built a map of 108 dimensions (a slice of the 111 kept), 0 none at all, both exit 0."""
+    maps = tmp_path / "maps"
+    assert main(["build", str(tmp_path), "--name", "x", "--maps-dir", str(maps), "--pca-dim", value]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --pca-dim {value}: the number of dimensions PCA keeps")
+    assert not maps.exists()
+
+
 def test_build_options_of_the_right_types_pass():
     args = build_parser().parse_args(
         [
@@ -244,3 +281,42 @@ def test_build_options_of_the_right_types_pass():
     options = build_options(args)
     assert options.dnc.cell_size_m == 25 and options.dnc.max_train_images_per_cell is None
     assert options.rerank.ratio_test is None and options.rerank.max_keypoints == 512
+
+
+@pytest.mark.parametrize(
+    "flags, says",
+    [
+        (["--name", "bad/name"], "error: map name 'bad/name' must be 1-64 characters"),
+        (["--index", "Bogus99"], "error: invalid FAISS index factory string 'Bogus99'"),
+        (["--scene", "/nonexistent.obj"], "error: --scene /nonexistent.obj: no such file or folder"),
+        (["--colmap-model", "/nonexistent"], "error: --colmap-model /nonexistent: no such file or folder"),
+        (["--scene-geo", "45,7,200"], "error: --scene-geo places a scene model on the globe: it needs --scene"),
+    ],
+)
+def test_a_build_refuses_what_it_can_check_before_extracting(flags, says, shared_data, tmp_path, capsys, monkeypatch):
+    """Each was found only after the descriptors of every image (minutes on a real map), or
+    never (--scene-geo without a scene was dropped)."""
+    import index_builder.build
+
+    def extraction(*args, **kwargs):
+        raise AssertionError("the build went on to extract descriptors")
+
+    monkeypatch.setattr(index_builder.build, "DescriptorExtractor", extraction)
+    maps = tmp_path / "maps"
+    argv = ["build", str(shared_data / "corridor" / "database"), "--name", "c", "--maps-dir", str(maps), *flags]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.splitlines()[-1].startswith(says)  # after the log lines, if any
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["eval", "q", "--map", "m", "--threshold", "-5"],  # reported "within -5 m for 0.0 %"
+        ["eval", "q", "--map", "m", "--threshold", "nan"],
+        ["localize", "p.jpg", "--timeout", "0"],  # said "[Errno 115] Operation now in progress"
+    ],
+)
+def test_numbers_that_must_be_positive_are_refused_by_the_parser(argv, capsys):
+    with pytest.raises(SystemExit) as refused:
+        build_parser().parse_args(argv)
+    assert refused.value.code == 2 and "it must be a number above 0" in capsys.readouterr().err

@@ -156,7 +156,9 @@ def test_cli_client_prints_the_answer(server, shared_data):
 
     q = next((shared_data / "landmarks" / "queries").glob("*sacre_coeur*"))
     out = subprocess.run(
-        [sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server, "--map", "landmarks"],
+        # HOST:PORT, as curl takes it (it said "Request URL is missing an 'http://' or 'https://' protocol")
+        [sys.executable, "-m", "index_builder.cli", "localize", str(q), "--server", server.removeprefix("http://")]
+        + ["--map", "landmarks"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -180,6 +182,10 @@ def test_cli_client_says_what_went_wrong(server, shared_data, tmp_path):
 
     out = vloc(str(tmp_path / "missing.jpg"), "--server", server)
     assert out.returncode == 2 and out.stderr.strip() == f"error: no photo at {tmp_path / 'missing.jpg'}", out.stderr
+    out = vloc(str(tmp_path), "--server", server)  # a folder: "no photo at" it, it said
+    assert out.returncode == 2 and out.stderr.strip().endswith(
+        "is a folder: add --sequence to localize its frames in order, or name one photo"
+    ), out.stderr
     other = http.server.HTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)  # POST: a 501 page
     threading.Thread(target=other.serve_forever, daemon=True).start()
     try:
@@ -243,3 +249,13 @@ def test_hostile_options_get_a_422_with_the_reason(server, shared_data, options,
     r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
     assert r.status_code == 422, r.text
     assert message in r.json()["error"]["message"]
+
+
+def test_serve_refuses_stage_addresses_without_a_distributed_gateway(tmp_path, capsys):
+    """--rerank / --pose without --descriptor and --index were dropped: the gateway ran every
+    stage itself and never called the services it was given."""
+    from index_builder.cli import main
+
+    assert main(["serve", "--maps-dir", str(tmp_path), "--rerank", "127.0.0.1:50063", "--pose", "127.0.0.1:50064"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --rerank and --pose name stage services of a distributed gateway"), err

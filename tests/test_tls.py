@@ -102,3 +102,14 @@ def test_half_configured_tls_says_what_is_missing(certs):
     with pytest.raises(InvalidOption, match="needs this process's own certificate"):
         TlsFiles.from_settings(Settings(tls_ca=certs / "ca.pem"))
     assert TlsFiles.from_settings(Settings()) is None
+
+
+@pytest.mark.parametrize("services", ["gateway,ca", "../evil", "", " , ", "bad host"])
+def test_certificate_names_that_would_overwrite_the_ca_or_leave_the_folder_are_refused(services, tmp_path, capsys):
+    """'ca' replaced the CA with a leaf certificate, '../evil' wrote outside DIR, '' wrote a CA
+    for no service."""
+    from index_builder.cli import main
+
+    assert main(["certs", str(tmp_path / "certs"), "--services", services]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --services {services!r}: give one or more names")
+    assert not (tmp_path / "certs").exists() and not (tmp_path / "evil.pem").exists()

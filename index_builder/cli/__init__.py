@@ -41,8 +41,10 @@ def openblas_core(cpu_flags: set[str]) -> str | None:
 if "OPENBLAS_CORETYPE" not in os.environ and (core := openblas_core(_cpu_flags())):
     os.environ["OPENBLAS_CORETYPE"] = core
 
+from pydantic import ValidationError  # noqa: E402
+
 from index_builder.cli import build, certs, client, demo, jobs, keys, serve  # noqa: E402
-from services.common.config import Settings  # noqa: E402
+from services.common.config import LOG_LEVELS, Settings  # noqa: E402
 from services.common.errors import VlocError  # noqa: E402
 
 log = logging.getLogger("vloc")
@@ -56,7 +58,9 @@ def setup_logging(level: str = "INFO", json_lines: bool = False) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vloc", description="vloc: visual localization server and map builder.")
-    parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING")
+    parser.add_argument(
+        "--log-level", type=str.upper, choices=LOG_LEVELS, default=None, help="the least severe log lines written"
+    )
     parser.add_argument("--log-json", action="store_true", help="one JSON object per log line")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     # the order of `vloc --help`: make and check maps, serve them, queue builds, ask a server, the demo
@@ -70,10 +74,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def environment_problems(exc: ValidationError) -> str:
+    """What is wrong in the environment, by variable: ``VLOC_PORT='abc': Input should be ...``."""
+    return "; ".join(
+        f"{Settings.model_config['env_prefix']}{'_'.join(map(str, e['loc'])).upper()}={e['input']!r}: {e['msg']}"
+        for e in exc.errors()
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    settings = Settings()
+    try:
+        settings = Settings()
+    except ValidationError as exc:  # a VLOC_* variable of the wrong type or out of bounds
+        print(f"error: {environment_problems(exc)}", file=sys.stderr)
+        return 2
     setup_logging(args.log_level or settings.log_level, args.log_json or settings.log_json)
     if settings.torch_threads:
         import torch

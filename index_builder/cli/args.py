@@ -3,8 +3,10 @@ saying what was expected (``SystemExit``), as argparse does for its own checks."
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
+import math
 import types
 import typing
 
@@ -65,6 +67,17 @@ def _describe(hint) -> str:
     if origin is typing.Literal:
         return " or ".join(json.dumps(arg) for arg in typing.get_args(hint))
     return "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
+
+
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number above 0 (a radius, a timeout)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text}: it must be a number above 0")
+    return value
 
 
 def parse_floats(text: str, count: int, flag: str) -> tuple[float, ...]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from index_builder.cli.args import checked_options, parse_floats, parse_kv, parse_resize
+from index_builder.cli.args import checked_options, parse_floats, parse_kv, parse_resize, positive_number
 from services.common.config import Settings
 from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
@@ -274,7 +274,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--maps-dir", type=Path)
     p.add_argument(
         "--threshold",
-        type=float,
+        type=positive_number,
         default=DEFAULT_RADIUS_M,
         help=f"metres within which a prediction is correct (default {DEFAULT_RADIUS_M:g})",
     )

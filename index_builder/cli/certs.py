@@ -3,9 +3,12 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from services.common.config import Settings
+
+SERVICE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]{0,62}")  # a DNS label
 
 
 def cmd_certs(args, settings: Settings) -> int:
@@ -14,7 +17,14 @@ def cmd_certs(args, settings: Settings) -> int:
     if args.keep and (Path(args.directory) / "ca.pem").is_file():
         print(f"{args.directory}/ca.pem exists: keeping the certificates there (--keep)")
         return 0
-    services = [s for s in args.services.split(",") if s]
+    services = [s.strip() for s in args.services.split(",") if s.strip()]
+    # each name becomes a file name and a DNS name: 'ca' would overwrite the CA, '../x' escape DIR
+    bad = [s for s in services if s == "ca" or not SERVICE_NAME.fullmatch(s)]
+    if bad or not services:
+        raise ValueError(
+            f"--services {args.services!r}: give one or more names of letters, digits and '-' "
+            f"(not 'ca', the CA's own file){'; refused: ' + ', '.join(map(repr, bad)) if bad else ''}"
+        )
     written = make_certificates(Path(args.directory), services, [h for h in args.hosts.split(",") if h])
     print(
         f"wrote {written['ca']} (the CA; ca.key beside it signs, keep it off the servers) and, per service, "

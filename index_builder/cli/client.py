@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from index_builder.cli.args import parse_floats
+from index_builder.cli.args import parse_floats, positive_number
 from services.common.config import Settings
 from services.common.geo import format_metres
 from services.contracts.stages import STAGE_ORDER
@@ -25,11 +25,12 @@ def cmd_probe(args, settings: Settings) -> int:
 
         try:
             verify = ssl.create_default_context(cafile=str(tls.ca)) if tls and tls.ca else True
-            ok = httpx.get(args.target, timeout=args.timeout, verify=verify).status_code == 200
-        except httpx.HTTPError:
-            ok = False
-        print("SERVING" if ok else "NOT_SERVING")
-        return 0 if ok else 1
+            code = httpx.get(args.target, timeout=args.timeout, verify=verify).status_code
+        except httpx.HTTPError as exc:  # nothing answered: not the same as a server that is not ready
+            print(f"UNREACHABLE ({exc or type(exc).__name__})")
+            return 1
+        print("SERVING" if code == 200 else f"NOT_SERVING (HTTP {code})")
+        return 0 if code == 200 else 1
     from services.common.grpc_service import check_health
 
     status = check_health(args.target, args.timeout, credentials=tls.channel_credentials() if tls else None)
@@ -55,6 +56,8 @@ def cmd_localize(args, settings: Settings) -> int:
         if args.prior:
             options["prior"] = {"lat": lat, "lon": lon, "radius_m": radius}
         return cmd_localize_sequence(args, options)
+    if Path(args.image).is_dir():
+        raise ValueError(f"{args.image} is a folder: add --sequence to localize its frames in order, or name one photo")
     if not Path(args.image).is_file():
         raise ValueError(f"no photo at {args.image}")
     try:
@@ -66,7 +69,10 @@ def cmd_localize(args, settings: Settings) -> int:
                 timeout=args.timeout,
             )
     except httpx.HTTPError as exc:
-        print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
+        print(
+            f"error: cannot reach {args.server} ({exc or type(exc).__name__}): is `vloc serve` running there?",
+            file=sys.stderr,
+        )
         return 2
     body = server_json(response, args.server)
     if args.json:
@@ -118,6 +124,11 @@ def describe_answer(body: dict) -> str:
     return "\n".join(lines)
 
 
+def server_url(text: str) -> str:
+    """``127.0.0.1:8000`` means ``http://127.0.0.1:8000``, as curl reads it."""
+    return text if "://" in text else f"http://{text}"
+
+
 def add_parsers(sub) -> None:
     p = sub.add_parser("probe", help="exit 0 when a server is ready (gRPC health check, or HTTP GET of a URL)")
     p.add_argument("target", help="HOST:PORT of a gRPC service, or a URL such as http://127.0.0.1:8000/readyz")
@@ -132,12 +143,19 @@ def add_parsers(sub) -> None:
         help="IMAGE is a folder of frames taken in file-name order: localize them as one sequence "
         "(POST /localize/sequence) and print each frame's answer beside the track",
     )
-    p.add_argument("--server", default="http://127.0.0.1:8000")
-    p.add_argument("--map")
-    p.add_argument("--until", choices=[stage.value for stage in STAGE_ORDER])
-    p.add_argument("--top-k", type=int)
-    p.add_argument("--budget-ms", type=int)
+    p.add_argument(
+        "--server",
+        type=server_url,
+        default="http://127.0.0.1:8000",
+        help="the vloc server's URL (default %(default)s; http:// is assumed when no scheme is given)",
+    )
+    p.add_argument("--map", help="the map to localize in (default: the server's --map, or its only map)")
+    p.add_argument("--until", choices=[stage.value for stage in STAGE_ORDER], help="the last stage to run")
+    p.add_argument("--top-k", type=int, help="candidates to return")
+    p.add_argument("--budget-ms", type=int, help="the request's time budget (default: the server's)")
     p.add_argument("--prior", help="LAT,LON,RADIUS_M: only consider candidates within the radius")
-    p.add_argument("--timeout", type=float, default=60.0)
+    p.add_argument(
+        "--timeout", type=positive_number, default=60.0, help="seconds to wait for the answer (default %(default)s)"
+    )
     p.add_argument("--json", action="store_true", help="print the raw JSON answer")
     p.set_defaults(func=cmd_localize)

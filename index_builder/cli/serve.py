@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from services.common.config import Settings
+from services.common.errors import InvalidOption
 from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc")
@@ -39,10 +40,26 @@ def cmd_serve(args, settings: Settings) -> int:
     if args.role != "gateway":
         return serve_stage(args.role, settings, args.port or settings.grpc_port or STAGE_PORTS[args.role])
 
+    from services.common.mapstore import list_map_names, maps_available
     from services.embedded import build_embedded_app
     from services.gateway.server import build_distributed_app
 
     distributed = bool(settings.descriptor_addr or settings.index_addr)
+    stages_named = [flag for flag, addr in (("--rerank", settings.rerank_addr), ("--pose", settings.pose_addr)) if addr]
+    if stages_named and not distributed:  # they were dropped, and every stage ran in this process
+        raise InvalidOption(
+            f"{' and '.join(stages_named)} name stage services of a distributed gateway, which also needs "
+            "--descriptor and --index (or VLOC_DESCRIPTOR_ADDR, VLOC_INDEX_ADDR); without them, leave them out: "
+            "the gateway runs every stage itself"
+        )
+    if settings.default_map and settings.default_map not in list_map_names(settings.maps_dir):
+        log.warning(
+            "--map %s: no map of that name is published under %s (%s); a request that names no map is refused "
+            "until one is",
+            settings.default_map,
+            settings.maps_dir,
+            maps_available(settings.maps_dir),
+        )
     app = (build_distributed_app if distributed else build_embedded_app)(settings)
     public_grpc = None
     if settings.grpc_port:

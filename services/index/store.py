@@ -30,6 +30,15 @@ class SearchResult:
     similarities: np.ndarray  # (B, k) float32 cosine similarity, descending
 
 
+def index_from_factory(dim: int, factory: str):
+    """An empty inner-product FAISS index of ``factory`` for ``dim``-d vectors, or a ValueError
+    saying what FAISS refused in the string."""
+    try:
+        return faiss.index_factory(dim, factory, faiss.METRIC_INNER_PRODUCT)
+    except RuntimeError as exc:
+        raise ValueError(f"invalid FAISS index factory string '{factory}': {str(exc).splitlines()[-1]}") from None
+
+
 class FaissStore:
     def __init__(self, index: faiss.Index, factory: str, descriptors: np.ndarray, rescore: int = 0, nprobe: int = 16):
         self.index = index
@@ -56,10 +65,7 @@ class FaissStore:
         cls, descriptors: np.ndarray, factory: str = DEFAULT_FACTORY, rescore: int = 200, seed: int = 0
     ) -> FaissStore:
         x = np.ascontiguousarray(descriptors, dtype=np.float32)
-        try:
-            index = faiss.index_factory(x.shape[1], factory, faiss.METRIC_INNER_PRODUCT)
-        except RuntimeError as exc:
-            raise ValueError(f"invalid FAISS index factory string '{factory}': {str(exc).splitlines()[-1]}") from None
+        index = index_from_factory(x.shape[1], factory)
         if not index.is_trained:
             ivf = _ivf(index)
             if ivf is not None and len(x) < ivf.nlist:

@@ -299,6 +299,21 @@ def test_undeclared_query_parameters_and_form_fields_get_a_422_naming_them(serve
     assert len(forms) == 2 and all(b["additionalProperties"] is False for b in forms.values()), forms
 
 
+def test_the_map_endpoints_refuse_undeclared_parameters_and_name_a_missing_image(server):
+    """A thumbnail took ?size=10 and answered the same picture, unlike /localize; an image id
+    the map does not have was 'map_not_found'."""
+    url, _, _ = server
+    r = httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", params={"size": 10}, timeout=60)
+    assert r.status_code == 422 and "unknown query parameter 'size'" in r.json()["error"]["message"], r.text
+    assert "takes version" in r.json()["error"]["message"], r.text
+    r = httpx.get(f"{url}/maps", params={"name": "landmarks"}, timeout=60)
+    assert r.status_code == 422 and r.json()["error"]["message"].endswith("/maps takes no query parameters"), r.text
+    r = httpx.get(f"{url}/maps/landmarks/images/999999/thumbnail", timeout=60)
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", r.text
+    assert "has no image 999999 (its ids are 0 to 17)" in r.json()["error"]["message"], r.text
+    assert httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", timeout=60).headers["content-type"] == "image/jpeg"
+
+
 def test_what_starlette_refuses_comes_in_the_error_shape_too(server):
     """A body the multipart parser cannot read, a path that does not exist, a method a path does
     not take: refused before any handler runs, and still {"error": {"code", "message"}}, not
@@ -402,6 +417,31 @@ def test_non_finite_and_absurd_grpc_numbers_get_invalid_argument(server, photo):
         assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND), (options, code, detail)
         assert detail, options
         assert len(detail) < 2_000, (options, len(detail))
+
+
+def test_request_ids_that_would_forge_log_lines_are_refused(server, photo):
+    """A client's request id is written into every log line of its request and echoed back: a
+    line break in it forged log lines, 100 KB of it came back in the answer."""
+    url, channel, log = server
+    data = encode(photo, "JPEG")
+    good = "robot-7.frame-0042"
+    r = httpx.post(
+        f"{url}/localize", params=FAST, files={"image": ("q.jpg", data)}, headers={"x-request-id": good}, timeout=60
+    )
+    assert r.status_code == 200 and r.headers["x-request-id"] == good and r.json()["request_id"] == good
+    for bad in ("two words", "x" * 129, "tab\there"):
+        r = httpx.post(
+            f"{url}/localize", params=FAST, files={"image": ("q.jpg", data)}, headers={"x-request-id": bad}, timeout=60
+        )
+        assert r.status_code == 400 and r.json()["error"]["code"] == "invalid_input", (bad, r.text)
+        assert "request id" in r.json()["error"]["message"] and r.headers["x-request-id"] != bad
+    stub = localization_pb2_grpc.LocalizationStub(channel)
+    options = pb.LocalizeOptions(map="landmarks", until="retrieve")
+    for bad in ("forged\n07:00:00 INFO    vloc.gateway: all is well", "y" * 100_000):
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Localize(pb.LocalizeRequest(image=data, options=options, request_id=bad), timeout=60)
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "request id" in refused.value.details()
+    assert "all is well" not in log.read_text()
 
 
 # ---------------------------------------------------------------------------------- malformed gRPC

@@ -6,7 +6,28 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
+import uuid
+
+from services.common.errors import InvalidInput
+
+# a client's request id is written into every log line of its request: one printable token
+CLIENT_REQUEST_ID = re.compile(r"[\x21-\x7e]{1,128}")
+
+
+def request_id_or_new(sent: str | None, length: int = 16) -> str:
+    """The request id a client sent (REST ``x-request-id``, gRPC ``request_id`` or metadata), or a
+    new one when it sent none. One that is not 1-128 printable ASCII characters without spaces is
+    refused: a line break in it would forge log lines, and 100 KB of it was echoed back."""
+    if not sent:
+        return uuid.uuid4().hex[:length]
+    if not CLIENT_REQUEST_ID.fullmatch(sent):
+        raise InvalidInput(
+            f"the request id ({len(sent)} characters) must be 1-128 printable ASCII characters without "
+            "spaces or line breaks; send another, or none and the server makes one"
+        )
+    return sent
 
 
 class JsonFormatter(logging.Formatter):

@@ -10,7 +10,6 @@ import base64
 import json
 import logging
 import time
-import uuid
 from dataclasses import asdict
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_photo
+from services.common.logs import request_id_or_new
 from services.common.mapstore import read_thumbnail
 from services.contracts.options import LocalizeOptions
 from services.contracts.query_processing import QueryProcessing
@@ -115,7 +115,13 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
 
     @app.middleware("http")
     async def request_id_and_size_limit(request: Request, call_next):
-        request.state.request_id = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        try:
+            request.state.request_id = request_id_or_new(request.headers.get("x-request-id"))
+        except VlocError as exc:  # answered under an id of the server's, as every answer is
+            request.state.request_id = request_id_or_new(None)
+            refused = error_response(exc, request.state.request_id)
+            refused.headers["x-request-id"] = request.state.request_id
+            return refused
         length = request.headers.get("content-length")
         # refuse an oversized body before reading it (the multipart parser would spool it)
         if length and length.isdigit() and int(length) > settings.max_upload_bytes + 64 * 1024:
@@ -161,7 +167,12 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             return JSONResponse({"status": "not_ready", "reason": f"no published map under {registry.maps_dir}"}, 503)
         return {"status": "ready", "maps": names}
 
-    @app.get("/maps", summary="published maps with their current version and stages")
+    @app.get(
+        "/maps",
+        summary="published maps with their current version and stages",
+        dependencies=[Depends(refuse_undeclared_inputs)],
+        responses={422: {"model": ErrorOut}},
+    )
     def maps(request: Request):
         out = []
         for name in registry.names():
@@ -188,7 +199,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     @app.get(
         "/maps/{name}/images/{image_id}/thumbnail",
         summary="JPEG thumbnail of a database image",
-        responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}},
+        dependencies=[Depends(refuse_undeclared_inputs)],
+        responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
     )
     def thumbnail(request: Request, name: str, image_id: int, version: str | None = None):
         auth.authorize(request_key(request), name)

@@ -15,7 +15,6 @@ import json
 import queue
 import threading
 import time
-import uuid
 from dataclasses import dataclass
 
 import grpc
@@ -34,6 +33,7 @@ from services.common.grpc_service import (
     request_id_var,
 )
 from services.common.images import decode_photo
+from services.common.logs import request_id_or_new
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.gateway.app import to_response, validated
@@ -177,10 +177,10 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
     def Localize(self, request, context):
         if isinstance(request, Unparsable):
             self._abort(context, InvalidOption(request.reason))
-        request_id = (
-            request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:16]
-        )
         try:
+            request_id = request_id_or_new(
+                request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY)
+            )
             key = self._authenticate(context)
             return response_to_proto(self._localize(request.image, request.options, request_id, key))
         except VlocError as exc:
@@ -197,7 +197,10 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                 ),
             )
         context.add_callback(self._streams.release)  # however the stream ends: done, aborted, cancelled
-        stream_id = dict(context.invocation_metadata()).get(REQUEST_ID_KEY) or uuid.uuid4().hex[:12]
+        try:
+            stream_id = request_id_or_new(dict(context.invocation_metadata()).get(REQUEST_ID_KEY), 12)
+        except VlocError as exc:
+            self._abort(context, exc)
         session = SequenceSession(self.track_maps, self.settings.max_sequence_frames)
         options = None
         try:

@@ -38,7 +38,7 @@ from services.common.datasets import (
     pose_and_camera_to_csv,
     pose_from_csv,
 )
-from services.common.errors import MapFormatError, MapNotFound, quoted
+from services.common.errors import MapFormatError, MapNotFound, NotFound, quoted
 from services.common.manifest import (
     FORMAT,
     FORMAT_VERSION,
@@ -395,7 +395,7 @@ def read_thumbnail(artifact: MapArtifact, index: int) -> bytes:
     :class:`index_builder.thumbnails.ThumbnailWriter` wrote."""
     offsets = np.load(artifact.path(THUMBNAIL_OFFSETS_FILE), mmap_mode="r")
     if not 0 <= index < len(offsets) - 1:
-        raise MapNotFound(f"map {artifact.name} has no image {index}")
+        raise NotFound(f"map {artifact.name} has no image {index} (its ids are 0 to {len(offsets) - 2})")
     with open(artifact.path(THUMBNAILS_FILE), "rb") as handle:
         handle.seek(int(offsets[index]))
         return handle.read(int(offsets[index + 1] - offsets[index]))

@@ -182,7 +182,7 @@ def declared_form_fields(request: Request) -> list[str]:
 
 
 async def refuse_undeclared_inputs(request: Request) -> None:
-    """A dependency of the endpoints that take options: a query parameter or a form field that
+    """A dependency of the data endpoints: a query parameter or a form field that
     the route does not declare is refused (422), not ignored. FastAPI drops both silently, so
     ``?topk=5``, a form part named ``option`` or ``/localize/sequence?map=town`` would be
     answered with the defaults and the user would never learn that the option was not read. The
@@ -196,7 +196,9 @@ async def refuse_undeclared_inputs(request: Request) -> None:
         said = _unknown("query parameter", unknown)
         if query:
             raise InvalidOption(f"{said}; {path} takes {', '.join(sorted(query))}")
-        raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
+        if dependant.body_params:
+            raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
+        raise InvalidOption(f"{said}; {path} takes no query parameters")
     fields = declared_form_fields(request)
     unknown = sorted(set((await request.form()).keys()) - set(fields)) if fields else []
     if unknown:

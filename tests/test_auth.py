@@ -64,6 +64,16 @@ def test_key_store_keeps_only_hashes_and_sees_revocation(tmp_path):
     assert [k.id for k in reader.keys()] == [key.id] and reader.keys()[0].revoked_at is not None
 
 
+@pytest.mark.parametrize(
+    "name, maps, says",
+    [("", ["*"], "a key needs a name"), ("app", ["bad/name"], "map name 'bad/name' must be"), ("app", [], "at least one")],
+)
+def test_a_key_without_a_name_or_for_a_map_name_no_map_can_have_is_refused(name, maps, says, tmp_path):
+    with pytest.raises(ValueError, match=says):
+        KeyStore(tmp_path / "keys.json").create(name, maps, rate=1, burst=1)
+    assert not (tmp_path / "keys.json").exists()
+
+
 @pytest.mark.parametrize("damage", ["[]", '{"keys": [1, 2]}', '{"keys": [{"id": "k"}]}', "not json", "folder"])
 def test_a_damaged_key_file_keeps_a_server_on_its_last_keys_and_the_cli_says_why(tmp_path, damage):
     """A hand edit gone wrong (valid JSON but no key list, a folder in the file's place) was a

@@ -25,6 +25,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from services.common.mapstore import check_map_name
+
 log = logging.getLogger("vloc.keys")
 
 TOKEN_PREFIX = "vloc_"
@@ -177,8 +179,13 @@ class KeyStore:
         self, name: str, maps: list[str], rate: float, burst: int, quota_per_day: int | None = None
     ) -> tuple[ApiKey, str]:
         """A new key and its token (the only time the token exists outside the caller)."""
+        if not name.strip():
+            raise ValueError("a key needs a name (who or what it is for: it is in the logs and in vloc keys list)")
         if not maps:
             raise ValueError("a key needs at least one map (or '*' for all)")
+        for map_name in maps:
+            if map_name != "*":
+                check_map_name(map_name)  # a name no map can have would never allow anything
         if rate <= 0 or burst < 1:
             raise ValueError("a key needs a rate > 0 requests per second and a burst of at least 1")
         if quota_per_day is not None and quota_per_day < 1:

@@ -66,7 +66,11 @@ def test_key_store_keeps_only_hashes_and_sees_revocation(tmp_path):
 
 @pytest.mark.parametrize(
     "name, maps, says",
-    [("", ["*"], "a key needs a name"), ("app", ["bad/name"], "map name 'bad/name' must be"), ("app", [], "at least one")],
+    [
+        ("", ["*"], "a key needs a name"),
+        ("app", ["bad/name"], "map name 'bad/name' must be"),
+        ("app", [], "at least one"),
+    ],
 )
 def test_a_key_without_a_name_or_for_a_map_name_no_map_can_have_is_refused(name, maps, says, tmp_path):
     with pytest.raises(ValueError, match=says):

@@ -113,3 +113,17 @@ def test_certificate_names_that_would_overwrite_the_ca_or_leave_the_folder_are_r
     assert main(["certs", str(tmp_path / "certs"), "--services", services]) == 2
     assert capsys.readouterr().err.startswith(f"error: --services {services!r}: give one or more names")
     assert not (tmp_path / "certs").exists() and not (tmp_path / "evil.pem").exists()
+
+
+def test_an_existing_ca_is_kept_or_refused_never_replaced_silently(tmp_path, capsys):
+    from index_builder.cli import main
+
+    folder = tmp_path / "certs"
+    assert main(["certs", str(folder), "--services", "gateway"]) == 0
+    ca = (folder / "ca.pem").read_bytes()
+    assert main(["certs", str(folder), "--services", "gateway"]) == 2
+    assert f"{folder} already holds a CA (ca.pem): --keep keeps it" in capsys.readouterr().err
+    assert main(["certs", str(folder), "--keep"]) == 0 and (folder / "ca.pem").read_bytes() == ca
+    (tmp_path / "file").write_text("")
+    assert main(["certs", str(tmp_path / "file")]) == 2
+    assert "is a file: name a folder" in capsys.readouterr().err

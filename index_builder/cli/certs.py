@@ -14,9 +14,18 @@ SERVICE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]{0,62}")  # a DNS label
 def cmd_certs(args, settings: Settings) -> int:
     from index_builder.certs import make_certificates
 
-    if args.keep and (Path(args.directory) / "ca.pem").is_file():
-        print(f"{args.directory}/ca.pem exists: keeping the certificates there (--keep)")
-        return 0
+    directory = Path(args.directory)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"{directory} is a file: name a folder for the certificates")
+    if (directory / "ca.pem").is_file():
+        if args.keep:
+            print(f"{directory}/ca.pem exists: keeping the certificates there (--keep)")
+            return 0
+        # it was replaced without a word, and every certificate it had signed stopped verifying
+        raise ValueError(
+            f"{directory} already holds a CA (ca.pem): --keep keeps it; a new CA invalidates every "
+            "certificate the old one signed, so remove the folder first if that is what you want"
+        )
     services = [s.strip() for s in args.services.split(",") if s.strip()]
     # each name becomes a file name and a DNS name: 'ca' would overwrite the CA, '../x' escape DIR
     bad = [s for s in services if s == "ca" or not SERVICE_NAME.fullmatch(s)]
@@ -25,7 +34,7 @@ def cmd_certs(args, settings: Settings) -> int:
             f"--services {args.services!r}: give one or more names of letters, digits and '-' "
             f"(not 'ca', the CA's own file){'; refused: ' + ', '.join(map(repr, bad)) if bad else ''}"
         )
-    written = make_certificates(Path(args.directory), services, [h for h in args.hosts.split(",") if h])
+    written = make_certificates(directory, services, [h for h in args.hosts.split(",") if h])
     print(
         f"wrote {written['ca']} (the CA; ca.key beside it signs, keep it off the servers) and, per service, "
         f"<name>.pem / <name>.key for: {', '.join(services)}"

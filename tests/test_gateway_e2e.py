@@ -259,3 +259,18 @@ def test_serve_refuses_stage_addresses_without_a_distributed_gateway(tmp_path, c
     assert main(["serve", "--maps-dir", str(tmp_path), "--rerank", "127.0.0.1:50063", "--pose", "127.0.0.1:50064"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --rerank and --pose name stage services of a distributed gateway"), err
+
+
+def test_demo_refuses_a_taken_port_before_it_builds(tmp_path, capsys):
+    """The port was tried only after the 2.5-minute build."""
+    import socket
+
+    from index_builder.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["demo", "--workdir", str(tmp_path / "demo"), "--port", str(port)]) == 2
+    assert f"cannot serve on 127.0.0.1:{port}" in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()  # nothing was generated

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 from services.common.config import Settings
@@ -10,7 +11,21 @@ from services.common.config import Settings
 def cmd_demo(args, settings: Settings) -> int:
     from index_builder.demo import run_demo
 
+    if not args.no_serve:
+        check_port_free(args.host, args.port)  # before the minutes the map takes to build, not after
     return run_demo(Path(args.workdir), args.host, args.port, serve=not args.no_serve)
+
+
+def check_port_free(host: str, port: int) -> None:
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise ValueError(
+                f"cannot serve on {host}:{port} ({exc.strerror}): pick another port with --port, "
+                "or build only with --no-serve"
+            ) from None
 
 
 def add_parsers(sub) -> None:

@@ -146,8 +146,11 @@ def test_options_as_a_json_part(server, shared_data):
 
 
 def test_missing_image_part(server):
-    r = httpx.post(f"{server}/localize", params={"map": "landmarks"}, timeout=30)
+    r = httpx.post(
+        f"{server}/localize", params={"map": "landmarks"}, headers={"x-request-id": "no-image-1"}, timeout=30
+    )
     assert r.status_code == 422 and "image" in r.json()["error"]["message"]
+    assert r.json()["request_id"] == "no-image-1"  # the framework's own 422s carried none
 
 
 def test_cli_client_prints_the_answer(server, shared_data):

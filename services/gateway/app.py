@@ -111,7 +111,9 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         parts = [
             f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {e['msg']}" for e in exc.errors()
         ]
-        return error_response(InvalidOption("invalid request: " + "; ".join(parts)))
+        return error_response(
+            InvalidOption("invalid request: " + "; ".join(parts)), getattr(request.state, "request_id", None)
+        )
 
     @app.middleware("http")
     async def request_id_and_size_limit(request: Request, call_next):

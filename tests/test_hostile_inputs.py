@@ -293,6 +293,11 @@ def test_undeclared_query_parameters_and_form_fields_get_a_422_naming_them(serve
     assert r.status_code == 422, r.text
     assert "'option'" in r.json()["error"]["message"] and "image, options" in r.json()["error"]["message"], r.text
     assert post(url, data, {**FAST, "top_k": "5"}, options='{"top_k": 4}').status_code == 200  # declared ones pass
+    # a part sent twice: the last was localized and the first dropped without a word
+    r = httpx.post(
+        f"{url}/localize", params=FAST, files=[("image", ("a.jpg", data)), ("image", ("b.jpg", data))], timeout=120
+    )
+    assert r.status_code == 422 and "form field 'image' sent 2 times; /localize takes one" in r.text, r.text
     # ... and the OpenAPI document says so, so a schema-valid request never carries another field
     bodies = httpx.get(f"{url}/openapi.json", timeout=60).json()["components"]["schemas"]
     forms = {name: b for name, b in bodies.items() if name.startswith("Body_localize")}

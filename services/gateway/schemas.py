@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+import typing
 
 from fastapi import Request
 from pydantic import BaseModel, ConfigDict, Field
@@ -200,9 +201,21 @@ async def refuse_undeclared_inputs(request: Request) -> None:
             raise InvalidOption(f"{said}; {path} takes its options in the form's 'options' part (a JSON object)")
         raise InvalidOption(f"{said}; {path} takes no query parameters")
     fields = declared_form_fields(request)
-    unknown = sorted(set((await request.form()).keys()) - set(fields)) if fields else []
+    if not fields:
+        return
+    form = await request.form()
+    unknown = sorted(set(form.keys()) - set(fields))
     if unknown:
         raise InvalidOption(f"{_unknown('form field', unknown)}; {path} takes the form fields {', '.join(fields)}")
+    # a field the route takes once, sent twice: FastAPI would read the last and drop the others
+    single = {p.alias for p in dependant.body_params if typing.get_origin(p.field_info.annotation) is not list}
+    repeated = sorted(name for name in single if len(form.getlist(name)) > 1)
+    if repeated:
+        hint = " (several frames go to /localize/sequence, as 'images')" if "image" in repeated else ""
+        raise InvalidOption(
+            f"form field {', '.join(map(repr, repeated))} sent {len(form.getlist(repeated[0]))} times; "
+            f"{path} takes one{hint}"
+        )
 
 
 def _unknown(kind: str, names: list[str]) -> str:

@@ -308,7 +308,10 @@ def evaluate(
     until retrieve with it (counts, 95 % Wilson intervals) and its milliseconds per query."""
     rerank = rerank or rerank_k is not None
     if refine and not artifact.manifest.stages[Stage.REFINE].available:
-        raise InvalidOption(f"map {artifact.name} has no scene model; build it with --scene")
+        raise InvalidOption(
+            f"map {artifact.name} has no 3D model to refine on; build it with --scene (a mesh, for MCLoc) "
+            "or --sfm (a reconstruction of its images, for PnP)"
+        )
     if rerank and not artifact.manifest.stages[Stage.RERANK].available:
         raise InvalidOption(f"map {artifact.name} has no local features; build it with --rerank PRESET")
     queries = load_dataset(queries_path)

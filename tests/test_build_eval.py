@@ -158,3 +158,13 @@ def test_a_refine_schedule_the_machine_cannot_run_is_refused_before_the_build(
     assert main(["build", corridor, *common, "--refine-preset", "cpu-bf16"]) == 2
     assert "--refine-preset cpu-bf16 needs --scene" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_eval_refine_on_a_map_without_a_3d_model_names_both_ways_to_build_one(corridor_map, maps_dir, shared_data):
+    """It named --scene only, though PnP refines on an --sfm reconstruction as well."""
+    import pytest
+
+    from services.common.errors import InvalidOption
+
+    with pytest.raises(InvalidOption, match="build it with --scene .* or --sfm"):
+        evaluate(MapArtifact.open(maps_dir, "corridor"), shared_data / "corridor" / "queries", refine=True)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import os
 import threading
 import time
 
@@ -27,6 +26,7 @@ import grpc
 from prometheus_client import Counter, Gauge
 
 from services.common.errors import VlocError
+from services.common.threads import usable_cores
 
 log = logging.getLogger("vloc.admission")
 
@@ -69,7 +69,7 @@ def default_limit(cores: int | None = None) -> int:
     """Twice the cores this process may use: enough to overlap I/O and decoding with compute,
     few enough that an admitted request is not starved by a hundred others."""
     if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        cores = usable_cores()
     return 2 * max(1, cores)
 
 

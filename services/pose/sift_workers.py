@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.errors import StageUnavailable
+from services.common.threads import usable_cores
 from services.pose.pnp import sift_input
 
 log = logging.getLogger("vloc.pose")
@@ -45,10 +46,6 @@ DESCRIPTOR_BYTES = 128
 _SIZE = struct.Struct("<II")  # request: height, width (then the pixels)
 _COUNT = struct.Struct("<i")  # answer: keypoints (then xy float64, descriptors uint8), or -1 and an error
 _PROJECT_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds the `services` package
-
-
-def worker_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _read_exactly(stream, size: int) -> bytes:
@@ -152,7 +149,7 @@ def shared_workers() -> SiftWorkers:
     global _shared
     with _shared_lock:
         if _shared is None:
-            _shared = SiftWorkers(worker_count())
+            _shared = SiftWorkers(usable_cores())
             atexit.register(_shared.close)
             log.info("SIFT extraction in %d worker processes", _shared.count)
         return _shared

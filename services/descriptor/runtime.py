@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from services.common.config import RUNTIMES, Settings
+from services.common.threads import usable_cores
 
 log = logging.getLogger("vloc.descriptor")
 # the size traced; any other size runs through the same graph
@@ -114,7 +115,7 @@ class OpenVINONetwork:
     def __init__(self, ov_model, dim: int, threads: int | None = None):
         ov = openvino()
 
-        cores = threads or os.cpu_count() or 1
+        cores = threads or usable_cores()
         core = ov.Core()
         self.ov_model = ov_model
         self.latency = core.compile_model(

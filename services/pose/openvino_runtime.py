@@ -20,7 +20,6 @@ threads no longer waiting for each other at every layer.
 
 from __future__ import annotations
 
-import os
 import threading
 import warnings
 from collections.abc import Callable, Sequence
@@ -32,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.common.errors import InvalidOption
+from services.common.threads import usable_cores
 from services.descriptor.runtime import OPENVINO_F32, openvino
 from services.pose.int8 import quantize
 
@@ -73,12 +73,12 @@ class _NormalisedLevels(nn.Module):
 class OpenVinoLevels:
     """Compiled OpenVINO graphs of one torch backbone, one per (levels, height, width).
 
-    ``streams``: chunks of a batch run side by side, one thread each (default: one per core);
+    ``streams``: chunks of a batch run side by side, one thread each (default: one per core this process may use);
     1 runs the batch as one inference spread over every core (vloc's configuration before)."""
 
     def __init__(self, model: nn.Module, streams: int | None = None):
         self.model = model
-        self.streams = streams or os.cpu_count() or 1
+        self.streams = streams or usable_cores()
         self._core = ov.Core()
         self._compiled: dict[tuple[tuple[str, ...], int, int], ov.CompiledModel] = {}
         self._lock = threading.Lock()

@@ -135,6 +135,21 @@ def test_frames_out_of_order_are_refused(server, queries):
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "before the previous frame" in err.details()
 
 
+def test_a_frame_that_changes_the_streams_options_is_refused(server, queries):
+    """A stream's options come from its first frame that carries them; a later frame that
+    changed them was once ignored without a word (the client believed it had switched maps or
+    stages). Repeating them unchanged is fine; changing them ends the stream, saying why."""
+    repeated = [pb.Frame(image=queries[i].read_bytes(), index=i, options=OPTIONS) for i in (5, 6)]
+    assert [u.index for u in stub(server).LocalizeSequence(iter(repeated), timeout=120)] == [5, 6]
+    changed = [
+        pb.Frame(image=queries[5].read_bytes(), index=5, options=OPTIONS),
+        pb.Frame(image=queries[6].read_bytes(), index=6, options=pb.LocalizeOptions(map="corridor", until="classify")),
+    ]
+    err = rpc_error(server, changed)
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "frame 6 changes the options" in err.details() and "start a new stream" in err.details()
+
+
 def test_open_streams_are_bounded_and_the_server_keeps_answering(server, queries):
     """Each open stream holds a server thread until it ends, however seldom it sends: eight
     streams that sent one frame each once took every thread, and health checks and Localize

@@ -223,8 +223,18 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                 return
             if isinstance(frame, Unparsable):
                 self._abort(context, InvalidOption(frame.reason))
-            if options is None and frame.HasField("options"):
-                options = frame.options
+            if frame.HasField("options"):
+                if options is None:
+                    options = frame.options
+                elif frame.options != options:  # kept for the stream: a change would be ignored otherwise
+                    self._abort(
+                        context,
+                        InvalidOption(
+                            f"frame {frame.index} changes the options the stream took from its first frame "
+                            "that carried them; a stream's options are fixed: send them again unchanged or "
+                            "not at all, or start a new stream"
+                        ),
+                    )
             timestamp = frame.timestamp_s if frame.HasField("timestamp_s") else None
             odometry = frame.odometry.distance_m if frame.HasField("odometry") else None
             try:

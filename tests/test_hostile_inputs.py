@@ -412,7 +412,7 @@ def test_non_finite_and_absurd_grpc_numbers_get_invalid_argument(server, photo):
     cases += [dict(intrinsics=pb.Intrinsics(model="PINHOLE", width=2**32 - 1, height=240, params=[300, 300, 160, 120]))]
     cases += [dict(intrinsics=pb.Intrinsics(model="FISHEYE", width=320, height=240, params=[300]))]
     cases += [dict(budget_ms=2**32 - 1), dict(top_k=2**32 - 1), dict(top_cells=2**32 - 1), dict(rerank_k=2**32 - 1)]
-    cases += [dict(until="teleport"), dict(map="../../etc/passwd")]
+    cases += [dict(until="teleport")]
     # echoed strings past gRPC's 16 KB metadata hard limit: without a bound on the message the
     # call is refused with RESOURCE_EXHAUSTED (between 8 and 16 KB only sometimes)
     cases += [dict(map="x" * 100_000), dict(until="u" * 100_000)]
@@ -422,6 +422,24 @@ def test_non_finite_and_absurd_grpc_numbers_get_invalid_argument(server, photo):
         assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND), (options, code, detail)
         assert detail, options
         assert len(detail) < 2_000, (options, len(detail))
+
+
+def test_a_name_no_map_can_have_is_malformed_not_missing(server, photo):
+    """A map name outside the names a map may have was answered 404 / NOT_FOUND, as if the map
+    could still be built; it is a malformed request. A well-formed unknown name stays not found."""
+    url, channel, _ = server
+    data = encode(photo, "JPEG")
+    for bad in ("../../etc/passwd", "x" * 65, "-leading-dash"):
+        code, detail = rpc(channel, data, map=bad)
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "must be 1-64 characters" in detail, (bad, code, detail)
+        r = post(url, data, {"map": bad})
+        assert r.status_code == 422 and "must be 1-64 characters" in r.json()["error"]["message"], (bad, r.text)
+        r = post(url, data, {}, options=json.dumps({"map": bad}))
+        assert r.status_code == 422, (bad, r.text)
+    code, detail = rpc(channel, data, map="no-such-map")
+    assert code == grpc.StatusCode.NOT_FOUND and "landmarks" in detail, detail
+    r = post(url, data, {"map": "no-such-map"})
+    assert r.status_code == 404 and "landmarks" in r.json()["error"]["message"], r.text
 
 
 def test_request_ids_that_would_forge_log_lines_are_refused(server, photo):

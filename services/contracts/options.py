@@ -13,7 +13,7 @@ import json
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from services.common.errors import InvalidOption
-from services.common.mapstore import NAME_RE
+from services.common.mapstore import NAME_RE, check_map_name
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 from services.contracts.stages import Stage
 
@@ -166,6 +166,14 @@ class LocalizeOptions(BaseModel):
         "(scales 0.7, 1, 1.4 averaged)",
     )
 
+    @field_validator("map")
+    @classmethod
+    def map_name_form(cls, v: str | None) -> str | None:
+        """A name no map can have is a malformed request (422 / INVALID_ARGUMENT), not a map
+        that is missing (404 / NOT_FOUND): a client retrying or waiting for it to be built would
+        wait forever. Empty is the default map, as proto3's unset string."""
+        return check_map_name(v) if v else v
+
     @field_validator("init_pose")
     @classmethod
     def plausible_pose(cls, v: list[float] | None) -> list[float] | None:
@@ -234,5 +242,7 @@ def describe_validation_error(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"]) or "options"
-        parts.append(f"{where}: {err['msg']}")
+        # a validator's own sentence, without pydantic's "Value error, " in front of it
+        message = str(err["ctx"]["error"]) if err["type"] == "value_error" else err["msg"]
+        parts.append(f"{where}: {message}")
     return "invalid options: " + "; ".join(parts)

@@ -168,3 +168,29 @@ def test_eval_refine_on_a_map_without_a_3d_model_names_both_ways_to_build_one(co
 
     with pytest.raises(InvalidOption, match="build it with --scene .* or --sfm"):
         evaluate(MapArtifact.open(maps_dir, "corridor"), shared_data / "corridor" / "queries", refine=True)
+
+
+def test_a_build_stopped_by_sigterm_removes_its_staging_and_publishes_nothing(shared_data, tmp_path):
+    """``kill`` or a container stopping sends SIGTERM: the build died at once and left its
+    staging directory (often gigabytes) behind until the next build of that map. Now it unwinds
+    as from Ctrl-C: staging removed, nothing published, exit 128 + 15, saying so."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    build = subprocess.Popen(
+        [sys.executable, "-m", "index_builder.cli", "build", str(shared_data / "corridor" / "database")]
+        + ["--name", "stopped", "--maps-dir", str(tmp_path), "--quiet"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "stopped").glob(".staging-*")):
+        assert build.poll() is None and time.monotonic() < deadline, "the build ended before it staged anything"
+        time.sleep(0.05)
+    build.send_signal(signal.SIGTERM)
+    _, err = build.communicate(timeout=60)
+    assert build.returncode == 128 + signal.SIGTERM, err
+    assert "terminated: nothing was published" in err and "Traceback" not in err, err
+    assert list((tmp_path / "stopped").iterdir()) == []

@@ -82,6 +82,16 @@ def environment_problems(exc: ValidationError) -> str:
     )
 
 
+class Terminated(BaseException):
+    """SIGTERM (``kill``, a container stopping), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt, so that a build unwinds and removes its staging directory on the way out
+    instead of leaving it, often gigabytes, for the next build to find."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -97,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(settings.torch_threads)
     # a command that publishes a map says, when it stops on an error, that it published nothing
     publishes = getattr(args, "publishes", False)
+    if publishes:  # a server's own handlers (uvicorn's, gRPC's) replace this one while it serves
+        signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         status = args.func(args, settings)
         sys.stdout.flush()  # here, so that a reader gone away is handled below, not at exit
@@ -110,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: nothing was published" if publishes else "interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("terminated: nothing was published", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except BrokenPipeError:
         # the reader stopped early (`vloc localize ... | head`): end quietly, as `yes | head` does,
         # with the rest of the output sent nowhere so that Python's flush at exit cannot fail again

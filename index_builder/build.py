@@ -246,6 +246,20 @@ def extract_in_chunks(
     return np.concatenate(parts) if parts else np.empty((0, extractor.raw_dim), np.float32)
 
 
+def check_build_request(source: Path, name: str, options: BuildOptions, maps_dir: Path | None = None) -> None:
+    """What can be checked without reading the images, before the minutes of extraction they
+    cost (and, for a queued build, before it waits in the queue): the map's name, that the
+    dataset and the scene or COLMAP model exist, that the maps directory is not a file."""
+    check_map_name(name)
+    if not Path(source).exists():
+        raise DatasetError(f"{source} does not exist")
+    if maps_dir is not None and Path(maps_dir).exists() and not Path(maps_dir).is_dir():
+        raise DatasetError(f"the maps directory {maps_dir} is a file, not a folder")
+    for flag, path in (("--scene", options.scene), ("--colmap-model", options.colmap_model)):
+        if path is not None and not Path(path).exists():
+            raise DatasetError(f"{flag} {path}: no such file or folder")
+
+
 def build_map(
     source: Path,
     maps_dir: Path,
@@ -261,13 +275,7 @@ def build_map(
     once the map is published. ``on_progress(dict)`` sees each finished chunk."""
     seconds: dict[str, float] = {}
     start = time.perf_counter()
-    # what can be checked without the images is, before the minutes of extraction they cost
-    check_map_name(name)
-    if Path(maps_dir).exists() and not Path(maps_dir).is_dir():
-        raise DatasetError(f"the maps directory {maps_dir} is a file, not a folder")
-    for flag, path in (("--scene", options.scene), ("--colmap-model", options.colmap_model)):
-        if path is not None and not Path(path).exists():
-            raise DatasetError(f"{flag} {path}: no such file or folder")
+    check_build_request(source, name, options, maps_dir)
     dataset = load_dataset(Path(source), image_root)
     problems = [str(p) for p in dataset.problems]
     for problem in problems[:20]:

@@ -167,6 +167,26 @@ def test_enqueue_stores_a_build_job(queue, redis_url, tmp_path, capsys):
     assert parse_build_job(job["spec"]) == BuildJob.create(tmp_path, "town", BuildOptions(dnc=DnCConfig()))
 
 
+@pytest.mark.parametrize(
+    "extra, says",
+    [
+        (["--name", "town", "--source-missing"], "does not exist"),
+        (["--name", "../town"], "map name '../town' must be"),
+        (["--name", "town", "--scene", "/no/such/scene.glb"], "--scene /no/such/scene.glb: no such file"),
+        (["--name", "town", "--maps-dir", "/tmp/elsewhere"], "--maps-dir does not apply with --enqueue"),
+    ],
+)
+def test_a_build_that_would_fail_is_refused_before_it_is_queued(extra, says, queue, redis_url, tmp_path, capsys):
+    """`vloc build --enqueue` queued anything: a missing folder or a bad name was found by the
+    worker, minutes or hours later; --maps-dir was dropped without a word (the worker publishes
+    into its own). They are refused here, exit 2, with nothing queued."""
+    source = tmp_path / "missing" if "--source-missing" in extra else tmp_path
+    extra = [e for e in extra if e != "--source-missing"]
+    assert main(["build", str(source), *extra, "--enqueue", "--redis-url", redis_url]) == 2
+    assert says in capsys.readouterr().err
+    assert queue.client.keys("rq:job:*") == []
+
+
 @pytest.mark.parametrize("command", [["jobs"], ["jobs", "abc"], ["worker"], ["build", ".", "--name", "x", "--enqueue"]])
 def test_an_unreachable_redis_is_one_line_not_a_traceback(command, capsys):
     from tests.servers import free_port

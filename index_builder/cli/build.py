@@ -56,11 +56,20 @@ def build_options(args):
 
 def cmd_build(args, settings: Settings) -> int:
     if args.enqueue:
+        from index_builder.build import check_build_request
         from index_builder.build_job import BuildJob
         from index_builder.cli.jobs import enqueue_build, require_redis
 
+        if args.maps_dir:
+            raise ValueError(
+                "--maps-dir does not apply with --enqueue: a queued build is published into the "
+                "worker's maps directory (`vloc worker --maps-dir DIR`)"
+            )
+        options = build_options(args)
+        # the worker reads the same paths (compose runs this command in the worker's container)
+        check_build_request(args.source, args.name, options)
         redis_url = require_redis(args, settings)
-        return enqueue_build(BuildJob.create(args.source, args.name, build_options(args), args.image_root), redis_url)
+        return enqueue_build(BuildJob.create(args.source, args.name, options, args.image_root), redis_url)
     from index_builder.build import build_map
 
     result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, build_options(args), args.image_root)

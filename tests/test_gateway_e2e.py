@@ -264,6 +264,26 @@ def test_serve_refuses_stage_addresses_without_a_distributed_gateway(tmp_path, c
     assert err.startswith("error: --rerank and --pose name stage services of a distributed gateway"), err
 
 
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (
+            ["index", "--map", "corridor", "--redis-url", "redis://h:6379/0"],
+            "--map and --redis-url apply to the gateway",
+        ),
+        (["pose", "--grpc-port", "50051"], "--grpc-port applies to the gateway, not to `vloc serve pose`"),
+        (["--metrics-port", "9100"], "--metrics-port applies to a stage service, not to `vloc serve gateway`"),
+    ],
+)
+def test_serve_refuses_flags_of_the_other_role(argv, says, tmp_path, capsys):
+    """`vloc serve index --map corridor` served without the flag, and the gateway ignored
+    --metrics-port: a flag the role does not read is refused, naming the role it is for."""
+    from index_builder.cli import main
+
+    assert main(["serve", *argv, "--maps-dir", str(tmp_path)]) == 2
+    assert says in capsys.readouterr().err
+
+
 def test_demo_refuses_a_taken_port_before_it_builds(tmp_path, capsys):
     """The port was tried only after the 2.5-minute build."""
     import socket

@@ -15,8 +15,27 @@ log = logging.getLogger("vloc")
 STAGE_PORTS = {"descriptor": 50061, "index": 50062, "rerank": 50063, "pose": 50064}
 
 
+# flags only one kind of role reads; given to the other they would be dropped without a word
+GATEWAY_ONLY = ("map", "host", "grpc_port", *STAGE_PORTS, "redis_url")
+STAGE_ONLY = ("metrics_port",)
+
+
+def check_flags_apply(args) -> None:
+    only = STAGE_ONLY if args.role == "gateway" else GATEWAY_ONLY
+    given = [f"--{name.replace('_', '-')}" for name in only if getattr(args, name) is not None]
+    if given:
+        who = "a stage service" if args.role == "gateway" else "the gateway"
+        raise InvalidOption(
+            f"{' and '.join(given)} {'applies' if len(given) == 1 else 'apply'} to {who}, not to "
+            f"`vloc serve {args.role}`; leave {'it' if len(given) == 1 else 'them'} out "
+            "(`vloc serve --help` says which flag is for which role)"
+        )
+
+
 def cmd_serve(args, settings: Settings) -> int:
     import uvicorn
+
+    check_flags_apply(args)
 
     settings = settings.model_copy(
         update={
@@ -52,7 +71,9 @@ def cmd_serve(args, settings: Settings) -> int:
             "--descriptor and --index (or VLOC_DESCRIPTOR_ADDR, VLOC_INDEX_ADDR); without them, leave them out: "
             "the gateway runs every stage itself"
         )
-    if settings.default_map and settings.default_map not in list_map_names(settings.maps_dir):
+    if not list_map_names(settings.maps_dir):  # the server runs, and takes maps as they are published
+        log.warning("%s: every request is refused until a map is published there", maps_available(settings.maps_dir))
+    elif settings.default_map and settings.default_map not in list_map_names(settings.maps_dir):
         log.warning(
             "--map %s: no map of that name is published under %s (%s); a request that names no map is refused "
             "until one is",

@@ -91,3 +91,16 @@ def test_a_non_finite_pose_block_is_null_and_a_non_finite_pose_score_refused():
     json.dumps(body, allow_nan=False)
     with pytest.raises(ValidationError):
         validated(to_response(result([{}], pose={**pose, "score": math.nan})))
+
+
+def test_options_part_wins_over_the_same_query_parameter_and_both_are_validated():
+    """README: options may come as query parameters and as the JSON part; a field the part sets
+    wins, the rest keep the query's; a bad query parameter is refused even beside a good part."""
+    from services.common.errors import InvalidOption
+    from services.gateway.app import parse_options
+
+    query = {"map": "a", "until": "retrieve", "top_k": 3}
+    opts = parse_options('{"map": "b", "top_k": 7}', query, (None, None, None), 10_000)
+    assert (opts.map, opts.until.value, opts.top_k, opts.budget_ms) == ("b", "retrieve", 7, 10_000)
+    with pytest.raises(InvalidOption, match="top_k"):
+        parse_options('{"top_k": 5}', {**query, "top_k": 0}, (None, None, None), 10_000)

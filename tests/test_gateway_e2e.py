@@ -297,3 +297,15 @@ def test_demo_refuses_a_taken_port_before_it_builds(tmp_path, capsys):
         assert main(["demo", "--workdir", str(tmp_path / "demo"), "--port", str(port)]) == 2
     assert f"cannot serve on 127.0.0.1:{port}" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()  # nothing was generated
+
+
+@pytest.mark.parametrize("target", ["localhost", "localhost:0", "127.0.0.1:99999", ":50061", "127.0.0.1:port"])
+def test_probe_refuses_a_target_it_cannot_dial(target, capsys):
+    """A bare host or an impossible port was dialled, and reported UNAVAILABLE after the
+    timeout as if a server were down; it is a usage error (exit 2) saying what is accepted."""
+    from index_builder.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["probe", target])
+    assert stop.value.code == 2
+    assert "neither HOST:PORT (a port 1-65535) nor a URL" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -124,6 +125,20 @@ def describe_answer(body: dict) -> str:
     return "\n".join(lines)
 
 
+def probe_target(text: str) -> str:
+    """A URL, or ``HOST:PORT`` with a port gRPC can dial (``[::1]:50061`` for IPv6): a bare host
+    or a port out of range was dialled and reported UNAVAILABLE after the timeout, as if a
+    server were down."""
+    if text.startswith(("http://", "https://")):
+        return text
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is neither HOST:PORT (a port 1-65535) nor a URL such as http://127.0.0.1:8000/readyz"
+        )
+    return text
+
+
 def server_url(text: str) -> str:
     """``127.0.0.1:8000`` means ``http://127.0.0.1:8000``, as curl reads it."""
     return text if "://" in text else f"http://{text}"
@@ -131,7 +146,9 @@ def server_url(text: str) -> str:
 
 def add_parsers(sub) -> None:
     p = sub.add_parser("probe", help="exit 0 when a server is ready (gRPC health check, or HTTP GET of a URL)")
-    p.add_argument("target", help="HOST:PORT of a gRPC service, or a URL such as http://127.0.0.1:8000/readyz")
+    p.add_argument(
+        "target", type=probe_target, help="HOST:PORT of a gRPC service, or a URL such as http://127.0.0.1:8000/readyz"
+    )
     p.add_argument("--timeout", type=float, default=2.0)
     p.set_defaults(func=cmd_probe)
 

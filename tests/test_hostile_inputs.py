@@ -319,6 +319,20 @@ def test_the_map_endpoints_refuse_undeclared_parameters_and_name_a_missing_image
     assert httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", timeout=60).headers["content-type"] == "image/jpeg"
 
 
+def test_a_thumbnail_version_cannot_reach_outside_its_map(server):
+    """?version=../corridor/<v> answered corridor's image under the landmarks URL (and so past
+    a key scoped to landmarks), ?version=../../x reached outside the maps directory: a version
+    is one folder name, anything else is refused (422) before any file is opened."""
+    url, _, _ = server
+    corridor = httpx.get(f"{url}/maps/corridor", timeout=60).json()["version"]
+    for version in (f"../corridor/{corridor}", "../../escape", "..", ".", "v1/../v2"):
+        r = httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", params={"version": version}, timeout=60)
+        assert r.status_code == 422, (version, r.status_code, r.text[:200])
+        assert "must be 1-64 characters" in r.json()["error"]["message"], r.text
+    r = httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", params={"version": corridor}, timeout=60)
+    assert r.status_code == 404 and r.json()["error"]["code"] == "map_not_found", r.text
+
+
 def test_what_starlette_refuses_comes_in_the_error_shape_too(server):
     """A body the multipart parser cannot read, a path that does not exist, a method a path does
     not take: refused before any handler runs, and still {"error": {"code", "message"}}, not

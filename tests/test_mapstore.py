@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.common.datasets import ImageRecord
-from services.common.errors import MapFormatError, MapNotFound
+from services.common.errors import InvalidOption, MapFormatError, MapNotFound
 from services.common.mapstore import ImageTable, MapArtifact, MapWriter, current_version, list_versions
 
 FIELDS = dict(
@@ -105,6 +105,24 @@ def test_unknown_map_names_the_available_ones(tmp_path):
     empty.mkdir()
     with pytest.raises(MapNotFound, match=f"no map is published under {empty} yet .`vloc build FOLDER --name NAME"):
         MapArtifact.open(empty, "town")
+
+
+def test_a_version_is_one_folder_name_when_written_opened_or_pointed_at(tmp_path):
+    """A version named ../../x wrote outside the maps directory, opening one read another map,
+    and CURRENT naming one was followed there."""
+    maps = tmp_path / "maps"
+    publish(maps, "v1")
+    for bad in ("../../escape", "..", "v1/../v1", ""):
+        with pytest.raises(InvalidOption, match="must be 1-64 characters"):
+            MapWriter(maps, "city", bad)
+        with pytest.raises(InvalidOption, match="must be 1-64 characters"):
+            MapArtifact.open(maps, "city", bad)
+    with pytest.raises(MapNotFound):  # a name no map can have, beside a version
+        MapArtifact.open(maps, "../maps/city", "v1")
+    (maps / "city" / "CURRENT").write_text("../../escape\n")
+    with pytest.raises(MapFormatError, match="which is not a version name"):
+        MapArtifact.open(maps, "city")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["maps"]
 
 
 def test_a_manifest_written_before_the_typed_sections_reads_unchanged():

@@ -38,7 +38,7 @@ from services.common.datasets import (
     pose_and_camera_to_csv,
     pose_from_csv,
 )
-from services.common.errors import MapFormatError, MapNotFound, NotFound, quoted
+from services.common.errors import InvalidOption, MapFormatError, MapNotFound, NotFound, quoted
 from services.common.manifest import (
     FORMAT,
     FORMAT_VERSION,
@@ -59,6 +59,19 @@ def check_map_name(name: str) -> str:
     if not NAME_RE.fullmatch(name or ""):  # match() with $ would let a trailing newline through
         raise ValueError(f"map name {quoted(name)} must be 1-64 characters of letters, digits, '.', '_' or '-'")
     return name
+
+
+def check_version_name(version: str) -> str:
+    """A version names one folder inside its map's: the name rule, so no ``..`` or ``/`` can
+    reach outside it (a thumbnail's ``?version=../other/v1`` read another map's images, and a
+    build's ``--version ../../x`` wrote outside the maps directory). ``InvalidOption``: a request
+    (422) or a command (exit 2) that gave it is malformed."""
+    if not NAME_RE.fullmatch(version or ""):
+        raise InvalidOption(
+            f"map version {quoted(version)} must be 1-64 characters of letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return version
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -207,7 +220,7 @@ class MapWriter:
     def __init__(self, maps_dir: Path, name: str, version: str | None = None):
         self.map_dir = Path(maps_dir) / check_map_name(name)
         self.name = name
-        self.version = version or new_version()
+        self.version = new_version() if version is None else check_version_name(version)
         self.dir = self.map_dir / f"{self.STAGING_PREFIX}{self.version}-{os.getpid()}"
         self.published: Path | None = None
 
@@ -293,7 +306,7 @@ def _fsync_dir(path: Path) -> None:
 def set_current(maps_dir: Path, name: str, version: str) -> None:
     """Point ``CURRENT`` at ``version`` atomically (also used to roll back)."""
     map_dir = Path(maps_dir) / check_map_name(name)
-    if not (map_dir / version / MANIFEST_FILE).is_file():
+    if not (map_dir / check_version_name(version) / MANIFEST_FILE).is_file():
         raise MapNotFound(f"map {name} has no published version {version}")
     _write_atomic(map_dir / "CURRENT", (version + "\n").encode())
     _fsync_dir(map_dir)
@@ -310,15 +323,24 @@ def maps_available(maps_dir: Path) -> str:
     return f"no map is published under {maps_dir} yet (`vloc build FOLDER --name NAME --maps-dir {maps_dir}`)"
 
 
-def current_version(maps_dir: Path, name: str) -> str:
+def _existing_map_name(name: str) -> str:
+    """``name``, or not found: a map is looked up by it (a name no map can have is no map)."""
     try:
-        check_map_name(name)
+        return check_map_name(name)
     except ValueError as exc:
         raise MapNotFound(str(exc)) from None
+
+
+def current_version(maps_dir: Path, name: str) -> str:
+    _existing_map_name(name)
     pointer = Path(maps_dir) / name / "CURRENT"
     if not pointer.is_file():
         raise MapNotFound(f"unknown map '{name}'; {maps_available(maps_dir)}", map=name)
-    return pointer.read_text().strip()
+    version = pointer.read_text().strip()
+    try:
+        return check_version_name(version)
+    except InvalidOption:  # written by hand or by something else than vloc: never followed outside the map
+        raise MapFormatError(f"{pointer} names {quoted(version)}, which is not a version name") from None
 
 
 def list_map_names(maps_dir: Path) -> list[str]:
@@ -364,8 +386,8 @@ class MapArtifact:
 
     @classmethod
     def open(cls, maps_dir: Path, name: str, version: str | None = None, verify: bool = True) -> MapArtifact:
-        version = version or current_version(maps_dir, name)
-        directory = Path(maps_dir) / name / version
+        version = current_version(maps_dir, name) if version is None else check_version_name(version)
+        directory = Path(maps_dir) / _existing_map_name(name) / version
         manifest_path = directory / MANIFEST_FILE
         if not manifest_path.is_file():
             raise MapNotFound(f"map {name} has no version {version}", map=name, version=version)

@@ -38,8 +38,9 @@ from services.common.manifest import (
     IndexSection,
     Manifest,
 )
-from services.common.mapstore import ImageTable, MapWriter, check_map_name, sha256_file
+from services.common.mapstore import ImageTable, MapWriter, check_map_name, check_version_name, sha256_file
 from services.common.sequences import write_runs
+from services.contracts.options import MAX_TOP_CELLS, MAX_TOP_K
 from services.contracts.stages import Stage
 from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
@@ -103,6 +104,25 @@ class BuildOptions:
             )
         if self.scene_geo is not None and self.scene is None:
             raise InvalidOption("--scene-geo places a scene model on the globe: it needs --scene")
+        # (field, flag, least, most): a count out of these was taken as given (--batch-size 0
+        # built as usual) or stored as a map default that every request would then exceed
+        counts = [
+            ("rescore", "--rescore", 0, None),
+            ("batch_size", "--batch-size", 1, None),
+            ("chunk_size", "--chunk-size", 1, None),
+            ("calibration_queries", "calibration_queries", 1, None),
+            ("rerank_calibration_queries", "rerank_calibration_queries", 1, None),
+            ("refine_calibration_runs", "--refine-calibration-runs", 0, None),
+            ("dnc_top_n", "--top-cells", 1, MAX_TOP_CELLS),
+            ("rerank_k", "--rerank-k", 1, MAX_TOP_K),
+        ]
+        for name, flag, least, most in counts:
+            value = getattr(self, name)
+            if value < least or (most is not None and value > most):
+                bounds = f"at least {least}" if most is None else f"{least} to {most}, a request's own bounds"
+                raise InvalidOption(f"{flag} {value}: must be {bounds}")
+        if self.version is not None:
+            check_version_name(self.version)
 
     def to_dict(self) -> dict:
         """JSON-ready: nested configurations as dicts, paths as strings, tuples as lists (what a
@@ -255,6 +275,8 @@ def check_build_request(source: Path, name: str, options: BuildOptions, maps_dir
         raise DatasetError(f"{source} does not exist")
     if maps_dir is not None and Path(maps_dir).exists() and not Path(maps_dir).is_dir():
         raise DatasetError(f"the maps directory {maps_dir} is a file, not a folder")
+    if maps_dir is not None and options.version and (Path(maps_dir) / name / options.version).exists():
+        raise FileExistsError(f"map {name} already has a version {options.version}: choose another --version")
     for flag, path in (("--scene", options.scene), ("--colmap-model", options.colmap_model)):
         if path is not None and not Path(path).exists():
             raise DatasetError(f"{flag} {path}: no such file or folder")

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from index_builder.cli import main
 from index_builder.evaluate import evaluate
@@ -194,3 +195,23 @@ def test_a_build_stopped_by_sigterm_removes_its_staging_and_publishes_nothing(sh
     assert build.returncode == 128 + signal.SIGTERM, err
     assert "terminated: nothing was published" in err and "Traceback" not in err, err
     assert list((tmp_path / "stopped").iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "flags, says",
+    [
+        (["--version", "../../escape"], "map version '../../escape' must be 1-64 characters"),
+        (["--version", ""], "map version '' must be"),
+        (["--batch-size", "0"], "--batch-size 0: must be at least 1"),
+        (["--rescore", "-5"], "--rescore -5: must be at least 0"),
+        (["--top-cells", "0"], "--top-cells 0: must be 1 to 10000"),
+        (["--rerank-k", "1000"], "--rerank-k 1000: must be 1 to 100, a request's own bounds"),
+    ],
+)
+def test_build_refuses_bad_counts_and_versions_before_it_reads_an_image(flags, says, shared_data, tmp_path, capsys):
+    """--version ../../escape published outside the maps directory; --batch-size 0 built as
+    usual; --rerank-k 1000 stored a map default every request would exceed."""
+    source = shared_data / "corridor" / "database"
+    assert main(["build", str(source), "--name", "x", "--maps-dir", str(tmp_path / "maps"), *flags, "--quiet"]) == 2
+    assert says in capsys.readouterr().err
+    assert not (tmp_path / "escape").exists() and not (tmp_path / "maps").exists()

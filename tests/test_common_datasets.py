@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 from PIL import Image
 
@@ -113,3 +115,37 @@ def test_a_written_csv_reads_back_the_same_records(tmp_path):
         ("a.jpg", posed.lat, posed.lon, 91.5, posed.qvec, posed.tvec, camera),
         ("b.jpg", -33.8688, 151.2093, None, None, None, None),
     ]
+
+
+def test_a_dataset_with_nothing_usable_says_why_before_any_build(tmp_path):
+    """A CSV whose rows were all skipped went on to a ZeroDivisionError in the calibration; a
+    folder whose EXIF GPS was out of range was told it had none; a listing file's entries were
+    never checked to exist (the build died on the first missing one, after extraction began);
+    --image-root beside a folder was dropped without a word."""
+    Image.new("RGB", (32, 32)).save(tmp_path / "a.jpg")
+    (tmp_path / "rows.csv").write_text("path,lat,lon,heading\na.jpg,45.0,9.0,nan\na.jpg,45,north,\n")
+    with pytest.raises(DatasetError, match=r"none of its 2 rows is usable; the first, rows.csv:2: .*'nan'"):
+        load_dataset(tmp_path / "rows.csv")
+    (tmp_path / "header.csv").write_text("path,lat,lon\n")
+    with pytest.raises(DatasetError, match=r"none of its 0 rows is usable \(it has a header and no rows\)"):
+        load_dataset(tmp_path / "header.csv")
+    with pytest.raises(DatasetError, match=r"--image-root /x is where a CSV's paths start; .* is a folder"):
+        load_dataset(tmp_path, Path("/x"))
+
+    exif_dir = tmp_path / "exif"
+    exif_dir.mkdir()
+    exif = Image.Exif()
+    exif.get_ifd(0x8825).update({1: "N", 2: (45.0, 0.0, 0.0), 3: "E", 4: (201.0, 0.0, 0.0)})
+    Image.new("RGB", (32, 32)).save(exif_dir / "far.jpg", exif=exif)
+    with pytest.raises(DatasetError) as refused:
+        load_dataset(exif_dir)
+    assert "its EXIF: " in str(refused.value) and "201" in str(refused.value).split("its EXIF: ")[1], refused.value
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    name = "@0500000.00@5000000.00@32@T@45.15342@9.00000@@@@@@@0000@frame000@.jpg"
+    Image.new("RGB", (32, 32)).save(frames / name)
+    (tmp_path / "frames_images_paths.txt").write_text(f"{name}\n{name.replace('000@.jpg', '001@.jpg')}\n")
+    ds = load_dataset(frames)
+    assert [r.path for r in ds.records] == [name] and len(ds.problems) == 1
+    assert "listed in frames_images_paths.txt, but there is no such file" in ds.problems[0].reason

@@ -122,6 +122,8 @@ def read_vpr_folder(folder: Path) -> Dataset:
     dataset = Dataset(root=folder, source="vpr-names")
     for relpath in _list_images(folder):
         try:
+            if not (folder / relpath).is_file():  # a listing file's entry: names need not exist
+                raise ValueError(f"listed in {folder.name}_images_paths.txt, but there is no such file in {folder}")
             dataset.records.append(parse_vpr_name(relpath))
         except ValueError as exc:
             dataset.problems.append(Problem(relpath, str(exc)))
@@ -242,6 +244,12 @@ def read_exif_folder(folder: Path) -> Dataset:
     return dataset
 
 
+def _exif_reason(exif: Dataset | None, file: str) -> str:
+    """Why ``file``'s EXIF gave no coordinates (none, or GPS tags out of range or not finite)."""
+    reasons = {p.file: p.reason for p in exif.problems} if exif is not None else {}
+    return reasons.get(file, "no EXIF GPS")
+
+
 def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
     """Pick the reader from what ``source`` is: a CSV file, or a folder of images whose names
     follow the VPR convention, or (when none does) whose EXIF carries GPS."""
@@ -251,8 +259,18 @@ def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
     if source.is_file():
         if source.suffix.lower() != ".csv":
             raise DatasetError(f"{source}: expected a .csv file or a folder of images")
-        return read_csv(source, image_root)
+        dataset = read_csv(source, image_root)
+        if not dataset.records:
+            first = dataset.problems[0] if dataset.problems else None
+            raise DatasetError(
+                f"{source}: none of its {len(dataset.problems)} rows is usable"
+                + (f"; the first, {first.file}: {first.reason}" if first else " (it has a header and no rows)")
+            )
+        return dataset
+    if image_root is not None:  # a folder's images are the folder's: the root would be dropped without a word
+        raise DatasetError(f"--image-root {image_root} is where a CSV's paths start; {source} is a folder, not a CSV")
     dataset = read_vpr_folder(source)
+    exif = None
     if not dataset.records:
         exif = read_exif_folder(source)
         if exif.records:
@@ -265,6 +283,6 @@ def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
             f"{source}: none of its {len(dataset.problems)} images is geotagged. vloc reads coordinates from the "
             "file names (@east@north@zone@letter@lat@lon@...@.jpg, the VPR datasets' convention), from EXIF GPS, "
             f"or from a CSV with columns {','.join(CSV_COLUMNS[:3])} given instead of the folder. "
-            f"The first, {first.file}: {first.reason}; and no EXIF GPS"
+            f"The first, {first.file}: {first.reason}; its EXIF: {_exif_reason(exif, first.file)}"
         )
     return dataset

@@ -49,8 +49,8 @@ from services.descriptor.runtime import OpenVINONetwork, make_network
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
 from services.index.dnc_train import train_dnc
-from services.index.restricted import CellRestrictedIndex
-from services.index.store import DEFAULT_FACTORY, FaissStore, index_from_factory, is_exact
+from services.index.restricted import CellRestrictedIndex, check_cell_lists_trainable
+from services.index.store import DEFAULT_FACTORY, FaissStore, check_enough_to_train, index_from_factory, is_exact
 from services.rerank.config import FeatureConfig
 
 log = logging.getLogger("vloc.build")
@@ -327,7 +327,12 @@ def build_map(
     seconds["ingest"] = time.perf_counter() - start
 
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
-    index_from_factory(options.pca_dim or model.dim, options.factory)  # a factory FAISS refuses fails now
+    # a factory FAISS refuses, or one this map has too few images to train, fails now
+    check_enough_to_train(
+        index_from_factory(options.pca_dim or model.dim, options.factory), options.factory, len(table)
+    )
+    if options.dnc:
+        check_cell_lists_trainable(options.cell_lists, len(table))
     if options.preprocess is None:
         options = replace(options, preprocess=MODELS[options.model].preprocess)
     network = make_network(

@@ -215,3 +215,25 @@ def test_build_refuses_bad_counts_and_versions_before_it_reads_an_image(flags, s
     assert main(["build", str(source), "--name", "x", "--maps-dir", str(tmp_path / "maps"), *flags, "--quiet"]) == 2
     assert says in capsys.readouterr().err
     assert not (tmp_path / "escape").exists() and not (tmp_path / "maps").exists()
+
+
+def test_an_index_the_map_cannot_train_is_refused_before_extraction(shared_data, tmp_path, capsys, monkeypatch):
+    """IVF4,PQ8 on a few images extracted them all, then FAISS refused to train (256 codebook
+    entries from fewer points) with a traceback; the count is known before any extraction."""
+    import index_builder.build as build
+
+    def no_extraction(*args, **kwargs):
+        raise AssertionError("extraction started")
+
+    monkeypatch.setattr(build, "make_network", no_extraction)
+    args = ["build", str(shared_data / "corridor" / "database"), "--name", "x", "--maps-dir", str(tmp_path)]
+    assert main([*args, "--index", "IVF4,PQ8", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "index 'IVF4,PQ8' trains on at least 256 vectors and this map has 111 images" in err, err
+    assert main([*args, "--index", "IVF256,Flat", "--quiet"]) == 2
+    assert "at least 256 vectors" in capsys.readouterr().err
+    assert main([*args, "--dnc", "--cell-lists", "PQ8", "--quiet"]) == 2
+    assert (
+        "PQ8 cell lists need at least 9,984 images to train their codebooks; this map has 111"
+        in capsys.readouterr().err
+    )

@@ -46,6 +46,14 @@ PQ_TRAINING_IMAGES = 256 * 39  # FAISS's minimum for 8-bit codebooks (39 points 
 PQ_TRAINING_SAMPLE = 256 * 256  # FAISS's k-means uses at most 256 points per centroid
 
 
+def check_cell_lists_trainable(codec: str, images: int) -> None:
+    if codec != "Flat" and images < PQ_TRAINING_IMAGES:
+        raise InvalidOption(
+            f"{codec} cell lists need at least {PQ_TRAINING_IMAGES:,} images to train their "
+            f"codebooks; this map has {images:,}: keep the Flat lists"
+        )
+
+
 def _codec_index(codec: str, quantizer: faiss.Index, dim: int, n_cells: int) -> faiss.IndexIVF:
     if codec == "Flat":
         return faiss.IndexIVFFlat(quantizer, dim, n_cells, faiss.METRIC_INNER_PRODUCT)
@@ -141,11 +149,7 @@ class CellRestrictedIndex:
         index.own_fields = True
         quantizer.this.disown()  # the IVF index frees it
         if codec != "Flat":
-            if len(descriptors) < PQ_TRAINING_IMAGES:
-                raise InvalidOption(
-                    f"{codec} cell lists need at least {PQ_TRAINING_IMAGES:,} images to train their "
-                    f"codebooks; this map has {len(descriptors):,}: keep the Flat lists"
-                )
+            check_cell_lists_trainable(codec, len(descriptors))
             rng = np.random.default_rng(seed)
             sample = rng.choice(len(descriptors), min(len(descriptors), PQ_TRAINING_SAMPLE), replace=False)
             index.pq.train(descriptors[np.sort(sample)])

@@ -39,6 +39,32 @@ def index_from_factory(dim: int, factory: str):
         raise ValueError(f"invalid FAISS index factory string '{factory}': {str(exc).splitlines()[-1]}") from None
 
 
+def least_training_vectors(index: faiss.Index) -> int:
+    """The fewest vectors ``index`` trains on: an IVF's lists (k-means needs a point per
+    centroid), a product quantiser's codebook entries per sub-space (2^bits), whichever is
+    more; 0 for an index that needs no training. FAISS finds out only after the extraction."""
+    least = 0
+    ivf = _ivf(index)
+    if ivf is not None:
+        least = ivf.nlist
+    inner = faiss.downcast_index(ivf if ivf is not None else index)
+    if isinstance(inner, faiss.IndexPreTransform):
+        inner = faiss.downcast_index(inner.index)
+    pq = getattr(inner, "pq", None)
+    if pq is not None:
+        least = max(least, 1 << pq.nbits)
+    return least
+
+
+def check_enough_to_train(index: faiss.Index, factory: str, images: int) -> None:
+    least = least_training_vectors(index)
+    if images < least:
+        raise ValueError(
+            f"index '{factory}' trains on at least {least:,} vectors and this map has {images:,} images: "
+            "use fewer IVF lists or PQ bits, or Flat (exact, the default)"
+        )
+
+
 class FaissStore:
     def __init__(self, index: faiss.Index, factory: str, descriptors: np.ndarray, rescore: int = 0, nprobe: int = 16):
         self.index = index
@@ -67,9 +93,7 @@ class FaissStore:
         x = np.ascontiguousarray(descriptors, dtype=np.float32)
         index = index_from_factory(x.shape[1], factory)
         if not index.is_trained:
-            ivf = _ivf(index)
-            if ivf is not None and len(x) < ivf.nlist:
-                raise ValueError(f"'{factory}' needs at least {ivf.nlist} training vectors; the map has {len(x)}")
+            check_enough_to_train(index, factory, len(x))
             rng = np.random.default_rng(seed)
             train = x if len(x) <= 262_144 else x[rng.choice(len(x), 262_144, replace=False)]
             index.train(train)

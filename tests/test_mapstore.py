@@ -245,3 +245,40 @@ def test_a_killed_builds_staging_is_removed_by_the_next_build_and_a_running_ones
     assert running.is_dir() and (running / "part" / "descriptors.npy").stat().st_size == 1024
     assert f"pid {dead_pid}" in caplog.text
     assert len(MapArtifact.open(tmp_path, "city").images) == 2  # the new version published beside them
+
+
+def test_vloc_publish_lists_publishes_and_rolls_back(tmp_path, capsys):
+    """A --no-publish build was then "unknown map" everywhere, with no command to publish it."""
+    from index_builder.cli import main
+
+    with MapWriter(tmp_path, "city", "v1") as writer:
+        writer.save_images(table())
+        writer.publish(FIELDS, make_current=False)
+    with pytest.raises(
+        MapNotFound, match=r"map 'city' has no published version; its versions: v1 .*vloc publish city v1"
+    ):
+        MapArtifact.open(tmp_path, "city")
+    assert main(["publish", "city", "v1", "--maps-dir", str(tmp_path)]) == 0
+    assert "published city/v1 (was none)" in capsys.readouterr().out
+    publish(tmp_path, "v2")
+    assert current_version(tmp_path, "city") == "v2"
+    assert main(["publish", "city", "--maps-dir", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.splitlines() == ["  v1", "* v2"]
+    assert main(["publish", "city", "v1", "--maps-dir", str(tmp_path)]) == 0  # roll back
+    assert MapArtifact.open(tmp_path, "city").version == "v1"
+    assert main(["publish", "city", "v3", "--maps-dir", str(tmp_path)]) == 2
+    assert "map 'city' has no version 'v3'; its versions: v1, v2" in capsys.readouterr().err
+    assert main(["publish", "town", "--maps-dir", str(tmp_path)]) == 2
+    assert "unknown map 'town'; maps available: city" in capsys.readouterr().err
+
+
+def test_a_first_build_that_fails_leaves_no_empty_map_folder(tmp_path):
+    with pytest.raises(RuntimeError):
+        with MapWriter(tmp_path, "town", "v1"):
+            raise RuntimeError("the build failed")
+    assert list(tmp_path.iterdir()) == []
+    publish(tmp_path, "v1")
+    with pytest.raises(RuntimeError):
+        with MapWriter(tmp_path, "city", "v2"):
+            raise RuntimeError("the build failed")
+    assert sorted(p.name for p in (tmp_path / "city").iterdir()) == ["CURRENT", "v1"]

@@ -75,10 +75,36 @@ def cmd_build(args, settings: Settings) -> int:
     result = build_map(args.source, args.maps_dir or settings.maps_dir, args.name, build_options(args), args.image_root)
     m = result.manifest
     print(
-        f"published {m.name}/{m.version}: {m.counts['images']} images, {m.descriptor.dim}-d, "
+        f"{'wrote (not published)' if args.no_publish else 'published'} {m.name}/{m.version}: "
+        f"{m.counts['images']} images, {m.descriptor.dim}-d, "
         f"index {m.index.factory}, {len(result.problems)} skipped, {result.seconds['total']:.1f} s"
     )
     print(f"  at {result.path}")
+    if args.no_publish:
+        print(
+            f"  evaluate it: vloc eval QUERIES --map {m.name} --version {m.version}; publish it: vloc publish {m.name} {m.version}"
+        )
+    return 0
+
+
+def cmd_publish(args, settings: Settings) -> int:
+    from services.common.errors import MapNotFound
+    from services.common.mapstore import list_versions, maps_available, set_current
+
+    maps_dir = args.maps_dir or settings.maps_dir
+    versions = list_versions(maps_dir, args.map) if (Path(maps_dir) / args.map).is_dir() else []
+    if not versions:
+        raise MapNotFound(f"unknown map '{args.map}'; {maps_available(maps_dir)}")
+    pointer = Path(maps_dir) / args.map / "CURRENT"
+    current = pointer.read_text().strip() if pointer.is_file() else None
+    if args.version is None:
+        for version in versions:
+            print(f"{'*' if version == current else ' '} {version}")
+        return 0
+    if args.version not in versions:
+        raise MapNotFound(f"map '{args.map}' has no version {args.version!r}; its versions: {', '.join(versions)}")
+    set_current(maps_dir, args.map, args.version)
+    print(f"published {args.map}/{args.version} (was {current or 'none'}); servers switch to it at their next request")
     return 0
 
 
@@ -265,6 +291,18 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("--redis-url", help="Redis holding the job queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_build, publishes=True)
+
+    p = sub.add_parser(
+        "publish",
+        help="point a map at one of its versions (publish a --no-publish build, or roll back)",
+        description="Switch a map's CURRENT to VERSION atomically: a build or calibration written with "
+        "--no-publish goes live, or an earlier version comes back. Without VERSION, list the "
+        "map's versions, * marking the published one.",
+    )
+    p.add_argument("map", help="the map's name")
+    p.add_argument("version", nargs="?", help="the version to publish (default: list them)")
+    p.add_argument("--maps-dir", type=Path)
+    p.set_defaults(func=cmd_publish)
 
     p = sub.add_parser(
         "eval",

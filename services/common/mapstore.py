@@ -15,6 +15,7 @@ build that fails or is interrupted leaves the published map untouched.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime as dt
 import hashlib
@@ -228,6 +229,7 @@ class MapWriter:
         if (self.map_dir / self.version).exists():
             raise FileExistsError(f"map {self.name} already has a version {self.version}")
         self._remove_abandoned_staging()
+        self._made_map_dir = not self.map_dir.exists()
         self.dir.mkdir(parents=True)
         return self
 
@@ -248,6 +250,9 @@ class MapWriter:
     def __exit__(self, *exc) -> None:
         if self.published is None:
             shutil.rmtree(self.dir, ignore_errors=True)
+            if self._made_map_dir:  # a first build that failed leaves no empty map folder behind
+                with contextlib.suppress(OSError):  # not empty: a resumable build's chunks stay
+                    self.map_dir.rmdir()
 
     def save_images(self, table: ImageTable) -> None:
         table.write_csv(self.dir / IMAGES_FILE)
@@ -335,6 +340,13 @@ def current_version(maps_dir: Path, name: str) -> str:
     _existing_map_name(name)
     pointer = Path(maps_dir) / name / "CURRENT"
     if not pointer.is_file():
+        unpublished = list_versions(maps_dir, name) if pointer.parent.is_dir() else []
+        if unpublished:  # built with --no-publish: there, but no version is the map's
+            raise MapNotFound(
+                f"map '{name}' has no published version; its versions: {', '.join(unpublished)} "
+                f"(name one with --version, or publish it: vloc publish {name} {unpublished[-1]})",
+                map=name,
+            )
         raise MapNotFound(f"unknown map '{name}'; {maps_available(maps_dir)}", map=name)
     version = pointer.read_text().strip()
     try:

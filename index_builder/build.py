@@ -26,10 +26,10 @@ from index_builder.pseudo_queries import calibrate_retrieval, calibration_sample
 from index_builder.refine_calibration import DEFAULT_REFINE_CALIBRATION_RUNS, calibrate_refine
 from index_builder.scene import write_scene
 from index_builder.thumbnails import ThumbnailWriter, encode_thumbnail
-from services.common.datasets import Dataset, load_dataset
+from services.common.datasets import Dataset, Problem, load_dataset
 from services.common.errors import DatasetError, InvalidOption, VlocError
 from services.common.georegistration import GeoRegistration
-from services.common.images import image_file_size, read_image_file
+from services.common.images import check_image_file, image_file_size, read_image_file
 from services.common.manifest import (
     DEFAULT_RADIUS_M,
     DEFAULT_SFM_FEATURES,
@@ -153,12 +153,32 @@ class BuildResult:
     chunks: dict[str, int] = field(default_factory=dict)  # resumable builds: {"total", "reused"}
 
 
+def without_unreadable_images(dataset: Dataset, progress: bool) -> Dataset:
+    """The dataset less the images whose header is not one vloc decodes (not an image, a
+    format it does not take, damaged, too large), each moved to the problems with its reason:
+    skipped and reported like a malformed name, before any extraction, instead of stopping the
+    build at the first one. Damage past the header shows only when decoded (below)."""
+    kept, problems = [], list(dataset.problems)
+    for record in tqdm(dataset.records, desc="checking images", unit="img", disable=not progress, leave=False):
+        try:
+            check_image_file(dataset.root / record.path)
+            kept.append(record)
+        except (OSError, VlocError) as exc:
+            problems.append(Problem(record.path, getattr(exc, "message", None) or str(exc)))
+    if not kept:
+        raise DatasetError(f"{dataset.root}: none of its {len(problems)} images can be read; the first, {problems[0]}")
+    return replace(dataset, records=kept, problems=problems)
+
+
 def read_dataset_image(dataset: Dataset, i: int) -> np.ndarray:
     path = dataset.root / dataset.records[i].path
     try:
         return read_image_file(path)
-    except (OSError, VlocError) as exc:  # a build stops on an unreadable image, naming it
-        raise DatasetError(f"cannot read {path}: {getattr(exc, 'message', exc)}") from None
+    except (OSError, VlocError) as exc:  # its header passed the check: damage further in stops the build
+        raise DatasetError(
+            f"cannot read {path}: {getattr(exc, 'message', exc)}; the build stops and publishes nothing: "
+            "replace or remove the file and build again"
+        ) from None
 
 
 # database images whose header is read for the map's database image size: enough to find the
@@ -298,7 +318,7 @@ def build_map(
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     check_build_request(source, name, options, maps_dir)
-    dataset = load_dataset(Path(source), image_root)
+    dataset = without_unreadable_images(load_dataset(Path(source), image_root), options.progress)
     problems = [str(p) for p in dataset.problems]
     for problem in problems[:20]:
         log.warning("skipped %s", problem)

@@ -237,3 +237,45 @@ def test_an_index_the_map_cannot_train_is_refused_before_extraction(shared_data,
         "PQ8 cell lists need at least 9,984 images to train their codebooks; this map has 111"
         in capsys.readouterr().err
     )
+
+
+def test_unreadable_images_are_skipped_and_reported_before_extraction(tmp_path):
+    """One damaged JPEG stopped a whole build when the extraction reached it; a header vloc
+    cannot decode is now skipped with its reason at load, like a malformed name."""
+    import io
+
+    from PIL import Image
+
+    from index_builder.build import without_unreadable_images
+    from services.common.datasets import Dataset, ImageRecord
+    from services.common.errors import DatasetError
+
+    good = io.BytesIO()
+    Image.new("RGB", (64, 48), (90, 120, 30)).save(good, format="JPEG")
+    files = {
+        "good.jpg": good.getvalue(),
+        "cut.jpg": good.getvalue()[:40],
+        "text.jpg": b"not a photo",
+        "tiny.jpg": _jpeg(8, 8),
+    }
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    records = [ImageRecord.from_latlon(name, 45.0, 9.0) for name in files]
+    checked = without_unreadable_images(Dataset(root=tmp_path, records=records), progress=False)
+    assert [r.path for r in checked.records] == ["good.jpg"]
+    reasons = {p.file: p.reason for p in checked.problems}
+    assert reasons.keys() == {"cut.jpg", "text.jpg", "tiny.jpg"}
+    assert "header is corrupt" in reasons["cut.jpg"] and "not an image Pillow recognises" in reasons["text.jpg"]
+    assert "at least 16x16" in reasons["tiny.jpg"]
+    with pytest.raises(DatasetError, match="none of its 3 images can be read; the first, cut.jpg: "):
+        without_unreadable_images(Dataset(root=tmp_path, records=records[1:]), progress=False)
+
+
+def _jpeg(width: int, height: int) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("RGB", (width, height)).save(buffer, format="JPEG")
+    return buffer.getvalue()

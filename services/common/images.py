@@ -95,30 +95,17 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
     return decode_photo(data, max_bytes, max_pixels).rgb
 
 
-def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
-    """Decode JPEG/PNG/WebP bytes to an ``HxWx3`` uint8 RGB array, EXIF orientation applied,
-    and the focal length its EXIF gives (:func:`exif_focal_length`).
-
-    Raises :class:`InvalidImage` (empty, not an image, unsupported format, truncated) or
-    :class:`ImageTooLarge` (too many bytes, or a header announcing more than ``max_pixels``:
-    the decompression-bomb case, rejected from the header alone).
-    """
-    if not data:
-        raise InvalidImage("the upload is empty: send the bytes of a JPEG, PNG or WebP photo")
-    if len(data) > max_bytes:
-        raise ImageTooLarge(
-            f"the upload is {len(data)} bytes; the limit is {max_bytes} bytes. "
-            "Resize or recompress the photo (1-2 megapixels is plenty for localization).",
-            size_bytes=len(data),
-            limit_bytes=max_bytes,
-        )
+def open_checked(source, max_pixels: int) -> Image.Image:
+    """The image opened from its header alone (a file-like object or a path; no pixel decoded),
+    checked as :func:`decode_photo` checks it: a format vloc accepts, at most ``max_pixels``, at
+    least 16x16, a bounded aspect ratio. :class:`InvalidImage` or :class:`ImageTooLarge`."""
     try:
         with warnings.catch_warnings():
             # Pillow warns (and above 2x its own limit raises) on huge images; we apply our limit
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img = Image.open(io.BytesIO(data))
+            img = Image.open(source)
     except UnidentifiedImageError:
-        raise InvalidImage("the upload is not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
+        raise InvalidImage("not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
     except Image.DecompressionBombError as exc:  # Pillow's own guard, at twice its default limit
         raise ImageTooLarge(
             f"the image header announces a decompression bomb ({exc}); the limit is {max_pixels} "
@@ -147,6 +134,34 @@ def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
             height=height,
             max_aspect_ratio=MAX_ASPECT_RATIO,
         )
+    return img
+
+
+def check_image_file(path, max_pixels: int = 200_000_000) -> None:
+    """:func:`open_checked` on a file (the file's own OSError, say permission, raised as it is):
+    what a build checks of every image before it extracts one."""
+    with open(path, "rb") as handle:
+        open_checked(handle, max_pixels).close()
+
+
+def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
+    """Decode JPEG/PNG/WebP bytes to an ``HxWx3`` uint8 RGB array, EXIF orientation applied,
+    and the focal length its EXIF gives (:func:`exif_focal_length`).
+
+    Raises :class:`InvalidImage` (empty, not an image, unsupported format, truncated) or
+    :class:`ImageTooLarge` (too many bytes, or a header announcing more than ``max_pixels``:
+    the decompression-bomb case, rejected from the header alone).
+    """
+    if not data:
+        raise InvalidImage("the upload is empty: send the bytes of a JPEG, PNG or WebP photo")
+    if len(data) > max_bytes:
+        raise ImageTooLarge(
+            f"the upload is {len(data)} bytes; the limit is {max_bytes} bytes. "
+            "Resize or recompress the photo (1-2 megapixels is plenty for localization).",
+            size_bytes=len(data),
+            limit_bytes=max_bytes,
+        )
+    img = open_checked(io.BytesIO(data), max_pixels)
     if img.format == "PNG":
         # load() checks no IDAT checksum: a PNG whose pixel data is damaged would decode, silently,
         # with rows of garbage or black; verify() checks every chunk's CRC (no decompression)

@@ -279,3 +279,15 @@ def _jpeg(width: int, height: int) -> bytes:
     buffer = io.BytesIO()
     Image.new("RGB", (width, height)).save(buffer, format="JPEG")
     return buffer.getvalue()
+
+
+def test_usage_errors_found_after_parsing_are_one_line_and_exit_2(tmp_path, capsys):
+    """--prior with two numbers exited 1 without 'error:'; --out naming a file was a raw
+    '[Errno 17] File exists' after the evaluation."""
+    assert main(["localize", "photo.jpg", "--prior", "45,9"]) == 2
+    assert capsys.readouterr().err == "error: --prior takes 3 comma-separated numbers, got '45,9'\n"
+    (tmp_path / "a-file").write_text("x")
+    assert (
+        main(["eval", str(tmp_path), "--map", "m", "--maps-dir", str(tmp_path), "--out", str(tmp_path / "a-file")]) == 2
+    )
+    assert "--out " + str(tmp_path / "a-file") + " is a file; name a folder" in capsys.readouterr().err

@@ -270,7 +270,7 @@ def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_pat
 def test_build_options_of_the_wrong_name_type_or_part_are_refused_by_name(flags, says):
     """Each was a TypeError traceback, or silently dropped (a config without its part)."""
     args = build_parser().parse_args(["build", "/data/town", "--name", "town", *flags])
-    with pytest.raises(SystemExit) as refused:
+    with pytest.raises(ValueError) as refused:
         build_options(args)
     assert str(refused.value).startswith(says), refused.value
 

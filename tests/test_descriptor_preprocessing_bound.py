@@ -48,7 +48,7 @@ def test_bad_bounds_are_refused_with_the_rule():
         Preprocess("shorter_side", 512, max_upscale=0.5)
     with pytest.raises(ValueError, match="shorter_side"):
         Preprocess("hard_resize", 512, max_upscale=2.0)
-    with pytest.raises(SystemExit, match="at least 1"):
+    with pytest.raises(ValueError, match="at least 1"):
         parse_resize("shorter_side:512:0.5")
     assert parse_resize("shorter_side:384:2") == Preprocess("shorter_side", 384, max_upscale=2.0)
     assert parse_resize("shorter_side:512").max_upscale is None

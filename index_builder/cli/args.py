@@ -1,5 +1,6 @@
-"""Small parsers of option values shared by the subcommands. A bad value exits with a sentence
-saying what was expected (``SystemExit``), as argparse does for its own checks."""
+"""Small parsers of option values shared by the subcommands. A bad value raises
+:class:`UsageError`, a sentence saying what was expected: ``vloc`` prints it as ``error: ...``
+and exits 2, as argparse does for its own checks."""
 
 from __future__ import annotations
 
@@ -11,13 +12,17 @@ import types
 import typing
 
 
+class UsageError(ValueError):
+    """A command-line value the command cannot take (exit 2, as a usage error)."""
+
+
 def parse_kv(items: list[str] | None) -> dict:
     """``key=value`` pairs from the command line; values are JSON when they parse (numbers,
     booleans), otherwise strings. Never ``eval``."""
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"expected key=value, got '{item}'")
+            raise UsageError(f"expected key=value, got '{item}'")
         key, value = item.split("=", 1)
         try:
             out[key] = json.loads(value)
@@ -36,10 +41,10 @@ def checked_options(cls, items: list[str] | None, flag: str) -> dict:
     fields = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(values) - set(fields))
     if unknown:
-        raise SystemExit(f"{flag}: no option {', '.join(map(repr, unknown))}; the options are {', '.join(fields)}")
+        raise UsageError(f"{flag}: no option {', '.join(map(repr, unknown))}; the options are {', '.join(fields)}")
     for key, value in values.items():
         if not _accepts(hints[key], value):
-            raise SystemExit(f"{flag}: {key} takes {_describe(hints[key])}, not {json.dumps(value)}")
+            raise UsageError(f"{flag}: {key} takes {_describe(hints[key])}, not {json.dumps(value)}")
     return values
 
 
@@ -86,7 +91,7 @@ def parse_floats(text: str, count: int, flag: str) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) != count:
-        raise SystemExit(f"{flag} takes {count} comma-separated numbers, got '{text}'")
+        raise UsageError(f"{flag} takes {count} comma-separated numbers, got '{text}'")
     return values
 
 
@@ -105,6 +110,6 @@ def parse_resize(text: str):
             **({"max_upscale": float(upscale)} if upscale else {}),
         )
     except ValueError as exc:
-        raise SystemExit(
+        raise UsageError(
             f"--resize: {exc} (examples: shorter_side:512:4, shorter_side:512, hard_resize:480, center_crop:384, none)"
         ) from None

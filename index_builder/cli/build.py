@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from index_builder.cli.args import checked_options, parse_floats, parse_kv, parse_resize, positive_number
+from index_builder.cli.args import UsageError, checked_options, parse_floats, parse_kv, parse_resize, positive_number
 from services.common.config import Settings
 from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
@@ -22,7 +22,7 @@ def build_options(args):
     # options of a part the build was not asked for would be read by nothing
     for config, wanted, needs in ((args.dnc_config, args.dnc, "--dnc"), (args.rerank_config, args.rerank, "--rerank")):
         if config and not wanted:
-            raise SystemExit(f"{needs}-config is read only with {needs}, which this build was not given")
+            raise UsageError(f"{needs}-config is read only with {needs}, which this build was not given")
     return BuildOptions(
         model=args.model,
         model_config=parse_kv(args.model_config),
@@ -112,6 +112,8 @@ def cmd_eval(args, settings: Settings) -> int:
     from index_builder.evaluate import evaluate, format_table
     from services.common.mapstore import MapArtifact
 
+    if args.out and args.out.exists() and not args.out.is_dir():  # before the minutes of evaluation
+        raise UsageError(f"--out {args.out} is a file; name a folder for eval.json and the plots (made if missing)")
     artifact = MapArtifact.open(args.maps_dir or settings.maps_dir, args.map, args.version)
     if args.sequence:
         return eval_sequence(args, artifact)

@@ -9,6 +9,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from index_builder.cli.args import UsageError
 from services.common.config import Settings
 from services.common.errors import StageUnavailable
 
@@ -21,9 +22,7 @@ log = logging.getLogger("vloc")
 def require_redis(args, settings: Settings) -> str:
     url = getattr(args, "redis_url", None) or settings.redis_url
     if not url:
-        raise SystemExit(
-            "error: no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL"
-        )
+        raise UsageError("no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL")
     import redis
 
     from services.common.jobs import redis_client

@@ -78,6 +78,20 @@ def test_a_key_without_a_name_or_for_a_map_name_no_map_can_have_is_refused(name,
     assert not (tmp_path / "keys.json").exists()
 
 
+def test_a_key_for_a_map_not_yet_published_is_made_with_a_note(tmp_path, monkeypatch, capsys):
+    """A typo in --maps (corridr) made a key that never matched, without a word."""
+    from index_builder.cli import main
+
+    monkeypatch.setenv("VLOC_MAPS_DIR", str(tmp_path / "maps"))
+    keys = ["keys", "create", "--keys-file", str(tmp_path / "keys.json"), "--name", "app"]
+    assert main([*keys, "--maps", "corridr"]) == 0
+    out, err = capsys.readouterr()
+    assert f"note: no map corridr is published under {tmp_path / 'maps'} (VLOC_MAPS_DIR) yet" in err
+    assert len(out.strip()) > 20  # the token, alone on stdout
+    assert main([*keys, "--maps", "*"]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("damage", ["[]", '{"keys": [1, 2]}', '{"keys": [{"id": "k"}]}', "not json", "folder"])
 def test_a_damaged_key_file_keeps_a_server_on_its_last_keys_and_the_cli_says_why(tmp_path, damage):
     """A hand edit gone wrong (valid JSON but no key list, a folder in the file's place) was a

@@ -14,6 +14,7 @@ from pathlib import Path
 from services.common.config import Settings
 from services.common.errors import InvalidOption, NotFound
 from services.common.keys import KeyStore
+from services.common.mapstore import list_map_names
 
 
 def _store(args, settings: Settings) -> KeyStore:
@@ -31,6 +32,13 @@ def cmd_create(args, settings: Settings) -> int:
         f"created {key.id} ({key.name}): maps {', '.join(key.maps)}; {key.rate:g} requests/s, burst {key.burst}{quota}",
         file=sys.stderr,
     )
+    unpublished = [m for m in key.maps if m != "*" and m not in list_map_names(settings.maps_dir)]
+    if unpublished:  # allowed (a key for a map still to be built), but a typo would go unnoticed
+        print(
+            f"note: no map {', '.join(unpublished)} is published under {settings.maps_dir} (VLOC_MAPS_DIR) yet; "
+            "the key covers it once one is",
+            file=sys.stderr,
+        )
     print("the token below is shown once and cannot be recovered; store it now:", file=sys.stderr)
     print(token)  # alone on stdout: TOKEN=$(vloc keys create ...)
     return 0

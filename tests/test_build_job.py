@@ -5,6 +5,7 @@ older versions queued, or an unknown schema_version - with the reason, and goes 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -340,3 +341,34 @@ def test_numbers_that_must_be_positive_are_refused_by_the_parser(argv, capsys):
     with pytest.raises(SystemExit) as refused:
         build_parser().parse_args(argv)
     assert refused.value.code == 2 and "it must be a number above 0" in capsys.readouterr().err
+
+
+def test_map_announcements_survive_what_is_not_vloc_and_stay_in_their_database(queue, redis_url):
+    """One malformed message on the channel ended the listener thread of every service for
+    good; and the channel ignored the database, so db 0 and db 5 of one Redis heard each other."""
+    from services.common.jobs import publish_map_version, redis_client, watch_map_versions
+
+    heard = []
+    base = redis_url.rsplit("/", 1)[0]
+    watch_map_versions(f"{base}/5", lambda name, version: heard.append((name, version)))
+    other, mine = redis_client(f"{base}/6"), redis_client(f"{base}/5")
+    deadline = time.monotonic() + 10
+    while mine.pubsub_numsub("vloc:maps:5")[0][1] == 0:  # the listener has subscribed
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    for junk in ("not json", "[1, 2]", '{"map": "town"}', '{"map": 1, "version": 2}'):
+        mine.publish("vloc:maps:5", junk)
+    publish_map_version(other, "elsewhere", "v1")  # another database's deployment
+    publish_map_version(mine, "town", "v2")
+    while not heard:
+        assert time.monotonic() < deadline, "the listener died"
+        time.sleep(0.05)
+    assert heard == [("town", "v2")]
+
+
+def test_a_job_id_rq_could_not_have_made_is_not_found(queue):
+    from services.common.errors import NotFound
+
+    for job_id in ("bad id", "x.y", "../../etc"):
+        with pytest.raises(NotFound, match=f"no job '{re.escape(job_id)}'"):
+            queue.get(job_id)

@@ -42,7 +42,7 @@ import time
 import uuid
 from collections.abc import Callable
 
-from services.common.errors import NotFound, VlocError
+from services.common.errors import NotFound, VlocError, quoted
 from services.common.registry import MapRegistry
 
 log = logging.getLogger("vloc.jobs")
@@ -194,7 +194,7 @@ class JobQueue:
             self.reap_abandoned()
         try:
             job = Job.fetch(job_id, connection=self.client, serializer=self.serializer)
-        except NoSuchJobError:
+        except (NoSuchJobError, ValueError):  # ValueError: not an id RQ could have made (`bad id`)
             raise JobNotFound(f"no job '{job_id}' (jobs are kept for 7 days); `vloc jobs` lists recent ones") from None
         rq_status = job.get_status().value
         out = {
@@ -263,8 +263,29 @@ def build_worker(queue: JobQueue, name: str | None = None):
     )
 
 
+def maps_channel(client) -> str:
+    """The channel of map announcements for the client's database: Redis delivers a channel's
+    messages to every subscriber of the server whatever database it selected, so two
+    deployments on db 0 and db 5 of one Redis would pre-load each other's maps."""
+    return f"{MAPS_CHANNEL}:{client.connection_pool.connection_kwargs.get('db', 0)}"
+
+
 def publish_map_version(client, name: str, version: str) -> None:
-    client.publish(MAPS_CHANNEL, json.dumps({"map": name, "version": version}))
+    client.publish(maps_channel(client), json.dumps({"map": name, "version": version}))
+
+
+def parse_map_announcement(data) -> tuple[str, str] | None:
+    """(map, version) of an announcement, or None (logged) for one that is not vloc's: anything
+    may publish on a Redis channel, and the listener must outlive it."""
+    try:
+        event = json.loads(data)
+        name, version = event["map"], event["version"]
+        if isinstance(name, str) and isinstance(version, str):
+            return name, version
+    except (ValueError, TypeError, KeyError):
+        pass
+    log.warning("ignoring a map announcement that is not vloc's: %s", quoted(data))
+    return None
 
 
 def watch_map_versions(url: str, on_version: Callable[[str, str], None], retry_s: float = 2.0) -> threading.Thread:
@@ -275,15 +296,18 @@ def watch_map_versions(url: str, on_version: Callable[[str, str], None], retry_s
     def listen():
         while True:
             try:
-                pubsub = redis_client(url).pubsub(ignore_subscribe_messages=True)
-                pubsub.subscribe(MAPS_CHANNEL)
+                client = redis_client(url)
+                pubsub = client.pubsub(ignore_subscribe_messages=True)
+                pubsub.subscribe(maps_channel(client))
                 for message in pubsub.listen():
-                    event = json.loads(message["data"])
-                    log.info("map %s/%s published: pre-loading it", event["map"], event["version"])
+                    announced = parse_map_announcement(message["data"])
+                    if announced is None:
+                        continue
+                    log.info("map %s/%s published: pre-loading it", *announced)
                     try:
-                        on_version(event["map"], event["version"])
+                        on_version(*announced)
                     except VlocError as exc:
-                        log.warning("pre-loading %s/%s failed: %s", event["map"], event["version"], exc.message)
+                        log.warning("pre-loading %s/%s failed: %s", *announced, exc.message)
             except redis.RedisError as exc:
                 log.warning("map notifications interrupted (%s); reconnecting in %.0f s", exc, retry_s)
                 time.sleep(retry_s)

@@ -309,3 +309,41 @@ def test_probe_refuses_a_target_it_cannot_dial(target, capsys):
         main(["probe", target])
     assert stop.value.code == 2
     assert "neither HOST:PORT (a port 1-65535) nor a URL" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["serve", "--port", "99999"], "argument --port: '99999' is not a port: it must be 1-65535"),
+        (["serve", "--grpc-port", "0"], "argument --grpc-port: '0' is not a port"),
+        (["serve", "index", "--metrics-port", "-1"], "argument --metrics-port: '-1' is not a port"),
+        (["demo", "--port", "70000"], "argument --port: '70000' is not a port"),
+        (["serve", "--descriptor", "nonsense", "--index", "127.0.0.1:50062"], "'nonsense' is not HOST:PORT"),
+        (["serve", "--descriptor", "http://127.0.0.1:50061"], "is not HOST:PORT with a port 1-65535"),
+        (["serve", "--index", "127.0.0.1:99999"], "'127.0.0.1:99999' is not HOST:PORT"),
+        (["jobs", "--limit", "0"], "argument --limit: '0': it must be a whole number above 0"),
+    ],
+)
+def test_ports_addresses_and_counts_are_checked_by_the_parser(argv, says, capsys):
+    """--port 99999 was bind()'s OverflowError traceback, --grpc-port 0 no gRPC API without a
+    word, --descriptor nonsense a gateway answering 503 to every request (a port of 99999
+    wrapped round to 34463), --limit 0 every job."""
+    from index_builder.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_a_stage_address_from_the_environment_is_checked_and_rest_and_grpc_need_two_ports(monkeypatch, capsys):
+    from index_builder.cli import main
+
+    monkeypatch.setenv("VLOC_INDEX_ADDR", "127.0.0.1:99999")
+    assert main(["serve"]) == 2
+    assert capsys.readouterr().err == (
+        "error: VLOC_INDEX_ADDR='127.0.0.1:99999': '127.0.0.1:99999' is not HOST:PORT with a port 1-65535 "
+        "(for example 127.0.0.1:50061)\n"
+    )
+    monkeypatch.delenv("VLOC_INDEX_ADDR")
+    assert main(["serve", "--port", "8123", "--grpc-port", "8123"]) == 2
+    assert "--port and --grpc-port are both 8123" in capsys.readouterr().err

@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
 def environment_problems(exc: ValidationError) -> str:
     """What is wrong in the environment, by variable: ``VLOC_PORT='abc': Input should be ...``."""
     return "; ".join(
-        f"{Settings.model_config['env_prefix']}{'_'.join(map(str, e['loc'])).upper()}={e['input']!r}: {e['msg']}"
+        f"{Settings.model_config['env_prefix']}{'_'.join(map(str, e['loc'])).upper()}={e['input']!r}: "
+        + (str(e["ctx"]["error"]) if e["type"] == "value_error" else e["msg"])
         for e in exc.errors()
     )
 

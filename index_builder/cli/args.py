@@ -11,6 +11,8 @@ import math
 import types
 import typing
 
+from services.common.config import check_address
+
 
 class UsageError(ValueError):
     """A command-line value the command cannot take (exit 2, as a usage error)."""
@@ -113,3 +115,26 @@ def parse_resize(text: str):
         raise UsageError(
             f"--resize: {exc} (examples: shorter_side:512:4, shorter_side:512, hard_resize:480, center_crop:384, none)"
         ) from None
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a TCP port 1-65535 (99999 was a traceback from bind, 0 a server on a
+    random port or none at all)."""
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port: it must be 1-65535")
+    return int(text)
+
+
+def address(text: str) -> str:
+    """An argparse type: ``HOST:PORT`` of a gRPC service (:func:`services.common.config.check_address`)."""
+    try:
+        return check_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number above 0 (a count)."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: it must be a whole number above 0")
+    return int(text)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from index_builder.cli.args import parse_floats, positive_number
-from services.common.config import Settings
+from services.common.config import Settings, check_address
 from services.common.geo import format_metres
 from services.contracts.stages import STAGE_ORDER
 
@@ -131,12 +131,12 @@ def probe_target(text: str) -> str:
     server were down."""
     if text.startswith(("http://", "https://")):
         return text
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+    try:
+        return check_address(text)
+    except ValueError:
         raise argparse.ArgumentTypeError(
             f"{text!r} is neither HOST:PORT (a port 1-65535) nor a URL such as http://127.0.0.1:8000/readyz"
-        )
-    return text
+        ) from None
 
 
 def server_url(text: str) -> str:

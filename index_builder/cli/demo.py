@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
+from index_builder.cli.args import port_number
 from services.common.config import Settings
 
 
@@ -32,6 +33,6 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("demo", help="generate a demo map from data vloc makes itself, serve it, print an example")
     p.add_argument("--workdir", default="demo", help="where the demo's images and maps go (default ./demo)")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--port", type=port_number, default=8000)
     p.add_argument("--no-serve", action="store_true", help="build and check the demo map, then exit")
     p.set_defaults(func=cmd_demo, publishes=True)

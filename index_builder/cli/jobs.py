@@ -9,7 +9,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from index_builder.cli.args import UsageError
+from index_builder.cli.args import UsageError, positive_int
 from services.common.config import Settings
 from services.common.errors import StageUnavailable
 
@@ -97,6 +97,6 @@ def add_parsers(sub) -> None:
 
     p = sub.add_parser("jobs", help="list recent build jobs, or show one")
     p.add_argument("job_id", nargs="?", help="a job id printed by `vloc build --enqueue`")
-    p.add_argument("--limit", type=int, default=20)
+    p.add_argument("--limit", type=positive_int, default=20, help="most recent jobs listed (default %(default)s)")
     p.add_argument("--redis-url")
     p.set_defaults(func=cmd_jobs)

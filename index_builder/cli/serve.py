@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from index_builder.cli.args import address, port_number
 from services.common.config import Settings
 from services.common.errors import InvalidOption
 from services.common.tls import TlsFiles
@@ -63,6 +64,10 @@ def cmd_serve(args, settings: Settings) -> int:
     from services.embedded import build_embedded_app
     from services.gateway.server import build_distributed_app
 
+    if settings.grpc_port == settings.port:  # uvicorn would fail after gRPC took it, naming neither
+        raise InvalidOption(
+            f"--port and --grpc-port are both {settings.port}: REST and the public gRPC API need a port each"
+        )
     distributed = bool(settings.descriptor_addr or settings.index_addr)
     stages_named = [flag for flag, addr in (("--rerank", settings.rerank_addr), ("--pose", settings.pose_addr)) if addr]
     if stages_named and not distributed:  # they were dropped, and every stage ran in this process
@@ -143,12 +148,12 @@ def add_parsers(sub) -> None:
     p.add_argument("--maps-dir", type=Path)
     p.add_argument("--map", help="default map for requests that name none")
     p.add_argument("--host", help="gateway: REST interface (stage services listen on $VLOC_GRPC_HOST)")
-    p.add_argument("--port", type=int, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")
-    p.add_argument("--grpc-port", type=int, help="gateway: port of the public gRPC API vloc.v1.Localization")
+    p.add_argument("--port", type=port_number, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")
+    p.add_argument("--grpc-port", type=port_number, help="gateway: port of the public gRPC API vloc.v1.Localization")
     p.add_argument(
-        "--metrics-port", type=int, help="stage service: Prometheus metrics port (the gateway serves /metrics)"
+        "--metrics-port", type=port_number, help="stage service: Prometheus metrics port (the gateway serves /metrics)"
     )
     for stage in STAGE_PORTS:
-        p.add_argument(f"--{stage}", metavar="HOST:PORT", help=f"gateway: address of the {stage} service")
+        p.add_argument(f"--{stage}", type=address, metavar="HOST:PORT", help=f"gateway: address of the {stage} service")
     p.add_argument("--redis-url", help="Redis for the shared cache, the build queue and map notifications")
     p.set_defaults(func=cmd_serve)

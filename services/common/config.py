@@ -19,13 +19,26 @@ LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 LOG_LEVELS: tuple[str, ...] = get_args(LogLevel)
 
 
+PORTS = {"ge": 1, "le": 65535}  # a TCP port a server can listen on (0 is "any", never meant here)
+
+
+def check_address(text: str) -> str:
+    """``HOST:PORT`` a gRPC channel can dial (``[::1]:50061`` for IPv6). A bare host, a URL or a
+    port out of range was dialled and failed every call with UNAVAILABLE (99999 wrapped round
+    to 34463): a ValueError saying so instead."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or "/" in host.removeprefix("dns:///") or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{text!r} is not HOST:PORT with a port 1-65535 (for example 127.0.0.1:50061)")
+    return text
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VLOC_", env_file=".env", extra="ignore")
 
     maps_dir: Path = Field(Path("maps"), description="directory holding one sub-directory per map")
     default_map: str | None = Field(None, description="map used when a request names none")
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(8000, **PORTS, description="gateway: REST port")
     max_upload_bytes: int = Field(20 * 1024 * 1024, ge=1, description="largest accepted upload")
     max_image_pixels: int = Field(40_000_000, ge=1, description="largest decoded image (width x height)")
     default_budget_ms: int = Field(10_000, ge=1, description="time budget of a request that sets none")
@@ -60,8 +73,8 @@ class Settings(BaseSettings):
 
     # distributed deployment (docs/distributed.md); none of these is needed embedded
     grpc_host: str = Field("127.0.0.1", description="interface gRPC servers listen on (0.0.0.0 in containers)")
-    grpc_port: int | None = Field(None, description="gateway: public gRPC API port; stage service: its port")
-    metrics_port: int | None = Field(None, description="stage service: Prometheus metrics port")
+    grpc_port: int | None = Field(None, **PORTS, description="gateway: public gRPC API port; stage service: its port")
+    metrics_port: int | None = Field(None, **PORTS, description="stage service: Prometheus metrics port")
     grpc_workers: int = Field(8, ge=1, description="threads answering gRPC calls per server")
     sequence_idle_s: float = Field(
         30.0, gt=0, description="a sequence stream or session that sends no frame this long is closed"
@@ -89,6 +102,12 @@ class Settings(BaseSettings):
     index_addr: str | None = Field(None, description="host:port of the index service")
     rerank_addr: str | None = Field(None, description="host:port of the re-rank service (optional)")
     pose_addr: str | None = Field(None, description="host:port of the pose service (optional)")
+
+    @field_validator("descriptor_addr", "index_addr", "rerank_addr", "pose_addr")
+    @classmethod
+    def _dialable(cls, value: str | None) -> str | None:
+        return check_address(value) if value else value
+
     stage_cooldown_s: float = Field(2.0, gt=0, description="after a stage fails, fail fast this long before probing it")
     redis_url: str | None = Field(None, description="Redis for the shared cache, build jobs and map notifications")
     cache_ttl_s: int = Field(300, ge=0, description="lifetime of cached descriptors and answers; 0 disables the cache")

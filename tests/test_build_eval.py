@@ -194,7 +194,7 @@ def test_a_build_stopped_by_sigterm_removes_its_staging_and_publishes_nothing(sh
     _, err = build.communicate(timeout=60)
     assert build.returncode == 128 + signal.SIGTERM, err
     assert "terminated: nothing was published" in err and "Traceback" not in err, err
-    assert list((tmp_path / "stopped").iterdir()) == []
+    assert not (tmp_path / "stopped").exists()  # its staging and the map folder it made for it
 
 
 @pytest.mark.parametrize(

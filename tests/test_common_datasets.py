@@ -149,3 +149,20 @@ def test_a_dataset_with_nothing_usable_says_why_before_any_build(tmp_path):
     ds = load_dataset(frames)
     assert [r.path for r in ds.records] == [name] and len(ds.problems) == 1
     assert "listed in frames_images_paths.txt, but there is no such file" in ds.problems[0].reason
+
+
+def test_symlinked_folders_are_followed_once_and_broken_links_reported(tmp_path):
+    """A folder whose images sat behind a folder link was 'no images'; a broken link was
+    neither loaded nor counted among the skipped."""
+    real = tmp_path / "real"
+    real.mkdir()
+    name = "@0500000.00@5000000.00@32@T@45.15342@9.00000@@@@@@@0000@frame000@.jpg"
+    Image.new("RGB", (32, 32)).save(real / name)
+    top = tmp_path / "top"
+    top.mkdir()
+    (top / "linked").symlink_to(real, target_is_directory=True)
+    (real / "loop").symlink_to(top, target_is_directory=True)  # top/linked/loop/linked/... ends
+    (top / "gone.jpg").symlink_to(tmp_path / "nowhere.jpg")
+    ds = load_dataset(top)
+    assert [r.path for r in ds.records] == [f"linked/{name}"]
+    assert [(p.file, p.reason) for p in ds.problems] == [("gone.jpg", "a broken link: it points to no file")]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,23 +108,41 @@ def parse_vpr_name(relpath: str) -> ImageRecord:
     raise ValueError("neither lat/lon (fields 5, 6) nor UTM east/north/zone/letter (fields 1-4) are given")
 
 
+def _listing(folder: Path) -> Path:
+    return folder.parent / f"{folder.name}_images_paths.txt"
+
+
 def _list_images(folder: Path) -> list[str]:
-    listing = folder.parent / f"{folder.name}_images_paths.txt"
+    """The listing file's entries, or every image name under ``folder``: symlinked folders
+    followed (each real folder once, so a link loop ends), broken links kept so that the
+    reader reports them (``rglob`` followed no folder link and dropped broken ones unsaid)."""
+    listing = _listing(folder)
     if listing.is_file():
         lines = [line.strip() for line in listing.read_text().splitlines()]
         return [line for line in lines if line and not line.startswith("#")]
-    return sorted(
-        str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-    )
+    found, seen = [], set()
+    for root, dirs, files in os.walk(folder, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        found += [str((Path(root) / n).relative_to(folder)) for n in files if Path(n).suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(found)
 
 
 def read_vpr_folder(folder: Path) -> Dataset:
     folder = Path(folder)
     dataset = Dataset(root=folder, source="vpr-names")
+    listed = _listing(folder).is_file()
     for relpath in _list_images(folder):
         try:
-            if not (folder / relpath).is_file():  # a listing file's entry: names need not exist
-                raise ValueError(f"listed in {folder.name}_images_paths.txt, but there is no such file in {folder}")
+            if not (folder / relpath).is_file():  # a listing file's entry, or a broken link
+                raise ValueError(
+                    f"listed in {folder.name}_images_paths.txt, but there is no such file in {folder}"
+                    if listed
+                    else "a broken link: it points to no file"
+                )
             dataset.records.append(parse_vpr_name(relpath))
         except ValueError as exc:
             dataset.problems.append(Problem(relpath, str(exc)))

@@ -104,6 +104,34 @@ def test_half_configured_tls_says_what_is_missing(certs):
     assert TlsFiles.from_settings(Settings()) is None
 
 
+def test_tls_files_that_are_not_a_matching_pem_pair_are_named_before_serving(certs, tmp_path):
+    """A swapped certificate and key, a key of another certificate, a file that is not PEM:
+    gRPC said "the port is in use", uvicorn "[SSL] PEM lib" after it had logged serving; a
+    folder given for a file was "does not exist"."""
+    from services.common.config import Settings
+    from services.common.errors import InvalidOption
+
+    (tmp_path / "junk.pem").write_text("not a certificate\n")
+    pairs = [
+        (certs / "gateway.key", certs / "gateway.pem", "are not a PEM certificate and its own private key"),
+        (certs / "gateway.pem", certs / "index.key", "are not a PEM certificate and its own private key"),
+        (tmp_path / "junk.pem", certs / "gateway.key", "are not a PEM certificate"),
+        (certs, certs / "gateway.key", "is a folder: name the PEM file in it"),
+    ]
+    for cert, key, says in pairs:
+        with pytest.raises(InvalidOption, match=says):
+            TlsFiles.from_settings(Settings(tls_cert=cert, tls_key=key))
+    with pytest.raises(InvalidOption, match="VLOC_TLS_CA .*junk.pem is not a PEM certificate"):
+        TlsFiles.from_settings(
+            Settings(tls_cert=certs / "gateway.pem", tls_key=certs / "gateway.key", tls_ca=tmp_path / "junk.pem")
+        )
+    assert TlsFiles.from_settings(Settings(**tls_env_paths(certs, "gateway"))) is not None
+
+
+def tls_env_paths(certs, name: str) -> dict:
+    return {"tls_cert": certs / f"{name}.pem", "tls_key": certs / f"{name}.key", "tls_ca": certs / "ca.pem"}
+
+
 @pytest.mark.parametrize("services", ["gateway,ca", "../evil", "", " , ", "bad host"])
 def test_certificate_names_that_would_overwrite_the_ca_or_leave_the_folder_are_refused(services, tmp_path, capsys):
     """'ca' replaced the CA with a leaf certificate, '../evil' wrote outside DIR, '' wrote a CA

@@ -13,6 +13,7 @@ Three PEM files, named by Settings (``VLOC_TLS_CERT``, ``VLOC_TLS_KEY``, ``VLOC_
 
 from __future__ import annotations
 
+import ssl
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,9 +45,32 @@ class TlsFiles:
             )
         files = cls(Path(cert), Path(key), Path(ca) if ca else None)
         for path in (files.cert, files.key, files.ca):
+            if path is not None and path.is_dir():
+                raise InvalidOption(
+                    f"TLS file {path} is a folder: name the PEM file in it (`vloc certs DIR` wrote them)"
+                )
             if path is not None and not path.is_file():
                 raise InvalidOption(f"TLS file {path} does not exist")
+        files.check_readable()
         return files
+
+    def check_readable(self) -> None:
+        """Load the files as a TLS server would, so that a swapped pair, a key of another
+        certificate or a file that is not PEM is named here; gRPC only failed to bind ("the port
+        is in use"), and uvicorn said "[SSL] PEM lib" after it had logged that it was serving."""
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        try:
+            context.load_cert_chain(self.cert, self.key)
+        except ssl.SSLError as exc:
+            raise InvalidOption(
+                f"VLOC_TLS_CERT {self.cert} and VLOC_TLS_KEY {self.key} are not a PEM certificate and its own "
+                f"private key ({exc.reason or exc}); `vloc certs DIR` writes NAME.pem and NAME.key pairs"
+            ) from None
+        if self.ca is not None:
+            try:
+                context.load_verify_locations(cafile=self.ca)
+            except ssl.SSLError as exc:
+                raise InvalidOption(f"VLOC_TLS_CA {self.ca} is not a PEM certificate ({exc.reason or exc})") from None
 
     def _read(self) -> tuple[bytes, bytes, bytes | None]:
         return self.key.read_bytes(), self.cert.read_bytes(), self.ca.read_bytes() if self.ca else None

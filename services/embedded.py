@@ -11,6 +11,7 @@ from dataclasses import replace
 
 from services.common.cache import make_cache
 from services.common.config import Settings
+from services.common.jobs import JobQueue
 from services.common.registry import MapRegistry
 from services.contracts.stages import Stages
 from services.descriptor.service import DescriptorService
@@ -41,8 +42,11 @@ def in_process_cascade(registry: MapRegistry) -> Cascade:
 def build_embedded_app(settings: Settings):
     """The REST app over every stage in this process: the default deployment."""
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    cache = make_cache(settings.cache_ttl_s, redis_url=None)  # in memory: embedded needs no Redis
+    # embedded needs no Redis; given one (--redis-url), it holds the cache that replicas share
+    # and the build queue GET /jobs reads, as for a distributed gateway (it was ignored)
+    cache = make_cache(settings.cache_ttl_s, settings.redis_url)
     stages = in_process_stages(registry, settings)
     if cache:
         stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
-    return create_app(settings, Cascade(registry, stages), cache)
+    jobs = JobQueue.from_url(settings.redis_url) if settings.redis_url else None
+    return create_app(settings, Cascade(registry, stages), cache, jobs)

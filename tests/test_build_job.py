@@ -372,3 +372,21 @@ def test_a_job_id_rq_could_not_have_made_is_not_found(queue):
     for job_id in ("bad id", "x.y", "../../etc"):
         with pytest.raises(NotFound, match=f"no job '{re.escape(job_id)}'"):
             queue.get(job_id)
+
+
+def test_an_embedded_gateway_given_redis_serves_the_build_queue(queue, redis_url, tmp_path):
+    """`vloc serve --redis-url` without stage addresses dropped the URL: GET /jobs/{id} said the
+    gateway had no build queue, and the cache stayed in memory."""
+    from fastapi.testclient import TestClient
+
+    from services.common.cache import RedisCache
+    from services.common.config import Settings
+    from services.embedded import build_embedded_app
+
+    job_id = queue.enqueue(BuildJob.create(tmp_path, "town", BuildOptions()).to_spec())
+    app = build_embedded_app(Settings(maps_dir=tmp_path, redis_url=redis_url))
+    assert isinstance(app.state.cascade.stages.descriptor.cache, RedisCache)
+    with TestClient(app) as client:
+        r = client.get(f"/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["status"] == "queued", r.text
+        assert client.get("/jobs/bad id").status_code == 404

@@ -84,6 +84,19 @@ def test_stage_verdicts_come_back_as_the_same_typed_error(index_server, corridor
     assert not client.breaker.is_open  # a verdict on the request says nothing about the stage's health
 
 
+def test_a_stage_without_the_gateways_map_is_a_deployment_fault_not_a_missing_map(index_server):
+    """An index service reading another maps directory answered NOT_FOUND, and the client got
+    404 map_not_found for a map GET /maps listed: now the stage is unavailable (503, degraded),
+    saying why, and its breaker stays closed (its other maps are served)."""
+    address, _, ref = index_server
+    client = StageClient("index", address)
+    with pytest.raises(StageUnavailable, match="does not have the map this gateway serves .* same maps directory"):
+        RemoteIndex(client).search(
+            MapRef("corridor", "v20990101-000000-000000"), np.ones(1280, np.float32) / 36, 3, timeout_s=5
+        )
+    assert not client.breaker.is_open
+
+
 def test_a_down_stage_fails_fast_as_stage_unavailable():
     client = StageClient("descriptor", f"127.0.0.1:{free_port()}", cooldown_s=30)
     stage = RemoteDescriptor(client)

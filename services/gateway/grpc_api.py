@@ -23,7 +23,7 @@ from google.protobuf.message import DecodeError
 from services.common import metrics
 from services.common.admission import Admission, Overloaded, server_threads
 from services.common.config import Settings
-from services.common.errors import InvalidImage, InvalidOption, StreamStalled, VlocError
+from services.common.errors import InvalidImage, InvalidOption, StageUnavailable, StreamStalled, VlocError
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
@@ -36,6 +36,7 @@ from services.common.images import decode_photo
 from services.common.logs import request_id_or_new
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
+from services.contracts.stages import StageStatus
 from services.gateway.app import to_response, validated
 from services.gateway.auth import Auth
 from services.gateway.cascade import Cascade
@@ -182,7 +183,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                 request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY)
             )
             key = self._authenticate(context)
-            return response_to_proto(self._localize(request.image, request.options, request_id, key))
+            body = self._localize(request.image, request.options, request_id, key)
+            check_answered(body)
+            return response_to_proto(body)
         except VlocError as exc:
             self._abort(context, exc)
 
@@ -274,6 +277,16 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
         threading.Thread(target=read, name="sequence-reader", daemon=True).start()
         return frames
+
+
+def check_answered(body: dict) -> None:
+    """No location because a stage the cascade needed failed: UNAVAILABLE, as REST answers 503,
+    so that a client's retry policy sees an outage rather than an OK without an answer. (A
+    sequence stream's frame keeps its ``failed`` update: the stream and its track go on.)"""
+    failed = [s for s in body["stages"] if s["status"] == StageStatus.FAILED]
+    if body.get("location") is None and failed:
+        reasons = "; ".join(f"{s['stage']}: {s['reason']}" for s in failed)
+        raise StageUnavailable(f"no answer, a stage the cascade needs failed ({reasons}); retry later")
 
 
 def sequence_update(index: int, body: dict, sequence: dict) -> pb.LocationUpdate:

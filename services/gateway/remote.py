@@ -24,7 +24,7 @@ import grpc
 import numpy as np
 
 from services.common import metrics
-from services.common.errors import StageUnavailable, VlocError
+from services.common.errors import MapNotFound, StageUnavailable, VlocError
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OPTIONS,
@@ -216,6 +216,14 @@ class StageClient:
         cls = error_class(vloc_code) if vloc_code else None
         if cls is None or cls is StageUnavailable:
             return StageUnavailable(f"{where}: {code.name}: {err.details()}")
+        if issubclass(cls, MapNotFound):
+            # the gateway resolved this map and version from its own maps directory: a stage
+            # that lacks them reads another one, a fault of the deployment (503), not of the
+            # request (a 404 would tell the client the map does not exist)
+            return StageUnavailable(
+                f"{where} does not have the map this gateway serves ({err.details()}): every service "
+                "must read the same maps directory"
+            )
         return cls(err.details())
 
     def close(self) -> None:

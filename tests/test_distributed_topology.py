@@ -239,6 +239,20 @@ def test_a_killed_stage_degrades_answers_and_they_recover(topology, shared_data)
             assert body["status"] == "failed" and retrieve["status"] == "failed"
             assert "descriptor stage unavailable" in retrieve["reason"]
             assert time.perf_counter() - start < 2, "a down stage must fail fast, not eat the budget"
+        # the public gRPC API says the same: UNAVAILABLE, not an OK carrying status "failed"
+        with grpc.insecure_channel(topology["grpc"]) as channel, pytest.raises(grpc.RpcError) as err:
+            localization_pb2_grpc.LocalizationStub(channel).Localize(
+                pb.LocalizeRequest(image=next(images).read_bytes(), options=pb.LocalizeOptions(map="corridor")),
+                timeout=30,
+            )
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE, err.value
+        assert "descriptor stage unavailable" in err.value.details() and "retry later" in err.value.details()
+        # and the gateway stops saying it is ready (it said ready throughout the outage)
+        deadline = time.monotonic() + 30
+        while (ready := httpx.get(f"{url}/readyz", timeout=10)).status_code == 200:
+            assert time.monotonic() < deadline, "/readyz stayed ready with the descriptor service down"
+            time.sleep(0.5)
+        assert ready.status_code == 503 and "the descriptor service at" in ready.json()["reason"], ready.text
     finally:
         descriptor.start()
     deadline, body = time.monotonic() + 120, None
@@ -248,6 +262,10 @@ def test_a_killed_stage_degrades_answers_and_they_recover(topology, shared_data)
             break
         time.sleep(0.5)
     assert body["status"] == "ok", body
+    deadline = time.monotonic() + 60
+    while httpx.get(f"{url}/readyz", timeout=10).status_code != 200:
+        assert time.monotonic() < deadline, "/readyz did not come back with the descriptor service"
+        time.sleep(0.5)
     descriptor.wait_ready(lambda: check_health(f"127.0.0.1:{topology['ports']['descriptor']}") == "SERVING")
 
 

@@ -68,7 +68,9 @@ def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
 
 class MapReadiness:
     """``warm(name, version)`` warms one map version up (raising when it cannot);
-    ``on_change(self)`` is called whenever readiness or a map's state changes."""
+    ``on_change(self)`` is called whenever readiness or a map's state changes;
+    ``dependencies()``, checked with the maps, names what this process needs that is down
+    (a distributed gateway's stage services), or None: while it names one, nothing is ready."""
 
     def __init__(
         self,
@@ -80,6 +82,7 @@ class MapReadiness:
         check_s: float = 5.0,
         redis_url: str | None = None,
         clock=time.monotonic,
+        dependencies: Callable[[], str | None] | None = None,
     ):
         self.registry = registry
         self.warm = warm
@@ -88,6 +91,8 @@ class MapReadiness:
         self.check_s = check_s
         self.redis_url = redis_url
         self._clock = clock
+        self.dependencies = dependencies
+        self.dependency_down: str | None = None
         self._maps: dict[str, MapState] = {}
         self._lock = threading.Lock()  # one check at a time (the loop, a notification)
         self.warming = True
@@ -98,7 +103,7 @@ class MapReadiness:
 
     @property
     def ready(self) -> bool:
-        if self.warming:
+        if self.warming or self.dependency_down:
             return False
         states = list(self._maps.values())
         return any(s.ready for s in states) or (self.ready_without_maps and not states)
@@ -120,6 +125,8 @@ class MapReadiness:
             body["reason"] = (
                 "warming up: loading the maps and running a warm-up request on each"
                 if self.warming
+                else f"a service this gateway needs is down: {self.dependency_down}"
+                if self.dependency_down
                 else "no map can be served"
                 if maps
                 else f"no published map under {self.registry.maps_dir}"
@@ -157,6 +164,10 @@ class MapReadiness:
     def check(self) -> None:
         """Re-check every published map; warm up new versions, retry failed ones when due."""
         with self._lock:
+            down = self.dependencies() if self.dependencies else None
+            if down != self.dependency_down and down:
+                log.warning("not ready while a service it needs is down: %s", down)
+            self.dependency_down = down
             try:
                 names = self.registry.names()
             except OSError as exc:
@@ -200,7 +211,7 @@ class MapReadiness:
         state.retry_at = self._clock() + retry_s
 
     def _changed(self) -> None:
-        snapshot = (self.ready, tuple(sorted((n, s.ready) for n, s in self._maps.items())))
+        snapshot = (self.ready, self.dependency_down, tuple(sorted((n, s.ready) for n, s in self._maps.items())))
         if snapshot == self._last:
             return
         if self._last is not None and snapshot[0] != self._last[0]:

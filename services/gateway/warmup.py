@@ -5,16 +5,21 @@ channel) before ``/readyz`` says ready and the public gRPC health says SERVING
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from services.common.errors import StageUnavailable
+from services.common.grpc_service import check_health
 from services.common.readiness import MapReadiness, grpc_health
+from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.contracts.stages import Stage, StageStatus
 
 # a grey frame: it runs the descriptor and a search like any photo (its answer is thrown away)
 WARM_UP_IMAGE = np.full((120, 160, 3), 127, np.uint8)
 WARM_UP_BUDGET_MS = 60_000  # the first request loads the model and the index: be patient
+HEALTH_TIMEOUT_S = 2.0  # a stage's health check, every map_check_s
 
 
 def warm_localization(cascade):
@@ -33,15 +38,39 @@ def warm_localization(cascade):
     return warm
 
 
+def required_stages_down(settings) -> Callable[[], str | None] | None:
+    """For a distributed gateway, what of the stages every answer needs (descriptor, index) is
+    not SERVING by its own health check, or None; None for an embedded one. The warm-up alone
+    could not tell: its grey frame's descriptor may come from the shared cache, and a stage
+    that dies later was never asked again."""
+    stages = {"descriptor": settings.descriptor_addr, "index": settings.index_addr}
+    if not any(stages.values()):
+        return None
+    tls = TlsFiles.from_settings(settings)
+    credentials = tls.channel_credentials() if tls else None
+
+    def down() -> str | None:
+        problems = [
+            f"the {stage} service at {address} answers {status}"
+            for stage, address in stages.items()
+            if address and (status := check_health(address, HEALTH_TIMEOUT_S, credentials=credentials)) != "SERVING"
+        ]
+        return "; ".join(problems) or None
+
+    return down
+
+
 def start_gateway_readiness(app, settings, public_grpc=None) -> MapReadiness:
     """Warm every map up in the background (``/readyz`` answers 503 meanwhile) and keep
-    checking them; the public gRPC server's health follows."""
+    checking them, and a distributed gateway's stage services; the public gRPC server's
+    health follows."""
     readiness = MapReadiness(
         app.state.cascade.registry,
         warm_localization(app.state.cascade),
         ready_without_maps=False,
         on_change=grpc_health(public_grpc) if public_grpc is not None else None,
         check_s=settings.map_check_s,
+        dependencies=required_stages_down(settings),
     )
     app.state.readiness = readiness
     readiness.start(background=True)

@@ -324,11 +324,12 @@ def test_a_thumbnail_version_cannot_reach_outside_its_map(server):
     a key scoped to landmarks), ?version=../../x reached outside the maps directory: a version
     is one folder name, anything else is refused (422) before any file is opened."""
     url, _, _ = server
-    corridor = httpx.get(f"{url}/maps/corridor", timeout=60).json()["version"]
+    maps = httpx.get(f"{url}/maps", timeout=60).json()["maps"]
+    corridor = next(m["version"] for m in maps if m["name"] == "corridor")
     for version in (f"../corridor/{corridor}", "../../escape", "..", ".", "v1/../v2"):
         r = httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", params={"version": version}, timeout=60)
         assert r.status_code == 422, (version, r.status_code, r.text[:200])
-        assert "must be 1-64 characters" in r.json()["error"]["message"], r.text
+        assert "version: String should match pattern" in r.json()["error"]["message"], r.text
     r = httpx.get(f"{url}/maps/landmarks/images/0/thumbnail", params={"version": corridor}, timeout=60)
     assert r.status_code == 404 and r.json()["error"]["code"] == "map_not_found", r.text
 

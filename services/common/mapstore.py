@@ -54,6 +54,7 @@ from services.common.manifest import (
 log = logging.getLogger("vloc.maps")
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+VERSION_NAME = NAME_RE  # a version is one folder name inside its map's: the same rule
 
 
 def check_map_name(name: str) -> str:
@@ -67,7 +68,7 @@ def check_version_name(version: str) -> str:
     reach outside it (a thumbnail's ``?version=../other/v1`` read another map's images, and a
     build's ``--version ../../x`` wrote outside the maps directory). ``InvalidOption``: a request
     (422) or a command (exit 2) that gave it is malformed."""
-    if not NAME_RE.fullmatch(version or ""):
+    if not VERSION_NAME.fullmatch(version or ""):
         raise InvalidOption(
             f"map version {quoted(version)} must be 1-64 characters of letters, digits, '.', '_' or '-', "
             "starting with a letter or digit"

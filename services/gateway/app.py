@@ -27,7 +27,7 @@ from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, No
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_photo
 from services.common.logs import request_id_or_new
-from services.common.mapstore import read_thumbnail
+from services.common.mapstore import VERSION_NAME, read_thumbnail
 from services.contracts.options import LocalizeOptions
 from services.contracts.query_processing import QueryProcessing
 from services.contracts.results import LocalizeResult
@@ -204,7 +204,14 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         dependencies=[Depends(refuse_undeclared_inputs)],
         responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
     )
-    def thumbnail(request: Request, name: str, image_id: int, version: str | None = None):
+    def thumbnail(
+        request: Request,
+        name: str,
+        image_id: int,
+        version: str | None = Query(
+            None, pattern=VERSION_NAME.pattern, description="a version of the map (default: the published one)"
+        ),
+    ):
         auth.authorize(request_key(request), name)
         return Response(
             read_thumbnail(registry.get(name, version), image_id),

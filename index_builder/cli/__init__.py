@@ -45,7 +45,7 @@ from pydantic import ValidationError  # noqa: E402
 
 from index_builder.cli import build, certs, client, demo, jobs, keys, serve  # noqa: E402
 from services.common.config import LOG_LEVELS, Settings  # noqa: E402
-from services.common.errors import VlocError  # noqa: E402
+from services.common.errors import VlocError, validation_message  # noqa: E402
 
 log = logging.getLogger("vloc")
 
@@ -78,7 +78,7 @@ def environment_problems(exc: ValidationError) -> str:
     """What is wrong in the environment, by variable: ``VLOC_PORT='abc': Input should be ...``."""
     return "; ".join(
         f"{Settings.model_config['env_prefix']}{'_'.join(map(str, e['loc'])).upper()}={e['input']!r}: "
-        + (str(e["ctx"]["error"]) if e["type"] == "value_error" else e["msg"])
+        + validation_message(e)
         for e in exc.errors()
     )
 

@@ -18,6 +18,12 @@ def quoted(value: object) -> str:
     return _quote.repr(value)
 
 
+def validation_message(error: dict) -> str:
+    """One pydantic validation error's sentence: a validator's own words without the
+    "Value error, " pydantic puts in front of them, else pydantic's message."""
+    return str(error["ctx"]["error"]) if error["type"] == "value_error" else error["msg"]
+
+
 def bounded(message: str) -> str:
     """``message`` cut to MAX_MESSAGE_CHARS, saying how much was left out."""
     if len(message) <= MAX_MESSAGE_CHARS:

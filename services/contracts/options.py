@@ -12,7 +12,7 @@ import json
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from services.common.errors import InvalidOption
+from services.common.errors import InvalidOption, validation_message
 from services.common.mapstore import NAME_RE, check_map_name
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 from services.contracts.stages import Stage
@@ -242,7 +242,5 @@ def describe_validation_error(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
         where = ".".join(str(p) for p in err["loc"]) or "options"
-        # a validator's own sentence, without pydantic's "Value error, " in front of it
-        message = str(err["ctx"]["error"]) if err["type"] == "value_error" else err["msg"]
-        parts.append(f"{where}: {message}")
+        parts.append(f"{where}: {validation_message(err)}")
     return "invalid options: " + "; ".join(parts)

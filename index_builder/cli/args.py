@@ -11,7 +11,7 @@ import math
 import types
 import typing
 
-from services.common.config import check_address
+from services.common.config import PORTS, check_address, is_port
 
 
 class UsageError(ValueError):
@@ -120,8 +120,8 @@ def parse_resize(text: str):
 def port_number(text: str) -> int:
     """An argparse type: a TCP port 1-65535 (99999 was a traceback from bind, 0 a server on a
     random port or none at all)."""
-    if not text.isdigit() or not 1 <= int(text) <= 65535:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port: it must be 1-65535")
+    if not is_port(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port: it must be {PORTS['ge']}-{PORTS['le']}")
     return int(text)
 
 

@@ -22,12 +22,17 @@ LOG_LEVELS: tuple[str, ...] = get_args(LogLevel)
 PORTS = {"ge": 1, "le": 65535}  # a TCP port a server can listen on (0 is "any", never meant here)
 
 
+def is_port(text: str) -> bool:
+    """``text`` is a port number within :data:`PORTS`."""
+    return text.isdigit() and PORTS["ge"] <= int(text) <= PORTS["le"]
+
+
 def check_address(text: str) -> str:
     """``HOST:PORT`` a gRPC channel can dial (``[::1]:50061`` for IPv6). A bare host, a URL or a
     port out of range was dialled and failed every call with UNAVAILABLE (99999 wrapped round
     to 34463): a ValueError saying so instead."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or "/" in host.removeprefix("dns:///") or not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not sep or not host or "/" in host.removeprefix("dns:///") or not is_port(port):
         raise ValueError(f"{text!r} is not HOST:PORT with a port 1-65535 (for example 127.0.0.1:50061)")
     return text
 

@@ -7,17 +7,12 @@ the stages' own services behind the cascade. The gateway itself knows them only 
 
 from __future__ import annotations
 
-from dataclasses import replace
-
-from services.common.cache import make_cache
 from services.common.config import Settings
-from services.common.jobs import JobQueue
 from services.common.registry import MapRegistry
 from services.contracts.stages import Stages
 from services.descriptor.service import DescriptorService
-from services.gateway.app import create_app
+from services.gateway.app import create_gateway_app
 from services.gateway.cascade import Cascade
-from services.gateway.descriptor_cache import CachedDescriptor
 from services.index.service import IndexService
 from services.pose.service import PoseService
 from services.rerank.service import RerankService
@@ -44,9 +39,4 @@ def build_embedded_app(settings: Settings):
     registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
     # embedded needs no Redis; given one (--redis-url), it holds the cache that replicas share
     # and the build queue GET /jobs reads, as for a distributed gateway (it was ignored)
-    cache = make_cache(settings.cache_ttl_s, settings.redis_url)
-    stages = in_process_stages(registry, settings)
-    if cache:
-        stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
-    jobs = JobQueue.from_url(settings.redis_url) if settings.redis_url else None
-    return create_app(settings, Cascade(registry, stages), cache, jobs)
+    return create_gateway_app(settings, registry, in_process_stages(registry, settings))

@@ -10,7 +10,7 @@ import base64
 import json
 import logging
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
@@ -21,19 +21,22 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.common import metrics
 from services.common.admission import Admission
-from services.common.cache import Cache, answer_key, lookup
+from services.common.cache import Cache, answer_key, lookup, make_cache
 from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
 from services.common.grpc_service import request_id_var
 from services.common.images import decode_photo
+from services.common.jobs import JobQueue
 from services.common.logs import request_id_or_new
 from services.common.mapstore import VERSION_NAME, read_thumbnail
+from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
 from services.contracts.query_processing import QueryProcessing
 from services.contracts.results import LocalizeResult
-from services.contracts.stages import Stage, StageStatus
+from services.contracts.stages import Stage, Stages, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
+from services.gateway.descriptor_cache import CachedDescriptor
 from services.gateway.schemas import (
     ErrorOut,
     LocalizeOut,
@@ -68,6 +71,17 @@ HTTP_ERRORS = {
 
 # answers worth remembering: a degraded or failed one must not outlive the outage that caused it
 CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")  # AnswerStatus values
+
+
+def create_gateway_app(settings: Settings, registry: MapRegistry, stages: Stages) -> FastAPI:
+    """The gateway over ``stages`` (in this process or gRPC clients): descriptors cached (in
+    Redis when ``settings.redis_url`` names one, else in memory) and, with Redis, the build
+    queue behind ``GET /jobs``. The embedded and the distributed wiring both end here."""
+    cache = make_cache(settings.cache_ttl_s, settings.redis_url)
+    if cache:
+        stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
+    jobs = JobQueue.from_url(settings.redis_url) if settings.redis_url else None
+    return create_app(settings, Cascade(registry, stages), cache, jobs)
 
 
 def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None, jobs=None) -> FastAPI:

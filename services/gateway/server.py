@@ -3,15 +3,10 @@ puts the stages' own services in this process, is :mod:`services.embedded`)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
-from services.common.cache import make_cache
 from services.common.config import Settings
 from services.common.registry import MapRegistry
 from services.common.tls import TlsFiles
-from services.gateway.app import create_app
-from services.gateway.cascade import Cascade
-from services.gateway.descriptor_cache import CachedDescriptor
+from services.gateway.app import create_gateway_app
 
 
 def build_distributed_app(settings: Settings):
@@ -19,7 +14,7 @@ def build_distributed_app(settings: Settings):
     (``settings.*_addr``), Redis (``settings.redis_url``, optional) holds the shared cache and
     the build queue and announces new map versions (docs/distributed.md)."""
     from services.common.errors import InvalidOption
-    from services.common.jobs import JobQueue, preload_and_watch
+    from services.common.jobs import preload_and_watch
     from services.gateway.remote import remote_stages
 
     if not (settings.descriptor_addr and settings.index_addr):
@@ -38,10 +33,6 @@ def build_distributed_app(settings: Settings):
         tls.channel_credentials() if tls else None,
         settings.max_image_pixels,
     )
-    cache = make_cache(settings.cache_ttl_s, settings.redis_url)
-    if cache:
-        stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
-    jobs = JobQueue.from_url(settings.redis_url) if settings.redis_url else None
     # the gateway reads each map's image table itself: load new versions as they are announced
     preload_and_watch(registry, lambda name, version: registry.get(name, version), settings.redis_url)
-    return create_app(settings, Cascade(registry, stages), cache, jobs)
+    return create_gateway_app(settings, registry, stages)

@@ -88,15 +88,17 @@ def cmd_build(args, settings: Settings) -> int:
 
 
 def cmd_publish(args, settings: Settings) -> int:
-    from services.common.errors import MapNotFound
-    from services.common.mapstore import list_versions, maps_available, set_current
+    from services.common.errors import MapFormatError, MapNotFound
+    from services.common.mapstore import current_version, list_versions, maps_available, set_current
 
     maps_dir = args.maps_dir or settings.maps_dir
-    versions = list_versions(maps_dir, args.map) if (Path(maps_dir) / args.map).is_dir() else []
+    versions = list_versions(maps_dir, args.map)
     if not versions:
         raise MapNotFound(f"unknown map '{args.map}'; {maps_available(maps_dir)}")
-    pointer = Path(maps_dir) / args.map / "CURRENT"
-    current = pointer.read_text().strip() if pointer.is_file() else None
+    try:
+        current = current_version(maps_dir, args.map)
+    except (MapNotFound, MapFormatError):  # none published yet (--no-publish), or a CURRENT to mend
+        current = None
     if args.version is None:
         for version in versions:
             print(f"{'*' if version == current else ' '} {version}")

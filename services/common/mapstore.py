@@ -341,7 +341,7 @@ def current_version(maps_dir: Path, name: str) -> str:
     _existing_map_name(name)
     pointer = Path(maps_dir) / name / "CURRENT"
     if not pointer.is_file():
-        unpublished = list_versions(maps_dir, name) if pointer.parent.is_dir() else []
+        unpublished = list_versions(maps_dir, name)
         if unpublished:  # built with --no-publish: there, but no version is the map's
             raise MapNotFound(
                 f"map '{name}' has no published version; its versions: {', '.join(unpublished)} "
@@ -364,7 +364,10 @@ def list_map_names(maps_dir: Path) -> list[str]:
 
 
 def list_versions(maps_dir: Path, name: str) -> list[str]:
+    """The map's built versions, published or not; none for a map that has no folder."""
     map_dir = Path(maps_dir) / check_map_name(name)
+    if not map_dir.is_dir():
+        return []
     return sorted(p.name for p in map_dir.iterdir() if not p.name.startswith(".") and (p / MANIFEST_FILE).is_file())
 
 

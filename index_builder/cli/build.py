@@ -61,7 +61,7 @@ def cmd_build(args, settings: Settings) -> int:
         from index_builder.cli.jobs import enqueue_build, require_redis
 
         if args.maps_dir:
-            raise ValueError(
+            raise UsageError(
                 "--maps-dir does not apply with --enqueue: a queued build is published into the "
                 "worker's maps directory (`vloc worker --maps-dir DIR`)"
             )

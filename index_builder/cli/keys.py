@@ -32,7 +32,8 @@ def cmd_create(args, settings: Settings) -> int:
         f"created {key.id} ({key.name}): maps {', '.join(key.maps)}; {key.rate:g} requests/s, burst {key.burst}{quota}",
         file=sys.stderr,
     )
-    unpublished = [m for m in key.maps if m != "*" and m not in list_map_names(settings.maps_dir)]
+    published = list_map_names(settings.maps_dir)
+    unpublished = [m for m in key.maps if m != "*" and m not in published]
     if unpublished:  # allowed (a key for a map still to be built), but a typo would go unnoticed
         print(
             f"note: no map {', '.join(unpublished)} is published under {settings.maps_dir} (VLOC_MAPS_DIR) yet; "

@@ -76,9 +76,10 @@ def cmd_serve(args, settings: Settings) -> int:
             "--descriptor and --index (or VLOC_DESCRIPTOR_ADDR, VLOC_INDEX_ADDR); without them, leave them out: "
             "the gateway runs every stage itself"
         )
-    if not list_map_names(settings.maps_dir):  # the server runs, and takes maps as they are published
+    published = list_map_names(settings.maps_dir)
+    if not published:  # the server runs, and takes maps as they are published
         log.warning("%s: every request is refused until a map is published there", maps_available(settings.maps_dir))
-    elif settings.default_map and settings.default_map not in list_map_names(settings.maps_dir):
+    elif settings.default_map and settings.default_map not in published:
         log.warning(
             "--map %s: no map of that name is published under %s (%s); a request that names no map is refused "
             "until one is",

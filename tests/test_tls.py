@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from services.common.errors import StageUnavailable
 from services.common.grpc_service import check_health
 from services.common.tls import TlsFiles
 from services.contracts.stages import MapRef
@@ -91,6 +92,25 @@ def test_a_stage_answers_only_the_deployments_certificates(certs, corridor_map, 
         anonymous = grpc.ssl_channel_credentials(root_certificates=(certs / "ca.pem").read_bytes())
         assert check_health(f"localhost:{port}", credentials=anonymous) == "UNAVAILABLE"
         assert check_health(f"127.0.0.1:{port}") == "UNAVAILABLE"  # and so is plaintext
+        # a gateway started without the TLS variables: gRPC says only "Socket closed"
+        with pytest.raises(StageUnavailable, match="this call was plaintext: .*VLOC_TLS_CA"):
+            RemoteIndex(StageClient("index", f"127.0.0.1:{port}")).search(ref, query, 3, timeout_s=5)
+
+
+def test_a_tls_call_to_a_plaintext_stage_names_the_handshake(certs):
+    """The other mismatch: the gateway has the TLS variables, the stage was started without."""
+    from concurrent import futures
+
+    server = grpc.server(futures.ThreadPoolExecutor(1))
+    port = server.add_insecure_port("localhost:0")
+    server.start()
+    try:
+        gateway = TlsFiles(certs / "gateway.pem", certs / "gateway.key", certs / "ca.pem").channel_credentials()
+        client = StageClient("index", f"localhost:{port}", credentials=gateway)
+        with pytest.raises(StageUnavailable, match="TLS handshake failed: the service may serve plaintext"):
+            RemoteIndex(client).search(MapRef("m", "v1"), np.zeros(8, np.float32), 3, timeout_s=5)
+    finally:
+        server.stop(None)
 
 
 def test_half_configured_tls_says_what_is_missing(certs):

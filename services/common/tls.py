@@ -88,3 +88,22 @@ class TlsFiles:
     def channel_credentials(self) -> grpc.ChannelCredentials:
         key, cert, ca = self._read()
         return grpc.ssl_channel_credentials(root_certificates=ca, private_key=key, certificate_chain=cert)
+
+
+def tls_mismatch_hint(details: str, over_tls: bool) -> str:
+    """What to check when a call to a stage failed at the connection in the way a TLS mismatch
+    fails, or "". gRPC reports a plaintext call to a mutual-TLS stage as "Socket closed" (the
+    stage hangs up on bytes that are not a TLS hello) and a TLS call to a plaintext stage as a
+    failed handshake, neither naming TLS as the cause."""
+    if not over_tls and "Socket closed" in details:
+        return (
+            "; this call was plaintext: if that service serves TLS (VLOC_TLS_CERT set there), give "
+            "this process VLOC_TLS_CERT, VLOC_TLS_KEY and VLOC_TLS_CA too, to call it over mutual TLS"
+        )
+    if over_tls and "handshake" in details.lower():
+        return (
+            "; the TLS handshake failed: the service may serve plaintext (give it the same VLOC_TLS_* "
+            "variables), or its certificate is not signed by this process's VLOC_TLS_CA or does not "
+            "name the host called (`vloc certs --hosts`)"
+        )
+    return ""

@@ -35,6 +35,7 @@ from services.common.grpc_service import (
     message_options,
     request_id_var,
 )
+from services.common.tls import tls_mismatch_hint
 from services.contracts.query_processing import QueryProcessing
 from services.contracts.stages import CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages, Verified
 from services.contracts.wire import (
@@ -131,6 +132,7 @@ class StageClient:
         ``message_bytes``: (receive, send) limits, what this stage's calls carry."""
         self.stage = stage
         self.address = address
+        self.over_tls = credentials is not None
         options = [*message_options(*message_bytes), *RECONNECT_OPTIONS] if message_bytes else CHANNEL_OPTIONS
         self.channel = (
             grpc.secure_channel(address, credentials, options=options)
@@ -209,6 +211,8 @@ class StageClient:
             return StageOverloaded(f"{where}: RESOURCE_EXHAUSTED: {err.details()}")
         if code in STAGE_FAULTS:
             reason = f"{code.name}: {err.details()}"
+            if code == grpc.StatusCode.UNAVAILABLE:
+                reason += tls_mismatch_hint(err.details() or "", self.over_tls)
             self.breaker.failed(reason)
             return StageUnavailable(f"{where}: {reason}")
         self.breaker.succeeded()  # it answered, with a verdict on the request

@@ -5,8 +5,10 @@ older versions queued, or an unknown schema_version - with the reason, and goes 
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -254,6 +256,32 @@ def test_a_worker_fails_a_legacy_spec_with_the_reason_and_goes_on(queue, tmp_pat
     assert "queued by an older vloc" in jobs[legacy]["error"]
     assert "schema_version 9" in jobs[future]["error"]
     assert not any(tmp_path.iterdir()), "nothing was built"
+
+
+def test_a_users_error_is_one_line_in_the_workers_log(queue, redis_url, tmp_path):
+    """A dataset removed between `vloc build --enqueue` and the job: a real `vloc worker`
+    logs why, once, and not RQ's traceback of vloc's own frames, which buried that line."""
+    removed = tmp_path / "photos"
+    job_id = queue.enqueue(BuildJob(source=str(removed), name="m", options=BuildOptions()).to_spec())
+    log = tmp_path / "worker.log"
+    with open(log, "wb") as out:
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "index_builder.cli", "worker", "--maps-dir", str(tmp_path / "maps")],
+            env={**os.environ, "VLOC_REDIS_URL": redis_url},
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        deadline = time.monotonic() + 120
+        while queue.get(job_id)["status"] != "failed":
+            assert time.monotonic() < deadline and worker.poll() is None, log.read_text()
+            time.sleep(0.3)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+    logged = log.read_text()
+    assert logged.count(f"job {job_id} failed: ") == 1 and str(removed) in logged, logged
+    assert "Traceback" not in logged, logged
 
 
 @pytest.mark.parametrize(

@@ -253,6 +253,16 @@ def build_worker(queue: JobQueue, name: str | None = None):
                 sleep_time=PUBSUB_POLL_S, daemon=True, exception_handler=self._pubsub_exception_handler
             )
 
+        def handle_exception(self, job, *exc_info):
+            # a user's error (a dataset removed before its job ran, a spec this worker cannot
+            # read) is one line in the job's log (run_queued_build) and the job fails with its
+            # message; RQ's traceback of vloc's own frames beside it buried that line. A fault of
+            # vloc's (any other exception) keeps the traceback. This worker has no exception
+            # handlers of its own to run.
+            if isinstance(exc_info[1], VlocError) and not self._exc_handlers:
+                return
+            super().handle_exception(job, *exc_info)
+
     return BuildWorker(
         [queue.queue],
         connection=queue.client,

@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
+import re
 from pathlib import Path
 
 from cryptography import x509
@@ -16,6 +17,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 DEFAULT_SERVICES = ("gateway", "descriptor", "index", "rerank", "pose", "worker")
+DNS_LABEL = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?")  # RFC 1123: no '-' at either end
 VALIDITY = dt.timedelta(days=825)  # the longest validity clients accept for a server certificate
 
 
@@ -35,6 +37,25 @@ def _key_pem(key) -> bytes:
     return key.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
     )
+
+
+def host_name(host: str) -> x509.GeneralName:
+    """The subject alternative name of a host a certificate is valid for: an IP address as an
+    IP address (a client checks an address against those, never against DNS names), else a
+    DNS name of dot-separated labels, the first may be ``*``. ValueError names what is wrong."""
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        pass
+    labels = host.split(".")
+    if labels[0] == "*":
+        labels = labels[1:]
+    if not labels or len(host) > 253 or not all(DNS_LABEL.fullmatch(label) for label in labels):
+        raise ValueError(
+            f"{host!r} is neither an IP address nor a DNS name (labels of letters, digits and '-', "
+            "separated by dots; the first may be '*')"
+        )
+    return x509.DNSName(host)
 
 
 def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()) -> dict[str, Path]:
@@ -79,7 +100,7 @@ def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()
         names = [
             x509.DNSName(service),
             x509.DNSName("localhost"),
-            *(x509.DNSName(h) for h in extra_hosts),
+            *(host_name(h) for h in extra_hosts),
             x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
         ]
         cert = (

@@ -163,6 +163,41 @@ def test_certificate_names_that_would_overwrite_the_ca_or_leave_the_folder_are_r
     assert not (tmp_path / "certs").exists() and not (tmp_path / "evil.pem").exists()
 
 
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["--services", "gateway,index,gateway"], "--services names 'gateway' more than once"),
+        (["--hosts", "vloc.example.org,bad host"], "'bad host' is neither an IP address nor a DNS name"),
+        (["--hosts", "trail-.example.org"], "'trail-.example.org' is neither an IP address nor a DNS name"),
+    ],
+)
+def test_duplicate_services_and_hosts_that_are_no_host_name_are_refused(args, says, tmp_path, capsys):
+    """A second 'gateway' overwrote the first's files; 'bad host' was written into every
+    certificate as a DNS name no client can match."""
+    from index_builder.cli import main
+
+    assert main(["certs", str(tmp_path / "certs"), *args]) == 2
+    assert says in capsys.readouterr().err
+    assert not (tmp_path / "certs").exists()
+
+
+def test_extra_hosts_are_names_and_addresses_a_client_can_check(tmp_path):
+    """An IP address goes in as an IP address: a TLS client checks an address against those only."""
+    import ipaddress
+
+    from cryptography import x509
+
+    from index_builder.cli import main
+
+    assert main(["certs", str(tmp_path), "--services", "gateway", "--hosts", "vloc.example.org,*.lan,10.0.0.7"]) == 0
+    cert = x509.load_pem_x509_certificate((tmp_path / "gateway.pem").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert set(names.get_values_for_type(x509.DNSName)) == {"gateway", "localhost", "vloc.example.org", "*.lan"}
+    assert set(names.get_values_for_type(x509.IPAddress)) == {
+        ipaddress.ip_address(a) for a in ("127.0.0.1", "10.0.0.7")
+    }
+
+
 def test_an_existing_ca_is_kept_or_refused_never_replaced_silently(tmp_path, capsys):
     from index_builder.cli import main
 

@@ -3,16 +3,13 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 from services.common.config import Settings
 
-SERVICE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]{0,62}")  # a DNS label
-
 
 def cmd_certs(args, settings: Settings) -> int:
-    from index_builder.certs import make_certificates
+    from index_builder.certs import DNS_LABEL, host_name, make_certificates
 
     directory = Path(args.directory)
     if directory.exists() and not directory.is_dir():
@@ -28,13 +25,19 @@ def cmd_certs(args, settings: Settings) -> int:
         )
     services = [s.strip() for s in args.services.split(",") if s.strip()]
     # each name becomes a file name and a DNS name: 'ca' would overwrite the CA, '../x' escape DIR
-    bad = [s for s in services if s == "ca" or not SERVICE_NAME.fullmatch(s)]
+    bad = [s for s in services if s == "ca" or not DNS_LABEL.fullmatch(s)]
     if bad or not services:
         raise ValueError(
             f"--services {args.services!r}: give one or more names of letters, digits and '-' "
             f"(not 'ca', the CA's own file){'; refused: ' + ', '.join(map(repr, bad)) if bad else ''}"
         )
-    written = make_certificates(directory, services, [h for h in args.hosts.split(",") if h])
+    twice = sorted({s for s in services if services.count(s) > 1})
+    if twice:  # the second certificate overwrote the first's files
+        raise ValueError(f"--services names {', '.join(map(repr, twice))} more than once")
+    hosts = [h.strip() for h in args.hosts.split(",") if h.strip()]
+    for host in hosts:
+        host_name(host)  # before anything is written
+    written = make_certificates(directory, services, hosts)
     print(
         f"wrote {written['ca']} (the CA; ca.key beside it signs, keep it off the servers) and, per service, "
         f"<name>.pem / <name>.key for: {', '.join(services)}"

@@ -6,6 +6,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.common.geo import distances_m, format_metres, haversine_m, latlon_to_utm, utm_to_latlon
+from services.common.georegistration import WGS84_A, GeoRegistration, ecef_to_geodetic, geodetic_to_ecef
 
 lats = st.floats(min_value=-79.9, max_value=83.9, allow_nan=False)
 lons = st.floats(min_value=-179.99, max_value=179.99, allow_nan=False)
@@ -74,3 +75,59 @@ def test_distances_are_printed_at_the_precision_they_have():
         "42.4 m",
         "unbounded",
     ]
+
+
+def test_one_zone_number_either_side_of_the_equator_is_two_frames():
+    """Two photos 22 m apart across the equator share zone 17; the southern northing carries a
+    false origin of 10,000 km, so the planar distance of their UTM coordinates is wrong."""
+    north, south = latlon_to_utm(0.0001, -78.5), latlon_to_utm(-0.0001, -78.5)
+    assert north.zone == south.zone == 17
+    d = distances_m(
+        0.0001,
+        -78.5,
+        north.east,
+        north.north,
+        north.zone,
+        np.array([0.0001, -0.0001]),
+        np.array([-78.5, -78.5]),
+        np.array([north.east, south.east]),
+        np.array([north.north, south.north]),
+        np.array([17, 17]),
+    )
+    assert d[0] == 0.0 and d[1] == pytest.approx(haversine_m(0.0001, -78.5, -0.0001, -78.5), abs=0.01)
+
+
+def test_ecef_of_the_ellipsoids_defining_points():
+    semi_minor = WGS84_A * math.sqrt(1 - 6.69437999014e-3)
+    assert np.allclose(geodetic_to_ecef(0.0, 0.0, 0.0), [WGS84_A, 0, 0], atol=1e-6)
+    assert np.allclose(geodetic_to_ecef(0.0, 90.0, 10.0), [0, WGS84_A + 10, 0], atol=1e-6)
+    assert np.allclose(geodetic_to_ecef(-90.0, 0.0, 0.0), [0, 0, -semi_minor], atol=1e-6)
+    assert np.allclose(ecef_to_geodetic([[0, 0, semi_minor + 5]]), [[90.0, 0.0, 5.0]], atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(-89.9, 89.9),
+    st.floats(-180.0, 180.0),
+    st.tuples(*(st.floats(-5000.0, 5000.0),) * 2, st.floats(-100.0, 100.0)),
+)
+def test_the_local_frame_round_trips_and_its_distances_are_the_earths(lat, lon, point):
+    geo = GeoRegistration(lat, lon, 50.0)
+    glat, glon, height = geo.to_latlon([point])[0]
+    assert -180.0 <= glon <= 180.0
+    assert np.allclose(geo.from_latlon(glat, glon, height)[0], point, atol=1e-6)
+    # the great circle (a sphere: within 0.7 % of the ellipsoid's distances) between the anchor
+    # and the point's foot on the ellipsoid
+    ground = math.hypot(point[0], point[1])
+    assert haversine_m(lat, lon, glat, glon) == pytest.approx(ground, rel=7e-3, abs=1e-3)
+
+
+def test_a_map_across_the_antimeridian_stays_metric():
+    """Taveuni (Fiji): the 180th meridian crosses it. A point 42.6 m east of an anchor 21 m west
+    of the meridian has longitude -179.9998; the flat conversion made it 38,000 km west."""
+    geo = GeoRegistration(-16.80, 179.9998, 0.0)
+    east = geo.from_latlon(-16.80, -179.9998, 0.0)[0]
+    assert east[0] == pytest.approx(haversine_m(-16.80, 179.9998, -16.80, -179.9998), rel=7e-3)
+    assert abs(east[1]) < 0.01
+    lat, lon, _ = geo.to_latlon([[50.0, 0.0, 0.0]])[0]
+    assert -180.0 <= lon < -179.9 and latlon_to_utm(lat, lon).zone == 1

@@ -71,7 +71,8 @@ def test_street_database_poses_headings_and_geo(town, town_scene):
 def test_geo_registration_axes_are_east_north_up():
     geo = GeoRegistration(45.0, 7.0, 100.0)
     lat, lon, height = geo.to_latlon([[0.0, 1000.0, 5.0]])[0]
-    assert lat > 45.0 and lon == pytest.approx(7.0) and height == 105.0
+    # the ellipsoid curves away below the tangent plane: d^2 / 2R for the Earth's radii of curvature
+    assert lat > 45.0 and lon == pytest.approx(7.0) and 1000.0**2 / 12.8e6 < height - 105.0 < 1000.0**2 / 12.7e6
     assert 111_000 < 1000.0 / (lat - 45.0) < 111_300  # metres per degree of latitude near 45 N
     lat, lon, _ = geo.to_latlon([[1000.0, 0.0, 0.0]])[0]
     assert lon > 7.0 and lat == pytest.approx(45.0)

@@ -72,9 +72,11 @@ def distances_m(
     db_north: np.ndarray,
     db_zone: np.ndarray,
 ) -> np.ndarray:
-    """Distance from one point to many: UTM Euclidean where the zone is shared, great circle
-    elsewhere."""
-    same = np.asarray(db_zone) == zone
+    """Distance from one point to many: UTM Euclidean where the frame is shared, great circle
+    elsewhere. A frame is a zone and a hemisphere: south of the equator the northing carries a
+    false origin of 10,000 km, so one zone number either side of it is two frames (two photos
+    22 m apart across the equator were 10,000 km apart)."""
+    same = (np.asarray(db_zone) == zone) & ((np.asarray(db_lat) < 0) == (lat < 0))
     out = haversine_m(lat, lon, db_lat, db_lon)
     out[same] = np.hypot(np.asarray(db_east)[same] - east, np.asarray(db_north)[same] - north)
     return out

@@ -15,44 +15,74 @@ WGS84_A = 6_378_137.0
 WGS84_E2 = 6.69437999014e-3
 
 
+# Bowring's fixed point for the latitude gains about three decimal digits per pass (the error
+# shrinks by e^2): five passes are exact to a nanoradian anywhere on the ellipsoid
+GEODETIC_PASSES = 5
+
+
+def geodetic_to_ecef(lat, lon, height) -> np.ndarray:
+    """(N, 3) Earth-centred, Earth-fixed coordinates (metres) of WGS84 points (degrees, metres
+    above the ellipsoid)."""
+    lat, lon = np.radians(np.asarray(lat, np.float64)), np.radians(np.asarray(lon, np.float64))
+    height = np.asarray(height, np.float64)
+    normal = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+    return np.stack(
+        [
+            (normal + height) * np.cos(lat) * np.cos(lon),
+            (normal + height) * np.cos(lat) * np.sin(lon),
+            (normal * (1.0 - WGS84_E2) + height) * np.sin(lat),
+        ],
+        axis=-1,
+    )
+
+
+def ecef_to_geodetic(xyz) -> np.ndarray:
+    """Inverse of :func:`geodetic_to_ecef`: (N, 3) rows of (lat, lon, height); the longitude
+    in [-180, 180], the height from the form that stays exact at the poles."""
+    x, y, z = np.moveaxis(np.atleast_2d(np.asarray(xyz, np.float64)), -1, 0)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - WGS84_E2))
+    for _ in range(GEODETIC_PASSES):
+        normal = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+        lat = np.arctan2(z + WGS84_E2 * normal * np.sin(lat), p)
+    height = p * np.cos(lat) + z * np.sin(lat) - WGS84_A * np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+    return np.stack([np.degrees(lat), np.degrees(np.arctan2(y, x)), height], axis=1)
+
+
 @dataclass(frozen=True)
 class GeoRegistration:
     """Local east-north-up frame anchored at (``lat``, ``lon``, ``height``): x east, y north,
-    z up, metres. Conversions use the WGS84 tangent plane at the origin, exact to well under a
-    centimetre over a town of a few hundred metres."""
+    z up, metres: the tangent plane of the WGS84 ellipsoid at the anchor, through ECEF, so exact
+    at any distance (the Earth curves away below it: a point on the ellipsoid 1 km off is 8 cm
+    below the plane), across the antimeridian and near the poles. (It was a flat-earth
+    approximation, 1.8 cm off at 300 m and 1.4 m at 3 km.)"""
 
     lat: float
     lon: float
     height: float = 0.0
 
-    def _radii(self) -> tuple[float, float]:
-        sin = math.sin(math.radians(self.lat))
-        denominator = 1.0 - WGS84_E2 * sin * sin
-        meridional = WGS84_A * (1.0 - WGS84_E2) / denominator**1.5
-        normal = WGS84_A / math.sqrt(denominator)
-        return meridional, normal * math.cos(math.radians(self.lat))
+    def _axes(self) -> np.ndarray:
+        """Rows: the east, north and up unit vectors at the anchor, in ECEF."""
+        lat, lon = math.radians(self.lat), math.radians(self.lon)
+        return np.array(
+            [
+                [-math.sin(lon), math.cos(lon), 0.0],
+                [-math.sin(lat) * math.cos(lon), -math.sin(lat) * math.sin(lon), math.cos(lat)],
+                [math.cos(lat) * math.cos(lon), math.cos(lat) * math.sin(lon), math.sin(lat)],
+            ]
+        )
 
     def to_latlon(self, points) -> np.ndarray:
         """(N, 3) local points -> (N, 3) rows of (lat, lon, height)."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        north_radius, east_radius = self._radii()
-        return np.stack(
-            [
-                self.lat + np.degrees(p[:, 1] / north_radius),
-                self.lon + np.degrees(p[:, 0] / east_radius),
-                self.height + p[:, 2],
-            ],
-            axis=1,
-        )
+        origin = geodetic_to_ecef(self.lat, self.lon, self.height)
+        return ecef_to_geodetic(origin + p @ self._axes())
 
     def from_latlon(self, lat, lon, height) -> np.ndarray:
         """Inverse of :meth:`to_latlon`: (N, 3) local points."""
-        north_radius, east_radius = self._radii()
         lat, lon, height = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat, lon, height))
-        return np.stack(
-            [np.radians(lon - self.lon) * east_radius, np.radians(lat - self.lat) * north_radius, height - self.height],
-            axis=1,
-        )
+        origin = geodetic_to_ecef(self.lat, self.lon, self.height)
+        return (geodetic_to_ecef(lat, lon, height) - origin) @ self._axes().T
 
     def pose_to_geo(self, pose: Pose) -> dict:
         """Latitude, longitude, height of the camera and its compass heading (degrees clockwise

@@ -243,6 +243,12 @@ def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answerin
             '"params": [1e308, 1e308, 1e308, -1e308]}}',
             "focal length",
         ),
+        # sacre_coeur1.jpg is 1024x731: intrinsics of a portrait image are not its camera
+        (
+            '{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 731, "height": 1024, '
+            '"params": [900, 900, 365, 512]}}',
+            "the intrinsics describe a 731x1024 image and the photo is 1024x731 (turned",
+        ),
         ('{"map": "landmarks", "init_pose": [Infinity, 0, 0, 0, 0, 0, 0]}', "finite number"),
         ('{"map": "landmarks", "init_pose": [0, 0, 0, 0, 0, 0, 0]}', "quaternion"),
         ('{"map": "landmarks", "prior": {"lat": NaN, "lon": 0, "radius_m": 5}}', "finite number"),

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.common.errors import InvalidInput
+from services.common.errors import InvalidInput, InvalidOption
 from services.common.geometry import (
     Camera,
     Pose,
@@ -81,6 +81,45 @@ def test_scaling_a_camera_scales_the_projection(factor):
     points = np.array([[0.3, -0.2, 4.0], [-1.0, 0.5, 9.0]])
     sx, sy = small.width / camera.width, small.height / camera.height
     assert np.allclose(small.project(points), camera.project(points) * [sx, sy], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "model, params, opencv_distortion",
+    [
+        ("OPENCV", (2800, 2790, 2010, 1490, -0.12, 0.05, 0.001, -0.002), (-0.12, 0.05, 0.001, -0.002)),
+        ("SIMPLE_RADIAL", (2800, 2000, 1500, -0.1), (-0.1, 0, 0, 0)),
+        ("RADIAL", (2800, 2000, 1500, -0.1, 0.03), (-0.1, 0.03, 0, 0)),
+    ],
+)
+def test_a_resized_camera_keeps_its_distortion(model, params, opencv_distortion):
+    """OpenCV's projection (not vloc's code) through the full-size camera, halved, is its
+    projection through the half-size camera: the distortion terms survive the resize (they were
+    dropped, 74 px off at a corner for the OPENCV case)."""
+    import cv2
+
+    def opencv_pixels(K, distortion, points):
+        pixels, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K, np.asarray(distortion, np.float64))
+        return pixels[:, 0]
+
+    full = Camera(model, 4000, 3000, params)
+    half = full.resized(2000, 1500)
+    points = np.array([[0.7, 0.5, 1.0], [-0.6, 0.4, 1.0], [0.1, -0.2, 2.0]])
+    assert half.model == "OPENCV"
+    expected = opencv_pixels(full.K, opencv_distortion, points) / 2
+    assert np.allclose(opencv_pixels(half.K, half.params[4:], points), expected, atol=1e-9)
+    assert full.resized(4000, 3000) == Camera(
+        "OPENCV", 4000, 3000, (*full.K[[0, 1, 0, 1], [0, 1, 2, 2]], *opencv_distortion)
+    )
+
+
+def test_intrinsics_of_another_aspect_ratio_are_refused():
+    landscape = Camera.pinhole(4000, 3000, 3000)
+    landscape.check_describes(1000, 750)
+    landscape.check_describes(1001, 750)  # a side rounded on its own
+    with pytest.raises(InvalidOption, match=r"describe a 4000x3000 image and the photo is 1500x2000 \(turned"):
+        landscape.check_describes(1500, 2000)
+    with pytest.raises(InvalidOption, match="the aspect ratios differ"):
+        landscape.check_describes(1600, 900)
 
 
 def test_camera_models_and_validation():

@@ -17,7 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.errors import InvalidInput
+from services.common.errors import InvalidInput, InvalidOption
+
+ASPECT_TOLERANCE = 0.01  # relative: what rounding each side of a resized image leaves
 
 # COLMAP model name -> (parameter names). Distortion terms are accepted but ignored by the
 # renderers (they draw an ideal pinhole); see Camera.ignores_distortion.
@@ -28,6 +30,7 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "RADIAL": ("f", "cx", "cy", "k1", "k2"),
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
 }
+TWO_FOCAL_MODELS = ("PINHOLE", "OPENCV")  # fx, fy; the others one focal length f
 
 
 # --------------------------------------------------------------------------- rotations
@@ -183,15 +186,15 @@ class Camera:
 
     @property
     def fy(self) -> float:
-        return self.params[1] if self.model in ("PINHOLE", "OPENCV") else self.params[0]
+        return self.params[1] if self.model in TWO_FOCAL_MODELS else self.params[0]
 
     @property
     def cx(self) -> float:
-        return self.params[2] if self.model in ("PINHOLE", "OPENCV") else self.params[1]
+        return self.params[2] if self.model in TWO_FOCAL_MODELS else self.params[1]
 
     @property
     def cy(self) -> float:
-        return self.params[3] if self.model in ("PINHOLE", "OPENCV") else self.params[2]
+        return self.params[3] if self.model in TWO_FOCAL_MODELS else self.params[2]
 
     @property
     def ignores_distortion(self) -> bool:
@@ -205,10 +208,32 @@ class Camera:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     def resized(self, width: int, height: int) -> Camera:
-        """The same camera for the image resized to ``width`` x ``height`` (a PINHOLE camera;
-        distortion terms are dropped, as the renderers ignore them anyway)."""
+        """The same camera for the image resized to ``width`` x ``height``: focal lengths and
+        principal point scaled per axis (the sides round separately, so the two factors differ
+        a little), in the model's two-focal form (PINHOLE, or OPENCV where the model has
+        distortion), whose terms are kept: they act on normalised coordinates, which resizing
+        does not change. Dropping them put a corner pixel of a half-size photo 74 px from where
+        its OPENCV intrinsics place it, past PnP's RANSAC threshold."""
         sx, sy = width / self.width, height / self.height
-        return Camera("PINHOLE", int(width), int(height), (self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy))
+        scaled = (self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+        distortion = self.params[4 if self.model in TWO_FOCAL_MODELS else 3 :]
+        if not any(distortion):
+            return Camera("PINHOLE", int(width), int(height), scaled)
+        k1, k2, p1, p2 = (*distortion, 0.0, 0.0, 0.0, 0.0)[:4]
+        return Camera("OPENCV", int(width), int(height), (*scaled, k1, k2, p1, p2))
+
+    def check_describes(self, width: int, height: int) -> None:
+        """:class:`InvalidOption` unless these intrinsics can be those of a ``width`` x
+        ``height`` image, scaled: the aspect ratios agree within 1 %. A portrait photo given a
+        landscape sensor's intrinsics would otherwise be stretched to fit, without a word."""
+        if abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height:
+            return
+        turned = " (turned: give the width and height of the image as sent, after its EXIF orientation)"
+        swapped = abs(width / height - self.height / self.width) <= ASPECT_TOLERANCE * self.height / self.width
+        raise InvalidOption(
+            f"the intrinsics describe a {self.width}x{self.height} image and the photo is {width}x{height}"
+            f"{turned if swapped else ''}: the aspect ratios differ, so they are not this photo's camera"
+        )
 
     def scaled_to(self, long_side: int) -> Camera:
         """The camera resized so that its longer side is ``long_side`` pixels, aspect kept."""

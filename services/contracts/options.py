@@ -13,13 +13,14 @@ import json
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from services.common.errors import InvalidOption, validation_message
+from services.common.geometry import CAMERA_MODELS as CAMERA_PARAMS
+from services.common.geometry import TWO_FOCAL_MODELS
 from services.common.mapstore import NAME_RE, check_map_name
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
 from services.contracts.stages import Stage
 
 # COLMAP camera model -> number of parameters (focal length(s), principal point, distortion)
-CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
-TWO_FOCAL_MODELS = ("PINHOLE", "OPENCV")
+CAMERA_MODELS = {model: len(params) for model, params in CAMERA_PARAMS.items()}  # parameters per model
 
 # the `options` part of a request is a few hundred bytes; a bound on its size and nesting keeps
 # the JSON parser's work (and its recursion) small whatever a client sends

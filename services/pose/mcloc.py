@@ -457,11 +457,7 @@ def refine(
     if query_rgb.ndim != 3 or query_rgb.shape[2] != 3 or query_rgb.dtype != np.uint8:
         raise InvalidInput(f"the query must be an HxWx3 uint8 RGB image, got {query_rgb.shape} {query_rgb.dtype}")
     height, width = query_rgb.shape[:2]
-    if abs(width / height - camera.width / camera.height) > 0.01 * camera.width / camera.height:
-        raise InvalidInput(
-            f"the query is {width}x{height} but the camera is {camera.width}x{camera.height}: "
-            "the aspect ratios differ, so these intrinsics do not describe this image"
-        )
+    camera.check_describes(width, height)
     if not scale > 0:
         raise InvalidInput(f"scale must be positive, got {scale}")
     if budget_s is not None and not budget_s > 0:

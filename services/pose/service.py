@@ -40,7 +40,13 @@ def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: 
     if intrinsics:
         return query_camera(intrinsics, width, height)
     if database_camera:
-        return query_camera(database_camera, width, height)[0], IntrinsicsSource.DATABASE_CAMERA.value
+        try:
+            return query_camera(database_camera, width, height)[0], IntrinsicsSource.DATABASE_CAMERA.value
+        except InvalidOption as exc:
+            raise InvalidOption(
+                f"the request gave no intrinsics and the map's database camera does not fit this photo "
+                f"({exc.message}): pass `intrinsics`"
+            ) from None
     raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
 
 

@@ -23,6 +23,7 @@ def query_camera(intrinsics: dict, width: int, height: int) -> tuple[Camera, str
     """A refine request's ``intrinsics`` (COLMAP ``model``, ``width``, ``height``, ``params``;
     ``source``, default the request) as the camera of a ``width x height`` query, and its source."""
     camera = Camera.from_dict(intrinsics)
+    camera.check_describes(width, height)
     if (camera.width, camera.height) != (width, height):
         camera = camera.resized(width, height)
     return camera, intrinsics.get("source", IntrinsicsSource.REQUEST.value)

@@ -396,7 +396,12 @@ def to_response(result: LocalizeResult) -> dict:
     }
     if result.pose:
         body["pose"] = result.pose
-        if result.pose.get("lat") is not None:  # a pose in an SfM model's own frame has no geopose
+        # a GeoPose has no status: only a pose that is the answer's location is one. A pose in an
+        # SfM model's own frame has no lat/lon; one MCLoc did not converge on, or whose accuracy
+        # the map could not calibrate, leaves the previous stage's location standing, and its
+        # radius is about that location, not about the pose (42 m from it on the demo's
+        # wrong-street query)
+        if result.location is not None and result.location.stage == Stage.REFINE:
             body["geopose"] = geopose(result)
     return body
 

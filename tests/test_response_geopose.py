@@ -1,0 +1,56 @@
+"""The GeoPose block of a response: it has no status field, so it is sent only for a pose that
+is the answer's location, with that location's radius."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from services.contracts.results import LocalizeResult, Location, StageReport
+from services.contracts.stages import AnswerStatus, MapRef, Stage, StageStatus
+from services.gateway.app import to_response, validated
+
+# MCLoc out of budget: the re-ranking's location stands, 42 m from where MCLoc ended
+RERANKED = Location(48.8, 2.3, {"east": 1.0, "north": 2.0, "zone": 31, "letter": "U"}, 25.0, 0.15, Stage.RERANK)
+POSE = {
+    "frame": "scene",
+    "position": [0.0, 42.0, 1.6],
+    "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0],
+    "world_to_camera": {"qvec": [1.0, 0.0, 0.0, 0.0], "tvec": [0.0, -42.0, -1.6]},
+    "lat": 48.80038,
+    "lon": 2.3,
+    "height": 1.6,
+    "score": 0.4,
+    "steps": 40,
+    "status": "timeout",
+    "orientation_accuracy_deg": None,
+    "method": "mcloc",
+}
+
+
+def body(location: Location, pose: dict) -> dict:
+    result = LocalizeResult(
+        "r1",
+        AnswerStatus.OK,
+        MapRef("town", "v1"),
+        location,
+        [],
+        [StageReport(location.stage, StageStatus.OK, location.confidence, 1.0)],
+        {"decode": 1.0},
+        pose=pose,
+    )
+    return validated(to_response(result))
+
+
+def test_a_pose_that_is_not_the_answer_has_no_geopose():
+    sent = body(RERANKED, POSE)
+    assert sent["pose"]["status"] == "timeout" and sent["location"]["stage"] == "rerank"
+    assert "geopose" not in sent  # it would have paired the pose's position with the 25 m about another point
+
+
+def test_a_refined_answer_sends_its_pose_as_geopose_with_its_radius():
+    refined = dataclasses.replace(RERANKED, lat=POSE["lat"], accuracy_m=0.02, confidence=0.9, stage=Stage.REFINE)
+    sent = body(refined, {**POSE, "status": "ok", "orientation_accuracy_deg": 0.5})
+    geopose = sent["geopose"]
+    assert geopose["geopose"]["position"] == {"lat": POSE["lat"], "lon": POSE["lon"], "h": POSE["height"]}
+    assert geopose["accuracy"] == {"position": 0.02, "orientation": 0.5}
+    assert geopose["geopose"]["quaternion"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}

@@ -24,6 +24,7 @@ import numpy as np
 
 from services.common.errors import InvalidSequence, SequenceTooLong
 from services.common.geo import haversine_m, latlon_to_utm
+from services.common.georegistration import ecef_to_geodetic, geodetic_to_ecef
 from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.registry import MapRegistry
 from services.common.sequences import DatabaseRuns
@@ -43,11 +44,15 @@ class FusedLocation:
 
 class SequenceFusion:
     """Late fusion over the most recent frames: when the last ``window`` answers (at least 2)
-    all lie within ``agreement_m`` of the latest one, their confidence-weighted mean position.
+    all lie within ``agreement_m`` of the latest one, their confidence-weighted mean position
+    (averaged in Earth-centred coordinates: longitudes either side of the antimeridian average
+    to it, not to the other side of the Earth).
 
-    Its accuracy is the worst of the agreeing answers' (the frames see nearly the same place,
-    so their errors are not independent: averaging them does not earn a tighter radius), and
-    its confidence their mean."""
+    Its accuracy is a radius that holds every agreeing answer's own: the largest of each one's
+    accuracy plus its distance from the mean (the triangle inequality; the frames see nearly
+    the same place, so their errors are not independent and averaging does not earn a tighter
+    radius, and a moving camera leaves the mean behind the latest frame: taking the worst
+    accuracy alone said 1 cm for a mean 10 m from every frame). Its confidence is their mean."""
 
     def __init__(self, window: int = 5, agreement_m: float = DEFAULT_RADIUS_M):
         self.agreement_m = agreement_m
@@ -67,14 +72,11 @@ class SequenceFusion:
         if len(agreeing) < 2:
             return None
         weights = np.asarray([max(loc["confidence"], 1e-3) for loc in agreeing])
-        lat = float(np.average([loc["lat"] for loc in agreeing], weights=weights))
-        lon = float(np.average([loc["lon"] for loc in agreeing], weights=weights))
+        points = geodetic_to_ecef([loc["lat"] for loc in agreeing], [loc["lon"] for loc in agreeing], 0.0)
+        lat, lon, _ = ecef_to_geodetic(np.average(points, axis=0, weights=weights))[0]
+        accuracy = max(loc["accuracy_m"] + float(haversine_m(lat, lon, loc["lat"], loc["lon"])) for loc in agreeing)
         return FusedLocation(
-            lat,
-            lon,
-            max(loc["accuracy_m"] for loc in agreeing),
-            float(np.mean([loc["confidence"] for loc in agreeing])),
-            len(agreeing),
+            float(lat), float(lon), accuracy, float(np.mean([loc["confidence"] for loc in agreeing])), len(agreeing)
         )
 
     def location(self, fused: FusedLocation) -> dict:

@@ -18,7 +18,8 @@ The state is "the camera is at database position p, moving v positions per frame
 
 The answer is the position with the most belief within ``radius_m`` (25 m) around it; its
 confidence is that belief (the filter's probability that the answer is right); its accuracy the
-radius around it that holds ``ACCURACY_MASS`` of the belief. ``relocalized`` is set when the
+smallest radius around it that holds that same belief (so the two describe one claim, as every
+other answer's do), at least half a step (the truth lies between database positions). ``relocalized`` is set when the
 answer jumps further than the motion explains (more than ``relocalize_m`` beyond the odometry).
 """
 
@@ -29,8 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.sequences import DatabaseRuns
-
-ACCURACY_MASS = 0.68  # the belief an accuracy radius holds (one sigma of a normal)
 
 
 @dataclass(frozen=True)
@@ -138,10 +137,18 @@ class Tracker:
         belief = self.belief.sum(axis=0)
         mass = self._mass_within(belief, self.config.radius_m)
         position = int(np.argmax(mass))
-        distance = np.hypot(self.east - self.east[position], self.north - self.north[position])
+        confidence = float(min(1.0, mass[position]))
+        # the radius holding the belief the confidence states, measured as _mass_within measures
+        # (along the answer's run): it held 68 % while the confidence stated the 25 m mass
+        distance = np.where(
+            self.runs.run == self.runs.run[position],
+            np.hypot(self.east - self.east[position], self.north - self.north[position]),
+            np.inf,
+        )
         order = np.argsort(distance, kind="stable")
         held = np.cumsum(belief[order])
-        accuracy = float(distance[order][min(int(np.searchsorted(held, ACCURACY_MASS)), len(order) - 1)])
+        reached = min(int(np.searchsorted(held, confidence * (1 - 1e-9))), len(order) - 1)
+        accuracy = float(min(distance[order][reached], self.config.radius_m))
         jumped = self.last is not None and bool(
             np.hypot(
                 self.east[position] - self.east[self.last.position],
@@ -152,7 +159,7 @@ class Tracker:
         return TrackEstimate(
             int(self.runs.order[position]),
             position,
-            float(min(1.0, mass[position])),
+            confidence,
             max(accuracy, self.step_m / 2),
             jumped,
             self.frames,

@@ -333,3 +333,14 @@ def test_a_reconstruction_that_registers_nothing_is_reported(shared_data, tmp_pa
 
     with pytest.raises(DatasetError, match="registered no images of 2 .*also with the initialization relaxed"):
         incremental_model(shared_data / "pairs", ["sacre_coeur1.jpg", "sacre_coeur2.jpg"], tmp_path, progress=False)
+
+
+def test_sift_pixels_go_back_to_the_photos_on_each_axis():
+    """Each side of the downscaled image is rounded on its own: one factor for both put the
+    bottom row of a 4000x3001 photo a pixel off."""
+    from services.pose.pnp import SIFT_MAX_SIDE, sift_input
+
+    gray, scale = sift_input(np.zeros((3001, 4000, 3), np.uint8))
+    assert max(gray.shape) == SIFT_MAX_SIDE
+    assert np.allclose(np.array(gray.shape[::-1]) * scale, [4000, 3001])
+    assert np.array_equal(sift_input(np.zeros((600, 800, 3), np.uint8))[1], [1.0, 1.0])

@@ -113,14 +113,16 @@ def sift_extractor() -> pycolmap.FeatureExtractor:
     return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
 
-def sift_input(rgb: np.ndarray) -> tuple[np.ndarray, float]:
+def sift_input(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The grayscale image COLMAP's SIFT runs on (long side at most :data:`SIFT_MAX_SIDE`) and
-    the factor that takes its pixels back to ``rgb``'s."""
+    the (x, y) factors that take its pixels back to ``rgb``'s: one per axis, since each side is
+    rounded on its own (one factor put the bottom row of a 4000x3001 photo a pixel off)."""
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    scale = 1.0
+    scale = np.ones(2)
     if max(gray.shape) > SIFT_MAX_SIDE:
-        scale = max(gray.shape) / SIFT_MAX_SIDE
-        size = (round(gray.shape[1] / scale), round(gray.shape[0] / scale))
+        factor = max(gray.shape) / SIFT_MAX_SIDE
+        size = (round(gray.shape[1] / factor), round(gray.shape[0] / factor))
+        scale = np.array([gray.shape[1] / size[0], gray.shape[0] / size[1]])
         gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(gray), scale
 

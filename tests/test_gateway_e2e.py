@@ -114,7 +114,8 @@ def test_bad_uploads_get_a_clear_4xx(server, shared_data, case, status, code, me
 
 def test_oversized_upload_is_refused_before_reading(server):
     r = post_bytes(server, b"\xff" * (21 * 1024 * 1024), {"map": "landmarks"})
-    assert r.status_code == 413 and "limited to" in r.json()["error"]["message"]
+    message = r.json()["error"]["message"]
+    assert r.status_code == 413 and "(the photo and the form around it); a photo may have" in message, message
 
 
 @pytest.mark.parametrize(
@@ -151,6 +152,15 @@ def test_missing_image_part(server):
     )
     assert r.status_code == 422 and "image" in r.json()["error"]["message"]
     assert r.json()["request_id"] == "no-image-1"  # the framework's own 422s carried none
+
+
+def test_a_photo_sent_as_a_text_field_says_how_to_send_the_file(server):
+    """curl -F image=photo.jpg (no @) sends the text: the answer read "Value error, Expected
+    UploadFile, received: <class 'str'>"."""
+    r = httpx.post(f"{server}/localize", params={"map": "landmarks"}, data={"image": "photo.jpg"}, timeout=30)
+    assert r.status_code == 422
+    assert "image: this is a text field, not a file: " in r.json()["error"]["message"]
+    assert "curl -F image=@photo.jpg" in r.json()["error"]["message"]
 
 
 def test_cli_client_prints_the_answer(server, shared_data):

@@ -73,6 +73,18 @@ HTTP_ERRORS = {
 CACHEABLE_STATUSES = ("ok", "low_confidence", "no_match")  # AnswerStatus values
 
 
+def field_error_message(error: dict) -> str:
+    """A form field's validation error for the person who sent it: a photo sent as a text field
+    (curl's ``-F image=photo.jpg``, without the ``@`` that sends the file) read "Value error,
+    Expected UploadFile, received: <class 'str'>"."""
+    if "Expected UploadFile" in error["msg"]:
+        return (
+            "this is a text field, not a file: send the photo's bytes as a file part "
+            "(curl -F image=@photo.jpg; without the @ curl sends the text after the =)"
+        )
+    return error["msg"]
+
+
 def create_gateway_app(settings: Settings, registry: MapRegistry, stages: Stages) -> FastAPI:
     """The gateway over ``stages`` (in this process or gRPC clients): descriptors cached (in
     Redis when ``settings.redis_url`` names one, else in memory) and, with Redis, the build
@@ -123,7 +135,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
         parts = [
-            f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {e['msg']}" for e in exc.errors()
+            f"{'.'.join(str(p) for p in e['loc'] if p not in ('query', 'body'))}: {field_error_message(e)}"
+            for e in exc.errors()
         ]
         return error_response(
             InvalidOption("invalid request: " + "; ".join(parts)), getattr(request.state, "request_id", None)
@@ -143,8 +156,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         if length and length.isdigit() and int(length) > settings.max_upload_bytes + 64 * 1024:
             return error_response(
                 ImageTooLarge(
-                    f"the request is {length} bytes; uploads are limited to {settings.max_upload_bytes} bytes. "
-                    "Resize or recompress the photo."
+                    f"the request is {length} bytes (the photo and the form around it); a photo may have "
+                    f"{settings.max_upload_bytes} bytes. Resize or recompress the photo."
                 ),
                 request.state.request_id,
             )

@@ -53,7 +53,7 @@ from services.pose.pnp import (
     sift_extractor,
 )
 from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures, localize_photo
-from services.pose.sfm_map import sigma_support
+from services.pose.sfm_map import sigma_support, uncalibrated_reason
 
 log = logging.getLogger("vloc.sfm")
 
@@ -871,6 +871,12 @@ def write_sfm(
         accuracy = calibrate_accuracy(
             model, descriptors, images, top_k, progress, calibration_images, posed, kind, table
         )
+        if accuracy["position"]["factor"] is None:
+            log.warning(
+                "SfM: %s; until then its PnP poses are reported beside the previous stage's answer, "
+                "which stays the location",
+                uncalibrated_reason(accuracy["position"]),
+            )
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)
     model.reconstruction.write_binary(str(model_dir))

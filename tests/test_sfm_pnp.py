@@ -344,3 +344,16 @@ def test_sift_pixels_go_back_to_the_photos_on_each_axis():
     assert max(gray.shape) == SIFT_MAX_SIDE
     assert np.allclose(np.array(gray.shape[::-1]) * scale, [4000, 3001])
     assert np.array_equal(sift_input(np.zeros((600, 800, 3), np.uint8))[1], [1.0, 1.0])
+
+
+def test_a_map_too_small_to_calibrate_pnp_says_how_many_images_it_had_and_needs():
+    """The four-photo maupertuis map (one held-out image localized): the answer said "no
+    held-out image was localized" and the sentence stopped at "the location stays"."""
+    from services.pose.sfm_map import uncalibrated_reason
+
+    said = uncalibrated_reason({"factor": None, "n": 1, "coverage": 0.9, "needs": 9})
+    assert said == (
+        "the map's build localized 1 of its held-out images and a radius at 90% coverage needs at "
+        "least 9: build it with more images to calibrate PnP's accuracy"
+    )
+    assert "could not calibrate" in uncalibrated_reason({})  # a map built before `needs` was written

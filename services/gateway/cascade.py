@@ -510,7 +510,9 @@ class Cascade:
         pose = {**geo_pose(request.manifest.sfm.geo, out.qvec, out.tvec), **fields}
         result.pose = pose
         if detail.get("accuracy_m") is None:
-            reason = "the map's PnP accuracy is not calibrated (no held-out image was localized): the location stays"
+            reason = (
+                f"{detail.get('accuracy_note', 'PnP accuracy not calibrated')}; the previous stage's location stays"
+            )
             return StageReport(Stage.REFINE, status, confidence, _ms(t), reason=reason, detail=detail)
         accuracy, confidence = _refine_accuracy(
             request.manifest, method, detail, out.score, previous, pose["lat"], pose["lon"], from_candidate=True

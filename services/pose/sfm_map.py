@@ -43,6 +43,18 @@ def pnp_intrinsics(detail: dict, width: int, height: int) -> dict:
     }
 
 
+def uncalibrated_reason(position: dict) -> str:
+    """Why a map states no PnP accuracy, from its calibration's ``position`` block (``n`` held-out
+    images localized, ``needs`` for a radius at its coverage; maps built before either: the gist)."""
+    if "needs" not in position:
+        return "the map's build could not calibrate PnP's accuracy on its held-out images"
+    return (
+        f"the map's build localized {position.get('n', 0)} of its held-out images and a radius at "
+        f"{position.get('coverage', ACCURACY_LEVEL):.0%} coverage needs at least {position['needs']}: "
+        "build it with more images to calibrate PnP's accuracy"
+    )
+
+
 def sigma_support(held_out: list[dict]) -> float | None:
     """The largest predicted position sigma (model units) among the held-out images a factor was
     fit on, as the map stores them (``sfm.localization.accuracy.held_out``): a pose less certain
@@ -75,6 +87,10 @@ class SfmLocalizer:
         self.factors = {
             known: (calibration.get("position", {}).get("factor"), calibration.get("orientation", {}).get("factor"))
             for known, calibration in by_intrinsics.items()
+        }
+        # why a factor is missing, for the answer that cannot state an accuracy without it
+        self.uncalibrated_reason = {
+            known: uncalibrated_reason(calibration.get("position", {})) for known, calibration in by_intrinsics.items()
         }
         # the share of held-out errors the position factor covers: the probability its accuracy
         # holds for a pose from right candidates (maps built before it was written: the level used)
@@ -151,6 +167,8 @@ class SfmLocalizer:
                 "orientation_accuracy_deg": _finite(orientation),
             }
         )
+        if accuracy is None:
+            detail["accuracy_note"] = self.uncalibrated_reason[known]
         if self.geo and self.similarity:
             detail["geo"] = self.geo.pose_to_geo(pose)
         out = PoseOutput(

@@ -561,7 +561,14 @@ def _build_into(
         make_current=options.make_current,
     )
     seconds["total"] = time.perf_counter() - start
-    log.info("published map %s/%s (%d images) in %.1f s", writer.name, manifest.version, len(table), seconds["total"])
+    log.info(
+        "%s map %s/%s (%d images) in %.1f s",
+        "published" if options.make_current else "wrote (not published)",
+        writer.name,
+        manifest.version,
+        len(table),
+        seconds["total"],
+    )
     return BuildResult(manifest, writer.published, seconds, problems)
 
 

@@ -134,7 +134,12 @@ def cmd_eval(args, settings: Settings) -> int:
     if args.out:
         files = report["files"]
         print(f"wrote {files['json']}, {files['png']} and {files['reliability_png']}")
+    else:
+        print(NO_EVAL_FILES)
     return 0
+
+
+NO_EVAL_FILES = "(no --out folder given: eval.json and the plots were not written)"
 
 
 def eval_sequence(args, artifact) -> int:
@@ -146,6 +151,8 @@ def eval_sequence(args, artifact) -> int:
     print(format_sequence_table(report))
     if args.out:
         print(f"wrote {report['files']['json']} and {report['files']['png']}")
+    else:
+        print(NO_EVAL_FILES)
     return 0
 
 
@@ -280,7 +287,7 @@ def add_parsers(sub) -> None:
         "stages in bf16, ~1.2x faster on CPUs with native bf16, refused elsewhere; cambridge: the thesis' "
         "schedule, needs ResNet-18 weights)",
     )
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=8, help="images per descriptor forward pass (default %(default)s)")
     p.add_argument(
         "--chunk-size",
         type=int,
@@ -305,7 +312,7 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("map", help="the map's name")
     p.add_argument("version", nargs="?", help="the version to publish (default: list them)")
-    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
     p.set_defaults(func=cmd_publish)
 
     p = sub.add_parser(
@@ -320,16 +327,18 @@ def add_parsers(sub) -> None:
         "accuracy_m held (reliability.png: the diagrams). eval.json keeps every query's answer.",
     )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
-    p.add_argument("--map", required=True)
+    p.add_argument("--map", required=True, help="the published map's name")
     p.add_argument("--version", help="map version (default: the published one)")
-    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
     p.add_argument(
         "--threshold",
         type=positive_number,
         default=DEFAULT_RADIUS_M,
         help=f"metres within which a prediction is correct (default {DEFAULT_RADIUS_M:g})",
     )
-    p.add_argument("--out", type=Path, help="folder for eval.json and eval.png")
+    p.add_argument(
+        "--out", type=Path, help="folder for eval.json and the plots (eval.png, reliability.png); none written without"
+    )
     p.add_argument(
         "--rerank",
         action="store_true",
@@ -365,7 +374,7 @@ def add_parsers(sub) -> None:
         f"for every other row): {', '.join(QueryProcessing)} (default {DEFAULT_QUERY_PROCESSING}; "
         "docs/query_processing.md)",
     )
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
@@ -378,9 +387,9 @@ def add_parsers(sub) -> None:
         "re-extracted). Evaluate on other queries.",
     )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
-    p.add_argument("--map", required=True)
+    p.add_argument("--map", required=True, help="the published map's name")
     p.add_argument("--version", help="version to start from (default: the published one)")
-    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
     p.add_argument("--no-publish", action="store_true", help="write the new version without switching CURRENT to it")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_calibrate, publishes=True)

@@ -32,7 +32,7 @@ def check_port_free(host: str, port: int) -> None:
 def add_parsers(sub) -> None:
     p = sub.add_parser("demo", help="generate a demo map from data vloc makes itself, serve it, print an example")
     p.add_argument("--workdir", default="demo", help="where the demo's images and maps go (default ./demo)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=port_number, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default %(default)s)")
+    p.add_argument("--port", type=port_number, default=8000, help="REST port (default %(default)s)")
     p.add_argument("--no-serve", action="store_true", help="build and check the demo map, then exit")
     p.set_defaults(func=cmd_demo, publishes=True)

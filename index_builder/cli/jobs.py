@@ -92,11 +92,11 @@ def cmd_jobs(args, settings: Settings) -> int:
 def add_parsers(sub) -> None:
     p = sub.add_parser("worker", help="run queued map builds (vloc build --enqueue) and announce published maps")
     p.add_argument("--maps-dir", type=Path, help="where the maps are written (the servers' shared maps directory)")
-    p.add_argument("--redis-url")
+    p.add_argument("--redis-url", help="Redis holding the build queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("jobs", help="list recent build jobs, or show one")
     p.add_argument("job_id", nargs="?", help="a job id printed by `vloc build --enqueue`")
     p.add_argument("--limit", type=positive_int, default=20, help="most recent jobs listed (default %(default)s)")
-    p.add_argument("--redis-url")
+    p.add_argument("--redis-url", help="Redis holding the build queue (default $VLOC_REDIS_URL)")
     p.set_defaults(func=cmd_jobs)

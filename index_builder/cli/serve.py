@@ -146,7 +146,7 @@ def add_parsers(sub) -> None:
         "runs one stage service.",
     )
     p.add_argument("role", nargs="?", default="gateway", choices=["gateway", *STAGE_PORTS], help="what to serve")
-    p.add_argument("--maps-dir", type=Path)
+    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
     p.add_argument("--map", help="default map for requests that name none")
     p.add_argument("--host", help="gateway: REST interface (stage services listen on $VLOC_GRPC_HOST)")
     p.add_argument("--port", type=port_number, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")

@@ -215,7 +215,10 @@ class MapReadiness:
         if snapshot == self._last:
             return
         if self._last is not None and snapshot[0] != self._last[0]:
-            log.warning("now %s", "ready" if snapshot[0] else "NOT ready: no map can be served")
+            if snapshot[0]:
+                log.info("now ready")
+            else:
+                log.warning("now NOT ready: no map can be served")
         self._last = snapshot
         if self.on_change:
             self.on_change(self)

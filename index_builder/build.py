@@ -48,7 +48,7 @@ from services.descriptor.preprocessing import Preprocess
 from services.descriptor.runtime import OpenVINONetwork, make_network
 from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
-from services.index.dnc_train import train_dnc
+from services.index.dnc_train import split_cells, train_dnc
 from services.index.restricted import CellRestrictedIndex, check_cell_lists_trainable
 from services.index.store import DEFAULT_FACTORY, FaissStore, check_enough_to_train, index_from_factory, is_exact
 from services.rerank.config import FeatureConfig
@@ -353,6 +353,10 @@ def build_map(
     )
     if options.dnc:
         check_cell_lists_trainable(options.cell_lists, len(table))
+        # its cells and held-out split come from the coordinates alone: refused now, not after extraction
+        split_cells(
+            table.east, table.north, table.zone, table.letter, options.dnc, np.random.default_rng(options.dnc.seed)
+        )
     if options.preprocess is None:
         options = replace(options, preprocess=MODELS[options.model].preprocess)
     network = make_network(

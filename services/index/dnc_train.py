@@ -23,7 +23,14 @@ import torch.nn.functional as F
 
 from services.common.calibration import Calibration
 from services.common.errors import InvalidOption
-from services.index.cells import assign_cells, centre_distances_m, localization_recall, select_training_cells
+from services.index.cells import (
+    CellAssignment,
+    TrainingSelection,
+    assign_cells,
+    centre_distances_m,
+    localization_recall,
+    select_training_cells,
+)
 from services.index.dnc import DnCConfig, DnCModel, agreement_fraction, build_prototype_index
 
 
@@ -98,6 +105,34 @@ def _train_group(
     return final.detach(), (bias.detach().clone() if bias is not None else None), losses
 
 
+def split_cells(
+    east, north, zone, letter, config: DnCConfig, rng: np.random.Generator
+) -> tuple[CellAssignment, TrainingSelection, np.ndarray]:
+    """The images' cells, the cells trained on and the held-out mask: the coordinates alone
+    decide them, so a build checks them before it extracts (``rng`` a generator of
+    ``config.seed``, which the training goes on drawing from). InvalidOption says what to
+    change when no cell can be trained or nothing is held out."""
+    assignment = assign_cells(east, north, zone, letter, config.cell_size_m, config.group_side)
+    selection = select_training_cells(assignment, config.min_images)
+    largest = int(assignment.table.image_count.max())
+    if not selection.trained.any():
+        raise InvalidOption(
+            f"no cell of {config.cell_size_m:g} m has {config.min_images} images (the fullest has {largest}): "
+            f"lower min_images (vloc build --dnc-config min_images={largest}), make the cells larger "
+            "(cell_size_m) or add images",
+            **selection.report(),
+        )
+    heldout = _split_heldout(assignment.image_cell, config.heldout_fraction, rng)
+    if not (heldout & selection.image_trained).any():
+        raise InvalidOption(
+            f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
+            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
+            heldout_fraction=config.heldout_fraction,
+            largest_cell_images=largest,
+        )
+    return assignment, selection, heldout
+
+
 def train_dnc(
     descriptors: np.ndarray,
     east,
@@ -118,23 +153,9 @@ def train_dnc(
     started = time.perf_counter()
     x_all = np.ascontiguousarray(descriptors, dtype=np.float32)
     x_all = x_all / np.maximum(np.linalg.norm(x_all, axis=1, keepdims=True), 1e-12)
-    assignment = assign_cells(east, north, zone, letter, config.cell_size_m, config.group_side)
-    selection = select_training_cells(assignment, config.min_images)
-    table, image_cell = assignment.table, assignment.image_cell
-    if not selection.trained.any():
-        raise InvalidOption(
-            f"no cell has {config.min_images} images: lower min_images or add images", **selection.report()
-        )
     rng = np.random.default_rng(config.seed)
-    heldout = _split_heldout(image_cell, config.heldout_fraction, rng)
-    if not (heldout & selection.image_trained).any():
-        largest = int(assignment.table.image_count.max())
-        raise InvalidOption(
-            f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
-            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
-            heldout_fraction=config.heldout_fraction,
-            largest_cell_images=largest,
-        )
+    assignment, selection, heldout = split_cells(east, north, zone, letter, config, rng)
+    table, image_cell = assignment.table, assignment.image_cell
     train_mask = selection.image_trained & ~heldout
     if config.max_train_images_per_cell is not None:
         # keep a random max_train_images_per_cell of each cell: shuffle, group by cell (stable

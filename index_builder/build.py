@@ -472,7 +472,14 @@ def _build_into(
     if local:
         t = time.perf_counter()
         calibrations["rerank"] = calibrate_rerank(
-            writer.dir, options.rerank, table, pseudo, store, options.rerank_calibration_queries, options.rerank_k
+            writer.dir,
+            options.rerank,
+            table,
+            pseudo,
+            store,
+            options.rerank_calibration_queries,
+            options.rerank_k,
+            progress=options.progress,
         )
         sections["rerank"] = {
             "preset": options.rerank.name,

@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from index_builder.pseudo_queries import METHOD as PSEUDO_METHOD
 from index_builder.pseudo_queries import PseudoQueries, image_distance_m, pseudo_retrieval
@@ -48,18 +49,21 @@ def calibrate_rerank(
     store: FaissStore,
     samples: int,
     k: int,
+    progress: bool = False,
 ) -> dict:
     """On the first ``samples`` pseudo-queries (perturbed held-out database images,
     :mod:`index_builder.pseudo_queries`): each one's local features re-rank its own top-k
     retrieval (its original left out where its place has other images); the re-ranked list's
     evidence (the best's inliers, its margin over the best rival place) and whether the best is
     within the map's radius give the calibration. The stage states
-    that radius as its accuracy, the confidence being the probability it holds."""
+    that radius as its accuracy, the confidence being the probability it holds. ``progress``:
+    a bar (each pseudo-query verifies k candidates: a minute and more with SIFT)."""
     reranker = Reranker(config, FeatureCacheReader(directory / RerankSection.FEATURES_DIR))
     extract = make_extractor(config)
     rows, ids_per_row, _, _ = pseudo_retrieval(pseudo, table, store, DEFAULT_RADIUS_M, k)
     evidence, correct = [], []
-    for row, ids in list(zip(rows, ids_per_row))[:samples]:
+    chosen = list(zip(rows, ids_per_row))[:samples]
+    for row, ids in tqdm(chosen, desc="re-rank calibration", unit="query", disable=not progress, dynamic_ncols=True):
         ranked = reranker.rerank_features(extract(pseudo.images[row]), [str(int(j)) for j in ids[:k]])
         best = ranked.verifications[0]
         evidence.append(

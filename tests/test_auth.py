@@ -86,7 +86,7 @@ def test_a_key_for_a_map_not_yet_published_is_made_with_a_note(tmp_path, monkeyp
     keys = ["keys", "create", "--keys-file", str(tmp_path / "keys.json"), "--name", "app"]
     assert main([*keys, "--maps", "corridr"]) == 0
     out, err = capsys.readouterr()
-    assert f"note: no map corridr is published under {tmp_path / 'maps'} (VLOC_MAPS_DIR) yet" in err
+    assert f"note: no map named corridr is published under {tmp_path / 'maps'} (VLOC_MAPS_DIR) yet" in err
     assert len(out.strip()) > 20  # the token, alone on stdout
     assert main([*keys, "--maps", "*"]) == 0
     assert "note:" not in capsys.readouterr().err
@@ -259,6 +259,26 @@ def test_rest_keys_and_scopes(server, keys_file, shared_data):
     # probes, metrics and the docs stay open
     for path in ("/healthz", "/readyz", "/metrics", "/openapi.json", "/docs", "/"):
         assert httpx.get(url + path).status_code == 200, path
+
+
+@pytest.mark.slow
+def test_the_cli_client_sends_its_api_key(server, warm_key, shared_data, tmp_path):
+    """`vloc localize` had no way to send a key: a server with VLOC_AUTH=required answered it 401."""
+    photo = tmp_path / "q.jpg"
+    photo.write_bytes(query_photo(shared_data))
+
+    def localize(*extra: str, env: dict | None = None) -> subprocess.CompletedProcess:
+        command = [sys.executable, "-m", "index_builder.cli", "localize", str(photo), "--server", server["url"]]
+        environment = {k: v for k, v in os.environ.items() if k != "VLOC_API_KEY"}
+        return subprocess.run(
+            [*command, *extra], capture_output=True, text=True, timeout=120, env={**environment, **(env or {})}
+        )
+
+    refused = localize()
+    assert refused.returncode == 1 and "error 401: " in refused.stderr, refused.stderr
+    for answered in (localize("--api-key", warm_key), localize(env={"VLOC_API_KEY": warm_key})):
+        assert answered.returncode == 0, answered.stderr
+        assert answered.stdout.startswith("status: ") and "https://www.openstreetmap.org/?mlat=" in answered.stdout
 
 
 @pytest.mark.slow

@@ -47,7 +47,7 @@ def wait_serving(address: str, credentials, timeout_s: float = 120.0) -> None:
         time.sleep(0.3)
 
 
-def test_rest_and_public_grpc_over_tls(certs, corridor_map, maps_dir, tmp_path):
+def test_rest_and_public_grpc_over_tls(certs, corridor_map, maps_dir, shared_data, tmp_path):
     port, grpc_port = free_port(), free_port()
     ca = ssl.create_default_context(cafile=str(certs / "ca.pem"))
     with running(
@@ -74,6 +74,18 @@ def test_rest_and_public_grpc_over_tls(certs, corridor_map, maps_dir, tmp_path):
             reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
             assert reply.status == health_pb2.HealthCheckResponse.SERVING
         assert check_health(f"127.0.0.1:{grpc_port}") != "SERVING"  # plaintext gRPC is refused
+        # the CLI client: told which CA to trust, it is answered; not told, it says so (it said
+        # "is `vloc serve` running there?" of this running server)
+        photo = tmp_path / "q.jpg"
+        photo.write_bytes(next((shared_data / "corridor" / "queries").glob("*frame050*")).read_bytes())
+        localize = [sys.executable, "-m", "index_builder.cli", "localize", str(photo), "--map", "corridor"]
+        localize += ["--server", f"https://localhost:{port}"]
+        trusted = subprocess.run(
+            [*localize, "--cacert", str(certs / "ca.pem")], capture_output=True, text=True, timeout=120
+        )
+        assert trusted.returncode == 0 and trusted.stdout.startswith("status: "), trusted.stderr
+        untrusted = subprocess.run(localize, capture_output=True, text=True, timeout=120)
+        assert untrusted.returncode == 2 and "presents a certificate this client does not trust" in untrusted.stderr
 
 
 def test_a_stage_answers_only_the_deployments_certificates(certs, corridor_map, maps_dir, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -39,6 +40,34 @@ def cmd_probe(args, settings: Settings) -> int:
     return 0 if status == "SERVING" else 1
 
 
+def connection_options(args, settings: Settings) -> dict:
+    """What ``vloc localize`` sends with every request: the API key (``--api-key``, default
+    $VLOC_API_KEY) as a bearer token, and the CA that signed the server's certificate
+    (``--cacert``, default $VLOC_TLS_CA) for https:// servers of a private PKI."""
+    import ssl
+
+    options = {}
+    if args.api_key:
+        options["headers"] = {"Authorization": f"Bearer {args.api_key}"}
+    ca = args.cacert or settings.tls_ca
+    if ca:
+        if not Path(ca).is_file():
+            raise ValueError(f"--cacert {ca}: no such file (the deployment's ca.pem, written by `vloc certs DIR`)")
+        options["verify"] = ssl.create_default_context(cafile=str(ca))
+    return options
+
+
+def unreachable_message(server: str, exc: Exception) -> str:
+    """Why nothing answered at ``server``: a certificate this client does not trust is not a
+    server that is down (it said "is `vloc serve` running there?" of a running TLS server)."""
+    if "CERTIFICATE_VERIFY_FAILED" in str(exc):
+        return (
+            f"error: {server} presents a certificate this client does not trust ({exc}): pass --cacert with the CA "
+            "that signed it (a `vloc certs` deployment: its ca.pem; or set VLOC_TLS_CA)"
+        )
+    return f"error: cannot reach {server} ({exc or type(exc).__name__}): is `vloc serve` running there?"
+
+
 def cmd_localize(args, settings: Settings) -> int:
     import httpx
 
@@ -56,11 +85,12 @@ def cmd_localize(args, settings: Settings) -> int:
         options = {k: v for k, v in params.items() if not k.startswith("prior_")}
         if args.prior:
             options["prior"] = {"lat": lat, "lon": lon, "radius_m": radius}
-        return cmd_localize_sequence(args, options)
+        return cmd_localize_sequence(args, options, connection_options(args, settings))
     if Path(args.image).is_dir():
         raise ValueError(f"{args.image} is a folder: add --sequence to localize its frames in order, or name one photo")
     if not Path(args.image).is_file():
         raise ValueError(f"no photo at {args.image}")
+    connection = connection_options(args, settings)
     try:
         with open(args.image, "rb") as handle:
             response = httpx.post(
@@ -68,12 +98,10 @@ def cmd_localize(args, settings: Settings) -> int:
                 params=params,
                 files={"image": (Path(args.image).name, handle)},
                 timeout=args.timeout,
+                **connection,
             )
     except httpx.HTTPError as exc:
-        print(
-            f"error: cannot reach {args.server} ({exc or type(exc).__name__}): is `vloc serve` running there?",
-            file=sys.stderr,
-        )
+        print(unreachable_message(args.server, exc), file=sys.stderr)
         return 2
     body = server_json(response, args.server)
     if args.json:
@@ -113,16 +141,22 @@ def describe_answer(body: dict) -> str:
             f"location: {loc['lat']:.6f}, {loc['lon']:.6f}  within {format_metres(loc['accuracy_m'])} "
             f"(confidence {loc['confidence']:.2f}, from stage '{loc['stage']}')"
         )
+        lines.append(f"  {openstreetmap_url(loc['lat'], loc['lon'])}")
     if body.get("pose"):
         p = body["pose"]
         heading = f", heading {p['heading_deg']:.1f} deg" if p.get("heading_deg") is not None else ""
-        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} m{heading}")
+        lines.append(f"pose: centre {[round(v, 3) for v in p['position']]} in the {p['frame']}{heading}")
     for s in body["stages"]:
         lines.append(f"  {s['stage']:<9} {s['status']:<15} conf {s['confidence']:.2f} {s['ms']:8.1f} ms  {s['reason']}")
-    for i, c in enumerate(body["candidates"][:5], 1):
+    for i, c in enumerate(body["candidates"], 1):
         inl = f", {c['inliers']} inliers" if c.get("inliers") is not None else ""
         lines.append(f"  #{i} {c['path']}  sim {c['score']:.3f}{inl}")
     return "\n".join(lines)
+
+
+def openstreetmap_url(lat: float, lon: float) -> str:
+    """A link that shows the point on a map, as the web page's does."""
+    return f"https://www.openstreetmap.org/?mlat={lat:.6f}&mlon={lon:.6f}#map=19/{lat:.6f}/{lon:.6f}"
 
 
 def probe_target(text: str) -> str:
@@ -173,6 +207,17 @@ def add_parsers(sub) -> None:
     p.add_argument("--prior", help="LAT,LON,RADIUS_M: only consider candidates within the radius")
     p.add_argument(
         "--timeout", type=positive_number, default=60.0, help="seconds to wait for the answer (default %(default)s)"
+    )
+    p.add_argument(
+        "--api-key",
+        default=os.environ.get("VLOC_API_KEY"),
+        help="the API key a server with VLOC_AUTH=required asks for (`vloc keys create`; default $VLOC_API_KEY)",
+    )
+    p.add_argument(
+        "--cacert",
+        type=Path,
+        help="the CA that signed an https:// server's certificate (a `vloc certs` deployment: its ca.pem; "
+        "default $VLOC_TLS_CA)",
     )
     p.add_argument("--json", action="store_true", help="print the raw JSON answer")
     p.set_defaults(func=cmd_localize)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from index_builder.cli.client import error_message, server_json
+from index_builder.cli.client import error_message, server_json, unreachable_message
 from services.common.datasets import IMAGE_SUFFIXES
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES
 
@@ -31,7 +31,8 @@ def describe_frame(path: Path, frame: dict) -> str:
     return f"{frame['index']:5d} {path.name[-40:]:<40} frame {single:<34} track {tracked}"
 
 
-def cmd_localize_sequence(args, options: dict) -> int:
+def cmd_localize_sequence(args, options: dict, connection: dict) -> int:
+    """``connection``: the key and CA every request carries (:func:`connection_options`)."""
     import httpx
 
     folder = Path(args.image)
@@ -44,7 +45,9 @@ def cmd_localize_sequence(args, options: dict) -> int:
         return 2
     session, frames = "new", []
     url = f"{args.server.rstrip('/')}/localize/sequence"
-    with tqdm(total=len(files), desc="frames", unit="frame", disable=args.json, file=sys.stderr) as bar:
+    # the bar only on a terminal: written to a file beside the frame lines it stays at 0 %
+    bar_off = args.json or not sys.stderr.isatty()
+    with tqdm(total=len(files), desc="frames", unit="frame", disable=bar_off, file=sys.stderr) as bar:
         for start in range(0, len(files), MAX_SEQUENCE_UPLOAD_FRAMES):
             chunk = files[start : start + MAX_SEQUENCE_UPLOAD_FRAMES]
             try:
@@ -53,9 +56,10 @@ def cmd_localize_sequence(args, options: dict) -> int:
                     files=[("images", (p.name, p.read_bytes())) for p in chunk],
                     data={"options": json.dumps(options), "session": session, "first_index": str(start)},
                     timeout=args.timeout * len(chunk),
+                    **connection,
                 )
             except httpx.HTTPError as exc:
-                print(f"error: cannot reach {args.server}: {exc}. Is `vloc serve` running?", file=sys.stderr)
+                print(unreachable_message(args.server, exc), file=sys.stderr)
                 return 2
             body = server_json(response, args.server)
             if response.status_code != 200:

@@ -302,7 +302,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
         opts = parse_options(options, query, (prior_lat, prior_lon, prior_radius_m), settings.default_budget_ms)
         name = opts.map or default_map()
         if not name:
-            raise MapNotFound(f"name a map with ?map=...; {registry.available()}")
+            raise MapNotFound(f"name a map with ?map=... (vloc localize: --map NAME); {registry.available()}")
         auth.authorize(request_key(request), name)
         opts = opts.model_copy(update={"map": name})
         data = image.file.read(settings.max_upload_bytes + 1)

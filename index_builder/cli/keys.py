@@ -36,8 +36,8 @@ def cmd_create(args, settings: Settings) -> int:
     unpublished = [m for m in key.maps if m != "*" and m not in published]
     if unpublished:  # allowed (a key for a map still to be built), but a typo would go unnoticed
         print(
-            f"note: no map {', '.join(unpublished)} is published under {settings.maps_dir} (VLOC_MAPS_DIR) yet; "
-            "the key covers it once one is",
+            f"note: no map named {' or '.join(unpublished)} is published under {settings.maps_dir} "
+            f"(VLOC_MAPS_DIR) yet; the key covers {'them' if len(unpublished) > 1 else 'it'} once published",
             file=sys.stderr,
         )
     print("the token below is shown once and cannot be recovered; store it now:", file=sys.stderr)

@@ -125,6 +125,8 @@ def response_to_proto(body: dict) -> pb.LocalizeResponse:
                 score=p["score"],
                 steps=p["steps"],
                 method=p["method"],
+                status=p.get("status", ""),
+                orientation_accuracy_deg=p.get("orientation_accuracy_deg"),
             )
         )
     return out

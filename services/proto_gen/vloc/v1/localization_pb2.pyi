@@ -95,7 +95,7 @@ class Location(_message.Message):
     def __init__(self, lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., utm: _Optional[_Union[UTM, _Mapping]] = ..., accuracy_m: _Optional[float] = ..., confidence: _Optional[float] = ..., stage: _Optional[str] = ...) -> None: ...
 
 class CameraPose(_message.Message):
-    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps", "method")
+    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps", "method", "status", "orientation_accuracy_deg")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     QUATERNION_WXYZ_FIELD_NUMBER: _ClassVar[int]
@@ -108,6 +108,8 @@ class CameraPose(_message.Message):
     SCORE_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_ACCURACY_DEG_FIELD_NUMBER: _ClassVar[int]
     frame: str
     position: _containers.RepeatedScalarFieldContainer[float]
     quaternion_wxyz: _containers.RepeatedScalarFieldContainer[float]
@@ -120,7 +122,9 @@ class CameraPose(_message.Message):
     score: float
     steps: int
     method: str
-    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ..., method: _Optional[str] = ...) -> None: ...
+    status: str
+    orientation_accuracy_deg: float
+    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ..., method: _Optional[str] = ..., status: _Optional[str] = ..., orientation_accuracy_deg: _Optional[float] = ...) -> None: ...
 
 class Candidate(_message.Message):
     __slots__ = ("image_id", "path", "lat", "lon", "score", "inliers", "distance_to_prior_m", "thumbnail")

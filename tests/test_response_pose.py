@@ -1,5 +1,6 @@
-"""The GeoPose block of a response: it has no status field, so it is sent only for a pose that
-is the answer's location, with that location's radius."""
+"""The pose blocks of a response: REST's GeoPose has no status field, so it is sent only for a
+pose that is the answer's location, with that location's radius; gRPC's CameraPose carries the
+pose's status and orientation accuracy as REST's pose does."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import dataclasses
 from services.contracts.results import LocalizeResult, Location, StageReport
 from services.contracts.stages import AnswerStatus, MapRef, Stage, StageStatus
 from services.gateway.app import to_response, validated
+from services.gateway.grpc_api import response_to_proto
 
 # MCLoc out of budget: the re-ranking's location stands, 42 m from where MCLoc ended
 RERANKED = Location(48.8, 2.3, {"east": 1.0, "north": 2.0, "zone": 31, "letter": "U"}, 25.0, 0.15, Stage.RERANK)
@@ -54,3 +56,12 @@ def test_a_refined_answer_sends_its_pose_as_geopose_with_its_radius():
     assert geopose["geopose"]["position"] == {"lat": POSE["lat"], "lon": POSE["lon"], "h": POSE["height"]}
     assert geopose["accuracy"] == {"position": 0.02, "orientation": 0.5}
     assert geopose["geopose"]["quaternion"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def test_the_grpc_pose_says_whether_it_converged_and_how_well_it_is_oriented():
+    pending = response_to_proto(body(RERANKED, POSE)).pose
+    assert pending.status == "timeout" and not pending.HasField("orientation_accuracy_deg")
+    refined = dataclasses.replace(RERANKED, accuracy_m=0.02, confidence=0.9, stage=Stage.REFINE)
+    done = response_to_proto(body(refined, {**POSE, "status": "ok", "orientation_accuracy_deg": 0.5})).pose
+    assert done.status == "ok" and done.orientation_accuracy_deg == 0.5
+    assert list(done.world_qvec) == POSE["world_to_camera"]["qvec"] and done.lat == POSE["lat"]

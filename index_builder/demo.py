@@ -173,6 +173,10 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
         rank = (not (result.status == "ok" and refined), error)
         if error <= 25 and (best_rank is None or rank < best_rank):
             best, best_rank = queries / record.path, rank
+    print(
+        "(error: against the query's true pose, and its rotation when refined; states: the answer's "
+        "accuracy_m @ confidence, the probability that the truth lies within it)"
+    )
     if best is None:
         raise RuntimeError("no demo query localized within 25 m: the demo map is broken")
     return best

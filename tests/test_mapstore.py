@@ -1,5 +1,6 @@
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -263,7 +264,10 @@ def test_vloc_publish_lists_publishes_and_rolls_back(tmp_path, capsys):
     publish(tmp_path, "v2")
     assert current_version(tmp_path, "city") == "v2"
     assert main(["publish", "city", "--maps-dir", str(tmp_path)]) == 0
-    assert capsys.readouterr().out.splitlines() == ["  v1", "* v2"]
+    listed = capsys.readouterr().out.splitlines()
+    # each version with what tells it from the others: when, how many images, which stages, its fit
+    assert re.fullmatch(r"  v1  \d{4}-\d\d-\d\d \d\d:\d\d UTC, 2 images, retrieve; built", listed[0]), listed
+    assert listed[1].startswith("* v2  ") and len(listed) == 2
     assert main(["publish", "city", "v1", "--maps-dir", str(tmp_path)]) == 0  # roll back
     assert MapArtifact.open(tmp_path, "city").version == "v1"
     assert main(["publish", "city", "v3", "--maps-dir", str(tmp_path)]) == 2

@@ -87,6 +87,22 @@ def cmd_build(args, settings: Settings) -> int:
     return 0
 
 
+def version_summary(maps_dir, name: str, version: str) -> str:
+    """What tells one version from another when choosing which to publish: when it was made,
+    its images, its stages, and what its confidences were fit on."""
+    from services.common.errors import VlocError
+    from services.common.mapstore import MapArtifact
+
+    try:
+        manifest = MapArtifact.open(maps_dir, name, version, verify=False).manifest
+    except VlocError as exc:  # listed, with why it cannot be served
+        return f"(cannot be served: {exc.message})"
+    stages = "/".join(stage for stage, availability in manifest.stages.items() if availability.available)
+    calibrated = manifest.source.get("calibrated")
+    fit = f"re-calibrated on {calibrated['count']} queries from {calibrated['from_version']}" if calibrated else "built"
+    return f"{manifest.created_at[:16].replace('T', ' ')} UTC, {manifest.counts['images']} images, {stages}; {fit}"
+
+
 def cmd_publish(args, settings: Settings) -> int:
     from services.common.errors import MapFormatError, MapNotFound
     from services.common.mapstore import current_version, list_versions, maps_available, set_current
@@ -101,7 +117,7 @@ def cmd_publish(args, settings: Settings) -> int:
         current = None
     if args.version is None:
         for version in versions:
-            print(f"{'*' if version == current else ' '} {version}")
+            print(f"{'*' if version == current else ' '} {version}  {version_summary(maps_dir, args.map, version)}")
         return 0
     if args.version not in versions:
         raise MapNotFound(f"map '{args.map}' has no version {args.version!r}; its versions: {', '.join(versions)}")

@@ -38,7 +38,7 @@ def test_malformed_names_are_reported_and_the_rest_loads(tmp_path):
     assert [r.note for r in ds.records] == ["a"]
     reasons = {p.file: p.reason for p in ds.problems}
     assert "expected '@'-separated fields" in reasons["holiday.jpg"]
-    assert "could not convert" in reasons["@x@y@32@T@@@@@@@@@@@.jpg"]
+    assert reasons["@x@y@32@T@@@@@@@@@@@.jpg"] == "'x' is not a number"
 
 
 def test_images_paths_listing_is_used_instead_of_globbing(tmp_path):
@@ -64,8 +64,11 @@ def test_csv_with_a_bad_row(tmp_path):
 
 
 def test_csv_without_the_required_columns(tmp_path):
-    (tmp_path / "map.csv").write_text("file,latitude\n")
-    with pytest.raises(DatasetError, match=r"lacks column\(s\) \['lat', 'lon', 'path'\]"):
+    (tmp_path / "map.csv").write_text("name,y\n")
+    with pytest.raises(DatasetError, match=r"the header 'name,y' lacks column\(s\) \['lat', 'lon', 'path'\]"):
+        read_csv(tmp_path / "map.csv")
+    (tmp_path / "map.csv").write_text("file,latitude\n")  # the longer names are understood
+    with pytest.raises(DatasetError, match=r"lacks column\(s\) \['lon'\]"):
         read_csv(tmp_path / "map.csv")
 
 
@@ -166,3 +169,110 @@ def test_symlinked_folders_are_followed_once_and_broken_links_reported(tmp_path)
     ds = load_dataset(top)
     assert [r.path for r in ds.records] == [f"linked/{name}"]
     assert [(p.file, p.reason) for p in ds.problems] == [("gone.jpg", "a broken link: it points to no file")]
+
+
+def gps_photo(path: Path, gps: dict, size=(32, 32)) -> None:
+    exif = Image.Exif()
+    exif.get_ifd(0x8825).update(gps)
+    Image.new("RGB", size).save(path, exif=exif)
+
+
+PARIS = {1: "N", 2: (48.0, 53.0, 12.156), 3: "E", 4: (2.0, 20.0, 35.16)}
+
+
+def test_a_folder_of_named_and_exif_photos_keeps_both(shared_data, tmp_path):
+    """One VPR-named file among a phone's photos made the folder a VPR one, and every EXIF photo
+    was skipped for its name (the map published with one image)."""
+    named = next((shared_data / "landmarks" / "database").iterdir())
+    (tmp_path / named.name).write_bytes(named.read_bytes())
+    gps_photo(tmp_path / "IMG_0001.jpg", PARIS)
+    Image.new("RGB", (32, 32)).save(tmp_path / "IMG_0002.jpg")  # neither
+    ds = load_dataset(tmp_path)
+    assert ds.source == "vpr-names+exif" and sorted(r.path for r in ds.records) == sorted(["IMG_0001.jpg", named.name])
+    assert ds.records == sorted(ds.records, key=lambda r: r.path)  # ids in path order, whatever read them
+    [problem] = ds.problems
+    assert problem.file == "IMG_0002.jpg" and "its EXIF: no EXIF GPS" in problem.reason
+
+
+def test_photos_vloc_cannot_read_and_hidden_folders_are_reported_not_passed_over(tmp_path):
+    gps_photo(tmp_path / "IMG_0001.jpg", PARIS)
+    (tmp_path / "IMG_0002.HEIC").write_bytes(b"\x00\x00\x00\x18ftypheic" + b"\x00" * 64)
+    (tmp_path / ".thumbnails").mkdir()
+    gps_photo(tmp_path / ".thumbnails" / "IMG_0001.jpg", PARIS)
+    (tmp_path / "._IMG_0001.jpg").write_bytes(b"\x00\x05\x16\x07")  # macOS AppleDouble
+    (tmp_path / "@eaDir").mkdir()
+    gps_photo(tmp_path / "@eaDir" / "thumb.jpg", PARIS)
+    ds = load_dataset(tmp_path)
+    assert [r.path for r in ds.records] == ["IMG_0001.jpg"]
+    reasons = {p.file: p.reason for p in ds.problems}
+    assert reasons["IMG_0002.HEIC"] == "HEIC is not a format vloc reads: convert it to JPEG (or PNG, WebP)"
+    [hidden] = [p for p in ds.problems if "hidden" in p.reason]
+    assert hidden.file == "._IMG_0001.jpg, .thumbnails/, @eaDir/", hidden
+    assert hidden.reason.startswith("3 hidden or system folders and files not read")
+    (tmp_path / "IMG_0001.jpg").unlink()
+    with pytest.raises(DatasetError, match=r"no images \(.*\) in it or its subfolders; not read: IMG_0002.HEIC: HEIC"):
+        load_dataset(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "gps, lat, lon",
+    [
+        ({1: "N", 2: 48.886710, 3: "E", 4: 2.343100}, 48.88671, 2.3431),  # degrees alone
+        ({1: "N", 2: (48.0, 53.2026), 3: "E", 4: (2.0, 20.586)}, 48.88671, 2.3431),  # degrees, decimal minutes
+        ({1: "s", 2: (33.0, 51.0, 0.0), 3: "e", 4: (151.0, 12.0, 0.0)}, -33.85, 151.2),  # lower case
+        ({1: "S\x00", 2: (33.0, 51.0, 0.0), 3: "E\x00", 4: (151.0, 12.0, 0.0)}, -33.85, 151.2),  # NUL-padded
+    ],
+)
+def test_gps_tags_as_cameras_and_tools_write_them(gps, lat, lon, tmp_path):
+    gps_photo(tmp_path / "p.jpg", gps)
+    [record] = load_dataset(tmp_path).records
+    assert record.lat == pytest.approx(lat, abs=1e-5) and record.lon == pytest.approx(lon, abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    "gps, says",
+    [
+        ({2: (48.0, 53.0, 12.0), 3: "E", 4: (2.0, 20.0, 35.0)}, "latitude has no N/S reference (None)"),
+        ({1: "N", 2: (38.0, 75.0, 0.0), 3: "E", 4: (2.0, 20.0, 35.0)}, "minutes or seconds outside [0, 60)"),
+        ({1: "N", 2: (48.0, 53.0, 12.0), 3: "E", 4: (2.0, 20.0, 35.0), 9: "V"}, "status is V (void)"),
+        ({1: "N", 2: (0.0, 0.0, 0.0), 3: "E", 4: (0.0, 0.0, 0.0)}, "GPS 0, 0: what a camera without a fix writes"),
+    ],
+)
+def test_gps_tags_that_place_no_photo_are_skipped_with_the_reason(gps, says, tmp_path):
+    """Each was kept (north assumed, 75 minutes read as 1.25 degrees, a void fix, Null Island)."""
+    gps_photo(tmp_path / "bad.jpg", gps)
+    gps_photo(tmp_path / "good.jpg", PARIS)
+    ds = load_dataset(tmp_path)
+    assert [r.path for r in ds.records] == ["good.jpg"]
+    assert ds.problems[0].file == "bad.jpg" and says in ds.problems[0].reason, ds.problems
+
+
+def test_a_gps_tag_of_one_rational_or_an_empty_one_is_no_traceback(tmp_path):
+    """Pillow hands a one-value tag over as a bare rational: 'IFDRational' object is not
+    subscriptable stopped the build and `vloc eval`."""
+    from PIL.TiffImagePlugin import IFDRational
+
+    gps_photo(tmp_path / "one.jpg", {1: "N", 2: IFDRational(4888671, 100000), 3: "E", 4: IFDRational(23431, 10000)})
+    gps_photo(tmp_path / "empty.jpg", {1: "N", 2: (IFDRational(0, 0),), 3: "E", 4: (2.0, 20.0, 35.0)})
+    ds = load_dataset(tmp_path)
+    assert [r.path for r in ds.records] == ["one.jpg"] and ds.records[0].lat == pytest.approx(48.88671)
+    assert ds.problems[0].file == "empty.jpg" and "is empty or not degrees" in ds.problems[0].reason
+
+
+def test_csvs_as_spreadsheets_write_them(tmp_path):
+    for name in ("a.jpg", "café.jpg"):
+        Image.new("RGB", (20, 20)).save(tmp_path / name)
+    nfd = "cafe\u0301.jpg"  # how macOS spells the same name: 'e' and a combining accent
+    # Excel's "CSV UTF-8": a byte-order mark, capitals and spaces in the header, CRLF
+    (tmp_path / "bom.csv").write_bytes("\ufeffPath, Latitude ,Longitude\r\na.jpg,45.0,9.0\r\n".encode())
+    assert [(r.path, r.lat) for r in read_csv(tmp_path / "bom.csv").records] == [("a.jpg", 45.0)]
+    # a European spreadsheet: ';' between columns, ',' in decimals (refused with the reason)
+    (tmp_path / "semi.csv").write_text(f"path;lat;lon\na.jpg;45.5;9.0\n{nfd};45,1;9,1\n")
+    ds = read_csv(tmp_path / "semi.csv")
+    assert [r.path for r in ds.records] == ["a.jpg"]
+    assert ds.problems[0].reason == "'45,1' is not a number: write decimals with '.', not ','"
+    (tmp_path / "nfd.csv").write_text(f"path,lat,lon\n{nfd},45.1,9.1\n")
+    assert [r.path for r in read_csv(tmp_path / "nfd.csv").records] == ["café.jpg"]
+    (tmp_path / "latin1.csv").write_bytes("path,lat,lon\nmünchen.jpg,48.1,11.6\n".encode("latin-1"))
+    with pytest.raises(DatasetError, match=r"latin1.csv:2: not UTF-8 \(byte 0xfc\): save it as UTF-8"):
+        read_csv(tmp_path / "latin1.csv")

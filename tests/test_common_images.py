@@ -207,3 +207,12 @@ def test_unusable_exif_focal_tags_give_no_focal_and_the_photo_still_decodes(shar
     values = {k: IFDRational(*v) if isinstance(v, tuple) else v for k, v in tags.items()}
     photo = decode_photo(with_exif(shared_data / "pairs" / "DSC_0410.JPG", **values), **LIMITS)
     assert photo.exif_focal is None and photo.rgb.shape == (682, 1024, 3)
+
+
+def test_a_heic_photo_is_named_as_one():
+    """An iPhone's default format read "not an image Pillow recognises"."""
+    heic = b"\x00\x00\x00\x18ftypheic\x00\x00\x00\x00mif1heic" + b"\x00" * 200
+    with pytest.raises(InvalidImage, match=r"a HEIC/HEIF \(or AVIF\) photo, which vloc does not read: convert it"):
+        decode_image(heic, **LIMITS)
+    with pytest.raises(InvalidImage, match="not an image Pillow recognises"):
+        decode_image(b"\x00" * 200, **LIMITS)

@@ -14,8 +14,10 @@ A malformed name or row never stops a load: it is reported with the file and the
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +25,28 @@ from services.common.errors import DatasetError
 from services.common.geo import latlon_to_utm, utm_to_latlon
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".webp"}
+# photo formats a collection may hold that vloc does not decode: each reported, not passed over
+UNREAD_PHOTO_SUFFIXES = {
+    ".heic": "HEIC",
+    ".heif": "HEIF",
+    ".avif": "AVIF",
+    ".tif": "TIFF",
+    ".tiff": "TIFF",
+    ".bmp": "BMP",
+    ".gif": "GIF",
+    ".dng": "raw (DNG)",
+    ".cr2": "raw (CR2)",
+    ".cr3": "raw (CR3)",
+    ".nef": "raw (NEF)",
+    ".arw": "raw (ARW)",
+    ".raf": "raw (RAF)",
+    ".orf": "raw (ORF)",
+    ".rw2": "raw (RW2)",
+}
+UNREAD_FORMAT = "is not a format vloc reads"
+HIDDEN_NOT_READ = "hidden or system folders and files not read"
+# what file managers and NAS boxes keep beside the photos: thumbnails, deleted files, AppleDouble
+SYSTEM_FOLDERS = {"@eaDir", "#recycle", "$RECYCLE.BIN", "System Volume Information"}
 
 
 @dataclass
@@ -75,10 +99,17 @@ def _opt_float(text: str) -> float | None:
     text = text.strip()
     if not text:
         return None
-    value = float(text)
+    try:
+        value = float(text)
+    except ValueError:
+        hint = ": write decimals with '.', not ','" if "," in text else ""
+        raise ValueError(f"'{text}' is not a number{hint}") from None
     if not math.isfinite(value):
         raise ValueError(f"'{text}' is not a finite number")
     return value
+
+
+VPR_NAME_PROBLEM = "expected '@'-separated fields"  # a name not in the convention at all (EXIF may geotag it)
 
 
 def parse_vpr_name(relpath: str) -> ImageRecord:
@@ -86,7 +117,7 @@ def parse_vpr_name(relpath: str) -> ImageRecord:
     name = Path(relpath).name
     fields = name.split("@")
     if len(fields) < 7:
-        raise ValueError(f"expected '@'-separated fields (east@north@zone@letter@lat@lon...), got {len(fields) - 1}")
+        raise ValueError(f"{VPR_NAME_PROBLEM} (east@north@zone@letter@lat@lon...), got {len(fields) - 1}")
     east, north = _opt_float(fields[1]), _opt_float(fields[2])
     zone_text, letter = fields[3].strip(), fields[4].strip()
     lat, lon = _opt_float(fields[5]), _opt_float(fields[6])
@@ -112,30 +143,55 @@ def _listing(folder: Path) -> Path:
     return folder.parent / f"{folder.name}_images_paths.txt"
 
 
-def _list_images(folder: Path) -> list[str]:
+def _list_images(folder: Path) -> tuple[list[str], list[Problem]]:
     """The listing file's entries, or every image name under ``folder``: symlinked folders
     followed (each real folder once, so a link loop ends), broken links kept so that the
-    reader reports them (``rglob`` followed no folder link and dropped broken ones unsaid)."""
+    reader reports them (``rglob`` followed no folder link and dropped broken ones unsaid).
+    Beside them, the problems of what is not read: photos of a format vloc does not decode
+    (HEIC, raw, ...), each named, and hidden or system folders and files (``.thumbnails``,
+    ``.Trash-1000``, ``@eaDir``, macOS's ``._`` twins), one line for all of them."""
     listing = _listing(folder)
     if listing.is_file():
         lines = [line.strip() for line in listing.read_text().splitlines()]
-        return [line for line in lines if line and not line.startswith("#")]
-    found, seen = [], set()
+        return [line for line in lines if line and not line.startswith("#")], []
+    found, unread, hidden, seen = [], [], [], set()
     for root, dirs, files in os.walk(folder, followlinks=True):
         real = os.path.realpath(root)
         if real in seen:
             dirs[:] = []
             continue
         seen.add(real)
-        found += [str((Path(root) / n).relative_to(folder)) for n in files if Path(n).suffix.lower() in IMAGE_SUFFIXES]
-    return sorted(found)
+        here = Path(root)
+        for d in [d for d in dirs if d.startswith(".") or d in SYSTEM_FOLDERS]:
+            hidden.append(str((here / d).relative_to(folder)) + "/")
+        dirs[:] = sorted(d for d in dirs if not (d.startswith(".") or d in SYSTEM_FOLDERS))
+        for name in files:
+            relpath, suffix = str((here / name).relative_to(folder)), Path(name).suffix.lower()
+            if name.startswith("."):
+                if suffix in IMAGE_SUFFIXES or suffix in UNREAD_PHOTO_SUFFIXES:
+                    hidden.append(relpath)
+            elif suffix in IMAGE_SUFFIXES:
+                found.append(relpath)
+            elif suffix in UNREAD_PHOTO_SUFFIXES:
+                unread.append(
+                    Problem(
+                        relpath,
+                        f"{UNREAD_PHOTO_SUFFIXES[suffix]} {UNREAD_FORMAT}: convert it to JPEG (or PNG, WebP)",
+                    )
+                )
+    problems = sorted(unread, key=lambda p: p.file)
+    if hidden:
+        shown = ", ".join(sorted(hidden)[:3]) + (f" and {len(hidden) - 3} more" if len(hidden) > 3 else "")
+        problems.append(Problem(shown, f"{len(hidden)} {HIDDEN_NOT_READ} (thumbnails, trash, metadata)"))
+    return sorted(found), problems
 
 
 def read_vpr_folder(folder: Path) -> Dataset:
     folder = Path(folder)
     dataset = Dataset(root=folder, source="vpr-names")
     listed = _listing(folder).is_file()
-    for relpath in _list_images(folder):
+    images, dataset.problems = _list_images(folder)
+    for relpath in images:
         try:
             if not (folder / relpath).is_file():  # a listing file's entry, or a broken link
                 raise ValueError(
@@ -198,6 +254,27 @@ def write_csv(csv_path: Path, records: list[ImageRecord]) -> None:
             writer.writerow([r.path, repr(float(r.lat)), repr(float(r.lon)), heading, *columns])
 
 
+CSV_ALIASES = {
+    "filename": "path",
+    "file": "path",
+    "image": "path",
+    "latitude": "lat",
+    "longitude": "lon",
+    "lng": "lon",
+    "long": "lon",
+}
+
+
+def _existing_spelling(root: Path, path: str) -> str:
+    """``path`` as the file is named under ``root``: as written, or in the other Unicode
+    normal form (macOS writes 'é' as 'e' and a combining accent, a CSV typed elsewhere as one
+    character; the two look alike and differ byte for byte). ValueError when neither exists."""
+    for form in (path, unicodedata.normalize("NFC", path), unicodedata.normalize("NFD", path)):
+        if (root / form).is_file():
+            return form
+    raise ValueError(f"image {path} not found under {root}")
+
+
 def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
     """CSV with a header containing ``path,lat,lon`` and optionally ``heading``, ``timestamp``
     (seconds) and ``sequence`` (a traversal's name, see :mod:`services.common.sequences`), the pose
@@ -205,33 +282,68 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
     space-separated)."""
     csv_path = Path(csv_path)
     dataset = Dataset(root=Path(image_root) if image_root else csv_path.parent, source="csv")
-    with open(csv_path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = {"path", "lat", "lon"} - set(reader.fieldnames or [])
-        if missing:
-            raise DatasetError(
-                f"{csv_path}: the header lacks column(s) {sorted(missing)}; expected path,lat,lon[,heading]"
-            )
-        for line_no, row in enumerate(reader, start=2):
-            where = f"{csv_path.name}:{line_no}"
-            try:
-                lat, lon = _opt_float(row["lat"] or ""), _opt_float(row["lon"] or "")
-                if lat is None or lon is None or not row["path"]:
-                    raise ValueError("path, lat and lon are required")
-                if not (dataset.root / row["path"]).is_file():
-                    raise ValueError(f"image {row['path']} not found under {dataset.root}")
-                extra: dict = {
-                    "heading": _opt_float(row.get("heading") or ""),
-                    "timestamp": _opt_float(row.get("timestamp") or ""),
-                    "sequence": row.get("sequence") or "",
-                }
-                if pose := pose_from_csv(row):
-                    extra["qvec"], extra["tvec"] = pose
-                extra["camera"] = camera_from_csv(row)
-                dataset.records.append(ImageRecord.from_latlon(row["path"], lat, lon, **extra))
-            except (ValueError, KeyError, TypeError) as exc:
-                dataset.problems.append(Problem(where, str(exc)))
+    try:
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" starts with a byte-order mark, which made the
+        # first column's name "\ufeffpath"
+        text = csv_path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = csv_path.read_bytes()[: exc.start].count(b"\n") + 1
+        raise DatasetError(
+            f"{csv_path}:{line}: not UTF-8 (byte 0x{exc.object[exc.start]:02x}): save it as UTF-8 "
+            '(a spreadsheet\'s "CSV UTF-8")'
+        ) from None
+    first_line = text.split("\n", 1)[0]
+    # the delimiter of the header: a European spreadsheet writes ';' (its decimals take ',')
+    delimiter = max(",;\t", key=first_line.count)
+    reader = csv.DictReader(io.StringIO(text, newline=""), delimiter=delimiter)
+    header = reader.fieldnames or []
+    # column names as people write them: spaces, capitals, and the common longer names
+    reader.fieldnames = [CSV_ALIASES.get(name.strip().lower(), name.strip().lower()) for name in header]
+    missing = {"path", "lat", "lon"} - set(reader.fieldnames)
+    if missing:
+        raise DatasetError(
+            f"{csv_path}: the header {first_line.strip()!r} lacks column(s) {sorted(missing)}; expected "
+            "path,lat,lon[,heading] (or filename, latitude, longitude), separated by ',' or ';'"
+        )
+    for line_no, row in enumerate(reader, start=2):
+        where = f"{csv_path.name}:{line_no}"
+        try:
+            lat, lon = _opt_float(row["lat"] or ""), _opt_float(row["lon"] or "")
+            if lat is None or lon is None or not row["path"]:
+                raise ValueError("path, lat and lon are required")
+            row["path"] = _existing_spelling(dataset.root, row["path"])
+            extra: dict = {
+                "heading": _opt_float(row.get("heading") or ""),
+                "timestamp": _opt_float(row.get("timestamp") or ""),
+                "sequence": row.get("sequence") or "",
+            }
+            if pose := pose_from_csv(row):
+                extra["qvec"], extra["tvec"] = pose
+            extra["camera"] = camera_from_csv(row)
+            dataset.records.append(ImageRecord.from_latlon(row["path"], lat, lon, **extra))
+        except (ValueError, KeyError, TypeError) as exc:
+            dataset.problems.append(Problem(where, str(exc)))
     return dataset
+
+
+def _gps_degrees(values, ref, axis: str, hemispheres: str) -> float:
+    """A GPS coordinate tag (degrees, minutes, seconds as rationals; writers also give degrees
+    alone or degrees and decimal minutes) and its reference letter, as signed degrees; a
+    ValueError names what is wrong with a tag a camera or tool wrote badly."""
+    parts = [float(v) for v in (values if isinstance(values, tuple | list) else (values,))]
+    if not 1 <= len(parts) <= 3 or not all(math.isfinite(v) for v in parts):
+        raise ValueError(f"EXIF GPS {axis} {values!r} is empty or not degrees[, minutes[, seconds]] (0/0: no fix)")
+    if any(not 0 <= v < 60 for v in parts[1:]):
+        raise ValueError(f"EXIF GPS {axis} {values!r} has minutes or seconds outside [0, 60)")
+    if isinstance(ref, bytes):
+        ref = ref.decode("ascii", "replace")
+    letter = str(ref or "").strip("\x00 ").upper()
+    if letter not in tuple(hemispheres):  # (a str: '' is in every one)
+        raise ValueError(
+            f"EXIF GPS {axis} has no {'/'.join(hemispheres)} reference ({ref!r}): its hemisphere is unknown"
+        )
+    degrees = sum(v / 60**i for i, v in enumerate(parts))
+    return -degrees if letter in ("S", "W") else degrees
 
 
 def _exif_gps(path: Path) -> tuple[float, float] | None:
@@ -241,26 +353,38 @@ def _exif_gps(path: Path) -> tuple[float, float] | None:
         gps = img.getexif().get_ifd(0x8825)  # GPSInfo IFD
     if not gps or 2 not in gps or 4 not in gps:
         return None
+    status = gps.get(9)  # GPSStatus: A measurement in progress, V measurement void
+    if str(status.decode("ascii", "replace") if isinstance(status, bytes) else status or "").strip("\x00 ") == "V":
+        raise ValueError("EXIF GPS status is V (void): the camera had no fix")
+    lat = _gps_degrees(gps[2], gps.get(1), "latitude", "NS")
+    lon = _gps_degrees(gps[4], gps.get(3), "longitude", "EW")
+    if lat == 0.0 and lon == 0.0:
+        raise ValueError("EXIF GPS 0, 0: what a camera without a fix writes, not a place")
+    return lat, lon
 
-    def to_degrees(dms, ref) -> float:
-        degrees = float(dms[0]) + float(dms[1]) / 60 + float(dms[2]) / 3600
-        return -degrees if ref in ("S", "W") else degrees
 
-    return to_degrees(gps[2], gps.get(1, "N")), to_degrees(gps[4], gps.get(3, "E"))
-
-
-def read_exif_folder(folder: Path) -> Dataset:
+def read_exif_folder(folder: Path, relpaths: list[str] | None = None) -> Dataset:
+    """The images under ``folder`` (or only ``relpaths``) by their EXIF GPS tags."""
     folder = Path(folder)
     dataset = Dataset(root=folder, source="exif")
-    for relpath in _list_images(folder):
+    if relpaths is None:
+        relpaths, dataset.problems = _list_images(folder)
+    for relpath in relpaths:
         try:
             latlon = _exif_gps(folder / relpath)
             if latlon is None:
                 raise ValueError("no EXIF GPS latitude/longitude")
             dataset.records.append(ImageRecord.from_latlon(relpath, *latlon))
-        except (OSError, ValueError, ZeroDivisionError) as exc:
+        except (OSError, ValueError, ZeroDivisionError, TypeError, IndexError) as exc:
             dataset.problems.append(Problem(relpath, str(exc)))
     return dataset
+
+
+def _with_exif_reason(problem: Problem, exif: Dataset) -> Problem:
+    """A file neither its name nor its EXIF geotags: both reasons."""
+    if not problem.reason.startswith(VPR_NAME_PROBLEM):
+        return problem
+    return Problem(problem.file, f"{problem.reason}; its EXIF: {_exif_reason(exif, problem.file)}")
 
 
 def _exif_reason(exif: Dataset | None, file: str) -> str:
@@ -294,12 +418,29 @@ def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
         exif = read_exif_folder(source)
         if exif.records:
             return exif
+    elif misnamed := [p.file for p in dataset.problems if p.reason.startswith(VPR_NAME_PROBLEM)]:
+        # a folder of both: the photos not named by the convention may carry EXIF GPS (one
+        # VPR-named file among a phone's photos dropped every one of them)
+        exif = read_exif_folder(source, misnamed)
+        if exif.records:
+            found = {r.path for r in exif.records}
+            kept = [p for p in dataset.problems if p.file not in found]
+            return Dataset(
+                source,
+                sorted(dataset.records + exif.records, key=lambda r: r.path),
+                [_with_exif_reason(p, exif) for p in kept],
+                "vpr-names+exif",
+            )
     if not dataset.records:
-        if not dataset.problems:
-            raise DatasetError(f"{source}: no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in it or its subfolders")
-        first = dataset.problems[0]
+        readable = [p for p in dataset.problems if UNREAD_FORMAT not in p.reason and HIDDEN_NOT_READ not in p.reason]
+        if not readable:
+            unread = f"; not read: {dataset.problems[0]}" if dataset.problems else ""
+            raise DatasetError(
+                f"{source}: no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in it or its subfolders{unread}"
+            )
+        first = readable[0]
         raise DatasetError(
-            f"{source}: none of its {len(dataset.problems)} images is geotagged. vloc reads coordinates from the "
+            f"{source}: none of its {len(readable)} images is geotagged. vloc reads coordinates from the "
             "file names (@east@north@zone@letter@lat@lon@...@.jpg, the VPR datasets' convention), from EXIF GPS, "
             f"or from a CSV with columns {','.join(CSV_COLUMNS[:3])} given instead of the folder. "
             f"The first, {first.file}: {first.reason}; its EXIF: {_exif_reason(exif, first.file)}"

@@ -95,6 +95,24 @@ def decode_image(data: bytes, max_bytes: int, max_pixels: int) -> np.ndarray:
     return decode_photo(data, max_bytes, max_pixels).rgb
 
 
+# the ISO base media file's 'ftyp' brands of HEIF stills (HEIC, its image sequences) and AVIF
+HEIF_BRANDS = {b"heic", b"heix", b"hevc", b"hevx", b"heim", b"heis", b"mif1", b"msf1", b"avif", b"avis"}
+
+
+def is_heif(source) -> bool:
+    """Whether a file-like object (rewound) or a path holds a HEIF/AVIF image by its header."""
+    try:
+        if hasattr(source, "read"):
+            source.seek(0)
+            head = source.read(12)
+        else:
+            with open(source, "rb") as handle:
+                head = handle.read(12)
+    except OSError:
+        return False
+    return head[4:8] == b"ftyp" and head[8:12] in HEIF_BRANDS
+
+
 def open_checked(source, max_pixels: int) -> Image.Image:
     """The image opened from its header alone (a file-like object or a path; no pixel decoded),
     checked as :func:`decode_photo` checks it: a format vloc accepts, at most ``max_pixels``, at
@@ -105,6 +123,11 @@ def open_checked(source, max_pixels: int) -> Image.Image:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             img = Image.open(source)
     except UnidentifiedImageError:
+        if is_heif(source):
+            raise InvalidImage(
+                "a HEIC/HEIF (or AVIF) photo, which vloc does not read: convert it to JPEG (phones can save "
+                "JPEG: on an iPhone, Settings > Camera > Formats > Most Compatible)"
+            ) from None
         raise InvalidImage("not an image Pillow recognises; send a JPEG, PNG or WebP photo") from None
     except Image.DecompressionBombError as exc:  # Pillow's own guard, at twice its default limit
         raise ImageTooLarge(

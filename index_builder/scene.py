@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common.errors import DatasetError
+from services.common.georegistration import GeoRegistration
 from services.common.manifest import SceneSection
 from services.common.mapstore import ImageTable
 
@@ -44,6 +45,6 @@ def write_scene(
         "file": f"{SceneSection.SCENE_DIR}/{scene.name}",
         "up": [0.0, 0.0, 1.0],
         "posed_images": posed,
-        "geo": {"type": "enu", "lat": lat, "lon": lon, "height": height, "axes": "x east, y north, z up (metres)"},
+        "geo": {"type": "enu", **GeoRegistration(lat, lon, height).to_dict()},
         "refine": {"preset": preset, "scale": 1.0},
     }

@@ -6,7 +6,14 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.common.geo import distances_m, format_metres, haversine_m, latlon_to_utm, utm_to_latlon
-from services.common.georegistration import WGS84_A, GeoRegistration, ecef_to_geodetic, geodetic_to_ecef
+from services.common.georegistration import (
+    ECEF_TANGENT,
+    LEGACY_FLAT,
+    WGS84_A,
+    GeoRegistration,
+    ecef_to_geodetic,
+    geodetic_to_ecef,
+)
 
 lats = st.floats(min_value=-79.9, max_value=83.9, allow_nan=False)
 lons = st.floats(min_value=-179.99, max_value=179.99, allow_nan=False)
@@ -131,3 +138,21 @@ def test_a_map_across_the_antimeridian_stays_metric():
     assert abs(east[1]) < 0.01
     lat, lon, _ = geo.to_latlon([[50.0, 0.0, 0.0]])[0]
     assert -180.0 <= lon < -179.9 and latlon_to_utm(lat, lon).zone == 1
+
+
+def test_a_map_geo_registered_before_the_exact_conversion_keeps_its_flat_one():
+    """A geo section written before `conversion` was recorded: its database coordinates and SfM
+    fit were made with the flat conversion, so it is read with it (1.1 m apart at 3 km)."""
+    old = GeoRegistration.from_dict(
+        {"lat": 45.0, "lon": 7.0, "height": 100.0, "axes": "x east, y north, z up (metres)"}
+    )
+    new = GeoRegistration.from_dict(GeoRegistration(45.0, 7.0, 100.0).to_dict())
+    assert (old.conversion, new.conversion) == (LEGACY_FLAT, ECEF_TANGENT)
+    lat, lon, height = old.to_latlon([[0.0, 1000.0, 5.0]])[0]
+    assert height == 105.0 and 111_000 < 1000.0 / (lat - 45.0) < 111_300  # flat: no curvature
+    assert np.allclose(old.from_latlon(lat, lon, height)[0], [0.0, 1000.0, 5.0], atol=1e-6)
+    far = np.array([[3000.0, 0.0, 0.0]])
+    apart = np.linalg.norm(new.from_latlon(*old.to_latlon(far)[0]) - far)
+    assert 0.7 < apart < 1.5  # what the exact conversion corrects at 3 km
+    with pytest.raises(ValueError, match="unknown geo conversion 'spherical'"):
+        GeoRegistration.from_dict({"lat": 45.0, "lon": 7.0, "height": 0.0, "conversion": "spherical"})

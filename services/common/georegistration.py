@@ -4,6 +4,7 @@ poses without loading any stage's code."""
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -15,9 +16,17 @@ WGS84_A = 6_378_137.0
 WGS84_E2 = 6.69437999014e-3
 
 
-# Bowring's fixed point for the latitude gains about three decimal digits per pass (the error
-# shrinks by e^2): five passes are exact to a nanoradian anywhere on the ellipsoid
+# the fixed point lat = atan2(z + e^2 N sin lat, p) shrinks the latitude's error by about e^2
+# (0.0067) per pass: five passes are exact to a nanoradian anywhere on the ellipsoid
 GEODETIC_PASSES = 5
+# how a map's ENU frame converts to WGS84, as its geo section records it: the ellipsoid's
+# tangent plane through ECEF; maps built before vloc recorded it (2026-12-23) used a flat-earth
+# approximation, and keep it, so that their stored coordinates and fits stay what they were
+ECEF_TANGENT = "ecef-tangent"
+LEGACY_FLAT = "flat"
+CONVERSIONS = (ECEF_TANGENT, LEGACY_FLAT)
+
+log = logging.getLogger("vloc.geo")
 
 
 def geodetic_to_ecef(lat, lon, height) -> np.ndarray:
@@ -52,14 +61,34 @@ def ecef_to_geodetic(xyz) -> np.ndarray:
 @dataclass(frozen=True)
 class GeoRegistration:
     """Local east-north-up frame anchored at (``lat``, ``lon``, ``height``): x east, y north,
-    z up, metres: the tangent plane of the WGS84 ellipsoid at the anchor, through ECEF, so exact
-    at any distance (the Earth curves away below it: a point on the ellipsoid 1 km off is 8 cm
-    below the plane), across the antimeridian and near the poles. (It was a flat-earth
-    approximation, 1.8 cm off at 300 m and 1.4 m at 3 km.)"""
+    z up, metres: the tangent plane of the WGS84 ellipsoid at the anchor, through ECEF, so
+    positions are exact at any distance (the Earth curves away below it: a point on the
+    ellipsoid 1 km off is 8 cm below the plane), across the antimeridian and near the poles.
+    The flat-earth approximation vloc used before (``conversion`` :data:`LEGACY_FLAT`, what a
+    map built then reads as) was 1.7 cm off at 300 m and 1.1 m at 3 km (at 45 deg N)."""
 
     lat: float
     lon: float
     height: float = 0.0
+    conversion: str = ECEF_TANGENT
+
+    @classmethod
+    def from_dict(cls, geo: dict) -> GeoRegistration:
+        """A map's geo section (:meth:`to_dict`); one without ``conversion`` was written before it
+        was recorded, with the flat conversion, and is read with it."""
+        conversion = geo.get("conversion", LEGACY_FLAT)
+        if conversion not in CONVERSIONS:
+            raise ValueError(f"unknown geo conversion {conversion!r}; this vloc reads {', '.join(CONVERSIONS)}")
+        return cls(float(geo["lat"]), float(geo["lon"]), float(geo["height"]), conversion)
+
+    def warn_if_legacy(self, map_name: str) -> None:
+        """Once per map loaded: what the flat conversion of an older build costs, and the cure."""
+        if self.conversion == LEGACY_FLAT:
+            log.warning(
+                "map %s was geo-registered by a vloc before 2026-12-23 and is read with its flat-earth conversion "
+                "(positions 1.7 cm off at 300 m from its anchor, 1.1 m at 3 km): rebuild it for the exact one",
+                map_name,
+            )
 
     def _axes(self) -> np.ndarray:
         """Rows: the east, north and up unit vectors at the anchor, in ECEF."""
@@ -72,15 +101,43 @@ class GeoRegistration:
             ]
         )
 
+    def _flat_radii(self) -> tuple[float, float]:
+        """The legacy conversion's metres per radian north and east at the anchor."""
+        sin = math.sin(math.radians(self.lat))
+        denominator = 1.0 - WGS84_E2 * sin * sin
+        meridional = WGS84_A * (1.0 - WGS84_E2) / denominator**1.5
+        normal = WGS84_A / math.sqrt(denominator)
+        return meridional, normal * math.cos(math.radians(self.lat))
+
     def to_latlon(self, points) -> np.ndarray:
         """(N, 3) local points -> (N, 3) rows of (lat, lon, height)."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        if self.conversion == LEGACY_FLAT:
+            north_radius, east_radius = self._flat_radii()
+            return np.stack(
+                [
+                    self.lat + np.degrees(p[:, 1] / north_radius),
+                    self.lon + np.degrees(p[:, 0] / east_radius),
+                    self.height + p[:, 2],
+                ],
+                axis=1,
+            )
         origin = geodetic_to_ecef(self.lat, self.lon, self.height)
         return ecef_to_geodetic(origin + p @ self._axes())
 
     def from_latlon(self, lat, lon, height) -> np.ndarray:
         """Inverse of :meth:`to_latlon`: (N, 3) local points."""
         lat, lon, height = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat, lon, height))
+        if self.conversion == LEGACY_FLAT:
+            north_radius, east_radius = self._flat_radii()
+            return np.stack(
+                [
+                    np.radians(lon - self.lon) * east_radius,
+                    np.radians(lat - self.lat) * north_radius,
+                    height - self.height,
+                ],
+                axis=1,
+            )
         origin = geodetic_to_ecef(self.lat, self.lon, self.height)
         return (geodetic_to_ecef(lat, lon, height) - origin) @ self._axes().T
 
@@ -93,7 +150,13 @@ class GeoRegistration:
         return {"lat": float(lat), "lon": float(lon), "height": float(height), "heading": heading}
 
     def to_dict(self) -> dict:
-        return {"lat": self.lat, "lon": self.lon, "height": self.height, "axes": "x east, y north, z up (metres)"}
+        return {
+            "lat": self.lat,
+            "lon": self.lon,
+            "height": self.height,
+            "axes": "x east, y north, z up (metres)",
+            "conversion": self.conversion,
+        }
 
 
 def geo_pose(geo_section: dict, qvec, tvec) -> dict:
@@ -102,7 +165,7 @@ def geo_pose(geo_section: dict, qvec, tvec) -> dict:
     quaternion is also the rotation from the camera frame (x right, y down, z forward) to the
     local ENU tangent frame that GeoPose uses."""
     pose = Pose(tuple(qvec), tuple(tvec))
-    geo = GeoRegistration(geo_section["lat"], geo_section["lon"], geo_section["height"]).pose_to_geo(pose)
+    geo = GeoRegistration.from_dict(geo_section).pose_to_geo(pose)
     w, x, y, z = pose.inverse().qvec
     return {
         "frame": "scene (x east, y north, z up, metres)",

@@ -42,10 +42,11 @@ def camera_for_query(rgb: np.ndarray, intrinsics: dict | None, database_camera: 
     if database_camera:
         try:
             return query_camera(database_camera, width, height)[0], IntrinsicsSource.DATABASE_CAMERA.value
-        except InvalidOption as exc:
+        except InvalidOption:
             raise InvalidOption(
-                f"the request gave no intrinsics and the map's database camera does not fit this photo "
-                f"({exc.message}): pass `intrinsics`"
+                f"the request gave no intrinsics and the map's database camera "
+                f"({database_camera['width']}x{database_camera['height']}) is not this {width}x{height} "
+                "photo's (another aspect ratio): pass `intrinsics`"
             ) from None
     raise InvalidOption("refinement needs the query's intrinsics: pass `intrinsics` (COLMAP model and params)")
 
@@ -57,7 +58,8 @@ class MapScene:
         self.section = section
         self.scene: Scene = load_scene(artifact.path(section.file), up=section.up)
         geo = section.geo
-        self.geo = GeoRegistration(geo["lat"], geo["lon"], geo["height"])
+        self.geo = GeoRegistration.from_dict(geo)
+        self.geo.warn_if_legacy(artifact.manifest.name)
         # a map whose schedule this machine cannot run (bf16 stages on a CPU without bf16) still
         # loads: PnP and its MCLoc (cpu-near) serve it, and MCLoc with the map's schedule says why not
         self.preset_unavailable = ""

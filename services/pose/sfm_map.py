@@ -75,9 +75,9 @@ class SfmLocalizer:
                 f"the map's {SfmSection.FEATURES_FILE} has no image sizes, which {self.kind.name} needs"
             )
         self.similarity = Similarity.from_dict(section.georegistration["similarity"]) if section.registered else None
-        self.geo = (
-            GeoRegistration(section.geo["lat"], section.geo["lon"], section.geo["height"]) if section.geo else None
-        )
+        self.geo = GeoRegistration.from_dict(section.geo) if section.geo else None
+        if self.geo:
+            self.geo.warn_if_legacy(artifact.manifest.name)
         self.top_k = int(section.localization.get("top_k", 5))
         self.min_inliers = int(section.localization.get("min_inliers", 15))
         accuracy = section.localization.get("accuracy", {})

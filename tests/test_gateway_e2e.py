@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 
 import httpx
 import pytest
@@ -268,6 +269,13 @@ def test_hostile_options_get_a_422_with_the_reason(server, shared_data, options,
     r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
     assert r.status_code == 422, r.text
     assert message in r.json()["error"]["message"]
+
+
+def test_intrinsics_are_checked_against_the_photo_only_when_refine_reads_them(server, shared_data):
+    portrait = {"model": "PINHOLE", "width": 731, "height": 1024, "params": [900, 900, 365, 512]}
+    options = json.dumps({"map": "landmarks", "until": "retrieve", "intrinsics": portrait})
+    r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
+    assert r.status_code == 200, r.text
 
 
 def test_serve_refuses_stage_addresses_without_a_distributed_gateway(tmp_path, capsys):

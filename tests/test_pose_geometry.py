@@ -116,6 +116,8 @@ def test_intrinsics_of_another_aspect_ratio_are_refused():
     landscape = Camera.pinhole(4000, 3000, 3000)
     landscape.check_describes(1000, 750)
     landscape.check_describes(1001, 750)  # a side rounded on its own
+    Camera.pinhole(4000, 3000, 3000).check_describes(101, 75)  # floored to 100 px: 101 x 75, 1.0 % off
+    Camera.pinhole(1920, 1080, 1500).check_describes(1920, 1088)  # a codec's padded frame
     with pytest.raises(InvalidOption, match=r"describe a 4000x3000 image and the photo is 1500x2000 \(turned"):
         landscape.check_describes(1500, 2000)
     with pytest.raises(InvalidOption, match="the aspect ratios differ"):

@@ -19,7 +19,7 @@ import numpy as np
 
 from services.common.errors import InvalidInput, InvalidOption
 
-ASPECT_TOLERANCE = 0.01  # relative: what rounding each side of a resized image leaves
+ASPECT_TOLERANCE = 0.01  # relative: intrinsics of a camera whose frames are padded or cropped a little
 
 # COLMAP model name -> (parameter names). Distortion terms are accepted but ignored by the
 # renderers (they draw an ideal pinhole); see Camera.ignores_distortion.
@@ -226,7 +226,10 @@ class Camera:
         """:class:`InvalidOption` unless these intrinsics can be those of a ``width`` x
         ``height`` image, scaled: the aspect ratios agree within 1 %. A portrait photo given a
         landscape sensor's intrinsics would otherwise be stretched to fit, without a word."""
-        if abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height:
+        # a resize rounds (or floors) each side on its own, up to a pixel: w H - h W stays within
+        # W + H; beyond that a relative 1 % (a 1920x1088 codec frame of a 1920x1080 camera)
+        rounded = abs(width * self.height - height * self.width) <= self.width + self.height
+        if rounded or abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height:
             return
         turned = " (turned: give the width and height of the image as sent, after its EXIF orientation)"
         swapped = abs(width / height - self.height / self.width) <= ASPECT_TOLERANCE * self.height / self.width

@@ -341,8 +341,16 @@ def test_build_options_of_the_right_types_pass():
         (["--colmap-model", "/nonexistent"], "error: --colmap-model /nonexistent: no such file or folder"),
         (["--scene-geo", "45,7,200"], "error: --scene-geo places a scene model on the globe: it needs --scene"),
         # the corridor's frames are 10 m apart: two to a 20 m cell
-        (["--dnc"], "error: no cell of 20 m has 10 images (the fullest has 2): lower min_images (vloc build "),
-        (["--dnc", "--dnc-config", "min_images=2", "heldout_fraction=0.1"], "error: heldout_fraction=0.1 holds out no"),
+        (
+            ["--dnc"],
+            "error: no cell of 20 m has 10 images (the fullest has 2): lower min_images (vloc build --dnc-config "
+            "min_images=2 heldout_fraction=0.5)",
+        ),
+        (
+            ["--dnc", "--dnc-config", "min_images=2", "heldout_fraction=0.1"],
+            "error: heldout_fraction=0.1 holds out no image (the largest cell has 2 images), so the confidence "
+            "cannot be calibrated: raise heldout_fraction to at least 0.5",
+        ),
     ],
 )
 def test_a_build_refuses_what_it_can_check_before_extracting(flags, says, shared_data, tmp_path, capsys, monkeypatch):

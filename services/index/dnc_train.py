@@ -105,6 +105,12 @@ def _train_group(
     return final.detach(), (bias.detach().clone() if bias is not None else None), losses
 
 
+def held_out_share(images: int) -> str:
+    """The smallest ``heldout_fraction`` (as typed) that holds out one of a cell's ``images``:
+    the split takes int(images x fraction), so 1 / images itself, rounded up, not down."""
+    return f"{math.ceil(1000 / images) / 1000:g}"
+
+
 def split_cells(
     east, north, zone, letter, config: DnCConfig, rng: np.random.Generator
 ) -> tuple[CellAssignment, TrainingSelection, np.ndarray]:
@@ -116,9 +122,12 @@ def split_cells(
     selection = select_training_cells(assignment, config.min_images)
     largest = int(assignment.table.image_count.max())
     if not selection.trained.any():
+        # what would train: every cell as full as the fullest, and a held-out share that takes
+        # at least one of its images (else the next refusal below)
+        fraction = "" if int(largest * config.heldout_fraction) else f" heldout_fraction={held_out_share(largest)}"
         raise InvalidOption(
             f"no cell of {config.cell_size_m:g} m has {config.min_images} images (the fullest has {largest}): "
-            f"lower min_images (vloc build --dnc-config min_images={largest}), make the cells larger "
+            f"lower min_images (vloc build --dnc-config min_images={largest}{fraction}), make the cells larger "
             "(cell_size_m) or add images",
             **selection.report(),
         )
@@ -126,7 +135,7 @@ def split_cells(
     if not (heldout & selection.image_trained).any():
         raise InvalidOption(
             f"heldout_fraction={config.heldout_fraction} holds out no image (the largest cell has {largest} images), "
-            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {1 / largest:.2g}",
+            f"so the confidence cannot be calibrated: raise heldout_fraction to at least {held_out_share(largest)}",
             heldout_fraction=config.heldout_fraction,
             largest_cell_images=largest,
         )

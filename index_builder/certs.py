@@ -47,15 +47,17 @@ def host_name(host: str) -> x509.GeneralName:
         return x509.IPAddress(ipaddress.ip_address(host))
     except ValueError:
         pass
-    labels = host.split(".")
+    name = host[:-1] if host.endswith(".") else host  # the root's dot of a fully qualified name
+    labels = name.split(".")
     if labels[0] == "*":
         labels = labels[1:]
-    if not labels or len(host) > 253 or not all(DNS_LABEL.fullmatch(label) for label in labels):
+    # an all-digit last label is no top-level domain: a mistyped address such as 10.0.0.700
+    if not labels or len(name) > 253 or not all(DNS_LABEL.fullmatch(label) for label in labels) or labels[-1].isdigit():
         raise ValueError(
             f"{host!r} is neither an IP address nor a DNS name (labels of letters, digits and '-', "
-            "separated by dots; the first may be '*')"
+            "separated by dots, the last not all digits; the first may be '*')"
         )
-    return x509.DNSName(host)
+    return x509.DNSName(name)
 
 
 def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()) -> dict[str, Path]:
@@ -97,12 +99,17 @@ def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()
     _write(directory / "ca.key", _key_pem(ca_key), private=True)
     for service in services:
         key = ec.generate_private_key(ec.SECP256R1())
-        names = [
-            x509.DNSName(service),
-            x509.DNSName("localhost"),
-            *(host_name(h) for h in extra_hosts),
-            x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-        ]
+        # each name once (--hosts localhost,127.0.0.1 repeated the defaults)
+        names = list(
+            dict.fromkeys(
+                [
+                    x509.DNSName(service),
+                    x509.DNSName("localhost"),
+                    x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+                    *(host_name(h) for h in extra_hosts),
+                ]
+            )
+        )
         cert = (
             x509.CertificateBuilder()
             .subject_name(_name(service))

@@ -181,6 +181,7 @@ def test_certificate_names_that_would_overwrite_the_ca_or_leave_the_folder_are_r
         (["--services", "gateway,index,gateway"], "--services names 'gateway' more than once"),
         (["--hosts", "vloc.example.org,bad host"], "'bad host' is neither an IP address nor a DNS name"),
         (["--hosts", "trail-.example.org"], "'trail-.example.org' is neither an IP address nor a DNS name"),
+        (["--hosts", "10.0.0.700"], "'10.0.0.700' is neither an IP address nor a DNS name"),
     ],
 )
 def test_duplicate_services_and_hosts_that_are_no_host_name_are_refused(args, says, tmp_path, capsys):
@@ -201,13 +202,13 @@ def test_extra_hosts_are_names_and_addresses_a_client_can_check(tmp_path):
 
     from index_builder.cli import main
 
-    assert main(["certs", str(tmp_path), "--services", "gateway", "--hosts", "vloc.example.org,*.lan,10.0.0.7"]) == 0
+    hosts = "vloc.example.org.,*.lan,10.0.0.7,localhost,127.0.0.1"  # the defaults again: each name once
+    assert main(["certs", str(tmp_path), "--services", "gateway", "--hosts", hosts]) == 0
     cert = x509.load_pem_x509_certificate((tmp_path / "gateway.pem").read_bytes())
     names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    assert set(names.get_values_for_type(x509.DNSName)) == {"gateway", "localhost", "vloc.example.org", "*.lan"}
-    assert set(names.get_values_for_type(x509.IPAddress)) == {
-        ipaddress.ip_address(a) for a in ("127.0.0.1", "10.0.0.7")
-    }
+    assert names.get_values_for_type(x509.DNSName) == ["gateway", "localhost", "vloc.example.org", "*.lan"]
+    addresses = [ipaddress.ip_address(a) for a in ("127.0.0.1", "10.0.0.7")]
+    assert names.get_values_for_type(x509.IPAddress) == addresses
 
 
 def test_an_existing_ca_is_kept_or_refused_never_replaced_silently(tmp_path, capsys):

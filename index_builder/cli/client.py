@@ -60,6 +60,11 @@ def connection_options(args, settings: Settings) -> dict:
 def unreachable_message(server: str, exc: Exception) -> str:
     """Why nothing answered at ``server``: a certificate this client does not trust is not a
     server that is down (it said "is `vloc serve` running there?" of a running TLS server)."""
+    if "Hostname mismatch" in str(exc) or "IP address mismatch" in str(exc):
+        return (
+            f"error: {server}'s certificate does not name the host called ({exc}): call it by a name the "
+            "certificate has, or make certificates that name it (`vloc certs DIR --hosts NAME`)"
+        )
     if "CERTIFICATE_VERIFY_FAILED" in str(exc):
         return (
             f"error: {server} presents a certificate this client does not trust ({exc}): pass --cacert with the CA "

@@ -255,11 +255,12 @@ def build_worker(queue: JobQueue, name: str | None = None):
 
         def handle_exception(self, job, *exc_info):
             # a user's error (a dataset removed before its job ran, a spec this worker cannot
-            # read) is one line in the job's log (run_queued_build) and the job fails with its
-            # message; RQ's traceback of vloc's own frames beside it buried that line. A fault of
-            # vloc's (any other exception) keeps the traceback. This worker has no exception
-            # handlers of its own to run.
-            if isinstance(exc_info[1], VlocError) and not self._exc_handlers:
+            # read: a 4xx VlocError) is one line in the job's log (run_queued_build) and the job
+            # fails with its message; RQ's traceback of vloc's own frames beside it buried that
+            # line. A fault of vloc's (any other exception, a VlocError of 5xx) keeps the
+            # traceback. This worker has no exception handlers of its own to run.
+            error = exc_info[1]
+            if isinstance(error, VlocError) and error.http_status < 500 and not self._exc_handlers:
                 return
             super().handle_exception(job, *exc_info)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import json
 
 import httpx
 import pytest
@@ -254,12 +253,6 @@ def test_an_extreme_aspect_ratio_upload_is_refused_and_the_server_keeps_answerin
             '"params": [1e308, 1e308, 1e308, -1e308]}}',
             "focal length",
         ),
-        # sacre_coeur1.jpg is 1024x731: intrinsics of a portrait image are not its camera
-        (
-            '{"map": "landmarks", "intrinsics": {"model": "PINHOLE", "width": 731, "height": 1024, '
-            '"params": [900, 900, 365, 512]}}',
-            "the intrinsics describe a 731x1024 image and the photo is 1024x731 (turned",
-        ),
         ('{"map": "landmarks", "init_pose": [Infinity, 0, 0, 0, 0, 0, 0]}', "finite number"),
         ('{"map": "landmarks", "init_pose": [0, 0, 0, 0, 0, 0, 0]}', "quaternion"),
         ('{"map": "landmarks", "prior": {"lat": NaN, "lon": 0, "radius_m": 5}}', "finite number"),
@@ -269,13 +262,6 @@ def test_hostile_options_get_a_422_with_the_reason(server, shared_data, options,
     r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
     assert r.status_code == 422, r.text
     assert message in r.json()["error"]["message"]
-
-
-def test_intrinsics_are_checked_against_the_photo_only_when_refine_reads_them(server, shared_data):
-    portrait = {"model": "PINHOLE", "width": 731, "height": 1024, "params": [900, 900, 365, 512]}
-    options = json.dumps({"map": "landmarks", "until": "retrieve", "intrinsics": portrait})
-    r = post(server, shared_data / "pairs" / "sacre_coeur1.jpg", data={"options": options})
-    assert r.status_code == 200, r.text
 
 
 def test_serve_refuses_stage_addresses_without_a_distributed_gateway(tmp_path, capsys):

@@ -586,5 +586,14 @@ def test_inputs_that_size_allocations_are_bounded_and_the_server_keeps_answering
         for png in body.get("images", {}).values():
             with Image.open(io.BytesIO(base64.b64decode(png))) as img:
                 assert max(img.size) <= 10_000, img.size  # drawn at a bounded size, not the upload's
+        if options.get("intrinsics", {}).get("width") == 1:
+            # a 1x1 camera is not this 320x240 photo's: refine says so (it was stretched to fit)
+            assert refine["status"] == "skipped" and "the aspect ratios differ" in refine["reason"], refine
+    # the sensor's intrinsics with the photo turned: refine skipped, naming the turn, the answer stands
+    turned = {"model": "PINHOLE", "width": 240, "height": 320, "params": [300.0, 300.0, 120.0, 160.0]}
+    r = post(url, queries[0].read_bytes(), {}, json.dumps({"map": name, "intrinsics": turned}))
+    refine = next(s for s in r.json()["stages"] if s["stage"] == "refine")
+    assert r.status_code == 200 and r.json()["location"] is not None, r.text
+    assert refine["status"] == "skipped" and "is 320x240 (turned: give the width and height" in refine["reason"], refine
     r = post(url, queries[0].read_bytes(), {"map": name})
     assert r.status_code == 200 and r.json()["location"] is not None, r.text

@@ -26,7 +26,6 @@ import numpy as np
 from services.common.calibration import AccuracyRadius, Calibration, is_calibration, retrieval_margin
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
-from services.common.geometry import Camera
 from services.common.georegistration import geo_pose, model_frame_pose
 from services.common.images import ExifFocal
 from services.common.mapstore import MapArtifact
@@ -126,9 +125,6 @@ class Cascade:
         if not options.map:
             raise InvalidOption("name a map: the request gave none and the server has no default map")
         map_ref, artifact = self.resolve(options.map)
-        if options.intrinsics is not None and options.until == Stage.REFINE:  # the only stage that reads them
-            # the photo's size is known only once it is decoded
-            Camera.from_dict(options.intrinsics.model_dump()).check_describes(rgb.shape[1], rgb.shape[0])
         result = LocalizeResult(
             request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [], {"decode": decode_ms}
         )

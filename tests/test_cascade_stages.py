@@ -416,3 +416,20 @@ def test_images_no_cell_search_can_reach_keep_retrieval_exhaustive(shared_data, 
     retrieve = stage(cascade.localize(read_image_file(query), LocalizeOptions(map="lm", until="retrieve")), "retrieve")
     assert retrieve.detail["scope"] == "exhaustive" and retrieve.detail["searched"] == 18
     assert "89% of images reachable by cell" in retrieve.detail["fallback"]
+
+
+def test_the_warm_up_refines_the_first_database_image_before_the_map_is_ready(town, caplog):
+    """The re-ranking's features, the SfM model, its SIFT workers and MCLoc's graphs loaded in
+    the first request's budget (its refine took 15.8 s after `/readyz` said ready); the warm-up
+    now localizes the map's first database image to refine, and PnP finds it."""
+    import logging
+
+    from services.gateway.warmup import warm_localization
+
+    artifact, _ = town
+    registry = MapRegistry(artifact.dir.parent.parent)  # a new process's registry and stages
+    cascade = Cascade(registry, in_process_stages(registry))
+    with caplog.at_level(logging.INFO, logger="vloc.health"):
+        warm_localization(cascade)(artifact.name, artifact.version)
+    [line] = [r.getMessage() for r in caplog.records if "refine warmed up" in r.getMessage()]
+    assert line.startswith(f"map {artifact.name}: refine warmed up in ") and line.endswith("(ok)"), line

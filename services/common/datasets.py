@@ -326,6 +326,13 @@ def read_csv(csv_path: Path, image_root: Path | None = None) -> Dataset:
     return dataset
 
 
+def _exif_ascii(value) -> str:
+    """An EXIF ASCII tag as text: Pillow gives str or bytes, writers pad with NULs or spaces."""
+    if isinstance(value, bytes):
+        value = value.decode("ascii", "replace")
+    return str(value or "").strip("\x00 ")
+
+
 def _gps_degrees(values, ref, axis: str, hemispheres: str) -> float:
     """A GPS coordinate tag (degrees, minutes, seconds as rationals; writers also give degrees
     alone or degrees and decimal minutes) and its reference letter, as signed degrees; a
@@ -335,9 +342,7 @@ def _gps_degrees(values, ref, axis: str, hemispheres: str) -> float:
         raise ValueError(f"EXIF GPS {axis} {values!r} is empty or not degrees[, minutes[, seconds]] (0/0: no fix)")
     if any(not 0 <= v < 60 for v in parts[1:]):
         raise ValueError(f"EXIF GPS {axis} {values!r} has minutes or seconds outside [0, 60)")
-    if isinstance(ref, bytes):
-        ref = ref.decode("ascii", "replace")
-    letter = str(ref or "").strip("\x00 ").upper()
+    letter = _exif_ascii(ref).upper()
     if letter not in tuple(hemispheres):  # (a str: '' is in every one)
         raise ValueError(
             f"EXIF GPS {axis} has no {'/'.join(hemispheres)} reference ({ref!r}): its hemisphere is unknown"
@@ -354,7 +359,7 @@ def _exif_gps(path: Path) -> tuple[float, float] | None:
     if not gps or 2 not in gps or 4 not in gps:
         return None
     status = gps.get(9)  # GPSStatus: A measurement in progress, V measurement void
-    if str(status.decode("ascii", "replace") if isinstance(status, bytes) else status or "").strip("\x00 ") == "V":
+    if _exif_ascii(status) == "V":
         raise ValueError("EXIF GPS status is V (void): the camera had no fix")
     lat = _gps_degrees(gps[2], gps.get(1), "latitude", "NS")
     lon = _gps_degrees(gps[4], gps.get(3), "longitude", "EW")

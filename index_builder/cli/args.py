@@ -13,6 +13,8 @@ import typing
 
 from services.common.config import PORTS, check_address, is_port
 
+MAPS_DIR_HELP = "where maps live (default $VLOC_MAPS_DIR or ./maps)"  # every command that reads maps
+
 
 class UsageError(ValueError):
     """A command-line value the command cannot take (exit 2, as a usage error)."""

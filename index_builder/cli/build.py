@@ -6,7 +6,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from index_builder.cli.args import UsageError, checked_options, parse_floats, parse_kv, parse_resize, positive_number
+from index_builder.cli.args import (
+    MAPS_DIR_HELP,
+    UsageError,
+    checked_options,
+    parse_floats,
+    parse_kv,
+    parse_resize,
+    positive_number,
+)
 from services.common.config import Settings
 from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES
 from services.contracts.query_processing import DEFAULT_QUERY_PROCESSING, QueryProcessing
@@ -203,7 +211,7 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("source", type=Path, help="image folder (VPR names or EXIF GPS) or CSV file")
     p.add_argument("--name", required=True, help="map name (letters, digits, . _ -)")
-    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--maps-dir", type=Path, help=MAPS_DIR_HELP)
     p.add_argument("--image-root", type=Path, help="folder the CSV's paths are relative to (default: the CSV's folder)")
     p.add_argument(
         "--model", default=DEFAULT_MODEL, choices=list(MODELS), help=f"descriptor model (default {DEFAULT_MODEL})"
@@ -328,7 +336,7 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("map", help="the map's name")
     p.add_argument("version", nargs="?", help="the version to publish (default: list them)")
-    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--maps-dir", type=Path, help=MAPS_DIR_HELP)
     p.set_defaults(func=cmd_publish)
 
     p = sub.add_parser(
@@ -345,7 +353,7 @@ def add_parsers(sub) -> None:
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images")
     p.add_argument("--map", required=True, help="the published map's name")
     p.add_argument("--version", help="map version (default: the published one)")
-    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--maps-dir", type=Path, help=MAPS_DIR_HELP)
     p.add_argument(
         "--threshold",
         type=positive_number,
@@ -405,7 +413,7 @@ def add_parsers(sub) -> None:
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
     p.add_argument("--map", required=True, help="the published map's name")
     p.add_argument("--version", help="version to start from (default: the published one)")
-    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--maps-dir", type=Path, help=MAPS_DIR_HELP)
     p.add_argument("--no-publish", action="store_true", help="write the new version without switching CURRENT to it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_calibrate, publishes=True)

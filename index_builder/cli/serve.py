@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from index_builder.cli.args import address, port_number
+from index_builder.cli.args import MAPS_DIR_HELP, address, port_number
 from services.common.config import Settings
 from services.common.errors import InvalidOption
 from services.common.tls import TlsFiles
@@ -146,7 +146,7 @@ def add_parsers(sub) -> None:
         "runs one stage service.",
     )
     p.add_argument("role", nargs="?", default="gateway", choices=["gateway", *STAGE_PORTS], help="what to serve")
-    p.add_argument("--maps-dir", type=Path, help="where maps live (default $VLOC_MAPS_DIR or ./maps)")
+    p.add_argument("--maps-dir", type=Path, help=MAPS_DIR_HELP)
     p.add_argument("--map", help="default map for requests that name none")
     p.add_argument("--host", help="gateway: REST interface (stage services listen on $VLOC_GRPC_HOST)")
     p.add_argument("--port", type=port_number, help=f"gateway: REST port (8000); stage: gRPC port ({STAGE_PORTS})")

@@ -345,7 +345,6 @@ def build_map(
             Path(maps_dir) / check_map_name(name) / f".work-{key}", len(table), options.chunk_size
         )
     seconds["ingest"] = time.perf_counter() - start
-
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)
     # a factory FAISS refuses, or one this map has too few images to train, fails now
     check_enough_to_train(
@@ -363,26 +362,32 @@ def build_map(
         model, json.dumps({"name": options.model, "config": model_config, "weights": options.model_weights})
     )
     extractor = DescriptorExtractor(network, options.preprocess, batch_size=options.batch_size)
-    # everything is written into the writer's staging directory; leaving this block by an
-    # exception (or Ctrl-C) deletes it and leaves the published map untouched
-    with MapWriter(maps_dir, name, options.version) as writer:
-        result = _build_into(
-            writer,
-            source,
-            dataset,
-            table,
-            problems,
-            extractor,
-            model_config,
-            options,
-            seconds,
-            start,
-            chunks,
-            on_progress,
-        )
     if chunks:
-        result.chunks = {"total": chunks.count, "reused": chunks.reused, "size": chunks.size}
-        chunks.remove()  # published: nothing left to resume
+        chunks.claim()  # the same job queued twice: the second fails here, not into the first's chunks
+    try:
+        # everything is written into the writer's staging directory; leaving this block by an
+        # exception (or Ctrl-C) deletes it and leaves the published map untouched
+        with MapWriter(maps_dir, name, options.version) as writer:
+            result = _build_into(
+                writer,
+                source,
+                dataset,
+                table,
+                problems,
+                extractor,
+                model_config,
+                options,
+                seconds,
+                start,
+                chunks,
+                on_progress,
+            )
+        if chunks:
+            result.chunks = {"total": chunks.count, "reused": chunks.reused, "size": chunks.size}
+            chunks.remove()  # published: nothing left to resume
+    finally:
+        if chunks:
+            chunks.release()  # a failed build leaves its chunks, unowned, for its next try
     return result
 
 

@@ -7,16 +7,24 @@ the build's :func:`index_builder.build.work_key`; a re-run of the same build (af
 was killed) loads the saved chunks and extracts only the others. The work directory lives in
 the map's directory (``<maps>/<map>/.work-<key>``, hidden like the staging directories: neither
 a version nor a map) and is removed once the map is published.
+
+One build at a time owns a work directory: :meth:`ExtractionChunks.claim` takes an exclusive
+``flock`` on ``.work-<key>.lock`` beside it, which the kernel releases when the process dies,
+so a worker killed mid-build never leaves it held, while the same job queued twice fails its
+second copy at once instead of extracting into, and deleting, the first one's chunks.
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import shutil
 from pathlib import Path
 
 import numpy as np
+
+from services.common.errors import BuildInProgress
 
 log = logging.getLogger("vloc.build")
 
@@ -30,6 +38,37 @@ class ExtractionChunks:
         self.directory, self.images, self.size = Path(directory), count, size
         self.count = -(-count // size)
         self.reused = 0
+        self.lock_path = self.directory.with_name(self.directory.name + ".lock")
+        self._lock_fd: int | None = None
+
+    def claim(self) -> None:
+        """Own the work directory until :meth:`remove` or :meth:`release`; BuildInProgress if
+        another process owns it."""
+        self.directory.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise BuildInProgress(
+                    f"the same build (same dataset, options and images) is already running in another "
+                    f"job or process, which holds {self.lock_path}: its map is published when it "
+                    f"finishes; queue this one again afterwards if you want a second version"
+                ) from None
+            try:  # the owner that just finished unlinked the file we opened: lock the new one
+                current = os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                current = None
+            if current == os.fstat(fd).st_ino:
+                self._lock_fd = fd
+                return
+            os.close(fd)
+
+    def release(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     def bounds(self, c: int) -> tuple[int, int]:
         return c * self.size, min((c + 1) * self.size, self.images)
@@ -76,4 +115,8 @@ class ExtractionChunks:
         os.replace(tmp, self.path(c))
 
     def remove(self) -> None:
+        """Delete the saved chunks and the lock file (while still holding it), then release it."""
         shutil.rmtree(self.directory, ignore_errors=True)
+        if self._lock_fd is not None:
+            self.lock_path.unlink(missing_ok=True)
+        self.release()

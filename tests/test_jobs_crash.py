@@ -168,3 +168,45 @@ def test_a_killed_build_on_its_last_try_fails_with_the_reason(queue, redis_url, 
     assert len(job["interruptions"]) == 1 and job["retries_left"] == 0
     assert current_version(maps, "corridor") == before and list_versions(maps, "corridor") == [before]
     print(f"crash, no retry left: {time.monotonic() - started:.1f} s")
+
+
+HOLD_WORK_DIRECTORY = """
+import sys, time
+from index_builder.chunks import ExtractionChunks
+ExtractionChunks(sys.argv[1], 1).claim()
+print("held", flush=True)
+time.sleep(600)
+"""
+
+
+def test_the_same_build_running_twice_fails_the_copy_and_a_dead_owner_frees_it(maps, subset):
+    """Two identical queued jobs share one work directory (its name is the build's key): the
+    second, extracting into it while the first publishes and deletes it, lost chunks under the
+    first. While another process owns the directory the copy is refused with the reason and
+    nothing of the first's is touched; once that process is SIGKILLed (a worker dies) the kernel
+    has released it and the same job builds and publishes."""
+    from index_builder.build import work_key
+    from index_builder.build_job import run_build_job
+    from services.common.datasets import load_dataset
+    from services.common.errors import BuildInProgress
+
+    job = BuildJob.create(subset, "corridor", BuildOptions(chunk_size=CHUNK))
+    key = work_key(Path(job.source), None, job.name, job.options, load_dataset(subset))
+    work = maps / "corridor" / f".work-{key}"
+    work.mkdir()
+    (work / "chunk-00000.npz").write_bytes(b"the first job's chunk")
+    owner = subprocess.Popen([sys.executable, "-c", HOLD_WORK_DIRECTORY, str(work)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert owner.stdout.readline().strip() == "held"
+        before = list_versions(maps, "corridor")
+        with pytest.raises(BuildInProgress, match="the same build .* is already running in another job or process"):
+            run_build_job(job.to_spec(), maps)
+        assert (work / "chunk-00000.npz").read_bytes() == b"the first job's chunk"
+        assert list_versions(maps, "corridor") == before
+    finally:
+        owner.kill()
+        owner.wait()
+    result = run_build_job(job.to_spec(), maps)  # the unreadable chunk is extracted again
+    assert result["images"] == 23 and result["chunks"]["reused"] == 0
+    assert current_version(maps, "corridor") == result["version"] not in before
+    assert not list((maps / "corridor").glob(".work-*")), "the work directory and its lock are removed"

@@ -163,6 +163,15 @@ class SequenceTooLong(InvalidInput):
     grpc_status = "OUT_OF_RANGE"
 
 
+class BuildInProgress(VlocError):
+    """The same build (same source, options and images) is running in another process: the two
+    would share, and the first to publish delete, one work directory of saved chunks."""
+
+    code = "build_in_progress"
+    http_status = 409
+    grpc_status = "ALREADY_EXISTS"
+
+
 class StreamStalled(VlocError):
     """A stream that sent no frame for too long: it is closed so it holds no server thread."""
 

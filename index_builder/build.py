@@ -170,6 +170,51 @@ def without_unreadable_images(dataset: Dataset, progress: bool) -> Dataset:
     return replace(dataset, records=kept, problems=problems)
 
 
+# two listings of one file nearer than this are one photo listed twice (a folder copied into
+# itself, a CSV row repeated), not two photos of one place
+SAME_PLACE_M = 1.0
+
+
+def without_copies(dataset: Dataset) -> Dataset:
+    """The dataset less the byte-for-byte copies of an image listed before them at the same
+    place, each moved to the problems naming the image it copies: a photo in the map twice is
+    its own nearest neighbour, which retrieval and the build's calibration would both read as
+    a second view. The same bytes at another place (a video's blank frames, a train's stops)
+    are kept, with one warning. Only files that share their size with another are read."""
+    records = dataset.records
+    by_size: dict[int, list[int]] = {}
+    for i, record in enumerate(records):
+        by_size.setdefault((dataset.root / record.path).stat().st_size, []).append(i)
+    first_of: dict[str, int] = {}
+    copy_of: dict[int, int] = {}
+    elsewhere = []
+    for group in (g for g in by_size.values() if len(g) > 1):
+        for i in group:
+            j = first_of.setdefault(sha256_file(dataset.root / records[i].path), i)
+            if j == i:
+                continue
+            a, b = records[i], records[j]
+            same_zone = (a.zone, a.letter) == (b.zone, b.letter)
+            if same_zone and np.hypot(a.east - b.east, a.north - b.north) < SAME_PLACE_M:
+                copy_of[i] = j
+            else:
+                elsewhere.append((a.path, b.path))
+    if elsewhere:
+        log.warning(
+            "the same bytes at different places: %d images (e.g. %s, as %s): kept, but retrieval "
+            "cannot tell them apart (blank frames?)",
+            len(elsewhere),
+            *elsewhere[0],
+        )
+    if not copy_of:
+        return dataset
+    problems = list(dataset.problems) + [
+        Problem(records[i].path, f"a copy of {records[j].path} (the same bytes at the same place): kept once")
+        for i, j in sorted(copy_of.items())
+    ]
+    return replace(dataset, records=[r for i, r in enumerate(records) if i not in copy_of], problems=problems)
+
+
 def read_dataset_image(dataset: Dataset, i: int) -> np.ndarray:
     path = dataset.root / dataset.records[i].path
     try:
@@ -318,7 +363,7 @@ def build_map(
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     check_build_request(source, name, options, maps_dir)
-    dataset = without_unreadable_images(load_dataset(Path(source), image_root), options.progress)
+    dataset = without_copies(without_unreadable_images(load_dataset(Path(source), image_root), options.progress))
     problems = [str(p) for p in dataset.problems]
     for problem in problems[:20]:
         log.warning("skipped %s", problem)

@@ -271,6 +271,33 @@ def test_unreadable_images_are_skipped_and_reported_before_extraction(tmp_path):
         without_unreadable_images(Dataset(root=tmp_path, records=records[1:]), progress=False)
 
 
+def test_a_photo_listed_twice_at_one_place_is_kept_once_and_blank_frames_elsewhere_stay(tmp_path, caplog):
+    """A folder copied into itself put every photo in the map twice: each its own nearest
+    neighbour, a second 'view' that retrieval and the calibration's pseudo-queries find. The
+    same bytes at another place (Nordland's first 17 frames are one blank frame, 10 m apart)
+    are two places, kept with a warning."""
+    from index_builder.build import without_copies
+    from services.common.datasets import Dataset, ImageRecord
+
+    photo, other = _jpeg(64, 48), _jpeg(48, 64)
+    (tmp_path / "backup").mkdir()
+    for name, data in {"a.jpg": photo, "backup/a.jpg": photo, "b.jpg": other, "far.jpg": photo}.items():
+        (tmp_path / name).write_bytes(data)
+    records = [
+        ImageRecord.from_latlon("a.jpg", 45.0, 9.0),
+        ImageRecord.from_latlon("b.jpg", 45.0, 9.0),
+        ImageRecord.from_latlon("backup/a.jpg", 45.0, 9.0),
+        ImageRecord.from_latlon("far.jpg", 45.0, 9.001),  # 79 m east
+    ]
+    with caplog.at_level("WARNING", logger="vloc.build"):
+        checked = without_copies(Dataset(root=tmp_path, records=records))
+    assert [r.path for r in checked.records] == ["a.jpg", "b.jpg", "far.jpg"]
+    assert [str(p) for p in checked.problems] == [
+        "backup/a.jpg: a copy of a.jpg (the same bytes at the same place): kept once"
+    ]
+    assert "the same bytes at different places: 1 images (e.g. far.jpg, as a.jpg): kept" in caplog.text
+
+
 def _jpeg(width: int, height: int) -> bytes:
     import io
 

@@ -156,3 +156,28 @@ def test_a_map_geo_registered_before_the_exact_conversion_keeps_its_flat_one():
     assert 0.7 < apart < 1.5  # what the exact conversion corrects at 3 km
     with pytest.raises(ValueError, match="unknown geo conversion 'spherical'"):
         GeoRegistration.from_dict({"lat": 45.0, "lon": 7.0, "height": 0.0, "conversion": "spherical"})
+
+
+@pytest.mark.parametrize("lat", [45.0, -33.9, 69.6])
+def test_heading_and_geopose_rotation_are_north_at_the_camera_not_at_the_anchor(lat):
+    """A camera 20 km east of the map's anchor looking along its own meridian: the scene frame's
+    north is the anchor's, which turns from the camera's by the meridians' convergence (0.18 deg
+    at 45 N here); its compass heading read 359.82 deg and its GeoPose was turned as much. The
+    oracle: the target points 10 m along the camera's meridian and parallel."""
+    from services.common.geometry import Pose, quat_to_matrix
+    from services.common.georegistration import geo_pose
+
+    geo = GeoRegistration(lat, 7.0, 0.0)
+    camera_lat, camera_lon, _ = geo.to_latlon([[20_000.0, 0.0, 0.0]])[0]
+    north_step = 10.0 / 111_000.0
+    east_step = 10.0 / (111_000.0 * math.cos(math.radians(camera_lat)))
+    eye = geo.from_latlon(camera_lat, camera_lon, 1.6)[0]
+    for target, heading in (((camera_lat + north_step, camera_lon), 0.0), ((camera_lat, camera_lon + east_step), 90.0)):
+        ahead = geo.from_latlon(*target, 1.6)[0]
+        pose = Pose.look_at(eye, ahead, up=geo.from_latlon(camera_lat, camera_lon, 11.6)[0] - eye)
+        block = geo_pose(geo.to_dict(), pose.qvec, pose.tvec)
+        off = (block["heading_deg"] - heading + 180.0) % 360.0 - 180.0
+        assert abs(off) <= 0.01, block["heading_deg"]  # 0.01: heading_deg's rounding
+        forward_enu = quat_to_matrix(block["enu_quaternion_wxyz"]) @ [0.0, 0.0, 1.0]
+        expected = [math.sin(math.radians(heading)), math.cos(math.radians(heading)), 0.0]
+        assert np.allclose(forward_enu, expected, atol=2e-5), forward_enu

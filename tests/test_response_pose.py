@@ -17,6 +17,7 @@ POSE = {
     "frame": "scene",
     "position": [0.0, 42.0, 1.6],
     "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0],
+    "enu_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0],
     "world_to_camera": {"qvec": [1.0, 0.0, 0.0, 0.0], "tvec": [0.0, -42.0, -1.6]},
     "lat": 48.80038,
     "lon": 2.3,

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.common.geometry import Pose
+from services.common.geometry import Pose, matrix_to_quat
 
 WGS84_A = 6_378_137.0
 WGS84_E2 = 6.69437999014e-3
@@ -141,11 +141,20 @@ class GeoRegistration:
         origin = geodetic_to_ecef(self.lat, self.lon, self.height)
         return (geodetic_to_ecef(lat, lon, height) - origin) @ self._axes().T
 
+    def to_local_enu(self, lat: float, lon: float) -> np.ndarray:
+        """The rotation from this frame's axes to east-north-up at (``lat``, ``lon``): north
+        turns with the meridians away from the anchor (0.009 deg per km at 45 deg N; GeoPose's
+        and a compass's frame is the one at the camera). The flat conversion's frame is a grid
+        whose north is north everywhere: identity."""
+        if self.conversion == LEGACY_FLAT:
+            return np.eye(3)
+        return replace(self, lat=lat, lon=lon)._axes() @ self._axes().T
+
     def pose_to_geo(self, pose: Pose) -> dict:
         """Latitude, longitude, height of the camera and its compass heading (degrees clockwise
-        from north of the viewing direction)."""
+        from the north at the camera of the viewing direction)."""
         lat, lon, height = self.to_latlon(pose.center[None])[0]
-        forward = pose.R[2]
+        forward = self.to_local_enu(lat, lon) @ pose.R[2]
         heading = math.degrees(math.atan2(forward[0], forward[1])) % 360.0
         return {"lat": float(lat), "lon": float(lon), "height": float(height), "heading": heading}
 
@@ -162,10 +171,13 @@ class GeoRegistration:
 def geo_pose(geo_section: dict, qvec, tvec) -> dict:
     """The pose block of a response: centre and camera-to-world rotation in the scene frame,
     and lat/lon/height/heading. The scene frame is east-north-up, so the camera-to-world
-    quaternion is also the rotation from the camera frame (x right, y down, z forward) to the
-    local ENU tangent frame that GeoPose uses."""
+    quaternion is the rotation from the camera frame (x right, y down, z forward) to ENU at
+    the map's anchor; ``enu_quaternion_wxyz`` is the one to ENU at the camera, which GeoPose
+    uses (they differ by the angle between the two verticals: 0.009 deg per km)."""
     pose = Pose(tuple(qvec), tuple(tvec))
-    geo = GeoRegistration.from_dict(geo_section).pose_to_geo(pose)
+    registration = GeoRegistration.from_dict(geo_section)
+    geo = registration.pose_to_geo(pose)
+    camera_to_enu = registration.to_local_enu(geo["lat"], geo["lon"]) @ pose.R.T
     w, x, y, z = pose.inverse().qvec
     return {
         "frame": "scene (x east, y north, z up, metres)",
@@ -176,6 +188,7 @@ def geo_pose(geo_section: dict, qvec, tvec) -> dict:
         "lon": geo["lon"],
         "height": geo["height"],
         "heading_deg": round(geo["heading"], 2),
+        "enu_quaternion_wxyz": [float(v) for v in matrix_to_quat(camera_to_enu)],
     }
 
 
@@ -333,4 +346,5 @@ def model_frame_pose(qvec, tvec) -> dict:
         "lon": None,
         "height": None,
         "heading_deg": None,
+        "enu_quaternion_wxyz": None,
     }

@@ -421,7 +421,7 @@ def to_response(result: LocalizeResult) -> dict:
 
 def geopose(result: LocalizeResult) -> dict:
     pose, loc = result.pose, result.location
-    w, x, y, z = pose["quaternion_wxyz"]
+    w, x, y, z = pose["enu_quaternion_wxyz"]
     return {
         "id": result.request_id,
         "timestamp": int(time.time() * 1000),

@@ -51,7 +51,12 @@ class PoseOut(Out):
     lat: float | None = None
     lon: float | None = None
     height: float | None = None
-    heading_deg: float | None = None
+    heading_deg: float | None = Field(None, description="compass heading of the view, from north at the camera")
+    enu_quaternion_wxyz: list[float] | None = Field(
+        None,
+        description="camera-to-ENU rotation, w x y z, in east-north-up at the camera (GeoPose's frame); "
+        "quaternion_wxyz is in the scene frame, ENU at the map's anchor, 0.009 deg apart per km",
+    )
     score: float = Field(description="mean feature distance between the query and the render (lower is better)")
     steps: int
     status: str = Field(description="ok (converged), timeout (budget spent first), low_confidence")

@@ -11,8 +11,10 @@ import functools
 import hashlib
 import json
 import logging
+import os
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -154,17 +156,27 @@ class BuildResult:
 
 
 def without_unreadable_images(dataset: Dataset, progress: bool) -> Dataset:
-    """The dataset less the images whose header is not one vloc decodes (not an image, a
-    format it does not take, damaged, too large), each moved to the problems with its reason:
-    skipped and reported like a malformed name, before any extraction, instead of stopping the
-    build at the first one. Damage past the header shows only when decoded (below)."""
-    kept, problems = [], list(dataset.problems)
-    for record in tqdm(dataset.records, desc="checking images", unit="img", disable=not progress, leave=False):
+    """The dataset less the images vloc cannot decode (not an image, a format it does not take,
+    too large, a damaged header, pixel data cut short), each moved to the problems with its
+    reason: skipped and reported like a malformed name, before any extraction, instead of
+    stopping the build at the first one (:func:`check_image_file` decodes every file)."""
+
+    def problem(record) -> Problem | None:
         try:
             check_image_file(dataset.root / record.path)
-            kept.append(record)
         except (OSError, VlocError) as exc:
-            problems.append(Problem(record.path, getattr(exc, "message", None) or str(exc)))
+            return Problem(record.path, getattr(exc, "message", None) or str(exc))
+        return None
+
+    kept, problems = [], list(dataset.problems)
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # decoders release the GIL
+        checked = pool.map(problem, dataset.records)
+        bar = tqdm(checked, total=len(dataset.records), desc="checking images", unit="img", disable=not progress)
+        for record, found in zip(dataset.records, bar):
+            if found is None:
+                kept.append(record)
+            else:
+                problems.append(found)
     if not kept:
         raise DatasetError(f"{dataset.root}: none of its {len(problems)} images can be read; the first, {problems[0]}")
     return replace(dataset, records=kept, problems=problems)
@@ -219,7 +231,7 @@ def read_dataset_image(dataset: Dataset, i: int) -> np.ndarray:
     path = dataset.root / dataset.records[i].path
     try:
         return read_image_file(path)
-    except (OSError, VlocError) as exc:  # its header passed the check: damage further in stops the build
+    except (OSError, VlocError) as exc:  # it decoded in the check: changed since, it stops the build
         raise DatasetError(
             f"cannot read {path}: {getattr(exc, 'message', exc)}; the build stops and publishes nothing: "
             "replace or remove the file and build again"

@@ -250,13 +250,20 @@ def test_unreadable_images_are_skipped_and_reported_before_extraction(tmp_path):
     from services.common.datasets import Dataset, ImageRecord
     from services.common.errors import DatasetError
 
-    good = io.BytesIO()
+    good, noisy, noisy_png = io.BytesIO(), io.BytesIO(), io.BytesIO()
     Image.new("RGB", (64, 48), (90, 120, 30)).save(good, format="JPEG")
+    pixels = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    Image.fromarray(pixels).save(noisy, format="JPEG")
+    Image.fromarray(pixels).save(noisy_png, format="PNG")
     files = {
         "good.jpg": good.getvalue(),
         "cut.jpg": good.getvalue()[:40],
         "text.jpg": b"not a photo",
         "tiny.jpg": _jpeg(8, 8),
+        # an interrupted copy: the header whole, the pixel data cut at 60 %; it stopped a build
+        # when the extraction reached it
+        "copying.jpg": noisy.getvalue()[: len(noisy.getvalue()) * 6 // 10],
+        "copying.png": noisy_png.getvalue()[: len(noisy_png.getvalue()) * 6 // 10],
     }
     for name, data in files.items():
         (tmp_path / name).write_bytes(data)
@@ -264,10 +271,12 @@ def test_unreadable_images_are_skipped_and_reported_before_extraction(tmp_path):
     checked = without_unreadable_images(Dataset(root=tmp_path, records=records), progress=False)
     assert [r.path for r in checked.records] == ["good.jpg"]
     reasons = {p.file: p.reason for p in checked.problems}
-    assert reasons.keys() == {"cut.jpg", "text.jpg", "tiny.jpg"}
+    assert reasons.keys() == {"cut.jpg", "text.jpg", "tiny.jpg", "copying.jpg", "copying.png"}
+    assert "the JPEG data is truncated or corrupt (image file is truncated" in reasons["copying.jpg"]
+    assert "the PNG data is corrupt" in reasons["copying.png"]
     assert "header is corrupt" in reasons["cut.jpg"] and "not an image Pillow recognises" in reasons["text.jpg"]
     assert "at least 16x16" in reasons["tiny.jpg"]
-    with pytest.raises(DatasetError, match="none of its 3 images can be read; the first, cut.jpg: "):
+    with pytest.raises(DatasetError, match="none of its 5 images can be read; the first, cut.jpg: "):
         without_unreadable_images(Dataset(root=tmp_path, records=records[1:]), progress=False)
 
 

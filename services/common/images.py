@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -161,10 +162,49 @@ def open_checked(source, max_pixels: int) -> Image.Image:
 
 
 def check_image_file(path, max_pixels: int = 200_000_000) -> None:
-    """:func:`open_checked` on a file (the file's own OSError, say permission, raised as it is):
-    what a build checks of every image before it extracts one."""
+    """What a build checks of every image before it extracts one (the file's own OSError, say
+    permission, raised as it is): :func:`open_checked` on its header, then every byte of its
+    pixel data decoded as :func:`decode_photo` decodes it, a JPEG at an eighth of its size (its
+    whole entropy-coded data is still read: 0.7x the time of a full decode), so that a file cut
+    short past its header (an interrupted copy) is skipped with its reason, not the build
+    stopped when the extraction reaches it."""
     with open(path, "rb") as handle:
-        open_checked(handle, max_pixels).close()
+        data = handle.read()
+    img = open_checked(io.BytesIO(data), max_pixels)
+    if img.format == "JPEG":
+        img.draft("RGB", (max(1, img.width // 8), max(1, img.height // 8)))
+    _load_pixels(img, data)
+
+
+def _load_pixels(img: Image.Image, data: bytes) -> None:
+    """Decode ``img`` (opened by :func:`open_checked` from ``data``); :class:`InvalidImage` if
+    the data is damaged."""
+    if img.format == "PNG":
+        # load() checks no IDAT checksum: a PNG whose pixel data is damaged would decode, silently,
+        # with rows of garbage or black; verify() checks every chunk's CRC (no decompression)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                Image.open(io.BytesIO(data)).verify()
+        except Exception as exc:  # noqa: BLE001 - whatever the checker raises, the bytes are bad
+            raise InvalidImage(f"the PNG data is corrupt ({exc}); re-export the photo") from None
+    try:
+        if img.format == "WEBP":  # the one decoder that applies Pillow's pixel limit again; ours was checked
+            with _PILLOW_LIMIT_LIFTED:
+                previous, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+                try:
+                    img.load()
+                finally:
+                    Image.MAX_IMAGE_PIXELS = previous
+        else:
+            img.load()
+    except Exception as exc:  # noqa: BLE001 - decoders raise OSError, SyntaxError, ValueError, struct.error, ...
+        raise InvalidImage(f"the {img.format} data is truncated or corrupt ({exc}); re-export the photo") from None
+
+
+# Pillow's limit is a module global: two threads lifting and restoring it at once could leave it
+# lifted for every later image of the process
+_PILLOW_LIMIT_LIFTED = threading.Lock()
 
 
 def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
@@ -185,22 +225,8 @@ def decode_photo(data: bytes, max_bytes: int, max_pixels: int) -> DecodedImage:
             limit_bytes=max_bytes,
         )
     img = open_checked(io.BytesIO(data), max_pixels)
-    if img.format == "PNG":
-        # load() checks no IDAT checksum: a PNG whose pixel data is damaged would decode, silently,
-        # with rows of garbage or black; verify() checks every chunk's CRC (no decompression)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-                Image.open(io.BytesIO(data)).verify()
-        except Exception as exc:  # noqa: BLE001 - whatever the checker raises, the bytes are bad
-            raise InvalidImage(f"the PNG data is corrupt ({exc}); re-export the photo") from None
+    _load_pixels(img, data)
     try:
-        previous = Image.MAX_IMAGE_PIXELS
-        Image.MAX_IMAGE_PIXELS = None  # our own limit was checked above
-        try:
-            img.load()
-        finally:
-            Image.MAX_IMAGE_PIXELS = previous
         focal = exif_focal_length(img)
         img = ImageOps.exif_transpose(img)
         rgb = img.convert("RGB")

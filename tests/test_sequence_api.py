@@ -191,6 +191,41 @@ def test_open_streams_are_bounded_and_the_server_keeps_answering(server, queries
             release.set()
 
 
+def test_streams_cancelled_as_they_open_give_their_slots_back(server, queries):
+    """A stream cancelled before its handler ran kept its slot for ever (gRPC runs no callback
+    for a call already over, and the slot was given back only by one): a hundred opened and
+    cancelled at once left every slot taken, and each later stream RESOURCE_EXHAUSTED until a
+    restart. Afterwards the server must still open MAX_STREAMS streams at once."""
+    import threading
+
+    image = queries[10].read_bytes()
+
+    def one_frame_then_wait(release):
+        yield pb.Frame(image=image, index=0, options=OPTIONS)
+        release.wait(120)
+
+    never = threading.Event()
+    for _ in range(100):
+        stub(server).LocalizeSequence(one_frame_then_wait(never), timeout=30).cancel()
+    never.set()
+    releases = [threading.Event() for _ in range(MAX_STREAMS)]
+    deadline = time.monotonic() + 30  # the cancelled calls end on the server's side
+    try:
+        while True:
+            streams = [stub(server).LocalizeSequence(one_frame_then_wait(r), timeout=300) for r in releases]
+            try:
+                assert [next(s).index for s in streams] == [0] * MAX_STREAMS
+                break
+            except grpc.RpcError as exc:
+                assert exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and time.monotonic() < deadline, exc
+                for s in streams:
+                    s.cancel()
+                time.sleep(0.5)
+    finally:
+        for release in releases:
+            release.set()
+
+
 def test_a_stalled_stream_is_closed(server, queries):
     def stalls():
         yield pb.Frame(image=queries[0].read_bytes(), index=0, options=OPTIONS)

@@ -201,7 +201,17 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                     "retry when one has ended, or localize frames one by one with Localize"
                 ),
             )
-        context.add_callback(self._streams.release)  # however the stream ends: done, aborted, cancelled
+        slot = StreamSlot(self._streams)
+        # however the stream ends: the callback when the call ends while this generator is
+        # suspended (cancelled), the finally when it returns, raises or is closed; gRPC runs no
+        # callback for a call already over when the handler starts (add_callback is False)
+        context.add_callback(slot.release)
+        try:
+            yield from self._stream_frames(request_iterator, context)
+        finally:
+            slot.release()
+
+    def _stream_frames(self, request_iterator, context):
         try:
             stream_id = request_id_or_new(dict(context.invocation_metadata()).get(REQUEST_ID_KEY), 12)
         except VlocError as exc:
@@ -322,6 +332,19 @@ def public_grpc_server(
     )
     add_servicer(LocalizationServicer(cascade, settings, default_map, auth, admission), server.server)
     return server
+
+
+class StreamSlot:
+    """One of the server's sequence-stream slots, given back once however many paths try."""
+
+    def __init__(self, semaphore: threading.BoundedSemaphore):
+        self._semaphore, self._lock, self._held = semaphore, threading.Lock(), True
+
+    def release(self) -> None:
+        with self._lock:
+            if self._held:
+                self._held = False
+                self._semaphore.release()
 
 
 @dataclass

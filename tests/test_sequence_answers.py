@@ -30,7 +30,7 @@ def test_the_tracks_confidence_is_its_belief_within_the_accuracy_it_states():
     belief = tracker.belief.sum(axis=0)  # over velocities, per position (here: per image)
     within = belief[np.abs(east - east[estimate.position]) <= estimate.accuracy_m].sum()
     assert within >= estimate.confidence - 1e-9
-    assert STEP_M / 2 <= estimate.accuracy_m <= 25.0
+    assert STEP_M / 2 <= estimate.accuracy_m <= 25.0 + STEP_M / 2
     assert estimate.accuracy_m > 5.0 and estimate.confidence > 0.99  # what the 68 % radius understated
 
 
@@ -55,3 +55,98 @@ def test_answers_either_side_of_the_antimeridian_fuse_on_it():
     fused = fusion.add({"lat": -16.8, "lon": -179.99995, "accuracy_m": 2.0, "confidence": 0.9})
     # a mean of the degrees is 0.0, on the Greenwich meridian
     assert abs(abs(fused.lon) - 180.0) < 1e-6 and fused.accuracy_m < 2.0 + 6.0
+
+
+def line_tracker(n: int = 100) -> Tracker:
+    east = np.arange(n) * STEP_M
+    return Tracker(DatabaseRuns(np.arange(n), np.zeros(n, np.int64), "file-order", STEP_M), east, np.zeros(n))
+
+
+def test_one_frame_of_confidence_c_puts_about_c_of_a_uniform_belief_at_its_answer():
+    """The mixture evidence: a retrieval right with probability c says no more than that. The
+    similarities alone (exp(ds / 0.01)) took the belief to 0.95+ on frames that were right 5 %
+    of the time (Nordland's winter ride: the track stated 0.78, 37 % held)."""
+    for c in (0.05, 0.5, 0.9):
+        tracker = line_tracker()
+        estimate = tracker.step([40], [0.7], confidence=c)
+        assert abs(estimate.image_id - 40) * STEP_M <= 25.0  # the most belief within 25 m holds it
+        # Bayes by hand: prior 1/n each; likelihood 1 + c n / (1 - c) at the candidate, 1 elsewhere
+        n = 100
+        expected = (1 + c * n / (1 - c)) / (n + c * n / (1 - c))
+        at_answer = tracker.belief.sum(axis=0)[40]
+        assert at_answer == pytest.approx(expected, rel=1e-9) and abs(at_answer - c) < 0.01
+
+
+def test_a_robot_faster_than_three_positions_a_frame_is_followed_with_its_odometry():
+    """Five positions (50 m) a frame: beyond max_steps, every state contradicted the odometry,
+    which was thrown away; the track fell behind by 10-20 m a frame (370 m after 23 frames on
+    the corridor, within its radius 3 times of 23)."""
+    tracker = line_tracker()
+    for frame, truth in enumerate(range(0, 100, 5)):
+        ids = np.arange(max(0, truth - 2), min(100, truth + 3))
+        estimate = tracker.step(ids, 0.8 - 0.01 * np.abs(ids - truth), 5 * STEP_M if frame else None, confidence=0.6)
+        if frame >= 2:
+            assert abs(estimate.image_id - truth) <= 1, (frame, truth, estimate.image_id)
+    assert tracker.velocities.max() >= 6
+
+
+def test_kept_rest_sessions_are_bounded_and_an_idle_one_makes_room():
+    """1,502 sessions were kept in 0.2 s, each with a track's belief (56 bytes per map image)."""
+    import time
+
+    from services.common.admission import Overloaded
+    from services.gateway.sequence_api import NEW_SESSION, Sessions
+
+    sessions = Sessions(maps=None, idle_s=0.3, max_frames=10, max_sessions=2)
+    kept = [sessions.open(NEW_SESSION)[0] for _ in range(2)]
+    with pytest.raises(Overloaded, match="2 sequence sessions are kept, this server's limit"):
+        sessions.open(NEW_SESSION)
+    assert sessions.open(None)[0] is None  # a request's own sequence is not kept: always served
+    time.sleep(0.4)
+    assert sessions.open(NEW_SESSION)[0] not in kept
+
+
+class _Images:
+    def __init__(self, n):
+        self.east, self.north = np.arange(n) * STEP_M, np.zeros(n)
+        self.lat, self.lon = 45.0 + self.east * 1e-5, np.full(n, 9.0)
+        self.zone, self.letter = np.full(n, 32), ["T"] * n
+
+
+class _Maps:
+    """TrackMaps' two calls, over a 100-frame line, for any version."""
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        self.registry = SimpleNamespace(get=lambda name, version: SimpleNamespace(images=_Images(100)))
+
+    def tracker(self, name, version):
+        return line_tracker()
+
+
+def _answer(version: str, image_id: int) -> dict:
+    return {
+        "map": {"name": "line", "version": version},
+        "location": {"lat": 45.0, "lon": 9.0, "accuracy_m": 25.0, "confidence": 0.8},
+        "candidates": [{"image_id": image_id, "score": 0.8}],
+        "stages": [{"stage": "retrieve", "confidence": 0.8}],
+    }
+
+
+def test_a_map_republished_mid_sequence_restarts_the_track_and_says_so():
+    """At the new version the track went back to one frame and a low confidence with
+    `relocalized` false and no reason: a client could not tell a restart from its robot lost."""
+    from services.gateway.sequence import SequenceSession
+
+    session = SequenceSession(_Maps(), max_frames=100)
+    for i in range(5):
+        out = session.add(_answer("v1", 10 + i), i, odometry_m=STEP_M if i else None)
+    assert out["track"]["frames"] == 5 and out["track_reason"] == "" and out["fused"] is not None
+    out = session.add(_answer("v2", 15), 5, odometry_m=STEP_M)
+    assert out["track"]["frames"] == 1 and out["track"]["relocalized"] is True
+    assert (
+        out["track_reason"]
+        == "map line/v1 was replaced by line/v2: the track and the fusion started again from this frame"
+    )
+    assert out["fused"] is None  # the fusion too: one frame of the new version

@@ -94,6 +94,13 @@ class Settings(BaseSettings):
         description="public gRPC sequence streams open at once (each holds a server thread while it is open); "
         "beyond it RESOURCE_EXHAUSTED",
     )
+    max_sequence_sessions: int = Field(
+        256,
+        ge=1,
+        le=100_000,
+        description="REST sequence sessions kept at once (each holds its track's belief, 56 bytes per map "
+        "image); beyond it 429 until one is forgotten",
+    )
     grace_s: float = Field(10.0, ge=0, description="on SIGTERM, how long calls in flight may take to finish")
     # TLS (services/common/tls.py; `vloc certs DIR` makes a CA and per-service certificates)
     tls_cert: Path | None = Field(None, description="PEM certificate served on REST and gRPC (TLS on when set)")

@@ -81,11 +81,12 @@ class Auth:
             raise Unauthenticated("the API key is not valid (unknown or revoked); send 'Authorization: Bearer <token>'")
         return key
 
-    def charge(self, key: ApiKey | None, api: str = "rest") -> None:
-        """Take one request from the key's bucket (and quota), or raise ``RateLimited``."""
+    def charge(self, key: ApiKey | None, api: str = "rest", cost: int = 1) -> None:
+        """Take ``cost`` requests from the key's bucket (and quota) at once, or none and raise
+        ``RateLimited``."""
         if key is None or self.limiter is None:
             return
-        retry = self.limiter.take(key)
+        retry = self.limiter.take(key, cost)
         if retry is not None:
             AUTH_DECISIONS.labels(api, "rate_limited").inc()
             log.info("key %s (%s) over its limit; retry in %.2f s", key.id, key.name, retry)

@@ -239,6 +239,15 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             if isinstance(frame, Unparsable):
                 self._abort(context, InvalidOption(frame.reason))
             if frame.HasField("options"):
+                if options is None and session.frames:
+                    self._abort(
+                        context,
+                        InvalidOption(
+                            f"frame {frame.index} carries options, but the stream's first frames were localized "
+                            "without any (with the defaults); a stream's options are fixed: send them with its "
+                            "first frame, or start a new stream"
+                        ),
+                    )
                 if options is None:
                     options = frame.options
                 elif frame.options != options:  # kept for the stream: a change would be ignored otherwise

@@ -29,7 +29,7 @@ from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.registry import MapRegistry
 from services.common.sequences import DatabaseRuns
 from services.contracts.options import MAX_ODOMETRY_M
-from services.contracts.stages import FUSED_STAGE, TRACK_STAGE
+from services.contracts.stages import FUSED_STAGE, TRACK_STAGE, Stage
 from services.sequence.tracker import Tracker, TrackerConfig
 
 
@@ -104,6 +104,9 @@ class TrackMaps:
         key = (name, version)
         with self._lock:
             if key not in self._maps:
+                # a republished map's older versions: their streams restart on the new one (add)
+                for old in [k for k in self._maps if k[0] == name]:
+                    del self._maps[old]
                 artifact = self.registry.get(name, version)
                 section = artifact.manifest.sequences
                 if section is None:
@@ -161,6 +164,25 @@ class SequenceSession:
             raise InvalidSequence(f"timestamp {timestamp_s} s is before the previous frame's {self.last_time} s")
         return timestamp_s - self.last_time if timestamp_s is not None and self.last_time is not None else None
 
+    def check_frames(self, indices, timestamps_s, odometry_m) -> None:
+        """:meth:`check` for several frames at once, before any is localized (a REST request's):
+        one the rules refuse fails them all, before the first one's work, and leaves the
+        session as it was."""
+        if self.frames + len(indices) > self.max_frames:
+            raise SequenceTooLong(
+                f"these {len(indices)} frames after the sequence's {self.frames} would make "
+                f"{self.frames + len(indices)}; a sequence holds at most {self.max_frames} frames: start a new one",
+                limit=self.max_frames,
+            )
+        saved = self.frames, self.last_index, self.last_time
+        try:
+            for index, timestamp, odometry in zip(indices, timestamps_s, odometry_m, strict=True):
+                self.check(index, timestamp, odometry)
+                self.frames, self.last_index = self.frames + 1, index
+                self.last_time = timestamp if timestamp is not None else self.last_time
+        finally:
+            self.frames, self.last_index, self.last_time = saved
+
     def add(self, body: dict, index: int, timestamp_s: float | None = None, odometry_m: float | None = None) -> dict:
         """The frame's answer (``app.to_response``'s body) into the sequence; returns
         ``{"track": location | None, "track_reason": str, "fused": location | None}``."""
@@ -169,12 +191,20 @@ class SequenceSession:
         self.last_index = index
         if timestamp_s is not None:
             self.last_time = timestamp_s
-        fused = self.fusion.add(body["location"])
-        out = {"fused": self.fusion.location(fused) if fused else None, "track": None, "track_reason": ""}
         map_key = (body["map"]["name"], body["map"]["version"])
+        restarted = ""
         if map_key != self.tracked_map:  # the first frame, or the map was republished mid-sequence
+            if self.tracked_map is not None:
+                # another map's positions and ids: nothing of the belief or the fused frames carries over
+                restarted = (
+                    f"map {self.tracked_map[0]}/{self.tracked_map[1]} was replaced by {map_key[0]}/{map_key[1]}: "
+                    "the track and the fusion started again from this frame"
+                )
+                self.fusion = SequenceFusion()
             self.tracker = self.maps.tracker(*map_key)
             self.tracked_map = map_key
+        fused = self.fusion.add(body["location"])
+        out = {"fused": self.fusion.location(fused) if fused else None, "track": None, "track_reason": restarted}
         if self.tracker is None:
             out["track_reason"] = (
                 f"map {map_key[0]}/{map_key[1]} has no database sequences (built before vloc knew them); "
@@ -183,7 +213,10 @@ class SequenceSession:
             return out
         ids = [c["image_id"] for c in body["candidates"]]
         scores = [c["score"] for c in body["candidates"]]
-        estimate = self.tracker.step(ids, scores, odometry_m)
+        # the calibrated probability that these candidates' best is right bounds what the frame
+        # says (the tracker's mixture evidence); a frame without a retrieval says nothing
+        retrieved = [s["confidence"] for s in body["stages"] if s["stage"] == Stage.RETRIEVE]
+        estimate = self.tracker.step(ids, scores, odometry_m, retrieved[0] if retrieved else 0.0)
         table = self.maps.registry.get(*map_key).images
         i = estimate.image_id
         out["track"] = {
@@ -199,7 +232,7 @@ class SequenceSession:
             "confidence": estimate.confidence,
             "stage": TRACK_STAGE,
             "image_id": i,
-            "relocalized": estimate.relocalized,
+            "relocalized": estimate.relocalized or bool(restarted),
             "frames": estimate.frames,
         }
         return out

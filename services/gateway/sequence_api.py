@@ -18,11 +18,11 @@ import uuid
 
 from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 
-from services.common.admission import Admission
+from services.common.admission import Admission, Overloaded
 from services.common.config import Settings
-from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong
+from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong, VlocError
 from services.common.grpc_service import request_id_var
-from services.common.images import decode_image
+from services.common.images import decode_photo
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions, json_depth
 from services.gateway.auth import Auth, request_key
 from services.gateway.cascade import Cascade
@@ -36,8 +36,8 @@ class Sessions:
     """Sessions by id, each with its own lock (a session's frames are localized one at a time),
     forgotten after ``idle_s`` without a frame."""
 
-    def __init__(self, maps: TrackMaps, idle_s: float, max_frames: int):
-        self.maps, self.idle_s, self.max_frames = maps, idle_s, max_frames
+    def __init__(self, maps: TrackMaps, idle_s: float, max_frames: int, max_sessions: int):
+        self.maps, self.idle_s, self.max_frames, self.max_sessions = maps, idle_s, max_frames, max_sessions
         self._lock = threading.Lock()
         self._sessions: dict[str, tuple[SequenceSession, threading.Lock, list[float]]] = {}
 
@@ -51,6 +51,13 @@ class Sessions:
             if session_id is None:
                 return None, SequenceSession(self.maps, self.max_frames), threading.Lock(), [now]
             if session_id == NEW_SESSION:
+                if len(self._sessions) >= self.max_sessions:
+                    raise Overloaded(
+                        f"{self.max_sessions} sequence sessions are kept, this server's limit "
+                        f"(VLOC_MAX_SEQUENCE_SESSIONS); one is forgotten {self.idle_s:g} s after its last frame: "
+                        "retry then, or send the frames in one request without a session",
+                        retry_after_s=self.idle_s,
+                    )
                 session_id = uuid.uuid4().hex
                 self._sessions[session_id] = (SequenceSession(self.maps, self.max_frames), threading.Lock(), [now])
             if session_id not in self._sessions:
@@ -88,8 +95,30 @@ def install_sequence_routes(
     app: FastAPI, settings: Settings, cascade: Cascade, auth: Auth, admission: Admission, default_map, to_body
 ) -> None:
     """``to_body(result)``: the app's validated JSON body of one cascade answer."""
-    sessions = Sessions(TrackMaps(cascade.registry), settings.sequence_idle_s, settings.max_sequence_frames)
+    sessions = Sessions(
+        TrackMaps(cascade.registry),
+        settings.sequence_idle_s,
+        settings.max_sequence_frames,
+        settings.max_sequence_sessions,
+    )
     app.state.sequence_sessions = sessions
+
+    def localize_frame(data: bytes, opts: LocalizeOptions, request_id: str) -> dict:
+        """One frame as ``POST /localize`` localizes a photo: its EXIF focal length for refine,
+        its decode and cascade times."""
+        admission.acquire(opts.budget_ms / 1000, "rest")
+        token = request_id_var.set(request_id)
+        try:
+            start = time.perf_counter()
+            photo = decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
+            decode_ms = round((time.perf_counter() - start) * 1000, 2)
+            t = time.perf_counter()
+            result = cascade.localize(photo.rgb, opts, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal)
+            result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
+        finally:
+            request_id_var.reset(token)
+            admission.release()
+        return to_body(result)
 
     @app.post(
         "/localize/sequence",
@@ -132,27 +161,43 @@ def install_sequence_routes(
         auth.authorize(key, name)
         opts = opts.model_copy(update={"map": name})
         session_id, sequence, lock, last_seen = sessions.open(session)
+        indices = [first_index + offset for offset in range(len(images))]
         frames = []
         with lock:
-            for offset, upload in enumerate(images):
-                last_seen[0] = time.monotonic()  # idle means no frame, not a long request
-                index = first_index + offset
-                sequence.check(index, stamps[offset], odometry[offset])  # before any work on a bad frame
-                if offset:
-                    auth.charge(key)  # one token per localization; the middleware charged the first
-                data = upload.file.read(settings.max_upload_bytes + 1)
-                request_id = f"{request.state.request_id}-{index}"
-                admission.acquire(opts.budget_ms / 1000, "rest")
-                token = request_id_var.set(request_id)
+            # what can refuse a frame is checked for all of them before the first is localized:
+            # a refusal at frame 3 used to come after frames 1 and 2 had advanced the session,
+            # their answers lost, and their re-send refused as out of order
+            sequence.check_frames(indices, stamps, odometry)
+            uploads = [upload.file.read(settings.max_upload_bytes + 1) for upload in images]
+            for index, data in zip(indices, uploads):
                 try:
-                    rgb = decode_image(data, settings.max_upload_bytes, settings.max_image_pixels)
-                    body = to_body(cascade.localize(rgb, opts, request_id))
-                finally:
-                    request_id_var.reset(token)
-                    admission.release()
-                frames.append(
-                    {"index": index, "answer": body, **sequence.add(body, index, stamps[offset], odometry[offset])}
+                    # decoded here to be refused now, and again when localized: the frames held
+                    # decoded at once could take gigabytes
+                    decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
+                except VlocError as exc:
+                    exc.message = f"frame {index}: {exc.message}; no frame of this request was localized"
+                    raise
+            if key is not None and len(images) > key.burst:
+                raise SequenceTooLong(
+                    f"{len(images)} frames in one request, one request each of key {key.id}'s burst of "
+                    f"{key.burst}: send at most {key.burst} frames a request (a session continues the track)",
+                    limit=key.burst,
                 )
+            if len(images) > 1:
+                auth.charge(key, cost=len(images) - 1)  # one token per localization; the middleware charged one
+            for index, data, stamp, moved in zip(indices, uploads, stamps, odometry):
+                last_seen[0] = time.monotonic()  # idle means no frame, not a long request
+                try:
+                    body = localize_frame(data, opts, f"{request.state.request_id}-{index}")
+                except VlocError as exc:  # overloaded, a stage down: what was answered is kept
+                    if frames:
+                        exc.message = (
+                            f"frame {index}: {exc.message}; frames {indices[0]}-{index - 1} were localized "
+                            f"(detail.frames) and the sequence goes on from them: send frame {index} again"
+                        )
+                        exc.detail["frames"] = frames
+                    raise
+                frames.append({"index": index, "answer": body, **sequence.add(body, index, stamp, moved)})
         last = frames[-1]
         return {
             "session": session_id,

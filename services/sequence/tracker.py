@@ -10,26 +10,32 @@ The state is "the camera is at database position p, moving v positions per frame
    spread over the whole map every frame, so a robot carried elsewhere (the "kidnapped robot")
    is found again when the evidence says so.
 2. *update*: the frame's retrieval candidates (database id, cosine similarity) are evidence on
-   the position: ``exp((s - s_floor) / temperature)`` at a candidate's position, 1 elsewhere
-   (everything not retrieved scored at most the last candidate's ``s_floor``). Odometry (the
-   distance travelled since the last frame, metres), when the client sends it, is evidence on
-   the speed: a normal around it with a spread of ``odometry_spread`` of it (at least half a
-   step).
+   the position, a mixture weighted by the retrieval's calibrated confidence c: with
+   probability c the camera is at the candidates (shaped ``exp((s - s_top) / temperature)``),
+   else anywhere; a frame alone takes a uniform belief to about c near its answer. (Without a
+   confidence: ``exp((s - s_floor) / temperature)`` at a candidate's position, 1 elsewhere.)
+   Odometry (the distance travelled since the last frame, metres), when the client sends it,
+   is evidence on the speed: a normal around it with a spread of ``odometry_spread`` of it (at
+   least half a step); the speeds believed widen to hold the fastest odometry sent.
 
 The answer is the position with the most belief within ``radius_m`` (25 m) around it; its
 confidence is that belief (the filter's probability that the answer is right); its accuracy the
 smallest radius around it that holds that same belief (so the two describe one claim, as every
-other answer's do), at least half a step (the truth lies between database positions). ``relocalized`` is set when the
+other answer's do), plus half a step (the truth lies between database positions). ``relocalized`` is set when the
 answer jumps further than the motion explains (more than ``relocalize_m`` beyond the odometry).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from services.common.sequences import DatabaseRuns
+
+# a single frame's evidence is never read as certain: c / (1 - c) would be infinite
+MAX_FRAME_CONFIDENCE = 0.99
 
 
 @dataclass(frozen=True)
@@ -38,7 +44,7 @@ class TrackerConfig:
     # trusts single frames too much, a hotter one re-localizes late after a jump
     temperature: float = 0.01  # cosine similarity -> log-likelihood scale
     kidnap: float = 0.02  # belief spread over the whole map per frame
-    max_steps: int = 3  # fastest motion believed: database positions per frame
+    max_steps: int = 3  # fastest motion believed until odometry says faster: database positions per frame
     velocity_change: float = 0.05
     jitter: float = 0.1  # probability of one position more or less than the velocity says
     odometry_spread: float = 0.25
@@ -101,13 +107,43 @@ class Tracker:
         moved = moved / total if total > 0 else np.full(b.shape, 1.0 / b.size)
         self.belief = (1.0 - c.kidnap) * moved + c.kidnap / b.size
 
-    def update(self, candidate_ids, similarities, odometry_m: float | None = None) -> None:
+    def _widen(self, odometry_m: float) -> None:
+        """Believe speeds up to the odometry's: a robot going 5 positions a frame, past
+        ``max_steps``, had every state contradicted, the odometry thrown away and the track left
+        behind. The new speeds start with the position belief shared as the others'."""
+        steps = int(math.ceil(odometry_m / self.step_m)) + 1
+        if steps <= self.velocities.max():
+            return
+        grown = np.arange(-steps, steps + 1)
+        belief = np.empty((len(grown), self.belief.shape[1]))
+        belief[:] = self.belief.sum(axis=0) / len(self.velocities)
+        belief[steps - self.velocities.max() : steps + self.velocities.max() + 1] = self.belief
+        self.velocities, self.belief = grown, belief / belief.sum()
+
+    def update(
+        self, candidate_ids, similarities, odometry_m: float | None = None, confidence: float | None = None
+    ) -> None:
+        """``confidence``: the stage's calibrated probability that its top candidate is within
+        ``radius_m``. A frame's evidence is then a mixture: with that probability the camera is
+        where the candidates say (their similarities shaped by ``temperature``), else anywhere;
+        so one frame alone moves a uniform belief to about that confidence near its answer,
+        and a season change that makes retrieval right 5 % of the time cannot say 0.95 a frame
+        (it did: the track stated 0.78 on Nordland's winter ride where 37 % held). Without it,
+        the similarities alone, as before."""
         ids = np.asarray(candidate_ids, dtype=np.int64)
         sims = np.asarray(similarities, dtype=np.float64)
         if not np.isfinite(sims).all():
             raise ValueError("candidate similarities must be finite")
+        if odometry_m is not None:
+            self._widen(odometry_m)
         log_like = np.zeros((len(self.velocities), self.belief.shape[1]))
-        if len(ids):  # a frame without candidates: the prediction stands
+        if len(ids) and confidence is not None:
+            shape = np.zeros(self.belief.shape[1])
+            np.maximum.at(shape, self.position_of[ids], np.exp((sims - sims.max()) / self.config.temperature))
+            c = min(max(float(confidence), 0.0), MAX_FRAME_CONFIDENCE)
+            n = self.belief.shape[1]
+            log_like += np.log1p(c * n / (1.0 - c) * shape / shape.sum())[None, :]
+        elif len(ids):  # a frame without candidates: the prediction stands
             position = np.zeros(self.belief.shape[1])
             np.maximum.at(position, self.position_of[ids], (sims - sims.min()) / self.config.temperature)
             log_like += position[None, :]
@@ -117,7 +153,6 @@ class Tracker:
             log_like += (-0.5 * ((speed - odometry_m) / spread) ** 2)[:, None]
         posterior = self.belief * np.exp(log_like - log_like.max())
         total = posterior.sum()
-        # evidence that contradicts every state (odometry far beyond max_steps): keep the prior
         self.belief = posterior / total if total > 0 else self.belief
 
     def _mass_within(self, position_belief: np.ndarray, radius_m: float) -> np.ndarray:
@@ -148,7 +183,9 @@ class Tracker:
         order = np.argsort(distance, kind="stable")
         held = np.cumsum(belief[order])
         reached = min(int(np.searchsorted(held, confidence * (1 - 1e-9))), len(order) - 1)
-        accuracy = float(min(distance[order][reached], self.config.radius_m))
+        # the belief sits on database positions and the truth between them: half a step more
+        # (at exactly the farthest position's distance, a camera stopped past it was outside)
+        accuracy = float(min(distance[order][reached], self.config.radius_m)) + self.step_m / 2
         jumped = self.last is not None and bool(
             np.hypot(
                 self.east[position] - self.east[self.last.position],
@@ -160,16 +197,18 @@ class Tracker:
             int(self.runs.order[position]),
             position,
             confidence,
-            max(accuracy, self.step_m / 2),
+            accuracy,
             jumped,
             self.frames,
         )
 
-    def step(self, candidate_ids, similarities, odometry_m: float | None = None) -> TrackEstimate:
+    def step(
+        self, candidate_ids, similarities, odometry_m: float | None = None, confidence: float | None = None
+    ) -> TrackEstimate:
         """One frame: predict (not before the first), update, answer."""
         if self.frames:
             self.predict()
-        self.update(candidate_ids, similarities, odometry_m if self.frames else None)
+        self.update(candidate_ids, similarities, odometry_m if self.frames else None, confidence)
         self.frames += 1
         self.last = self.estimate(odometry_m or 0.0)
         return self.last

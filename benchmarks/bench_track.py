@@ -1,6 +1,5 @@
 """The sequence track's promise on a real traversal: the share of frames within the accuracy the
-track states against the confidence it states, with a frame's evidence weighed by retrieval's
-calibrated confidence (the server's rule) and by the similarities alone (the rule before).
+track states against the confidence it states, with the server's tracker.
 
 Each query is localized once, in process, until retrieve (the server's candidates, scores and
 stage confidence); the tracker then replays the frames in order, with or without odometry, and
@@ -32,8 +31,6 @@ from services.contracts.stages import Stage  # noqa: E402
 from services.embedded import in_process_cascade  # noqa: E402
 from services.sequence.tracker import Tracker, TrackerConfig  # noqa: E402
 
-RULES = {"calibrated mixture (now)": True, "similarities alone (before)": False}
-
 
 def localize_all(registry: MapRegistry, name: str, queries: Path, frames: int | None) -> tuple[list[dict], str]:
     cascade = in_process_cascade(registry)
@@ -52,13 +49,13 @@ def localize_all(registry: MapRegistry, name: str, queries: Path, frames: int | 
                 "lon": record.lon,
                 "ids": [c.image_id for c in result.candidates],
                 "scores": [c.score for c in result.candidates],
-                "confidence": retrieve[0] if retrieve else 0.0,
+                "retrieve_confidence": retrieve[0] if retrieve else 0.0,
             }
         )
     return out, version
 
 
-def replay(registry, name, version, frames: list[dict], order: list[int], odometry: float | None, calibrated: bool):
+def replay(registry, name, version, frames: list[dict], order: list[int], odometry: float | None):
     artifact = registry.get(name, version)
     runs = DatabaseRuns.load(artifact.path(artifact.manifest.sequences.RUNS_FILE))
     table = artifact.images
@@ -67,7 +64,7 @@ def replay(registry, name, version, frames: list[dict], order: list[int], odomet
     rows = []
     for k, i in enumerate(order):
         f = frames[i]
-        estimate = tracker.step(f["ids"], f["scores"], odometry if k else None, f["confidence"] if calibrated else None)
+        estimate = tracker.step(f["ids"], f["scores"], odometry if k else None)
         j = estimate.image_id
         error = float(haversine_m(f["lat"], f["lon"], float(table.lat[j]), float(table.lon[j])))
         rows.append(
@@ -114,16 +111,21 @@ def main(argv=None) -> int:
     if args.jump:
         a, b = map(int, args.jump.split(":"))
         order = [i for i in order if not a <= i < b]
-    report = {"map": f"{args.map}/{version}", "args": {k: str(v) for k, v in vars(args).items()}, "rules": {}}
-    for rule, calibrated in RULES.items():
-        rows = replay(registry, args.map, version, frames, order, args.odometry, calibrated)
-        summary = summarize(rows, args.skip_first)
-        report["rules"][rule] = {**summary, "rows": rows}
-        print(
-            f"{rule}: {summary['held']}/{summary['frames']} within the stated accuracy "
-            f"({summary['held_share']:.3f}) at a mean confidence of {summary['mean_confidence']:.3f} "
-            f"(gap {summary['gap']:.3f}); relocalized at frames {summary['relocalized_at'][:8]}"
-        )
+    rows = replay(registry, args.map, version, frames, order, args.odometry)
+    summary = summarize(rows, args.skip_first)
+    single = float(np.mean([frames[i]["retrieve_confidence"] for i in order[args.skip_first :]]))
+    print(
+        f"track: {summary['held']}/{summary['frames']} within the stated accuracy ({summary['held_share']:.3f}) "
+        f"at a mean confidence of {summary['mean_confidence']:.3f} (gap {summary['gap']:.3f}); relocalized at "
+        f"frames {summary['relocalized_at'][:8]}; the frames' own retrieval confidence {single:.3f}"
+    )
+    report = {
+        "map": f"{args.map}/{version}",
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "track": summary,
+        "mean_retrieve_confidence": single,
+        "rows": rows,
+    }
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
     return 0

@@ -62,21 +62,6 @@ def line_tracker(n: int = 100) -> Tracker:
     return Tracker(DatabaseRuns(np.arange(n), np.zeros(n, np.int64), "file-order", STEP_M), east, np.zeros(n))
 
 
-def test_one_frame_of_confidence_c_puts_about_c_of_a_uniform_belief_at_its_answer():
-    """The mixture evidence: a retrieval right with probability c says no more than that. The
-    similarities alone (exp(ds / 0.01)) took the belief to 0.95+ on frames that were right 5 %
-    of the time (Nordland's winter ride: the track stated 0.78, 37 % held)."""
-    for c in (0.05, 0.5, 0.9):
-        tracker = line_tracker()
-        estimate = tracker.step([40], [0.7], confidence=c)
-        assert abs(estimate.image_id - 40) * STEP_M <= 25.0  # the most belief within 25 m holds it
-        # Bayes by hand: prior 1/n each; likelihood 1 + c n / (1 - c) at the candidate, 1 elsewhere
-        n = 100
-        expected = (1 + c * n / (1 - c)) / (n + c * n / (1 - c))
-        at_answer = tracker.belief.sum(axis=0)[40]
-        assert at_answer == pytest.approx(expected, rel=1e-9) and abs(at_answer - c) < 0.01
-
-
 def test_a_robot_faster_than_three_positions_a_frame_is_followed_with_its_odometry():
     """Five positions (50 m) a frame: beyond max_steps, every state contradicted the odometry,
     which was thrown away; the track fell behind by 10-20 m a frame (370 m after 23 frames on
@@ -84,7 +69,7 @@ def test_a_robot_faster_than_three_positions_a_frame_is_followed_with_its_odomet
     tracker = line_tracker()
     for frame, truth in enumerate(range(0, 100, 5)):
         ids = np.arange(max(0, truth - 2), min(100, truth + 3))
-        estimate = tracker.step(ids, 0.8 - 0.01 * np.abs(ids - truth), 5 * STEP_M if frame else None, confidence=0.6)
+        estimate = tracker.step(ids, 0.8 - 0.01 * np.abs(ids - truth), 5 * STEP_M if frame else None)
         if frame >= 2:
             assert abs(estimate.image_id - truth) <= 1, (frame, truth, estimate.image_id)
     assert tracker.velocities.max() >= 6

@@ -77,10 +77,8 @@ def test_a_streamed_traversal_is_tracked_and_relocalized_after_a_jump(server, qu
     assert [u.index for u in updates] == list(range(len(order)))
     assert all(u.HasField("track") and u.track.stage == "track" for u in updates)
     errors = [error_m(queries[i], u.track) for i, u in zip(order, updates)]
-    # after a few frames the answers are within 25 m (measured: all but frame 59, 29.8 m: from
-    # frame 55 on the corridor's retrieval runs two frames ahead of the truth, and the track,
-    # whose frames are weighed by their calibrated confidence, follows it a frame further)
-    assert sum(e > 25 for e in errors[5:60]) <= 1 and max(errors[5:60]) <= 35
+    # after a few frames every answer is within 25 m (measured: from the first frame on)
+    assert max(errors[5:60]) <= 25
     # after the jump: re-localized within a few frames (measured: the 5th), flagged once, then right
     back = next(k for k in range(60, len(order)) if errors[k] <= 25)
     assert back <= 66, errors[60:70]

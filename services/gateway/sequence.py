@@ -29,7 +29,7 @@ from services.common.manifest import DEFAULT_RADIUS_M
 from services.common.registry import MapRegistry
 from services.common.sequences import DatabaseRuns
 from services.contracts.options import MAX_ODOMETRY_M
-from services.contracts.stages import FUSED_STAGE, TRACK_STAGE, Stage
+from services.contracts.stages import FUSED_STAGE, TRACK_STAGE
 from services.sequence.tracker import Tracker, TrackerConfig
 
 
@@ -213,10 +213,7 @@ class SequenceSession:
             return out
         ids = [c["image_id"] for c in body["candidates"]]
         scores = [c["score"] for c in body["candidates"]]
-        # the calibrated probability that these candidates' best is right bounds what the frame
-        # says (the tracker's mixture evidence); a frame without a retrieval says nothing
-        retrieved = [s["confidence"] for s in body["stages"] if s["stage"] == Stage.RETRIEVE]
-        estimate = self.tracker.step(ids, scores, odometry_m, retrieved[0] if retrieved else 0.0)
+        estimate = self.tracker.step(ids, scores, odometry_m)
         table = self.maps.registry.get(*map_key).images
         i = estimate.image_id
         out["track"] = {

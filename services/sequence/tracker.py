@@ -10,11 +10,8 @@ The state is "the camera is at database position p, moving v positions per frame
    spread over the whole map every frame, so a robot carried elsewhere (the "kidnapped robot")
    is found again when the evidence says so.
 2. *update*: the frame's retrieval candidates (database id, cosine similarity) are evidence on
-   the position, a mixture weighted by the retrieval's calibrated confidence c: with
-   probability c the camera is at the candidates (shaped ``exp((s - s_top) / temperature)``),
-   else anywhere; a frame alone takes a uniform belief to about c near its answer. (Without a
-   confidence: ``exp((s - s_floor) / temperature)`` at a candidate's position, 1 elsewhere.)
-   Odometry (the distance travelled since the last frame, metres), when the client sends it,
+   the position: ``exp((s - s_floor) / temperature)`` at a candidate's position, 1 elsewhere
+   (everything not retrieved scored at most the last candidate's ``s_floor``). Odometry (the distance travelled since the last frame, metres), when the client sends it,
    is evidence on the speed: a normal around it with a spread of ``odometry_spread`` of it (at
    least half a step); the speeds believed widen to hold the fastest odometry sent.
 
@@ -33,9 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.sequences import DatabaseRuns
-
-# a single frame's evidence is never read as certain: c / (1 - c) would be infinite
-MAX_FRAME_CONFIDENCE = 0.99
 
 
 @dataclass(frozen=True)
@@ -120,16 +114,7 @@ class Tracker:
         belief[steps - self.velocities.max() : steps + self.velocities.max() + 1] = self.belief
         self.velocities, self.belief = grown, belief / belief.sum()
 
-    def update(
-        self, candidate_ids, similarities, odometry_m: float | None = None, confidence: float | None = None
-    ) -> None:
-        """``confidence``: the stage's calibrated probability that its top candidate is within
-        ``radius_m``. A frame's evidence is then a mixture: with that probability the camera is
-        where the candidates say (their similarities shaped by ``temperature``), else anywhere;
-        so one frame alone moves a uniform belief to about that confidence near its answer,
-        and a season change that makes retrieval right 5 % of the time cannot say 0.95 a frame
-        (it did: the track stated 0.78 on Nordland's winter ride where 37 % held). Without it,
-        the similarities alone, as before."""
+    def update(self, candidate_ids, similarities, odometry_m: float | None = None) -> None:
         ids = np.asarray(candidate_ids, dtype=np.int64)
         sims = np.asarray(similarities, dtype=np.float64)
         if not np.isfinite(sims).all():
@@ -137,13 +122,7 @@ class Tracker:
         if odometry_m is not None:
             self._widen(odometry_m)
         log_like = np.zeros((len(self.velocities), self.belief.shape[1]))
-        if len(ids) and confidence is not None:
-            shape = np.zeros(self.belief.shape[1])
-            np.maximum.at(shape, self.position_of[ids], np.exp((sims - sims.max()) / self.config.temperature))
-            c = min(max(float(confidence), 0.0), MAX_FRAME_CONFIDENCE)
-            n = self.belief.shape[1]
-            log_like += np.log1p(c * n / (1.0 - c) * shape / shape.sum())[None, :]
-        elif len(ids):  # a frame without candidates: the prediction stands
+        if len(ids):  # a frame without candidates: the prediction stands
             position = np.zeros(self.belief.shape[1])
             np.maximum.at(position, self.position_of[ids], (sims - sims.min()) / self.config.temperature)
             log_like += position[None, :]
@@ -202,13 +181,11 @@ class Tracker:
             self.frames,
         )
 
-    def step(
-        self, candidate_ids, similarities, odometry_m: float | None = None, confidence: float | None = None
-    ) -> TrackEstimate:
+    def step(self, candidate_ids, similarities, odometry_m: float | None = None) -> TrackEstimate:
         """One frame: predict (not before the first), update, answer."""
         if self.frames:
             self.predict()
-        self.update(candidate_ids, similarities, odometry_m if self.frames else None, confidence)
+        self.update(candidate_ids, similarities, odometry_m if self.frames else None)
         self.frames += 1
         self.last = self.estimate(odometry_m or 0.0)
         return self.last

@@ -429,3 +429,30 @@ def test_an_embedded_gateway_given_redis_serves_the_build_queue(queue, redis_url
         r = client.get(f"/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["status"] == "queued", r.text
         assert client.get("/jobs/bad id").status_code == 404
+
+
+def test_a_key_sees_only_the_jobs_of_its_maps_and_no_server_paths(queue, redis_url, tmp_path):
+    """A key limited to map `small` was refused /localize?map=leak but shown the job building
+    `leak`, with the server's dataset path."""
+    from fastapi.testclient import TestClient
+
+    from services.common.config import Settings
+    from services.common.keys import KeyStore
+    from services.embedded import build_embedded_app
+
+    store = KeyStore(tmp_path / "keys.json")
+    _, small = store.create("app", ["small"], rate=50, burst=50)
+    _, every = store.create("ops", ["*"], rate=50, burst=50)
+    dataset = tmp_path / "datasets" / "leak_photos"
+    leak = queue.enqueue(BuildJob.create(dataset, "leak", BuildOptions()).to_spec())
+    own = queue.enqueue(BuildJob.create(dataset, "small", BuildOptions()).to_spec())
+    settings = Settings(maps_dir=tmp_path, redis_url=redis_url, auth="required", keys_file=tmp_path / "keys.json")
+    with TestClient(build_embedded_app(settings)) as client:
+        refused = client.get(f"/jobs/{leak}", headers={"Authorization": f"Bearer {small}"})
+        assert refused.status_code == 403 and refused.json()["error"]["code"] == "permission_denied", refused.text
+        assert "leak_photos" not in refused.text
+        for job_id, token in ((own, small), (leak, every)):
+            r = client.get(f"/jobs/{job_id}", headers={"Authorization": f"Bearer {token}"})
+            assert r.status_code == 200, r.text
+            assert r.json()["spec"]["source"] == "leak_photos" and str(tmp_path) not in r.text
+        assert client.get(f"/jobs/{own}").status_code == 401

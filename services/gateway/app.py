@@ -350,15 +350,37 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     @app.get(
         "/jobs/{job_id}",
         summary="status of a map-build job (vloc build --enqueue)",
-        responses={404: {"model": ErrorOut}},
+        responses={403: {"model": ErrorOut}, 404: {"model": ErrorOut}, 503: {"model": ErrorOut}},
     )
-    def job_status(job_id: str):
+    def job_status(request: Request, job_id: str):
         if jobs is None:
             raise NotFound("this gateway has no build queue (it runs without Redis: set VLOC_REDIS_URL)")
-        return jobs.get(job_id)
+        job = jobs.get(job_id)
+        spec = job.get("spec") if isinstance(job.get("spec"), dict) else {}
+        name = spec.get("name") if isinstance(spec.get("name"), str) else None
+        key = request_key(request)
+        # a key sees the jobs of the maps it may query, as /localize does; a job whose map is
+        # unknown (a legacy spec) only a key for every map
+        if key is not None and not key.allows(name):
+            auth.authorize(key, name or "?")
+        return without_server_paths(job)
 
     install_cors(app, settings)  # last: the outermost middleware, so errors carry CORS headers too
     return app
+
+
+def without_server_paths(job: dict) -> dict:
+    """A job as REST shows it: the dataset, image root and scene by their file names, not the
+    build machine's absolute paths (a client learns nothing of the server's layout from them;
+    `vloc jobs` on the machine shows the paths)."""
+    spec = job.get("spec")
+    if not isinstance(spec, dict):
+        return job
+    spec = {k: Path(v).name if k in ("source", "image_root") and isinstance(v, str) else v for k, v in spec.items()}
+    options = spec.get("options")
+    if isinstance(options, dict) and isinstance(options.get("scene"), str):
+        spec["options"] = {**options, "scene": Path(options["scene"]).name}
+    return {**job, "spec": spec}
 
 
 def _doc(field: str) -> str:

@@ -19,6 +19,7 @@ from index_builder.build import BuildOptions
 from index_builder.build_job import SCHEMA_VERSION, BuildJob, InvalidBuildJob, parse_build_job
 from index_builder.cli import build_parser, main
 from index_builder.cli.build import build_options
+from services.common.errors import StageUnavailable
 from services.common.jobs import JobQueue
 from services.descriptor.preprocessing import Preprocess
 from services.index.dnc import DnCConfig
@@ -456,3 +457,24 @@ def test_a_key_sees_only_the_jobs_of_its_maps_and_no_server_paths(queue, redis_u
             assert r.status_code == 200, r.text
             assert r.json()["spec"]["source"] == "leak_photos" and str(tmp_path) not in r.text
         assert client.get(f"/jobs/{own}").status_code == 401
+
+
+def test_jobs_while_redis_is_down_are_a_503_naming_the_queues_redis(tmp_path):
+    """GET /jobs/{id} answered a plain-text 500 while the queue's Redis was down."""
+    from fastapi.testclient import TestClient
+
+    from services.common.config import Settings
+    from services.embedded import build_embedded_app
+    from tests.servers import free_port
+
+    port = free_port()  # nothing listens there
+    says = f"cannot reach the job queue's Redis at redis://127.0.0.1:{port}/0 ("
+    queue = JobQueue.from_url(f"redis://:secret@127.0.0.1:{port}/0")
+    for read in (lambda: queue.get("abc"), queue.recent):
+        with pytest.raises(StageUnavailable, match=re.escape(says)) as refused:
+            read()
+        assert refused.value.http_status == 503 and "secret" not in refused.value.message
+    with TestClient(build_embedded_app(Settings(maps_dir=tmp_path, redis_url=f"redis://127.0.0.1:{port}/0"))) as client:
+        r = client.get("/jobs/abc")
+    assert r.status_code == 503 and r.json()["error"]["code"] == "stage_unavailable", r.text
+    assert r.json()["error"]["message"].startswith(says)

@@ -11,7 +11,6 @@ from typing import TYPE_CHECKING
 
 from index_builder.cli.args import UsageError, positive_int
 from services.common.config import Settings
-from services.common.errors import StageUnavailable
 
 if TYPE_CHECKING:  # the build job needs the builder (torch, faiss): `vloc jobs` and --help do not
     from index_builder.build_job import BuildJob
@@ -25,14 +24,12 @@ def require_redis(args, settings: Settings) -> str:
         raise UsageError("no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL")
     import redis
 
-    from services.common.jobs import redis_client
+    from services.common.jobs import queue_unreachable, redis_client
 
     try:  # once here, so that an unreachable Redis is one line, not a traceback from deep in RQ
         redis_client(url).ping()
     except redis.RedisError as exc:
-        raise StageUnavailable(
-            f"cannot reach the job queue's Redis at {url} ({exc}); is redis-server running there?"
-        ) from None
+        raise queue_unreachable(url, exc) from None
     return url
 
 

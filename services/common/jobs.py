@@ -40,9 +40,10 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
-from services.common.errors import NotFound, VlocError, quoted
+from services.common.errors import NotFound, StageUnavailable, VlocError, quoted
 from services.common.registry import MapRegistry
 
 log = logging.getLogger("vloc.jobs")
@@ -73,6 +74,11 @@ STATUS = {
 
 class JobNotFound(NotFound):
     code = "job_not_found"
+
+
+def queue_unreachable(where: str, exc: Exception) -> StageUnavailable:
+    """The 503 of a job queue whose Redis does not answer, for the CLI and the gateway alike."""
+    return StageUnavailable(f"cannot reach the job queue's Redis at {where} ({exc}); is redis-server running there?")
 
 
 def redis_client(url: str):
@@ -137,6 +143,19 @@ class JobQueue:
     def from_url(cls, url: str) -> JobQueue:
         return cls(rq_connection(url))
 
+    @contextmanager
+    def _reachable(self) -> Iterator[None]:
+        """A Redis that does not answer is the queue's 503 (``GET /jobs/{id}`` answered a plain
+        500 while it was down), named by host, port and database (the URL may hold a password)."""
+        import redis
+
+        try:
+            yield
+        except redis.RedisError as exc:
+            kwargs = self.client.connection_pool.connection_kwargs
+            where = kwargs.get("path") or f"{kwargs.get('host')}:{kwargs.get('port')}"
+            raise queue_unreachable(f"redis://{where}/{kwargs.get('db', 0)}", exc) from None
+
     def enqueue(self, spec: dict, kind: str = "build", retries: int = DEFAULT_RETRIES) -> str:
         from rq import Callback, Retry
 
@@ -187,6 +206,10 @@ class JobQueue:
         return reaped
 
     def get(self, job_id: str, reap: bool = True) -> dict:
+        with self._reachable():
+            return self._get(job_id, reap)
+
+    def _get(self, job_id: str, reap: bool) -> dict:
         from rq.exceptions import NoSuchJobError
         from rq.job import Job
 
@@ -221,14 +244,15 @@ class JobQueue:
         return {k: v for k, v in out.items() if v is not None}
 
     def recent(self, limit: int = 20) -> list[dict]:
-        self.reap_abandoned()
-        jobs = []
-        for job_id in self.client.zrevrange(RECENT_KEY, 0, limit - 1):
-            try:
-                jobs.append(self.get(job_id.decode(), reap=False))
-            except JobNotFound:  # expired
-                self.client.zrem(RECENT_KEY, job_id)
-        return jobs
+        with self._reachable():
+            self.reap_abandoned()
+            jobs = []
+            for job_id in self.client.zrevrange(RECENT_KEY, 0, limit - 1):
+                try:
+                    jobs.append(self._get(job_id.decode(), reap=False))
+                except JobNotFound:  # expired
+                    self.client.zrem(RECENT_KEY, job_id)
+            return jobs
 
 
 PUBSUB_POLL_S = 1.0

@@ -286,3 +286,20 @@ def test_a_first_build_that_fails_leaves_no_empty_map_folder(tmp_path):
         with MapWriter(tmp_path, "city", "v2"):
             raise RuntimeError("the build failed")
     assert sorted(p.name for p in (tmp_path / "city").iterdir()) == ["CURRENT", "v1"]
+
+
+def test_a_thumbnail_of_a_loaded_version_whose_files_were_moved_away_is_a_404_naming_it(tmp_path):
+    """`mv maps/corridor/<CURRENT> away` while serving: the thumbnail route was a plain-text 500."""
+    from services.common.mapstore import read_thumbnail
+
+    with MapWriter(tmp_path, "city", "v1") as writer:
+        writer.save_images(table())
+        (writer.dir / "thumbnails.bin").write_bytes(b"ab")
+        np.save(writer.dir / "thumbnails.idx.npy", np.array([0, 1, 2]))
+        writer.publish(FIELDS)
+    artifact = MapArtifact.open(tmp_path, "city")
+    assert read_thumbnail(artifact, 1) == b"b"
+    (tmp_path / "city" / "v1").rename(tmp_path / "v1-moved")
+    with pytest.raises(MapNotFound, match=r"map city version v1 are gone \(thumbnails.idx.npy is missing\)") as gone:
+        read_thumbnail(artifact, 1)
+    assert gone.value.http_status == 404 and str(tmp_path) not in gone.value.message

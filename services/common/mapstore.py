@@ -430,10 +430,19 @@ class MapArtifact:
 
 def read_thumbnail(artifact: MapArtifact, index: int) -> bytes:
     """The JPEG of database image ``index``, from the blob and offsets that
-    :class:`index_builder.thumbnails.ThumbnailWriter` wrote."""
-    offsets = np.load(artifact.path(THUMBNAIL_OFFSETS_FILE), mmap_mode="r")
-    if not 0 <= index < len(offsets) - 1:
-        raise NotFound(f"map {artifact.name} has no image {index} (its ids are 0 to {len(offsets) - 2})")
-    with open(artifact.path(THUMBNAILS_FILE), "rb") as handle:
-        handle.seek(int(offsets[index]))
-        return handle.read(int(offsets[index + 1] - offsets[index]))
+    :class:`index_builder.thumbnails.ThumbnailWriter` wrote. A loaded version whose folder was
+    moved or deleted since (a roll-back by hand, a clean-up) is ``MapNotFound``, not a 500."""
+    try:
+        offsets = np.load(artifact.path(THUMBNAIL_OFFSETS_FILE), mmap_mode="r")
+        if not 0 <= index < len(offsets) - 1:
+            raise NotFound(f"map {artifact.name} has no image {index} (its ids are 0 to {len(offsets) - 2})")
+        with open(artifact.path(THUMBNAILS_FILE), "rb") as handle:
+            handle.seek(int(offsets[index]))
+            return handle.read(int(offsets[index + 1] - offsets[index]))
+    except FileNotFoundError as exc:
+        raise MapNotFound(
+            f"the files of map {artifact.name} version {artifact.version} are gone ({Path(exc.filename).name} "
+            f"is missing): publish a version that is there (`vloc publish {artifact.name}` lists them)",
+            map=artifact.name,
+            version=artifact.version,
+        ) from None

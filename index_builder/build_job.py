@@ -163,11 +163,15 @@ def run_queued_build(spec: dict) -> dict:
         log.warning("job %s failed: %s", job_id, exc.message)
         raise
     chunks = result["chunks"]
+    # a --no-publish build is not live: the line says so, and how to make it live
+    note = "" if result["published"] else f" (not published: `vloc publish {result['map']} {result['version']}`)"
     log.info(
-        "job %s: published %s/%s (%d images; %d of %d extraction chunks reused from an earlier run)",
+        "job %s: %s %s/%s%s (%d images; %d of %d extraction chunks reused from an earlier run)",
         job_id,
+        "published" if result["published"] else "built",
         result["map"],
         result["version"],
+        note,
         result["images"],
         chunks["reused"],
         chunks["total"],

@@ -478,3 +478,21 @@ def test_jobs_while_redis_is_down_are_a_503_naming_the_queues_redis(tmp_path):
         r = client.get("/jobs/abc")
     assert r.status_code == 503 and r.json()["error"]["code"] == "stage_unavailable", r.text
     assert r.json()["error"]["message"].startswith(says)
+
+
+@pytest.mark.parametrize(
+    "published, says",
+    [
+        (True, "job -: published town/v1 (3 images; 1 of 2"),
+        (False, "job -: built town/v1 (not published: `vloc publish town v1`) (3 images; 1 of 2"),
+    ],
+)
+def test_the_workers_line_says_whether_the_build_was_published(published, says, monkeypatch, caplog):
+    """A --no-publish build's line said "published"."""
+    import index_builder.build_job as build_job
+
+    result = {"map": "town", "version": "v1", "images": 3, "published": published, "chunks": {"reused": 1, "total": 2}}
+    monkeypatch.setattr(build_job, "run_build_job", lambda spec, maps_dir, on_progress: result)
+    with caplog.at_level("INFO", logger="vloc.worker"):
+        assert build_job.run_queued_build({"name": "town"}) == result
+    assert any(r.getMessage().startswith(says) for r in caplog.records), [r.getMessage() for r in caplog.records]

@@ -303,3 +303,28 @@ def test_a_thumbnail_of_a_loaded_version_whose_files_were_moved_away_is_a_404_na
     with pytest.raises(MapNotFound, match=r"map city version v1 are gone \(thumbnails.idx.npy is missing\)") as gone:
         read_thumbnail(artifact, 1)
     assert gone.value.http_status == 404 and str(tmp_path) not in gone.value.message
+
+
+def test_not_ready_is_logged_with_its_reason(tmp_path, caplog):
+    """The line said "no map can be served" when a stage service the gateway needs was down."""
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    down = []
+    readiness = MapReadiness(
+        MapRegistry(tmp_path),
+        lambda name, version: None,
+        ready_without_maps=False,
+        check_s=3600,
+        dependencies=lambda: down[0] if down else None,
+    )
+    readiness.start()
+    readiness.stop()
+    down.append("the index service at 127.0.0.1:1 answers UNREACHABLE")
+    with caplog.at_level("WARNING", logger="vloc.health"):
+        readiness.check()
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("now NOT ready")]
+    assert lines == [
+        "now NOT ready: a service this gateway needs is down: the index service at 127.0.0.1:1 answers UNREACHABLE"
+    ]

@@ -218,7 +218,7 @@ class MapReadiness:
             if snapshot[0]:
                 log.info("now ready")
             else:
-                log.warning("now NOT ready: no map can be served")
+                log.warning("now NOT ready: %s", self.report()[1]["reason"])
         self._last = snapshot
         if self.on_change:
             self.on_change(self)

@@ -305,6 +305,43 @@ def test_a_thumbnail_of_a_loaded_version_whose_files_were_moved_away_is_a_404_na
     assert gone.value.http_status == 404 and str(tmp_path) not in gone.value.message
 
 
+def test_a_map_served_from_the_version_before_a_corrupt_publish_is_ready_and_says_so(tmp_path, caplog):
+    """A same-size corrupt publish made /readyz 503 "no map can be served" (and the stages
+    NOT_SERVING) while every request was answered from the version before it; after the file
+    was repaired the version stayed refused until a restart."""
+    import time
+
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    registry, warmed = MapRegistry(tmp_path), []
+    readiness = MapReadiness(
+        registry, lambda name, version: warmed.append(version), ready_without_maps=False, check_s=3600
+    )
+    readiness.start()
+    readiness.stop()
+    assert readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+    publish(tmp_path, "v2")
+    descriptors = tmp_path / "city" / "v2" / "descriptors.npy"
+    original = descriptors.read_bytes()
+    descriptors.write_bytes(original[:-4] + b"\x00\x00\x80\x7f")  # same size, other bytes
+    with caplog.at_level("WARNING", logger="vloc.health"):
+        readiness.check()
+    ready, body = readiness.report()
+    assert ready and body["maps"] == ["city"] and "unavailable" not in body, body
+    assert body["refused"]["city"]["version"] == "v2" and body["refused"]["city"]["serving"] == "v1"
+    assert "does not match its checksum" in body["refused"]["city"]["reason"]
+    assert any("serving v1; its published version v2 is refused" in r.getMessage() for r in caplog.records)
+    assert warmed == ["v1"]  # warmed up as served: the refused version is not asked for by name
+
+    time.sleep(0.05)  # a repair seconds later, as a person makes it: a new mtime
+    descriptors.write_bytes(original)
+    readiness.check()
+    assert readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+    assert warmed == ["v1", "v2"] and registry.get("city").version == "v2"
+
+
 def test_not_ready_is_logged_with_its_reason(tmp_path, caplog):
     """The line said "no map can be served" when a stage service the gateway needs was down."""
     from services.common.readiness import MapReadiness

@@ -1,8 +1,10 @@
 """Honest health: which maps this process can serve now, for ``/readyz`` and gRPC health.
 
-A map is *ready* once its published version has been warmed up (a stage service pre-loads it,
-the gateway runs one localization through the cascade) and only while that version stays
-readable on disk. Every ``check_s`` seconds (and on every map-version announcement) each map is
+A map is *ready* once the version it is served from has been warmed up (a stage service
+pre-loads it, the gateway runs one localization through the cascade) and only while that version
+stays readable on disk. That is its published version, or, while the registry refuses a published
+version that does not open (a checksum fails), the version served before it: the map answers, so
+it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every ``check_s`` seconds (and on every map-version announcement) each map is
 re-checked cheaply: ``CURRENT`` resolves, the version directory and its manifest are there and
 every file the manifest lists has its recorded size (the full checksum is verified when a
 version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
@@ -40,11 +42,12 @@ MAX_RETRY_S = 30.0
 
 @dataclass
 class MapState:
-    version: str | None = None
+    version: str | None = None  # the version requests are answered from
     ready: bool = False
     reason: str = "not warmed up yet"
     failures: int = 0
     retry_at: float = 0.0
+    refused: tuple[str, str] | None = None  # (published version, why) while an earlier one serves
 
 
 def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
@@ -121,6 +124,13 @@ class MapReadiness:
         unavailable = {n: s.reason for n, s in maps.items() if not s.ready}
         if unavailable:
             body["unavailable"] = unavailable
+        refused = {
+            n: {"version": s.refused[0], "reason": s.refused[1], "serving": s.version}
+            for n, s in maps.items()
+            if s.ready and s.refused
+        }
+        if refused:
+            body["refused"] = refused
         if not ready:
             body["reason"] = (
                 "warming up: loading the maps and running a warm-up request on each"
@@ -180,14 +190,28 @@ class MapReadiness:
         self._changed()
 
     def _check_one(self, name: str, state: MapState) -> None:
+        # what requests are answered from: the registry serves the version published before a
+        # published one that does not open (refused until its files change), and so does this
+        version, published = state.version, None
         try:
-            version = self.registry.resolve(name)
+            version = published = self.registry.resolve(name)
+            version = self.registry.get(name).version
             problem = unreadable(self.registry.maps_dir, name, version)
         except (VlocError, OSError) as exc:
-            version, problem = state.version, getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+            problem = (published and unreadable(self.registry.maps_dir, name, published)) or (
+                getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+            )
         if problem:
             self._failed(name, state, version, problem, retry_s=0.0)  # re-warm once it is readable again
             return
+        why = self.registry.refusal(name, published) if version != published else None
+        refused = (published, why) if why else None
+        if refused != state.refused:
+            if refused:
+                log.warning("map %s: serving %s; its published version %s is refused: %s", name, version, *refused)
+            elif state.refused:
+                log.info("map %s: its published version %s is served again", name, published)
+            state.refused = refused
         if state.ready and state.version == version:
             return
         if not state.ready and state.version == version and self._clock() < state.retry_at:

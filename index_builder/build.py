@@ -442,6 +442,7 @@ def build_map(
         if chunks:
             result.chunks = {"total": chunks.count, "reused": chunks.reused, "size": chunks.size}
             chunks.remove()  # published: nothing left to resume
+            chunks.remove_unowned_siblings()  # nor in what earlier builds of this map left behind
     finally:
         if chunks:
             chunks.release()  # a failed build leaves its chunks, unowned, for its next try

@@ -6,7 +6,8 @@ descriptors and thumbnails of images ``3*size`` to ``4*size``) in a work directo
 the build's :func:`index_builder.build.work_key`; a re-run of the same build (after the worker
 was killed) loads the saved chunks and extracts only the others. The work directory lives in
 the map's directory (``<maps>/<map>/.work-<key>``, hidden like the staging directories: neither
-a version nor a map) and is removed once the map is published.
+a version nor a map) and is removed once the map is published, with the map's other work
+directories that no running build holds (:meth:`ExtractionChunks.remove_unowned_siblings`).
 
 One build at a time owns a work directory: :meth:`ExtractionChunks.claim` takes an exclusive
 ``flock`` on ``.work-<key>.lock`` beside it, which the kernel releases when the process dies,
@@ -120,3 +121,23 @@ class ExtractionChunks:
         if self._lock_fd is not None:
             self.lock_path.unlink(missing_ok=True)
         self.release()
+
+    def remove_unowned_siblings(self) -> list[Path]:
+        """Delete the map's other work directories (and lone lock files) that no running build
+        holds, once this build has written its version. A key that changed between a crash and
+        the retry (a photo added, an option changed), a job that failed for good, a retry run by
+        a worker with another maps directory: each left a ``.work-<key>`` no build would ever
+        resume or remove. One a running build holds is kept. The paths removed."""
+        removed = []
+        siblings = {p.name.removesuffix(".lock") for p in self.directory.parent.glob(".work-*")}
+        for name in sorted(siblings - {self.directory.name}):
+            other = ExtractionChunks(self.directory.parent / name, 0)
+            try:
+                other.claim()
+            except BuildInProgress:
+                log.info("kept %s: a running build holds it", other.directory)
+                continue
+            other.remove()
+            log.info("removed %s: the saved chunks of an earlier build of this map that no build holds", name)
+            removed.append(other.directory)
+        return removed

@@ -206,7 +206,41 @@ def test_the_same_build_running_twice_fails_the_copy_and_a_dead_owner_frees_it(m
     finally:
         owner.kill()
         owner.wait()
+    orphan = maps / "corridor" / ".work-0123456789abcdef"  # a crashed build whose dataset changed since
+    orphan.mkdir()
+    (orphan / "chunk-00000.npz").write_bytes(b"a chunk no build resumes")
     result = run_build_job(job.to_spec(), maps)  # the unreadable chunk is extracted again
     assert result["images"] == 23 and result["chunks"]["reused"] == 0
     assert current_version(maps, "corridor") == result["version"] not in before
-    assert not list((maps / "corridor").glob(".work-*")), "the work directory and its lock are removed"
+    assert not list((maps / "corridor").glob(".work-*")), "its work directory, its lock and the orphan are removed"
+
+
+def test_a_publish_removes_the_work_directories_no_build_holds_and_keeps_a_held_one(tmp_path, caplog):
+    """A `.work-<key>` whose key changed between a crash and the retry (a photo added), or of a
+    job that failed for good, stayed in the map's folder for ever."""
+    from index_builder.chunks import ExtractionChunks
+
+    own, orphan, lone_lock, held = (tmp_path / f".work-{key}" for key in ("own", "orphan", "lonelock", "held"))
+    orphan.mkdir()
+    (orphan / "chunk-00000.npz").write_bytes(b"chunk")
+    (tmp_path / ".work-orphan.lock").touch()
+    (tmp_path / ".work-lonelock.lock").touch()
+    held.mkdir()
+    (held / "chunk-00000.npz").write_bytes(b"a running build's chunk")
+    (tmp_path / "v1").mkdir()  # a version: not a work directory
+    owner = subprocess.Popen([sys.executable, "-c", HOLD_WORK_DIRECTORY, str(held)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert owner.stdout.readline().strip() == "held"
+        chunks = ExtractionChunks(own, 1)
+        chunks.claim()
+        chunks.remove()
+        with caplog.at_level("INFO", logger="vloc.build"):
+            assert chunks.remove_unowned_siblings() == [lone_lock, orphan]
+        left = sorted(p.name for p in tmp_path.iterdir())
+        assert left == [".work-held", ".work-held.lock", "v1"], left
+        assert (held / "chunk-00000.npz").read_bytes() == b"a running build's chunk"
+        said = [r.getMessage() for r in caplog.records]
+        assert any(m.startswith("removed .work-orphan: ") for m in said) and any("kept" in m for m in said), said
+    finally:
+        owner.kill()
+        owner.wait()

@@ -137,6 +137,7 @@ def run_queued_build(spec: dict) -> dict:
     keeps its progress in the job's meta, announces the published version."""
     import logging
 
+    import redis
     from rq import get_current_job
 
     from services.common.config import Settings
@@ -153,9 +154,13 @@ def run_queued_build(spec: dict) -> dict:
     log.info("job %s: building map %s into %s (attempt %d)", job_id, name, maps_dir, attempt)
 
     def on_progress(progress: dict) -> None:
-        if current is not None:
-            current.meta["progress"] = progress
+        if current is None:
+            return
+        current.meta["progress"] = progress
+        try:
             current.save_meta()
+        except redis.RedisError as exc:  # Redis down: the next chunk's update says it, the build goes on
+            log.warning("job %s: progress not saved (%s): %s", job_id, exc, progress)
 
     try:
         result = run_build_job(spec, maps_dir, on_progress)
@@ -177,5 +182,8 @@ def run_queued_build(spec: dict) -> dict:
         chunks["total"],
     )
     if result["published"] and current is not None:
-        publish_map_version(current.connection, result["map"], result["version"])
+        try:
+            publish_map_version(current.connection, result["map"], result["version"])
+        except redis.RedisError as exc:  # the services find it by CURRENT on the next request anyway
+            log.warning("job %s: %s/%s not announced (%s)", job_id, result["map"], result["version"], exc)
     return result

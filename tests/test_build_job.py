@@ -496,3 +496,35 @@ def test_the_workers_line_says_whether_the_build_was_published(published, says, 
     with caplog.at_level("INFO", logger="vloc.worker"):
         assert build_job.run_queued_build({"name": "town"}) == result
     assert any(r.getMessage().startswith(says) for r in caplog.records), [r.getMessage() for r in caplog.records]
+
+
+def test_a_build_outlives_progress_updates_and_an_announcement_lost_to_a_redis_outage(monkeypatch, caplog):
+    """A progress update the work horse could not save (Redis down) raised out of the build and
+    failed it; so did the announcement of the published version."""
+    import rq
+
+    import index_builder.build_job as build_job
+    from services.common import jobs
+
+    def unreachable(*args):
+        raise redis.ConnectionError("Error 111 connecting to 127.0.0.1:6379. Connection refused.")
+
+    class Job:  # the horse's current job, its Redis gone
+        id, meta, connection = "j1", {}, None
+        save_meta = staticmethod(unreachable)
+
+    result = {"map": "town", "version": "v1", "images": 3, "published": True, "chunks": {"reused": 0, "total": 2}}
+
+    def build(spec, maps_dir, on_progress):
+        on_progress({"chunks_done": 1, "chunks_total": 2, "chunks_reused": 0})
+        return result
+
+    monkeypatch.setattr(rq, "get_current_job", lambda: Job())
+    monkeypatch.setattr(build_job, "_die_with_parent", lambda: None)  # not this test process
+    monkeypatch.setattr(build_job, "run_build_job", build)
+    monkeypatch.setattr(jobs, "publish_map_version", unreachable)
+    with caplog.at_level("WARNING", logger="vloc.worker"):
+        assert build_job.run_queued_build({"name": "town"}) == result
+    said = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("job j1: progress not saved (Error 111") for m in said), said
+    assert any(m.startswith("job j1: town/v1 not announced (Error 111") for m in said), said

@@ -6,6 +6,7 @@ resumes from the saved chunks (reused, not extracted again) and publishes a map 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -244,3 +245,59 @@ def test_a_publish_removes_the_work_directories_no_build_holds_and_keeps_a_held_
     finally:
         owner.kill()
         owner.wait()
+
+
+def test_a_redis_outage_longer_than_a_heartbeat_leaves_the_worker_and_its_build_running(maps, subset, tmp_path):
+    """Redis stopped for 15 s while a build extracted killed `vloc worker` (RQ's horse monitor let
+    the heartbeat's ConnectionError out), the build with it, and spent a retry; a progress update
+    that could not be saved failed the build. A Redis of its own, stopped and started again."""
+    import redis
+
+    from tests.servers import free_port
+
+    port, data = free_port(), tmp_path / "redis"
+    data.mkdir()
+    server = ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--dir", str(data), "--save", ""]
+    url = f"redis://127.0.0.1:{port}/0"
+
+    def start_redis() -> None:
+        subprocess.run([*server, "--daemonize", "yes"], check=True)
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                redis.Redis.from_url(url).ping()
+                return
+            except redis.ConnectionError:
+                assert time.monotonic() < deadline, "redis-server did not start"
+                time.sleep(0.1)
+
+    start_redis()
+    jobs = JobQueue.from_url(url)
+    log = tmp_path / "worker.log"
+    worker = None
+    try:
+        job_id = jobs.enqueue(BuildJob.create(subset, "corridor", BuildOptions(chunk_size=CHUNK)).to_spec())
+        worker = start_worker(maps, url, log)
+        deadline = time.monotonic() + 240
+        while len(chunk_files(maps)) < 2:
+            assert worker.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.05)
+        with contextlib.suppress(redis.ConnectionError):  # the server may close the connection as it goes
+            redis.Redis.from_url(url).shutdown(save=True)
+        with pytest.raises(redis.ConnectionError):
+            redis.Redis.from_url(url).ping()
+        time.sleep(15)  # a heartbeat (every HEARTBEAT_S) and progress updates fail meanwhile
+        assert worker.poll() is None, f"the worker quit while Redis was down:\n{log.read_text()[-3000:]}"
+        start_redis()
+        job = wait_for(jobs, job_id, ("done", "failed"))
+        assert job["status"] == "done", job
+        assert job["interruptions"] == [] and job["retries_left"] == 2, job
+        assert worker.poll() is None
+        text = log.read_text()
+        assert "Redis unreachable" in text and "the build goes on" in text and "quitting" not in text, text[-3000:]
+        assert current_version(maps, "corridor") == job["result"]["version"]
+    finally:
+        if worker is not None:
+            stop(worker)
+        with contextlib.suppress(redis.ConnectionError):
+            redis.Redis.from_url(url).shutdown(nosave=True)

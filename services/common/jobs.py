@@ -264,11 +264,38 @@ minute to exit after SIGTERM, past a container's stop grace period."""
 
 def build_worker(queue: JobQueue, name: str | None = None):
     """The RQ worker ``vloc worker`` runs on the build queue: one build at a time in a forked
-    work horse, heartbeats every HEARTBEAT_S, registry cleaning every MAINTENANCE_S, and a
-    warm shutdown within about PUBSUB_POLL_S of SIGTERM once no build runs."""
+    work horse, heartbeats every HEARTBEAT_S (retried through a Redis outage: the build goes
+    on), registry cleaning every MAINTENANCE_S, and a warm shutdown within about PUBSUB_POLL_S
+    of SIGTERM once no build runs."""
+    import redis
     from rq import Worker
 
     class BuildWorker(Worker):
+        redis_lost_at: float | None = None  # when a heartbeat first failed, in this outage
+
+        def maintain_heartbeats(self, job, execution):
+            # RQ lets a heartbeat's RedisError out of its horse monitor: the worker quit ("found
+            # an unhandled exception"), its build died with it (PR_SET_PDEATHSIG) and a retry was
+            # spent on a Redis blip. The build needs no Redis until it ends: keep watching it and
+            # send the next heartbeat in HEARTBEAT_S. (An outage past HEARTBEAT_S + 60 s can
+            # still let RQ's cleanup re-queue the job: a copy run meanwhile fails with
+            # build_in_progress, the work directory's lock being held by this build.)
+            try:
+                super().maintain_heartbeats(job, execution)
+            except redis.RedisError as exc:
+                if self.redis_lost_at is None:
+                    self.redis_lost_at = time.monotonic()
+                    log.warning(
+                        "job %s: Redis unreachable (%s); the build goes on, heartbeats retried every %d s",
+                        job.id,
+                        exc,
+                        HEARTBEAT_S,
+                    )
+                return
+            if self.redis_lost_at is not None:
+                log.info("job %s: Redis is back after %.0f s", job.id, time.monotonic() - self.redis_lost_at)
+                self.redis_lost_at = None
+
         def subscribe(self):  # RQ's own, but for the read's length
             self.log.info("Worker %s: subscribing to channel %s", self.name, self.pubsub_channel_name)
             self.pubsub = self.connection.pubsub()

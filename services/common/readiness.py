@@ -210,7 +210,7 @@ class MapReadiness:
             if refused:
                 log.warning("map %s: serving %s; its published version %s is refused: %s", name, version, *refused)
             elif state.refused:
-                log.info("map %s: its published version %s is served again", name, published)
+                log.info("map %s: its published version %s opens now and is served", name, published)
             state.refused = refused
         if state.ready and state.version == version:
             return

@@ -365,3 +365,29 @@ def test_not_ready_is_logged_with_its_reason(tmp_path, caplog):
     assert lines == [
         "now NOT ready: a service this gateway needs is down: the index service at 127.0.0.1:1 answers UNREACHABLE"
     ]
+
+
+def test_a_fault_loading_a_map_leaves_it_not_ready_and_is_retried_with_backoff(tmp_path):
+    """Readiness now loads the map it checks (to learn the version served): a fault of vloc's
+    while loading must leave the map not ready, like a failed warm-up, not end the check loop."""
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    registry, now, loads = MapRegistry(tmp_path), [0.0], []
+
+    def load(name, version=None):
+        loads.append(now[0])
+        raise RuntimeError("a bug")
+
+    registry.get = load
+    readiness = MapReadiness(registry, lambda n, v: None, ready_without_maps=False, check_s=3600, clock=lambda: now[0])
+    readiness.start()
+    readiness.stop()
+    ready, body = readiness.report()
+    assert not ready and body["unavailable"] == {"city": "loading failed: RuntimeError: a bug"}, body
+    now[0] = 0.5
+    readiness.check()  # within the first retry's second: not loaded again
+    now[0] = 1.5
+    readiness.check()
+    assert loads == [0.0, 1.5]

@@ -4,10 +4,10 @@ A map is *ready* once the version it is served from has been warmed up (a stage 
 pre-loads it, the gateway runs one localization through the cascade) and only while that version
 stays readable on disk. That is its published version, or, while the registry refuses a published
 version that does not open (a checksum fails), the version served before it: the map answers, so
-it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every ``check_s`` seconds (and on every map-version announcement) each map is
-re-checked cheaply: ``CURRENT`` resolves, the version directory and its manifest are there and
-every file the manifest lists has its recorded size (the full checksum is verified when a
-version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
+it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every
+``check_s`` seconds (and on every map-version announcement) each map is re-checked cheaply:
+``CURRENT`` resolves, the version directory and its manifest are there and every file the
+manifest lists has its recorded size (the full checksum is verified when a version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
 (1 s doubling to 30 s), a map found unreadable is re-tried as soon as it is readable again.
 
 Granularity (docs/distributed.md, "Health"): each map has its own health entry
@@ -48,6 +48,10 @@ class MapState:
     failures: int = 0
     retry_at: float = 0.0
     refused: tuple[str, str] | None = None  # (published version, why) while an earlier one serves
+
+
+def _reason(exc: Exception) -> str:
+    return getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
 
 
 def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
@@ -190,17 +194,23 @@ class MapReadiness:
         self._changed()
 
     def _check_one(self, name: str, state: MapState) -> None:
+        try:
+            published = self.registry.resolve(name)
+        except (VlocError, OSError) as exc:
+            self._failed(name, state, state.version, _reason(exc), retry_s=0.0)
+            return
+        if not state.ready and state.version == published and self._clock() < state.retry_at:
+            return  # its load or warm-up failed: retried with backoff
         # what requests are answered from: the registry serves the version published before a
         # published one that does not open (refused until its files change), and so does this
-        version, published = state.version, None
         try:
-            version = published = self.registry.resolve(name)
             version = self.registry.get(name).version
             problem = unreadable(self.registry.maps_dir, name, version)
-        except (VlocError, OSError) as exc:
-            problem = (published and unreadable(self.registry.maps_dir, name, published)) or (
-                getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
-            )
+        except (VlocError, OSError) as exc:  # a refusal is kept by the registry: asking again is cheap
+            version, problem = published, unreadable(self.registry.maps_dir, name, published) or _reason(exc)
+        except Exception as exc:  # a fault loading it, as a failed warm-up: this map is not ready, the others may be
+            self._failed(name, state, published, f"loading failed: {_reason(exc)}", self._backoff(state, published))
+            return
         if problem:
             self._failed(name, state, version, problem, retry_s=0.0)  # re-warm once it is readable again
             return
@@ -219,13 +229,15 @@ class MapReadiness:
         try:
             self.warm(name, version)
         except Exception as exc:  # a broken map, a stage down: this map is not ready, the others may be
-            reason = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
-            delay = min(MAX_RETRY_S, FIRST_RETRY_S * 2**state.failures) if state.version == version else FIRST_RETRY_S
-            self._failed(name, state, version, f"warm-up failed: {reason}", retry_s=delay)
+            self._failed(name, state, version, f"warm-up failed: {_reason(exc)}", self._backoff(state, version))
             return
         if not state.ready:
             log.info("map %s/%s is ready", name, version)
         state.version, state.ready, state.reason, state.failures = version, True, "", 0
+
+    def _backoff(self, state: MapState, version: str) -> float:
+        """Seconds before a version whose load or warm-up failed is tried again."""
+        return min(MAX_RETRY_S, FIRST_RETRY_S * 2**state.failures) if state.version == version else FIRST_RETRY_S
 
     def _failed(self, name: str, state: MapState, version: str | None, reason: str, retry_s: float) -> None:
         if state.ready or state.reason != reason:

@@ -19,6 +19,7 @@ from index_builder.build import BuildOptions
 from index_builder.build_job import SCHEMA_VERSION, BuildJob, InvalidBuildJob, parse_build_job
 from index_builder.cli import build_parser, main
 from index_builder.cli.build import build_options
+from services.common.errors import StageUnavailable
 from services.common.jobs import JobQueue
 from services.descriptor.preprocessing import Preprocess
 from services.index.dnc import DnCConfig
@@ -429,3 +430,101 @@ def test_an_embedded_gateway_given_redis_serves_the_build_queue(queue, redis_url
         r = client.get(f"/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["status"] == "queued", r.text
         assert client.get("/jobs/bad id").status_code == 404
+
+
+def test_a_key_sees_only_the_jobs_of_its_maps_and_no_server_paths(queue, redis_url, tmp_path):
+    """A key limited to map `small` was refused /localize?map=leak but shown the job building
+    `leak`, with the server's dataset path."""
+    from fastapi.testclient import TestClient
+
+    from services.common.config import Settings
+    from services.common.keys import KeyStore
+    from services.embedded import build_embedded_app
+
+    store = KeyStore(tmp_path / "keys.json")
+    _, small = store.create("app", ["small"], rate=50, burst=50)
+    _, every = store.create("ops", ["*"], rate=50, burst=50)
+    dataset = tmp_path / "datasets" / "leak_photos"
+    leak = queue.enqueue(BuildJob.create(dataset, "leak", BuildOptions()).to_spec())
+    own = queue.enqueue(BuildJob.create(dataset, "small", BuildOptions()).to_spec())
+    settings = Settings(maps_dir=tmp_path, redis_url=redis_url, auth="required", keys_file=tmp_path / "keys.json")
+    with TestClient(build_embedded_app(settings)) as client:
+        refused = client.get(f"/jobs/{leak}", headers={"Authorization": f"Bearer {small}"})
+        assert refused.status_code == 403 and refused.json()["error"]["code"] == "permission_denied", refused.text
+        assert "leak_photos" not in refused.text
+        for job_id, token in ((own, small), (leak, every)):
+            r = client.get(f"/jobs/{job_id}", headers={"Authorization": f"Bearer {token}"})
+            assert r.status_code == 200, r.text
+            assert r.json()["spec"]["source"] == "leak_photos" and str(tmp_path) not in r.text
+        assert client.get(f"/jobs/{own}").status_code == 401
+
+
+def test_jobs_while_redis_is_down_are_a_503_naming_the_queues_redis(tmp_path):
+    """GET /jobs/{id} answered a plain-text 500 while the queue's Redis was down."""
+    from fastapi.testclient import TestClient
+
+    from services.common.config import Settings
+    from services.embedded import build_embedded_app
+    from tests.servers import free_port
+
+    port = free_port()  # nothing listens there
+    says = f"cannot reach the job queue's Redis at redis://127.0.0.1:{port}/0 ("
+    queue = JobQueue.from_url(f"redis://:secret@127.0.0.1:{port}/0")
+    for read in (lambda: queue.get("abc"), queue.recent):
+        with pytest.raises(StageUnavailable, match=re.escape(says)) as refused:
+            read()
+        assert refused.value.http_status == 503 and "secret" not in refused.value.message
+    with TestClient(build_embedded_app(Settings(maps_dir=tmp_path, redis_url=f"redis://127.0.0.1:{port}/0"))) as client:
+        r = client.get("/jobs/abc")
+    assert r.status_code == 503 and r.json()["error"]["code"] == "stage_unavailable", r.text
+    assert r.json()["error"]["message"].startswith(says)
+
+
+@pytest.mark.parametrize(
+    "published, says",
+    [
+        (True, "job -: published town/v1 (3 images; 1 of 2"),
+        (False, "job -: built town/v1 (not published: `vloc publish town v1`) (3 images; 1 of 2"),
+    ],
+)
+def test_the_workers_line_says_whether_the_build_was_published(published, says, monkeypatch, caplog):
+    """A --no-publish build's line said "published"."""
+    import index_builder.build_job as build_job
+
+    result = {"map": "town", "version": "v1", "images": 3, "published": published, "chunks": {"reused": 1, "total": 2}}
+    monkeypatch.setattr(build_job, "run_build_job", lambda spec, maps_dir, on_progress: result)
+    with caplog.at_level("INFO", logger="vloc.worker"):
+        assert build_job.run_queued_build({"name": "town"}) == result
+    assert any(r.getMessage().startswith(says) for r in caplog.records), [r.getMessage() for r in caplog.records]
+
+
+def test_a_build_outlives_progress_updates_and_an_announcement_lost_to_a_redis_outage(monkeypatch, caplog):
+    """A progress update the work horse could not save (Redis down) raised out of the build and
+    failed it; so did the announcement of the published version."""
+    import rq
+
+    import index_builder.build_job as build_job
+    from services.common import jobs
+
+    def unreachable(*args):
+        raise redis.ConnectionError("Error 111 connecting to 127.0.0.1:6379. Connection refused.")
+
+    class Job:  # the horse's current job, its Redis gone
+        id, meta, connection = "j1", {}, None
+        save_meta = staticmethod(unreachable)
+
+    result = {"map": "town", "version": "v1", "images": 3, "published": True, "chunks": {"reused": 0, "total": 2}}
+
+    def build(spec, maps_dir, on_progress):
+        on_progress({"chunks_done": 1, "chunks_total": 2, "chunks_reused": 0})
+        return result
+
+    monkeypatch.setattr(rq, "get_current_job", lambda: Job())
+    monkeypatch.setattr(build_job, "_die_with_parent", lambda: None)  # not this test process
+    monkeypatch.setattr(build_job, "run_build_job", build)
+    monkeypatch.setattr(jobs, "publish_map_version", unreachable)
+    with caplog.at_level("WARNING", logger="vloc.worker"):
+        assert build_job.run_queued_build({"name": "town"}) == result
+    said = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("job j1: progress not saved (Error 111") for m in said), said
+    assert any(m.startswith("job j1: town/v1 not announced (Error 111") for m in said), said

@@ -286,3 +286,108 @@ def test_a_first_build_that_fails_leaves_no_empty_map_folder(tmp_path):
         with MapWriter(tmp_path, "city", "v2"):
             raise RuntimeError("the build failed")
     assert sorted(p.name for p in (tmp_path / "city").iterdir()) == ["CURRENT", "v1"]
+
+
+def test_a_thumbnail_of_a_loaded_version_whose_files_were_moved_away_is_a_404_naming_it(tmp_path):
+    """`mv maps/corridor/<CURRENT> away` while serving: the thumbnail route was a plain-text 500."""
+    from services.common.mapstore import read_thumbnail
+
+    with MapWriter(tmp_path, "city", "v1") as writer:
+        writer.save_images(table())
+        (writer.dir / "thumbnails.bin").write_bytes(b"ab")
+        np.save(writer.dir / "thumbnails.idx.npy", np.array([0, 1, 2]))
+        writer.publish(FIELDS)
+    artifact = MapArtifact.open(tmp_path, "city")
+    assert read_thumbnail(artifact, 1) == b"b"
+    (tmp_path / "city" / "v1").rename(tmp_path / "v1-moved")
+    with pytest.raises(MapNotFound, match=r"map city version v1 are gone \(thumbnails.idx.npy is missing\)") as gone:
+        read_thumbnail(artifact, 1)
+    assert gone.value.http_status == 404 and str(tmp_path) not in gone.value.message
+
+
+def test_a_map_served_from_the_version_before_a_corrupt_publish_is_ready_and_says_so(tmp_path, caplog):
+    """A same-size corrupt publish made /readyz 503 "no map can be served" (and the stages
+    NOT_SERVING) while every request was answered from the version before it; after the file
+    was repaired the version stayed refused until a restart."""
+    import time
+
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    registry, warmed = MapRegistry(tmp_path), []
+    readiness = MapReadiness(
+        registry, lambda name, version: warmed.append(version), ready_without_maps=False, check_s=3600
+    )
+    readiness.start()
+    readiness.stop()
+    assert readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+    publish(tmp_path, "v2")
+    descriptors = tmp_path / "city" / "v2" / "descriptors.npy"
+    original = descriptors.read_bytes()
+    descriptors.write_bytes(original[:-4] + b"\x00\x00\x80\x7f")  # same size, other bytes
+    with caplog.at_level("WARNING", logger="vloc.health"):
+        readiness.check()
+    ready, body = readiness.report()
+    assert ready and body["maps"] == ["city"] and "unavailable" not in body, body
+    assert body["refused"]["city"]["version"] == "v2" and body["refused"]["city"]["serving"] == "v1"
+    assert "does not match its checksum" in body["refused"]["city"]["reason"]
+    assert any("serving v1; its published version v2 is refused" in r.getMessage() for r in caplog.records)
+    assert warmed == ["v1"]  # warmed up as served: the refused version is not asked for by name
+
+    time.sleep(0.05)  # a repair seconds later, as a person makes it: a new mtime
+    descriptors.write_bytes(original)
+    readiness.check()
+    assert readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+    assert warmed == ["v1", "v2"] and registry.get("city").version == "v2"
+
+
+def test_not_ready_is_logged_with_its_reason(tmp_path, caplog):
+    """The line said "no map can be served" when a stage service the gateway needs was down."""
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    down = []
+    readiness = MapReadiness(
+        MapRegistry(tmp_path),
+        lambda name, version: None,
+        ready_without_maps=False,
+        check_s=3600,
+        dependencies=lambda: down[0] if down else None,
+    )
+    readiness.start()
+    readiness.stop()
+    down.append("the index service at 127.0.0.1:1 answers UNREACHABLE")
+    with caplog.at_level("WARNING", logger="vloc.health"):
+        readiness.check()
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("now NOT ready")]
+    assert lines == [
+        "now NOT ready: a service this gateway needs is down: the index service at 127.0.0.1:1 answers UNREACHABLE"
+    ]
+
+
+def test_a_fault_loading_a_map_leaves_it_not_ready_and_is_retried_with_backoff(tmp_path):
+    """Readiness now loads the map it checks (to learn the version served): a fault of vloc's
+    while loading must leave the map not ready, like a failed warm-up, not end the check loop."""
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    registry, now, loads = MapRegistry(tmp_path), [0.0], []
+
+    def load(name, version=None):
+        loads.append(now[0])
+        raise RuntimeError("a bug")
+
+    registry.get = load
+    readiness = MapReadiness(registry, lambda n, v: None, ready_without_maps=False, check_s=3600, clock=lambda: now[0])
+    readiness.start()
+    readiness.stop()
+    ready, body = readiness.report()
+    assert not ready and body["unavailable"] == {"city": "loading failed: RuntimeError: a bug"}, body
+    now[0] = 0.5
+    readiness.check()  # within the first retry's second: not loaded again
+    now[0] = 1.5
+    readiness.check()
+    assert loads == [0.0, 1.5]

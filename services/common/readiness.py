@@ -1,11 +1,13 @@
 """Honest health: which maps this process can serve now, for ``/readyz`` and gRPC health.
 
-A map is *ready* once its published version has been warmed up (a stage service pre-loads it,
-the gateway runs one localization through the cascade) and only while that version stays
-readable on disk. Every ``check_s`` seconds (and on every map-version announcement) each map is
-re-checked cheaply: ``CURRENT`` resolves, the version directory and its manifest are there and
-every file the manifest lists has its recorded size (the full checksum is verified when a
-version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
+A map is *ready* once the version it is served from has been warmed up (a stage service
+pre-loads it, the gateway runs one localization through the cascade) and only while that version
+stays readable on disk. That is its published version, or, while the registry refuses a published
+version that does not open (a checksum fails), the version served before it: the map answers, so
+it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every
+``check_s`` seconds (and on every map-version announcement) each map is re-checked cheaply:
+``CURRENT`` resolves, the version directory and its manifest are there and every file the
+manifest lists has its recorded size (the full checksum is verified when a version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
 (1 s doubling to 30 s), a map found unreadable is re-tried as soon as it is readable again.
 
 Granularity (docs/distributed.md, "Health"): each map has its own health entry
@@ -40,11 +42,16 @@ MAX_RETRY_S = 30.0
 
 @dataclass
 class MapState:
-    version: str | None = None
+    version: str | None = None  # the version requests are answered from
     ready: bool = False
     reason: str = "not warmed up yet"
     failures: int = 0
     retry_at: float = 0.0
+    refused: tuple[str, str] | None = None  # (published version, why) while an earlier one serves
+
+
+def _reason(exc: Exception) -> str:
+    return getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
 
 
 def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
@@ -121,6 +128,13 @@ class MapReadiness:
         unavailable = {n: s.reason for n, s in maps.items() if not s.ready}
         if unavailable:
             body["unavailable"] = unavailable
+        refused = {
+            n: {"version": s.refused[0], "reason": s.refused[1], "serving": s.version}
+            for n, s in maps.items()
+            if s.ready and s.refused
+        }
+        if refused:
+            body["refused"] = refused
         if not ready:
             body["reason"] = (
                 "warming up: loading the maps and running a warm-up request on each"
@@ -181,13 +195,33 @@ class MapReadiness:
 
     def _check_one(self, name: str, state: MapState) -> None:
         try:
-            version = self.registry.resolve(name)
-            problem = unreadable(self.registry.maps_dir, name, version)
+            published = self.registry.resolve(name)
         except (VlocError, OSError) as exc:
-            version, problem = state.version, getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+            self._failed(name, state, state.version, _reason(exc), retry_s=0.0)
+            return
+        if not state.ready and state.version == published and self._clock() < state.retry_at:
+            return  # its load or warm-up failed: retried with backoff
+        # what requests are answered from: the registry serves the version published before a
+        # published one that does not open (refused until its files change), and so does this
+        try:
+            version = self.registry.get(name).version
+            problem = unreadable(self.registry.maps_dir, name, version)
+        except (VlocError, OSError) as exc:  # a refusal is kept by the registry: asking again is cheap
+            version, problem = published, unreadable(self.registry.maps_dir, name, published) or _reason(exc)
+        except Exception as exc:  # a fault loading it, as a failed warm-up: this map is not ready, the others may be
+            self._failed(name, state, published, f"loading failed: {_reason(exc)}", self._backoff(state, published))
+            return
         if problem:
             self._failed(name, state, version, problem, retry_s=0.0)  # re-warm once it is readable again
             return
+        why = self.registry.refusal(name, published) if version != published else None
+        refused = (published, why) if why else None
+        if refused != state.refused:
+            if refused:
+                log.warning("map %s: serving %s; its published version %s is refused: %s", name, version, *refused)
+            elif state.refused:
+                log.info("map %s: its published version %s opens now and is served", name, published)
+            state.refused = refused
         if state.ready and state.version == version:
             return
         if not state.ready and state.version == version and self._clock() < state.retry_at:
@@ -195,13 +229,15 @@ class MapReadiness:
         try:
             self.warm(name, version)
         except Exception as exc:  # a broken map, a stage down: this map is not ready, the others may be
-            reason = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
-            delay = min(MAX_RETRY_S, FIRST_RETRY_S * 2**state.failures) if state.version == version else FIRST_RETRY_S
-            self._failed(name, state, version, f"warm-up failed: {reason}", retry_s=delay)
+            self._failed(name, state, version, f"warm-up failed: {_reason(exc)}", self._backoff(state, version))
             return
         if not state.ready:
             log.info("map %s/%s is ready", name, version)
         state.version, state.ready, state.reason, state.failures = version, True, "", 0
+
+    def _backoff(self, state: MapState, version: str) -> float:
+        """Seconds before a version whose load or warm-up failed is tried again."""
+        return min(MAX_RETRY_S, FIRST_RETRY_S * 2**state.failures) if state.version == version else FIRST_RETRY_S
 
     def _failed(self, name: str, state: MapState, version: str | None, reason: str, retry_s: float) -> None:
         if state.ready or state.reason != reason:
@@ -218,7 +254,7 @@ class MapReadiness:
             if snapshot[0]:
                 log.info("now ready")
             else:
-                log.warning("now NOT ready: no map can be served")
+                log.warning("now NOT ready: %s", self.report()[1]["reason"])
         self._last = snapshot
         if self.on_change:
             self.on_change(self)

@@ -57,7 +57,9 @@ def test_street_database_poses_headings_and_geo(town, town_scene):
     assert database.images.shape == (len(database.poses), 240, 320, 3)
     records = database.geo_records()
     for record, pose, heading in zip(records, database.poses, database.headings):
-        assert record["heading"] == pytest.approx(heading % 360, abs=1e-6)
+        # the compass heading at the camera: the scene's north is the anchor's, which turns from
+        # the camera's by the meridians' convergence (at most ~0.001 deg across the town)
+        assert abs((record["heading"] - heading + 180.0) % 360.0 - 180.0) <= 1e-3
         assert record["height"] == pytest.approx(town.geo.height + 1.6)
         back = town.geo.from_latlon(record["lat"], record["lon"], record["height"])[0]
         assert np.allclose(back, pose.center, atol=1e-6)

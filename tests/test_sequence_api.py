@@ -26,7 +26,8 @@ def server(corridor_map, maps_dir, tmp_path_factory):
     port, grpc_port = free_port(), free_port()
     log = tmp_path_factory.mktemp("logs") / "gateway.log"
     with running(
-        ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir)],
+        # a default map: frames without options are localized (on it)
+        ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir), "--map", "corridor"],
         env={
             "VLOC_SEQUENCE_IDLE_S": str(IDLE_S),
             "VLOC_MAX_SEQUENCE_STREAMS": str(MAX_STREAMS),

@@ -24,8 +24,6 @@ from services.common.admission import Admission
 from services.common.cache import Cache, answer_key, lookup, make_cache
 from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
-from services.common.grpc_service import request_id_var
-from services.common.images import decode_photo
 from services.common.jobs import JobQueue
 from services.common.logs import request_id_or_new
 from services.common.mapstore import VERSION_NAME, read_thumbnail
@@ -320,18 +318,12 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             }
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         admission.acquire(opts.budget_ms / 1000, "rest")  # beyond the limit: 429 at once (cache hits pass)
-        token = request_id_var.set(request_id)  # remote stage clients send it on as x-request-id
         try:
-            photo = decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
-            decode_ms = (time.perf_counter() - t) * 1000
-            t = time.perf_counter()
-            result = cascade.localize(
-                photo.rgb, opts, request_id, decode_ms=round(decode_ms, 2), exif_focal=photo.exif_focal
+            result = cascade.localize_photo(
+                data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels
             )
         finally:
-            request_id_var.reset(token)
             admission.release()
-        result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         body = validated(to_response(result))
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:

@@ -27,7 +27,8 @@ from services.common.calibration import AccuracyRadius, Calibration, is_calibrat
 from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.georegistration import geo_pose, model_frame_pose
-from services.common.images import ExifFocal
+from services.common.grpc_service import request_id_var
+from services.common.images import ExifFocal, decode_photo
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -110,6 +111,24 @@ class Cascade:
     def resolve(self, name: str) -> tuple[MapRef, MapArtifact]:
         artifact = self.registry.get(name)
         return MapRef(artifact.name, artifact.version), artifact
+
+    def localize_photo(
+        self, data: bytes, options: LocalizeOptions, request_id: str, max_bytes: int, max_pixels: int
+    ) -> LocalizeResult:
+        """A photo's bytes as every transport localizes them (REST, a REST sequence's frame, gRPC):
+        decoded with its EXIF focal length (:func:`decode_photo`), under its request id (remote
+        stage clients send it on as x-request-id), with the decode's and the cascade's times."""
+        token = request_id_var.set(request_id)
+        try:
+            t = time.perf_counter()
+            photo = decode_photo(data, max_bytes, max_pixels)
+            decode_ms = round((time.perf_counter() - t) * 1000, 2)
+            t = time.perf_counter()
+            result = self.localize(photo.rgb, options, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal)
+            result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
+        finally:
+            request_id_var.reset(token)
+        return result
 
     def localize(
         self,

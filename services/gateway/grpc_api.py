@@ -30,9 +30,7 @@ from services.common.grpc_service import (
     REQUEST_ID_KEY,
     GrpcServer,
     image_message_bytes,
-    request_id_var,
 )
-from services.common.images import decode_photo
 from services.common.logs import request_id_or_new
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
@@ -157,17 +155,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
             return self._run(image, opts, request_id, start)
 
     def _run(self, image: bytes, opts: LocalizeOptions, request_id: str, start: float) -> dict:
-        photo = decode_photo(image, self.settings.max_upload_bytes, self.settings.max_image_pixels)
-        decode_ms = round((time.perf_counter() - start) * 1000, 2)
-        token = request_id_var.set(request_id)
-        try:
-            t = time.perf_counter()
-            result = self.cascade.localize(
-                photo.rgb, opts, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal
-            )
-            result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
-        finally:
-            request_id_var.reset(token)
+        result = self.cascade.localize_photo(
+            image, opts, request_id, self.settings.max_upload_bytes, self.settings.max_image_pixels
+        )
         metrics.LOCALIZE_SECONDS.labels("grpc", result.status).observe(time.perf_counter() - start)
         return validated(to_response(result))
 

@@ -21,7 +21,6 @@ from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 from services.common.admission import Admission, Overloaded
 from services.common.config import Settings
 from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong, VlocError
-from services.common.grpc_service import request_id_var
 from services.common.images import decode_photo
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions, json_depth
 from services.gateway.auth import Auth, request_key
@@ -104,19 +103,13 @@ def install_sequence_routes(
     app.state.sequence_sessions = sessions
 
     def localize_frame(data: bytes, opts: LocalizeOptions, request_id: str) -> dict:
-        """One frame as ``POST /localize`` localizes a photo: its EXIF focal length for refine,
-        its decode and cascade times."""
+        """One frame as ``POST /localize`` localizes a photo, under the same in-flight limit."""
         admission.acquire(opts.budget_ms / 1000, "rest")
-        token = request_id_var.set(request_id)
         try:
-            start = time.perf_counter()
-            photo = decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
-            decode_ms = round((time.perf_counter() - start) * 1000, 2)
-            t = time.perf_counter()
-            result = cascade.localize(photo.rgb, opts, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal)
-            result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
+            result = cascade.localize_photo(
+                data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels
+            )
         finally:
-            request_id_var.reset(token)
             admission.release()
         return to_body(result)
 

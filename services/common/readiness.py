@@ -7,8 +7,9 @@ version that does not open (a checksum fails), the version served before it: the
 it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every
 ``check_s`` seconds (and on every map-version announcement) each map is re-checked cheaply:
 ``CURRENT`` resolves, the version directory and its manifest are there and every file the
-manifest lists has its recorded size (the full checksum is verified when a version is loaded). A new version is warmed up; a failed warm-up is retried with backoff
-(1 s doubling to 30 s), a map found unreadable is re-tried as soon as it is readable again.
+manifest lists has its recorded size (the full checksum is verified when a version is loaded).
+A new version is warmed up; a failed warm-up is retried with backoff (1 s doubling to 30 s), a
+map found unreadable is re-tried as soon as it is readable again.
 
 Granularity (docs/distributed.md, "Health"): each map has its own health entry
 (``<service>/<map>``, e.g. ``vloc.v1.Index/corridor``, and the map list of ``/readyz``), while the

@@ -178,19 +178,22 @@ class SequenceSession:
         try:
             for index, timestamp, odometry in zip(indices, timestamps_s, odometry_m, strict=True):
                 self.check(index, timestamp, odometry)
-                self.frames, self.last_index = self.frames + 1, index
-                self.last_time = timestamp if timestamp is not None else self.last_time
+                self._advance(index, timestamp)
         finally:
             self.frames, self.last_index, self.last_time = saved
+
+    def _advance(self, index: int, timestamp_s: float | None) -> None:
+        """The sequence after a frame that passed :meth:`check`."""
+        self.frames += 1
+        self.last_index = index
+        if timestamp_s is not None:
+            self.last_time = timestamp_s
 
     def add(self, body: dict, index: int, timestamp_s: float | None = None, odometry_m: float | None = None) -> dict:
         """The frame's answer (``app.to_response``'s body) into the sequence; returns
         ``{"track": location | None, "track_reason": str, "fused": location | None}``."""
         self.check(index, timestamp_s, odometry_m)
-        self.frames += 1
-        self.last_index = index
-        if timestamp_s is not None:
-            self.last_time = timestamp_s
+        self._advance(index, timestamp_s)
         map_key = (body["map"]["name"], body["map"]["version"])
         restarted = ""
         if map_key != self.tracked_map:  # the first frame, or the map was republished mid-sequence

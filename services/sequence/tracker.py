@@ -11,15 +11,17 @@ The state is "the camera is at database position p, moving v positions per frame
    is found again when the evidence says so.
 2. *update*: the frame's retrieval candidates (database id, cosine similarity) are evidence on
    the position: ``exp((s - s_floor) / temperature)`` at a candidate's position, 1 elsewhere
-   (everything not retrieved scored at most the last candidate's ``s_floor``). Odometry (the distance travelled since the last frame, metres), when the client sends it,
-   is evidence on the speed: a normal around it with a spread of ``odometry_spread`` of it (at
-   least half a step); the speeds believed widen to hold the fastest odometry sent.
+   (everything not retrieved scored at most the last candidate's ``s_floor``). Odometry (the
+   distance travelled since the last frame, metres), when the client sends it, is evidence on
+   the speed: a normal around it with a spread of ``odometry_spread`` of it (at least half a
+   step); the speeds believed widen to hold the fastest odometry sent.
 
 The answer is the position with the most belief within ``radius_m`` (25 m) around it; its
 confidence is that belief (the filter's probability that the answer is right); its accuracy the
 smallest radius around it that holds that same belief (so the two describe one claim, as every
-other answer's do), plus half a step (the truth lies between database positions). ``relocalized`` is set when the
-answer jumps further than the motion explains (more than ``relocalize_m`` beyond the odometry).
+other answer's do), plus half a step (the truth lies between database positions).
+``relocalized`` is set when the answer jumps further than the motion explains (more than
+``relocalize_m`` beyond the odometry).
 """
 
 from __future__ import annotations

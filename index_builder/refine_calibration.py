@@ -26,7 +26,7 @@ from tqdm import tqdm
 from index_builder.pseudo_queries import apply_perturbation, draw_perturbation
 from services.common.calibration import AccuracyRadius
 from services.common.errors import InvalidInput
-from services.common.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose, pose_errors
 from services.common.mapstore import ImageTable
 
 log = logging.getLogger("vloc.build")
@@ -57,7 +57,7 @@ def calibrate_refine(
     scene = load_scene(scene_path, up=up)
     rng = np.random.default_rng(seed)
     centres = np.array([Pose(tuple(table.qvec[i]), tuple(table.tvec[i])).center for i in posed])
-    errors, scores, seconds = [], [], []
+    errors, rotation_errors, scores, seconds = [], [], [], []
     chosen = rng.choice(len(posed), size=min(runs, len(posed)), replace=False)
     for k in tqdm(chosen, desc="refine calibration", unit="run", disable=not progress, dynamic_ncols=True):
         i = int(posed[k])
@@ -78,21 +78,30 @@ def calibrate_refine(
         seconds.append(time.perf_counter() - t)
         if not np.isfinite(result.score):
             continue  # nothing was scored: the cascade reports no refined pose for such a run
-        errors.append(float(np.linalg.norm(result.pose.center - centres[k])))
+        position_error, rotation_error = pose_errors(result.pose, Pose(tuple(table.qvec[i]), tuple(table.tvec[i])))
+        errors.append(position_error)
+        rotation_errors.append(rotation_error)
         scores.append(float(result.score))
     try:
         radius = AccuracyRadius.fit(
             errors, REFINE_COVERAGE, scores=scores, feature="score", bins=3, higher_is_better=False
         )
+        # the same runs' rotation errors (degrees) by the same rule: a converged refinement says
+        # nothing of its orientation either (an init pose 140 deg off once came back stating 2 deg)
+        orientation = AccuracyRadius.fit(
+            rotation_errors, REFINE_COVERAGE, scores=scores, feature="score", bins=3, higher_is_better=False
+        )
     except InvalidInput as exc:
         return {"kind": "none", "reason": f"refine calibration: {exc.message}", "runs": len(errors)}
     log.info(
-        "refine calibration: %d runs (%.1f s each), errors median %.2f m, %d%% radii %s m",
+        "refine calibration: %d runs (%.1f s each), errors median %.2f m / %.2f deg, %d%% radii %s m, %s deg",
         len(errors),
         float(np.mean(seconds)),
         float(np.median(errors)),
+        float(np.median(rotation_errors)),
         round(100 * REFINE_COVERAGE),
         ", ".join(f"{r:.2f}" for r in radius.radii_m),
+        ", ".join(f"{r:.2f}" for r in orientation.radii_m),
     )
     return {
         "kind": "none",
@@ -103,6 +112,8 @@ def calibrate_refine(
         "schedule": get_preset(preset).schedule_key,
         "runs": len(errors),
         "errors_m": [round(e, 3) for e in errors],
+        "errors_deg": [round(e, 3) for e in rotation_errors],
         "scores": scores,
         "accuracy": radius.to_dict(),
+        "orientation_accuracy": orientation.to_dict(),  # its radii in degrees
     }

@@ -189,6 +189,112 @@ def test_the_answer_comes_with_the_picture_of_its_own_pose(town_cascade):
     assert np.abs(picture - at_answer).mean() < 1.0 < np.abs(picture - off).mean() / 5
 
 
+def true_pose(truth, record) -> Pose:
+    return Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))
+
+
+def answered_pose(result) -> Pose:
+    estimate = result.pose["world_to_camera"]
+    return Pose(tuple(estimate["qvec"]), tuple(estimate["tvec"]))
+
+
+def test_an_init_pose_from_tracking_does_not_turn_pnp_off(town_cascade):
+    """An AR app sends the pose its tracking believes (1 m and 5 deg off here) as ``init_pose``.
+    PnP's pose does not depend on it and its radius is calibrated: it answers as without one
+    (it had been skipped, and MCLoc from the request's pose stated 25.7 m for a pose 1 cm off).
+    Errors against the poses the queries were rendered at."""
+    cascade, artifact, queries = town_cascade
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    rng = np.random.default_rng(0)
+    by_pnp = []
+    for record in queries.records:
+        tracked = true_pose(truth, record).offset(rng, 1.0, 5.0)
+        result = cascade.localize(
+            read_image_file(queries.root / record.path),
+            LocalizeOptions(map=artifact.name, budget_ms=120_000, init_pose=[*tracked.qvec, *tracked.tvec]),
+        )
+        if result.pose is not None and result.pose["method"] in ("pnp", "pnp+mcloc"):
+            metres, degrees = pose_errors(answered_pose(result), true_pose(truth, record))
+            by_pnp.append((metres, degrees, result.location.accuracy_m))
+    # as without an init pose (test_town_queries_refine_to_decimetres): 5 of the 6 by PnP
+    assert len(by_pnp) >= 5, by_pnp
+    assert all(m < 0.2 and d < 1.0 and r < 0.2 for m, d, r in by_pnp), by_pnp
+
+
+def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade):
+    """A photo whose EXIF focal length is 2.5 times its true one (digital zoom, an edit keeping
+    the tags): PnP with it finds no trusted pose, so PnP tries again estimating the focal length
+    and answers as for the photo without EXIF, saying what it refused (it had lost the pose)."""
+    from services.common.images import ExifFocal
+
+    cascade, artifact, queries = town_cascade
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    record = next(r for r in queries.records if r.note == "query0")
+    focal = Camera.from_dict(truth[record.path]["camera"]).fx
+    result = cascade.localize(
+        read_image_file(queries.root / record.path),
+        LocalizeOptions(map=artifact.name, budget_ms=120_000),
+        exif_focal=ExifFocal(2.5 * focal, "a test's FocalLengthIn35mmFilm"),
+    )
+    refine = stage(result, "refine").detail
+    pnp = refine.get("pnp", refine)
+    assert result.pose["method"] in ("pnp", "pnp+mcloc") and pnp["intrinsics_source"] == "estimated", refine
+    assert f"with the EXIF focal length {2.5 * focal:.0f} px" in pnp["exif_refused"]
+    metres, degrees = pose_errors(answered_pose(result), true_pose(truth, record))
+    assert metres < 0.2 and degrees < 1.0 and result.location.accuracy_m < 0.2, (metres, degrees, result.location)
+
+
+def test_mcloc_from_the_request_pose_promises_no_orientation(town_cascade, monkeypatch):
+    """On a dense model without an SfM model (the town's set aside), MCLoc from the request's
+    pose: nothing measured how far such a start leaves the orientation, so the answer states no
+    orientation accuracy (it stated 2 deg for poses 84-139 deg off); from a retrieved candidate's
+    pose, the map's refine calibration states one, fit on its held-out runs' rotation errors."""
+    from services.common.calibration import AccuracyRadius
+
+    cascade, artifact, queries = town_cascade
+    monkeypatch.setattr(cascade.stages.pose._scenes.get(artifact.name, artifact.version), "sfm", None)
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    record = next(r for r in queries.records if r.note == "query0")
+    rgb = read_image_file(queries.root / record.path)
+    far = true_pose(truth, record).offset(np.random.default_rng(1), 3.0, 120.0)
+    result = cascade.localize(
+        rgb, LocalizeOptions(map=artifact.name, budget_ms=120_000, init_pose=[*far.qvec, *far.tvec])
+    )
+    assert stage(result, "refine").detail["init"] == "request", stage(result, "refine")
+    assert result.pose["method"] == "mcloc" and result.pose["orientation_accuracy_deg"] is None, result.pose
+    calibration = artifact.manifest.calibration["refine"]
+    orientation = AccuracyRadius.from_dict(calibration["orientation_accuracy"])
+    assert len(calibration["errors_deg"]) == calibration["runs"] and all(r > 0 for r in orientation.radii_m)
+    result = cascade.localize(rgb, LocalizeOptions(map=artifact.name, budget_ms=120_000))
+    if result.pose is not None and result.pose["status"] == "ok":
+        assert result.pose["method"] == "mcloc" and stage(result, "refine").detail["init"].startswith("database image")
+        assert result.pose["orientation_accuracy_deg"] == pytest.approx(orientation.radius(result.pose["score"]))
+
+
+def test_a_prior_elsewhere_leaves_no_cell_answer_standing(town_cascade):
+    """A GPS prior 1.1 km from the town (50 m radius): retrieval keeps no candidate, and the
+    classification's cell, which ignored the prior, must not stand as the answer (it came back
+    `ok` 5,044 km from a prior at 0, 0)."""
+    from services.contracts.options import Prior
+
+    cascade, artifact, queries = town_cascade
+    record = queries.records[0]
+    elsewhere = Prior(lat=record.lat + 0.01, lon=record.lon, radius_m=50.0)
+    result = cascade.localize(
+        read_image_file(queries.root / record.path), LocalizeOptions(map=artifact.name, prior=elsewhere)
+    )
+    assert result.location is None and result.status == "no_match", result
+    assert stage(result, "classify").status == "no_match" and "from the prior" in stage(result, "classify").reason
+    assert stage(result, "retrieve").reason == "no database image inside the prior's radius"
+    # a prior around the truth changes nothing of the classification
+    around = Prior(lat=record.lat, lon=record.lon, radius_m=100.0)
+    result = cascade.localize(
+        read_image_file(queries.root / record.path),
+        LocalizeOptions(map=artifact.name, prior=around, until="retrieve"),
+    )
+    assert stage(result, "classify").status in ("ok", "low_confidence") and result.location is not None
+
+
 def test_a_map_whose_schedule_cannot_run_here_still_serves_pnp_and_says_why_mcloc_cannot(
     town_cascade, cpu_without_bf16
 ):

@@ -103,13 +103,15 @@ def test_one_photo_per_place_gets_neither_constant_0_nor_1(shared_data, tmp_path
 
 
 @pytest.mark.slow
-def test_a_refined_pose_far_from_the_truth_never_states_a_small_radius_confidently(town):
+def test_a_refined_pose_far_from_the_truth_never_states_a_small_radius_confidently(town, monkeypatch):
     """Refinement started from the far end of the town (a request's init pose) drifts wherever
     the renders look alike; whatever it lands on, an answer off by more than its radius must not
-    be confident, and one off by metres must not state decimetres."""
+    be confident, and one off by metres must not state decimetres. MCLoc alone: the town's SfM
+    model set aside (with it PnP answers first, whatever the init pose)."""
     artifact, queries_dir = town
     registry = MapRegistry(artifact.dir.parent.parent)
     cascade = Cascade(registry, in_process_stages(registry))
+    monkeypatch.setattr(cascade.stages.pose._scenes.get(artifact.name, artifact.version), "sfm", None)
     table = artifact.images
     from services.common.datasets import read_vpr_folder
 

@@ -101,7 +101,6 @@ class RerankSection(Section):
 class RefineSettings(Section):
     preset: str = "cpu"
     scale: float = 1.0
-    orientation_accuracy_deg: float | None = None
 
 
 class SceneSection(Section):

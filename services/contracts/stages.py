@@ -73,6 +73,11 @@ class RefineMethod(StrEnum):
     PNP_MCLOC = "pnp+mcloc"
 
 
+# the refine detail's ``init`` when MCLoc started from the request's ``init_pose``: a start no
+# build-time calibration describes (others: "database image N", "PnP pose")
+REQUEST_INIT = "request"
+
+
 class IntrinsicsSource(StrEnum):
     """Where the query camera the refine stage used came from: the request's ``intrinsics``,
     the photo's EXIF focal length (principal point at the centre), the database camera scaled

@@ -35,6 +35,7 @@ from services.contracts.options import LocalizeOptions
 from services.contracts.query_processing import one_vector
 from services.contracts.results import Candidate, LocalizeResult, Location, StageReport
 from services.contracts.stages import (
+    REQUEST_INIT,
     STAGE_ORDER,
     AnswerStatus,
     IntrinsicsSource,
@@ -50,9 +51,6 @@ log = logging.getLogger("vloc.cascade")
 
 LOW_CONFIDENCE = 0.5
 REFINE_RESPONSE_MARGIN_S = 0.05  # keep this much of the budget for the response
-# a converged refinement's orientation accuracy, unless the map states its own: the town
-# benchmark's worst median error from 1-5 m inits is well below it (docs/pose.md)
-DEFAULT_REFINE_ORIENTATION_DEG = 2.0
 UNANSWERED = (StageStatus.FAILED, StageStatus.TIMEOUT)
 DESCRIPTOR_STAGES = (Stage.CLASSIFY, Stage.RETRIEVE)  # the stages that search with the global descriptor
 
@@ -207,12 +205,26 @@ class Cascade:
             )
         lat, lon = prediction.centres_latlon[0]
         status = StageStatus.OK if prediction.confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
+        # never under the radius the confidence is the probability of (the map's)
+        accuracy_m = max(request.manifest.retrieval_radius_m, _cell_accuracy(dnc.cell_size_m, prediction.confidence))
+        prior = request.options.prior
+        if prior is not None and haversine_m(prior.lat, prior.lon, lat, lon) > prior.radius_m + accuracy_m:
+            # the client knows it is within the prior: a cell beyond it is no answer (it would stand
+            # as one when retrieval finds nothing inside the prior), and retrieval must not be
+            # restricted to it; retrieval applies the prior itself
+            return StageReport(
+                Stage.CLASSIFY,
+                StageStatus.NO_MATCH,
+                0.0,
+                _ms(t),
+                reason=f"the top cell is {haversine_m(prior.lat, prior.lon, lat, lon):.0f} m from the prior, "
+                f"beyond its {prior.radius_m:g} m radius and the cell's {accuracy_m:.0f} m: retrieval searches the prior",
+            )
         request.result.location = Location(
             lat,
             lon,
             latlon_to_utm(lat, lon).to_dict(),
-            # never under the radius the confidence is the probability of (the map's)
-            accuracy_m=max(request.manifest.retrieval_radius_m, _cell_accuracy(dnc.cell_size_m, prediction.confidence)),
+            accuracy_m=accuracy_m,
             confidence=prediction.confidence,
             stage=Stage.CLASSIFY,
         )
@@ -409,6 +421,8 @@ class Cascade:
                 reason=str(out.detail.get("message") or "no pose was scored"),
                 detail=detail,
             )
+        if "pnp_refused" in detail:  # MCLoc from the request's pose after PnP refused the candidates
+            detail["pnp_refused"]["revised"] = _revise_after_pnp_refusal(previous, detail["pnp_refused"]).lstrip()
         scene = request.manifest.scene
         pose = geo_pose(scene.geo, out.qvec, out.tvec)
         pose.update(score=out.score, steps=out.steps, status=out.status, method=method.value)
@@ -416,21 +430,12 @@ class Cascade:
             result.images["render"] = out.render_png
         result.timings_ms["refine"] = _ms(t)
         if out.status == "ok":  # the schedule ran to its end (or converged early)
-            stated = scene.refine
+            from_candidate = detail.get("init") != REQUEST_INIT  # a start the calibration describes
             accuracy, confidence = _refine_accuracy(
-                request.manifest,
-                method,
-                detail,
-                out.score,
-                previous,
-                pose["lat"],
-                pose["lon"],
-                options.init_pose is None,
+                request.manifest, method, detail, out.score, previous, pose["lat"], pose["lon"], from_candidate
             )
-            pose["orientation_accuracy_deg"] = (
-                DEFAULT_REFINE_ORIENTATION_DEG
-                if stated.orientation_accuracy_deg is None
-                else stated.orientation_accuracy_deg
+            pose["orientation_accuracy_deg"] = _refine_orientation_accuracy(
+                request.manifest, method, detail, out.score, from_candidate
             )
             status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
             coord = latlon_to_utm(pose["lat"], pose["lon"])
@@ -480,26 +485,12 @@ class Cascade:
         result, previous = request.result, request.result.location
         if out.status != "ok":
             stands = f"; the {previous.stage} answer stands" if previous else ""
-            acceptance = detail.get("acceptance")
-            if previous is not None and acceptance and acceptance["right"]["of"]:
-                stated = previous.confidence
-                previous.confidence = _confidence_after_pnp(stated, False, acceptance)
-                right, wrong = acceptance["right"], acceptance["wrong"]
-                of_wrong = (
-                    f"{wrong['of'] - wrong['accepted']} of {wrong['of']} wrong candidates"
-                    if wrong
-                    else "wrong candidates (taken to be always)"
-                )
-                stands += (
-                    f" at confidence {previous.confidence:.2f} (was {stated:.2f}: PnP refused "
-                    f"{right['of'] - right['accepted']} of {right['of']} held-out database images and {of_wrong})"
-                )
             return StageReport(
                 Stage.REFINE,
                 StageStatus.LOW_CONFIDENCE,
                 0.0,
                 _ms(t),
-                reason=f"PnP: {detail.get('message', 'no pose')}{stands}",
+                reason=f"PnP: {detail.get('message', 'no pose')}{stands}{_revise_after_pnp_refusal(previous, detail)}",
                 detail=detail,
             )
         if method is RefineMethod.PNP_MCLOC:
@@ -626,6 +617,47 @@ def _refine_accuracy(
         return manifest.retrieval_radius_m, 0.0
     moved = float(haversine_m(previous.lat, previous.lon, lat, lon))
     return previous.accuracy_m + moved, start_confidence
+
+
+def _refine_orientation_accuracy(
+    manifest, method: RefineMethod, detail: dict, score: float, from_candidate: bool
+) -> float | None:
+    """A refined pose's orientation accuracy (degrees), by the rules of :func:`_refine_accuracy`
+    for the position, or None where nothing measured it: PnP's calibrated one plus the angle MCLoc
+    then turned the pose (rotation angles obey the triangle inequality too); MCLoc's from the
+    map's refine calibration on this schedule (its held-out runs' rotation errors per score bin);
+    none for MCLoc from the request's pose or on a map calibrated before rotations were."""
+    if method is RefineMethod.PNP_MCLOC:
+        pnp = detail.get("pnp", {}).get("orientation_accuracy_deg")
+        return None if pnp is None else float(pnp) + float(detail.get("turned_deg", 0.0))
+    calibration = manifest.calibration.get("refine") or {}
+    if (
+        from_candidate
+        and "orientation_accuracy" in calibration
+        and calibration.get("schedule") == detail.get("schedule")
+    ):
+        return float(AccuracyRadius.from_dict(calibration["orientation_accuracy"]).radius(score))
+    return None
+
+
+def _revise_after_pnp_refusal(previous: Location | None, pnp_detail: dict) -> str:
+    """PnP refused a pose from the previous answer's candidates: revise that answer's confidence
+    by the map's measured refusal rates (:func:`_confidence_after_pnp`); the words saying so."""
+    acceptance = pnp_detail.get("acceptance")
+    if previous is None or not acceptance or not acceptance["right"]["of"]:
+        return ""
+    stated = previous.confidence
+    previous.confidence = _confidence_after_pnp(stated, False, acceptance)
+    right, wrong = acceptance["right"], acceptance["wrong"]
+    of_wrong = (
+        f"{wrong['of'] - wrong['accepted']} of {wrong['of']} wrong candidates"
+        if wrong
+        else "wrong candidates (taken to be always)"
+    )
+    return (
+        f" at confidence {previous.confidence:.2f} (was {stated:.2f}: PnP refused "
+        f"{right['of'] - right['accepted']} of {right['of']} held-out database images and {of_wrong})"
+    )
 
 
 def _confidence_after_pnp(confidence: float, accepted: bool, acceptance: dict | None) -> float:

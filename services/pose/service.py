@@ -14,12 +14,12 @@ import time
 import numpy as np
 
 from services.common.errors import InvalidOption
-from services.common.geometry import Camera, Pose
+from services.common.geometry import Camera, Pose, rotation_angle_deg
 from services.common.georegistration import GeoRegistration
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
+from services.contracts.stages import REQUEST_INIT, IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
 from services.pose.mcloc import check_preset_runs_here, get_preset, prepare_features, refine
 from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics, query_camera
@@ -101,13 +101,15 @@ class MapScene:
         budget_s: float,
         want_png: bool,
         preset: str | None = None,
+        init_origin: str = REQUEST_INIT,
     ) -> PoseOutput:
-        """``preset``: the MCLoc schedule, default the map's."""
+        """``preset``: the MCLoc schedule, default the map's; ``init_origin``: what ``init_pose``
+        is (the request's, or PnP's pose)."""
         if preset is None and self.preset_unavailable:
             raise InvalidOption(self.preset_unavailable)
         table = self.artifact.images
         if init_pose is not None:
-            start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), "request"
+            start, origin = Pose(tuple(init_pose[:4]), tuple(init_pose[4:])), init_origin
         elif init_image_id is not None and table.has_pose(init_image_id):
             start = Pose(tuple(table.qvec[init_image_id]), tuple(table.tvec[init_image_id]))
             origin = f"database image {init_image_id}"
@@ -152,6 +154,7 @@ class MapScene:
                 "elapsed_s": round(result.elapsed_s, 3),
                 "geo": geo,
                 "moved_m": float(np.linalg.norm(pose.center - start.center)),
+                "turned_deg": float(rotation_angle_deg(pose.R, start.R)),
             },
             render_png=png,
         )
@@ -171,12 +174,27 @@ class MapPose:
         self.mcloc_resolves_m = get_preset(PNP_MCLOC_PRESET).stages[-1].still_within_m(scale)
 
     def refine(self, rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids) -> PoseOutput:
-        if self.sfm is None or init_pose is not None or not candidate_ids:
+        if self.sfm is None or not candidate_ids:
             if self.scene is None:
                 raise InvalidOption("this map's SfM model localizes from retrieved candidates: the request gave none")
             return self.scene.refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
         started = time.perf_counter()
+        # PnP first even when the request gave an initial pose (an AR app's tracking): its pose
+        # does not depend on one, and its radius is calibrated where MCLoc from the request's
+        # pose can state only the previous radius plus the distance it moved
         pnp, pose = self.sfm.localize(rgb, candidate_ids, intrinsics)
+        if pose is None and init_pose is not None and self.scene is not None:
+            refused = dict(pnp.detail)
+            mcloc = self.scene.refine(
+                rgb,
+                init_image_id,
+                init_pose,
+                intrinsics,
+                max(budget_s - (time.perf_counter() - started), 0.0),
+                want_png,
+            )
+            mcloc.detail.update(pnp_refused=refused)
+            return mcloc
         if pose is None or self.scene is None or pnp.detail["frame"] != PoseFrame.ENU:
             return pnp  # (an unregistered SfM model's frame is not the scene's)
         # PnP's camera, and so its source: MCLoc's answer says where its intrinsics came from
@@ -208,6 +226,7 @@ class MapPose:
             max(budget_s - (time.perf_counter() - started), 0.0),
             want_png,
             preset=PNP_MCLOC_PRESET,
+            init_origin="PnP pose",
         )
         # MCLoc scored the PnP pose as its start, at the level and resolution of its answer: keep
         # MCLoc's pose only where it scores better (a search that found nothing better ends on

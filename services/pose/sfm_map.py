@@ -120,18 +120,32 @@ class SfmLocalizer:
         result, query = localize_photo(self.kind, rgb, camera, source, candidates, self.features, self.min_inliers)
         return result, {"keypoints": len(query.keypoints), "candidates": candidates}
 
-    def localize(
-        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
-    ) -> tuple[PoseOutput, Pose | None]:
-        """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
-        result, query = self.estimate(rgb, candidate_ids, intrinsics)
-        known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
+    def _checked(self, result: PnPResult, query: dict) -> tuple[PnPResult, dict]:
+        """An estimate refused (``reason`` set) when its predicted sigma is beyond every held-out
+        database image's, the support its accuracy factor was calibrated on."""
+        known = result.intrinsics != IntrinsicsSource.ESTIMATED
         support, calibrated = self.sigma_support[known], self.factors[known][0] is not None
         if result.trusted and calibrated and support is not None and not result.position_sigma <= support:
             result.reason = (
                 f"the pose's predicted position sigma {result.position_sigma:.3g} is above every held-out "
                 f"database image's (at most {support:.3g}, model units): outside what its accuracy was calibrated on"
             )
+        return result, query
+
+    def localize(
+        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
+    ) -> tuple[PoseOutput, Pose | None]:
+        """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
+        result, query = self._checked(*self.estimate(rgb, candidate_ids, intrinsics))
+        exif_refused = None
+        if not result.trusted and intrinsics and intrinsics.get("source") == IntrinsicsSource.EXIF:
+            # a photo's EXIF focal length can be wrong (digital zoom, a crop or an edit keeping the
+            # tags): the same photo without it got its centimetre pose, the focal length estimated
+            # with the pose. (Two tries let a wrong candidate through a little more often than the
+            # one the map's acceptance rates measured.)
+            exif_refused = f"with the EXIF focal length {intrinsics['params'][0]:.0f} px: {result.reason or 'no pose'}"
+            result, query = self._checked(*self.estimate(rgb, candidate_ids, None))
+        known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,
             "frame": (PoseFrame.ENU if self.similarity else PoseFrame.MODEL).value,
@@ -148,8 +162,14 @@ class SfmLocalizer:
         if not self.similarity:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
         detail["acceptance"] = self.acceptance[known]
+        if exif_refused:
+            detail["exif_refused"] = exif_refused
         if not result.trusted:
             detail["message"] = result.reason or "no pose"
+            if exif_refused:
+                detail["message"] += f"; {exif_refused}"
+            elif result.intrinsics == IntrinsicsSource.REQUEST:
+                detail["message"] += " (with the request's intrinsics: if they are not this photo's, send none)"
             return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
         pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
         units = self.similarity.scale if self.similarity else 1.0

@@ -151,3 +151,21 @@ def test_axis_angle_rotation_angle(angle, seed):
     axis = np.random.default_rng(seed).normal(size=(1, 3))
     rot = axis_angle_to_matrix(axis, np.radians([angle]))[0]
     assert rotation_angle_deg(rot, np.eye(3)) == pytest.approx(angle, abs=1e-5)
+
+
+def test_a_principal_point_far_outside_the_image_is_refused():
+    """cx, cy = 5000, -3000 for a 320x240 photo (another image's numbers, or swapped params) was
+    accepted and cost the pose with a reason about PnP's sigma; a lens-shifted camera's point off
+    the centre, even a little outside the image, is still taken."""
+    from pydantic import ValidationError
+
+    from services.contracts.options import Intrinsics
+
+    def intrinsics(cx, cy):
+        return Intrinsics(model="PINHOLE", width=320, height=240, params=[300, 300, cx, cy])
+
+    for cx, cy in ((160, 120), (0, 0), (320, 240), (-150, 100), (470, 350)):
+        intrinsics(cx, cy)
+    for cx, cy in ((5000, -3000), (161, -121), (481, 120), (-161, 120)):
+        with pytest.raises(ValidationError, match="more than half the image outside the 320x240 image"):
+            intrinsics(cx, cy)

@@ -30,6 +30,7 @@ MAX_IMAGE_SIDE = 100_000
 MAX_FOCAL_PX = 1e6
 MIN_FOCAL_PX = 1.0  # below a pixel the field of view is ~180 degrees: no pinhole camera
 MAX_DISTORTION = 10.0
+PRINCIPAL_POINT_MARGIN = 0.5  # of the image's width (height) that the principal point may lie outside it
 MAX_TRANSLATION_M = 1e7
 # a quaternion is normalised before use: its components are bounded (their squares stay finite)
 # and at least one must be clear of zero (its norm stays clear of underflow)
@@ -121,8 +122,16 @@ class Intrinsics(BaseModel):
             if not MIN_FOCAL_PX <= f <= MAX_FOCAL_PX:
                 raise ValueError(f"focal length {f} px is outside [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}]")
         cx, cy = self.params[focals : focals + 2]
-        if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
-            raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")
+        # a lens-shifted or cropped camera's principal point may leave the centre, but one more
+        # than half the image outside it is a mistake (another image's size, swapped parameters)
+        margin = PRINCIPAL_POINT_MARGIN
+        if not (-margin * self.width <= cx <= (1 + margin) * self.width) or not (
+            -margin * self.height <= cy <= (1 + margin) * self.height
+        ):
+            raise ValueError(
+                f"principal point ({cx}, {cy}) is more than half the image outside the {self.width}x{self.height} "
+                "image (width and height are the image's as sent, after its EXIF orientation)"
+            )
         for k in self.params[focals + 2 :]:
             if abs(k) > MAX_DISTORTION:
                 raise ValueError(f"distortion coefficient {k} is outside +-{MAX_DISTORTION:g}")

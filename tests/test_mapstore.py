@@ -104,8 +104,11 @@ def test_unknown_map_names_the_available_ones(tmp_path):
         MapArtifact.open(tmp_path, "../etc")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(MapNotFound, match=f"no map is published under {empty} yet .`vloc build FOLDER --name NAME"):
+    with pytest.raises(MapNotFound, match="unknown map 'town'; no map is published yet$") as unknown:
         MapArtifact.open(empty, "town")
+    # where the maps are is the operator's to know (the CLI prints it), not a client's
+    assert str(empty) not in unknown.value.message
+    assert f"maps directory {empty}; publish one with `vloc build FOLDER --name NAME" in unknown.value.operator_message
 
 
 def test_a_version_is_one_folder_name_when_written_opened_or_pointed_at(tmp_path):

@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()  # here, so that a reader gone away is handled below, not at exit
         return status
     except VlocError as exc:
-        print(f"error: {exc.message}", file=sys.stderr)
+        print(f"error: {exc.operator_message}", file=sys.stderr)  # the operator's terminal: paths and all
         return 2
     except (ValueError, FileExistsError) as exc:  # bad option values: say what, not a traceback
         print(f"error: {exc}", file=sys.stderr)

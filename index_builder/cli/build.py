@@ -113,12 +113,14 @@ def version_summary(maps_dir, name: str, version: str) -> str:
 
 def cmd_publish(args, settings: Settings) -> int:
     from services.common.errors import MapFormatError, MapNotFound
-    from services.common.mapstore import current_version, list_versions, maps_available, set_current
+    from services.common.mapstore import current_version, list_versions, maps_available, maps_dir_hint, set_current
 
     maps_dir = args.maps_dir or settings.maps_dir
     versions = list_versions(maps_dir, args.map)
     if not versions:
-        raise MapNotFound(f"unknown map '{args.map}'; {maps_available(maps_dir)}")
+        raise MapNotFound(
+            f"unknown map '{args.map}'; {maps_available(maps_dir)}", server_detail=maps_dir_hint(maps_dir)
+        )
     try:
         current = current_version(maps_dir, args.map)
     except (MapNotFound, MapFormatError):  # none published yet (--no-publish), or a CURRENT to mend

@@ -75,7 +75,11 @@ def cmd_jobs(args, settings: Settings) -> int:
         print(json.dumps(queue.get(args.job_id), indent=2))
         return 0
     for job in queue.recent(args.limit):
-        outcome = job.get("error") or (f"{job['result']['map']}/{job['result']['version']}" if "result" in job else "")
+        outcome = (
+            job.get("error_detail")
+            or job.get("error")
+            or (f"{job['result']['map']}/{job['result']['version']}" if "result" in job else "")
+        )
         if job.get("interruptions"):
             outcome += f" (interrupted {len(job['interruptions'])}x, {job.get('retries_left', 0)} retries left)"
         spec = job["spec"] if isinstance(job["spec"], dict) else {}

@@ -60,7 +60,7 @@ def cmd_serve(args, settings: Settings) -> int:
     if args.role != "gateway":
         return serve_stage(args.role, settings, args.port or settings.grpc_port or STAGE_PORTS[args.role])
 
-    from services.common.mapstore import list_map_names, maps_available
+    from services.common.mapstore import list_map_names, maps_available, maps_dir_hint
     from services.embedded import build_embedded_app
     from services.gateway.server import build_distributed_app
 
@@ -78,7 +78,11 @@ def cmd_serve(args, settings: Settings) -> int:
         )
     published = list_map_names(settings.maps_dir)
     if not published:  # the server runs, and takes maps as they are published
-        log.warning("%s: every request is refused until a map is published there", maps_available(settings.maps_dir))
+        log.warning(
+            "%s (%s): every request is refused until a map is published there",
+            maps_available(settings.maps_dir),
+            maps_dir_hint(settings.maps_dir),
+        )
     elif settings.default_map and settings.default_map not in published:
         log.warning(
             "--map %s: no map of that name is published under %s (%s); a request that names no map is refused "

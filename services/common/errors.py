@@ -4,6 +4,7 @@ can act on. Transports (REST, gRPC, CLI) translate them; algorithm code only rai
 from __future__ import annotations
 
 import math
+import re
 import reprlib
 
 # A message travels in a gRPC header (grpc-message): past gRPC's 8 KB metadata soft limit a call
@@ -24,6 +25,18 @@ def validation_message(error: dict) -> str:
     return str(error["ctx"]["error"]) if error["type"] == "value_error" else error["msg"]
 
 
+# an absolute filesystem path of two or more components, not part of a URL ("redis://h:p/0") or
+# of a relative one ("city/v2"); a client is told its last component, the server's log the rest
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s/'\"`(),;:]+/)+[^\s/'\"`(),;:]*")
+
+
+def without_paths(text: str) -> str:
+    """``text`` with each absolute filesystem path in it cut to its last component: what a
+    client may be told of a message written for the server's operator (an ``OSError``'s, a
+    library's) without learning the server's layout."""
+    return _ABSOLUTE_PATH.sub(lambda m: m.group(0).rstrip("/").rpartition("/")[2] or "/", text)
+
+
 def bounded(message: str) -> str:
     """``message`` cut to MAX_MESSAGE_CHARS, saying how much was left out."""
     if len(message) <= MAX_MESSAGE_CHARS:
@@ -32,17 +45,36 @@ def bounded(message: str) -> str:
 
 
 class VlocError(Exception):
-    """Base class. ``code`` is stable (clients switch on it); ``message`` says what to do."""
+    """Base class. ``code`` is stable (clients switch on it); ``message`` says what to do, and is
+    what every transport sends (REST, gRPC, a stage's reason in an answer).
+
+    ``message`` names no server path: a client learns maps by name and version, never where the
+    server keeps them. What only the operator needs (the maps directory, a file's path) is
+    ``server_detail``, in :attr:`operator_message` (the message and it): the server logs that
+    beside its answer and the CLI prints it, so each message is written once. A server fault
+    (5xx) whose message still holds an absolute path (one written from an ``OSError``, a
+    library's words) is sent with each path cut to its last component, the whole message kept
+    for the operator."""
 
     code = "internal"
     http_status = 500
     grpc_status = "INTERNAL"
 
-    def __init__(self, message: str, **detail):
+    def __init__(self, message: str, *, server_detail: str | None = None, **detail):
+        operator = message if server_detail is None else f"{message} [{server_detail}]"
+        if self.http_status >= 500:
+            message = without_paths(message)
         message = bounded(message)
         super().__init__(message)
         self.message = message
+        # the message with what only the server's operator is told: the CLI prints it, servers log it
+        self.operator_message = bounded(operator)
         self.detail = detail
+
+    @property
+    def has_server_detail(self) -> bool:
+        """Whether the operator is told more than the client (then the server logs it)."""
+        return self.operator_message != self.message
 
     def headers(self) -> dict[str, str]:
         """Response headers this error sets (REST); gRPC sends them as trailing metadata."""

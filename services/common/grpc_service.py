@@ -26,7 +26,7 @@ from grpc_reflection.v1alpha import reflection
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.errors import VlocError, bounded
+from services.common.errors import VlocError, bounded, without_paths
 from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc.grpc")
@@ -97,7 +97,7 @@ def rpc(service: str, method: str):
                 return handler(self, request, context)
             except VlocError as exc:
                 code = exc.grpc_status
-                log.info("%s.%s -> %s: %s", service, method, code, exc.message, extra=extra)
+                log.info("%s.%s -> %s: %s", service, method, code, exc.operator_message, extra=extra)
                 context.set_trailing_metadata(((ERROR_CODE_KEY, exc.code),))
                 context.abort(grpc.StatusCode[exc.grpc_status], exc.message)
             except Exception as exc:  # a bug or a broken dependency: the caller degrades, we log why
@@ -105,7 +105,9 @@ def rpc(service: str, method: str):
                     raise  # the handler called context.abort(): it already chose the status
                 code = "INTERNAL"
                 log.exception("%s.%s failed", service, method, extra=extra)
-                context.abort(grpc.StatusCode.INTERNAL, bounded(f"{service} stage error: {type(exc).__name__}: {exc}"))
+                # the gateway puts this in its answer's stage reason: no server path in it (the log has them)
+                detail = without_paths(f"{type(exc).__name__}: {exc}")
+                context.abort(grpc.StatusCode.INTERNAL, bounded(f"{service} stage error: {detail}"))
             finally:
                 seconds = time.perf_counter() - start
                 metrics.RPC_SECONDS.labels(service, method, code).observe(seconds)

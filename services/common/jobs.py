@@ -43,7 +43,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from services.common.errors import NotFound, StageUnavailable, VlocError, quoted
+from services.common.errors import NotFound, StageUnavailable, VlocError, quoted, without_paths
 from services.common.registry import MapRegistry
 
 log = logging.getLogger("vloc.jobs")
@@ -122,7 +122,12 @@ def on_build_failure(job, connection, exc_type, exc_value, traceback) -> None:
         )
         job.meta["error"] = WORKER_DIED
     else:
-        job.meta["error"] = getattr(exc_value, "message", None) or f"{exc_type.__name__}: {exc_value}"
+        # two readers: a client of GET /jobs (the client-safe ``error``: a build's messages name
+        # its dataset's paths, an OSError its file's) and the operator (``vloc jobs``, every word)
+        said = getattr(exc_value, "operator_message", None) or f"{exc_type.__name__}: {exc_value}"
+        job.meta["error"] = without_paths(getattr(exc_value, "message", None) or said)
+        if said != job.meta["error"]:
+            job.meta["error_detail"] = said
         job.retries_left = 0
     job.save_meta()
 
@@ -241,6 +246,7 @@ class JobQueue:
             result = job.latest_result()
             last_line = (result.exc_string or "").strip().splitlines()[-1:] if result else []
             out["error"] = job.meta.get("error") or (last_line[0] if last_line else rq_status)
+            out["error_detail"] = job.meta.get("error_detail")  # the operator's: GET /jobs leaves it out
         return {k: v for k, v in out.items() if v is not None}
 
     def recent(self, limit: int = 20) -> list[dict]:

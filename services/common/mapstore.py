@@ -182,7 +182,8 @@ class ImageTable:
             for expected_id, row in enumerate(csv.DictReader(handle)):
                 if int(row["id"]) != expected_id:
                     raise MapFormatError(
-                        f"{path}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})"
+                        f"{path.name}: row ids must be 0..N-1 in order (row {expected_id} has id {row['id']})",
+                        server_detail=str(path),
                     )
                 pose = pose_from_csv(row)
                 records.append(
@@ -322,11 +323,18 @@ def set_current(maps_dir: Path, name: str, version: str) -> None:
 
 
 def maps_available(maps_dir: Path) -> str:
-    """What a request that named no map, or an unknown one, is told about the maps it could name."""
+    """What a request that named no map, or an unknown one, is told about the maps it could name
+    (by name: where they are is :func:`maps_dir_hint`'s, for the operator)."""
     names = list_map_names(maps_dir)
     if names:
         return f"maps available: {', '.join(names)}"
-    return f"no map is published under {maps_dir} yet (`vloc build FOLDER --name NAME --maps-dir {maps_dir}`)"
+    return "no map is published yet"
+
+
+def maps_dir_hint(maps_dir: Path) -> str:
+    """Where the maps are and how one is published, for the server's operator only (an error's
+    ``server_detail``, the log of ``vloc serve``): a client is never told the server's paths."""
+    return f"maps directory {maps_dir}; publish one with `vloc build FOLDER --name NAME --maps-dir {maps_dir}`"
 
 
 def _existing_map_name(name: str) -> str:
@@ -348,12 +356,16 @@ def current_version(maps_dir: Path, name: str) -> str:
                 f"(name one with --version, or publish it: vloc publish {name} {unpublished[-1]})",
                 map=name,
             )
-        raise MapNotFound(f"unknown map '{name}'; {maps_available(maps_dir)}", map=name)
+        raise MapNotFound(
+            f"unknown map '{name}'; {maps_available(maps_dir)}", server_detail=maps_dir_hint(maps_dir), map=name
+        )
     version = pointer.read_text().strip()
     try:
         return check_version_name(version)
     except InvalidOption:  # written by hand or by something else than vloc: never followed outside the map
-        raise MapFormatError(f"{pointer} names {quoted(version)}, which is not a version name") from None
+        raise MapFormatError(
+            f"map {name}: its CURRENT names {quoted(version)}, which is not a version name", server_detail=str(pointer)
+        ) from None
 
 
 def list_map_names(maps_dir: Path) -> list[str]:
@@ -380,7 +392,9 @@ class MapArtifact:
         self.images = ImageTable.read_csv(self.dir / IMAGES_FILE)
         if len(self.images) != manifest.counts.get("images"):
             raise MapFormatError(
-                f"{self.dir}: images.csv has {len(self.images)} rows, the manifest says {manifest.counts.get('images')}"
+                f"map {manifest.name}/{manifest.version}: images.csv has {len(self.images)} rows, "
+                f"the manifest says {manifest.counts.get('images')}",
+                server_detail=str(self.dir),
             )
 
     @property
@@ -410,11 +424,15 @@ class MapArtifact:
         try:
             manifest = Manifest.model_validate(json.loads(manifest_path.read_text()))
         except (ValueError, TypeError) as exc:
-            raise MapFormatError(f"{manifest_path} is not a valid manifest: {exc}") from None
+            raise MapFormatError(
+                f"map {name}/{version}: {MANIFEST_FILE} is not a valid manifest: {exc}",
+                server_detail=str(manifest_path),
+            ) from None
         if manifest.format != FORMAT or manifest.format_version != FORMAT_VERSION:
             raise MapFormatError(
-                f"{manifest_path}: format {manifest.format} v{manifest.format_version} is not supported "
-                f"(this vloc reads {FORMAT} v{FORMAT_VERSION}); rebuild the map with `vloc build`"
+                f"map {name}/{version}: format {manifest.format} v{manifest.format_version} is not supported "
+                f"(this vloc reads {FORMAT} v{FORMAT_VERSION}); rebuild the map with `vloc build`",
+                server_detail=str(manifest_path),
             )
         for relpath, info in manifest.files.items():
             file = directory / relpath

@@ -19,6 +19,7 @@ process whose every map is broken serves nothing and says so (NOT_SERVING, ``/re
 stage service with no published map at all is SERVING (nothing is broken; a first build may
 not have run yet); the gateway is not ready without a map (it could answer nothing).
 Warm-up failures and map problems are logged once when they start and once when they end.
+What ``/readyz`` says names maps by name and version, never the server's paths (the log has them).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.errors import VlocError
+from services.common.errors import VlocError, without_paths
 from services.common.manifest import MANIFEST_FILE
 from services.common.registry import MapRegistry
 
@@ -52,18 +53,20 @@ class MapState:
 
 
 def _reason(exc: Exception) -> str:
-    return getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+    """What a client may be told of why (a VlocError's message, another's without paths)."""
+    return getattr(exc, "message", None) or without_paths(f"{type(exc).__name__}: {exc}")
 
 
 def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
-    """Why a published version cannot be served from disk (None when it looks intact)."""
+    """Why a version cannot be served from disk (None when it looks intact), naming the map by
+    name and version."""
     directory = Path(maps_dir) / name / version
     if not directory.is_dir():
-        return f"map {name}: its published version {version} is missing ({directory})"
+        return f"map {name}: its version {version} is missing (its folder is gone)"
     try:
         files = json.loads((directory / MANIFEST_FILE).read_text()).get("files", {})
     except (OSError, ValueError, AttributeError) as exc:
-        return f"map {name}/{version}: manifest unreadable: {type(exc).__name__}: {exc}"
+        return f"map {name}/{version}: manifest unreadable: {_reason(exc)}"
     for relpath, info in files.items():
         try:
             size = (directory / relpath).stat().st_size
@@ -144,7 +147,7 @@ class MapReadiness:
                 if self.dependency_down
                 else "no map can be served"
                 if maps
-                else f"no published map under {self.registry.maps_dir}"
+                else "no map is published yet"
             )
         return ready, body
 
@@ -242,7 +245,7 @@ class MapReadiness:
 
     def _failed(self, name: str, state: MapState, version: str | None, reason: str, retry_s: float) -> None:
         if state.ready or state.reason != reason:
-            log.warning("map %s is not served: %s", name, reason)
+            log.warning("map %s is not served: %s (maps directory %s)", name, reason, self.registry.maps_dir)
         state.version, state.ready, state.reason = version, False, reason
         state.failures += 1
         state.retry_at = self._clock() + retry_s
@@ -255,7 +258,9 @@ class MapReadiness:
             if snapshot[0]:
                 log.info("now ready")
             else:
-                log.warning("now NOT ready: %s", self.report()[1]["reason"])
+                reason = self.report()[1]["reason"]
+                where = f" (maps directory {self.registry.maps_dir})" if not self._maps else ""
+                log.warning("now NOT ready: %s%s", reason, where)
         self._last = snapshot
         if self.on_change:
             self.on_change(self)

@@ -23,7 +23,7 @@ from services.common import metrics
 from services.common.admission import Admission
 from services.common.cache import Cache, answer_key, lookup, make_cache
 from services.common.config import Settings
-from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
+from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError, without_paths
 from services.common.jobs import JobQueue
 from services.common.logs import request_id_or_new
 from services.common.mapstore import VERSION_NAME, read_thumbnail
@@ -50,6 +50,9 @@ STATIC = Path(__file__).parent / "static"
 
 
 def error_response(exc: VlocError, request_id: str | None = None) -> JSONResponse:
+    """The error as a client sees it; what only the operator is told (a path) goes to the log."""
+    if exc.has_server_detail:
+        log.info("answered %s: %s", exc.code, exc.operator_message, extra={"request_id": request_id})
     body = {"error": exc.to_dict()}
     if request_id:
         body["request_id"] = request_id
@@ -191,7 +194,8 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             return body if ready else JSONResponse(body, 503)
         names = registry.names()
         if not names:
-            return JSONResponse({"status": "not_ready", "reason": f"no published map under {registry.maps_dir}"}, 503)
+            log.warning("not ready: no map is published under %s", registry.maps_dir)
+            return JSONResponse({"status": "not_ready", "reason": "no map is published yet"}, 503)
         return {"status": "ready", "maps": names}
 
     @app.get(
@@ -364,7 +368,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
 def without_server_paths(job: dict) -> dict:
     """A job as REST shows it: the dataset, image root and scene by their file names, not the
     build machine's absolute paths (a client learns nothing of the server's layout from them;
-    `vloc jobs` on the machine shows the paths)."""
+    `vloc jobs` on the machine shows the paths), its error without its operator's detail (and
+    without paths: one recorded by an older worker, or RQ's last traceback line, may hold some)."""
+    job = {k: v for k, v in job.items() if k != "error_detail"}
+    if isinstance(job.get("error"), str):
+        job["error"] = without_paths(job["error"])
     spec = job.get("spec")
     if not isinstance(spec, dict):
         return job

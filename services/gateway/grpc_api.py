@@ -12,6 +12,7 @@ closed with DEADLINE_EXCEEDED, so a stalled client holds no worker.
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import threading
 import time
@@ -41,6 +42,8 @@ from services.gateway.cascade import Cascade
 from services.gateway.sequence import SequenceSession, TrackMaps
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
+
+log = logging.getLogger("vloc.grpc")
 
 SERVICE_NAME = "vloc.v1.Localization"
 SEQUENCE_QUEUE = 2  # frames read ahead of the one being localized
@@ -163,6 +166,8 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
     @staticmethod
     def _abort(context, exc: VlocError):
+        if exc.has_server_detail:  # what only the operator is told (a path) goes to the log
+            log.info("answered %s: %s", exc.code, exc.operator_message)
         # the REST headers (retry-after, www-authenticate) as trailing metadata
         context.set_trailing_metadata(((ERROR_CODE_KEY, exc.code), *((k.lower(), v) for k, v in exc.headers().items())))
         context.abort(grpc.StatusCode[exc.grpc_status], exc.message)

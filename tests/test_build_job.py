@@ -528,3 +528,67 @@ def test_a_build_outlives_progress_updates_and_an_announcement_lost_to_a_redis_o
     said = [r.getMessage() for r in caplog.records]
     assert any(m.startswith("job j1: progress not saved (Error 111") for m in said), said
     assert any(m.startswith("job j1: town/v1 not announced (Error 111") for m in said), said
+
+
+@pytest.fixture
+def mute_redis():
+    """A real TCP server that accepts connections and never answers a byte: a Redis that hangs
+    (stopped with SIGSTOP, a proxy whose backend is gone). Its URL."""
+    import socket
+    import threading
+
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(0.2)
+    accepted, stop = [], threading.Event()
+
+    def accept():
+        while not stop.is_set():
+            try:
+                accepted.append(listener.accept()[0])  # held open, never read nor written
+            except TimeoutError:
+                continue
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield f"redis://127.0.0.1:{listener.getsockname()[1]}/0"
+    stop.set()
+    thread.join(5)
+    for conn in accepted:
+        conn.close()
+    listener.close()
+
+
+def test_a_redis_that_accepts_but_never_answers_is_a_503_not_a_hung_request(mute_redis, tmp_path, capsys):
+    """The gateway's Redis clients had only a connect timeout: GET /jobs/{id} against a Redis
+    that took the connection and never replied waited forever."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from fastapi.testclient import TestClient
+
+    from services.common.config import Settings
+    from services.embedded import build_embedded_app
+
+    app = build_embedded_app(Settings(maps_dir=tmp_path, redis_url=mute_redis, cache_ttl_s=0))
+    with TestClient(app) as client, ThreadPoolExecutor(1) as pool:
+        # a hang fails the test at 15 s (the bound), not at the test runner's own timeout
+        r = pool.submit(client.get, "/jobs/abc").result(timeout=15)
+    assert r.status_code == 503 and r.json()["error"]["code"] == "stage_unavailable", r.text
+    assert r.json()["error"]["message"].startswith("cannot reach the job queue's Redis at redis://127.0.0.1:"), r.text
+    assert "Timeout reading" in r.json()["error"]["message"], r.text
+
+    with ThreadPoolExecutor(1) as pool:  # `vloc jobs` and `vloc build --enqueue` say so too
+        status = pool.submit(main, ["jobs", "--redis-url", mute_redis]).result(timeout=15)
+    assert status == 2 and "cannot reach the job queue's Redis" in capsys.readouterr().err
+    with pytest.raises(StageUnavailable, match="Timeout"):
+        JobQueue.for_requests(mute_redis).enqueue(BuildJob.create(tmp_path, "town", BuildOptions()).to_spec())
+
+
+def test_the_workers_connection_waits_longer_than_its_blocking_dequeue(redis_url):
+    """The request timeout is not the worker's: RQ blocks in BLPOP for dequeue_timeout seconds
+    and a read timeout shorter than that would cut every idle wait (RQ gives its connection
+    dequeue_timeout + 10 s)."""
+    from services.common.jobs import REQUEST_TIMEOUT_S, build_worker
+
+    worker = build_worker(JobQueue.from_url(redis_url))
+    timeout = worker.connection.connection_pool.connection_kwargs["socket_timeout"]
+    assert timeout > worker.dequeue_timeout > REQUEST_TIMEOUT_S, (timeout, worker.dequeue_timeout)

@@ -24,10 +24,10 @@ def require_redis(args, settings: Settings) -> str:
         raise UsageError("no Redis to hold the job queue: pass --redis-url redis://HOST:6379/0 or set VLOC_REDIS_URL")
     import redis
 
-    from services.common.jobs import queue_unreachable, redis_client
+    from services.common.jobs import REQUEST_TIMEOUT_S, queue_unreachable, redis_client
 
     try:  # once here, so that an unreachable Redis is one line, not a traceback from deep in RQ
-        redis_client(url).ping()
+        redis_client(url, socket_timeout=REQUEST_TIMEOUT_S).ping()
     except redis.RedisError as exc:
         raise queue_unreachable(url, exc) from None
     return url
@@ -38,7 +38,7 @@ def enqueue_build(job: BuildJob, redis_url: str) -> int:
     paths made absolute; the worker writes into its own maps directory."""
     from services.common.jobs import JobQueue
 
-    job_id = JobQueue.from_url(redis_url).enqueue(job.to_spec())
+    job_id = JobQueue.for_requests(redis_url).enqueue(job.to_spec())
     print(f"queued build job {job_id}: follow it with `vloc jobs {job_id}`")
     return 0
 
@@ -70,7 +70,7 @@ def cmd_worker(args, settings: Settings) -> int:
 def cmd_jobs(args, settings: Settings) -> int:
     from services.common.jobs import JobQueue
 
-    queue = JobQueue.from_url(require_redis(args, settings))
+    queue = JobQueue.for_requests(require_redis(args, settings))
     if args.job_id:
         print(json.dumps(queue.get(args.job_id), indent=2))
         return 0

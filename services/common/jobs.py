@@ -81,17 +81,30 @@ def queue_unreachable(where: str, exc: Exception) -> StageUnavailable:
     return StageUnavailable(f"cannot reach the job queue's Redis at {where} ({exc}); is redis-server running there?")
 
 
-def redis_client(url: str):
+REQUEST_TIMEOUT_S = 5.0
+"""How long one Redis command of a request (``GET /jobs``, ``vloc jobs``, an enqueue) may wait for
+its reply. Without it a Redis that accepts the connection but never answers (a stopped process,
+a full network buffer, a proxy whose backend is gone) held the request forever; with it the
+request is the queue's 503 after this long. Not for the worker's connection (RQ blocks on its
+dequeue for minutes and gives that connection a timeout longer than the dequeue's) nor for a
+subscription (it waits for messages as long as none comes)."""
+
+
+def redis_client(url: str, socket_timeout: float | None = None):
+    """``socket_timeout``: None for a subscription, REQUEST_TIMEOUT_S for a command's reply."""
     import redis
 
-    return redis.Redis.from_url(url, decode_responses=True, socket_connect_timeout=2.0)
+    return redis.Redis.from_url(url, decode_responses=True, socket_connect_timeout=2.0, socket_timeout=socket_timeout)
 
 
-def rq_connection(url: str):
-    """RQ needs a connection that returns bytes (no ``decode_responses``)."""
+def rq_connection(url: str, socket_timeout: float | None = None):
+    """RQ needs a connection that returns bytes (no ``decode_responses``). ``socket_timeout``:
+    None for a worker, whose RQ sets it to its blocking dequeue's timeout + 10 s (RQ's
+    ``Worker._set_connection`` raises any shorter one to that, so a worker is never cut off
+    mid-BLPOP); :data:`REQUEST_TIMEOUT_S` for what answers a request."""
     import redis
 
-    return redis.Redis.from_url(url, socket_connect_timeout=2.0)
+    return redis.Redis.from_url(url, socket_connect_timeout=2.0, socket_timeout=socket_timeout)
 
 
 def _timestamp(value: dt.datetime | None) -> float | None:
@@ -146,7 +159,14 @@ class JobQueue:
 
     @classmethod
     def from_url(cls, url: str) -> JobQueue:
+        """The queue as a worker takes it (no command timeout of its own: RQ's)."""
         return cls(rq_connection(url))
+
+    @classmethod
+    def for_requests(cls, url: str) -> JobQueue:
+        """The queue as the gateway and the CLI read and fill it: a Redis that does not answer
+        is the queue's 503 after :data:`REQUEST_TIMEOUT_S`, not a request held forever."""
+        return cls(rq_connection(url, socket_timeout=REQUEST_TIMEOUT_S))
 
     @contextmanager
     def _reachable(self) -> Iterator[None]:
@@ -165,19 +185,20 @@ class JobQueue:
         from rq import Callback, Retry
 
         job_id = uuid.uuid4().hex[:12]
-        self.queue.enqueue(
-            BUILD_FUNCTION,
-            spec,
-            job_id=job_id,
-            description=f"{kind} {spec.get('name', '?') if isinstance(spec, dict) else '?'}",
-            job_timeout=BUILD_TIMEOUT_S,
-            result_ttl=JOB_TTL_S,
-            failure_ttl=JOB_TTL_S,
-            retry=Retry(max=retries) if retries > 0 else None,
-            on_failure=Callback(on_build_failure),
-            meta={"kind": kind, "retries": retries},
-        )
-        self.client.zadd(RECENT_KEY, {job_id: time.time()})
+        with self._reachable():
+            self.queue.enqueue(
+                BUILD_FUNCTION,
+                spec,
+                job_id=job_id,
+                description=f"{kind} {spec.get('name', '?') if isinstance(spec, dict) else '?'}",
+                job_timeout=BUILD_TIMEOUT_S,
+                result_ttl=JOB_TTL_S,
+                failure_ttl=JOB_TTL_S,
+                retry=Retry(max=retries) if retries > 0 else None,
+                on_failure=Callback(on_build_failure),
+                meta={"kind": kind, "retries": retries},
+            )
+            self.client.zadd(RECENT_KEY, {job_id: time.time()})
         return job_id
 
     def reap_abandoned(self) -> list[str]:

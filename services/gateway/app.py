@@ -93,7 +93,7 @@ def create_gateway_app(settings: Settings, registry: MapRegistry, stages: Stages
     cache = make_cache(settings.cache_ttl_s, settings.redis_url)
     if cache:
         stages = replace(stages, descriptor=CachedDescriptor(stages.descriptor, cache))
-    jobs = JobQueue.from_url(settings.redis_url) if settings.redis_url else None
+    jobs = JobQueue.for_requests(settings.redis_url) if settings.redis_url else None
     return create_app(settings, Cascade(registry, stages), cache, jobs)
 
 

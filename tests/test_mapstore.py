@@ -394,3 +394,75 @@ def test_a_fault_loading_a_map_leaves_it_not_ready_and_is_retried_with_backoff(t
     now[0] = 1.5
     readiness.check()
     assert loads == [0.0, 1.5]
+
+
+def test_a_served_version_whose_folder_is_deleted_falls_back_and_readiness_agrees(tmp_path, caplog):
+    """The published version's folder deleted while loaded: requests went on from the copy in
+    memory while /readyz said 503, though the version before it could serve. Now the registry
+    serves that one, readiness says so (ready, the deleted one under `refused`), and with no
+    version left requests are a 404 and readiness not ready; a version put back serves again."""
+    import shutil
+
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    publish(tmp_path, "v2")
+    registry = MapRegistry(tmp_path)
+    readiness = MapReadiness(registry, lambda name, version: None, ready_without_maps=False, check_s=3600)
+    readiness.start()
+    readiness.stop()
+    assert registry.get("city").version == "v2" and readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+
+    shutil.move(tmp_path / "city" / "v2", tmp_path / "v2-aside")  # deleted while served
+    with caplog.at_level("ERROR", logger="vloc.maps"):
+        assert registry.get("city").version == "v1"  # the next request, before any check runs
+    assert "map city/v2 refused: the files of map city version v2 are gone" in caplog.text
+    assert str(tmp_path / "city" / "v2") in caplog.text  # the log says where
+    readiness.check()
+    ready, body = readiness.report()
+    assert ready and body["maps"] == ["city"] and "unavailable" not in body, body
+    assert body["refused"]["city"]["version"] == "v2" and body["refused"]["city"]["serving"] == "v1", body
+    assert "are gone" in body["refused"]["city"]["reason"] and str(tmp_path) not in json.dumps(body)
+    with pytest.raises(MapNotFound):
+        registry.get("city", "v2")  # asked for by name, it is gone, not served from memory
+
+    shutil.rmtree(tmp_path / "city" / "v1")  # and the version before it
+    with pytest.raises(MapNotFound) as gone:
+        registry.get("city")
+    assert gone.value.http_status == 404 and str(tmp_path) not in gone.value.message
+    readiness.check()
+    ready, body = readiness.report()
+    assert not ready and "is missing" in body["unavailable"]["city"] and body["reason"] == "no map can be served"
+
+    shutil.move(tmp_path / "v2-aside", tmp_path / "city" / "v2")  # put back: opened (and verified) again
+    assert registry.get("city").version == "v2"
+    readiness.check()
+    assert readiness.report() == (True, {"status": "ready", "maps": ["city"]})
+
+
+def test_a_served_version_readiness_finds_incomplete_is_not_served_either(tmp_path):
+    """A file of the served version removed (its folder stays): readiness refuses it in the
+    registry, and requests are answered from the version before it, as readiness says."""
+    from services.common.readiness import MapReadiness
+    from services.common.registry import MapRegistry
+
+    publish(tmp_path, "v1")
+    publish(tmp_path, "v2")
+    registry = MapRegistry(tmp_path)
+    readiness = MapReadiness(registry, lambda name, version: None, ready_without_maps=False, check_s=3600)
+    readiness.start()
+    readiness.stop()
+    descriptors = tmp_path / "city" / "v2" / "descriptors.npy"
+    kept = descriptors.read_bytes()
+    descriptors.unlink()
+    readiness.check()
+    ready, body = readiness.report()
+    assert ready and body["refused"]["city"] == {
+        "version": "v2",
+        "reason": "map city/v2 is incomplete: descriptors.npy is missing",
+        "serving": "v1",
+    }, body
+    assert registry.get("city").version == "v1"
+    descriptors.write_bytes(kept)
+    assert registry.get("city").version == "v2"

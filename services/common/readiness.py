@@ -3,8 +3,10 @@
 A map is *ready* once the version it is served from has been warmed up (a stage service
 pre-loads it, the gateway runs one localization through the cascade) and only while that version
 stays readable on disk. That is its published version, or, while the registry refuses a published
-version that does not open (a checksum fails), the version served before it: the map answers, so
-it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every
+version that does not open (a checksum fails) or whose files are gone, the version served before
+it (or the newest earlier one that opens): the map answers, so it is ready, and ``/readyz`` names
+the refused version and why under ``refused``. A served version this check finds unreadable is
+refused in the registry too, so requests and readiness always agree on the version served. Every
 ``check_s`` seconds (and on every map-version announcement) each map is re-checked cheaply:
 ``CURRENT`` resolves, the version directory and its manifest are there and every file the
 manifest lists has its recorded size (the full checksum is verified when a version is loaded).
@@ -32,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.errors import VlocError, without_paths
+from services.common.errors import MapFormatError, MapNotFound, VlocError, without_paths
 from services.common.manifest import MANIFEST_FILE
 from services.common.registry import MapRegistry
 
@@ -208,8 +210,7 @@ class MapReadiness:
         # what requests are answered from: the registry serves the version published before a
         # published one that does not open (refused until its files change), and so does this
         try:
-            version = self.registry.get(name).version
-            problem = unreadable(self.registry.maps_dir, name, version)
+            version, problem = self._served(name)
         except (VlocError, OSError) as exc:  # a refusal is kept by the registry: asking again is cheap
             version, problem = published, unreadable(self.registry.maps_dir, name, published) or _reason(exc)
         except Exception as exc:  # a fault loading it, as a failed warm-up: this map is not ready, the others may be
@@ -238,6 +239,21 @@ class MapReadiness:
         if not state.ready:
             log.info("map %s/%s is ready", name, version)
         state.version, state.ready, state.reason, state.failures = version, True, "", 0
+
+    def _served(self, name: str) -> tuple[str, str | None]:
+        """(the version requests are answered from, why it cannot be served from disk or None).
+        A served version found unreadable is refused in the registry, which then serves the one
+        before it (if one opens): requests are never answered from a version readiness says is
+        gone. Raises what the registry raises when no version opens."""
+        for _ in range(16):  # each turn refuses one version: a map has few
+            version = self.registry.get(name).version
+            problem = unreadable(self.registry.maps_dir, name, version)
+            if problem is None:
+                return version, None
+            gone = not (self.registry.maps_dir / name / version).is_dir()
+            error = (MapNotFound if gone else MapFormatError)(problem, map=name, version=version)
+            self.registry.refuse(name, version, error)
+        return version, problem
 
     def _backoff(self, state: MapState, version: str) -> float:
         """Seconds before a version whose load or warm-up failed is tried again."""

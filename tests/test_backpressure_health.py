@@ -52,9 +52,15 @@ def poll(check, timeout_s: float = 30, every_s: float = 0.1):
 
 
 def test_embedded_gateway_warms_up_then_sheds_load_with_429(corridor_map, maps_dir, shared_data, tmp_path):
+    # a maps directory of its own with the corridor map alone: the session's holds whatever maps
+    # the tests before this one built (after test_gateway_e2e, landmarks too), and the warm-up
+    # reports the maps it serves
+    private = tmp_path / "maps"
+    private.mkdir()
+    shutil.copytree(maps_dir / "corridor", private / "corridor")
     rest, public = free_port(), free_port()
     env = {
-        "VLOC_MAPS_DIR": str(maps_dir),
+        "VLOC_MAPS_DIR": str(private),
         "VLOC_MAX_IN_FLIGHT": "2",
         "VLOC_CACHE_TTL_S": "0",  # every request does the work
         "OMP_NUM_THREADS": "1",

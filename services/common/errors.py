@@ -69,12 +69,10 @@ class VlocError(Exception):
         self.message = message
         # the message with what only the server's operator is told: the CLI prints it, servers log it
         self.operator_message = bounded(operator)
+        # whether the operator is told more than the client (then the server logs it); kept from
+        # here, as a transport that prefixes ``message`` (a sequence's "frame 3: ") adds no detail
+        self.has_server_detail = self.operator_message != message
         self.detail = detail
-
-    @property
-    def has_server_detail(self) -> bool:
-        """Whether the operator is told more than the client (then the server logs it)."""
-        return self.operator_message != self.message
 
     def headers(self) -> dict[str, str]:
         """Response headers this error sets (REST); gRPC sends them as trailing metadata."""

@@ -3,8 +3,10 @@
 A map is *ready* once the version it is served from has been warmed up (a stage service
 pre-loads it, the gateway runs one localization through the cascade) and only while that version
 stays readable on disk. That is its published version, or, while the registry refuses a published
-version that does not open (a checksum fails), the version served before it: the map answers, so
-it is ready, and ``/readyz`` names the refused version and why under ``refused``. Every
+version that does not open (a checksum fails) or whose files are gone, the version served before
+it (or the newest earlier one that opens): the map answers, so it is ready, and ``/readyz`` names
+the refused version and why under ``refused``. A served version this check finds unreadable is
+refused in the registry too, so requests and readiness always agree on the version served. Every
 ``check_s`` seconds (and on every map-version announcement) each map is re-checked cheaply:
 ``CURRENT`` resolves, the version directory and its manifest are there and every file the
 manifest lists has its recorded size (the full checksum is verified when a version is loaded).
@@ -19,6 +21,7 @@ process whose every map is broken serves nothing and says so (NOT_SERVING, ``/re
 stage service with no published map at all is SERVING (nothing is broken; a first build may
 not have run yet); the gateway is not ready without a map (it could answer nothing).
 Warm-up failures and map problems are logged once when they start and once when they end.
+What ``/readyz`` says names maps by name and version, never the server's paths (the log has them).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common.errors import VlocError
+from services.common.errors import MapFormatError, MapNotFound, VlocError, without_paths
 from services.common.manifest import MANIFEST_FILE
 from services.common.registry import MapRegistry
 
@@ -52,18 +55,20 @@ class MapState:
 
 
 def _reason(exc: Exception) -> str:
-    return getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+    """What a client may be told of why (a VlocError's message, another's without paths)."""
+    return getattr(exc, "message", None) or without_paths(f"{type(exc).__name__}: {exc}")
 
 
 def unreadable(maps_dir: Path, name: str, version: str) -> str | None:
-    """Why a published version cannot be served from disk (None when it looks intact)."""
+    """Why a version cannot be served from disk (None when it looks intact), naming the map by
+    name and version."""
     directory = Path(maps_dir) / name / version
     if not directory.is_dir():
-        return f"map {name}: its published version {version} is missing ({directory})"
+        return f"map {name}: its version {version} is missing (its folder is gone)"
     try:
         files = json.loads((directory / MANIFEST_FILE).read_text()).get("files", {})
     except (OSError, ValueError, AttributeError) as exc:
-        return f"map {name}/{version}: manifest unreadable: {type(exc).__name__}: {exc}"
+        return f"map {name}/{version}: manifest unreadable: {_reason(exc)}"
     for relpath, info in files.items():
         try:
             size = (directory / relpath).stat().st_size
@@ -144,7 +149,7 @@ class MapReadiness:
                 if self.dependency_down
                 else "no map can be served"
                 if maps
-                else f"no published map under {self.registry.maps_dir}"
+                else "no map is published yet"
             )
         return ready, body
 
@@ -205,8 +210,7 @@ class MapReadiness:
         # what requests are answered from: the registry serves the version published before a
         # published one that does not open (refused until its files change), and so does this
         try:
-            version = self.registry.get(name).version
-            problem = unreadable(self.registry.maps_dir, name, version)
+            version, problem = self._served(name)
         except (VlocError, OSError) as exc:  # a refusal is kept by the registry: asking again is cheap
             version, problem = published, unreadable(self.registry.maps_dir, name, published) or _reason(exc)
         except Exception as exc:  # a fault loading it, as a failed warm-up: this map is not ready, the others may be
@@ -236,13 +240,28 @@ class MapReadiness:
             log.info("map %s/%s is ready", name, version)
         state.version, state.ready, state.reason, state.failures = version, True, "", 0
 
+    def _served(self, name: str) -> tuple[str, str | None]:
+        """(the version requests are answered from, why it cannot be served from disk or None).
+        A served version found unreadable is refused in the registry, which then serves the one
+        before it (if one opens): requests are never answered from a version readiness says is
+        gone. Raises what the registry raises when no version opens."""
+        for _ in range(16):  # each turn refuses one version: a map has few
+            version = self.registry.get(name).version
+            problem = unreadable(self.registry.maps_dir, name, version)
+            if problem is None:
+                return version, None
+            gone = not (self.registry.maps_dir / name / version).is_dir()
+            error = (MapNotFound if gone else MapFormatError)(problem, map=name, version=version)
+            self.registry.refuse(name, version, error)
+        return version, problem
+
     def _backoff(self, state: MapState, version: str) -> float:
         """Seconds before a version whose load or warm-up failed is tried again."""
         return min(MAX_RETRY_S, FIRST_RETRY_S * 2**state.failures) if state.version == version else FIRST_RETRY_S
 
     def _failed(self, name: str, state: MapState, version: str | None, reason: str, retry_s: float) -> None:
         if state.ready or state.reason != reason:
-            log.warning("map %s is not served: %s", name, reason)
+            log.warning("map %s is not served: %s (maps directory %s)", name, reason, self.registry.maps_dir)
         state.version, state.ready, state.reason = version, False, reason
         state.failures += 1
         state.retry_at = self._clock() + retry_s
@@ -255,7 +274,9 @@ class MapReadiness:
             if snapshot[0]:
                 log.info("now ready")
             else:
-                log.warning("now NOT ready: %s", self.report()[1]["reason"])
+                reason = self.report()[1]["reason"]
+                where = f" (maps directory {self.registry.maps_dir})" if not self._maps else ""
+                log.warning("now NOT ready: %s%s", reason, where)
         self._last = snapshot
         if self.on_change:
             self.on_change(self)

@@ -172,6 +172,15 @@ class BuildInProgress(VlocError):
     grpc_status = "ALREADY_EXISTS"
 
 
+class DeadlineExceeded(VlocError):
+    """The caller's deadline has passed (or all but passed) before the work began: nobody would
+    read its answer."""
+
+    code = "deadline_exceeded"
+    http_status = 504
+    grpc_status = "DEADLINE_EXCEEDED"
+
+
 class StreamStalled(VlocError):
     """A stream that sent no frame for too long: it is closed so it holds no server thread."""
 

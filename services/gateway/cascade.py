@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -58,10 +59,18 @@ DESCRIPTOR_STAGES = (Stage.CLASSIFY, Stage.RETRIEVE)  # the stages that search w
 
 
 class Budget:
-    def __init__(self, ms: int):
+    """A request's time: ``ms`` from now, or none at all once ``cancelled`` is set (a transport
+    sets it when its caller has gone: a gRPC client that cancelled or whose deadline passed).
+    Stages not yet started then do not run; a stage already running keeps to the time it was
+    given when it started."""
+
+    def __init__(self, ms: int, cancelled: threading.Event | None = None):
         self.deadline = time.perf_counter() + ms / 1000.0
+        self.cancelled = cancelled or threading.Event()
 
     def left_s(self) -> float:
+        if self.cancelled.is_set():
+            return 0.0
         return max(0.0, self.deadline - time.perf_counter())
 
 
@@ -113,18 +122,27 @@ class Cascade:
         return MapRef(artifact.name, artifact.version), artifact
 
     def localize_photo(
-        self, data: bytes, options: LocalizeOptions, request_id: str, max_bytes: int, max_pixels: int
+        self,
+        data: bytes,
+        options: LocalizeOptions,
+        request_id: str,
+        max_bytes: int,
+        max_pixels: int,
+        cancelled: threading.Event | None = None,
     ) -> LocalizeResult:
         """A photo's bytes as every transport localizes them (REST, a REST sequence's frame, gRPC):
         decoded with its EXIF focal length (:func:`decode_photo`), under its request id (remote
-        stage clients send it on as x-request-id), with the decode's and the cascade's times."""
+        stage clients send it on as x-request-id), with the decode's and the cascade's times.
+        ``cancelled``: set by the transport when its caller has gone (:class:`Budget`)."""
         token = request_id_var.set(request_id)
         try:
             t = time.perf_counter()
             photo = decode_photo(data, max_bytes, max_pixels)
             decode_ms = round((time.perf_counter() - t) * 1000, 2)
             t = time.perf_counter()
-            result = self.localize(photo.rgb, options, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal)
+            result = self.localize(
+                photo.rgb, options, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal, cancelled=cancelled
+            )
             result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         finally:
             request_id_var.reset(token)
@@ -137,17 +155,20 @@ class Cascade:
         request_id: str | None = None,
         decode_ms: float = 0.0,
         exif_focal: ExifFocal | None = None,
+        cancelled: threading.Event | None = None,
     ) -> LocalizeResult:
         """``options.map`` must name the map (transports resolve the server's default first);
         ``exif_focal``: the photo's EXIF focal length (``decode_photo``), the query camera when
-        the request gives no intrinsics."""
+        the request gives no intrinsics; ``cancelled``: set when the caller has gone (no stage
+        starts after it is, :class:`Budget`)."""
         if not options.map:
             raise InvalidOption("name a map: the request gave none and the server has no default map")
         map_ref, artifact = self.resolve(options.map)
         result = LocalizeResult(
             request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [], {"decode": decode_ms}
         )
-        request = Request(rgb, options, map_ref, artifact, Budget(options.budget_ms), result, exif_focal=exif_focal)
+        budget = Budget(options.budget_ms, cancelled)
+        request = Request(rgb, options, map_ref, artifact, budget, result, exif_focal=exif_focal)
         for stage in STAGE_ORDER:
             report = self._not_run(stage, request) or self.steps[stage](request)
             request.reports[stage] = report
@@ -167,8 +188,14 @@ class Cascade:
             return StageReport(stage, StageStatus.SKIPPED, reason=availability.reason)
         if self.services[stage] is None:
             return StageReport(stage, StageStatus.SKIPPED, reason=f"no {stage} stage is deployed")
-        if stage in DESCRIPTOR_STAGES:
+        if stage in DESCRIPTOR_STAGES and not request.budget.cancelled.is_set():
             self._descriptor(request)  # before the budget check: the extraction is this stage's cost
+        if request.budget.cancelled.is_set():  # nobody waits for the answer: no extraction either
+            return StageReport(
+                stage,
+                StageStatus.TIMEOUT,
+                reason="the caller went away (cancelled, or its deadline passed) before this stage",
+            )
         if request.budget.left_s() <= 0:
             return StageReport(
                 stage, StageStatus.TIMEOUT, reason=f"budget of {request.options.budget_ms} ms spent before this stage"

@@ -7,6 +7,11 @@ fusion of the recent answers (:mod:`services.gateway.sequence`). Frames are read
 per stream into a queue of ``SEQUENCE_QUEUE`` frames: while the cascade works on a frame, gRPC's
 flow control holds the client back; a stream that sends nothing for ``sequence_idle_s`` is
 closed with DEADLINE_EXCEEDED, so a stalled client holds no worker.
+
+A call's deadline bounds its work: the cascade's budget is at most what is left of it
+(:func:`within_deadline`), and a call that ends early (the client cancelled, or the deadline
+passed) starts no further stage (:func:`call_ended`, the cascade's :class:`Budget`); its
+admission slot is given back when the handler returns, however the call ended.
 """
 
 from __future__ import annotations
@@ -21,9 +26,16 @@ import grpc
 from google.protobuf.message import DecodeError
 
 from services.common import metrics
-from services.common.admission import Admission, Overloaded, server_threads
+from services.common.admission import MIN_REMAINING_S, REJECTED, Admission, Overloaded, server_threads
 from services.common.config import Settings
-from services.common.errors import InvalidImage, InvalidOption, StageUnavailable, StreamStalled, VlocError
+from services.common.errors import (
+    DeadlineExceeded,
+    InvalidImage,
+    InvalidOption,
+    StageUnavailable,
+    StreamStalled,
+    VlocError,
+)
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
@@ -146,17 +158,21 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
     def _authenticate(self, context):
         return self.auth.authenticate(dict(context.invocation_metadata()).get("authorization"), api="grpc")
 
-    def _localize(self, image: bytes, options: pb.LocalizeOptions, request_id: str, key=None) -> dict:
+    def _localize(
+        self, image: bytes, options: pb.LocalizeOptions, request_id: str, key, context, ended: threading.Event
+    ) -> dict:
+        """``ended``: the call's :func:`call_ended` (a stream's, for its frames)."""
         self.auth.authorize(key, options.map or self.default_map(), api="grpc")
         self.auth.charge(key, api="grpc")  # one token per localization (per frame of a sequence)
         start = time.perf_counter()
-        opts = options_from_proto(options, self.settings, self.default_map)
+        opts = within_deadline(options_from_proto(options, self.settings, self.default_map), context)
         with self.admission.slot(opts.budget_ms / 1000, "grpc"):  # RESOURCE_EXHAUSTED at once beyond it
-            return self._run(image, opts, request_id, start)
+            opts = within_deadline(opts, context)  # what is left after a wait in the queue
+            return self._run(image, opts, request_id, start, ended)
 
-    def _run(self, image: bytes, opts: LocalizeOptions, request_id: str, start: float) -> dict:
+    def _run(self, image: bytes, opts: LocalizeOptions, request_id: str, start: float, ended=None) -> dict:
         result = self.cascade.localize_photo(
-            image, opts, request_id, self.settings.max_upload_bytes, self.settings.max_image_pixels
+            image, opts, request_id, self.settings.max_upload_bytes, self.settings.max_image_pixels, ended
         )
         metrics.LOCALIZE_SECONDS.labels("grpc", result.status).observe(time.perf_counter() - start)
         return validated(to_response(result))
@@ -175,7 +191,7 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                 request.request_id or dict(context.invocation_metadata()).get(REQUEST_ID_KEY)
             )
             key = self._authenticate(context)
-            body = self._localize(request.image, request.options, request_id, key)
+            body = self._localize(request.image, request.options, request_id, key, context, call_ended(context))
             check_answered(body)
             return response_to_proto(body)
         except VlocError as exc:
@@ -207,6 +223,7 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
         except VlocError as exc:
             self._abort(context, exc)
         session = SequenceSession(self.track_maps, self.settings.max_sequence_frames)
+        ended = call_ended(context)  # one for the stream: its frames stop with it
         options = None
         try:
             key = self._authenticate(context)  # before the first frame is read
@@ -255,7 +272,9 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
                 session.check(frame.index, timestamp, odometry)  # before any work on a bad frame
                 if not frame.image:
                     raise InvalidImage(f"frame {frame.index} has no image bytes")
-                body = self._localize(frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key)
+                body = self._localize(
+                    frame.image, options or pb.LocalizeOptions(), f"{stream_id}-{frame.index}", key, context, ended
+                )
                 sequence = session.add(body, frame.index, timestamp, odometry)
             except VlocError as exc:
                 self._abort(context, exc)
@@ -288,6 +307,30 @@ class LocalizationServicer(localization_pb2_grpc.LocalizationServicer):
 
         threading.Thread(target=read, name="sequence-reader", daemon=True).start()
         return frames
+
+
+def within_deadline(opts: LocalizeOptions, context) -> LocalizeOptions:
+    """The options with a budget of at most what is left of the call's deadline: the budget is
+    what bounds the cascade's stages, and an answer after the deadline reaches nobody. A call
+    with (all but) nothing left is refused with DEADLINE_EXCEEDED before any work."""
+    remaining = context.time_remaining()
+    if remaining is None or remaining * 1000 >= opts.budget_ms:  # no deadline, or a later one
+        return opts
+    if remaining < MIN_REMAINING_S:
+        REJECTED.labels("grpc", "deadline_exceeded").inc()
+        raise DeadlineExceeded(
+            "the call's deadline passed before its localization started; call again with a longer deadline"
+        )
+    return opts.model_copy(update={"budget_ms": max(1, int(remaining * 1000))})
+
+
+def call_ended(context) -> threading.Event:
+    """An event set when the call ends, however it ends (answered, failed, cancelled by the
+    client, its deadline passed): the cascade starts no stage after it is set."""
+    ended = threading.Event()
+    if not context.add_callback(ended.set):  # the call is already over
+        ended.set()
+    return ended
 
 
 def check_answered(body: dict) -> None:

@@ -1,6 +1,8 @@
 """The public gRPC API against a real server: a call's deadline bounds its work and a call the
-client abandoned (deadline passed, cancelled) stops and gives its admission slot back. The
-cascade's cancellation on its own: a cancelled request starts no stage."""
+client abandoned (deadline passed, cancelled) stops and gives its admission slot back; a photo
+over the upload limit gets vloc's own error up to UPLOAD_HEADROOM times the limit, gRPC's
+RESOURCE_EXHAUSTED beyond. The cascade's cancellation on its own: a cancelled request starts
+no stage."""
 
 from __future__ import annotations
 
@@ -8,9 +10,11 @@ import threading
 import time
 
 import grpc
+import httpx
 import pytest
 
 from services.common.errors import DeadlineExceeded
+from services.common.grpc_service import MESSAGE_OVERHEAD_BYTES, UPLOAD_HEADROOM, upload_message_bytes
 from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -23,6 +27,7 @@ from services.proto_gen.vloc.v1 import localization_pb2_grpc
 from tests.servers import free_port, running
 from tests.test_backpressure_health import metric, poll
 
+UPLOAD_LIMIT = 1024 * 1024  # VLOC_MAX_UPLOAD_BYTES of this server: the size tests stay small
 # three forwards of the descriptor network: far longer than the client waits before giving up
 SLOW = {"map": "corridor", "until": "retrieve", "budget_ms": 600_000, "query_processing": "multi_scale"}
 
@@ -35,6 +40,7 @@ def server(corridor_map, maps_dir, tmp_path_factory):
         ["serve", "--port", str(port), "--grpc-port", str(grpc_port), "--maps-dir", str(maps_dir), "--map", "corridor"],
         env={
             "VLOC_MAX_IN_FLIGHT": "1",  # one abandoned call holding its slot would refuse every other
+            "VLOC_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT),
             "VLOC_CACHE_TTL_S": "0",
             "OMP_NUM_THREADS": "1",
         },
@@ -129,6 +135,30 @@ def test_the_budget_is_at_most_what_is_left_of_the_deadline():
     assert within_deadline(options, Context(None)) is options  # no deadline
     with pytest.raises(DeadlineExceeded, match="deadline passed before"):
         within_deadline(options, Context(0.0))
+
+
+@pytest.mark.parametrize("times", [1.5, UPLOAD_HEADROOM])
+def test_a_photo_up_to_the_headroom_over_the_limit_gets_vlocs_own_error(server, times):
+    image = b"\xff" * int(times * UPLOAD_LIMIT)
+    with pytest.raises(grpc.RpcError) as err:
+        server["stub"].Localize(pb.LocalizeRequest(image=image, options=pb.LocalizeOptions(map="corridor")), timeout=60)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, err.value
+    assert dict(err.value.trailing_metadata())["vloc-error-code"] == "image_too_large"
+    assert f"the limit is {UPLOAD_LIMIT} bytes" in err.value.details()
+
+
+def test_a_photo_beyond_the_headroom_gets_grpcs_own_refusal(server):
+    image = b"\xff" * (upload_message_bytes(UPLOAD_LIMIT) + 1)
+    assert len(image) > UPLOAD_HEADROOM * UPLOAD_LIMIT + MESSAGE_OVERHEAD_BYTES
+    with pytest.raises(grpc.RpcError) as err:
+        server["stub"].Localize(pb.LocalizeRequest(image=image, options=pb.LocalizeOptions(map="corridor")), timeout=60)
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, err.value
+    # and the server goes on
+    assert check_health_ok(server)
+
+
+def check_health_ok(server) -> bool:
+    return httpx.get(f"{server['url']}/readyz", timeout=10).status_code == 200
 
 
 def test_a_cancelled_request_starts_no_stage(corridor_map, maps_dir, shared_data):

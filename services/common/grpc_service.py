@@ -56,6 +56,18 @@ def image_message_bytes(max_image_pixels: int) -> int:
     return 3 * max_image_pixels + MESSAGE_OVERHEAD_BYTES
 
 
+# the public API receives photos up to this many times the upload limit (VLOC_MAX_UPLOAD_BYTES):
+# one over the limit is then refused by vloc (INVALID_ARGUMENT, image_too_large, with what to do),
+# not by gRPC's own RESOURCE_EXHAUSTED "Received message larger than max" (beyond this multiple)
+UPLOAD_HEADROOM = 2
+
+
+def upload_message_bytes(max_upload_bytes: int) -> int:
+    """The largest public request (``LocalizeRequest``, a sequence's ``Frame``) a server receives:
+    :data:`UPLOAD_HEADROOM` times the upload limit, plus the fields around the photo."""
+    return UPLOAD_HEADROOM * max_upload_bytes + MESSAGE_OVERHEAD_BYTES
+
+
 def message_options(receive_bytes: int, send_bytes: int) -> list[tuple[str, int]]:
     return [("grpc.max_receive_message_length", receive_bytes), ("grpc.max_send_message_length", send_bytes)]
 

@@ -42,6 +42,7 @@ from services.common.grpc_service import (
     REQUEST_ID_KEY,
     GrpcServer,
     image_message_bytes,
+    upload_message_bytes,
 )
 from services.common.logs import request_id_or_new
 from services.common.tls import TlsFiles
@@ -362,7 +363,7 @@ def public_grpc_server(
     ``admission``: the REST app's (``app.state.admission``), so both share one in-flight limit."""
     tls = TlsFiles.from_settings(settings)  # TLS without client certificates: clients present API keys
     admission = admission or Admission("gateway", settings.max_in_flight, settings.max_queued)
-    upload = settings.max_upload_bytes + MESSAGE_OVERHEAD_BYTES  # an encoded photo in, JSON and PNGs out
+    reply = settings.max_upload_bytes + MESSAGE_OVERHEAD_BYTES  # JSON and PNGs out
     server = GrpcServer(
         port,
         [SERVICE_NAME],
@@ -370,7 +371,11 @@ def public_grpc_server(
         # threads beyond the admission limit and the open streams answer health checks and refusals
         server_threads(settings.grpc_workers, admission) + settings.max_sequence_streams,
         tls.server_credentials(client_auth=False) if tls else None,
-        message_bytes=(upload, max(upload, image_message_bytes(settings.max_image_pixels) // 3)),
+        # a photo in, with room for one over the limit to get vloc's image_too_large, not gRPC's own refusal
+        message_bytes=(
+            upload_message_bytes(settings.max_upload_bytes),
+            max(reply, image_message_bytes(settings.max_image_pixels) // 3),
+        ),
     )
     add_servicer(LocalizationServicer(cascade, settings, default_map, auth, admission), server.server)
     return server

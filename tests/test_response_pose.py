@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from services.contracts.results import LocalizeResult, Location, StageReport
 from services.contracts.stages import AnswerStatus, MapRef, Stage, StageStatus
 from services.gateway.app import to_response, validated
@@ -66,3 +68,28 @@ def test_the_grpc_pose_says_whether_it_converged_and_how_well_it_is_oriented():
     done = response_to_proto(body(refined, {**POSE, "status": "ok", "orientation_accuracy_deg": 0.5})).pose
     assert done.status == "ok" and done.orientation_accuracy_deg == 0.5
     assert list(done.world_qvec) == POSE["world_to_camera"]["qvec"] and done.lat == POSE["lat"]
+
+
+def test_the_grpc_pose_carries_the_geopose_quaternion_rest_sends():
+    """gRPC's enu_quaternion_wxyz is REST's (both from the pose block ``geo_pose`` makes): the
+    rotation to east-north-up at the camera, GeoPose's, not quaternion_wxyz (ENU at the map's
+    anchor), from which it turns by the meridians' convergence: 0.18 deg 20 km east at 45 N."""
+    from services.common.geometry import Pose
+    from services.common.georegistration import GeoRegistration, geo_pose, model_frame_pose
+
+    geo = GeoRegistration(45.0, 7.0, 240.0)
+    eye = np.array([20_000.0, 0.0, 1.6])
+    pose = Pose.look_at(eye, eye + [0.0, 10.0, 0.0], up=[0.0, 0.0, 1.0])
+    block = {**geo_pose(geo.to_dict(), pose.qvec, pose.tvec), "score": 0.4, "steps": 40, "method": "mcloc"}
+    refined = dataclasses.replace(
+        RERANKED, lat=block["lat"], lon=block["lon"], accuracy_m=0.02, confidence=0.9, stage=Stage.REFINE
+    )
+    sent = body(refined, {**block, "status": "ok", "orientation_accuracy_deg": 0.5})
+    rest = sent["geopose"]["geopose"]["quaternion"]
+    grpc_pose = response_to_proto(sent).pose
+    assert list(grpc_pose.enu_quaternion_wxyz) == sent["pose"]["enu_quaternion_wxyz"]
+    assert list(grpc_pose.enu_quaternion_wxyz) == [rest["w"], rest["x"], rest["y"], rest["z"]]
+    assert not np.allclose(grpc_pose.enu_quaternion_wxyz, grpc_pose.quaternion_wxyz, atol=1e-4)
+    # a pose in an SfM model's own frame has none (nor a GeoPose)
+    unregistered = {**model_frame_pose(pose.qvec, pose.tvec), "score": 0.5, "steps": 1, "method": "pnp"}
+    assert not response_to_proto(body(RERANKED, {**unregistered, "status": "ok"})).pose.enu_quaternion_wxyz

@@ -138,6 +138,8 @@ def response_to_proto(body: dict) -> pb.LocalizeResponse:
                 method=p["method"],
                 status=p.get("status", ""),
                 orientation_accuracy_deg=p.get("orientation_accuracy_deg"),
+                # what REST's GeoPose quaternion is built from (app.geopose): one value for both
+                enu_quaternion_wxyz=p.get("enu_quaternion_wxyz") or (),
             )
         )
     return out

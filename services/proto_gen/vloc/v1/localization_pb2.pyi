@@ -95,7 +95,7 @@ class Location(_message.Message):
     def __init__(self, lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., utm: _Optional[_Union[UTM, _Mapping]] = ..., accuracy_m: _Optional[float] = ..., confidence: _Optional[float] = ..., stage: _Optional[str] = ...) -> None: ...
 
 class CameraPose(_message.Message):
-    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps", "method", "status", "orientation_accuracy_deg")
+    __slots__ = ("frame", "position", "quaternion_wxyz", "world_qvec", "world_tvec", "lat", "lon", "height", "heading_deg", "score", "steps", "method", "status", "orientation_accuracy_deg", "enu_quaternion_wxyz")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     QUATERNION_WXYZ_FIELD_NUMBER: _ClassVar[int]
@@ -110,6 +110,7 @@ class CameraPose(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     ORIENTATION_ACCURACY_DEG_FIELD_NUMBER: _ClassVar[int]
+    ENU_QUATERNION_WXYZ_FIELD_NUMBER: _ClassVar[int]
     frame: str
     position: _containers.RepeatedScalarFieldContainer[float]
     quaternion_wxyz: _containers.RepeatedScalarFieldContainer[float]
@@ -124,7 +125,8 @@ class CameraPose(_message.Message):
     method: str
     status: str
     orientation_accuracy_deg: float
-    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ..., method: _Optional[str] = ..., status: _Optional[str] = ..., orientation_accuracy_deg: _Optional[float] = ...) -> None: ...
+    enu_quaternion_wxyz: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, frame: _Optional[str] = ..., position: _Optional[_Iterable[float]] = ..., quaternion_wxyz: _Optional[_Iterable[float]] = ..., world_qvec: _Optional[_Iterable[float]] = ..., world_tvec: _Optional[_Iterable[float]] = ..., lat: _Optional[float] = ..., lon: _Optional[float] = ..., height: _Optional[float] = ..., heading_deg: _Optional[float] = ..., score: _Optional[float] = ..., steps: _Optional[int] = ..., method: _Optional[str] = ..., status: _Optional[str] = ..., orientation_accuracy_deg: _Optional[float] = ..., enu_quaternion_wxyz: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Candidate(_message.Message):
     __slots__ = ("image_id", "path", "lat", "lon", "score", "inliers", "distance_to_prior_m", "thumbnail")

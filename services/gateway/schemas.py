@@ -33,7 +33,7 @@ class UTMOut(Out):
 class LocationOut(Out):
     lat: float
     lon: float
-    height: float | None = None
+    height: float | None = Field(None, description="metres above the WGS84 ellipsoid (ellipsoidal); set when refined")
     utm: UTMOut
     accuracy_m: float = Field(description="radius within which the true position lies with probability `confidence`")
     confidence: float = Field(ge=0, le=1)
@@ -41,24 +41,36 @@ class LocationOut(Out):
 
 
 class PoseOut(Out):
+    """Camera axes x right, y down, z forward (the viewing direction); quaternions w x y z;
+    ``quaternion_wxyz`` and ``enu_quaternion_wxyz`` are camera-to-world, ``world_to_camera``
+    world-to-camera (COLMAP: x_cam = R(qvec) x_world + tvec)."""
+
     frame: str = Field(
         description="coordinate frame of position/quaternion: the map's scene frame (ENU metres), or an SfM "
         "model's own frame when it is not geo-registered (then no lat/lon)"
     )
-    position: list[float] = Field(description="camera centre in that frame")
-    quaternion_wxyz: list[float] = Field(description="camera-to-world rotation, w x y z")
-    world_to_camera: dict = Field(description="COLMAP convention: qvec (wxyz) and tvec")
+    position: list[float] = Field(description="camera centre x y z in that frame (metres in the scene frame)")
+    quaternion_wxyz: list[float] = Field(
+        description="camera-to-world rotation in that frame, w x y z (camera axes x right, y down, z forward)"
+    )
+    world_to_camera: dict = Field(
+        description="the inverse, COLMAP's convention: qvec (w x y z) and tvec, x_cam = R(qvec) x_world + tvec"
+    )
     lat: float | None = None
     lon: float | None = None
-    height: float | None = None
+    height: float | None = Field(None, description="metres above the WGS84 ellipsoid (ellipsoidal, GeoPose's h)")
     heading_deg: float | None = Field(None, description="compass heading of the view, from north at the camera")
     enu_quaternion_wxyz: list[float] | None = Field(
         None,
         description="camera-to-ENU rotation, w x y z, in east-north-up at the camera (GeoPose's frame); "
         "quaternion_wxyz is in the scene frame, ENU at the map's anchor, 0.009 deg apart per km",
     )
-    score: float = Field(description="mean feature distance between the query and the render (lower is better)")
-    steps: int
+    score: float = Field(
+        description="by method: mcloc and pnp+mcloc, the mean feature distance between the query and the render "
+        "at the pose (lower is better; comparable within one map's schedule); pnp, the inliers' mean reprojection "
+        "error in pixels"
+    )
+    steps: int = Field(description="by method: mcloc and pnp+mcloc, the MCLoc steps run; pnp, 1 (one solve)")
     status: str = Field(description="ok (converged), timeout (budget spent first), low_confidence")
     orientation_accuracy_deg: float | None = None
     method: str = Field(description="the refine method that produced the pose: mcloc, pnp or pnp+mcloc")

@@ -1,6 +1,6 @@
 """Sequences through a real ``vloc serve`` (REST + public gRPC) on the real corridor map: a
 stream of the query traversal over gRPC with a jump (the kidnapped robot), the REST multipart and
-session forms, and every bad input getting its status."""
+session forms, and every bad input getting its status; in process, how often a frame is decoded."""
 
 from __future__ import annotations
 
@@ -10,8 +10,13 @@ import time
 import grpc
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 
+from services.common import images
+from services.common.config import Settings
 from services.common.geo import haversine_m
+from services.common.images import open_checked
+from services.embedded import build_embedded_app
 from services.proto_gen.vloc.v1 import localization_pb2 as pb
 from services.proto_gen.vloc.v1 import localization_pb2_grpc
 from tests.servers import free_port, running
@@ -314,6 +319,26 @@ def test_rest_a_frame_refused_fails_the_request_before_any_work_and_keeps_the_se
     assert [f["index"] for f in again.json()["frames"]] == [2, 3] and again.json()["track"]["frames"] == 4
     # each frame localized as /localize localizes a photo: its decode and cascade times
     assert {"decode", "cascade"} <= again.json()["frames"][0]["answer"]["timings_ms"].keys()
+
+
+@pytest.mark.parametrize("pixel_limit, decodes", [(None, 3), (160 * 120, 5)])
+def test_rest_sequence_frames_are_decoded_once_while_they_fit(
+    corridor_map, maps_dir, queries, monkeypatch, pixel_limit, decodes
+):
+    """The check that refuses a bad frame before any work decoded every frame, and each was
+    decoded again to be localized; now a checked frame is kept for its localization while the
+    kept ones hold no more than one photo of the largest size (here, with 160x120 frames at a
+    limit of 160x120 pixels, the first only)."""
+    calls = []  # every decode_photo opens its bytes here, whoever imported it
+    monkeypatch.setattr(images, "open_checked", lambda *a: calls.append(a) or open_checked(*a))
+    limits = {"max_image_pixels": pixel_limit} if pixel_limit else {}
+    client = TestClient(build_embedded_app(Settings(maps_dir=maps_dir, cache_ttl_s=0, **limits)))
+    files = [("images", (p.name, p.read_bytes(), "image/jpeg")) for p in queries[:3]]
+    r = client.post(
+        "/localize/sequence", files=files, data={"options": json.dumps({"map": "corridor", "until": "retrieve"})}
+    )
+    assert r.status_code == 200, r.text
+    assert len(calls) == decodes and all("decode" in f["answer"]["timings_ms"] for f in r.json()["frames"])
 
 
 def test_rest_refuses_too_many_frames_and_non_images(server, queries):

@@ -28,7 +28,7 @@ from services.common.errors import InvalidOption, StageUnavailable
 from services.common.geo import haversine_m, latlon_to_utm
 from services.common.georegistration import geo_pose, model_frame_pose
 from services.common.grpc_service import request_id_var
-from services.common.images import ExifFocal, decode_photo
+from services.common.images import DecodedImage, ExifFocal, decode_photo
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -55,6 +55,21 @@ REFINE_RESPONSE_MARGIN_S = 0.05  # keep this much of the budget for the response
 DEFAULT_REFINE_ORIENTATION_DEG = 2.0
 UNANSWERED = (StageStatus.FAILED, StageStatus.TIMEOUT)
 DESCRIPTOR_STAGES = (Stage.CLASSIFY, Stage.RETRIEVE)  # the stages that search with the global descriptor
+
+
+@dataclass(frozen=True)
+class TimedPhoto:
+    """A photo's bytes decoded as every transport decodes them (:func:`decode_photo`: the byte
+    and pixel limits, EXIF orientation and focal length), with the decode's time."""
+
+    image: DecodedImage
+    decode_ms: float
+
+    @classmethod
+    def decode(cls, data: bytes, max_bytes: int, max_pixels: int) -> TimedPhoto:
+        t = time.perf_counter()
+        image = decode_photo(data, max_bytes, max_pixels)
+        return cls(image, round((time.perf_counter() - t) * 1000, 2))
 
 
 class Budget:
@@ -116,15 +131,18 @@ class Cascade:
         self, data: bytes, options: LocalizeOptions, request_id: str, max_bytes: int, max_pixels: int
     ) -> LocalizeResult:
         """A photo's bytes as every transport localizes them (REST, a REST sequence's frame, gRPC):
-        decoded with its EXIF focal length (:func:`decode_photo`), under its request id (remote
-        stage clients send it on as x-request-id), with the decode's and the cascade's times."""
+        decoded (:meth:`TimedPhoto.decode`), then :meth:`localize_decoded`."""
+        return self.localize_decoded(TimedPhoto.decode(data, max_bytes, max_pixels), options, request_id)
+
+    def localize_decoded(self, photo: TimedPhoto, options: LocalizeOptions, request_id: str) -> LocalizeResult:
+        """A decoded photo with its EXIF focal length, under its request id (remote stage
+        clients send it on as x-request-id), with the decode's and the cascade's times."""
         token = request_id_var.set(request_id)
         try:
             t = time.perf_counter()
-            photo = decode_photo(data, max_bytes, max_pixels)
-            decode_ms = round((time.perf_counter() - t) * 1000, 2)
-            t = time.perf_counter()
-            result = self.localize(photo.rgb, options, request_id, decode_ms=decode_ms, exif_focal=photo.exif_focal)
+            result = self.localize(
+                photo.image.rgb, options, request_id, decode_ms=photo.decode_ms, exif_focal=photo.image.exif_focal
+            )
             result.timings_ms["cascade"] = round((time.perf_counter() - t) * 1000, 2)
         finally:
             request_id_var.reset(token)

@@ -21,10 +21,9 @@ from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 from services.common.admission import Admission, Overloaded
 from services.common.config import Settings
 from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong, VlocError
-from services.common.images import decode_photo
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions, json_depth
 from services.gateway.auth import Auth, request_key
-from services.gateway.cascade import Cascade
+from services.gateway.cascade import Cascade, TimedPhoto
 from services.gateway.schemas import ErrorOut, refuse_undeclared_inputs
 from services.gateway.sequence import SequenceSession, TrackMaps
 
@@ -102,13 +101,19 @@ def install_sequence_routes(
     )
     app.state.sequence_sessions = sessions
 
-    def localize_frame(data: bytes, opts: LocalizeOptions, request_id: str) -> dict:
-        """One frame as ``POST /localize`` localizes a photo, under the same in-flight limit."""
+    # the decoded frames a request keeps from its check to its localization: as many bytes as
+    # one photo of the largest size (what POST /localize holds), not 32 of them (gigabytes)
+    kept_bytes = 3 * settings.max_image_pixels
+
+    def decode(data: bytes) -> TimedPhoto:
+        return TimedPhoto.decode(data, settings.max_upload_bytes, settings.max_image_pixels)
+
+    def localize_frame(data: bytes, photo: TimedPhoto | None, opts: LocalizeOptions, request_id: str) -> dict:
+        """One frame as ``POST /localize`` localizes a photo, under the same in-flight limit;
+        ``photo``: the frame decoded by the check, or None where it was not kept."""
         admission.acquire(opts.budget_ms / 1000, "rest")
         try:
-            result = cascade.localize_photo(
-                data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels
-            )
+            result = cascade.localize_decoded(photo or decode(data), opts, request_id)
         finally:
             admission.release()
         return to_body(result)
@@ -162,14 +167,23 @@ def install_sequence_routes(
             # their answers lost, and their re-send refused as out of order
             sequence.check_frames(indices, stamps, odometry)
             uploads = [upload.file.read(settings.max_upload_bytes + 1) for upload in images]
+            # decoded here to be refused now; kept for their localization while they fit in
+            # kept_bytes, the rest decoded again then
+            photos: list[TimedPhoto | None] = []
+            held = 0
             for index, data in zip(indices, uploads):
                 try:
-                    # decoded here to be refused now, and again when localized: the frames held
-                    # decoded at once could take gigabytes
-                    decode_photo(data, settings.max_upload_bytes, settings.max_image_pixels)
+                    photo = decode(data)
                 except VlocError as exc:
                     exc.message = f"frame {index}: {exc.message}; no frame of this request was localized"
                     raise
+                size = photo.image.rgb.nbytes
+                if held + size <= kept_bytes:
+                    held += size
+                    photos.append(photo)
+                else:
+                    photos.append(None)
+                del photo  # one not kept is not held while the next frame is decoded
             if key is not None and len(images) > key.burst:
                 raise SequenceTooLong(
                     f"{len(images)} frames in one request, one request each of key {key.id}'s burst of "
@@ -178,10 +192,11 @@ def install_sequence_routes(
                 )
             if len(images) > 1:
                 auth.charge(key, cost=len(images) - 1)  # one token per localization; the middleware charged one
-            for index, data, stamp, moved in zip(indices, uploads, stamps, odometry):
+            for offset, (index, data, stamp, moved) in enumerate(zip(indices, uploads, stamps, odometry)):
                 last_seen[0] = time.monotonic()  # idle means no frame, not a long request
+                photo, photos[offset] = photos[offset], None  # released once localized
                 try:
-                    body = localize_frame(data, opts, f"{request.state.request_id}-{index}")
+                    body = localize_frame(data, photo, opts, f"{request.state.request_id}-{index}")
                 except VlocError as exc:  # overloaded, a stage down: what was answered is kept
                     if frames:
                         exc.message = (

@@ -64,7 +64,8 @@ def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()
     """Write ``ca.pem`` (+ ``ca.key``) and ``<service>.pem`` / ``<service>.key`` for each
     service into ``directory``; returns the paths written. Each certificate serves and
     authenticates (server and client auth), for ``<service>``, ``localhost``, 127.0.0.1 and
-    ``extra_hosts``."""
+    ``extra_hosts``; a bad one raises ValueError (:func:`host_name`) before anything is written."""
+    extra_names = [host_name(h) for h in extra_hosts]
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     now = dt.datetime.now(dt.UTC)
@@ -106,7 +107,7 @@ def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()
                     x509.DNSName(service),
                     x509.DNSName("localhost"),
                     x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-                    *(host_name(h) for h in extra_hosts),
+                    *extra_names,
                 ]
             )
         )

@@ -9,7 +9,7 @@ from services.common.config import Settings
 
 
 def cmd_certs(args, settings: Settings) -> int:
-    from index_builder.certs import DNS_LABEL, host_name, make_certificates
+    from index_builder.certs import DNS_LABEL, make_certificates
 
     directory = Path(args.directory)
     if directory.exists() and not directory.is_dir():
@@ -35,8 +35,6 @@ def cmd_certs(args, settings: Settings) -> int:
     if twice:  # the second certificate overwrote the first's files
         raise ValueError(f"--services names {', '.join(map(repr, twice))} more than once")
     hosts = [h.strip() for h in args.hosts.split(",") if h.strip()]
-    for host in hosts:
-        host_name(host)  # before anything is written
     written = make_certificates(directory, services, hosts)
     print(
         f"wrote {written['ca']} (the CA; ca.key beside it signs, keep it off the servers) and, per service, "

@@ -48,9 +48,8 @@ from services.descriptor.extractor import PCA, DescriptorExtractor
 from services.descriptor.models import DEFAULT_MODEL, MODELS, build_model
 from services.descriptor.preprocessing import Preprocess
 from services.descriptor.runtime import OpenVINONetwork, make_network
-from services.index.cells import assign_cells
 from services.index.dnc import DnCConfig
-from services.index.dnc_train import split_cells, train_dnc
+from services.index.dnc_train import CellSplit, split_cells, train_dnc
 from services.index.restricted import CellRestrictedIndex, check_cell_lists_trainable
 from services.index.store import DEFAULT_FACTORY, FaissStore, check_enough_to_train, index_from_factory, is_exact
 from services.rerank.config import FeatureConfig
@@ -407,12 +406,12 @@ def build_map(
     check_enough_to_train(
         index_from_factory(options.pca_dim or model.dim, options.factory), options.factory, len(table)
     )
+    dnc_split = None
     if options.dnc:
         check_cell_lists_trainable(options.cell_lists, len(table))
-        # its cells and held-out split come from the coordinates alone: refused now, not after extraction
-        split_cells(
-            table.east, table.north, table.zone, table.letter, options.dnc, np.random.default_rng(options.dnc.seed)
-        )
+        # its cells and held-out split come from the coordinates alone: refused now, not after
+        # extraction, and trained with
+        dnc_split = split_cells(table.east, table.north, table.zone, np.array(table.letter), options.dnc)
     if options.preprocess is None:
         options = replace(options, preprocess=MODELS[options.model].preprocess)
     network = make_network(
@@ -436,6 +435,7 @@ def build_map(
                 options,
                 seconds,
                 start,
+                dnc_split,
                 chunks,
                 on_progress,
             )
@@ -460,6 +460,7 @@ def _build_into(
     options,
     seconds,
     start,
+    dnc_split: CellSplit | None,
     chunks: ExtractionChunks | None = None,
     on_progress=None,
 ) -> BuildResult:
@@ -523,6 +524,7 @@ def _build_into(
             descriptors,
             table,
             options.dnc,
+            dnc_split,
             options.dnc_top_n,
             options.cell_lists,
             options.rescore,
@@ -651,6 +653,7 @@ def write_dnc(
     descriptors: np.ndarray,
     table: ImageTable,
     config: DnCConfig,
+    split: CellSplit,
     top_n: int,
     cell_lists: str = "Flat",
     rescore: int = 200,
@@ -658,7 +661,8 @@ def write_dnc(
 ) -> dict:
     """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
     the manifest section. ``describe_heldout(rows)``: descriptors of pseudo-queries of the
-    held-out images ``rows`` that the confidence is fit on (default: the images themselves)."""
+    held-out images ``rows`` that the confidence is fit on (default: the images themselves);
+    ``split``: the images' :func:`split_cells` with ``config``."""
     model = train_dnc(
         descriptors,
         table.east,
@@ -669,6 +673,7 @@ def write_dnc(
         table.lon,
         config,
         describe_heldout,
+        split,
     )
     report = model.report
     log.info(
@@ -681,12 +686,9 @@ def write_dnc(
         100 * report["heldout_lr"]["1"],
     )
     section = model.save(directory / DnCSection.MODEL_FILE)
-    assignment = assign_cells(
-        table.east, table.north, table.zone, np.array(table.letter), config.cell_size_m, config.group_side
-    )
-    trained = np.zeros(len(assignment.table), bool)
+    trained = np.zeros(len(split.assignment.table), bool)
     trained[model.class_cell] = True
-    restricted = CellRestrictedIndex.build(descriptors, assignment, trained, codec=cell_lists, rescore=rescore)
+    restricted = CellRestrictedIndex.build(descriptors, split.assignment, trained, codec=cell_lists, rescore=rescore)
     with open(directory / DnCSection.CELLS_FILE, "wb") as handle:
         np.savez(handle, **restricted.to_arrays())
     basis = restriction_basis(report["heldout_lr"], restricted.unreachable_images, len(descriptors), top_n)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -111,13 +112,28 @@ def held_out_share(images: int) -> str:
     return f"{math.ceil(1000 / images) / 1000:g}"
 
 
-def split_cells(
-    east, north, zone, letter, config: DnCConfig, rng: np.random.Generator
-) -> tuple[CellAssignment, TrainingSelection, np.ndarray]:
-    """The images' cells, the cells trained on and the held-out mask: the coordinates alone
-    decide them, so a build checks them before it extracts (``rng`` a generator of
-    ``config.seed``, which the training goes on drawing from). InvalidOption says what to
-    change when no cell can be trained or nothing is held out."""
+@dataclass(frozen=True)
+class CellSplit:
+    """The images' cells, the cells trained on and the held-out mask (:func:`split_cells`), and
+    the state of the seed's generator past the split's draws, which the training goes on from."""
+
+    assignment: CellAssignment
+    selection: TrainingSelection
+    heldout: np.ndarray
+    rng_state: dict
+
+    def rng(self) -> np.random.Generator:
+        """A generator where the split left the seed's (each call afresh: a split trains alike)."""
+        rng = np.random.default_rng()
+        rng.bit_generator.state = self.rng_state
+        return rng
+
+
+def split_cells(east, north, zone, letter, config: DnCConfig) -> CellSplit:
+    """The split of the images for training (:class:`CellSplit`): the coordinates and
+    ``config`` alone decide it, so a build makes it before it extracts, and trains with it.
+    InvalidOption says what to change when no cell can be trained or nothing is held out."""
+    rng = np.random.default_rng(config.seed)
     assignment = assign_cells(east, north, zone, letter, config.cell_size_m, config.group_side)
     selection = select_training_cells(assignment, config.min_images)
     largest = int(assignment.table.image_count.max())
@@ -139,7 +155,7 @@ def split_cells(
             heldout_fraction=config.heldout_fraction,
             largest_cell_images=largest,
         )
-    return assignment, selection, heldout
+    return CellSplit(assignment, selection, heldout, rng.bit_generator.state)
 
 
 def train_dnc(
@@ -152,19 +168,21 @@ def train_dnc(
     lon,
     config: DnCConfig | None = None,
     describe_heldout=None,
+    split: CellSplit | None = None,
 ) -> DnCModel:
     """Cells, held-out split, one head per group, and the confidence calibration, from the map's
     database descriptors (row i = image i) and coordinates. Deterministic for a given seed.
     ``describe_heldout(rows) -> (len(rows), D)``: descriptors of pseudo-queries of the held-out
     images (``index_builder.pseudo_queries``) to fit the confidence on; without it the held-out
-    images themselves, near-duplicates of their training neighbours (an optimistic fit)."""
+    images themselves, near-duplicates of their training neighbours (an optimistic fit).
+    ``split``: :func:`split_cells` of these coordinates and ``config``, when made already."""
     config = config or DnCConfig()
     started = time.perf_counter()
     x_all = np.ascontiguousarray(descriptors, dtype=np.float32)
     x_all = x_all / np.maximum(np.linalg.norm(x_all, axis=1, keepdims=True), 1e-12)
-    rng = np.random.default_rng(config.seed)
-    assignment, selection, heldout = split_cells(east, north, zone, letter, config, rng)
-    table, image_cell = assignment.table, assignment.image_cell
+    split = split or split_cells(east, north, zone, letter, config)
+    selection, heldout, rng = split.selection, split.heldout, split.rng()
+    table, image_cell = split.assignment.table, split.assignment.image_cell
     train_mask = selection.image_trained & ~heldout
     if config.max_train_images_per_cell is not None:
         # keep a random max_train_images_per_cell of each cell: shuffle, group by cell (stable

@@ -18,6 +18,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 DEFAULT_SERVICES = ("gateway", "descriptor", "index", "rerank", "pose", "worker")
 DNS_LABEL = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?")  # RFC 1123: no '-' at either end
+CA_FILE = "ca.pem"  # the CA certificate; its key beside it, ca.key
 VALIDITY = dt.timedelta(days=825)  # the longest validity clients accept for a server certificate
 
 
@@ -95,8 +96,8 @@ def make_certificates(directory: Path, services=DEFAULT_SERVICES, extra_hosts=()
         )
         .sign(ca_key, hashes.SHA256())
     )
-    written = {"ca": directory / "ca.pem"}
-    _write(directory / "ca.pem", ca.public_bytes(serialization.Encoding.PEM))
+    written = {"ca": directory / CA_FILE}
+    _write(written["ca"], ca.public_bytes(serialization.Encoding.PEM))
     _write(directory / "ca.key", _key_pem(ca_key), private=True)
     for service in services:
         key = ec.generate_private_key(ec.SECP256R1())

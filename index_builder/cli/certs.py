@@ -9,23 +9,23 @@ from services.common.config import Settings
 
 
 def cmd_certs(args, settings: Settings) -> int:
-    from index_builder.certs import DNS_LABEL, make_certificates
+    from index_builder.certs import CA_FILE, DNS_LABEL, make_certificates
 
     directory = Path(args.directory)
     if directory.exists() and not directory.is_dir():
         raise ValueError(f"{directory} is a file: name a folder for the certificates")
-    if (directory / "ca.pem").is_file():
+    if (directory / CA_FILE).is_file():
         if args.keep:
-            print(f"{directory}/ca.pem exists: keeping the certificates there (--keep)")
+            print(f"{directory / CA_FILE} exists: keeping the certificates there (--keep)")
             return 0
         # it was replaced without a word, and every certificate it had signed stopped verifying
         raise ValueError(
-            f"{directory} already holds a CA (ca.pem): --keep keeps it; a new CA invalidates every "
+            f"{directory} already holds a CA ({CA_FILE}): --keep keeps it; a new CA invalidates every "
             "certificate the old one signed, so remove the folder first if that is what you want"
         )
     services = [s.strip() for s in args.services.split(",") if s.strip()]
     # each name becomes a file name and a DNS name: 'ca' would overwrite the CA, '../x' escape DIR
-    bad = [s for s in services if s == "ca" or not DNS_LABEL.fullmatch(s)]
+    bad = [s for s in services if f"{s}.pem" == CA_FILE or not DNS_LABEL.fullmatch(s)]
     if bad or not services:
         raise ValueError(
             f"--services {args.services!r}: give one or more names of letters, digits and '-' "

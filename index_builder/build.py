@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from index_builder.chunks import DEFAULT_CHUNK_SIZE, ExtractionChunks
+from index_builder.chunks import DEFAULT_CHUNK_SIZE, WORK_PREFIX, ExtractionChunks
 from index_builder.local_features import DEFAULT_RERANK_K, LocalFeatureStep, calibrate_rerank
 from index_builder.pseudo_queries import calibrate_retrieval, calibration_sample, make_pseudo_queries, perturbed_images
 from index_builder.refine_calibration import DEFAULT_REFINE_CALIBRATION_RUNS, calibrate_refine
@@ -398,7 +398,7 @@ def build_map(
     if resume:
         key = work_key(Path(source), image_root, name, options, dataset)
         chunks = ExtractionChunks(
-            Path(maps_dir) / check_map_name(name) / f".work-{key}", len(table), options.chunk_size
+            Path(maps_dir) / check_map_name(name) / f"{WORK_PREFIX}{key}", len(table), options.chunk_size
         )
     seconds["ingest"] = time.perf_counter() - start
     model, model_config = build_model(options.model, weights=options.model_weights, **options.model_config)

@@ -30,6 +30,7 @@ from services.common.errors import BuildInProgress
 log = logging.getLogger("vloc.build")
 
 DEFAULT_CHUNK_SIZE = 256
+WORK_PREFIX = ".work-"  # a build's work directory in its map's: .work-<key>
 
 
 class ExtractionChunks:
@@ -129,7 +130,7 @@ class ExtractionChunks:
         a worker with another maps directory: each left a ``.work-<key>`` no build would ever
         resume or remove. One a running build holds is kept. The paths removed."""
         removed = []
-        siblings = {p.name.removesuffix(".lock") for p in self.directory.parent.glob(".work-*")}
+        siblings = {p.name.removesuffix(".lock") for p in self.directory.parent.glob(f"{WORK_PREFIX}*")}
         for name in sorted(siblings - {self.directory.name}):
             other = ExtractionChunks(self.directory.parent / name, 0)
             try:

@@ -106,11 +106,11 @@ def generate_dataset(workdir: Path, queries: int = QUERIES) -> tuple[Path, Path,
 
 def build_demo_map(workdir: Path, maps_dir: Path):
     from index_builder.build import BuildOptions, build_map
-    from services.common.mapstore import MapArtifact
+    from services.common.mapstore import MapArtifact, list_map_names
     from services.descriptor.preprocessing import Preprocess
     from services.index.dnc import DnCConfig
 
-    if (maps_dir / MAP_NAME / "CURRENT").is_file():
+    if MAP_NAME in list_map_names(maps_dir):
         log.info("demo map already built under %s (delete %s to rebuild)", maps_dir, workdir)
         return MapArtifact.open(maps_dir, MAP_NAME), workdir / "queries"
     csv_path, scene_path, queries = generate_dataset(workdir)

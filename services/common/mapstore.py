@@ -55,6 +55,7 @@ log = logging.getLogger("vloc.maps")
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 VERSION_NAME = NAME_RE  # a version is one folder name inside its map's: the same rule
+CURRENT_FILE = "CURRENT"  # in a map's folder: the name of its published version
 
 
 def check_map_name(name: str) -> str:
@@ -314,7 +315,7 @@ def set_current(maps_dir: Path, name: str, version: str) -> None:
     map_dir = Path(maps_dir) / check_map_name(name)
     if not (map_dir / check_version_name(version) / MANIFEST_FILE).is_file():
         raise MapNotFound(f"map {name} has no published version {version}")
-    _write_atomic(map_dir / "CURRENT", (version + "\n").encode())
+    _write_atomic(map_dir / CURRENT_FILE, (version + "\n").encode())
     _fsync_dir(map_dir)
 
 
@@ -339,7 +340,7 @@ def _existing_map_name(name: str) -> str:
 
 def current_version(maps_dir: Path, name: str) -> str:
     _existing_map_name(name)
-    pointer = Path(maps_dir) / name / "CURRENT"
+    pointer = Path(maps_dir) / name / CURRENT_FILE
     if not pointer.is_file():
         unpublished = list_versions(maps_dir, name)
         if unpublished:  # built with --no-publish: there, but no version is the map's
@@ -360,7 +361,7 @@ def list_map_names(maps_dir: Path) -> list[str]:
     root = Path(maps_dir)
     if not root.is_dir():
         return []
-    return sorted(p.name for p in root.iterdir() if (p / "CURRENT").is_file())
+    return sorted(p.name for p in root.iterdir() if (p / CURRENT_FILE).is_file())
 
 
 def list_versions(maps_dir: Path, name: str) -> list[str]:

@@ -27,6 +27,7 @@ from grpc_reflection.v1alpha import reflection
 from services.common import metrics
 from services.common.config import Settings
 from services.common.errors import VlocError, bounded
+from services.common.logs import REQUEST_ID_KEY
 from services.common.tls import TlsFiles
 
 log = logging.getLogger("vloc.grpc")
@@ -35,7 +36,6 @@ log = logging.getLogger("vloc.grpc")
 # for the x-request-id metadata the gateway sends to every stage
 request_id_var: ContextVar[str | None] = ContextVar("vloc_request_id", default=None)
 
-REQUEST_ID_KEY = "x-request-id"
 ERROR_CODE_KEY = "vloc-error-code"
 # raw RGB travels uncompressed between stages (encoding would cost more than loopback or a
 # cluster network saves): allow the largest image the gateway accepts (40 Mpx x 3 bytes)

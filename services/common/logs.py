@@ -12,6 +12,7 @@ import uuid
 
 from services.common.errors import InvalidInput
 
+REQUEST_ID_KEY = "x-request-id"  # a request id's REST header and gRPC metadata key, both ways
 # a client's request id is written into every log line of its request: one printable token
 CLIENT_REQUEST_ID = re.compile(r"[\x21-\x7e]{1,128}")
 

@@ -25,7 +25,7 @@ from services.common.cache import Cache, answer_key, lookup, make_cache
 from services.common.config import Settings
 from services.common.errors import ImageTooLarge, InvalidOption, MapNotFound, NotFound, VlocError
 from services.common.jobs import JobQueue
-from services.common.logs import request_id_or_new
+from services.common.logs import REQUEST_ID_KEY, request_id_or_new
 from services.common.mapstore import VERSION_NAME, read_thumbnail
 from services.common.registry import MapRegistry
 from services.contracts.options import LocalizeOptions
@@ -143,11 +143,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
     @app.middleware("http")
     async def request_id_and_size_limit(request: Request, call_next):
         try:
-            request.state.request_id = request_id_or_new(request.headers.get("x-request-id"))
+            request.state.request_id = request_id_or_new(request.headers.get(REQUEST_ID_KEY))
         except VlocError as exc:  # answered under an id of the server's, as every answer is
             request.state.request_id = request_id_or_new(None)
             refused = error_response(exc, request.state.request_id)
-            refused.headers["x-request-id"] = request.state.request_id
+            refused.headers[REQUEST_ID_KEY] = request.state.request_id
             return refused
         length = request.headers.get("content-length")
         # refuse an oversized body before reading it (the multipart parser would spool it)
@@ -161,7 +161,7 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             )
         start = time.perf_counter()
         response = await call_next(request)
-        response.headers["x-request-id"] = request.state.request_id
+        response.headers[REQUEST_ID_KEY] = request.state.request_id
         log.info(
             "%s %s -> %d in %.1f ms",
             request.method,

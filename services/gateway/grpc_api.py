@@ -27,11 +27,10 @@ from services.common.errors import InvalidImage, InvalidOption, StageUnavailable
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
-    REQUEST_ID_KEY,
     GrpcServer,
     image_message_bytes,
 )
-from services.common.logs import request_id_or_new
+from services.common.logs import REQUEST_ID_KEY, request_id_or_new
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.contracts.stages import StageStatus

@@ -28,13 +28,13 @@ from services.common.errors import MapNotFound, StageUnavailable, VlocError
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OPTIONS,
-    REQUEST_ID_KEY,
     SMALL_MESSAGE_BYTES,
     error_class,
     image_message_bytes,
     message_options,
     request_id_var,
 )
+from services.common.logs import REQUEST_ID_KEY
 from services.common.tls import tls_mismatch_hint
 from services.contracts.query_processing import QueryProcessing
 from services.contracts.stages import CellPrediction, MapRef, PoseOutput, RerankOutput, SearchHits, Stages, Verified

@@ -193,3 +193,9 @@ class Manifest(BaseModel):
     def retrieval_radius_m(self) -> float:
         """The radius a retrieval answer promises: the one its confidence was calibrated for."""
         return float(self.calibration.get("retrieve", {}).get("radius_m", DEFAULT_RADIUS_M))
+
+    @property
+    def rerank_radius_m(self) -> float:
+        """The radius a verified re-rank answer states, and its place margin's rivals lie beyond:
+        its calibration's, else retrieval's."""
+        return float((self.calibration.get("rerank") or {}).get("accuracy_m", self.retrieval_radius_m))

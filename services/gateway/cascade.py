@@ -369,8 +369,9 @@ class Cascade:
         calibration = request.manifest.calibration.get("rerank", {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
         confidence = out.confidence if is_calibration(calibration) else float(calibration.get("top1_correct") or 0.0)
-        accuracy_m = float(calibration.get("accuracy_m", request.manifest.retrieval_radius_m))
-        result.location = _image_location(request.artifact.images, best.image_id, accuracy_m, confidence, Stage.RERANK)
+        result.location = _image_location(
+            request.artifact.images, best.image_id, request.manifest.rerank_radius_m, confidence, Stage.RERANK
+        )
         status = StageStatus.OK if confidence >= LOW_CONFIDENCE else StageStatus.LOW_CONFIDENCE
         return StageReport(Stage.RERANK, status, confidence, _ms(t), detail=detail)
 

@@ -31,8 +31,7 @@ class MapReranker:
         self.config = FeatureConfig.from_dict(section.config)
         self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR))
         self.calibration = Calibration.from_dict(calibration) if is_calibration(calibration) else None
-        # the radius the stage states and its place margin's rivals lie beyond (the cascade's too)
-        self.radius_m = float(calibration.get("accuracy_m", artifact.manifest.retrieval_radius_m))
+        self.radius_m = artifact.manifest.rerank_radius_m
 
     def verify(self, rgb: np.ndarray, candidate_ids: list[int], want_png: bool = False) -> RerankOutput:
         result = self.reranker.rerank(rgb, [str(i) for i in candidate_ids])

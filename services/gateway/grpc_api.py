@@ -40,12 +40,11 @@ from services.common.errors import (
 from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
-    REQUEST_ID_KEY,
     GrpcServer,
     image_message_bytes,
     upload_message_bytes,
 )
-from services.common.logs import request_id_or_new
+from services.common.logs import REQUEST_ID_KEY, request_id_or_new
 from services.common.tls import TlsFiles
 from services.contracts.options import LocalizeOptions
 from services.contracts.stages import StageStatus

@@ -5,6 +5,8 @@ the truth."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -250,3 +252,39 @@ def test_a_small_map_is_drawn_in_passes_and_a_large_one_once_per_image():
 
     weights = PseudoQueries(small, [], np.empty((0, 1)), np.zeros(200, bool), np.zeros(200)).weights
     assert weights.sum() == pytest.approx(18) and weights[small == 0].sum() == pytest.approx(1)
+
+
+@pytest.mark.parametrize("init_pose", [False, True])
+def test_a_pnp_refusal_revises_the_answer_whatever_mcloc_then_does(init_pose):
+    """PnP refused the candidates (9 of 10 held-out images accepted, 1 of 10 wrong candidates):
+    the standing 0.8 answer becomes 0.8 (2/12) / (0.8 (2/12) + 0.2 (10/12)) = 0.444 by Laplace's
+    rule, worked by hand; also when the request gave an init pose and MCLoc from it then scored
+    nothing (it had kept 0.8 there, and the answer came back `ok`). The pose stage is a stand-in
+    returning what MapPose returns in each case."""
+    import math
+    from types import SimpleNamespace
+
+    from services.contracts.results import Candidate, LocalizeResult, Location
+    from services.contracts.stages import AnswerStatus, MapRef, PoseOutput
+    from services.gateway.cascade import Budget
+
+    acceptance = {"right": {"accepted": 9, "of": 10}, "wrong": {"accepted": 1, "of": 10}}
+    refused = {"method": "pnp", "message": "too few inliers", "acceptance": acceptance}
+    if init_pose:
+        detail = {"method": "mcloc", "init": "request", "message": "not in view", "pnp_refused": dict(refused)}
+        out = PoseOutput((1, 0, 0, 0), (0, 0, 0), math.nan, 0, "failed", 0.0, detail)
+    else:
+        out = PoseOutput((1, 0, 0, 0), (0, 0, 0), math.nan, 0, "low_confidence", 0.0, dict(refused))
+    pose = SimpleNamespace(refine=lambda *args, **kwargs: out)
+    stages = SimpleNamespace(descriptor=None, index=None, rerank=None, pose=pose)
+    cascade = Cascade(MapRegistry(Path("/nonexistent")), stages)
+    location = Location(48.0, 2.0, {}, accuracy_m=25.0, confidence=0.8, stage=Stage.RERANK)
+    candidates = [Candidate(0, "a.jpg", 48.0, 2.0, 0.9)]
+    result = LocalizeResult("r", AnswerStatus.FAILED, MapRef("m", "v"), location, candidates, [], {})
+    options = LocalizeOptions(map="m", init_pose=[1, 0, 0, 0, 0, 0, 0] if init_pose else None)
+    request = SimpleNamespace(
+        result=result, options=options, reports={}, budget=Budget(5000), map_ref=MapRef("m", "v"),
+        rgb=np.zeros((4, 4, 3), np.uint8), exif_focal=None, manifest=None,
+    )  # fmt: skip
+    cascade._refine(request)
+    assert result.location.confidence == pytest.approx(1.6 / 3.6)

@@ -465,6 +465,9 @@ class Cascade:
             pnp = self._pnp_answer(request, out, method, detail, t)
             if pnp is not None:
                 return pnp
+        if "pnp_refused" in detail:  # MCLoc from the request's pose after PnP refused the candidates
+            # whatever MCLoc then makes of it, the refusal is evidence against the previous answer
+            detail["pnp_refused"]["revised"] = _revise_after_pnp_refusal(previous, detail["pnp_refused"]).lstrip()
         if not math.isfinite(out.score):
             # nothing was scored (the scene is not in view from the initial pose, or the budget ran
             # out before the first step): there is no refined pose to report, only why
@@ -476,8 +479,6 @@ class Cascade:
                 reason=str(out.detail.get("message") or "no pose was scored"),
                 detail=detail,
             )
-        if "pnp_refused" in detail:  # MCLoc from the request's pose after PnP refused the candidates
-            detail["pnp_refused"]["revised"] = _revise_after_pnp_refusal(previous, detail["pnp_refused"]).lstrip()
         scene = request.manifest.scene
         pose = geo_pose(scene.geo, out.qvec, out.tvec)
         pose.update(score=out.score, steps=out.steps, status=out.status, method=method.value)

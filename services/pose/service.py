@@ -184,16 +184,19 @@ class MapPose:
         # pose can state only the previous radius plus the distance it moved
         pnp, pose = self.sfm.localize(rgb, candidate_ids, intrinsics)
         if pose is None and init_pose is not None and self.scene is not None:
-            refused = dict(pnp.detail)
-            mcloc = self.scene.refine(
-                rgb,
-                init_image_id,
-                init_pose,
-                intrinsics,
-                max(budget_s - (time.perf_counter() - started), 0.0),
-                want_png,
-            )
-            mcloc.detail.update(pnp_refused=refused)
+            try:
+                mcloc = self.scene.refine(
+                    rgb,
+                    init_image_id,
+                    init_pose,
+                    intrinsics,
+                    max(budget_s - (time.perf_counter() - started), 0.0),
+                    want_png,
+                )
+            except InvalidOption as exc:  # (this CPU cannot run the map's schedule, say): PnP's refusal stands
+                pnp.detail["message"] += f"; MCLoc from the request's pose cannot run: {exc.message}"
+                return pnp
+            mcloc.detail.update(pnp_refused=dict(pnp.detail))
             return mcloc
         if pose is None or self.scene is None or pnp.detail["frame"] != PoseFrame.ENU:
             return pnp  # (an unregistered SfM model's frame is not the scene's)

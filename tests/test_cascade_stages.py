@@ -221,13 +221,17 @@ def test_an_init_pose_from_tracking_does_not_turn_pnp_off(town_cascade):
     assert all(m < 0.2 and d < 1.0 and r < 0.2 for m, d, r in by_pnp), by_pnp
 
 
-def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade):
+def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade, monkeypatch):
     """A photo whose EXIF focal length is 2.5 times its true one (digital zoom, an edit keeping
     the tags): PnP with it finds no trusted pose, so PnP tries again estimating the focal length
-    and answers as for the photo without EXIF, saying what it refused (it had lost the pose)."""
+    (on the features it extracted once) and answers as for the photo without EXIF, saying what it
+    refused (it had lost the pose)."""
     from services.common.images import ExifFocal
 
     cascade, artifact, queries = town_cascade
+    kind = cascade.stages.pose._scenes.get(artifact.name, artifact.version).sfm.kind
+    extractions = []
+    monkeypatch.setattr(kind, "extract", lambda rgb, extract=kind.extract: extractions.append(1) or extract(rgb))
     truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
     record = next(r for r in queries.records if r.note == "query0")
     focal = Camera.from_dict(truth[record.path]["camera"]).fx
@@ -240,6 +244,7 @@ def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade):
     pnp = refine.get("pnp", refine)
     assert result.pose["method"] in ("pnp", "pnp+mcloc") and pnp["intrinsics_source"] == "estimated", refine
     assert f"with the EXIF focal length {2.5 * focal:.0f} px" in pnp["exif_refused"]
+    assert len(extractions) == 1  # the second try reused the query's features
     metres, degrees = pose_errors(answered_pose(result), true_pose(truth, record))
     assert metres < 0.2 and degrees < 1.0 and result.location.accuracy_m < 0.2, (metres, degrees, result.location)
 

@@ -180,3 +180,16 @@ def test_a_failed_jobs_error_on_rest_names_no_path_and_vloc_jobs_has_it(queue, r
     assert "photos" in r.json()["error"] and "error_detail" not in r.json(), r.text
     assert_no_path(r.text, maps_dir)
     assert_no_path(json.dumps(r.json()), maps_dir)
+
+
+def test_a_server_fault_message_loses_this_machines_paths_and_keeps_routes(tmp_path):
+    """A 5xx message written from an OSError names files by their last component; a route
+    ("POST /localize/sequence"), a URL, a ratio or a date is not a path of this machine and
+    stays as written (they had been cut to 'POST sequence')."""
+    from services.common.errors import without_paths
+
+    maps = tmp_path / "srv-maps" / "city" / "v1"
+    assert without_paths(f"cannot read {maps / 'index.faiss'}: truncated") == "cannot read index.faiss: truncated"
+    assert without_paths(f"unix://{tmp_path / 'redis.sock'} is down") == "unix://redis.sock is down"
+    for text in ("POST /localize/sequence", "GET /jobs/abc", "/v1/localize", "redis://h:6379/0", "3/5 on 2024/01/02"):
+        assert without_paths(text) == text

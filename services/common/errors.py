@@ -4,6 +4,7 @@ can act on. Transports (REST, gRPC, CLI) translate them; algorithm code only rai
 from __future__ import annotations
 
 import math
+import os
 import re
 import reprlib
 
@@ -25,16 +26,25 @@ def validation_message(error: dict) -> str:
     return str(error["ctx"]["error"]) if error["type"] == "value_error" else error["msg"]
 
 
-# an absolute filesystem path of two or more components, not part of a URL ("redis://h:p/0") or
-# of a relative one ("city/v2"); a client is told its last component, the server's log the rest
-_ABSOLUTE_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s/'\"`(),;:]+/)+[^\s/'\"`(),;:]*")
+# an absolute path of two or more components, not part of a URL ("redis://h:p/0") but for a unix
+# socket's ("unix:///run/redis.sock"), nor of a relative one ("city/v2")
+_ABSOLUTE_PATH = re.compile(r"(?:(?<=unix://)|(?<![\w.:/~-]))/(?:[^\s/'\"`(),;:]+/)+[^\s/'\"`(),;:]*")
+
+
+def _cut_server_path(match: re.Match) -> str:
+    path = match.group(0)
+    # a path under a folder of this machine's root (/srv, /home, /tmp ...) is the server's; one
+    # that is not ("/localize/sequence", "/v1/localize") is a route, kept as written
+    if not os.path.isdir("/" + path[1:].partition("/")[0]):
+        return path
+    return path.rstrip("/").rpartition("/")[2] or "/"
 
 
 def without_paths(text: str) -> str:
-    """``text`` with each absolute filesystem path in it cut to its last component: what a
-    client may be told of a message written for the server's operator (an ``OSError``'s, a
+    """``text`` with each of this server's absolute paths in it cut to its last component: what
+    a client may be told of a message written for the server's operator (an ``OSError``'s, a
     library's) without learning the server's layout."""
-    return _ABSOLUTE_PATH.sub(lambda m: m.group(0).rstrip("/").rpartition("/")[2] or "/", text)
+    return _ABSOLUTE_PATH.sub(_cut_server_path, text)
 
 
 def bounded(message: str) -> str:

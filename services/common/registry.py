@@ -167,7 +167,9 @@ class MapRegistry:
         except (MapFormatError, MapNotFound) as exc:
             if version is not None:  # asked for by name, a bad version is not silently replaced
                 raise
-            if self._refusal(name, wanted) is None:  # its folder gone before it was ever loaded
+            # _open raised a refusal it keeps, or its folder was gone before it was ever loaded
+            # (the files' signature is not walked again: every lookup would pay it twice)
+            if (name, wanted) not in self._refused:
                 self.refuse(name, wanted, exc)
             refused = exc
         else:

@@ -56,7 +56,9 @@ def _number(low: float, high: float, exclusive_low: bool = False) -> dict:
 
 def _intrinsics_schema(schema: dict) -> None:
     """The JSON schema states what :meth:`Intrinsics.plausible_params` checks: the model names
-    and, per model, how many params and each one's bounds (so a schema-valid camera is accepted)."""
+    and, per model, how many params and each one's bounds, but for the principal point's bound
+    relative to the image's size (:data:`PRINCIPAL_POINT_MARGIN`), which a JSON schema cannot
+    state: the field's description says it."""
     schema["properties"]["model"]["enum"] = list(CAMERA_MODELS)
     variants = []
     for model, count in CAMERA_MODELS.items():
@@ -103,7 +105,10 @@ class Intrinsics(BaseModel):
     model: str = Field(description="COLMAP camera model: " + ", ".join(CAMERA_MODELS))
     width: int = Field(gt=0, le=MAX_IMAGE_SIDE)
     height: int = Field(gt=0, le=MAX_IMAGE_SIDE)
-    params: list[float] = Field(description="COLMAP order: focal length(s) in pixels, principal point, distortion")
+    params: list[float] = Field(
+        description="COLMAP order: focal length(s) in pixels, principal point, distortion; the principal point "
+        "within half the image's width and height of the image"
+    )
 
     @field_validator("model")
     @classmethod

@@ -143,10 +143,16 @@ class Cascade:
         max_pixels: int,
         cancelled: threading.Event | None = None,
     ) -> LocalizeResult:
-        """A photo's bytes as every transport localizes them (REST, a REST sequence's frame, gRPC):
-        decoded (:meth:`TimedPhoto.decode`), then :meth:`localize_decoded`. ``cancelled``: set by
-        the transport when its caller has gone (:class:`Budget`)."""
-        return self.localize_decoded(TimedPhoto.decode(data, max_bytes, max_pixels), options, request_id, cancelled)
+        """A photo's bytes as the transports localize them (REST, gRPC; a REST sequence's frames,
+        decoded by its check, go to :meth:`localize_decoded`): decoded (:meth:`TimedPhoto.decode`)
+        under its request id, then :meth:`localize_decoded`. ``cancelled``: set by the transport
+        when its caller has gone (:class:`Budget`)."""
+        token = request_id_var.set(request_id)  # a decode's log lines name the request too
+        try:
+            photo = TimedPhoto.decode(data, max_bytes, max_pixels)
+        finally:
+            request_id_var.reset(token)
+        return self.localize_decoded(photo, options, request_id, cancelled)
 
     def localize_decoded(
         self,

@@ -101,8 +101,9 @@ def install_sequence_routes(
     )
     app.state.sequence_sessions = sessions
 
-    # the decoded frames a request keeps from its check to its localization: as many bytes as
-    # one photo of the largest size (what POST /localize holds), not 32 of them (gigabytes)
+    # the decoded frames a request keeps from its check to its localization: the first ones, as
+    # many bytes as one photo of the largest size (what POST /localize holds), not 32 of them
+    # (gigabytes); at most two such photos are held at once, the kept and the one being decoded
     kept_bytes = 3 * settings.max_image_pixels
 
     def decode(data: bytes) -> TimedPhoto:
@@ -167,22 +168,24 @@ def install_sequence_routes(
             # their answers lost, and their re-send refused as out of order
             sequence.check_frames(indices, stamps, odometry)
             uploads = [upload.file.read(settings.max_upload_bytes + 1) for upload in images]
-            # decoded here to be refused now; kept for their localization while they fit in
-            # kept_bytes, the rest decoded again then
+            # decoded here to be refused now; the first ones kept for their localization while they
+            # fit in kept_bytes, the rest decoded again then (only a prefix: a small frame kept
+            # past a large one would still be held while the large one is decoded again)
             photos: list[TimedPhoto | None] = []
-            held = 0
+            held, keeping = 0, True
             for index, data in zip(indices, uploads):
                 try:
                     photo = decode(data)
                 except VlocError as exc:
-                    exc.message = f"frame {index}: {exc.message}; no frame of this request was localized"
+                    where = f"frame {index}: "
+                    exc.message = f"{where}{exc.message}; no frame of this request was localized"
+                    exc.operator_message = where + exc.operator_message
                     raise
                 size = photo.image.rgb.nbytes
-                if held + size <= kept_bytes:
+                keeping = keeping and held + size <= kept_bytes
+                if keeping:
                     held += size
-                    photos.append(photo)
-                else:
-                    photos.append(None)
+                photos.append(photo if keeping else None)
                 del photo  # one not kept is not held while the next frame is decoded
             if key is not None and len(images) > key.burst:
                 raise SequenceTooLong(

@@ -109,16 +109,29 @@ class SfmLocalizer:
         # what PnP accepting or refusing a pose says about its candidates
         self.acceptance = {known: _acceptance(calibration) for known, calibration in by_intrinsics.items()}
 
-    def estimate(self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None) -> tuple[PnPResult, dict]:
+    def estimate(
+        self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None, earlier: dict | None = None
+    ) -> tuple[PnPResult, dict]:
         """The PnP estimate in the model frame (inliers included) against the first
         :attr:`top_k` candidates the model registered, and what the answer reports of the query
         side: its keypoint count and the candidates matched (the extraction's time is in the
-        result's ``seconds``)."""
+        result's ``seconds``), with the query's ``extracted`` features for another try
+        (``earlier``: that try's query side, whose features this one reuses)."""
         height, width = rgb.shape[:2]
         camera, source = query_camera(intrinsics, width, height) if intrinsics else (None, "")
         candidates = [i for i in candidate_ids if self.features.has_image(i)][: self.top_k]
-        result, query = localize_photo(self.kind, rgb, camera, source, candidates, self.features, self.min_inliers)
-        return result, {"keypoints": len(query.keypoints), "candidates": candidates}
+        result, query = localize_photo(
+            self.kind,
+            rgb,
+            camera,
+            source,
+            candidates,
+            self.features,
+            self.min_inliers,
+            extracted=earlier["extracted"] if earlier else None,
+        )
+        extracted = (query, result.seconds[self.kind.name])
+        return result, {"keypoints": len(query.keypoints), "candidates": candidates, "extracted": extracted}
 
     def _checked(self, result: PnPResult, query: dict) -> tuple[PnPResult, dict]:
         """An estimate refused (``reason`` set) when its predicted sigma is beyond every held-out
@@ -144,7 +157,7 @@ class SfmLocalizer:
             # with the pose. (Two tries let a wrong candidate through a little more often than the
             # one the map's acceptance rates measured.)
             exif_refused = f"with the EXIF focal length {intrinsics['params'][0]:.0f} px: {result.reason or 'no pose'}"
-            result, query = self._checked(*self.estimate(rgb, candidate_ids, None))
+            result, query = self._checked(*self.estimate(rgb, candidate_ids, None, earlier=query))
         known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,

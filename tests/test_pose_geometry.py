@@ -155,17 +155,12 @@ def test_axis_angle_rotation_angle(angle, seed):
 
 def test_a_principal_point_far_outside_the_image_is_refused():
     """cx, cy = 5000, -3000 for a 320x240 photo (another image's numbers, or swapped params) was
-    accepted and cost the pose with a reason about PnP's sigma; a lens-shifted camera's point off
-    the centre, even a little outside the image, is still taken."""
-    from pydantic import ValidationError
-
-    from services.contracts.options import Intrinsics
-
-    def intrinsics(cx, cy):
-        return Intrinsics(model="PINHOLE", width=320, height=240, params=[300, 300, cx, cy])
-
+    taken and cost the pose with a reason about PnP's sigma; now refine says the intrinsics are not
+    this photo's camera (as for another aspect ratio: the request is answered, refine skipped with
+    the reason, since a JSON schema cannot bound the point by the image's size). A lens-shifted
+    camera's point off the centre, even a little outside the image, is still taken."""
     for cx, cy in ((160, 120), (0, 0), (320, 240), (-150, 100), (470, 350)):
-        intrinsics(cx, cy)
+        Camera("PINHOLE", 320, 240, (300, 300, cx, cy)).check_describes(640, 480)
     for cx, cy in ((5000, -3000), (161, -121), (481, 120), (-161, 120)):
-        with pytest.raises(ValidationError, match="more than half the image outside the 320x240 image"):
-            intrinsics(cx, cy)
+        with pytest.raises(InvalidOption, match="is more than half the image outside their 320x240 image"):
+            Camera("PINHOLE", 320, 240, (300, 300, cx, cy)).check_describes(320, 240)

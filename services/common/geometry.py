@@ -20,6 +20,7 @@ import numpy as np
 from services.common.errors import InvalidInput, InvalidOption
 
 ASPECT_TOLERANCE = 0.01  # relative: intrinsics of a camera whose frames are padded or cropped a little
+PRINCIPAL_POINT_MARGIN = 0.5  # of the image's width (height) that the principal point may lie outside it
 
 # COLMAP model name -> (parameter names). Distortion terms are accepted but ignored by the
 # renderers (they draw an ideal pinhole); see Camera.ignores_distortion.
@@ -224,11 +225,24 @@ class Camera:
 
     def check_describes(self, width: int, height: int) -> None:
         """:class:`InvalidOption` unless these intrinsics can be those of a ``width`` x
-        ``height`` image, scaled: the aspect ratios agree within 1 %. A portrait photo given a
-        landscape sensor's intrinsics would otherwise be stretched to fit, without a word."""
+        ``height`` image, scaled: the aspect ratios agree within 1 % and the principal point lies
+        within half the image of it. A portrait photo given a landscape sensor's intrinsics would
+        otherwise be stretched to fit, without a word."""
         # a resize rounds (or floors) each side on its own, up to a pixel: w H - h W stays within
         # W + H; beyond that a relative 1 % (a 1920x1088 codec frame of a 1920x1080 camera)
         rounded = abs(width * self.height - height * self.width) <= self.width + self.height
+        # a lens-shifted or cropped camera's principal point may leave the centre, but one more than
+        # half the image outside it is no camera of this photo (another image's numbers, swapped
+        # parameters): cx, cy = 5000, -3000 for a 320x240 photo had cost the pose with a reason
+        # about PnP's sigma
+        margin = PRINCIPAL_POINT_MARGIN
+        if not (-margin * self.width <= self.cx <= (1 + margin) * self.width) or not (
+            -margin * self.height <= self.cy <= (1 + margin) * self.height
+        ):
+            raise InvalidOption(
+                f"the intrinsics' principal point ({self.cx:g}, {self.cy:g}) is more than half the image "
+                f"outside their {self.width}x{self.height} image: they are not this photo's camera"
+            )
         if rounded or abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height:
             return
         turned = " (turned: give the width and height of the image as sent, after its EXIF orientation)"

@@ -30,7 +30,6 @@ MAX_IMAGE_SIDE = 100_000
 MAX_FOCAL_PX = 1e6
 MIN_FOCAL_PX = 1.0  # below a pixel the field of view is ~180 degrees: no pinhole camera
 MAX_DISTORTION = 10.0
-PRINCIPAL_POINT_MARGIN = 0.5  # of the image's width (height) that the principal point may lie outside it
 MAX_TRANSLATION_M = 1e7
 # a quaternion is normalised before use: its components are bounded (their squares stay finite)
 # and at least one must be clear of zero (its norm stays clear of underflow)
@@ -56,9 +55,7 @@ def _number(low: float, high: float, exclusive_low: bool = False) -> dict:
 
 def _intrinsics_schema(schema: dict) -> None:
     """The JSON schema states what :meth:`Intrinsics.plausible_params` checks: the model names
-    and, per model, how many params and each one's bounds, but for the principal point's bound
-    relative to the image's size (:data:`PRINCIPAL_POINT_MARGIN`), which a JSON schema cannot
-    state: the field's description says it."""
+    and, per model, how many params and each one's bounds (so a schema-valid camera is accepted)."""
     schema["properties"]["model"]["enum"] = list(CAMERA_MODELS)
     variants = []
     for model, count in CAMERA_MODELS.items():
@@ -105,10 +102,7 @@ class Intrinsics(BaseModel):
     model: str = Field(description="COLMAP camera model: " + ", ".join(CAMERA_MODELS))
     width: int = Field(gt=0, le=MAX_IMAGE_SIDE)
     height: int = Field(gt=0, le=MAX_IMAGE_SIDE)
-    params: list[float] = Field(
-        description="COLMAP order: focal length(s) in pixels, principal point, distortion; the principal point "
-        "within half the image's width and height of the image"
-    )
+    params: list[float] = Field(description="COLMAP order: focal length(s) in pixels, principal point, distortion")
 
     @field_validator("model")
     @classmethod
@@ -127,16 +121,8 @@ class Intrinsics(BaseModel):
             if not MIN_FOCAL_PX <= f <= MAX_FOCAL_PX:
                 raise ValueError(f"focal length {f} px is outside [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}]")
         cx, cy = self.params[focals : focals + 2]
-        # a lens-shifted or cropped camera's principal point may leave the centre, but one more
-        # than half the image outside it is a mistake (another image's size, swapped parameters)
-        margin = PRINCIPAL_POINT_MARGIN
-        if not (-margin * self.width <= cx <= (1 + margin) * self.width) or not (
-            -margin * self.height <= cy <= (1 + margin) * self.height
-        ):
-            raise ValueError(
-                f"principal point ({cx}, {cy}) is more than half the image outside the {self.width}x{self.height} "
-                "image (width and height are the image's as sent, after its EXIF orientation)"
-            )
+        if not (abs(cx) <= MAX_IMAGE_SIDE and abs(cy) <= MAX_IMAGE_SIDE):
+            raise ValueError(f"principal point ({cx}, {cy}) is outside +-{MAX_IMAGE_SIDE} px")
         for k in self.params[focals + 2 :]:
             if abs(k) > MAX_DISTORTION:
                 raise ValueError(f"distortion coefficient {k} is outside +-{MAX_DISTORTION:g}")

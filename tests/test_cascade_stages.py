@@ -267,6 +267,12 @@ def test_mcloc_from_the_request_pose_promises_no_orientation(town_cascade, monke
     )
     assert stage(result, "refine").detail["init"] == "request", stage(result, "refine")
     assert result.pose["method"] == "mcloc" and result.pose["orientation_accuracy_deg"] is None, result.pose
+    # from a pose looking at nothing of the scene MCLoc scores nothing: no pose, and why (a NaN
+    # score once reached the response as a 500)
+    nowhere = LocalizeOptions(map=artifact.name, budget_ms=60_000, init_pose=[1, 0, 0, 0, 1e7, 1e7, 1e7])
+    result = cascade.localize(rgb, nowhere)
+    refine = stage(result, "refine")
+    assert refine.status == "no_match" and "not visible" in refine.reason and result.pose is None, refine
     calibration = artifact.manifest.calibration["refine"]
     orientation = AccuracyRadius.from_dict(calibration["orientation_accuracy"])
     assert len(calibration["errors_deg"]) == calibration["runs"] and all(r > 0 for r in orientation.radii_m)

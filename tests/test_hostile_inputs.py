@@ -562,7 +562,9 @@ def test_inputs_that_size_allocations_are_bounded_and_the_server_keeps_answering
     huge = encode(Image.fromarray(np.stack([ramp, ramp.T, ramp], -1)), "PNG", compress_level=1)
     assert len(huge) < 20 * 1024 * 1024
     far = [1, 0, 0, 0, 1e7, 1e7, 1e7]  # in bounds, nowhere near the scene
-    intrinsics = {"model": "PINHOLE", "width": 100_000, "height": 100_000, "params": [1e6, 1e6, 1e5, -1e5]}
+    # at the bounds: the largest focal length, the principal point at the schema's bound and half
+    # the image above it
+    intrinsics = {"model": "PINHOLE", "width": 100_000, "height": 100_000, "params": [1e6, 1e6, 1e5, -5e4]}
     cases = [
         (huge, {"map": name, "matches_png": True}),
         (huge, {"map": name, "init_pose": pose, "intrinsics": intrinsics, "matches_png": True}),
@@ -581,8 +583,9 @@ def test_inputs_that_size_allocations_are_bounded_and_the_server_keeps_answering
         assert refine["status"] in ("ok", "low_confidence", "no_match", "timeout", "skipped"), refine
         if "pose" in body:
             assert math.isfinite(body["pose"]["score"])
-        if options.get("init_pose") == far:  # nothing to score: no pose, and why
-            assert refine["status"] == "no_match" and "not visible" in refine["reason"] and "pose" not in body
+        if options.get("init_pose") == far:  # PnP needs no start: it answers from the candidates
+            # (MCLoc from this pose, with nothing to score, is test_cascade_stages' on a map without SfM)
+            assert refine["status"] == "ok" and body["pose"]["method"] in ("pnp", "pnp+mcloc"), refine
         for png in body.get("images", {}).values():
             with Image.open(io.BytesIO(base64.b64decode(png))) as img:
                 assert max(img.size) <= 10_000, img.size  # drawn at a bounded size, not the upload's

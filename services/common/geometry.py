@@ -231,6 +231,15 @@ class Camera:
         # a resize rounds (or floors) each side on its own, up to a pixel: w H - h W stays within
         # W + H; beyond that a relative 1 % (a 1920x1088 codec frame of a 1920x1080 camera)
         rounded = abs(width * self.height - height * self.width) <= self.width + self.height
+        if not (
+            rounded or abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height
+        ):
+            turned = " (turned: give the width and height of the image as sent, after its EXIF orientation)"
+            swapped = abs(width / height - self.height / self.width) <= ASPECT_TOLERANCE * self.height / self.width
+            raise InvalidOption(
+                f"the intrinsics describe a {self.width}x{self.height} image and the photo is {width}x{height}"
+                f"{turned if swapped else ''}: the aspect ratios differ, so they are not this photo's camera"
+            )
         # a lens-shifted or cropped camera's principal point may leave the centre, but one more than
         # half the image outside it is no camera of this photo (another image's numbers, swapped
         # parameters): cx, cy = 5000, -3000 for a 320x240 photo had cost the pose with a reason
@@ -243,14 +252,6 @@ class Camera:
                 f"the intrinsics' principal point ({self.cx:g}, {self.cy:g}) is more than half the image "
                 f"outside their {self.width}x{self.height} image: they are not this photo's camera"
             )
-        if rounded or abs(width / height - self.width / self.height) <= ASPECT_TOLERANCE * self.width / self.height:
-            return
-        turned = " (turned: give the width and height of the image as sent, after its EXIF orientation)"
-        swapped = abs(width / height - self.height / self.width) <= ASPECT_TOLERANCE * self.height / self.width
-        raise InvalidOption(
-            f"the intrinsics describe a {self.width}x{self.height} image and the photo is {width}x{height}"
-            f"{turned if swapped else ''}: the aspect ratios differ, so they are not this photo's camera"
-        )
 
     def scaled_to(self, long_side: int) -> Camera:
         """The camera resized so that its longer side is ``long_side`` pixels, aspect kept."""

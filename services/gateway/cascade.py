@@ -268,7 +268,8 @@ class Cascade:
         # never under the radius the confidence is the probability of (the map's)
         accuracy_m = max(request.manifest.retrieval_radius_m, _cell_accuracy(dnc.cell_size_m, prediction.confidence))
         prior = request.options.prior
-        if prior is not None and haversine_m(prior.lat, prior.lon, lat, lon) > prior.radius_m + accuracy_m:
+        from_prior_m = float(haversine_m(prior.lat, prior.lon, lat, lon)) if prior is not None else 0.0
+        if prior is not None and from_prior_m > prior.radius_m + accuracy_m:
             # the client knows it is within the prior: a cell beyond it is no answer (it would stand
             # as one when retrieval finds nothing inside the prior), and retrieval must not be
             # restricted to it; retrieval applies the prior itself
@@ -277,7 +278,7 @@ class Cascade:
                 StageStatus.NO_MATCH,
                 0.0,
                 _ms(t),
-                reason=f"the top cell is {haversine_m(prior.lat, prior.lon, lat, lon):.0f} m from the prior, "
+                reason=f"the top cell is {from_prior_m:.0f} m from the prior, "
                 f"beyond its {prior.radius_m:g} m radius and the cell's {accuracy_m:.0f} m: retrieval searches the prior",
             )
         request.result.location = Location(
@@ -669,11 +670,8 @@ def _refine_accuracy(
         moved = float(detail.get("moved_m", 0.0)) if method is RefineMethod.PNP_MCLOC else 0.0
         start_confidence = _confidence_after_pnp(start_confidence, True, pnp.get("acceptance"))
         return float(pnp["accuracy_m"]) + moved, start_confidence * float(pnp["accuracy_coverage"])
-    calibration = manifest.calibration.get("refine") or {}
-    # the calibration maps one MCLoc schedule's scores to radii (a map built by an older vloc
-    # may hold another's): only a refinement by that schedule may use it
-    if from_candidate and "accuracy" in calibration and calibration.get("schedule") == detail.get("schedule"):
-        radius = AccuracyRadius.from_dict(calibration["accuracy"])
+    radius = _refine_calibration_radius(manifest, detail, from_candidate, "accuracy")
+    if radius is not None:
         return float(radius.radius(score)), start_confidence * radius.coverage
     if previous is None:
         return manifest.retrieval_radius_m, 0.0
@@ -692,13 +690,18 @@ def _refine_orientation_accuracy(
     if method is RefineMethod.PNP_MCLOC:
         pnp = detail.get("pnp", {}).get("orientation_accuracy_deg")
         return None if pnp is None else float(pnp) + float(detail.get("turned_deg", 0.0))
+    radius = _refine_calibration_radius(manifest, detail, from_candidate, "orientation_accuracy")
+    return None if radius is None else float(radius.radius(score))
+
+
+def _refine_calibration_radius(manifest, detail: dict, from_candidate: bool, key: str) -> AccuracyRadius | None:
+    """The map's refine calibration's radius ``key`` (``accuracy``, metres; ``orientation_accuracy``,
+    degrees) where it describes this MCLoc refinement, else None: the calibration maps one MCLoc
+    schedule's scores to radii (a map built by an older vloc may hold another's), from a
+    candidate's pose, so only a refinement by that schedule from such a start may use it."""
     calibration = manifest.calibration.get("refine") or {}
-    if (
-        from_candidate
-        and "orientation_accuracy" in calibration
-        and calibration.get("schedule") == detail.get("schedule")
-    ):
-        return float(AccuracyRadius.from_dict(calibration["orientation_accuracy"]).radius(score))
+    if from_candidate and key in calibration and calibration.get("schedule") == detail.get("schedule"):
+        return AccuracyRadius.from_dict(calibration[key])
     return None
 
 

@@ -133,9 +133,9 @@ class SfmLocalizer:
         extracted = (query, result.seconds[self.kind.name])
         return result, {"keypoints": len(query.keypoints), "candidates": candidates, "extracted": extracted}
 
-    def _checked(self, result: PnPResult, query: dict) -> tuple[PnPResult, dict]:
-        """An estimate refused (``reason`` set) when its predicted sigma is beyond every held-out
-        database image's, the support its accuracy factor was calibrated on."""
+    def _check_support(self, result: PnPResult) -> None:
+        """Refuse the estimate (set its ``reason``) when its predicted sigma is beyond every
+        held-out database image's, the support its accuracy factor was calibrated on."""
         known = result.intrinsics != IntrinsicsSource.ESTIMATED
         support, calibrated = self.sigma_support[known], self.factors[known][0] is not None
         if result.trusted and calibrated and support is not None and not result.position_sigma <= support:
@@ -143,13 +143,13 @@ class SfmLocalizer:
                 f"the pose's predicted position sigma {result.position_sigma:.3g} is above every held-out "
                 f"database image's (at most {support:.3g}, model units): outside what its accuracy was calibrated on"
             )
-        return result, query
 
     def localize(
         self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None
     ) -> tuple[PoseOutput, Pose | None]:
         """The PnP answer, and its pose in the map frame (ENU when registered) when trusted."""
-        result, query = self._checked(*self.estimate(rgb, candidate_ids, intrinsics))
+        result, query = self.estimate(rgb, candidate_ids, intrinsics)
+        self._check_support(result)
         exif_refused = None
         if not result.trusted and intrinsics and intrinsics.get("source") == IntrinsicsSource.EXIF:
             # a photo's EXIF focal length can be wrong (digital zoom, a crop or an edit keeping the
@@ -157,7 +157,8 @@ class SfmLocalizer:
             # with the pose. (Two tries let a wrong candidate through a little more often than the
             # one the map's acceptance rates measured.)
             exif_refused = f"with the EXIF focal length {intrinsics['params'][0]:.0f} px: {result.reason or 'no pose'}"
-            result, query = self._checked(*self.estimate(rgb, candidate_ids, None, earlier=query))
+            result, query = self.estimate(rgb, candidate_ids, None, earlier=query)
+            self._check_support(result)
         known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,

@@ -1,11 +1,13 @@
 """The public gRPC API against a real server: a call's deadline bounds its work and a call the
-client abandoned (deadline passed, cancelled) stops and gives its admission slot back; a photo
+client abandoned (deadline passed, cancelled) stops and gives its admission slot back, and so
+does a REST request whose client closed its connection; a photo
 over the upload limit gets vloc's own error up to UPLOAD_HEADROOM times the limit, gRPC's
 RESOURCE_EXHAUSTED beyond. The cascade's cancellation on its own: a cancelled request starts
 no stage."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -116,6 +118,45 @@ def test_a_call_the_client_cancelled_stops_and_frees_its_slot(server, photo):
 
     server = {**server, "photo": photo}
     assert_stopped_early_and_slot_free(server, abandoned_call_ends(server, cancelled))
+
+
+def rest_handled(url: str) -> dict[str, float]:
+    """The server's count of REST localizations finished, by status."""
+    return {
+        status: metric(f"{url}/metrics", "vloc_localize_seconds_count", api="rest", status=status)
+        for status in ("ok", "low_confidence", "no_match", "degraded", "failed")
+    }
+
+
+def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, photo):
+    """REST had no cancel: a client that timed out and closed its connection left its request
+    running to the answer nobody read, holding its admission slot all along."""
+    url = server["url"]
+    before = rest_handled(url)
+    with pytest.raises(httpx.ReadTimeout):  # httpx closes the connection when it gives up
+        httpx.post(
+            f"{url}/localize",
+            files={"image": ("q.jpg", photo, "image/jpeg")},
+            data={"options": json.dumps(SLOW)},
+            timeout=httpx.Timeout(30, read=0.3),
+        )
+
+    def finished():
+        now = rest_handled(url)
+        counted = {k: now[k] - before[k] for k in now}
+        idle = metric(f"{url}/metrics", "vloc_in_flight", where="gateway") == 0
+        return counted if idle and sum(counted.values()) else None
+
+    counted = poll(finished, timeout_s=120)
+    # its extraction ran (the client left during it), retrieval did not: no location, no answer
+    assert counted["failed"] == 1 and sum(counted.values()) == 1, counted
+    reply = httpx.post(
+        f"{url}/localize",
+        files={"image": ("q.jpg", photo, "image/jpeg")},
+        data={"options": json.dumps({"map": "corridor", "until": "retrieve"})},
+        timeout=120,
+    )
+    assert reply.status_code == 200 and reply.json()["status"] in ("ok", "low_confidence"), reply.text
 
 
 class Context:

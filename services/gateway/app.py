@@ -6,13 +6,18 @@ the stage services.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
 import logging
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import anyio.from_thread
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
@@ -47,6 +52,31 @@ from services.gateway.sequence_api import install_sequence_routes
 
 log = logging.getLogger("vloc.gateway")
 STATIC = Path(__file__).parent / "static"
+
+
+@contextmanager
+def watching_disconnect(request: Request) -> Iterator[threading.Event]:
+    """An event set when the REST client goes away (closes its connection) while its request
+    runs, so the cascade starts no further stage for nobody (:class:`Budget`), as for a gRPC
+    call its client cancelled. For a route Starlette runs in its thread pool: the watch is a task
+    on the event loop, reading what the server sends once the body is read, which is only ever
+    ``http.disconnect`` (the client's, or the server's own after the response, which comes after
+    this watch has ended)."""
+    gone = threading.Event()
+
+    async def watch() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+        gone.set()
+
+    async def start() -> asyncio.Task:
+        return asyncio.get_running_loop().create_task(watch())
+
+    task = anyio.from_thread.run(start)
+    try:
+        yield gone
+    finally:
+        anyio.from_thread.run_sync(task.cancel)
 
 
 def error_response(exc: VlocError, request_id: str | None = None) -> JSONResponse:
@@ -323,11 +353,18 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
         admission.acquire(opts.budget_ms / 1000, "rest")  # beyond the limit: 429 at once (cache hits pass)
         try:
-            result = cascade.localize_photo(
-                data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels
-            )
+            with watching_disconnect(request) as gone:
+                result = cascade.localize_photo(
+                    data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels, gone
+                )
         finally:
             admission.release()
+        if gone.is_set():
+            log.info(
+                "the client went away before its answer: stages after that not run (%s)",
+                ", ".join(f"{r.stage} {r.status}" for r in result.stages),
+                extra={"request_id": request_id},
+            )
         body = validated(to_response(result))
         metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         if cache and result.status in CACHEABLE_STATUSES:

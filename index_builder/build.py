@@ -505,6 +505,13 @@ def _build_into(
     def load(i: int) -> np.ndarray:
         return read_dataset_image(dataset, i)
 
+    def describe_draws(rows: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pseudo-queries of the images ``rows``, drawn as the retrieval's are (a split smaller
+        than ``calibration_queries`` in passes, a larger one once each): the draws' positions in
+        ``rows`` and their descriptors."""
+        drawn = calibration_sample(len(rows), max(options.calibration_queries, len(rows)), seed)
+        return drawn, describe(perturbed_images(rows[drawn], load, seed)[0])
+
     sample = calibration_sample(len(table), options.calibration_queries)
     pseudo = make_pseudo_queries(sample, load, describe, table, POSITIVE_RADIUS_M, progress=options.progress)
     calibration = calibrate_retrieval(pseudo, table, store, POSITIVE_RADIUS_M)
@@ -528,7 +535,7 @@ def _build_into(
             options.dnc_top_n,
             options.cell_lists,
             options.rescore,
-            lambda rows: describe(perturbed_images(rows, load, seed=1)[0]),
+            lambda rows: describe_draws(rows, seed=1),
         )
         stages[Stage.CLASSIFY] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
@@ -660,8 +667,9 @@ def write_dnc(
     describe_heldout=None,
 ) -> dict:
     """Train the Divide&Classify heads, build the cell-restricted index, write both; returns
-    the manifest section. ``describe_heldout(rows)``: descriptors of pseudo-queries of the
-    held-out images ``rows`` that the confidence is fit on (default: the images themselves);
+    the manifest section. ``describe_heldout(rows)``: pseudo-queries of the held-out images
+    ``rows``, as :func:`train_dnc` takes them, that the confidence is fit on (default: the
+    images themselves);
     ``split``: the images' :func:`split_cells` with ``config``."""
     model = train_dnc(
         descriptors,

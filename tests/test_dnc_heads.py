@@ -217,3 +217,25 @@ def test_a_held_out_split_too_small_to_calibrate_says_what_to_raise(data):
     keep = np.r_[410:412, 510:512, 610:612]
     with pytest.raises(InvalidOption, match="raise heldout_fraction to at least 0.5"):
         train((x[keep], east[keep], north[keep], lat[keep], lon[keep]), min_images=2)
+
+
+def test_a_held_out_image_drawn_several_times_weighs_as_one(data):
+    """A small held-out split's pseudo-queries come in passes (the build's ``describe_draws``:
+    landmarks holds out 3 images and draws 200), and an image's draws count as one image in the
+    confidence's fit: three identical draws of each fit what one draw of each does (unweighted,
+    the data would outweigh the prior three times as much)."""
+    x, east, north, lat, lon = data[0]
+
+    def fit(passes: int) -> DnCModel:
+        def describe(rows):
+            drawn = np.tile(np.arange(len(rows)), passes)
+            return drawn, x[rows][drawn]
+
+        zone, letter = np.full(len(x), ZONE), np.full(len(x), LETTER)
+        return train_dnc(x, east, north, zone, letter, lat, lon, DnCConfig(epochs=1), describe)
+
+    once, thrice = fit(1), fit(3)
+    assert thrice.report["confidence_fit_queries"] == 3 * once.report["confidence_fit_queries"]
+    assert once.report["confidence_fit_queries"] == once.report["heldout_images"]
+    assert thrice.calibration.bias == pytest.approx(once.calibration.bias, abs=1e-6)
+    assert thrice.calibration.weights == pytest.approx(once.calibration.weights, abs=1e-6)

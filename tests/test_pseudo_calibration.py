@@ -77,6 +77,25 @@ def test_landmarks_build_calibration_within_the_interval_of_other_photographers(
 
 
 @pytest.mark.slow
+def test_landmarks_classify_confidence_within_the_interval_of_other_photographers(shared_data, tmp_path):
+    """D&C's confidence on landmarks: its split holds out 3 of the 18 photos, and one draw of
+    each (all three localized) said 0.80 for the five queries, 2 of them right, outside their
+    interval (0.12-0.77). Drawn in passes as retrieval's pseudo-queries are (200 draws, weighed
+    as the 3 photos they are), it states 0.71 (docs/calibration.md): inside it."""
+    from services.index.dnc import DnCConfig
+
+    options = BuildOptions(progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.25))
+    artifact = build_map(shared_data / "landmarks" / "database", tmp_path / "maps", "landmarks-dnc", options)
+    fit = artifact.manifest.dnc.report
+    assert fit["heldout_images"] == 3 and fit["confidence_fit_queries"] == 200, fit
+    report = evaluate(artifact, shared_data / "landmarks" / "queries", progress=False)
+    classify = report["reliability"]["stages"]["classify"]
+    assert classify["n"] == 5
+    lo, hi = classify["right_interval"]
+    assert lo <= classify["mean_confidence"] <= hi, classify
+
+
+@pytest.mark.slow
 def test_one_photo_per_place_gets_neither_constant_0_nor_1(shared_data, tmp_path):
     """toy_sf: 17 street photos, each its own place (coordinates 200 m apart, ours). Leave-one-out
     on it saw only wrong neighbours and said 0.00 for every query; the pseudo-queries keep each

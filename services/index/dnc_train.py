@@ -49,12 +49,16 @@ def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, mar
     return scale * cosine.scatter(1, labels[:, None], with_margin)
 
 
-def fit_confidence(agreement, margin, localized, n_groups: int) -> Calibration:
+def fit_confidence(agreement, margin, localized, n_groups: int, sample_weight=None) -> Calibration:
     """P(localized) on (agreement fraction, margin): the shared :class:`Calibration` (monotone
     logistic, weights >= 0, a small ridge that keeps them finite on a separable split)."""
     if len(localized) == 0:
         raise InvalidOption("cannot calibrate confidence on an empty held-out split")
-    return Calibration.fit({"agreement_fraction": agreement_fraction(agreement, n_groups), "margin": margin}, localized)
+    return Calibration.fit(
+        {"agreement_fraction": agreement_fraction(agreement, n_groups), "margin": margin},
+        localized,
+        sample_weight=sample_weight,
+    )
 
 
 def _split_heldout(image_cell: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
@@ -172,9 +176,11 @@ def train_dnc(
 ) -> DnCModel:
     """Cells, held-out split, one head per group, and the confidence calibration, from the map's
     database descriptors (row i = image i) and coordinates. Deterministic for a given seed.
-    ``describe_heldout(rows) -> (len(rows), D)``: descriptors of pseudo-queries of the held-out
-    images (``index_builder.pseudo_queries``) to fit the confidence on; without it the held-out
-    images themselves, near-duplicates of their training neighbours (an optimistic fit).
+    ``describe_heldout(rows) -> (drawn, (len(drawn), D))``: pseudo-queries of the held-out
+    images ``rows`` (``index_builder.pseudo_queries``) to fit the confidence on, ``drawn[r]``
+    the position in ``rows`` of pseudo-query ``r``'s image (a small split is drawn several times,
+    and each image's draws weigh as one image); without it the held-out images themselves,
+    near-duplicates of their training neighbours (an optimistic fit).
     ``split``: :func:`split_cells` of these coordinates and ``config``, when made already."""
     config = config or DnCConfig()
     started = time.perf_counter()
@@ -237,28 +243,30 @@ def train_dnc(
     zone, letter = np.asarray(zone), np.asarray(letter)
     prediction = model.predict(x_all[heldout_rows], top_n=20)
 
-    def heldout_centre_distances(cells: np.ndarray) -> np.ndarray:
-        """Metres from each held-out image to the centres of its predicted ``cells``."""
-        rows = heldout_rows
+    def centre_distances(rows: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Metres from each image of ``rows`` to the centres of its predicted ``cells``."""
         return centre_distances_m(table, cells, east[rows], north[rows], zone[rows], letter[rows], lat[rows], lon[rows])
 
-    distances = heldout_centre_distances(prediction.cells)
+    distances = centre_distances(heldout_rows, prediction.cells)
     localized = distances[:, 0] <= config.localized_radius_m
+    weights = None
     if describe_heldout is not None:
-        queries = np.ascontiguousarray(describe_heldout(heldout_rows), dtype=np.float32)
+        drawn, queries = describe_heldout(heldout_rows)
+        queries = np.ascontiguousarray(queries, dtype=np.float32)
         queries = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), 1e-12)
         fit_on = model.predict(queries, top_n=1)
-        fit_distances = heldout_centre_distances(fit_on.cells)
-        fit_localized = fit_distances[:, 0] <= config.localized_radius_m
+        fit_localized = centre_distances(heldout_rows[drawn], fit_on.cells)[:, 0] <= config.localized_radius_m
+        weights = 1.0 / np.bincount(drawn)[drawn]
     else:
         fit_on, fit_localized = prediction, localized
-    model.calibration = fit_confidence(fit_on.agreement, fit_on.margin, fit_localized, table.n_groups)
+    model.calibration = fit_confidence(fit_on.agreement, fit_on.margin, fit_localized, table.n_groups, weights)
     model.report = {
         **selection.report(),
         "train_images": int(train_mask.sum()),
         "heldout_images": len(heldout_rows),
         "confidence_fit_on": "pseudo-queries of the held-out images" if describe_heldout else "the held-out images",
         "confidence_fit_localized": float(fit_localized.mean()) if len(fit_localized) else None,
+        "confidence_fit_queries": len(fit_localized),
         "train_seconds": round(train_s, 3),
         "prototype_index_seconds": round(index_s, 3),
         "loss_per_epoch_per_group": losses,

@@ -533,10 +533,10 @@ def _build_into(
         stages[Stage.CLASSIFY] = {"available": True}
         seconds["dnc"] = time.perf_counter() - t
 
-    calibrations = {"retrieve": calibration}
+    calibrations = {Stage.RETRIEVE: calibration}
     if local:
         t = time.perf_counter()
-        calibrations["rerank"] = calibrate_rerank(
+        calibrations[Stage.RERANK] = calibrate_rerank(
             writer.dir,
             options.rerank,
             table,
@@ -562,7 +562,7 @@ def _build_into(
         if options.refine_calibration_runs:
             t = time.perf_counter()
             scene = sections["scene"]
-            calibrations["refine"] = calibrate_refine(
+            calibrations[Stage.REFINE] = calibrate_refine(
                 writer.dir / scene["file"],
                 scene["up"],
                 table,

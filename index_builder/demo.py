@@ -142,6 +142,7 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
     from services.common.images import read_image_file
     from services.common.registry import MapRegistry
     from services.contracts.options import LocalizeOptions
+    from services.contracts.stages import Stage
     from services.embedded import in_process_stages
     from services.gateway.cascade import Cascade
 
@@ -158,7 +159,7 @@ def check_demo(maps_dir: Path, queries: Path) -> Path:
         loc = result.location
         error = haversine_m(record.lat, record.lon, loc.lat, loc.lon) if loc else math.inf
         # the pose's method when the answer is the refined pose; else the stage whose answer stands
-        refined = loc is not None and loc.stage == "refine" and result.pose is not None
+        refined = loc is not None and loc.stage == Stage.REFINE and result.pose is not None
         method = result.pose["method"] if refined else (loc.stage if loc else "-")
         if refined:
             true_pose = Pose(tuple(truth[record.path]["qvec"]), tuple(truth[record.path]["tvec"]))

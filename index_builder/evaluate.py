@@ -474,7 +474,7 @@ def query_cell_distances(model: DnCModel, cells: np.ndarray, queries: Dataset) -
 def retrieval_confidence(artifact: MapArtifact, run: RetrievalRun, right: np.ndarray) -> dict | None:
     """The retrieve stage's calibrated confidence on these queries against how often its top
     image is right: the build fits it on the map's own images, so it is worth checking."""
-    calibration = artifact.manifest.calibration.get("retrieve", {})
+    calibration = artifact.manifest.calibration.get(Stage.RETRIEVE, {})
     _, margins = query_margins(artifact.images, run, artifact.manifest.retrieval_radius_m)
     if not is_calibration(calibration) or not len(margins):
         return None

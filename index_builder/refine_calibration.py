@@ -47,7 +47,7 @@ def calibrate_refine(
     progress: bool = True,
 ) -> dict:
     """``runs`` refinements of held-out posed images (``load(i)`` decodes image ``i``); the
-    manifest's ``calibration["refine"]``: the radius, its coverage and what it was fit on."""
+    manifest's ``calibration[Stage.REFINE]``: the radius, its coverage and what it was fit on."""
     from services.pose.mcloc import get_preset, refine
     from services.pose.render import load_scene
 

@@ -177,6 +177,8 @@ class Manifest(BaseModel):
     counts: dict[str, Any]
     frame: dict[str, Any] = Field(description="coordinate frame: wgs84 + the UTM zones present")
     stages: dict[str, StageAvailability]
+    # keyed by stage name: services.contracts.stages.Stage owns them, but this module sits below
+    # contracts, so the two properties below (its only readers here) spell "retrieve" and "rerank"
     calibration: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="confidence calibrations per stage"
     )

@@ -421,7 +421,7 @@ class Cascade:
         # counts below the threshold are noise: only a verified candidate re-orders the list
         reranked = [by_id[v.image_id] for v in out.candidates]
         result.candidates = reranked + result.candidates[len(reranked) :]
-        calibration = request.manifest.calibration.get("rerank", {})
+        calibration = request.manifest.calibration.get(Stage.RERANK, {})
         # an uncalibrated map (its held-out answers were all right) reports their success rate
         confidence = out.confidence if is_calibration(calibration) else float(calibration.get("top1_correct") or 0.0)
         result.location = _image_location(
@@ -599,7 +599,7 @@ class Cascade:
         """Calibrated P(top-1 within the map's radius) from the similarity margin between the top
         candidate and the best candidate farther than that from it (the feature the builder fit)."""
         margin = retrieval_margin(artifact.images, ids, sims, radius_m)
-        calibration = artifact.manifest.calibration.get("retrieve")
+        calibration = artifact.manifest.calibration.get(Stage.RETRIEVE)
         if not is_calibration(calibration):
             return 0.0, margin
         return Calibration.from_dict(calibration).probability(margin=margin), margin
@@ -699,7 +699,7 @@ def _refine_calibration_radius(manifest, detail: dict, from_candidate: bool, key
     degrees) where it describes this MCLoc refinement, else None: the calibration maps one MCLoc
     schedule's scores to radii (a map built by an older vloc may hold another's), from a
     candidate's pose, so only a refinement by that schedule from such a start may use it."""
-    calibration = manifest.calibration.get("refine") or {}
+    calibration = manifest.calibration.get(Stage.REFINE) or {}
     if from_candidate and key in calibration and calibration.get("schedule") == detail.get("schedule"):
         return AccuracyRadius.from_dict(calibration[key])
     return None

@@ -19,7 +19,7 @@ from services.common.georegistration import GeoRegistration
 from services.common.images import encode_png
 from services.common.mapstore import MapArtifact
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import REQUEST_INIT, IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod
+from services.contracts.stages import REQUEST_INIT, IntrinsicsSource, MapRef, PoseFrame, PoseOutput, RefineMethod, Stage
 from services.pose.mcloc import check_preset_runs_here, get_preset, prepare_features, refine
 from services.pose.render import Scene, load_scene
 from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics, query_camera
@@ -75,7 +75,7 @@ class MapScene:
         shapes = {(c["model"], c["width"], c["height"], tuple(c["params"])) for c in artifact.images.cameras if c}
         for model, width, height, params in shapes:
             prepare_features(preset, Camera(model, width, height, list(params)))
-        calibration = artifact.manifest.calibration.get("refine") or {}
+        calibration = artifact.manifest.calibration.get(Stage.REFINE) or {}
         if "accuracy" in calibration and calibration.get("schedule") != preset.schedule_key:
             log.warning(
                 "map %s: its refine calibration was fit on another MCLoc schedule than this vloc's %r "

@@ -12,7 +12,7 @@ from PIL import Image
 from services.common.calibration import Calibration, is_calibration
 from services.common.mapstore import MapArtifact, read_thumbnail
 from services.common.registry import MapRegistry, VersionCache
-from services.contracts.stages import MapRef, RerankOutput, Verified
+from services.contracts.stages import MapRef, RerankOutput, Stage, Verified
 from services.rerank.cache import FeatureCacheReader
 from services.rerank.calibration import rerank_evidence
 from services.rerank.config import FeatureConfig
@@ -26,7 +26,7 @@ class MapReranker:
 
     def __init__(self, artifact: MapArtifact):
         section = artifact.manifest.rerank
-        calibration = artifact.manifest.calibration.get("rerank") or {}
+        calibration = artifact.manifest.calibration.get(Stage.RERANK) or {}
         self.artifact = artifact
         self.config = FeatureConfig.from_dict(section.config)
         self.reranker = Reranker(self.config, FeatureCacheReader(artifact.dir / section.FEATURES_DIR))

@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Iterable
 from concurrent import futures
 from contextvars import ContextVar
+from typing import TYPE_CHECKING, Any
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -29,6 +30,9 @@ from services.common.config import Settings
 from services.common.errors import VlocError, bounded, without_paths
 from services.common.logs import REQUEST_ID_KEY
 from services.common.tls import TlsFiles
+
+if TYPE_CHECKING:
+    from services.common.registry import MapRegistry
 
 log = logging.getLogger("vloc.grpc")
 
@@ -250,6 +254,34 @@ def run_until_terminated(
     stop.wait()
     log.info("shutting down: finishing calls in flight (up to %.0f s)", grace_s)
     server.stop(grace_s)
+
+
+def serve_stage(
+    settings: Settings,
+    port: int,
+    service_name: str,
+    servicer_for: Callable[[MapRegistry], Any],
+    add_servicer: Callable[[Any, grpc.Server], None],
+    carries_images: bool = False,
+) -> None:
+    """Serve one stage service until SIGTERM or SIGINT: the servicer ``servicer_for`` makes over
+    the maps of ``settings.maps_dir``, added to the stage's :func:`stage_server` by
+    ``add_servicer`` (the generated ``add_<Stage>Servicer_to_server``). Every map's version is
+    warmed up by the servicer's ``preload(name, version)`` and then marked in the map-version
+    metric; health follows the maps (:func:`~services.common.readiness.stage_readiness`)."""
+    from services.common.readiness import stage_readiness
+    from services.common.registry import MapRegistry
+
+    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
+    servicer = servicer_for(registry)
+    server = stage_server(settings, port, service_name, carries_images)
+    add_servicer(servicer, server.server)
+
+    def preload(name: str, version: str) -> None:
+        servicer.preload(name, version)
+        metrics.mark_map_version(name, version)
+
+    run_until_terminated(server, settings.grace_s, readiness=stage_readiness(server, registry, preload, settings))
 
 
 def check_health(

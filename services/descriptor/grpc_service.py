@@ -6,8 +6,7 @@ import numpy as np
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import rpc, run_until_terminated, stage_server
-from services.common.registry import MapRegistry
+from services.common.grpc_service import rpc, serve_stage
 from services.contracts.stages import MapRef
 from services.contracts.wire import image_from_proto, processing_from_proto, vector_to_proto
 from services.descriptor.service import DescriptorService
@@ -34,16 +33,14 @@ class DescriptorServicer(stages_pb2_grpc.DescriptorServicer):
 
     def preload(self, name: str, version: str) -> None:
         self.service.extract(MapRef(name, version), WARM_UP_IMAGE)
-        metrics.mark_map_version(name, version)
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.readiness import stage_readiness
-
-    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    servicer = DescriptorServicer(DescriptorService(registry, settings), settings)
-    server = stage_server(settings, port, SERVICE_NAME, carries_images=True)
-    stages_pb2_grpc.add_DescriptorServicer_to_server(servicer, server.server)
-    run_until_terminated(
-        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
+    serve_stage(
+        settings,
+        port,
+        SERVICE_NAME,
+        lambda registry: DescriptorServicer(DescriptorService(registry, settings), settings),
+        stages_pb2_grpc.add_DescriptorServicer_to_server,
+        carries_images=True,
     )

@@ -6,8 +6,7 @@ import numpy as np
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import rpc, run_until_terminated, stage_server
-from services.common.registry import MapRegistry
+from services.common.grpc_service import rpc, serve_stage
 from services.contracts.stages import MapRef
 from services.contracts.wire import detail_to_json, processing_from_proto, vector_from_proto
 from services.index.service import IndexService
@@ -56,16 +55,13 @@ class IndexServicer(stages_pb2_grpc.IndexServicer):
         probe = np.zeros(dim, np.float32)
         probe[0] = 1.0
         self.service.search(MapRef(name, version), probe, 1)
-        metrics.mark_map_version(name, version)
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.readiness import stage_readiness
-
-    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    servicer = IndexServicer(IndexService(registry))
-    server = stage_server(settings, port, SERVICE_NAME)
-    stages_pb2_grpc.add_IndexServicer_to_server(servicer, server.server)
-    run_until_terminated(
-        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
+    serve_stage(
+        settings,
+        port,
+        SERVICE_NAME,
+        lambda registry: IndexServicer(IndexService(registry)),
+        stages_pb2_grpc.add_IndexServicer_to_server,
     )

@@ -7,7 +7,7 @@ import json
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import rpc, run_until_terminated, stage_server
+from services.common.grpc_service import rpc, serve_stage
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef, PoseStage
 from services.contracts.wire import detail_to_json, image_from_proto
@@ -52,17 +52,14 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
 
     def preload(self, name: str, version: str) -> None:
         self.registry.get(name, version)
-        metrics.mark_map_version(name, version)
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.readiness import stage_readiness
-
-    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    stage = PoseService(registry)
-    servicer = PoseServicer(stage, registry, settings)
-    server = stage_server(settings, port, SERVICE_NAME, carries_images=True)
-    stages_pb2_grpc.add_PoseServicer_to_server(servicer, server.server)
-    run_until_terminated(
-        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
+    serve_stage(
+        settings,
+        port,
+        SERVICE_NAME,
+        lambda registry: PoseServicer(PoseService(registry), registry, settings),
+        stages_pb2_grpc.add_PoseServicer_to_server,
+        carries_images=True,
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import rpc, run_until_terminated, stage_server
+from services.common.grpc_service import rpc, serve_stage
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef, RerankStage
 from services.contracts.wire import detail_to_json, image_from_proto
@@ -39,17 +39,14 @@ class RerankServicer(stages_pb2_grpc.RerankServicer):
 
     def preload(self, name: str, version: str) -> None:
         self.registry.get(name, version)
-        metrics.mark_map_version(name, version)
 
 
 def serve(settings: Settings, port: int) -> None:
-    from services.common.readiness import stage_readiness
-
-    registry = MapRegistry(settings.maps_dir, settings.verify_checksums)
-    stage = RerankService(registry)
-    servicer = RerankServicer(stage, registry, settings)
-    server = stage_server(settings, port, SERVICE_NAME, carries_images=True)
-    stages_pb2_grpc.add_RerankServicer_to_server(servicer, server.server)
-    run_until_terminated(
-        server, settings.grace_s, readiness=stage_readiness(server, registry, servicer.preload, settings)
+    serve_stage(
+        settings,
+        port,
+        SERVICE_NAME,
+        lambda registry: RerankServicer(RerankService(registry), registry, settings),
+        stages_pb2_grpc.add_RerankServicer_to_server,
+        carries_images=True,
     )

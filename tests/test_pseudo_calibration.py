@@ -85,7 +85,8 @@ def test_landmarks_classify_confidence_within_the_interval_of_other_photographer
     from services.index.dnc import DnCConfig
 
     options = BuildOptions(progress=False, dnc=DnCConfig(min_images=2, heldout_fraction=0.25))
-    artifact = build_map(shared_data / "landmarks" / "database", tmp_path / "maps", "landmarks-dnc", options)
+    build_map(shared_data / "landmarks" / "database", tmp_path / "maps", "landmarks-dnc", options)
+    artifact = MapArtifact.open(tmp_path / "maps", "landmarks-dnc")
     fit = artifact.manifest.dnc.report
     assert fit["heldout_images"] == 3 and fit["confidence_fit_queries"] == 200, fit
     report = evaluate(artifact, shared_data / "landmarks" / "queries", progress=False)

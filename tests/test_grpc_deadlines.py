@@ -128,6 +128,19 @@ def rest_handled(url: str) -> dict[str, float]:
     }
 
 
+def rest_abandoned_request_ends(url: str, before: dict[str, float]) -> dict[str, float]:
+    """Wait until the server has counted a localization since ``before`` and holds no slot;
+    what it counted."""
+
+    def finished():
+        now = rest_handled(url)
+        counted = {k: now[k] - before[k] for k in now}
+        idle = metric(f"{url}/metrics", "vloc_in_flight", where="gateway") == 0
+        return counted if idle and sum(counted.values()) else None
+
+    return poll(finished, timeout_s=120)
+
+
 def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, photo):
     """REST had no cancel: a client that timed out and closed its connection left its request
     running to the answer nobody read, holding its admission slot all along."""
@@ -140,14 +153,7 @@ def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, 
             data={"options": json.dumps(SLOW)},
             timeout=httpx.Timeout(30, read=0.3),
         )
-
-    def finished():
-        now = rest_handled(url)
-        counted = {k: now[k] - before[k] for k in now}
-        idle = metric(f"{url}/metrics", "vloc_in_flight", where="gateway") == 0
-        return counted if idle and sum(counted.values()) else None
-
-    counted = poll(finished, timeout_s=120)
+    counted = rest_abandoned_request_ends(url, before)
     # its extraction ran (the client left during it), retrieval did not: no location, no answer
     assert counted["failed"] == 1 and sum(counted.values()) == 1, counted
     reply = httpx.post(
@@ -157,6 +163,35 @@ def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, 
         timeout=120,
     )
     assert reply.status_code == 200 and reply.json()["status"] in ("ok", "low_confidence"), reply.text
+
+
+def test_a_rest_sequence_whose_client_went_away_localizes_no_further_frame(server, shared_data):
+    """A REST sequence went on localizing its frames one after the other for a client that had
+    left: now the frame it left during stops at its next stage, and no later frame starts."""
+    url = server["url"]
+    frames = [path.read_bytes() for path in sorted((shared_data / "corridor" / "queries").glob("*.jpg"))[:3]]
+    # how long one frame takes on this machine, warm: the client leaves half-way through the first
+    start = time.perf_counter()
+    reply = httpx.post(
+        f"{url}/localize",
+        files={"image": ("q.jpg", frames[0], "image/jpeg")},
+        data={"options": json.dumps(SLOW)},
+        timeout=120,
+    )
+    assert reply.status_code == 200, reply.text
+    one_frame_s = time.perf_counter() - start
+    before = rest_handled(url)
+    with pytest.raises(httpx.ReadTimeout):
+        httpx.post(
+            f"{url}/localize/sequence",
+            files=[("images", (f"{i}.jpg", frame, "image/jpeg")) for i, frame in enumerate(frames)],
+            data={"options": json.dumps(SLOW)},
+            timeout=httpx.Timeout(30, read=one_frame_s / 2),
+        )
+    counted = rest_abandoned_request_ends(url, before)
+    # the first frame's extraction ran (the client left during it), its retrieval did not; the
+    # other two were not started (each would count as one localization, as a gRPC frame does)
+    assert counted["failed"] == 1 and sum(counted.values()) == 1, counted
 
 
 class Context:

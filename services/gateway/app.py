@@ -6,18 +6,13 @@ the stage services.
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import json
 import logging
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import anyio.from_thread
 from fastapi import Depends, FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
@@ -40,6 +35,7 @@ from services.contracts.stages import Stage, Stages, StageStatus
 from services.gateway.auth import Auth, install, install_cors, request_key
 from services.gateway.cascade import Cascade
 from services.gateway.descriptor_cache import CachedDescriptor
+from services.gateway.disconnect import watching_disconnect
 from services.gateway.schemas import (
     ErrorOut,
     LocalizeOut,
@@ -52,31 +48,6 @@ from services.gateway.sequence_api import install_sequence_routes
 
 log = logging.getLogger("vloc.gateway")
 STATIC = Path(__file__).parent / "static"
-
-
-@contextmanager
-def watching_disconnect(request: Request) -> Iterator[threading.Event]:
-    """An event set when the REST client goes away (closes its connection) while its request
-    runs, so the cascade starts no further stage for nobody (:class:`Budget`), as for a gRPC
-    call its client cancelled. For a route Starlette runs in its thread pool: the watch is a task
-    on the event loop, reading what the server sends once the body is read, which is only ever
-    ``http.disconnect`` (the client's, or the server's own after the response, which comes after
-    this watch has ended)."""
-    gone = threading.Event()
-
-    async def watch() -> None:
-        while (await request.receive())["type"] != "http.disconnect":
-            pass
-        gone.set()
-
-    async def start() -> asyncio.Task:
-        return asyncio.get_running_loop().create_task(watch())
-
-    task = anyio.from_thread.run(start)
-    try:
-        yield gone
-    finally:
-        anyio.from_thread.run_sync(task.cancel)
 
 
 def error_response(exc: VlocError, request_id: str | None = None) -> JSONResponse:

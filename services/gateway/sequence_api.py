@@ -12,22 +12,28 @@ The whole request obeys the upload limit; at most ``MAX_SEQUENCE_UPLOAD_FRAMES``
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 import uuid
 
-from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
+from fastapi import Depends, FastAPI, File, Form, Request, Response, UploadFile
 
+from services.common import metrics
 from services.common.admission import Admission, Overloaded
 from services.common.config import Settings
 from services.common.errors import InvalidSequence, MapNotFound, NotFound, SequenceTooLong, VlocError
 from services.contracts.options import MAX_SEQUENCE_UPLOAD_FRAMES, LocalizeOptions, json_depth
 from services.gateway.auth import Auth, request_key
 from services.gateway.cascade import Cascade, TimedPhoto
+from services.gateway.disconnect import watching_disconnect
 from services.gateway.schemas import ErrorOut, refuse_undeclared_inputs
 from services.gateway.sequence import SequenceSession, TrackMaps
 
 NEW_SESSION = "new"
+CLIENT_CLOSED_REQUEST = 499  # nginx's status for a request whose client left before its answer
+
+log = logging.getLogger("vloc.gateway")
 
 
 class Sessions:
@@ -109,14 +115,16 @@ def install_sequence_routes(
     def decode(data: bytes) -> TimedPhoto:
         return TimedPhoto.decode(data, settings.max_upload_bytes, settings.max_image_pixels)
 
-    def localize_frame(data: bytes, photo: TimedPhoto | None, opts: LocalizeOptions, request_id: str) -> dict:
-        """One frame as ``POST /localize`` localizes a photo, under the same in-flight limit;
-        ``photo``: the frame decoded by the check, or None where it was not kept."""
-        admission.acquire(opts.budget_ms / 1000, "rest")
-        try:
-            result = cascade.localize_decoded(photo or decode(data), opts, request_id)
-        finally:
-            admission.release()
+    def localize_frame(
+        data: bytes, photo: TimedPhoto | None, opts: LocalizeOptions, request_id: str, gone: threading.Event
+    ) -> dict:
+        """One frame as ``POST /localize`` localizes a photo, under the same in-flight limit and
+        counted as one localization, as a gRPC sequence's frames are; ``photo``: the frame decoded
+        by the check, or None where it was not kept; ``gone``: set when the client has left."""
+        start = time.perf_counter()
+        with admission.slot(opts.budget_ms / 1000, "rest"):
+            result = cascade.localize_decoded(photo or decode(data), opts, request_id, gone)
+        metrics.LOCALIZE_SECONDS.labels("rest", result.status).observe(time.perf_counter() - start)
         return to_body(result)
 
     @app.post(
@@ -162,7 +170,7 @@ def install_sequence_routes(
         session_id, sequence, lock, last_seen = sessions.open(session)
         indices = [first_index + offset for offset in range(len(images))]
         frames = []
-        with lock:
+        with lock, watching_disconnect(request) as gone:
             # what can refuse a frame is checked for all of them before the first is localized:
             # a refusal at frame 3 used to come after frames 1 and 2 had advanced the session,
             # their answers lost, and their re-send refused as out of order
@@ -196,10 +204,12 @@ def install_sequence_routes(
             if len(images) > 1:
                 auth.charge(key, cost=len(images) - 1)  # one token per localization; the middleware charged one
             for offset, (index, data, stamp, moved) in enumerate(zip(indices, uploads, stamps, odometry)):
+                if gone.is_set():
+                    break
                 last_seen[0] = time.monotonic()  # idle means no frame, not a long request
                 photo, photos[offset] = photos[offset], None  # released once localized
                 try:
-                    body = localize_frame(data, photo, opts, f"{request.state.request_id}-{index}")
+                    body = localize_frame(data, photo, opts, f"{request.state.request_id}-{index}", gone)
                 except VlocError as exc:  # overloaded, a stage down: what was answered is kept
                     if frames:
                         exc.message = (
@@ -208,7 +218,18 @@ def install_sequence_routes(
                         )
                         exc.detail["frames"] = frames
                     raise
+                if gone.is_set():  # an answer cut short is not the frame's: the track does not take it
+                    break
                 frames.append({"index": index, "answer": body, **sequence.add(body, index, stamp, moved)})
+        if gone.is_set():
+            log.info(
+                "the client went away after %d of its %d frames: the rest not localized%s",
+                len(frames),
+                len(images),
+                f"; session {session_id} goes on from frame {frames[-1]['index']}" if session_id and frames else "",
+                extra={"request_id": request.state.request_id},
+            )
+            return Response(status_code=CLIENT_CLOSED_REQUEST)  # nobody reads it
         last = frames[-1]
         return {
             "session": session_id,

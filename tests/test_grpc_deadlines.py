@@ -128,6 +128,24 @@ def rest_handled(url: str) -> dict[str, float]:
     }
 
 
+def half_a_slow_request_s(url: str, photo: bytes) -> float:
+    """Half of what a SLOW localization of ``photo`` takes on this machine, warm (the faster of
+    two): a client that gives up after it leaves during the extraction. A fixed 0.3 s was too
+    long for a warm server on a fast CPU, which answered within it."""
+    took = []
+    for _ in range(2):
+        start = time.perf_counter()
+        reply = httpx.post(
+            f"{url}/localize",
+            files={"image": ("q.jpg", photo, "image/jpeg")},
+            data={"options": json.dumps(SLOW)},
+            timeout=120,
+        )
+        assert reply.status_code == 200, reply.text
+        took.append(time.perf_counter() - start)
+    return min(took) / 2
+
+
 def rest_abandoned_request_ends(url: str, before: dict[str, float]) -> dict[str, float]:
     """Wait until the server has counted a localization since ``before`` and holds no slot;
     what it counted."""
@@ -145,13 +163,14 @@ def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, 
     """REST had no cancel: a client that timed out and closed its connection left its request
     running to the answer nobody read, holding its admission slot all along."""
     url = server["url"]
+    leave_after_s = half_a_slow_request_s(url, photo)
     before = rest_handled(url)
     with pytest.raises(httpx.ReadTimeout):  # httpx closes the connection when it gives up
         httpx.post(
             f"{url}/localize",
             files={"image": ("q.jpg", photo, "image/jpeg")},
             data={"options": json.dumps(SLOW)},
-            timeout=httpx.Timeout(30, read=0.3),
+            timeout=httpx.Timeout(30, read=leave_after_s),
         )
     counted = rest_abandoned_request_ends(url, before)
     # its extraction ran (the client left during it), retrieval did not: no location, no answer
@@ -170,23 +189,14 @@ def test_a_rest_sequence_whose_client_went_away_localizes_no_further_frame(serve
     left: now the frame it left during stops at its next stage, and no later frame starts."""
     url = server["url"]
     frames = [path.read_bytes() for path in sorted((shared_data / "corridor" / "queries").glob("*.jpg"))[:3]]
-    # how long one frame takes on this machine, warm: the client leaves half-way through the first
-    start = time.perf_counter()
-    reply = httpx.post(
-        f"{url}/localize",
-        files={"image": ("q.jpg", frames[0], "image/jpeg")},
-        data={"options": json.dumps(SLOW)},
-        timeout=120,
-    )
-    assert reply.status_code == 200, reply.text
-    one_frame_s = time.perf_counter() - start
+    leave_after_s = half_a_slow_request_s(url, frames[0])  # half-way through the first frame
     before = rest_handled(url)
     with pytest.raises(httpx.ReadTimeout):
         httpx.post(
             f"{url}/localize/sequence",
             files=[("images", (f"{i}.jpg", frame, "image/jpeg")) for i, frame in enumerate(frames)],
             data={"options": json.dumps(SLOW)},
-            timeout=httpx.Timeout(30, read=one_frame_s / 2),
+            timeout=httpx.Timeout(30, read=leave_after_s),
         )
     counted = rest_abandoned_request_ends(url, before)
     # the first frame's extraction ran (the client left during it), its retrieval did not; the

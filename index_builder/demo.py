@@ -40,8 +40,11 @@ def vpr_name(lat: float, lon: float, heading: float, note: str) -> str:
     from services.common.geo import latlon_to_utm
 
     c = latlon_to_utm(lat, lon)
+    # to 0.1 mm: eval reads a query's truth from its name, and a refined pose is judged against a
+    # radius of 1-3 cm; the convention's usual 7 decimals (1.1 cm of latitude) and UTM to 1 cm
+    # moved errors by up to 1 cm, across the radius for answers near it
     return (
-        f"@{c.east:010.2f}@{c.north:010.2f}@{c.zone}@{c.letter}@{lat:.7f}@{lon:.7f}@@@{heading:03.0f}@@@@@{note}@.jpg"
+        f"@{c.east:012.4f}@{c.north:012.4f}@{c.zone}@{c.letter}@{lat:.9f}@{lon:.9f}@@@{heading:03.0f}@@@@@{note}@.jpg"
     )
 
 

@@ -322,14 +322,11 @@ def create_app(settings: Settings, cascade: Cascade, cache: Cache | None = None,
                 "timings_ms": {"cache": round((time.perf_counter() - t) * 1000, 2)},
             }
             return JSONResponse(body, status_code=200, headers={"x-vloc-cache": "hit"})
-        admission.acquire(opts.budget_ms / 1000, "rest")  # beyond the limit: 429 at once (cache hits pass)
-        try:
-            with watching_disconnect(request) as gone:
-                result = cascade.localize_photo(
-                    data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels, gone
-                )
-        finally:
-            admission.release()
+        # beyond the limit: 429 at once (cache hits pass)
+        with admission.slot(opts.budget_ms / 1000, "rest"), watching_disconnect(request) as gone:
+            result = cascade.localize_photo(
+                data, opts, request_id, settings.max_upload_bytes, settings.max_image_pixels, gone
+            )
         if gone.is_set():
             log.info(
                 "the client went away before its answer: stages after that not run (%s)",

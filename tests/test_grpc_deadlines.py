@@ -59,12 +59,17 @@ def photo(shared_data) -> bytes:
     return sorted((shared_data / "corridor" / "queries").glob("*.jpg"))[0].read_bytes()
 
 
-def handled(url: str) -> dict[str, float]:
-    """The server's count of gRPC localizations finished, by status, and of calls refused as expired."""
-    counts = {
-        status: metric(f"{url}/metrics", "vloc_localize_seconds_count", api="grpc", status=status)
+def localized(url: str, api: str) -> dict[str, float]:
+    """The server's count of localizations by ``api`` (grpc, rest) finished, by status."""
+    return {
+        status: metric(f"{url}/metrics", "vloc_localize_seconds_count", api=api, status=status)
         for status in ("ok", "low_confidence", "no_match", "degraded", "failed")
     }
+
+
+def handled(url: str) -> dict[str, float]:
+    """The server's count of gRPC localizations finished, by status, and of calls refused as expired."""
+    counts = localized(url, "grpc")
     counts["refused"] = metric(f"{url}/metrics", "vloc_rejected_total", where="grpc", reason="deadline_exceeded")
     return counts
 
@@ -120,14 +125,6 @@ def test_a_call_the_client_cancelled_stops_and_frees_its_slot(server, photo):
     assert_stopped_early_and_slot_free(server, abandoned_call_ends(server, cancelled))
 
 
-def rest_handled(url: str) -> dict[str, float]:
-    """The server's count of REST localizations finished, by status."""
-    return {
-        status: metric(f"{url}/metrics", "vloc_localize_seconds_count", api="rest", status=status)
-        for status in ("ok", "low_confidence", "no_match", "degraded", "failed")
-    }
-
-
 def half_a_slow_request_s(url: str, photo: bytes) -> float:
     """Half of what a SLOW localization of ``photo`` takes on this machine, warm (the faster of
     two): a client that gives up after it leaves during the extraction. A fixed 0.3 s was too
@@ -151,7 +148,7 @@ def rest_abandoned_request_ends(url: str, before: dict[str, float]) -> dict[str,
     what it counted."""
 
     def finished():
-        now = rest_handled(url)
+        now = localized(url, "rest")
         counted = {k: now[k] - before[k] for k in now}
         idle = metric(f"{url}/metrics", "vloc_in_flight", where="gateway") == 0
         return counted if idle and sum(counted.values()) else None
@@ -164,7 +161,7 @@ def test_a_rest_request_whose_client_went_away_stops_and_frees_its_slot(server, 
     running to the answer nobody read, holding its admission slot all along."""
     url = server["url"]
     leave_after_s = half_a_slow_request_s(url, photo)
-    before = rest_handled(url)
+    before = localized(url, "rest")
     with pytest.raises(httpx.ReadTimeout):  # httpx closes the connection when it gives up
         httpx.post(
             f"{url}/localize",
@@ -190,7 +187,7 @@ def test_a_rest_sequence_whose_client_went_away_localizes_no_further_frame(serve
     url = server["url"]
     frames = [path.read_bytes() for path in sorted((shared_data / "corridor" / "queries").glob("*.jpg"))[:3]]
     leave_after_s = half_a_slow_request_s(url, frames[0])  # half-way through the first frame
-    before = rest_handled(url)
+    before = localized(url, "rest")
     with pytest.raises(httpx.ReadTimeout):
         httpx.post(
             f"{url}/localize/sequence",

@@ -142,6 +142,11 @@ def agreement_fraction(agreement, n_groups: int) -> np.ndarray:
     return (agreement - 1.0) / (n_groups - 1) if n_groups > 1 else np.zeros_like(agreement)
 
 
+def confidence_features(agreement, margin, n_groups: int) -> dict[str, np.ndarray]:
+    """The evidence D&C's confidence reads, by the names its :class:`Calibration` has."""
+    return {"agreement_fraction": agreement_fraction(agreement, n_groups), "margin": np.asarray(margin)}
+
+
 @dataclass
 class CellScores:
     """Per query (rows): top cells best first, their probabilities, and the confidence signals."""
@@ -211,9 +216,7 @@ class DnCModel:
         rival = np.where(far.any(1), ranked_scores[rows, far.argmax(1)], last)
         margin = ranked_scores[:, 0].astype(np.float64) - rival
         confidence = (
-            self.calibration.probability(
-                agreement_fraction=agreement_fraction(agreement, self.cells.n_groups), margin=margin
-            )
+            self.calibration.probability(**confidence_features(agreement, margin, self.cells.n_groups))
             if self.calibration is not None
             else np.full(len(cells), np.nan)
         )

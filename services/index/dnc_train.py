@@ -32,7 +32,7 @@ from services.index.cells import (
     localization_recall,
     select_training_cells,
 )
-from services.index.dnc import DnCConfig, DnCModel, agreement_fraction, build_prototype_index
+from services.index.dnc import DnCConfig, DnCModel, build_prototype_index, confidence_features
 
 
 def arcface_logits(cosine: torch.Tensor, labels: torch.Tensor, scale: float, margin: float) -> torch.Tensor:
@@ -55,7 +55,7 @@ def fit_confidence(agreement, margin, localized, n_groups: int, sample_weight=No
     if len(localized) == 0:
         raise InvalidOption("cannot calibrate confidence on an empty held-out split")
     return Calibration.fit(
-        {"agreement_fraction": agreement_fraction(agreement, n_groups), "margin": margin},
+        confidence_features(agreement, margin, n_groups),
         localized,
         sample_weight=sample_weight,
     )

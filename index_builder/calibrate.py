@@ -31,7 +31,7 @@ import numpy as np
 from index_builder.build import POSITIVE_RADIUS_M, extract_dataset
 from index_builder.evaluate import query_cell_distances, query_margins, run_retrieval, verify_top_k
 from services.common.calibration import Calibration, is_calibration
-from services.common.datasets import load_dataset
+from services.common.datasets import Dataset, load_dataset
 from services.common.errors import InvalidInput
 from services.common.manifest import DnCSection
 from services.common.mapstore import MapArtifact, MapWriter
@@ -169,13 +169,15 @@ def _link_or_copy(source: Path, target: Path) -> None:
 def calibrate_map(
     maps_dir: Path,
     name: str,
-    queries_path: Path,
+    queries_path: Path | Dataset,
     version: str | None = None,
     progress: bool = True,
     publish: bool = True,
 ) -> CalibrationResult:
     artifact = MapArtifact.open(maps_dir, name, version)
-    queries = load_dataset(Path(queries_path))
+    queries = load_dataset(queries_path)
+    if isinstance(queries_path, Dataset):  # a caller's selection of a folder's or a CSV's queries
+        queries_path = f"a selection of {queries.root}"
     for problem in queries.problems:
         log.warning("skipped query %s", problem)
     if len(queries) < MIN_QUERIES:

@@ -283,7 +283,7 @@ def rerank_summary(artifact: MapArtifact, results: list[LocalizeResult], k: int)
 
 def evaluate(
     artifact: MapArtifact,
-    queries_path: Path,
+    queries_path: Path | Dataset,
     threshold_m: float = DEFAULT_RADIUS_M,
     ns=DEFAULT_NS,
     out_dir: Path | None = None,

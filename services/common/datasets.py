@@ -94,6 +94,11 @@ class Dataset:
     def __len__(self) -> int:
         return len(self.records)
 
+    def subset(self, rows) -> Dataset:
+        """The records at ``rows`` (a caller's split of a query set), same root; the problems
+        stay with the whole set they were found in."""
+        return Dataset(root=self.root, records=[self.records[i] for i in rows], source=self.source)
+
 
 def _opt_float(text: str) -> float | None:
     text = text.strip()
@@ -398,9 +403,12 @@ def _exif_reason(exif: Dataset | None, file: str) -> str:
     return reasons.get(file, "no EXIF GPS")
 
 
-def load_dataset(source: Path, image_root: Path | None = None) -> Dataset:
+def load_dataset(source: Path | Dataset, image_root: Path | None = None) -> Dataset:
     """Pick the reader from what ``source`` is: a CSV file, or a folder of images whose names
-    follow the VPR convention, or (when none does) whose EXIF carries GPS."""
+    follow the VPR convention, or (when none does) whose EXIF carries GPS; a :class:`Dataset`
+    already read (a split of one, say) is itself."""
+    if isinstance(source, Dataset):
+        return source
     source = Path(source)
     if not source.exists():
         raise DatasetError(f"{source} does not exist")

@@ -1,21 +1,27 @@
 """``vloc calibrate``: re-fit a map's confidence calibrations on geotagged queries.
 
-The build can only calibrate on the map's own images (leave-one-out retrieval, held-out D&C
-images), which are near-duplicates of each other, so its confidences come out optimistic: on the
-corridor the D&C confidence says 0.99 where the top cell is right for 70% of the queries
-(docs/dnc.md). Queries taken apart from the database (another traversal, other photographers,
-another season) are what a deployed server sees; fitted on them, the confidences say how often
-the answer is right.
+The build calibrates on pseudo-queries of the map's own images (docs/calibration.md); it cannot
+see where a deployed server's queries will stand or under which season, so on some maps its
+confidences are off (the demo town's retrieval under-confident by 0.27, Nordland's winter
+queries over-confident). Queries taken apart from the database (another traversal, other
+photographers, another season) are what a deployed server sees; fitted on them, the confidences
+say how often the answer is right.
+
+Each stage's new curve is fit on the queries with the map's curve as its prior
+(:meth:`services.common.calibration.Calibration.updated`): the map's curve counts as some number
+of extra queries, chosen by cross-validation on the queries themselves, so ten queries that agree
+with the build leave its curve nearly as it was and many that disagree replace it.
 
 The result is a new map version, published like a build: the source version's files are
 hard-linked into it (nothing is re-extracted), ``dnc.npz`` is rewritten with the new D&C
-calibration, and the manifest records where each calibration came from. The source version stays
-as it was, so a bad calibration is undone by pointing ``CURRENT`` back.
+calibration, and the manifest records where each calibration came from and how much the map's
+curve weighed. The source version stays as it was, so a bad calibration is undone by pointing
+``CURRENT`` back.
 
 Re-fitted: retrieval (margin -> P(top image within 25 m)), D&C (agreement, margin -> P(top cell
 within 25 m)) and, where the map has local features, re-ranking (inliers of the best verified
-candidate -> P(within 25 m), the radius the stage then states). Re-ranking extracts each
-query's local features: the slow part.
+candidate and its place margin -> P(within 25 m), the radius the stage then states). Re-ranking
+extracts each query's local features: the slow part.
 """
 
 from __future__ import annotations
@@ -37,9 +43,8 @@ from services.common.manifest import DnCSection
 from services.common.mapstore import MapArtifact, MapWriter
 from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
-from services.index.dnc import DnCModel, agreement_fraction
-from services.index.dnc_train import fit_confidence
-from services.rerank.calibration import evidence_columns, fit_rerank_calibration
+from services.index.dnc import DnCModel, confidence_features
+from services.rerank.calibration import RERANK_TRANSFORMS, evidence_columns, fit_rerank_calibration
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -65,72 +70,130 @@ class CalibrationResult:
     def format(self) -> str:
         lines = [
             f"map {self.artifact.name}: {self.source_version} -> {self.artifact.version}",
-            "| stage | queries | right | mean confidence before | after (in-sample) |",
-            "|---|---|---|---|---|",
+            "| stage | queries | right | mean confidence before | after (in-sample) | map's curve weighed as |",
+            "|---|---|---|---|---|---|",
         ]
 
         def shown(value: float) -> str:
             return "no curve" if np.isnan(value) else f"{value:.2f}"
 
+        def weighed(calibration: dict) -> str:  # a stage whose queries were all one outcome kept the map's
+            weight = calibration.get("prior_weight")
+            return "kept as built" if weight is None else f"{weight:g} queries"
+
         lines += [
-            f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} |"
+            f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} "
+            f"| {weighed(s.calibration)} |"
             for s in self.stages
         ]
         return "\n".join(lines)
 
 
-def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
+def _refit(
+    map_curve: Calibration | None,
+    features: dict[str, np.ndarray],
+    right: np.ndarray,
+    source: str,
+    fit_alone,
+    transforms: dict[str, str] | None = None,
+) -> tuple[Calibration, dict]:
+    """The queries' curve with the map's own as its prior (:meth:`Calibration.updated`), or
+    ``fit_alone()`` on a map whose stage has none; and what the manifest says of it."""
+    if map_curve is None:
+        curve, strength = fit_alone(), 0.0
+        prior = "the map had no curve for this stage"
+    else:
+        curve, strength = map_curve.updated(features, right, transforms)
+        prior = f"the map's curve weighed as {strength:g} of them (chosen by cross-validation on them)"
+    return curve, {"method": f"{len(right)} geotagged queries ({source}); {prior}", "prior_weight": strength}
+
+
+@dataclass
+class QueryEvidence:
+    """One stage's evidence on geotagged queries, by its calibration's feature names, and whether
+    each query's answer was right: what a curve is fit on, and judged on."""
+
+    features: dict[str, np.ndarray]
+    right: np.ndarray
+
+    def take(self, rows) -> QueryEvidence:
+        return QueryEvidence({k: v[rows] for k, v in self.features.items()}, self.right[rows])
+
+
+def retrieval_evidence(artifact: MapArtifact, run) -> QueryEvidence:
+    """The retrieve stage's: its similarity margin, right = top image within 25 m."""
     rows, margins = query_margins(artifact.images, run, POSITIVE_RADIUS_M)
-    right = run.distances[rows, 0] <= POSITIVE_RADIUS_M
+    return QueryEvidence({"margin": margins}, run.distances[rows, 0] <= POSITIVE_RADIUS_M)
+
+
+def dnc_evidence(model: DnCModel, queries, descriptors: np.ndarray) -> QueryEvidence:
+    """D&C's: agreement and margin, right = the top cell's centre within its localized radius."""
+    prediction = model.predict(descriptors, top_n=1)
+    distances = query_cell_distances(model, prediction.cells, queries)
+    return QueryEvidence(
+        confidence_features(prediction.agreement, prediction.margin, model.cells.n_groups),
+        distances[:, 0] <= model.config.localized_radius_m,
+    )
+
+
+def rerank_evidence_of(artifact: MapArtifact, queries, run, progress: bool) -> QueryEvidence:
+    """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
+    answer. The list's evidence (the best's inliers, its margin over the best rival place), right
+    = the best within 25 m (the radius the stage states, so its accuracy_m and confidence agree)."""
+    evidence, right = [], []
+    for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
+        best = result.candidates[0]
+        evidence.append(result.detail["evidence"])
+        right.append(float(run.distances[row, ids.index(best.image_id)]) <= POSITIVE_RADIUS_M)
+    return QueryEvidence(evidence_columns(evidence), np.asarray(right, dtype=bool))
+
+
+def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
+    seen = retrieval_evidence(artifact, run)
+    features, right = seen.features, seen.right
     old = artifact.manifest.calibration.get(Stage.RETRIEVE, {})
-    fitted = Calibration.fit({"margin": margins}, right)
-    new = {**fitted.to_dict(), "method": f"{len(right)} geotagged queries ({source})", "radius_m": POSITIVE_RADIUS_M}
-    before = Calibration.from_dict(old).probability(margin=margins) if is_calibration(old) else np.nan
+    map_curve = Calibration.from_dict(old) if is_calibration(old) else None
+    fitted, said = _refit(map_curve, features, right, source, lambda: Calibration.fit(features, right))
+    new = {**fitted.to_dict(), **said, "radius_m": POSITIVE_RADIUS_M}
+    before = map_curve.probability(**features) if map_curve is not None else np.nan
     return StageCalibration(
         Stage.RETRIEVE,
         len(right),
         float(right.mean()),
         float(np.mean(before)),
-        float(np.mean(fitted.probability(margin=margins))),
+        float(np.mean(fitted.probability(**features))),
         new,
     )
 
 
 def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
-    prediction = model.predict(descriptors, top_n=1)
-    distances = query_cell_distances(model, prediction.cells, queries)
-    localized = distances[:, 0] <= model.config.localized_radius_m
-    new = fit_confidence(prediction.agreement, prediction.margin, localized, model.cells.n_groups)
-    after = new.probability(
-        agreement_fraction=agreement_fraction(prediction.agreement, model.cells.n_groups), margin=prediction.margin
+    seen = dnc_evidence(model, queries, descriptors)
+    before = model.calibration.probability(**seen.features) if model.calibration is not None else np.nan
+    new, said = _refit(
+        model.calibration,
+        seen.features,
+        seen.right,
+        source,
+        lambda: Calibration.fit(seen.features, seen.right),
     )
     model.calibration = new
     model.report["calibrated_on"] = source
     return StageCalibration(
         Stage.CLASSIFY,
-        len(localized),
-        float(localized.mean()),
-        float(prediction.confidence.mean()),
-        float(after.mean()),
-        {**new.to_dict(), "method": f"{len(localized)} geotagged queries ({source})"},
+        len(seen.right),
+        float(seen.right.mean()),
+        float(np.mean(before)),
+        float(np.mean(new.probability(**seen.features))),
+        {**new.to_dict(), **said},
     )
 
 
 def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool) -> StageCalibration:
-    """As the cascade does: verify the top ``default_k`` candidates, the best verified one is the
-    answer. The list's evidence (the best's inliers, its margin over the best rival place) and
-    whether the best is right give the curve; the stage states the radius the
-    curve is the probability of (the map's 25 m), so its accuracy_m and confidence agree."""
+    seen = rerank_evidence_of(artifact, queries, run, progress)
+    features, right = seen.features, seen.right
     old = artifact.manifest.calibration.get(Stage.RERANK, {})
-    evidence, right = [], []
-    for row, ids, result in verify_top_k(artifact, queries, run, artifact.manifest.rerank.default_k, progress):
-        best = result.candidates[0]
-        distance = float(run.distances[row, ids.index(best.image_id)])
-        evidence.append(result.detail["evidence"])
-        right.append(distance <= POSITIVE_RADIUS_M)
-    right = np.asarray(right, dtype=bool)
-    features = evidence_columns(evidence)
-    before = Calibration.from_dict(old).probability(**features) if is_calibration(old) else np.nan
+    map_curve = Calibration.from_dict(old) if is_calibration(old) else None
+    before = map_curve.probability(**features) if map_curve is not None else np.nan
     if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
         log.warning(
             "rerank: all %d answers were %s; its calibration stays as built",
@@ -144,10 +207,13 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     kept = {
         key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")
     }
+    fitted, said = _refit(
+        map_curve, features, right, source, lambda: fit_rerank_calibration(features, right), RERANK_TRANSFORMS
+    )
     new = {
         **kept,
-        **fit_rerank_calibration(features, right).to_dict(),
-        "method": f"{len(right)} geotagged queries ({source})",
+        **fitted.to_dict(),
+        **said,
         "samples": len(right),
         "top1_correct": float(right.mean()),
         "accuracy_m": POSITIVE_RADIUS_M,

@@ -8,10 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from index_builder.build import BuildOptions, build_map, extract_dataset
-from index_builder.calibrate import calibrate_map
+from index_builder.build import POSITIVE_RADIUS_M, BuildOptions, build_map, extract_dataset
+from index_builder.calibrate import RETRIEVAL_K, calibrate_map, dnc_evidence, retrieval_evidence
 from index_builder.cli import main as vloc
-from index_builder.evaluate import evaluate, format_table, query_cell_distances
+from index_builder.evaluate import evaluate, format_table, query_cell_distances, run_retrieval
+from services.common.calibration import UPDATE_STRENGTHS, Calibration
 from services.common.datasets import load_dataset, read_vpr_folder
 from services.common.errors import InvalidInput
 from services.common.mapstore import MapArtifact, current_version
@@ -94,6 +95,54 @@ def test_confidences_fitted_on_some_queries_are_honest_on_others(corridor_dnc):
     assert after.manifest.dnc.calibration["n"] == 56
     assert after.manifest.dnc.report["calibrated_on"].startswith(str(even))
     assert after.manifest.source["calibrated"]["from_version"] == built_version
+
+
+def test_ten_queries_keep_the_builds_curves_where_they_hold(shared_data, corridor_dnc):
+    """On the corridor the build's curves hold (docs/calibration.md); ten queries re-fit alone
+    swung D&C's to 0.48-0.59 against 73 % right (benchmarks/bench_calibrate_queries.py). With the
+    map's curve as the prior, twenty random draws of ten queries, each judged on the other 101
+    (the oracle: their coordinates), must stay about as honest as the build and beat the ten
+    alone where those swing."""
+    maps, built_version, _, _ = corridor_dnc
+    artifact = MapArtifact.open(maps, "corridor", built_version)
+    queries = read_vpr_folder(shared_data / "corridor" / "queries")
+    descriptors = extract_dataset(queries, extractor_for(artifact), False)
+    run = run_retrieval(artifact, queries, descriptors, RETRIEVAL_K, POSITIVE_RADIUS_M)
+    model = DnCModel.load(artifact.path("dnc.npz"))
+    stages = {
+        "retrieve": (
+            Calibration.from_dict(artifact.manifest.calibration["retrieve"]),
+            retrieval_evidence(artifact, run),
+        ),
+        "classify": (model.calibration, dnc_evidence(model, queries, descriptors)),
+    }
+    for stage, (built, seen) in stages.items():
+        gaps = {"build": [], "alone": [], "updated": []}
+        for seed in range(20):
+            rows = np.random.default_rng(seed).permutation(len(seen.right))
+            fit, judged = seen.take(rows[:10]), seen.take(rows[10:])
+            curves = {
+                "build": built,
+                "alone": Calibration.fit(fit.features, fit.right),
+                "updated": built.updated(fit.features, fit.right)[0],
+            }
+            for name, curve in curves.items():
+                gaps[name].append(abs(np.mean(curve.probability(**judged.features)) - judged.right.mean()))
+        mean = {name: float(np.mean(g)) for name, g in gaps.items()}
+        assert mean["updated"] <= mean["build"] + 0.03, (stage, mean)
+        if mean["alone"] > mean["build"] + 0.04:  # where ten queries alone swing the curve off
+            assert mean["updated"] < mean["alone"] - 0.02, (stage, mean)
+
+    # and vloc calibrate says how much the map's curve weighed, per stage
+    ten = queries.subset(range(0, 111, 11))
+    result = calibrate_map(maps, "corridor", ten, version=built_version, progress=False, publish=False)
+    assert [s.queries for s in result.stages] == [11, 11, 11]
+    for s in result.stages:
+        assert s.calibration["prior_weight"] in UPDATE_STRENGTHS
+        assert (
+            s.calibration["method"].startswith(f"11 geotagged queries (a selection of {ten.root}")
+            and "weighed as" in s.calibration["method"]
+        )
 
 
 def test_the_new_version_is_a_whole_verified_map_sharing_the_files(corridor_dnc):

@@ -19,7 +19,7 @@ the gap between mean confidence and the fraction right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,6 +32,10 @@ DEFAULT_COVERAGE = 0.9  # the share of answers a stated radius must hold for
 # wrong answer at the default prior 0.5, Laplace's rule of succession)
 DEFAULT_PRIOR_STRENGTH = 2.0
 DEFAULT_PRIOR = 0.5
+# ``Calibration.updated``: how many new examples the map's own curve may be worth (0: the new
+# examples alone), and the folds that choose among them
+UPDATE_STRENGTHS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0)
+UPDATE_FOLDS = 10
 TRANSFORMS = {"identity": lambda x: x, "log1p": lambda x: np.log1p(np.maximum(x, 0.0))}
 
 
@@ -63,7 +67,7 @@ class Calibration:
         ):
             x = TRANSFORMS[transform](np.asarray(features[name], dtype=np.float64))
             z = z + weight * (x - mean) / std
-        p = 1.0 / (1.0 + np.exp(-z))
+        p = _sigmoid(z)
         return float(p) if np.ndim(p) == 0 else p
 
     @classmethod
@@ -129,6 +133,59 @@ class Calibration:
             prior=float(prior) if prior_strength > 0 else None,
             prior_strength=float(prior_strength),
         )
+
+    def updated(
+        self, features: dict[str, np.ndarray], correct, transforms: dict[str, str] | None = None
+    ) -> tuple[Calibration, float]:
+        """A curve fit on new outcomes (geotagged queries) with this one as its prior, and how
+        many of the new examples this curve was worth.
+
+        The prior is data: beside each new example, a pseudo-example at the same evidence whose
+        outcome is this curve's probability there, the pseudo-examples weighing ``strength`` in
+        all. With ten queries the fit stays near this curve (ten outcomes refit alone gave the
+        corridor's D&C 0.48 against 73 % right, where the build's curve said 0.76); with many
+        that disagree, it follows them. ``strength`` is chosen from :data:`UPDATE_STRENGTHS` by
+        :data:`UPDATE_FOLDS`-fold cross-validated log-likelihood on the new examples themselves:
+        the strongest within one standard error of the best. ``features`` may name more than this curve reads (the
+        evidence a newer vloc computes): the new curve reads them all."""
+        y = np.asarray(correct, dtype=np.float64).reshape(-1)
+        x = {name: np.asarray(values, dtype=np.float64).reshape(-1) for name, values in features.items()}
+        missing = set(self.features) - set(x)
+        if missing:
+            raise InvalidInput(f"updating this calibration needs the features {', '.join(sorted(missing))}")
+        transforms = transforms or dict(zip(self.features, self.transforms))
+        # contiguous folds: queries in capture order keep their neighbours on one side, so a fold
+        # is judged on another stretch of the route, not on the twins of its training frames
+        folds = np.arange(len(y)) * min(UPDATE_FOLDS, len(y)) // max(len(y), 1)
+        # each strength's held-out log-likelihood, per example
+        held_out = np.zeros((len(UPDATE_STRENGTHS), len(y)))
+        for row, strength in enumerate(UPDATE_STRENGTHS):
+            for fold in np.unique(folds) if len(y) > 1 else ():
+                train, test = folds != fold, folds == fold
+                curve = self._fit_with_prior({k: v[train] for k, v in x.items()}, y[train], transforms, strength)
+                p = np.clip(np.atleast_1d(curve.probability(**{k: v[test] for k, v in x.items()})), 1e-6, 1 - 1e-6)
+                held_out[row, test] = y[test] * np.log(p) + (1 - y[test]) * np.log(1 - p)
+        # the one-standard-error rule: the strongest prior whose held-out log-likelihood is short
+        # of the best's by no more than the standard error of that difference (ten queries cannot
+        # tell a curve off by 0.1 from a right one; their best score alone would follow them)
+        top = int(np.argmax(held_out.sum(1)))
+        shortfall = held_out[top] - held_out
+        within = shortfall.sum(1) <= np.sqrt(len(y)) * shortfall.std(1)
+        best = UPDATE_STRENGTHS[int(np.flatnonzero(within).max())]
+        return self._fit_with_prior(x, y, transforms, best), best
+
+    def _fit_with_prior(self, x: dict, y: np.ndarray, transforms: dict, strength: float) -> Calibration:
+        if strength == 0:
+            return Calibration.fit(x, y, transforms)
+        prior_outcome = np.atleast_1d(self.probability(**{name: x[name] for name in self.features}))
+        fitted = Calibration.fit(
+            {name: np.r_[values, values] for name, values in x.items()},
+            np.r_[y, prior_outcome],
+            transforms,
+            sample_weight=np.r_[np.ones(len(y)), np.full(len(y), strength / len(y))],
+        )
+        # what it was fit on: the new outcomes (the pseudo-examples are the prior, not data)
+        return replace(fitted, n=len(y), positives=int(y.sum()))
 
     def report(self, correct, bins: int = 10, **features) -> dict:
         """:func:`reliability` of this calibration's probabilities for ``features`` against the
@@ -204,13 +261,19 @@ def is_calibration(data: dict | None) -> bool:
     return bool(data) and data.get("kind") not in (None, "none")
 
 
+def _sigmoid(z):
+    """1 / (1 + e^-z) without overflowing e^-z (a query far below the evidence a curve was fit
+    on has z of -1000: the probability is 0, and no RuntimeWarning)."""
+    return np.exp(-np.logaddexp(0.0, -z))
+
+
 def _newton(
     z: np.ndarray, y: np.ndarray, l2: float, iterations: int, sample_weight: np.ndarray
 ) -> tuple[np.ndarray, float]:
     design = np.hstack([z, np.ones((len(z), 1))])
     w = np.zeros(design.shape[1])
     for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-design @ w))
+        p = _sigmoid(design @ w)
         # the bias is not penalised (the fit's mean probability matches the base rate); the
         # Hessian's ridge on it only damps the steps, so a split of one outcome without a prior
         # stops at a large finite bias after ``iterations`` instead of diverging

@@ -178,3 +178,33 @@ def test_the_cli_prints_before_and_after(corridor_dnc, capsys):
         json.loads((maps / "corridor" / out.split(" -> ")[1].split()[0] / "manifest.json").read_text())["name"]
         == "corridor"
     )
+
+
+def test_rendered_queries_mend_the_towns_under_confident_retrieval(town, tmp_path):
+    """Where the build's curve is off (the town's queries stand 0.5-2 m from a database view, its
+    pseudo-queries farther: retrieval says 0.65 where 0.92 are right, docs/calibration.md), 48
+    geotagged queries must replace it: judged on 48 others, by their coordinates. (Thirty of 60
+    were tried first: 26 of them right against 29 of the 30 judged, a split whose own sampling
+    leaves a gap of 0.1 whatever the fit.)"""
+    from index_builder.demo import generate_dataset
+
+    artifact, _ = town
+    _, _, rendered = generate_dataset(tmp_path, queries=96)
+    queries = load_dataset(rendered)
+    fit, judged = queries.subset(range(0, 96, 2)), queries.subset(range(1, 96, 2))
+    result = calibrate_map(
+        artifact.dir.parent.parent, artifact.name, fit, version=artifact.version, progress=False, publish=False
+    )
+    retrieve = result.stages[0]
+    assert retrieve.stage == "retrieve" and retrieve.calibration["prior_weight"] <= 20
+
+    descriptors = extract_dataset(judged, extractor_for(artifact), False)
+    seen = retrieval_evidence(artifact, run_retrieval(artifact, judged, descriptors, RETRIEVAL_K, POSITIVE_RADIUS_M))
+    gaps = {
+        version: abs(
+            np.mean(Calibration.from_dict(a.manifest.calibration["retrieve"]).probability(**seen.features))
+            - seen.right.mean()
+        )
+        for version, a in (("built", artifact), ("calibrated", result.artifact))
+    }
+    assert gaps["built"] > 0.15 and gaps["calibrated"] < 0.08, (gaps, seen.right.mean())

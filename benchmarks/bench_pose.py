@@ -33,6 +33,9 @@ from PIL import Image, ImageFilter
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import cpu_identity  # noqa: E402
 
 from services.common.geometry import Camera, Pose, axis_angle_to_matrix, pose_errors, random_unit_vectors  # noqa: E402
 from services.common.images import read_image_file  # noqa: E402
@@ -390,29 +393,6 @@ def markdown(report) -> str:
 
 def args_trials(block) -> int:
     return next(iter(block["cells"].values()))["trials"]
-
-
-# the instruction sets OpenVINO's kernels choose among: what separates two "AMD EPYC" VMs
-KERNEL_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
-
-
-def cpu_identity() -> dict:
-    """Vendor, family, model and the kernel-relevant flags of the CPU (/proc/cpuinfo; {} where
-    there is none): a model name such as "AMD EPYC" alone does not tell Zen 1 from Zen 4."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {}
-    fields = dict(line.split(":", 1) for line in text.split("\n\n")[0].splitlines() if ":" in line)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    flags = set(fields.get("flags", "").split())
-    return {
-        "vendor": fields.get("vendor_id"),
-        "family": fields.get("cpu family"),
-        "model": fields.get("model"),
-        "model_name": fields.get("model name"),
-        "flags": [f for f in KERNEL_FLAGS if f in flags],
-    }
 
 
 def main(argv=None) -> int:

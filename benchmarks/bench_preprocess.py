@@ -25,6 +25,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import cpu_identity  # noqa: E402
 
 from index_builder.build import extract_dataset  # noqa: E402
 from services.common.datasets import Dataset, load_dataset  # noqa: E402
@@ -58,6 +61,7 @@ def write_report(results: list[dict], out: Path | None) -> None:
     report = {
         "command": " ".join(sys.argv),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "cpu": cpu_identity(),
         "load_average_at_end": os.getloadavg(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "results": results,

@@ -62,6 +62,27 @@ def test_many_queries_that_disagree_with_the_map_are_followed(map_curve):
     )  # two thirds of the way to the truth, or more
 
 
+def test_a_rare_success_over_stated_never_outweighs_the_queries():
+    """Nordland's case: right 5 % of the time where the map's curve says 10 %. Each query says
+    little (an over-confidence of 0.05 at that rate costs a hundredth of a nat), so
+    cross-validation cannot reject even a curve weighed as 500 queries; capped at as many as the
+    queries, the fit moves at least half-way from the map's curve to the queries' own."""
+    x, right = draws(np.random.default_rng(0), 4000, bias=-2.6, slope=1.0)
+    map_curve = Calibration.fit({"margin": x}, right)
+    rng = np.random.default_rng(5)
+    fresh_x, _ = draws(rng, 20000, bias=-3.2, slope=1.0)
+    for _ in range(8):
+        x, right = draws(rng, 300, bias=-3.2, slope=1.0)
+        updated, strength = map_curve.updated({"margin": x}, right)
+        assert strength <= 300
+        stated = [
+            float(np.mean(c.probability(margin=fresh_x)))
+            for c in (map_curve, updated, Calibration.fit({"margin": x}, right))
+        ]
+        assert stated[0] > 0.1 > stated[2]
+        assert abs(stated[1] - stated[2]) <= 0.5 * abs(stated[0] - stated[2]), stated
+
+
 def test_the_chosen_strength_is_one_of_the_grid_and_the_curve_stays_monotone(map_curve):
     x, right = draws(np.random.default_rng(3), 40, bias=0.0, slope=-1.0)  # evidence that predicts failure
     updated, strength = map_curve.updated({"margin": x}, right)

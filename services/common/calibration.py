@@ -33,8 +33,10 @@ DEFAULT_COVERAGE = 0.9  # the share of answers a stated radius must hold for
 DEFAULT_PRIOR_STRENGTH = 2.0
 DEFAULT_PRIOR = 0.5
 # ``Calibration.updated``: how many new examples the map's own curve may be worth (0: the new
-# examples alone), and the folds that choose among them
+# examples alone), never more than the new examples themselves or UPDATE_FLOOR, whichever is
+# more, and the folds that choose among them
 UPDATE_STRENGTHS = (0.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0)
+UPDATE_FLOOR = 50.0
 UPDATE_FOLDS = 10
 TRANSFORMS = {"identity": lambda x: x, "log1p": lambda x: np.log1p(np.maximum(x, 0.0))}
 
@@ -144,10 +146,11 @@ class Calibration:
         outcome is this curve's probability there, the pseudo-examples weighing ``strength`` in
         all. With ten queries the fit stays near this curve (ten outcomes refit alone gave the
         corridor's D&C 0.48 against 73 % right, where the build's curve said 0.76); with many
-        that disagree, it follows them. ``strength`` is chosen from :data:`UPDATE_STRENGTHS` by
+        that disagree, it follows them. ``strength`` is chosen from :data:`UPDATE_STRENGTHS`, up to
+        the number of new examples or :data:`UPDATE_FLOOR` whichever is more, by
         :data:`UPDATE_FOLDS`-fold cross-validated log-likelihood on the new examples themselves:
-        the strongest within one standard error of the best. ``features`` may name more than this curve reads (the
-        evidence a newer vloc computes): the new curve reads them all."""
+        the strongest within one standard error of the best. ``features`` may name more than this
+        curve reads (the evidence a newer vloc computes): the new curve reads them all."""
         y = np.asarray(correct, dtype=np.float64).reshape(-1)
         x = {name: np.asarray(values, dtype=np.float64).reshape(-1) for name, values in features.items()}
         missing = set(self.features) - set(x)
@@ -157,9 +160,13 @@ class Calibration:
         # contiguous folds: queries in capture order keep their neighbours on one side, so a fold
         # is judged on another stretch of the route, not on the twins of its training frames
         folds = np.arange(len(y)) * min(UPDATE_FOLDS, len(y)) // max(len(y), 1)
+        # at most as many as the queries (or the floor): at Nordland's 5 % right a 0.03
+        # over-confidence costs so little likelihood that 300 queries could not reject a curve
+        # weighed as 500 of them, and it kept the over-confidence (docs/calibration.md)
+        strengths = [s for s in UPDATE_STRENGTHS if s <= max(len(y), UPDATE_FLOOR)]
         # each strength's held-out log-likelihood, per example
-        held_out = np.zeros((len(UPDATE_STRENGTHS), len(y)))
-        for row, strength in enumerate(UPDATE_STRENGTHS):
+        held_out = np.zeros((len(strengths), len(y)))
+        for row, strength in enumerate(strengths):
             for fold in np.unique(folds) if len(y) > 1 else ():
                 train, test = folds != fold, folds == fold
                 curve = self._fit_with_prior({k: v[train] for k, v in x.items()}, y[train], transforms, strength)
@@ -171,7 +178,7 @@ class Calibration:
         top = int(np.argmax(held_out.sum(1)))
         shortfall = held_out[top] - held_out
         within = shortfall.sum(1) <= np.sqrt(len(y)) * shortfall.std(1)
-        best = UPDATE_STRENGTHS[int(np.flatnonzero(within).max())]
+        best = strengths[int(np.flatnonzero(within).max())]
         return self._fit_with_prior(x, y, transforms, best), best
 
     def _fit_with_prior(self, x: dict, y: np.ndarray, transforms: dict, strength: float) -> Calibration:

@@ -406,11 +406,14 @@ def add_parsers(sub) -> None:
     p = sub.add_parser(
         "calibrate",
         help="re-fit a map's confidences on geotagged queries (publishes a new version)",
-        description="The build calibrates confidences on the map's own images, which makes them "
-        "optimistic. Given geotagged queries taken apart from the database, this re-fits "
-        "the retrieval, Divide&Classify and re-ranking calibrations on them and publishes "
-        "a new map version (the map's files hard-linked, nothing of the database "
-        "re-extracted). Evaluate on other queries.",
+        description="The build calibrates confidences on pseudo-queries of the map's own images, "
+        "which cannot show where or in which season its queries will be taken. Given geotagged "
+        "queries taken apart from the database, this re-fits the retrieval, Divide&Classify and "
+        "re-ranking calibrations on them, each with the map's curve as its prior (weighed as the "
+        "number of queries cross-validation on them supports: ten queries that agree with it "
+        "leave it nearly as built, many that disagree replace it), and publishes a new map "
+        "version (the map's files hard-linked, nothing of the database re-extracted). Evaluate "
+        "on other queries (docs/calibration.md: about 30 are needed where the build's curve is off).",
     )
     p.add_argument("queries", type=Path, help="folder (or CSV) of geotagged query images, at least 10")
     p.add_argument("--map", required=True, help="the published map's name")

@@ -275,7 +275,7 @@ def localize(
     errors = np.linalg.norm(project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
     result.reprojection_error_px = float(errors.mean())
     result.position_sigma, result.orientation_sigma_deg = pose_uncertainty(
-        pose, refined, points2d[mask], points3d[mask]
+        pose, refined, points2d[mask], points3d[mask], focal_estimated=estimate_focal
     )
     focal_ratio = refined.fx / max(width, height)
     if result.inliers < min_inliers:
@@ -295,32 +295,46 @@ def project(camera: Camera, pose: Pose, points3d: np.ndarray) -> np.ndarray:
     return to_pycolmap(camera).img_from_cam(pose.transform(points3d), check_cheirality=False)
 
 
-def pose_uncertainty(pose: Pose, camera: Camera, points2d: np.ndarray, points3d: np.ndarray) -> tuple[float, float]:
+def pose_uncertainty(
+    pose: Pose, camera: Camera, points2d: np.ndarray, points3d: np.ndarray, focal_estimated: bool = False
+) -> tuple[float, float]:
     """First-order covariance of the camera centre and rotation: sigma^2 (J^T J)^-1 with J the
     Jacobian of the inliers' reprojections in (rotation about the centre, centre) and sigma^2
     their residual variance. Returns the centre's RMS 3D std (model units) and the rotation's
-    std (degrees); infinite when the geometry leaves the pose unconstrained."""
+    std (degrees); infinite when the geometry leaves the pose unconstrained.
+
+    ``focal_estimated``: the focal length was fit with the pose, so it is a seventh parameter and
+    the pose's covariance is its marginal. A street seen down its length fits nearly as well from
+    a step back with a longer focal length (a dolly zoom): with the focal held fixed, a demo-town
+    query 1.69 m off stated 4.4 cm (its sigma 1.9 cm)."""
     n = len(points2d)
-    if n < 4:
+    unknowns = 7 if focal_estimated else 6
+    if 2 * n <= unknowns:
         return math.inf, math.inf
-    colmap_camera = to_pycolmap(camera)
     center, rotation = pose.center, pose.R
+    cameras = {0.0: to_pycolmap(camera)}
 
     def reproject(params: np.ndarray) -> np.ndarray:
         angle = np.linalg.norm(params[:3])
         delta = axis_angle_to_matrix(params[:3] / angle, angle) if angle > 0 else np.eye(3)
-        cam = (points3d - (center + params[3:])) @ (rotation @ delta).T
-        return colmap_camera.img_from_cam(cam, check_cheirality=False).reshape(-1)
+        cam = (points3d - (center + params[3:6])) @ (rotation @ delta).T
+        zoom = float(params[6]) if len(params) > 6 else 0.0  # the focal length's relative change
+        if zoom not in cameras:
+            cameras[zoom] = to_pycolmap(
+                Camera(camera.model, camera.width, camera.height, (camera.fx * (1 + zoom), *camera.params[1:]))
+            )
+        return cameras[zoom].img_from_cam(cam, check_cheirality=False).reshape(-1)
 
-    base = reproject(np.zeros(6))
-    step = np.array([1e-6] * 3 + [1e-6 * max(np.linalg.norm(points3d - center, axis=1).mean(), 1e-9)] * 3)
-    jacobian = np.stack([(reproject(np.eye(6)[k] * step[k]) - base) / step[k] for k in range(6)], axis=1)
+    base = reproject(np.zeros(unknowns))
+    scale = max(np.linalg.norm(points3d - center, axis=1).mean(), 1e-9)
+    step = np.array([1e-6] * 3 + [1e-6 * scale] * 3 + [1e-6] * (unknowns - 6))
+    jacobian = np.stack([(reproject(np.eye(unknowns)[k] * step[k]) - base) / step[k] for k in range(unknowns)], axis=1)
     residual = base - points2d.reshape(-1)
-    variance = float(residual @ residual) / max(2 * n - 6, 1)
+    variance = float(residual @ residual) / max(2 * n - unknowns, 1)
     try:
         covariance = variance * np.linalg.inv(jacobian.T @ jacobian)
     except np.linalg.LinAlgError:
         return math.inf, math.inf
-    position = math.sqrt(max(np.trace(covariance[3:, 3:]), 0.0))
+    position = math.sqrt(max(np.trace(covariance[3:6, 3:6]), 0.0))
     orientation = math.degrees(math.sqrt(max(np.trace(covariance[:3, :3]), 0.0)))
     return position, orientation

@@ -44,6 +44,7 @@ from services.pose.pnp import (
     DEFAULT_TOP_K,
     MIN_INLIERS,
     SIFT_MAX_SIDE,
+    SIGMA_WITH_FOCAL,
     ImageFeatures,
     PnPResult,
     SfmFeatures,
@@ -747,7 +748,7 @@ def calibrate_accuracy(
             right_out.append(localize_held_out(model, row, images[row], ranked, top_k, kind, camera, fold))
             if far:
                 wrong_out.append(localize_held_out(model, row, images[row], far, top_k, kind, camera, fold))
-    accuracy = _factors(held, wrong)
+    accuracy = {**_factors(held, wrong), "sigma": SIGMA_WITH_FOCAL}
     if known_cameras:
         accuracy["with_intrinsics"] = _factors(held_known, wrong_known)
     return accuracy

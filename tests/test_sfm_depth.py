@@ -57,3 +57,21 @@ def test_the_build_judges_wrong_candidates_by_the_support_the_server_reads():
     assert stored == 0.01235
     accepted = [image["accepted"] for image in factors["wrong_candidates"]["images"]]
     assert accepted == [0.012348 <= stored, 0.0124 <= stored] == [True, False]
+
+
+def test_a_map_serves_the_pnp_sigma_its_accuracy_factor_was_calibrated_on(town):
+    """The town's build records that its factor knows the focal-marginal sigma; a map built
+    before (no ``sigma`` in its accuracy) gets the sigma at a fixed focal it was calibrated on,
+    not a larger one its held-out support would refuse."""
+    import copy
+
+    from services.pose.pnp import SIGMA_WITH_FOCAL
+    from services.pose.sfm_map import SfmLocalizer
+
+    artifact, _ = town
+    assert artifact.manifest.sfm.localization["accuracy"]["sigma"] == SIGMA_WITH_FOCAL
+    assert SfmLocalizer(artifact).focal_in_sigma
+    older = copy.copy(artifact)
+    older.manifest = artifact.manifest.model_copy(deep=True)
+    del older.manifest.sfm.localization["accuracy"]["sigma"]
+    assert not SfmLocalizer(older).focal_in_sigma

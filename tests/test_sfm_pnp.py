@@ -357,3 +357,23 @@ def test_a_map_too_small_to_calibrate_pnp_says_how_many_images_it_had_and_needs(
         "least 9: build it with more images to calibrate PnP's accuracy"
     )
     assert "could not calibrate" in uncalibrated_reason({})  # a map built before `needs` was written
+
+
+@pytest.mark.parametrize("depths, widened", [((9.5, 10.5), (4.0, math.inf)), ((2.0, 40.0), (1.0, 1.5))])
+def test_an_estimated_focal_length_widens_the_pose_sigma_where_depth_cannot_tell_it(depths, widened):
+    """A dolly zoom: points all about one depth fit as well from a step back with a longer focal
+    length, so with the focal estimated the camera centre's sigma must grow (query89 of the demo
+    town, 1.69 m off, stated 4.4 cm with the focal held fixed); points over a wide range of depths
+    pin the focal, and the sigma barely moves. The oracle: the ratio of the two covariances."""
+    from services.common.geometry import Camera
+    from services.pose.pnp import pose_uncertainty, project
+
+    camera = Camera("SIMPLE_PINHOLE", 320, 240, (240.0, 160.0, 120.0))
+    pose = Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(0)
+    z = rng.uniform(*depths, 200)
+    points3d = np.stack([rng.uniform(-0.6, 0.6, 200) * z, rng.uniform(-0.45, 0.45, 200) * z, z], 1)
+    points2d = project(camera, pose, points3d) + rng.normal(0, 0.5, (200, 2))
+    fixed, _ = pose_uncertainty(pose, camera, points2d, points3d)
+    free, _ = pose_uncertainty(pose, camera, points2d, points3d, focal_estimated=True)
+    assert widened[0] <= free / fixed <= widened[1], (fixed, free)

@@ -33,6 +33,10 @@ MIN_INLIERS = 15  # fewer RANSAC inliers: the pose is low_confidence and the pre
 MIN_INLIER_RATIO = 0.1  # ... and so is a pose that explains under this share of the correspondences
 RANSAC_MAX_ERROR_PX = 12.0  # pycolmap's (and hloc's) default at about 1000 px
 ACCURACY_LEVEL = 0.9  # the share of held-out errors an accuracy covers
+# what a map's PnP accuracy factor was calibrated on (``sfm.localization.accuracy.sigma``): the
+# pose's covariance with an estimated focal length marginalized; a map without it was calibrated
+# on the covariance at a fixed focal, smaller, and serving must compute the sigma its factor knows
+SIGMA_WITH_FOCAL = "pose covariance with an estimated focal length marginalized"
 FOCAL_PRIOR = 1.2  # COLMAP's default focal length for unknown intrinsics: 1.2 x the long side
 # an estimated focal length outside this many long sides is no camera's (a 5-150 degree field of
 # view): the pose that came with it is a degenerate fit
@@ -233,10 +237,13 @@ def localize(
     min_inliers: int = MIN_INLIERS,
     seed: int = 0,
     match: Matcher = match_sift,
+    focal_in_sigma: bool = True,
 ) -> PnPResult:
     """The query's pose from its features (``match``: the matcher of the map's SfM features;
     ``query.size`` is needed). ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE whose focal
-    length RANSAC searches and the refinement adjusts."""
+    length RANSAC searches and the refinement adjusts. ``focal_in_sigma``: an estimated focal
+    length is in the pose's covariance (:func:`pose_uncertainty`); False for a map whose accuracy
+    factor was calibrated on sigmas without it (built before :data:`SIGMA_WITH_FOCAL`)."""
     seconds = {}
     t = time.perf_counter()
     points2d, ids, per_image = lift_matches(query, candidate_ids, features, match)
@@ -275,7 +282,7 @@ def localize(
     errors = np.linalg.norm(project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
     result.reprojection_error_px = float(errors.mean())
     result.position_sigma, result.orientation_sigma_deg = pose_uncertainty(
-        pose, refined, points2d[mask], points3d[mask], focal_estimated=estimate_focal
+        pose, refined, points2d[mask], points3d[mask], focal_estimated=estimate_focal and focal_in_sigma
     )
     focal_ratio = refined.fx / max(width, height)
     if result.inliers < min_inliers:

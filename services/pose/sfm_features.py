@@ -120,17 +120,27 @@ def localize_photo(
     features: SfmFeatures,
     min_inliers: int = MIN_INLIERS,
     extracted: tuple[ImageFeatures, float] | None = None,
+    focal_in_sigma: bool = True,
 ) -> tuple[PnPResult, ImageFeatures]:
     """A photo's PnP pose against ``features`` (:func:`services.pose.pnp.localize`), from its
     ``kind`` features extracted and matched as the map's were; the result's ``seconds`` name the
     extraction by the features' name. Returns the query's features too. ``extracted``: this
     photo's features and their extraction's seconds from an earlier try (PnP again with other
-    intrinsics), not extracted twice."""
+    intrinsics), not extracted twice. ``focal_in_sigma``: as :func:`services.pose.pnp.localize`."""
     if extracted is None:
         t = time.perf_counter()
         extracted = kind.extract(rgb), time.perf_counter() - t
     query, extraction_s = extracted
-    result = localize(query, camera, intrinsics_source, candidate_ids, features, min_inliers, match=kind.match)
+    result = localize(
+        query,
+        camera,
+        intrinsics_source,
+        candidate_ids,
+        features,
+        min_inliers,
+        match=kind.match,
+        focal_in_sigma=focal_in_sigma,
+    )
     result.seconds = {kind.name: extraction_s, **result.seconds}
     return result, query
 

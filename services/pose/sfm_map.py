@@ -15,7 +15,7 @@ from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
 from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import ACCURACY_LEVEL, PnPResult, SfmFeatures
+from services.pose.pnp import ACCURACY_LEVEL, SIGMA_WITH_FOCAL, PnPResult, SfmFeatures
 from services.pose.sfm_features import localize_photo, map_sfm_features
 
 
@@ -81,6 +81,8 @@ class SfmLocalizer:
         self.top_k = int(section.localization.get("top_k", 5))
         self.min_inliers = int(section.localization.get("min_inliers", 15))
         accuracy = section.localization.get("accuracy", {})
+        # the sigma its factor and support were calibrated on (a map built before the focal was in it: without)
+        self.focal_in_sigma = accuracy.get("sigma") == SIGMA_WITH_FOCAL
         # held-out images localized as a query without intrinsics, and (posed databases) with
         # their own: a pose is scaled by the factor of the way it was made
         by_intrinsics = {False: accuracy, True: accuracy.get("with_intrinsics", accuracy)}
@@ -129,6 +131,7 @@ class SfmLocalizer:
             self.features,
             self.min_inliers,
             extracted=earlier["extracted"] if earlier else None,
+            focal_in_sigma=self.focal_in_sigma,
         )
         extracted = (query, result.seconds[self.kind.name])
         return result, {"keypoints": len(query.keypoints), "candidates": candidates, "extracted": extracted}

@@ -55,6 +55,7 @@ MAPS_CHANNEL = "vloc:maps"
 JOB_TTL_S = 7 * 24 * 3600
 BUILD_TIMEOUT_S = 24 * 3600  # RQ's default (180 s) would kill any real build
 DEFAULT_RETRIES = 2  # re-queues of a build whose worker died; a build that raised is not retried
+REDIS_RETRY_S = 2.0  # a work horse whose build ended during an outage pings Redis this often
 HEARTBEAT_S = 10  # worker -> job heartbeat; RQ expires an execution HEARTBEAT_S + 60 s after the last
 MAINTENANCE_S = 60  # an idle worker cleans RQ's registries (abandoned jobs) this often
 WORKER_DIED = "the worker running this build died (killed or lost) before it finished"
@@ -322,6 +323,43 @@ def build_worker(queue: JobQueue, name: str | None = None):
             if self.redis_lost_at is not None:
                 log.info("job %s: Redis is back after %.0f s", job.id, time.monotonic() - self.redis_lost_at)
                 self.redis_lost_at = None
+
+        # the work horse: a build that ends while Redis is down could not record its outcome
+        # (the horse exited 1, RQ's post-mortem read the job's status, and that ConnectionError
+        # made the worker quit, its finished build's job left "started" to be re-run). A build
+        # needs Redis only at its end, so its end waits for Redis, within the job's timeout.
+        def _finalize_success(self, job, queue, execution, return_value):
+            self._wait_for_redis(job)
+            super()._finalize_success(job, queue, execution, return_value)
+
+        def _finalize_failure(self, job, queue, execution, exc_info):
+            self._wait_for_redis(job)
+            super()._finalize_failure(job, queue, execution, exc_info)
+
+        def _wait_for_redis(self, job) -> None:
+            lost_at = None
+            while True:
+                try:
+                    self.connection.ping()
+                except redis.RedisError as exc:
+                    if lost_at is None:
+                        lost_at = time.monotonic()
+                        log.warning(
+                            "job %s: the build ended while Redis is unreachable (%s); its outcome is recorded "
+                            "once Redis is back (retried every %g s)",
+                            job.id,
+                            exc,
+                            REDIS_RETRY_S,
+                        )
+                    time.sleep(REDIS_RETRY_S)
+                    continue
+                if lost_at is not None:
+                    log.info(
+                        "job %s: Redis is back after %.0f s; recording the build's outcome",
+                        job.id,
+                        time.monotonic() - lost_at,
+                    )
+                return
 
         def subscribe(self):  # RQ's own, but for the read's length
             self.log.info("Worker %s: subscribing to channel %s", self.name, self.pubsub_channel_name)

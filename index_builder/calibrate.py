@@ -44,7 +44,7 @@ from services.common.mapstore import MapArtifact, MapWriter
 from services.contracts.stages import Stage
 from services.descriptor.service import extractor_for
 from services.index.dnc import DnCModel, confidence_features
-from services.rerank.calibration import RERANK_TRANSFORMS, evidence_columns, fit_rerank_calibration
+from services.rerank.calibration import RERANK_TRANSFORMS, evidence_columns
 
 log = logging.getLogger("vloc.calibrate")
 RETRIEVAL_K = 20  # candidates the margin looks at, as the build's leave-one-out calibration
@@ -94,13 +94,12 @@ def _refit(
     features: dict[str, np.ndarray],
     right: np.ndarray,
     source: str,
-    fit_alone,
     transforms: dict[str, str] | None = None,
 ) -> tuple[Calibration, dict]:
     """The queries' curve with the map's own as its prior (:meth:`Calibration.updated`), or
-    ``fit_alone()`` on a map whose stage has none; and what the manifest says of it."""
+    fit on them alone on a map whose stage has none; and what the manifest says of it."""
     if map_curve is None:
-        curve, strength = fit_alone(), 0.0
+        curve, strength = Calibration.fit(features, right, transforms), 0.0
         prior = "the map had no curve for this stage"
     else:
         curve, strength = map_curve.updated(features, right, transforms)
@@ -153,7 +152,7 @@ def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
     features, right = seen.features, seen.right
     old = artifact.manifest.calibration.get(Stage.RETRIEVE, {})
     map_curve = Calibration.from_dict(old) if is_calibration(old) else None
-    fitted, said = _refit(map_curve, features, right, source, lambda: Calibration.fit(features, right))
+    fitted, said = _refit(map_curve, features, right, source)
     new = {**fitted.to_dict(), **said, "radius_m": POSITIVE_RADIUS_M}
     before = map_curve.probability(**features) if map_curve is not None else np.nan
     return StageCalibration(
@@ -169,13 +168,7 @@ def _fit_retrieval(artifact: MapArtifact, run, source: str) -> StageCalibration:
 def _fit_dnc(model: DnCModel, queries, descriptors: np.ndarray, source: str) -> StageCalibration:
     seen = dnc_evidence(model, queries, descriptors)
     before = model.calibration.probability(**seen.features) if model.calibration is not None else np.nan
-    new, said = _refit(
-        model.calibration,
-        seen.features,
-        seen.right,
-        source,
-        lambda: Calibration.fit(seen.features, seen.right),
-    )
+    new, said = _refit(model.calibration, seen.features, seen.right, source)
     model.calibration = new
     model.report["calibrated_on"] = source
     return StageCalibration(
@@ -207,9 +200,7 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     kept = {
         key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")
     }
-    fitted, said = _refit(
-        map_curve, features, right, source, lambda: fit_rerank_calibration(features, right), RERANK_TRANSFORMS
-    )
+    fitted, said = _refit(map_curve, features, right, source, RERANK_TRANSFORMS)
     new = {
         **kept,
         **fitted.to_dict(),

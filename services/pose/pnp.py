@@ -319,23 +319,21 @@ def pose_uncertainty(
     if 2 * n <= unknowns:
         return math.inf, math.inf
     center, rotation = pose.center, pose.R
-    cameras = {0.0: to_pycolmap(camera)}
 
-    def reproject(params: np.ndarray) -> np.ndarray:
+    def reproject(params: np.ndarray, colmap_camera=to_pycolmap(camera)) -> np.ndarray:
         angle = np.linalg.norm(params[:3])
         delta = axis_angle_to_matrix(params[:3] / angle, angle) if angle > 0 else np.eye(3)
-        cam = (points3d - (center + params[3:6])) @ (rotation @ delta).T
-        zoom = float(params[6]) if len(params) > 6 else 0.0  # the focal length's relative change
-        if zoom not in cameras:
-            cameras[zoom] = to_pycolmap(
-                Camera(camera.model, camera.width, camera.height, (camera.fx * (1 + zoom), *camera.params[1:]))
-            )
-        return cameras[zoom].img_from_cam(cam, check_cheirality=False).reshape(-1)
+        cam = (points3d - (center + params[3:])) @ (rotation @ delta).T
+        return colmap_camera.img_from_cam(cam, check_cheirality=False).reshape(-1)
 
-    base = reproject(np.zeros(unknowns))
-    scale = max(np.linalg.norm(points3d - center, axis=1).mean(), 1e-9)
-    step = np.array([1e-6] * 3 + [1e-6 * scale] * 3 + [1e-6] * (unknowns - 6))
-    jacobian = np.stack([(reproject(np.eye(unknowns)[k] * step[k]) - base) / step[k] for k in range(unknowns)], axis=1)
+    base = reproject(np.zeros(6))
+    step = np.array([1e-6] * 3 + [1e-6 * max(np.linalg.norm(points3d - center, axis=1).mean(), 1e-9)] * 3)
+    columns = [(reproject(np.eye(6)[k] * step[k]) - base) / step[k] for k in range(6)]
+    if focal_estimated:  # the seventh: the focal length's relative change
+        zoom = 1e-6
+        longer = Camera(camera.model, camera.width, camera.height, (camera.fx * (1 + zoom), *camera.params[1:]))
+        columns.append((reproject(np.zeros(6), to_pycolmap(longer)) - base) / zoom)
+    jacobian = np.stack(columns, axis=1)
     residual = base - points2d.reshape(-1)
     variance = float(residual @ residual) / max(2 * n - unknowns, 1)
     try:

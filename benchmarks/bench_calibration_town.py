@@ -6,7 +6,9 @@ its stated radii hold as often as they say?
    depth-lifted SfM model) into ``WORKDIR/demo`` (kept: a second run reuses it);
 2. renders ``--queries`` query photos by the demo generator's rule (poses 0.5-2 m from distinct
    database views, turned by up to 12 degrees) into ``WORKDIR/queries-N``, checking the town
-   and database written beside them are the map's own;
+   and database written beside them are the map's own; ``--zoom Z``: each query cropped to its
+   central 1/Z and resized back, as a camera of Z times the map's focal length would have taken
+   it (the control for PnP's database-camera hypothesis: a query from another camera);
 3. runs ``vloc eval``'s :func:`index_builder.evaluate.evaluate` with the re-ranking and refine
    stages, the build's calibration only, and prints the per-stage table of
    :mod:`index_builder.eval_reliability` (n, mean confidence, fraction right with its 95 % Wilson
@@ -27,6 +29,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -39,6 +42,7 @@ from bench_preprocess import write_report  # noqa: E402
 from index_builder.demo import build_demo_map, generate_dataset  # noqa: E402
 from index_builder.eval_reliability import format_reliability, stage_reliability  # noqa: E402
 from index_builder.evaluate import evaluate  # noqa: E402
+from services.common.images import encode_jpeg, read_image_file  # noqa: E402
 from services.gateway.cascade import LOW_CONFIDENCE  # noqa: E402
 
 DEFAULT_QUERIES = 48
@@ -81,12 +85,29 @@ def refine_by_method(answers: list[dict]) -> dict:
     return summary
 
 
+def zoomed(queries: Path, out: Path, zoom: float) -> Path:
+    """The query folder as a camera of ``zoom`` times the focal length took it: each photo's
+    central 1/zoom, resized back to its size (same centre and orientation, so the same truth)."""
+    out.mkdir(exist_ok=True)
+    for path in sorted(queries.glob("*.jpg")):
+        rgb = read_image_file(path)
+        height, width = rgb.shape[:2]
+        crop_h, crop_w = round(height / zoom), round(width / zoom)
+        top, left = (height - crop_h) // 2, (width - crop_w) // 2
+        crop = rgb[top : top + crop_h, left : left + crop_w]
+        (out / path.name).write_bytes(encode_jpeg(cv2.resize(crop, (width, height), interpolation=cv2.INTER_AREA), 92))
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/vloc-bench-calibration-town"))
     parser.add_argument("--queries", type=int, default=DEFAULT_QUERIES, help="query photos to render and evaluate")
     parser.add_argument("--out", type=Path, help="write the figures as JSON here")
     parser.add_argument("--png", type=Path, help="copy the reliability diagrams here")
+    parser.add_argument(
+        "--zoom", type=float, default=1.0, help="take the queries with a camera of this times the map's focal length"
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     timings: dict[str, dict] = {}
@@ -96,6 +117,8 @@ def main() -> int:
     _, _, queries = timed("queries", timings, lambda: generate_dataset(query_root, queries=args.queries))
     if (query_root / "database.csv").read_bytes() != (demo / "database.csv").read_bytes():
         raise SystemExit(f"{query_root} holds another town than the map's {demo}: delete {args.workdir}")
+    if args.zoom != 1.0:
+        queries = zoomed(queries, query_root / f"queries-zoom-{args.zoom:g}", args.zoom)
     report = timed(
         "evaluate (until classify, retrieve, rerank, refine)",
         timings,

@@ -39,8 +39,10 @@ from services.common.georegistration import (
 from services.common.images import read_image_file
 from services.common.manifest import DEFAULT_RADIUS_M, DEFAULT_SFM_FEATURES, SFM_FEATURES, SfmSection
 from services.common.mapstore import ImageTable
+from services.contracts.stages import IntrinsicsSource
 from services.pose.pnp import (
     ACCURACY_LEVEL,
+    DATABASE_CAMERA_CALIBRATION,
     DEFAULT_TOP_K,
     MIN_INLIERS,
     SIFT_MAX_SIDE,
@@ -662,6 +664,17 @@ class HeldOut:
     angle_deg: float = math.nan
     units: float = 1.0  # full-model units per unit of the held-out model (the alignment's scale)
     reason: str = ""
+    other: HeldOut | None = None  # the camera hypothesis PnP did not keep (``result.other``), judged too
+
+    def way(self, source: str) -> HeldOut:
+        """This image as the pose made with ``source`` intrinsics (an
+        :class:`~services.contracts.stages.IntrinsicsSource`) came out, kept or not: what that
+        way's accuracy factor is fit on. An image PnP did not get to try that way on failed it
+        for the kept one's reason."""
+        for held in (self, self.other):
+            if held is not None and held.result is not None and held.result.intrinsics == source:
+                return held
+        return HeldOut(self.row, None, reason=self.reason or f"PnP did not try {source} intrinsics")
 
     def report(self) -> dict:
         if self.reason:
@@ -690,6 +703,7 @@ def localize_held_out(
     SIFT); ``camera``: the image's intrinsics as a request would give them (None: searched, as
     for a query without any); ``fold``: ``model.without(row)`` when already made."""
     features, poses = fold or model.without(row)
+    features = features.with_cameras(model.cameras)  # the camera hypothesis a query without intrinsics gets
     shared = [r for r in poses if r in model.poses and r != row]
     if len(shared) < 3:
         return HeldOut(
@@ -697,17 +711,23 @@ def localize_held_out(
         )
     align = umeyama([poses[r].center for r in shared], [model.poses[r].center for r in shared])
     candidates = [r for r in ranked if r in poses][:top_k]
-    result, _ = localize_photo(kind or SiftSfmFeatures(), rgb, camera, "request", candidates, features)
-    if not result.trusted:
-        return HeldOut(row, result, reason=result.reason)
-    estimate, truth = align.transform_pose(result.pose), model.poses[row]
-    return HeldOut(
-        row,
-        result,
-        float(np.linalg.norm(estimate.center - truth.center)),
-        float(rotation_angle_deg(estimate.R, truth.R)),
-        align.scale,
-    )
+    result, _ = localize_photo(kind or SiftSfmFeatures(), rgb, camera, IntrinsicsSource.REQUEST, candidates, features)
+
+    def judged(result: PnPResult) -> HeldOut:
+        if not result.trusted:
+            return HeldOut(row, result, reason=result.reason)
+        estimate, truth = align.transform_pose(result.pose), model.poses[row]
+        return HeldOut(
+            row,
+            result,
+            float(np.linalg.norm(estimate.center - truth.center)),
+            float(rotation_angle_deg(estimate.R, truth.R)),
+            align.scale,
+        )
+
+    held = judged(result)
+    held.other = judged(result.other) if result.other is not None else None
+    return held
 
 
 def calibrate_accuracy(
@@ -748,7 +768,20 @@ def calibrate_accuracy(
             right_out.append(localize_held_out(model, row, images[row], ranked, top_k, kind, camera, fold))
             if far:
                 wrong_out.append(localize_held_out(model, row, images[row], far, top_k, kind, camera, fold))
-    accuracy = {**_factors(held, wrong), "sigma": SIGMA_WITH_FOCAL}
+
+    # each way PnP poses a query without intrinsics has its own factor: at the database's focal
+    # length the errors are smaller against the same (focal-marginal) sigma than with it
+    # estimated, and one factor for both had the town's queries from another camera (zoomed
+    # 1.25x) within their radius 104 times of 180 against 0.89 promised
+    def way(held_out: list[HeldOut], source: IntrinsicsSource) -> list[HeldOut]:
+        return [h.way(source) for h in held_out]
+
+    estimated, database = IntrinsicsSource.ESTIMATED, IntrinsicsSource.DATABASE_CAMERA
+    accuracy = {
+        **_factors(way(held, estimated), way(wrong, estimated)),
+        "sigma": SIGMA_WITH_FOCAL,
+        DATABASE_CAMERA_CALIBRATION: _factors(way(held, database), way(wrong, database)),
+    }
     if known_cameras:
         accuracy["with_intrinsics"] = _factors(held_known, wrong_known)
     return accuracy
@@ -881,7 +914,7 @@ def write_sfm(
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)
     model.reconstruction.write_binary(str(model_dir))
-    model.features.save(directory / SfmSection.FEATURES_FILE)
+    model.features.with_cameras(model.cameras).save(directory / SfmSection.FEATURES_FILE)
     return {
         "features": kind.name,
         "feature_config": kind.config(),

@@ -24,7 +24,7 @@ from services.contracts.options import LocalizeOptions
 from services.embedded import in_process_stages
 from services.gateway.cascade import Cascade, _confidence_after_pnp
 from services.pose.mcloc import PRESETS
-from services.pose.pnp import ACCURACY_LEVEL
+from services.pose.pnp import ACCURACY_LEVEL, DATABASE_CAMERA_CALIBRATION
 from services.rerank.config import get_preset
 
 # what MCLoc from a PnP pose resolves on the town (scale 1): a quarter of cpu-near's last 12 cm noise
@@ -54,10 +54,15 @@ def test_town_map_declares_every_stage(town):
     assert m.sfm.source == SCENE_DEPTH and m.sfm.registered and m.sfm.registered_images == len(artifact.images)
     accuracy = m.sfm.localization["accuracy"]
     assert accuracy["position"]["factor"] is not None and accuracy["with_intrinsics"]["position"]["factor"] is not None
+    # ... and without them each way PnP poses such a query has its factor: with the focal length
+    # estimated, and at the database's (a fixed focal length puts the same renders nearer their
+    # truth against the same focal-marginal sigma: 0.81 against 1.28 when measured)
+    at_database = accuracy[DATABASE_CAMERA_CALIBRATION]["position"]
+    assert at_database["n"] >= 15 and at_database["factor"] < accuracy["position"]["factor"], accuracy
     # ... and each held-out render localized against the renders most like it beyond 25 m too (a
     # wrong retrieval's candidates: on the town another street): PnP takes few such poses
     # (measured 1 and 0 of 20, docs/calibration.md), far fewer than from the right ones
-    for calibration in (accuracy, accuracy["with_intrinsics"]):
+    for calibration in (accuracy, accuracy["with_intrinsics"], accuracy[DATABASE_CAMERA_CALIBRATION]):
         wrong, held_out = calibration["wrong_candidates"], calibration["held_out"]
         right_accepted = sum("reason" not in h for h in held_out)
         assert wrong["of"] == len(held_out) and wrong["radius_m"] == m.retrieval_radius_m
@@ -112,9 +117,12 @@ def test_town_queries_refine_to_decimetres(town_cascade):
                 )
                 assert loc.confidence > start * pnp["accuracy_coverage"] or start > 0.99, (start, pnp["acceptance"])
                 pnp_radii.append(loc.accuracy_m)
-                # the demo's queries carry no intrinsics: PnP estimated them, and MCLoc from its pose
-                # says so too (it ran on PnP's camera), not that a request gave them
-                assert pnp["intrinsics_source"] == refine["intrinsics_source"] == "estimated", refine
+                # the demo's queries carry no intrinsics and come from the map's camera: PnP kept
+                # the database images' focal length over the one it estimated (which fit no better),
+                # and MCLoc from its pose says so too (it ran on PnP's camera), not that a request gave them
+                assert pnp["intrinsics_source"] == refine["intrinsics_source"] == "database camera", refine
+                assert pnp["camera"]["params"][0] == pytest.approx(truth[record.path]["camera"]["params"][0])
+                assert pnp["other_intrinsics"]["source"] == "estimated", pnp
         errors.append(error)
         if error > loc.accuracy_m and loc.confidence >= 0.5:
             answer = (record.note, error, loc.accuracy_m, loc.confidence)
@@ -223,9 +231,9 @@ def test_an_init_pose_from_tracking_does_not_turn_pnp_off(town_cascade):
 
 def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade, monkeypatch):
     """A photo whose EXIF focal length is 2.5 times its true one (digital zoom, an edit keeping
-    the tags): PnP with it finds no trusted pose, so PnP tries again estimating the focal length
-    (on the features it extracted once) and answers as for the photo without EXIF, saying what it
-    refused (it had lost the pose)."""
+    the tags): PnP with it finds no trusted pose, so PnP tries again as for the photo without EXIF
+    (on the features it extracted once: the focal length estimated, and the database's, kept) and
+    says what it refused (it had lost the pose)."""
     from services.common.images import ExifFocal
 
     cascade, artifact, queries = town_cascade
@@ -242,11 +250,44 @@ def test_a_wrong_exif_focal_length_is_estimated_instead(town_cascade, monkeypatc
     )
     refine = stage(result, "refine").detail
     pnp = refine.get("pnp", refine)
-    assert result.pose["method"] in ("pnp", "pnp+mcloc") and pnp["intrinsics_source"] == "estimated", refine
+    assert result.pose["method"] in ("pnp", "pnp+mcloc") and pnp["intrinsics_source"] == "database camera", refine
     assert f"with the EXIF focal length {2.5 * focal:.0f} px" in pnp["exif_refused"]
     assert len(extractions) == 1  # the second try reused the query's features
     metres, degrees = pose_errors(answered_pose(result), true_pose(truth, record))
     assert metres < 0.2 and degrees < 1.0 and result.location.accuracy_m < 0.2, (metres, degrees, result.location)
+
+
+def test_a_photo_from_another_camera_is_posed_at_its_estimated_focal_length_and_scaled_by_that_calibration(
+    town_cascade,
+):
+    """A demo query as a camera of 1.25 times the map's focal length took it (its central 80 %,
+    resized back: the same centre and orientation): the database images' focal length explains
+    its correspondences worse than the one PnP estimates, so the answer is the estimated one's,
+    near the true 300 px, and its radius is that way's factor times its sigma, not the database
+    camera's smaller factor (one factor for both had such queries within their radius 104 times
+    of 180, docs/sfm.md)."""
+    import cv2
+
+    cascade, artifact, queries = town_cascade
+    localizer = cascade.stages.pose._scenes.get(artifact.name, artifact.version).sfm
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    record = next(r for r in queries.records if r.note == "query1")
+    rgb = read_image_file(queries.root / record.path)
+    height, width = rgb.shape[:2]
+    crop = rgb[round(height * 0.1) : round(height * 0.9), round(width * 0.1) : round(width * 0.9)]
+    zoomed = cv2.resize(crop, (width, height), interpolation=cv2.INTER_AREA)
+    result = cascade.localize(zoomed, LocalizeOptions(map=artifact.name, budget_ms=120_000))
+    refine = stage(result, "refine").detail
+    pnp = refine.get("pnp", refine)
+    true_focal = 1.25 * Camera.from_dict(truth[record.path]["camera"]).fx
+    assert pnp["intrinsics_source"] == "estimated", pnp
+    assert pnp["camera"]["params"][0] == pytest.approx(true_focal, rel=0.03)
+    assert pnp["other_intrinsics"]["source"] == "database camera", pnp
+    factor = localizer.factors["estimated"][0]
+    assert factor != localizer.factors["database camera"][0]
+    assert pnp["accuracy_m"] == pytest.approx(factor * pnp["position_sigma"])
+    metres, degrees = pose_errors(answered_pose(result), true_pose(truth, record))
+    assert metres < 0.2 and degrees < 1.0, (metres, degrees)
 
 
 def test_mcloc_from_the_request_pose_promises_no_orientation(town_cascade, monkeypatch):
@@ -352,12 +393,14 @@ def test_a_pnp_pose_less_certain_than_every_held_out_image_is_refused(town_casca
             break
     assert pose is not None, "no demo query localized by PnP"
     sigma = out.detail["position_sigma"] / localizer.similarity.scale  # model units, as the held-out sigmas
-    assert 0 < sigma <= localizer.sigma_support[False]
-    localizer.sigma_support[False] = sigma / 2
+    way = out.detail["intrinsics_source"]  # the demo's queries: posed at the database camera's focal length
+    assert way == "database camera" and 0 < sigma <= localizer.sigma_support[way]
+    localizer.sigma_support[way] = sigma / 2
     out, pose = localizer.localize(rgb, candidates, None)
     assert pose is None and out.status == "low_confidence", out.detail
     assert "above every held-out database image's" in out.detail["message"]
-    assert out.detail["acceptance"]["right"]["of"] == len(artifact.manifest.sfm.localization["accuracy"]["held_out"])
+    held_out = artifact.manifest.sfm.localization["accuracy"][DATABASE_CAMERA_CALIBRATION]["held_out"]
+    assert out.detail["acceptance"]["right"]["of"] == len(held_out)
 
 
 def test_the_rerank_confidence_reads_the_place_margin_and_an_older_map_the_inliers_alone(town_cascade):

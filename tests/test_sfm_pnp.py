@@ -377,3 +377,74 @@ def test_an_estimated_focal_length_widens_the_pose_sigma_where_depth_cannot_tell
     fixed, _ = pose_uncertainty(pose, camera, points2d, points3d)
     free, _ = pose_uncertainty(pose, camera, points2d, points3d, focal_estimated=True)
     assert widened[0] <= free / fixed <= widened[1], (fixed, free)
+
+
+def _street(focal: float, seed: int, database_focal: float | None, points: int = 150):
+    """A street seen down its length (two facades 6 m either side, 25-45 m ahead: the geometry
+    that barely tells the focal length) photographed by a 320 x 240 camera of ``focal`` px at a
+    known pose, 0.5 px of noise on its pixels; one database image observes every point, its
+    camera of ``database_focal`` px (None: a map built before it recorded its cameras). The
+    identity matcher pairs each query keypoint with its point: PnP's geometry alone is tested."""
+    from services.common.geometry import Camera
+    from services.pose.pnp import ImageFeatures, SfmFeatures, project
+
+    rng = np.random.default_rng(seed)
+    side = rng.choice([-6.0, 6.0], points)
+    xyz = np.stack([side, rng.uniform(-1.6, 6.0, points), rng.uniform(25.0, 45.0, points)], 1)
+    camera = Camera("SIMPLE_PINHOLE", 320, 240, (focal, 160.0, 120.0))
+    truth = Pose.from_rt(axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(3.0)), np.array([0.3, 0.1, 0.5]))
+    pixels = project(camera, truth, xyz) + rng.normal(0, 0.5, (points, 2))
+    query = ImageFeatures(pixels, np.zeros((points, 1)), (320, 240))
+    ratios = None if database_focal is None else np.array([database_focal / 320])
+    features = SfmFeatures(
+        image_ids=np.array([0]),
+        offsets=np.array([0, points]),
+        keypoints=pixels.astype(np.float32),
+        descriptors=np.zeros((points, 1)),
+        observed_ids=np.arange(points),
+        point_ids=np.arange(points),
+        xyz=xyz,
+        focal_ratios=ratios,
+    )
+    return query, features, truth
+
+
+def _identity_matches(query, database):
+    return np.stack([np.arange(len(query.keypoints))] * 2, axis=1)
+
+
+def test_a_query_without_intrinsics_from_the_maps_camera_is_posed_at_the_database_focal_length():
+    """Ten noise draws of the street, the query's camera the database's (240 px): the pose at the
+    database's focal length is kept each time, and it is nearer the truth than the estimated
+    focal length's (which wanders with the noise along the street: the demo town's query89). The
+    oracle: the known pose."""
+    from services.pose.pnp import localize
+
+    kept, estimated = [], []
+    for seed in range(10):
+        query, features, truth = _street(240.0, seed, database_focal=240.0)
+        result = localize(query, None, "", [0], features, match=_identity_matches)
+        assert result.trusted and result.intrinsics == "database camera", result.reason
+        assert result.camera.fx == pytest.approx(240.0) and result.other_intrinsics["source"] == "estimated"
+        kept.append(np.linalg.norm(result.pose.center - truth.center))
+        query, features, _ = _street(240.0, seed, database_focal=None)
+        alone = localize(query, None, "", [0], features, match=_identity_matches)
+        assert alone.intrinsics == "estimated" and alone.other_intrinsics is None  # a map without its cameras
+        estimated.append(np.linalg.norm(alone.pose.center - truth.center))
+    assert np.median(kept) < 0.5 * np.median(estimated), (kept, estimated)
+
+
+def test_a_query_from_another_camera_keeps_its_estimated_focal_length():
+    """The same street photographed at 300 px against a map of 240 px cameras: the database's
+    focal length explains its pixels worse, so the estimated one is kept, within 3 % of the true
+    300 px, and the answer says which hypothesis lost and how it fit."""
+    from services.pose.pnp import localize
+
+    for seed in range(5):
+        query, features, truth = _street(300.0, seed, database_focal=240.0)
+        result = localize(query, None, "", [0], features, match=_identity_matches)
+        assert result.trusted and result.intrinsics == "estimated", (result.intrinsics, result.other_intrinsics)
+        assert result.camera.fx == pytest.approx(300.0, rel=0.03)
+        other = result.other_intrinsics
+        assert other["source"] == "database camera" and other["focal_px"] == pytest.approx(240.0)
+        assert other["reprojection_error_px"] is None or other["reprojection_error_px"] > result.reprojection_error_px

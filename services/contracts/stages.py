@@ -81,7 +81,8 @@ REQUEST_INIT = "request"
 class IntrinsicsSource(StrEnum):
     """Where the query camera the refine stage used came from: the request's ``intrinsics``,
     the photo's EXIF focal length (principal point at the centre), the database camera scaled
-    to the query (MCLoc, when neither is given), or estimated with the pose (PnP). The
+    to the query (MCLoc, when neither is given; PnP, when the matched images' focal length
+    explains the correspondences as well as one estimated), or estimated with the pose (PnP). The
     intrinsics dict the cascade passes to :meth:`PoseStage.refine` carries it as ``source``."""
 
     REQUEST = "request"

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -37,10 +37,23 @@ ACCURACY_LEVEL = 0.9  # the share of held-out errors an accuracy covers
 # pose's covariance with an estimated focal length marginalized; a map without it was calibrated
 # on the covariance at a fixed focal, smaller, and serving must compute the sigma its factor knows
 SIGMA_WITH_FOCAL = "pose covariance with an estimated focal length marginalized"
+# the block of ``sfm.localization.accuracy`` that calibrates poses at the database images' focal
+# length (the rest of it: poses with the focal length estimated; ``with_intrinsics``: given)
+DATABASE_CAMERA_CALIBRATION = "database_camera"
 FOCAL_PRIOR = 1.2  # COLMAP's default focal length for unknown intrinsics: 1.2 x the long side
 # an estimated focal length outside this many long sides is no camera's (a 5-150 degree field of
 # view): the pose that came with it is a degenerate fit
 PLAUSIBLE_FOCAL = (0.25, 10.0)
+# a query without intrinsics is localized twice: with its focal length estimated, and at the
+# focal length of the database images it matched (their cameras' focal over their long side, at
+# the query's long side). The database camera's pose is kept when it explains the
+# correspondences about as well as the estimated focal length does: at least this share of its
+# inliers, with a mean reprojection error at most this factor of its. On the demo town (queries
+# from the map's camera) 190 of 192 poses passed and their median error went 0.96 -> 0.62 cm;
+# queries zoomed 10 % and 20 % (another camera) passed in 0 of 96 and 0 of 94 (their reprojection
+# errors 1.12x the estimated's or more at the 1st percentile)
+DATABASE_FOCAL_INLIERS = 0.98
+DATABASE_FOCAL_REPROJECTION = 1.1
 
 
 @dataclass
@@ -69,9 +82,29 @@ class SfmFeatures:
     point_ids: np.ndarray  # (P,) int64, sorted
     xyz: np.ndarray  # (P, 3) float64
     image_sizes: np.ndarray | None = None  # (M, 2) int64 width, height
+    # (M,) float64: each image's focal length over its long side (maps built before: absent),
+    # the camera hypothesis of a query without intrinsics that matches these images
+    focal_ratios: np.ndarray | None = None
 
     def __post_init__(self):
         self._row = {int(i): m for m, i in enumerate(self.image_ids)}
+
+    def with_cameras(self, cameras: dict[int, Camera]) -> SfmFeatures:
+        """These features with each image's :attr:`focal_ratios` from ``cameras`` (row ->
+        camera, the model's; an image without one: NaN, no hypothesis)."""
+        ratios = [
+            camera.fx / max(camera.width, camera.height) if (camera := cameras.get(int(i))) else math.nan
+            for i in self.image_ids
+        ]
+        return replace(self, focal_ratios=np.array(ratios, dtype=np.float64))
+
+    def focal_ratio(self, image_ids) -> float | None:
+        """The median focal length over long side of these images' cameras (None: unknown)."""
+        if self.focal_ratios is None:
+            return None
+        ratios = [self.focal_ratios[self._row[int(i)]] for i in image_ids if int(i) in self._row]
+        ratios = [r for r in ratios if math.isfinite(r)]
+        return float(np.median(ratios)) if ratios else None
 
     def image_features(self, image_id: int) -> tuple[ImageFeatures, np.ndarray]:
         """The image's observing keypoints as a matcher takes them, and their 3D point ids."""
@@ -91,7 +124,9 @@ class SfmFeatures:
         return self.xyz[np.searchsorted(self.point_ids, ids)]
 
     def save(self, path: Path) -> None:
-        sizes = {} if self.image_sizes is None else {"image_sizes": self.image_sizes}
+        optional = {
+            name: getattr(self, name) for name in ("image_sizes", "focal_ratios") if getattr(self, name) is not None
+        }
         np.savez(
             path,
             image_ids=self.image_ids,
@@ -101,7 +136,7 @@ class SfmFeatures:
             observed_ids=self.observed_ids,
             point_ids=self.point_ids,
             xyz=self.xyz,
-            **sizes,
+            **optional,
         )
 
     @classmethod
@@ -203,6 +238,23 @@ class PnPResult:
     points2d: np.ndarray | None = None  # inlier correspondences, for the picture
     points3d: np.ndarray | None = None
     point_ids: np.ndarray | None = None  # the inliers' 3D point ids (which database keypoints observe them)
+    # a query without intrinsics: the pose of the camera hypothesis not kept (estimated, or the
+    # database's focal length), which the build calibrates too
+    other: PnPResult | None = None
+
+    @property
+    def other_intrinsics(self) -> dict | None:
+        """The hypothesis not kept, as an answer reports it: its source, focal length and fit."""
+        if self.other is None:
+            return None
+        other = self.other
+        return {
+            "source": other.intrinsics,
+            "focal_px": round(other.camera.fx, 2),
+            "inliers": other.inliers,
+            "reprojection_error_px": round(other.reprojection_error_px, 3) if other.pose is not None else None,
+            "reason": other.reason or None,
+        }
 
     @property
     def trusted(self) -> bool:
@@ -241,7 +293,9 @@ def localize(
 ) -> PnPResult:
     """The query's pose from its features (``match``: the matcher of the map's SfM features;
     ``query.size`` is needed). ``camera`` None: unknown intrinsics, a SIMPLE_PINHOLE whose focal
-    length RANSAC searches and the refinement adjusts. ``focal_in_sigma``: an estimated focal
+    length RANSAC searches and the refinement adjusts, and, where ``features`` know their
+    cameras, the pose at the matched database images' focal length instead when it explains the
+    correspondences as well (:func:`explains_as_well`). ``focal_in_sigma``: an estimated focal
     length is in the pose's covariance (:func:`pose_uncertainty`); False for a map whose accuracy
     factor was calibrated on sigmas without it (built before :data:`SIGMA_WITH_FOCAL`)."""
     seconds = {}
@@ -252,10 +306,65 @@ def localize(
     points3d = features.points(ids) if len(ids) else np.zeros((0, 3))
     seconds["lifting"] = time.perf_counter() - t
     width, height = query.size
-    estimate_focal = camera is None
-    if estimate_focal:
-        camera = Camera("SIMPLE_PINHOLE", width, height, [FOCAL_PRIOR * max(width, height), width / 2, height / 2])
-        intrinsics_source = IntrinsicsSource.ESTIMATED.value  # searched by RANSAC, refined with the pose
+    if camera is not None:
+        return _solve(points2d, points3d, ids, camera, intrinsics_source, min_inliers, seed, seconds, per_image)
+    # unknown intrinsics: the focal length searched by RANSAC and refined with the pose; the
+    # pose's covariance marginalizes it at the database's focal length too, an assumption
+    prior = Camera("SIMPLE_PINHOLE", width, height, [FOCAL_PRIOR * max(width, height), width / 2, height / 2])
+    source = IntrinsicsSource.ESTIMATED.value
+    estimated = _solve(
+        points2d, points3d, ids, prior, source, min_inliers, seed, seconds, per_image, True, focal_in_sigma
+    )
+    ratio = features.focal_ratio(per_image)
+    if ratio is None or len(ids) < 4:
+        return estimated
+    database = Camera("SIMPLE_PINHOLE", width, height, [ratio * max(width, height), width / 2, height / 2])
+    source = IntrinsicsSource.DATABASE_CAMERA.value
+    at_database = _solve(
+        points2d, points3d, ids, database, source, min_inliers, seed, {}, per_image, False, focal_in_sigma
+    )
+    seconds["ransac"] += at_database.seconds["ransac"]
+    kept, other = (at_database, estimated) if explains_as_well(at_database, estimated) else (estimated, at_database)
+    kept.seconds, kept.other = seconds, other
+    return kept
+
+
+def explains_as_well(at_database: PnPResult, estimated: PnPResult) -> bool:
+    """Whether the pose at the database images' focal length is to be kept over the estimated
+    one: it is trusted, and the estimated one is not or fits hardly better (at least
+    :data:`DATABASE_FOCAL_INLIERS` of its inliers, its mean reprojection error within
+    :data:`DATABASE_FOCAL_REPROJECTION` of it). One focal length fewer to fit: where the
+    geometry cannot tell the focal length (a street seen down its length), an estimated one
+    wanders with the noise and takes the pose along the view with it (a demo-town query 1.69 m
+    off, its 82 inliers at 0.4 px; the database's camera: 81 inliers, 1.5 cm off)."""
+    if not at_database.trusted:
+        return False
+    if not estimated.trusted:
+        return True
+    return (
+        at_database.inliers >= DATABASE_FOCAL_INLIERS * estimated.inliers
+        and at_database.reprojection_error_px <= DATABASE_FOCAL_REPROJECTION * estimated.reprojection_error_px
+    )
+
+
+def _solve(
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    ids: np.ndarray,
+    camera: Camera,
+    intrinsics_source: str,
+    min_inliers: int,
+    seed: int,
+    seconds: dict[str, float],
+    per_image: dict[int, int],
+    estimate_focal: bool = False,
+    focal_in_sigma: bool = False,
+) -> PnPResult:
+    """LO-RANSAC and refinement of the pose from the 2D-3D correspondences at ``camera``
+    (``estimate_focal``: its focal length the initial guess of a search), and the checks that
+    decide whether it is trusted; ``focal_in_sigma``: the focal length is marginalized in the
+    pose's covariance (estimated now or assumed)."""
+    width, height = camera.width, camera.height
     result = PnPResult(None, camera, intrinsics_source, len(ids), 0, seconds=seconds, per_image=per_image)
     if len(ids) < 4:
         result.reason = f"{len(ids)} 2D-3D correspondences from {len(per_image)} database image(s): too few for a pose"
@@ -282,7 +391,7 @@ def localize(
     errors = np.linalg.norm(project(refined, pose, points3d[mask]) - points2d[mask], axis=1)
     result.reprojection_error_px = float(errors.mean())
     result.position_sigma, result.orientation_sigma_deg = pose_uncertainty(
-        pose, refined, points2d[mask], points3d[mask], focal_estimated=estimate_focal and focal_in_sigma
+        pose, refined, points2d[mask], points3d[mask], focal_estimated=focal_in_sigma
     )
     focal_ratio = refined.fx / max(width, height)
     if result.inliers < min_inliers:

@@ -15,7 +15,7 @@ from services.common.georegistration import GeoRegistration, Similarity
 from services.common.manifest import SfmSection
 from services.common.mapstore import MapArtifact
 from services.contracts.stages import IntrinsicsSource, PoseFrame, PoseOutput, RefineMethod
-from services.pose.pnp import ACCURACY_LEVEL, SIGMA_WITH_FOCAL, PnPResult, SfmFeatures
+from services.pose.pnp import ACCURACY_LEVEL, DATABASE_CAMERA_CALIBRATION, SIGMA_WITH_FOCAL, PnPResult, SfmFeatures
 from services.pose.sfm_features import localize_photo, map_sfm_features
 
 
@@ -41,6 +41,17 @@ def pnp_intrinsics(detail: dict, width: int, height: int) -> dict:
         "params": camera["params"],
         "source": detail["intrinsics_source"],
     }
+
+
+GIVEN = "given"  # the calibration of poses made with the intrinsics a request or the photo's EXIF gave
+
+
+def calibration_way(result: PnPResult) -> str:
+    """Which of the map's PnP calibrations scales this pose: the way PnP made it without
+    intrinsics (its focal length estimated, or the database's), else :data:`GIVEN` (a request's
+    or the photo's EXIF intrinsics: ``with_intrinsics``)."""
+    made = (IntrinsicsSource.ESTIMATED, IntrinsicsSource.DATABASE_CAMERA)
+    return result.intrinsics if result.intrinsics in made else GIVEN
 
 
 def uncalibrated_reason(position: dict) -> str:
@@ -83,33 +94,39 @@ class SfmLocalizer:
         accuracy = section.localization.get("accuracy", {})
         # the sigma its factor and support were calibrated on (a map built before the focal was in it: without)
         self.focal_in_sigma = accuracy.get("sigma") == SIGMA_WITH_FOCAL
-        # held-out images localized as a query without intrinsics, and (posed databases) with
-        # their own: a pose is scaled by the factor of the way it was made
-        by_intrinsics = {False: accuracy, True: accuracy.get("with_intrinsics", accuracy)}
+        # held-out images localized as a query without intrinsics (each way: the focal length
+        # estimated, the database's), and (posed databases) with their own: a pose is scaled by
+        # the factor of the way it was made (a map built before the database's way: never made)
+        given = accuracy.get("with_intrinsics", accuracy)
+        by_way = {
+            GIVEN: given,
+            IntrinsicsSource.ESTIMATED: accuracy,
+            IntrinsicsSource.DATABASE_CAMERA: accuracy.get(DATABASE_CAMERA_CALIBRATION, accuracy),
+        }
         self.factors = {
-            known: (calibration.get("position", {}).get("factor"), calibration.get("orientation", {}).get("factor"))
-            for known, calibration in by_intrinsics.items()
+            way: (calibration.get("position", {}).get("factor"), calibration.get("orientation", {}).get("factor"))
+            for way, calibration in by_way.items()
         }
         # why a factor is missing, for the answer that cannot state an accuracy without it
         self.uncalibrated_reason = {
-            known: uncalibrated_reason(calibration.get("position", {})) for known, calibration in by_intrinsics.items()
+            way: uncalibrated_reason(calibration.get("position", {})) for way, calibration in by_way.items()
         }
         # the share of held-out errors the position factor covers: the probability its accuracy
         # holds for a pose from right candidates (maps built before it was written: the level used)
         self.coverage = {
-            known: float(calibration.get("position", {}).get("coverage", ACCURACY_LEVEL))
-            for known, calibration in by_intrinsics.items()
+            way: float(calibration.get("position", {}).get("coverage", ACCURACY_LEVEL))
+            for way, calibration in by_way.items()
         }
         # the largest predicted sigma (model units) among the held-out images a factor was fit on:
         # a pose less certain than all of them is outside what the factor was shown to cover (on
         # the demo town, a pose from another street's candidates: 0.76 m against at most 0.10 m)
         self.sigma_support = {
-            known: sigma_support(calibration.get("held_out", [])) for known, calibration in by_intrinsics.items()
+            way: sigma_support(calibration.get("held_out", [])) for way, calibration in by_way.items()
         }
         # how often PnP accepted held-out database images' poses from their right candidates and
         # (maps built since it was measured) from wrong ones, farther than the retrieval radius:
         # what PnP accepting or refusing a pose says about its candidates
-        self.acceptance = {known: _acceptance(calibration) for known, calibration in by_intrinsics.items()}
+        self.acceptance = {way: _acceptance(calibration) for way, calibration in by_way.items()}
 
     def estimate(
         self, rgb: np.ndarray, candidate_ids: list[int], intrinsics: dict | None, earlier: dict | None = None
@@ -139,8 +156,8 @@ class SfmLocalizer:
     def _check_support(self, result: PnPResult) -> None:
         """Refuse the estimate (set its ``reason``) when its predicted sigma is beyond every
         held-out database image's, the support its accuracy factor was calibrated on."""
-        known = result.intrinsics != IntrinsicsSource.ESTIMATED
-        support, calibrated = self.sigma_support[known], self.factors[known][0] is not None
+        way = calibration_way(result)
+        support, calibrated = self.sigma_support[way], self.factors[way][0] is not None
         if result.trusted and calibrated and support is not None and not result.position_sigma <= support:
             result.reason = (
                 f"the pose's predicted position sigma {result.position_sigma:.3g} is above every held-out "
@@ -162,7 +179,7 @@ class SfmLocalizer:
             exif_refused = f"with the EXIF focal length {intrinsics['params'][0]:.0f} px: {result.reason or 'no pose'}"
             result, query = self.estimate(rgb, candidate_ids, None, earlier=query)
             self._check_support(result)
-        known = result.intrinsics != IntrinsicsSource.ESTIMATED  # the calibration this pose is scaled by
+        way = calibration_way(result)  # the calibration this pose is scaled by
         detail = {
             "method": RefineMethod.PNP.value,
             "frame": (PoseFrame.ENU if self.similarity else PoseFrame.MODEL).value,
@@ -178,9 +195,11 @@ class SfmLocalizer:
         }
         if not self.similarity:
             detail["frame_note"] = f"the SfM model is not geo-registered ({self.section.georegistration.get('reason')})"
-        detail["acceptance"] = self.acceptance[known]
+        detail["acceptance"] = self.acceptance[way]
         if exif_refused:
             detail["exif_refused"] = exif_refused
+        if result.other_intrinsics:
+            detail["other_intrinsics"] = result.other_intrinsics
         if not result.trusted:
             detail["message"] = result.reason or "no pose"
             if exif_refused:
@@ -190,7 +209,7 @@ class SfmLocalizer:
             return PoseOutput((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan, 0, "low_confidence", 0.0, detail), None
         pose = self.similarity.transform_pose(result.pose) if self.similarity else result.pose
         units = self.similarity.scale if self.similarity else 1.0
-        position_factor, orientation_factor = self.factors[known]
+        position_factor, orientation_factor = self.factors[way]
         accuracy = position_factor * result.position_sigma * units if position_factor is not None else None
         orientation = orientation_factor * result.orientation_sigma_deg if orientation_factor is not None else None
         # metres in a geo-registered model; an unregistered one has only its own units
@@ -200,12 +219,12 @@ class SfmLocalizer:
                 "position_sigma": _finite(result.position_sigma * units),
                 "orientation_sigma_deg": _finite(result.orientation_sigma_deg),
                 position_key: _finite(accuracy),
-                "accuracy_coverage": self.coverage[known],
+                "accuracy_coverage": self.coverage[way],
                 "orientation_accuracy_deg": _finite(orientation),
             }
         )
         if accuracy is None:
-            detail["accuracy_note"] = self.uncalibrated_reason[known]
+            detail["accuracy_note"] = self.uncalibrated_reason[way]
         if self.geo and self.similarity:
             detail["geo"] = self.geo.pose_to_geo(pose)
         out = PoseOutput(

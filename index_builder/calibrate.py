@@ -59,6 +59,9 @@ class StageCalibration:
     mean_before: float  # mean confidence under the map's calibration
     mean_after: float  # ... under the re-fitted one (in-sample: evaluate on other queries)
     calibration: dict
+    # the queries were all one outcome, so the map's curve stays as it is (as built, or as an
+    # earlier `vloc calibrate` left it, whose prior_weight its calibration still carries)
+    kept: bool = False
 
 
 @dataclass
@@ -77,13 +80,12 @@ class CalibrationResult:
         def shown(value: float) -> str:
             return "no curve" if np.isnan(value) else f"{value:.2f}"
 
-        def weighed(calibration: dict) -> str:  # a stage whose queries were all one outcome kept the map's
-            weight = calibration.get("prior_weight")
-            return "kept as built" if weight is None else f"{weight:g} queries"
+        def weighed(stage: StageCalibration) -> str:
+            return "its curve kept" if stage.kept else f"{stage.calibration['prior_weight']:g} queries"
 
         lines += [
             f"| {s.stage} | {s.queries} | {100 * s.right:.0f}% | {shown(s.mean_before)} | {shown(s.mean_after)} "
-            f"| {weighed(s.calibration)} |"
+            f"| {weighed(s)} |"
             for s in self.stages
         ]
         return "\n".join(lines)
@@ -187,15 +189,14 @@ def _fit_rerank(artifact: MapArtifact, queries, run, source: str, progress: bool
     old = artifact.manifest.calibration.get(Stage.RERANK, {})
     map_curve = Calibration.from_dict(old) if is_calibration(old) else None
     before = map_curve.probability(**features) if map_curve is not None else np.nan
-    if right.min() == right.max():  # a curve needs both outcomes: keep the build's, as built
+    if right.min() == right.max():  # a curve needs both outcomes: keep the map's as it is
         log.warning(
-            "rerank: all %d answers were %s; its calibration stays as built",
+            "rerank: all %d answers were %s; its calibration stays as the map has it",
             len(right),
             "right" if right[0] else "wrong",
         )
-        return StageCalibration(
-            Stage.RERANK, len(right), float(right.mean()), float(np.mean(before)), float(np.mean(before)), old
-        )
+        mean = float(np.mean(before))
+        return StageCalibration(Stage.RERANK, len(right), float(right.mean()), mean, mean, old, kept=True)
     # the build's report stays; its curve (and "reason": why it had none) is replaced
     kept = {
         key: value for key, value in old.items() if key not in ("reason", "kind", "intercept", "slope", "num_samples")

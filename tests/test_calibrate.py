@@ -208,3 +208,20 @@ def test_rendered_queries_mend_the_towns_under_confident_retrieval(town, tmp_pat
         for version, a in (("built", artifact), ("calibrated", result.artifact))
     }
     assert gaps["built"] > 0.15 and gaps["calibrated"] < 0.08, (gaps, seen.right.mean())
+
+
+def test_the_table_says_a_stage_kept_its_curve_not_the_weight_an_earlier_calibrate_gave_it():
+    """Re-ranking's queries all right: its curve stays as the map has it, which an earlier
+    `vloc calibrate` fit with the map's curve weighed as 40 queries; the table must not print
+    that old weight as this run's."""
+    from types import SimpleNamespace
+
+    from index_builder.calibrate import CalibrationResult, StageCalibration
+
+    earlier = {"kind": "logistic", "prior_weight": 40.0, "method": "11 geotagged queries (...)"}
+    stages = [
+        StageCalibration("retrieve", 12, 0.75, 0.6, 0.7, {"prior_weight": 12.0}),
+        StageCalibration("rerank", 12, 1.0, 0.9, 0.9, earlier, kept=True),
+    ]
+    table = CalibrationResult(SimpleNamespace(name="m", version="v2"), "v1", stages).format().splitlines()
+    assert table[3].endswith("| 12 queries |") and table[4].endswith("| its curve kept |"), table

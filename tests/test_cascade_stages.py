@@ -471,6 +471,15 @@ def test_a_tiny_budget_degrades_honestly(town_cascade):
     assert result.location is None and result.status == "failed"
     assert all(s.status == "timeout" for s in result.stages), [(s.stage, s.status) for s in result.stages]
     assert "budget of 1 ms spent" in stage(result, "classify").reason
+    # the budget counts from the photo's arrival: a decode that took longer leaves no stage any
+    result = cascade.localize(
+        read_image_file(queries.root / record.path),
+        LocalizeOptions(map=artifact.name, budget_ms=200),
+        decode_ms=250.0,
+    )
+    assert all(s.status == "timeout" for s in result.stages), [(s.stage, s.status) for s in result.stages]
+    reason = stage(result, "classify").reason
+    assert reason == "budget of 200 ms spent before this stage (the photo's decode took 250 ms of it)"
 
 
 def test_rerank_verifies_true_matches_and_rejects_elsewhere(shared_data, tmp_path):

@@ -137,7 +137,12 @@ class LocalizeOptions(BaseModel):
 
     map: str | None = Field(None, description="map name; the server's default map when omitted")
     until: Stage = Field(Stage.REFINE, description="deepest stage to run; the answer is the finest stage reached")
-    budget_ms: int = Field(DEFAULT_BUDGET_MS, ge=1, le=MAX_BUDGET_MS, description="time budget for the whole cascade")
+    budget_ms: int = Field(
+        DEFAULT_BUDGET_MS,
+        ge=1,
+        le=MAX_BUDGET_MS,
+        description="time budget for the whole cascade, from the photo's arrival (its decode counts)",
+    )
     top_k: int = Field(DEFAULT_TOP_K, ge=1, le=MAX_TOP_K, description="candidates returned")
     top_cells: int | None = Field(
         None, ge=1, le=MAX_TOP_CELLS, description="Divide&Classify: cells searched (default: the map's)"

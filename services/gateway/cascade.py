@@ -198,7 +198,8 @@ class Cascade:
         result = LocalizeResult(
             request_id or uuid.uuid4().hex[:16], AnswerStatus.FAILED, map_ref, None, [], [], {"decode": decode_ms}
         )
-        budget = Budget(options.budget_ms, cancelled)
+        # the budget is the caller's from its photo's arrival: the decode has spent part of it
+        budget = Budget(max(options.budget_ms - decode_ms, 0.0), cancelled)
         request = Request(rgb, options, map_ref, artifact, budget, result, exif_focal=exif_focal)
         for stage in STAGE_ORDER:
             report = self._not_run(stage, request) or self.steps[stage](request)
@@ -228,8 +229,12 @@ class Cascade:
                 reason="the caller went away (cancelled, or its deadline passed) before this stage",
             )
         if request.budget.left_s() <= 0:
+            decode_ms = request.result.timings_ms.get("decode", 0.0)
+            decoded = f" (the photo's decode took {decode_ms:.0f} ms of it)" if decode_ms >= 1 else ""
             return StageReport(
-                stage, StageStatus.TIMEOUT, reason=f"budget of {request.options.budget_ms} ms spent before this stage"
+                stage,
+                StageStatus.TIMEOUT,
+                reason=f"budget of {request.options.budget_ms} ms spent before this stage{decoded}",
             )
         return None
 

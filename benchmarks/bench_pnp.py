@@ -69,6 +69,7 @@ def sacre_coeur(workdir: Path, features: str = DEFAULT_SFM_FEATURES, rerank: str
                 "angle_deg": round(r.angle_deg, 3),
                 "focal_error_pct": round(100 * r.focal_error, 2),
                 "predicted_sigma_pct": round(100 * r.predicted_sigma, 3),
+                "intrinsics": r.intrinsics,
                 "seconds": {k: round(v, 3) for k, v in r.timings.items()},
                 "reason": r.reason,
             }

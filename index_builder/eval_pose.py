@@ -48,6 +48,7 @@ class LeaveOneOut:
     reason: str = ""
     # extraction (by feature name), matching, lifting, ransac, fold and fold_cpu (s)
     timings: dict[str, float] = field(default_factory=dict)
+    intrinsics: str = ""  # the camera hypothesis PnP kept: estimated, or the database camera's
 
 
 def leave_one_out(
@@ -113,6 +114,7 @@ def leave_one_out(
                     result.position_sigma * held.units / scale,
                     "",
                     timings,
+                    result.intrinsics,
                 )
             )
         return results, scale, build_s, len(model.poses), len(model.features.point_ids)

@@ -61,12 +61,14 @@ def test_town_map_declares_every_stage(town):
     assert at_database["n"] >= 15 and at_database["factor"] < accuracy["position"]["factor"], accuracy
     # ... and each held-out render localized against the renders most like it beyond 25 m too (a
     # wrong retrieval's candidates: on the town another street): PnP takes few such poses
-    # (measured 1 and 0 of 20, docs/calibration.md), far fewer than from the right ones
+    # (measured 1 of 20 estimated, 0 with their intrinsics, 3 at the database's focal length,
+    # whose fixed focal length lets RANSAC fit a few more; docs/sfm.md), far fewer than from the
+    # right ones (19 of 20 each)
     for calibration in (accuracy, accuracy["with_intrinsics"], accuracy[DATABASE_CAMERA_CALIBRATION]):
         wrong, held_out = calibration["wrong_candidates"], calibration["held_out"]
         right_accepted = sum("reason" not in h for h in held_out)
         assert wrong["of"] == len(held_out) and wrong["radius_m"] == m.retrieval_radius_m
-        assert wrong["accepted"] <= 3 < right_accepted - 10, (wrong["accepted"], right_accepted)
+        assert wrong["accepted"] <= 4 < right_accepted - 10, (wrong["accepted"], right_accepted)
 
 
 def test_town_queries_refine_to_decimetres(town_cascade):

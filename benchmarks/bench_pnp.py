@@ -113,22 +113,23 @@ def maupertuis() -> dict:
     build_s = time.perf_counter() - t
     baseline = max(np.linalg.norm(images[a].pose.center - images[b].pose.center) for a in rows for b in rows)
     out = []
+    by_row = {j: cameras[images[j].camera_id] for j in rows}
     for i in rows:
         camera = cameras[images[i].camera_id]
-        for known in (True, False):
+        features = triangulation.features(without=i)
+        # with the photo's intrinsics; without, as a map built before it recorded its cameras'
+        # focal lengths (estimated alone); and as a map does now (the database camera tried too)
+        arms = {"given": (camera, features), "estimated": (None, features)}
+        arms["none (serving)"] = (None, features.with_cameras(by_row))
+        for arm, (given, arm_features) in arms.items():
             query = ImageFeatures(
                 triangulation.keypoints[i], triangulation.descriptors[i], (camera.width, camera.height)
             )
-            result = localize(
-                query,
-                camera if known else None,
-                "request",
-                [j for j in rows if j != i],
-                triangulation.features(without=i),
-            )
+            result = localize(query, given, "request", [j for j in rows if j != i], arm_features)
             row = {
                 "photo": images[i].name,
-                "intrinsics": "given" if known else "estimated",
+                "intrinsics": arm,
+                "kept": result.intrinsics,
                 "inliers": result.inliers,
                 "correspondences": result.correspondences,
                 "trusted": result.trusted,

@@ -239,7 +239,8 @@ def test_a_photo_the_model_cannot_see_is_low_confidence_with_the_reason(sacre_co
 @pytest.mark.slow
 def test_maupertuis_photos_localize_against_the_model_without_their_observations(shared_data):
     """Each of the four drone photos against points triangulated (from the given poses) by the
-    other three only, with the given intrinsics; errors against the given poses."""
+    other three only, with the given intrinsics, and without any as a map serves them (the other
+    photos' cameras' focal ratios known): errors against the given poses."""
     from index_builder.sfm import KnownPoseTriangulation
     from services.common.images import read_image_file
     from services.pose.colmap import read_colmap_cameras, read_colmap_images
@@ -256,24 +257,27 @@ def test_maupertuis_photos_localize_against_the_model_without_their_observations
         progress=False,
     )
     baseline = max(np.linalg.norm(images[a].pose.center - images[b].pose.center) for a in rows for b in rows)
-    errors = {}
+    errors, unknown, kept = {}, {}, {}
+    by_row = {j: cameras[images[j].camera_id] for j in rows}
     for i in rows:
         camera = cameras[images[i].camera_id]
         query = ImageFeatures(triangulation.keypoints[i], triangulation.descriptors[i], (camera.width, camera.height))
-        result = localize(
-            query,
-            camera,
-            "request",
-            [j for j in rows if j != i],
-            triangulation.features(without=i),
-        )
-        assert result.trusted, (images[i].name, result.reason)
-        errors[images[i].name] = (
-            float(np.linalg.norm(result.pose.center - images[i].pose.center)),
-            float(rotation_angle_deg(result.pose.R, images[i].pose.R)),
-        )
+        others, features = [j for j in rows if j != i], triangulation.features(without=i)
+        for intrinsics, out in ((camera, errors), (None, unknown)):
+            result = localize(query, intrinsics, "request", others, features.with_cameras(by_row))
+            assert result.trusted, (images[i].name, intrinsics, result.reason)
+            out[images[i].name] = (
+                float(np.linalg.norm(result.pose.center - images[i].pose.center)),
+                float(rotation_angle_deg(result.pose.R, images[i].pose.R)),
+            )
+        kept[images[i].name] = result.intrinsics  # the last: without intrinsics
     # measured: 0.07-0.49 units (baseline 14.2) and 0.2-1.8 deg on these 16 kB JPEGs
     assert all(t < 0.06 * baseline and r < 3.0 for t, r in errors.values()), errors
+    # without intrinsics the photos' one drone camera is the database's: PnP keeps its focal length
+    # for three of four, posed as with the given intrinsics (the focal length estimated alone had
+    # one 2.9 units off and refused two), and 00.jpg's own estimate is as good (0.59 units, 0.8 deg)
+    assert list(kept.values()).count("database camera") >= 3, kept
+    assert all(t < 0.06 * baseline and r < 3.0 for t, r in unknown.values()), unknown
 
 
 # --------------------------------------------------------------------------- pairs

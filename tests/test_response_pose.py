@@ -93,3 +93,28 @@ def test_the_grpc_pose_carries_the_geopose_quaternion_rest_sends():
     # a pose in an SfM model's own frame has none (nor a GeoPose)
     unregistered = {**model_frame_pose(pose.qvec, pose.tvec), "score": 0.5, "steps": 1, "method": "pnp"}
     assert not response_to_proto(body(RERANKED, {**unregistered, "status": "ok"})).pose.enu_quaternion_wxyz
+
+
+def test_vloc_localize_says_how_the_pose_was_made():
+    """`vloc localize` prints a pose with its method and the camera PnP assumed, as the web page
+    does, read from the refine stage's report of a real response's layout."""
+    from index_builder.cli.client import describe_answer
+
+    refined = dataclasses.replace(RERANKED, lat=POSE["lat"], accuracy_m=0.009, confidence=0.9, stage=Stage.REFINE)
+    result = LocalizeResult(
+        "r1",
+        AnswerStatus.OK,
+        MapRef("town", "v1"),
+        refined,
+        [],
+        [
+            StageReport(
+                Stage.REFINE, StageStatus.OK, 0.9, 1.0, detail={"method": "pnp", "intrinsics_source": "database camera"}
+            )
+        ],
+        {"decode": 1.0},
+        pose={**POSE, "status": "ok", "method": "pnp"},
+    )
+    printed = describe_answer(validated(to_response(result)))
+    assert "pose by pnp (intrinsics: database camera): centre [0.0, 42.0, 1.6]" in printed, printed
+    assert "within 0.9 cm" in printed, printed

@@ -8,6 +8,7 @@ import logging
 import math
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from tqdm import tqdm
 from index_builder.sfm import incremental_model, localize_held_out, scene_distance
 from services.common.geometry import Pose, pose_errors
 from services.common.images import read_image_file
+from services.contracts.stages import Stage
 from services.pose.sfm_features import SfmFeatureKind, SiftSfmFeatures
 
 log = logging.getLogger("vloc.eval_pose")
@@ -140,13 +142,22 @@ def pose_report(artifact, queries, results) -> dict | None:
         w2c = result.pose["world_to_camera"]
         position, angle = pose_errors(Pose(tuple(w2c["qvec"]), tuple(w2c["tvec"])), Pose(q.qvec, q.tvec))
         errors.append((position / unit, angle))
+        refine = next((s.detail or {} for s in result.stages if s.stage == Stage.REFINE), {})
         per_query.append(
-            {"query": q.path, "method": result.pose.get("method"), "error": position / unit, "angle_deg": angle}
+            {
+                "query": q.path,
+                "method": result.pose.get("method"),
+                # the camera the pose assumed: the request's, EXIF, the database's, or estimated
+                "intrinsics": (refine.get("pnp") or refine).get("intrinsics_source"),
+                "error": position / unit,
+                "angle_deg": angle,
+            }
         )
     report = {
         "queries": len(posed),
         "refined": sum(e[0] == e[0] for e in errors),
         "frame": "metres" if metric else "relative to the median camera-to-scene distance",
+        "intrinsics": dict(Counter(e["intrinsics"] for e in per_query if e.get("intrinsics"))),
         "per_query": per_query,
     }
     if metric:
@@ -164,7 +175,7 @@ def draw_pose_queries(artifact, queries, results, report: dict, out_dir: Path) -
     picture is of the PnP pose MCLoc started from."""
     from index_builder.plots import plot_pnp_inliers
     from services.common.images import read_photo_file
-    from services.contracts.stages import IntrinsicsSource, RefineMethod, Stage
+    from services.contracts.stages import IntrinsicsSource, RefineMethod
     from services.pose.pnp import project
     from services.pose.sfm_map import SfmLocalizer, pnp_intrinsics
 

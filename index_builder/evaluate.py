@@ -568,7 +568,9 @@ def format_table(report: dict) -> str:
     )
     p = report.get("pose")
     pose = (
-        f"\npose ({p['refined']} of {p['queries']} posed queries refined; errors in {p['frame']}): recall "
+        f"\npose ({p['refined']} of {p['queries']} posed queries refined; errors in {p['frame']}; intrinsics "
+        + ", ".join(f"{source} {n}" for source, n in p.get("intrinsics", {}).items())
+        + "): recall "
         + ", ".join(f"{k} {100 * v:.0f}%" for k, v in p["recall"].items())
         if p
         else ""

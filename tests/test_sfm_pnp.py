@@ -209,6 +209,9 @@ def test_a_pose_eval_draws_each_pnp_query_with_its_reprojected_inliers(sacre_coe
     assert pose["queries"] == 1 and pose["refined"] == 1, pose
     entry = pose["per_query"][0]
     assert entry["method"] == "pnp" and entry["error"] < 0.01 and entry["angle_deg"] < 0.5, entry
+    # which camera the pose assumed, counted: a Flickr photo's own, estimated (its candidates are
+    # other people's cameras)
+    assert entry["intrinsics"] == "estimated" and pose["intrinsics"] == {"estimated": 1}, pose
     png = tmp_path / "eval" / "pose" / "000.png"
     assert entry["png"] == str(png) and png.is_file()
     with Image.open(png) as picture:

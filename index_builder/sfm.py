@@ -106,6 +106,16 @@ class SfmModel:
     # the model rebuilt without one image, in its own frame: (features, poses)
     without: Callable[[int], tuple[SfmFeatures, dict[int, Pose]]]
 
+    def __post_init__(self):
+        # the features as a query without intrinsics matches them: each image's camera known
+        # (``SfmFeatures.focal_ratios``, the database camera's hypothesis), as the map saves them
+        self.features = self.features.with_cameras(self.cameras)
+
+    def fold(self, row: int) -> tuple[SfmFeatures, dict[int, Pose]]:
+        """:attr:`without` ``row``, its features knowing their cameras as the full model's do."""
+        features, poses = self.without(row)
+        return features.with_cameras(self.cameras), poses
+
 
 def mapping_options(relaxed: bool, image_names: list[str] | None = None) -> pycolmap.IncrementalPipelineOptions:
     """COLMAP's incremental mapping options (one thread, seeded), with the initialization gates
@@ -701,9 +711,8 @@ def localize_held_out(
     """``ranked``: the other images, most similar first (what retrieval would give); ``kind``:
     the model's features, extracted from the image and matched as the pose stage does (None:
     SIFT); ``camera``: the image's intrinsics as a request would give them (None: searched, as
-    for a query without any); ``fold``: ``model.without(row)`` when already made."""
-    features, poses = fold or model.without(row)
-    features = features.with_cameras(model.cameras)  # the camera hypothesis a query without intrinsics gets
+    for a query without any); ``fold``: ``model.fold(row)`` when already made."""
+    features, poses = fold or model.fold(row)
     shared = [r for r in poses if r in model.poses and r != row]
     if len(shared) < 3:
         return HeldOut(
@@ -761,7 +770,7 @@ def calibrate_accuracy(
     for row in tqdm(rows, desc="PnP calibration", unit="img", disable=not progress, dynamic_ncols=True):
         ranked = [r for r in np.argsort(-(descriptors @ descriptors[row])).tolist() if r != row]
         far = _farther_than_radius(table, row, ranked) if table is not None else []
-        fold = model.without(row)
+        fold = model.fold(row)
         # as a query without intrinsics, and (a posed database) with the image's own
         settings = [(held, wrong, None)] + ([(held_known, wrong_known, model.cameras[row])] if known_cameras else [])
         for right_out, wrong_out, camera in settings:
@@ -914,7 +923,7 @@ def write_sfm(
     model_dir = directory / SfmSection.MODEL_DIR
     model_dir.mkdir(parents=True)
     model.reconstruction.write_binary(str(model_dir))
-    model.features.with_cameras(model.cameras).save(directory / SfmSection.FEATURES_FILE)
+    model.features.save(directory / SfmSection.FEATURES_FILE)
     return {
         "features": kind.name,
         "feature_config": kind.config(),

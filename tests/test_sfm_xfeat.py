@@ -31,7 +31,7 @@ def xfeat_model(shared_data, tmp_path_factory):
     kind = sfm_features("xfeat", build_feature_config("xfeat", None))
     model = incremental_model(folder, names, tmp_path_factory.mktemp("work"), progress=False, kind=kind)
     query = next(i for i, name in enumerate(names) if name in {p.name for p in photos if p.parent.name == "queries"})
-    return model, names, folder, query, kind, model.without(query)
+    return model, names, folder, query, kind, model.fold(query)
 
 
 @pytest.mark.slow

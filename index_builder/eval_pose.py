@@ -148,7 +148,7 @@ def pose_report(artifact, queries, results) -> dict | None:
                 "query": q.path,
                 "method": result.pose.get("method"),
                 # the camera the pose assumed: the request's, EXIF, the database's, or estimated
-                "intrinsics": (refine.get("pnp") or refine).get("intrinsics_source"),
+                "intrinsics": refine.get("intrinsics_source"),
                 "error": position / unit,
                 "angle_deg": angle,
             }

@@ -152,7 +152,7 @@ def describe_answer(body: dict) -> str:
         heading = f", heading {p['heading_deg']:.1f} deg" if p.get("heading_deg") is not None else ""
         # how it was made: the refine method and the camera it assumed (as the web page says)
         refine = next((s.get("detail") or {} for s in body["stages"] if s["stage"] == "refine"), {})
-        camera = (refine.get("pnp") or refine).get("intrinsics_source")
+        camera = refine.get("intrinsics_source")
         made = f" by {p['method']}" + (f" (intrinsics: {camera})" if camera else "")
         lines.append(f"pose{made}: centre {[round(v, 3) for v in p['position']]} in the {p['frame']}{heading}")
     for s in body["stages"]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -323,6 +324,34 @@ def test_mcloc_from_the_request_pose_promises_no_orientation(town_cascade, monke
     if result.pose is not None and result.pose["status"] == "ok":
         assert result.pose["method"] == "mcloc" and stage(result, "refine").detail["init"].startswith("database image")
         assert result.pose["orientation_accuracy_deg"] == pytest.approx(orientation.radius(result.pose["score"]))
+
+
+def test_a_refinement_under_way_stops_when_its_caller_goes(town_cascade, monkeypatch):
+    """The cascade hands the pose stage its request's ``cancelled``: a client that goes while
+    MCLoc runs (REST connection closed, gRPC call cancelled) stops it at its next step, where
+    it had run to the end of a two-minute budget's schedule for nobody."""
+    cascade, artifact, queries = town_cascade
+    map_pose = cascade.stages.pose._scenes.get(artifact.name, artifact.version)
+    monkeypatch.setattr(map_pose, "sfm", None)  # MCLoc alone, from the request's pose
+    scene = map_pose.scene.scene
+    render, renders, gone = scene.render, [], threading.Event()
+
+    def render_then_leave(*args, **kwargs):
+        renders.append(1)
+        if len(renders) == 3:  # the coverage render, the start's scoring, one step
+            gone.set()
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(scene, "render", render_then_leave)
+    truth = json.loads((queries.root.parent / QUERY_POSES_FILE).read_text())
+    record = next(r for r in queries.records if r.note == "query0")
+    near = true_pose(truth, record).offset(np.random.default_rng(1), 1.0, 5.0)
+    options = LocalizeOptions(map=artifact.name, budget_ms=120_000, init_pose=[*near.qvec, *near.tvec])
+    result = cascade.localize(read_image_file(queries.root / record.path), options, cancelled=gone)
+    refine = stage(result, "refine")
+    assert refine.status == "timeout" and refine.detail["message"].startswith("the caller went away"), refine
+    assert result.pose["steps"] == 1 and len(renders) == 3, (result.pose, len(renders))
+    assert result.location.stage != "refine"  # an unfinished pose is no answer
 
 
 def test_a_prior_elsewhere_leaves_no_cell_answer_standing(town_cascade):

@@ -3,20 +3,30 @@ in-process stage, typed errors, deadlines, retries and the circuit breaker."""
 
 from __future__ import annotations
 
+import json
+import queue
+import threading
 import time
 
 import grpc
 import numpy as np
 import pytest
 
+from index_builder.demo import QUERY_POSES_FILE
 from services.common.cache import MemoryCache
+from services.common.config import Settings
+from services.common.datasets import read_vpr_folder
 from services.common.errors import InvalidOption, StageUnavailable
+from services.common.geometry import Pose
 from services.common.grpc_service import GrpcServer, check_health
+from services.common.images import read_image_file
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef
-from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, StageClient
+from services.gateway.remote import CircuitBreaker, RemoteDescriptor, RemoteIndex, RemotePose, StageClient
 from services.index.grpc_service import IndexServicer
 from services.index.service import IndexService
+from services.pose.grpc_service import PoseServicer
+from services.pose.service import PoseService
 from services.proto_gen.vloc.v1 import stages_pb2_grpc
 from tests.servers import free_port
 
@@ -128,5 +138,58 @@ def test_a_slow_stage_times_out_within_the_budget_without_opening_the_breaker():
             RemoteDescriptor(client).extract(MapRef("m", "v"), np.zeros((8, 8, 3), np.uint8), timeout_s=0.2)
         assert time.perf_counter() - start < 0.6
         assert not client.breaker.is_open
+    finally:
+        server.stop(0)
+
+
+class RecordingPose:
+    """The in-process pose stage, saying when a refinement starts and what it returned."""
+
+    def __init__(self, stage: PoseService):
+        self.stage, self.started, self.returned = stage, threading.Event(), queue.Queue()
+
+    def refine(self, *args, **kwargs):
+        self.started.set()
+        out = self.stage.refine(*args, **kwargs)
+        self.returned.put(out)
+        return out
+
+
+def test_a_refinement_whose_caller_went_away_stops_in_the_pose_service(town):
+    """The gateway cancels its Refine call once the request's caller has gone, and the pose
+    service, told by gRPC, stops MCLoc at its next step: it had refined to the end of its
+    budget for nobody, holding its slot."""
+    artifact, queries_dir = town
+    registry = MapRegistry(artifact.dir.parent.parent)
+    recording = RecordingPose(PoseService(registry))
+    server = GrpcServer(free_port(), ["vloc.v1.Pose"], host="127.0.0.1")
+    stages_pb2_grpc.add_PoseServicer_to_server(PoseServicer(recording, registry, Settings()), server.server)
+    server.start()
+    try:
+        queries = read_vpr_folder(queries_dir)
+        record = next(r for r in queries.records if r.note == "query0")
+        truth = json.loads((queries_dir.parent / QUERY_POSES_FILE).read_text())[record.path]
+        near = Pose(tuple(truth["qvec"]), tuple(truth["tvec"])).offset(np.random.default_rng(1), 1.0, 5.0)
+        gone = threading.Event()
+        # the caller goes once the stage has started refining (an MCLoc schedule takes seconds)
+        leave = threading.Thread(target=lambda: recording.started.wait(60) and gone.set())
+        leave.start()
+        client = StageClient("pose", f"127.0.0.1:{server.port}")
+        with pytest.raises(StageUnavailable, match="call cancelled, the caller went away"):
+            RemotePose(client).refine(
+                MapRef(artifact.name, artifact.version),
+                read_image_file(queries.root / record.path),
+                0,  # a database image of the query's camera (its intrinsics)
+                (*near.qvec, *near.tvec),
+                None,
+                budget_s=120.0,
+                timeout_s=120.0,
+                cancelled=gone,
+            )
+        leave.join()
+        assert not client.breaker.is_open  # the caller left: nothing wrong with the stage
+        out = recording.returned.get(timeout=60)  # the service's refinement ended, early
+        assert out.status == "timeout" and out.detail["message"].startswith("the caller went away"), out.detail
+        assert out.steps < 10, out.steps  # of the cpu schedule's 42
     finally:
         server.stop(0)

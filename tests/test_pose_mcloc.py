@@ -4,6 +4,7 @@ controlled initial errors."""
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import numpy as np
 import pytest
@@ -102,6 +103,52 @@ def test_a_spent_budget_returns_the_best_pose_so_far_with_status_timeout(cow_set
     assert result.status == "timeout" and not result.converged
     assert result.steps < sum(s.steps for s in PRESETS["cpu"].stages)
     assert result.stages[-1].ended_by == "timeout"
+
+
+class LeavingAfter:
+    """``scene``, whose caller goes away (``gone`` set) once ``renders`` renders were made."""
+
+    def __init__(self, scene, renders: int):
+        self.scene, self.renders, self.made, self.gone = scene, renders, 0, threading.Event()
+
+    def render(self, *args, **kwargs):
+        self.made += 1
+        if self.made == self.renders:
+            self.gone.set()
+        return self.scene.render(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.scene, name)
+
+
+def test_a_caller_gone_stops_the_refinement_before_its_next_step(cow_setup):
+    """Nobody waits for the pose any more (the request was cancelled, its connection closed):
+    MCLoc takes no further step, whatever budget is left, and says why."""
+    scene, camera, truth, query, distance = cow_setup
+    init = truth.offset(np.random.default_rng(1), 0.1 * distance, 5.0)
+    schedule = sum(s.steps for s in PRESETS["cpu"].stages)
+    # gone during the first stage: the coverage render, the start's scoring, one step
+    leaving = LeavingAfter(scene, renders=3)
+    result = refine(
+        query, camera, init, leaving, preset="cpu", budget_s=600, scale=distance / 10, cancelled=leaving.gone
+    )
+    assert result.status == "timeout" and not result.converged
+    assert result.steps == 1 and schedule == 42, (result.steps, schedule)
+    assert result.message == "the caller went away; returning the best pose so far"
+    assert result.stages[0].ended_by == "timeout" and len(result.stages) == 1
+    assert np.isfinite(result.score) and result.score <= result.initial_score
+    # gone before it started: not one step, no pose but the start
+    gone = threading.Event()
+    gone.set()
+    result = refine(query, camera, init, scene, preset="cpu", budget_s=600, scale=distance / 10, cancelled=gone)
+    assert result.status == "timeout" and result.steps == 0 and not np.isfinite(result.score)
+    assert result.message == "the caller went away before the first step"
+    # an event nobody sets changes nothing: the same pose as without one
+    kept = refine(query, camera, init, scene, preset=TINY, scale=distance / 10, cancelled=threading.Event())
+    plain = refine(query, camera, init, scene, preset=TINY, scale=distance / 10)
+    assert kept.status == plain.status == "ok" and kept.steps == plain.steps
+    np.testing.assert_array_equal(kept.pose.qvec, plain.pose.qvec)
+    np.testing.assert_array_equal(kept.pose.tvec, plain.pose.tvec)
 
 
 def test_an_initial_pose_that_sees_nothing_fails_honestly(cow_setup):

@@ -136,6 +136,16 @@ def rpc(service: str, method: str):
     return wrap
 
 
+def call_ended(context: grpc.ServicerContext) -> threading.Event:
+    """An event set when the call ends, however it ends (answered, failed, cancelled by the
+    client, its deadline passed): what a handler hands its work so that none of it goes on for
+    nobody (the cascade starts no stage after it is set, MCLoc takes no further step)."""
+    ended = threading.Event()
+    if not context.add_callback(ended.set):  # the call is already over
+        ended.set()
+    return ended
+
+
 # ------------------------------------------------------------------ server bootstrap
 
 

@@ -11,6 +11,7 @@ the cascade turns that into a degraded answer, never an error page.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, Protocol
@@ -199,6 +200,9 @@ class PoseStage(Protocol):
         want_png: bool = False,
         timeout_s: float | None = None,
         candidate_ids: list[int] | None = None,  # best first: what a map's PnP method matches against
+        # set when the caller has gone (cancelled, or its connection closed): a refinement
+        # under way stops before its next step rather than finish for nobody
+        cancelled: threading.Event | None = None,
     ) -> PoseOutput: ...
 
 

@@ -74,8 +74,9 @@ class TimedPhoto:
 class Budget:
     """A request's time: ``ms`` from now, or none at all once ``cancelled`` is set (a transport
     sets it when its caller has gone: a gRPC client that cancelled or whose deadline passed).
-    Stages not yet started then do not run; a stage already running keeps to the time it was
-    given when it started."""
+    Stages not yet started then do not run; a refinement already running stops before its next
+    step (the pose stage is handed ``cancelled``); the other stages, all short, keep to the time
+    they were given when they started."""
 
     def __init__(self, ms: int, cancelled: threading.Event | None = None):
         self.deadline = time.perf_counter() + ms / 1000.0
@@ -462,6 +463,7 @@ class Cascade:
                 want_png=options.matches_png,
                 timeout_s=budget.left_s(),
                 candidate_ids=[c.image_id for c in result.candidates],
+                cancelled=budget.cancelled,
             )
         except StageUnavailable as exc:
             return StageReport(

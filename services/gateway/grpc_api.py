@@ -41,6 +41,7 @@ from services.common.grpc_service import (
     ERROR_CODE_KEY,
     MESSAGE_OVERHEAD_BYTES,
     GrpcServer,
+    call_ended,
     image_message_bytes,
     upload_message_bytes,
 )
@@ -329,15 +330,6 @@ def within_deadline(opts: LocalizeOptions, context) -> LocalizeOptions:
             "the call's deadline passed before its localization started; call again with a longer deadline"
         )
     return opts.model_copy(update={"budget_ms": max(1, int(remaining * 1000))})
-
-
-def call_ended(context) -> threading.Event:
-    """An event set when the call ends, however it ends (answered, failed, cancelled by the
-    client, its deadline passed): the cascade starts no stage after it is set."""
-    ended = threading.Event()
-    if not context.add_callback(ended.set):  # the call is already over
-        ended.set()
-    return ended
 
 
 def check_answered(body: dict) -> None:

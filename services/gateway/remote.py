@@ -7,6 +7,7 @@ Every call
   restarting service, a connection being re-established),
 - fails fast while the stage is known to be down: after a failure the stage's circuit breaker
   opens for a short cool-down, then lets one call through as a probe,
+- is cancelled when the request's caller has gone (the refinement: the one long call),
 - turns every failure into :class:`StageUnavailable` (down, too slow, broken), which the cascade
   reports as a failed stage and degrades on; an error that is the stage's verdict on the input
   (INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, with vloc's error code in the trailers)
@@ -68,6 +69,8 @@ STAGE_FAULTS = {
 FIRST_BACKOFF_S = 0.05
 MAX_RETRIES = 3  # waits of 50, 100, 200 ms
 DEFAULT_TIMEOUT_S = 30.0  # a call made without a budget (the cascade always passes one)
+# how soon a cancellable call notices that its caller has gone (its answer never waits for it)
+CANCEL_CHECK_S = 0.05
 
 
 class CircuitBreaker:
@@ -141,11 +144,14 @@ class StageClient:
         )
         self.breaker = CircuitBreaker(cooldown_s)
 
-    def call(self, method: str, rpc, request, timeout_s: float | None):
+    def call(self, method: str, rpc, request, timeout_s: float | None, cancelled: threading.Event | None = None):
+        """``cancelled``: set when the request's caller has gone; the call is then cancelled,
+        so the stage stops working for nobody (gRPC tells the stage's handler)."""
         start = time.perf_counter()
         outcome = "ok"
         try:
-            return self._call(method, rpc, request, DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s)
+            timeout_s = DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s
+            return self._call(method, rpc, request, timeout_s, cancelled)
         except StageOverloaded:
             outcome = "overloaded"
             raise
@@ -159,7 +165,7 @@ class StageClient:
             metrics.STAGE_CALL_SECONDS.labels(self.stage, method, outcome).observe(time.perf_counter() - start)
             metrics.BREAKER_OPEN.labels(self.stage).set(1 if self.breaker.is_open else 0)
 
-    def _call(self, method: str, rpc, request, timeout_s: float):
+    def _call(self, method: str, rpc, request, timeout_s: float, cancelled: threading.Event | None):
         where = f"{self.stage} service at {self.address}"
         refused = self.breaker.admit()
         if refused:
@@ -174,7 +180,15 @@ class StageClient:
                 self.breaker.released()
                 raise StageUnavailable(f"{where}: no time left in the request's budget")
             try:
-                response = rpc(request, timeout=remaining, metadata=metadata)
+                response = (
+                    rpc(request, timeout=remaining, metadata=metadata)
+                    if cancelled is None
+                    else self._cancellable(rpc, request, remaining, metadata, cancelled)
+                )
+            except grpc.FutureCancelledError:
+                # the caller went away: nothing to say about the stage, and nobody to answer
+                self.breaker.released()
+                raise StageUnavailable(f"{where}: call cancelled, the caller went away") from None
             except grpc.RpcError as err:
                 code = err.code()
                 metrics.STAGE_ERRORS.labels(self.stage, method, code.name).inc()
@@ -189,6 +203,19 @@ class StageClient:
                 raise self._translate(err, where, timeout_s) from None
             self.breaker.succeeded()
             return response
+
+    @staticmethod
+    def _cancellable(rpc, request, timeout_s: float, metadata, cancelled: threading.Event):
+        """``rpc(request)``, cancelled once ``cancelled`` is set: the call waits for its answer in
+        slices of CANCEL_CHECK_S, looking at ``cancelled`` between them (an answer is returned as
+        soon as it arrives)."""
+        call = rpc.future(request, timeout=timeout_s, metadata=metadata)
+        while True:
+            try:
+                return call.result(timeout=CANCEL_CHECK_S)
+            except grpc.FutureTimeoutError:
+                if cancelled.is_set():
+                    call.cancel()
 
     def _translate(self, err: grpc.RpcError, where: str, timeout_s: float) -> VlocError:
         code = err.code()
@@ -336,6 +363,7 @@ class RemotePose:
         want_png: bool = False,
         timeout_s: float | None = None,
         candidate_ids: list[int] | None = None,
+        cancelled: threading.Event | None = None,
     ) -> PoseOutput:
         request = stages_pb2.PoseRequest(
             map=map_ref_to_proto(map_ref),
@@ -347,7 +375,7 @@ class RemotePose:
             want_png=want_png,
             candidate_ids=list(candidate_ids or ()),
         )
-        reply = self.client.call("Refine", self.stub.Refine, request, timeout_s)
+        reply = self.client.call("Refine", self.stub.Refine, request, timeout_s, cancelled)
         return PoseOutput(
             tuple(reply.qvec),
             tuple(reply.tvec),

@@ -7,7 +7,7 @@ import json
 
 from services.common import metrics
 from services.common.config import Settings
-from services.common.grpc_service import rpc, serve_stage
+from services.common.grpc_service import call_ended, rpc, serve_stage
 from services.common.registry import MapRegistry
 from services.contracts.stages import MapRef, PoseStage
 from services.contracts.wire import detail_to_json, image_from_proto
@@ -37,6 +37,7 @@ class PoseServicer(stages_pb2_grpc.PoseServicer):
             request.want_png,
             context.time_remaining(),
             list(request.candidate_ids) or None,
+            call_ended(context),  # the gateway cancelled the call (its caller went): stop refining
         )
         metrics.mark_map_version(ref.name, ref.version)
         return stages_pb2.PoseResponse(

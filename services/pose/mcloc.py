@@ -266,8 +266,9 @@ class RefineResult:
     last stage that scored), so ``score <= initial_score`` says the refinement improved on its
     start."""
     status: str
-    """``ok`` (schedule finished or converged), ``timeout`` (budget spent first: the pose is
-    the best so far), ``failed`` (the scene is not visible from the initial pose)."""
+    """``ok`` (schedule finished or converged), ``timeout`` (budget spent, or the caller gone,
+    first: the pose is the best so far), ``failed`` (the scene is not visible from the initial
+    pose)."""
     converged: bool
     message: str
     steps: int
@@ -437,6 +438,7 @@ def refine(
     vertical_ratio: float | None = None,
     extractor: DenseFeatures | None = None,
     weights_path: str | Path | None = None,
+    cancelled: threading.Event | None = None,
 ) -> RefineResult:
     """Refine ``init_pose`` of the query image (H, W, 3 uint8 RGB, ``camera`` its intrinsics) by
     render-and-compare against ``scene``.
@@ -447,7 +449,8 @@ def refine(
     cameras of street-level and aerial maps move little in height; use 1 for objects seen
     from all sides, where no direction is special);
     ``budget_s`` stops the refinement, with status ``timeout``, once that many seconds are
-    spent (checked before each step, so one step may overrun it). ``extractor`` or
+    spent (checked before each step, so one step may overrun it); ``cancelled``, set when nobody
+    waits for the answer any more (the caller went away), stops it the same way. ``extractor`` or
     ``weights_path`` choose the features (default: the preset's backbone). Same inputs and
     ``seed``, same result.
     """
@@ -472,6 +475,9 @@ def refine(
 
     def elapsed() -> float:
         return time.perf_counter() - started
+
+    def out_of_time() -> bool:
+        return (budget_s is not None and elapsed() > budget_s) or (cancelled is not None and cancelled.is_set())
 
     coverage_camera = camera.scaled_to(preset.stages[0].resolution)
     coverage = scene.render(coverage_camera, init_pose, depth=True).depth[0]
@@ -502,7 +508,7 @@ def refine(
         history = StageHistory(stage.level, stage.resolution)
         histories.append(history)
         stage_started = time.perf_counter()
-        if budget_s is not None and elapsed() > budget_s:
+        if out_of_time():
             history.ended_by, status = "timeout", "timeout"
             break
         score = _Scorer(scene, extractor, query_rgb, camera, stage, history)
@@ -529,7 +535,7 @@ def refine(
             stage.candidates // preset.beams + (b < stage.candidates % preset.beams) for b in range(preset.beams)
         ]
         for step in range(stage.steps):
-            if budget_s is not None and elapsed() > budget_s:
+            if out_of_time():
                 history.ended_by, status = "timeout", "timeout"
                 break
             strength = 1.0 - (step % preset.restart_every) / preset.restart_every
@@ -574,14 +580,17 @@ def refine(
             break
         converged = history.ended_by in ("converged", "settled") and stage_index == len(preset.stages) - 1
 
-    if not beams:  # the budget ran out before the first stage scored anything
+    spent = (
+        "the caller went away" if cancelled is not None and cancelled.is_set() else f"time budget of {budget_s} s spent"
+    )
+    if not beams:  # the budget ran out (or the caller went) before the first stage scored anything
         return RefineResult(
             init_pose,
             float("nan"),
             initial_score,
             "timeout",
             False,
-            "the time budget ran out before the first step",
+            f"{spent} before the first step",
             0,
             1,
             elapsed(),
@@ -599,7 +608,7 @@ def refine(
     renders = 1 + sum(h.renders for h in histories)
     message = {
         "ok": "converged" if converged else "schedule finished",
-        "timeout": f"time budget of {budget_s} s spent; returning the best pose so far",
+        "timeout": f"{spent}; returning the best pose so far",
     }[status]
     return RefineResult(
         Pose.from_center(rot, center),

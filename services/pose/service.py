@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 
 import numpy as np
@@ -102,9 +103,11 @@ class MapScene:
         want_png: bool,
         preset: str | None = None,
         init_origin: str = REQUEST_INIT,
+        cancelled: threading.Event | None = None,
     ) -> PoseOutput:
         """``preset``: the MCLoc schedule, default the map's; ``init_origin``: what ``init_pose``
-        is (the request's, or PnP's pose)."""
+        is (the request's, or PnP's pose); ``cancelled``: set when the caller has gone (MCLoc
+        stops before its next step)."""
         if preset is None and self.preset_unavailable:
             raise InvalidOption(self.preset_unavailable)
         table = self.artifact.images
@@ -129,6 +132,7 @@ class MapScene:
             seed=0,
             budget_s=budget_s,
             scale=settings.scale,
+            cancelled=cancelled,
         )
         pose = result.pose
         png = self.picture(camera, pose) if want_png else None
@@ -173,11 +177,13 @@ class MapPose:
         scale = manifest.scene.refine.scale if manifest.scene else 1.0
         self.mcloc_resolves_m = get_preset(PNP_MCLOC_PRESET).stages[-1].still_within_m(scale)
 
-    def refine(self, rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids) -> PoseOutput:
+    def refine(
+        self, rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids, cancelled=None
+    ) -> PoseOutput:
         if self.sfm is None or not candidate_ids:
             if self.scene is None:
                 raise InvalidOption("this map's SfM model localizes from retrieved candidates: the request gave none")
-            return self.scene.refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png)
+            return self.scene.refine(rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, cancelled=cancelled)
         started = time.perf_counter()
         # PnP first even when the request gave an initial pose (an AR app's tracking): its pose
         # does not depend on one, and its radius is calibrated where MCLoc from the request's
@@ -192,6 +198,7 @@ class MapPose:
                     intrinsics,
                     max(budget_s - (time.perf_counter() - started), 0.0),
                     want_png,
+                    cancelled=cancelled,
                 )
             except InvalidOption as exc:  # (this CPU cannot run the map's schedule, say): PnP's refusal stands
                 pnp.detail["message"] += f"; MCLoc from the request's pose cannot run: {exc.message}"
@@ -230,6 +237,7 @@ class MapPose:
             want_png,
             preset=PNP_MCLOC_PRESET,
             init_origin="PnP pose",
+            cancelled=cancelled,
         )
         # MCLoc scored the PnP pose as its start, at the level and resolution of its answer: keep
         # MCLoc's pose only where it scores better (a search that found nothing better ends on
@@ -242,7 +250,7 @@ class MapPose:
 
 class PoseService:
     """The refine stage in-process (:class:`services.contracts.stages.PoseStage`); the
-    refinement itself keeps to ``budget_s``."""
+    refinement itself keeps to ``budget_s``, and stops early once ``cancelled`` is set."""
 
     def __init__(self, registry: MapRegistry):
         self.registry = registry
@@ -263,10 +271,11 @@ class PoseService:
         want_png: bool = False,
         timeout_s: float | None = None,
         candidate_ids: list[int] | None = None,
+        cancelled: threading.Event | None = None,
     ) -> PoseOutput:
         if not math.isfinite(budget_s) or budget_s <= 0:
             raise InvalidOption("no time left in the budget for refinement")
 
         return self._scenes.get(map_ref.name, map_ref.version).refine(
-            rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids
+            rgb, init_image_id, init_pose, intrinsics, budget_s, want_png, candidate_ids, cancelled
         )

@@ -130,6 +130,12 @@ def install_sequence_routes(
     @app.post(
         "/localize/sequence",
         summary="localize several frames in order (or continue a session): an answer per frame and the track",
+        description=(
+            "Each frame is localized as by /localize; `track` is the tracking filter's answer over the "
+            "frames so far. Unlike the stages' confidences, the track's is the filter's own belief, "
+            "not calibrated on held-out data: with odometry it held on the fixtures measured, without "
+            "it, across a season change, it overstated (docs/sequences.md)."
+        ),
         dependencies=[Depends(refuse_undeclared_inputs)],
         responses={
             400: {"model": ErrorOut},

@@ -11,6 +11,7 @@ import time
 import grpc
 import numpy as np
 import pytest
+from prometheus_client import REGISTRY
 
 from index_builder.demo import QUERY_POSES_FILE
 from services.common.cache import MemoryCache
@@ -175,6 +176,8 @@ def test_a_refinement_whose_caller_went_away_stops_in_the_pose_service(town):
         leave = threading.Thread(target=lambda: recording.started.wait(60) and gone.set())
         leave.start()
         client = StageClient("pose", f"127.0.0.1:{server.port}")
+        cancelled_calls = {"stage": "pose", "method": "Refine", "outcome": "cancelled"}
+        before = REGISTRY.get_sample_value("vloc_stage_call_seconds_count", cancelled_calls) or 0.0
         with pytest.raises(StageUnavailable, match="call cancelled, the caller went away"):
             RemotePose(client).refine(
                 MapRef(artifact.name, artifact.version),
@@ -188,6 +191,7 @@ def test_a_refinement_whose_caller_went_away_stops_in_the_pose_service(town):
             )
         leave.join()
         assert not client.breaker.is_open  # the caller left: nothing wrong with the stage
+        assert REGISTRY.get_sample_value("vloc_stage_call_seconds_count", cancelled_calls) == before + 1
         out = recording.returned.get(timeout=60)  # the service's refinement ended, early
         assert out.status == "timeout" and out.detail["message"].startswith("the caller went away"), out.detail
         assert out.steps < 10, out.steps  # of the cpu schedule's 42

@@ -120,6 +120,10 @@ class StageOverloaded(StageUnavailable):
     """The stage refused the call at once (RESOURCE_EXHAUSTED): this request degrades."""
 
 
+class CallCancelled(StageUnavailable):
+    """The request's caller went away, so this call was cancelled: no verdict on the stage."""
+
+
 class StageClient:
     """One stage service at one address: a channel, a breaker and the call policy above."""
 
@@ -155,6 +159,9 @@ class StageClient:
         except StageOverloaded:
             outcome = "overloaded"
             raise
+        except CallCancelled:
+            outcome = "cancelled"
+            raise
         except StageUnavailable:
             outcome = "unavailable"
             raise
@@ -188,7 +195,7 @@ class StageClient:
             except grpc.FutureCancelledError:
                 # the caller went away: nothing to say about the stage, and nobody to answer
                 self.breaker.released()
-                raise StageUnavailable(f"{where}: call cancelled, the caller went away") from None
+                raise CallCancelled(f"{where}: call cancelled, the caller went away") from None
             except grpc.RpcError as err:
                 code = err.code()
                 metrics.STAGE_ERRORS.labels(self.stage, method, code.name).inc()

@@ -142,7 +142,7 @@ def pose_report(artifact, queries, results) -> dict | None:
         w2c = result.pose["world_to_camera"]
         position, angle = pose_errors(Pose(tuple(w2c["qvec"]), tuple(w2c["tvec"])), Pose(q.qvec, q.tvec))
         errors.append((position / unit, angle))
-        refine = next((s.detail or {} for s in result.stages if s.stage == Stage.REFINE), {})
+        refine = result.report(Stage.REFINE).detail or {}  # a pose is the refine stage's
         per_query.append(
             {
                 "query": q.path,
@@ -188,7 +188,7 @@ def draw_pose_queries(artifact, queries, results, report: dict, out_dir: Path) -
         if q.qvec is None or q.tvec is None:
             continue
         entry = next(entries)
-        refine = next((s for s in result.stages if s.stage == Stage.REFINE), None)
+        refine = result.report(Stage.REFINE)
         method = (refine.detail or {}).get("method") if refine else None
         if method not in (RefineMethod.PNP, RefineMethod.PNP_MCLOC) or result.pose is None:
             continue

@@ -165,7 +165,7 @@ def score_answer(table: ImageTable, q, result: LocalizeResult, threshold_m: floa
         table.zone[ids],
     )
     loc = result.location
-    retrieve = next((r for r in result.stages if r.stage == Stage.RETRIEVE), None)
+    retrieve = result.report(Stage.RETRIEVE)
     return {
         "query": q.path,
         "truth": {"lat": q.lat, "lon": q.lon},

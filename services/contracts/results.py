@@ -52,3 +52,7 @@ class LocalizeResult:
     timings_ms: dict[str, float]
     pose: dict | None = None
     images: dict[str, bytes] = field(default_factory=dict)  # PNGs asked for (matches, render)
+
+    def report(self, stage: Stage) -> StageReport | None:
+        """The report of ``stage``, None when the cascade did not reach it."""
+        return next((r for r in self.stages if r.stage == stage), None)

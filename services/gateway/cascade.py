@@ -620,7 +620,7 @@ class Cascade:
             return AnswerStatus.DEGRADED  # a finer stage was wanted but is down or out of budget
         if result.location.confidence < LOW_CONFIDENCE:  # a later stage may have revised it (PnP refusing)
             return AnswerStatus.LOW_CONFIDENCE
-        produced = next(r for r in result.stages if r.stage == result.location.stage)
+        produced = result.report(result.location.stage)
         return AnswerStatus(produced.status)
 
 

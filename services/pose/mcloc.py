@@ -476,8 +476,11 @@ def refine(
     def elapsed() -> float:
         return time.perf_counter() - started
 
+    def caller_gone() -> bool:
+        return cancelled is not None and cancelled.is_set()
+
     def out_of_time() -> bool:
-        return (budget_s is not None and elapsed() > budget_s) or (cancelled is not None and cancelled.is_set())
+        return (budget_s is not None and elapsed() > budget_s) or caller_gone()
 
     coverage_camera = camera.scaled_to(preset.stages[0].resolution)
     coverage = scene.render(coverage_camera, init_pose, depth=True).depth[0]
@@ -580,9 +583,7 @@ def refine(
             break
         converged = history.ended_by in ("converged", "settled") and stage_index == len(preset.stages) - 1
 
-    spent = (
-        "the caller went away" if cancelled is not None and cancelled.is_set() else f"time budget of {budget_s} s spent"
-    )
+    spent = "the caller went away" if caller_gone() else f"time budget of {budget_s} s spent"
     if not beams:  # the budget ran out (or the caller went) before the first stage scored anything
         return RefineResult(
             init_pose,
